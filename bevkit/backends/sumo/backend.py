@@ -1,0 +1,308 @@
+"""SUMO through libsumo: towns, background traffic, the SUMO-driven expert, and an
+externally driven ego for closed-loop evaluation."""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observation, RouteSpec,
+                                  SimulationError, resample_polyline)
+from bevkit.backends.sumo.towns import TOWN_KINDS, build_town, parse_town
+from bevkit.backends.sumo.traffic import EGO_VTYPE, VCLASS_TO_CLASS, TrafficConfig, TripSampler, write_traffic
+from bevkit.control import Control, KinematicBicycle, VehicleConfig
+from bevkit.records import CLASS_ID, EgoState, Route, SimState, StopLine
+
+os.environ.setdefault("LIBSUMO_AS_TRACI", "quiet")  # silence libsumo's pyarrow banner
+import libsumo  # noqa: E402
+from libsumo import constants as tc  # noqa: E402
+import sumolib  # noqa: E402
+
+EGO = "ego"
+_STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
+
+
+def _yaw(angle_deg: float) -> float:
+    """SUMO angle (degrees, 0 = north, clockwise) -> yaw (radians, ccw from east)."""
+    return math.radians(90.0 - angle_deg)
+
+
+@lru_cache(maxsize=8)
+def _net(path: str) -> sumolib.net.Net:
+    return sumolib.net.readNet(path, withInternal=True)
+
+
+class SumoBackend(Backend):
+    name = "sumo"
+
+    def __init__(self, step_length: float = 0.1, radius: float = 50.0,
+                 traffic: TrafficConfig | None = None, light_distance: float = 30.0,
+                 vehicle: VehicleConfig | None = None, town_dir: Path | None = None):
+        self.dt = step_length  # [s]
+        self.radius = radius  # [m] actors and lights within this distance of the ego are seen
+        self.traffic = traffic or TrafficConfig()
+        self.light_distance = light_distance  # [m] light hazard flag range
+        self.vehicle_model = KinematicBicycle(vehicle or VehicleConfig())
+        self.town_dir = town_dir
+        self._running = False
+        self._tmp = tempfile.TemporaryDirectory(prefix="bevkit-sumo-")
+
+    # ---- towns and routes -------------------------------------------------------------
+    def towns(self) -> list[str]:
+        return list(TOWN_KINDS)
+
+    def check_town(self, town: str) -> None:
+        parse_town(town)
+
+    def _net_path(self, town: str) -> str:
+        return str(build_town(parse_town(town), self.town_dir))
+
+    def map_geometry(self, town: str) -> MapGeometry:
+        net = _net(self._net_path(town))
+        lanes = [LaneGeometry(id=lane.getID(), edge=e.getID(), in_junction=e.getFunction() == "internal",
+                              width=lane.getWidth(), shape=np.asarray(lane.getShape(), dtype=np.float64))
+                 for e in net.getEdges(withInternal=True) for lane in e.getLanes()]
+        return MapGeometry(town=town, lanes=lanes, stop_lines=list(_stop_lines(self._net_path(town)).values()))
+
+    def plan_route(self, town: str, route_id: str, length: float, seed: int) -> RouteSpec:
+        net = _net(self._net_path(town))
+        rng = np.random.default_rng([seed, 15485863])
+        edges = sorted((e for e in net.getEdges(withInternal=False) if e.allows("passenger")),
+                       key=lambda e: e.getID())
+        best: tuple[float, list] | None = None
+        for _ in range(60):  # sample (start, goal) pairs, keep the one closest to the length asked for
+            a, b = rng.choice(len(edges), size=2, replace=False)
+            path, _cost = net.getShortestPath(edges[a], edges[b], vClass="passenger")
+            if not path or len(path) < 2:
+                continue
+            total = sum(e.getLength() for e in path)
+            score = abs(total - length) + (0 if total >= 0.6 * length else 1e4)
+            if best is None or score < best[0]:
+                best = (score, path)
+        if best is None:
+            raise SimulationError(f"no drivable route found in town {town}")
+        ids = tuple(e.getID() for e in best[1])
+        route = self._dense_route(town, ids)
+        return RouteSpec(route_id=route_id, town=town, edges=ids, length=round(route.length, 3))
+
+    def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
+        """The route polyline along the lanes the connections use, through the junctions."""
+        net = _net(self._net_path(town))
+        edges = [net.getEdge(i) for i in edge_ids]
+        pts, left, right, junction = [], [], [], []
+
+        def add(shape, l_ext, r_ext, in_j):
+            dense = resample_polyline(np.asarray(shape), 1.0)
+            pts.append(dense)
+            left.append(np.full(len(dense), l_ext))
+            right.append(np.full(len(dense), r_ext))
+            junction.append(np.full(len(dense), in_j))
+
+        for k, edge in enumerate(edges):
+            lanes = edge.getLanes()
+            conn = None
+            if k + 1 < len(edges):
+                conns = edge.getOutgoing().get(edges[k + 1], [])
+                if not conns:
+                    raise SimulationError(f"route edges {edge.getID()} -> {edges[k + 1].getID()} are not connected")
+                conn = min(conns, key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
+            idx = conn.getFromLane().getIndex() if conn else 0
+            widths = [lane.getWidth() for lane in lanes]
+            r_ext = sum(widths[:idx]) + widths[idx] / 2
+            l_ext = sum(widths[idx + 1:]) + widths[idx] / 2
+            add(lanes[idx].getShape(), l_ext, r_ext, False)
+            if conn and conn.getViaLaneID():
+                via = net.getLane(conn.getViaLaneID())
+                add(via.getShape(), via.getWidth() / 2, via.getWidth() / 2, True)
+        points = np.concatenate(pts)
+        route = Route(points, np.concatenate(left), np.concatenate(right), np.concatenate(junction))
+        # End before the edge end: SUMO removes the ego when its front reaches it, and the
+        # metrics must see the ego's centre pass the last route point first.
+        end = route.length - (EGO_VTYPE["length"] / 2 + 1.5)
+        keep = route.s <= end
+        return Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
+
+    # ---- episodes ---------------------------------------------------------------------
+    def start(self, route: RouteSpec, seed: int, expert: bool = True) -> Route:
+        self.close()
+        net_path = self._net_path(route.town)
+        net = _net(net_path)
+        dense = self._dense_route(route.town, route.edges)
+        horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
+        traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
+        self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
+        self._target = int(round(self.traffic.density * _lane_km(net_path)))
+        self._top_up_steps = max(int(round(self.traffic.top_up_every / self.dt)), 1)
+        self._n_added, self._n_steps = 0, 0
+        write_traffic(traffic_file, self._sampler, self._target, spread=min(self.traffic.warmup, 10.0) + 1.0)
+        libsumo.start(["sumo", "-n", net_path, "-r", str(traffic_file),
+                       "--step-length", str(self.dt), "--seed", str(seed % (2**31)),
+                       "--no-step-log", "--no-warnings", "--ignore-route-errors",
+                       "--collision.action", "warn", "--collision.check-junctions", "true",
+                       "--collision.mingap-factor", "0",
+                       # background gridlocks dissolve; the ego's blocked rule (180 s) fires first
+                       "--time-to-teleport", "200", "--end", str(horizon + 600)])
+        self._running = True
+        self._randomise_lights(seed)
+        for _ in range(int(round(self.traffic.warmup / self.dt))):
+            self._advance()
+        libsumo.route.add("ego_route", list(route.edges))
+        libsumo.vehicle.add(EGO, "ego_route", typeID="ego", depart="now", departLane="best",
+                            departPos="base", departSpeed="0")
+        for _ in range(int(60 / self.dt)):  # insertion waits while the start lane is occupied
+            self._advance()
+            if EGO in libsumo.simulation.getDepartedIDList():
+                break
+        else:
+            raise SimulationError("the ego could not be inserted within 60 s")
+        self._expert = expert
+        if not expert:
+            libsumo.vehicle.setSpeedMode(EGO, 0)
+            libsumo.vehicle.setLaneChangeMode(EGO, 0)
+        libsumo.vehicle.subscribe(EGO, [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
+        libsumo.vehicle.subscribeContext(EGO, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
+                                         [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
+        self._t0 = libsumo.simulation.getTime()
+        self._static: dict[str, tuple[int, float, float]] = {}
+        self._stop_lines = _stop_lines(net_path)
+        self._stop_xy = np.array([[(s.x1 + s.x2) / 2, (s.y1 + s.y2) / 2] for s in self._stop_lines.values()]
+                                 ).reshape(-1, 2)
+        self._stop_keys = list(self._stop_lines)
+        self._state = self._read_state()
+        return dense
+
+    def _randomise_lights(self, seed: int) -> None:
+        """Per-episode phase offsets, so lights are not all in step across the town."""
+        rng = np.random.default_rng([seed, 32452843])
+        for tls in sorted(libsumo.trafficlight.getIDList()):
+            logic = libsumo.trafficlight.getAllProgramLogics(tls)[0]
+            phase = int(rng.integers(len(logic.phases)))
+            libsumo.trafficlight.setPhase(tls, phase)
+            libsumo.trafficlight.setPhaseDuration(tls, float(rng.uniform(1.0, logic.phases[phase].duration)))
+
+    def step(self, control: Control | None = None) -> SimState | None:
+        if control is not None:
+            self._apply_control(control)
+        self._advance()
+        self._state = self._read_state()
+        return self._state
+
+    def _advance(self) -> None:
+        libsumo.simulationStep()
+        self._n_steps += 1
+        if self._n_steps % self._top_up_steps == 0:
+            self._top_up()
+
+    def _top_up(self) -> None:
+        """Replace arrived background vehicles, so the density stays what was asked."""
+        if not self._sampler.classes:
+            return
+        missing = self._target - libsumo.vehicle.getIDCount() - libsumo.simulation.getPendingVehicles().__len__()
+        for _ in range(min(max(missing, 0), self.traffic.top_up_max)):
+            cls, a, b = self._sampler.sample()
+            edges = libsumo.simulation.findRoute(a, b, vType=cls).edges
+            if len(edges) < 1:
+                continue
+            vid = f"bt{self._n_added}"
+            self._n_added += 1
+            libsumo.route.add(f"r_{vid}", edges)
+            libsumo.vehicle.add(vid, f"r_{vid}", typeID=cls, depart="now", departLane="best", departSpeed="max")
+
+    def _apply_control(self, control: Control) -> None:
+        """External ego: the vehicle model moves the ego and SUMO is told where it is."""
+        ego = self._state.ego
+        x, y, yaw, speed = self.vehicle_model.step(ego.x, ego.y, ego.yaw, ego.speed, control, self.dt)
+        fx, fy = x + 0.5 * ego.length * math.cos(yaw), y + 0.5 * ego.length * math.sin(yaw)
+        libsumo.vehicle.moveToXY(EGO, "", -1, fx, fy, angle=90.0 - math.degrees(yaw), keepRoute=2)
+        libsumo.vehicle.setSpeed(EGO, speed)
+
+    def _read_state(self) -> SimState | None:
+        sub = libsumo.vehicle.getSubscriptionResults(EGO)
+        if not sub:
+            return None  # arrived (or removed): the episode is over
+        length, width = EGO_VTYPE["length"], EGO_VTYPE["width"]
+        yaw = _yaw(sub[tc.VAR_ANGLE])
+        fx, fy = sub[tc.VAR_POSITION]
+        ego = EgoState(fx - 0.5 * length * math.cos(yaw), fy - 0.5 * length * math.sin(yaw), yaw,
+                       sub[tc.VAR_SPEED], length, width)
+        ctx = libsumo.vehicle.getContextSubscriptionResults(EGO)
+        ids = [v for v in ctx if v != EGO]
+        rows = np.empty((len(ids), 6))
+        classes = np.empty(len(ids), dtype=np.int8)
+        for i, vid in enumerate(ids):
+            st = self._static.get(vid)
+            if st is None:
+                st = self._static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                                          libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+            r = ctx[vid]
+            a = _yaw(r[tc.VAR_ANGLE])
+            px, py = r[tc.VAR_POSITION]
+            rows[i] = (px - 0.5 * st[1] * math.cos(a), py - 0.5 * st[1] * math.sin(a), a, st[1], st[2],
+                       r[tc.VAR_SPEED])
+            classes[i] = st[0]
+        return SimState(time=libsumo.simulation.getTime() - self._t0, ego=ego, actor_ids=ids,
+                        actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines())
+
+    def _next_stop_lines(self) -> list[StopLine]:
+        out = []
+        for tls, link, dist, state in libsumo.vehicle.getNextTLS(EGO):
+            if dist > self.radius:
+                break
+            line = self._stop_lines.get((tls, link))
+            if line is not None:
+                out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, _STATE.get(state, "g")))
+        return out
+
+    def observe(self) -> Observation:
+        ego = self._state.ego
+        near = np.flatnonzero(np.hypot(self._stop_xy[:, 0] - ego.x, self._stop_xy[:, 1] - ego.y) < self.radius)
+        states: dict[str, str] = {}
+        lines = []
+        for i in near:
+            tls, link = self._stop_keys[i]
+            if tls not in states:
+                states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
+            s = self._stop_lines[(tls, link)]
+            lines.append(StopLine(s.id, s.x1, s.y1, s.x2, s.y2, _STATE.get(states[tls][link], "g")))
+        hazard = False
+        for tls, link, dist, state in libsumo.vehicle.getNextTLS(EGO)[:1]:
+            hazard = dist <= self.light_distance and _STATE.get(state, "g") in ("r", "y")
+        return Observation(stop_lines=lines, light_hazard=hazard)
+
+    def close(self) -> None:
+        if self._running:
+            libsumo.close()
+            self._running = False
+
+
+@lru_cache(maxsize=8)
+def _stop_lines(net_path: str) -> dict[tuple[str, int], StopLine]:
+    """(tls, link index) -> the stop line at the end of the link's incoming lane."""
+    net = _net(net_path)
+    out = {}
+    for tl in net.getTrafficLights():
+        for in_lane, _out_lane, link in tl.getConnections():
+            shape = np.asarray(in_lane.getShape())
+            end, before = shape[-1], shape[-2]
+            d = (end - before) / max(np.linalg.norm(end - before), 1e-9)
+            n = np.array([-d[1], d[0]]) * in_lane.getWidth() / 2
+            out[(tl.getID(), link)] = StopLine(f"{tl.getID()}:{link}", *(end + n), *(end - n), state="g")
+    return out
+
+
+@lru_cache(maxsize=8)
+def _edges_by_class(net_path: str) -> dict[str, list[str]]:
+    net = _net(net_path)
+    edges = net.getEdges(withInternal=False)
+    return {cls: sorted(e.getID() for e in edges if e.allows(vclass))
+            for vclass, cls in VCLASS_TO_CLASS.items()}
+
+
+@lru_cache(maxsize=8)
+def _lane_km(net_path: str) -> float:
+    net = _net(net_path)
+    return sum(e.getLength() * e.getLaneNumber() for e in net.getEdges(withInternal=False)) / 1000.0

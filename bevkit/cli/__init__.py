@@ -1,0 +1,69 @@
+"""The `bevkit` command: a thin layer over the Python API.
+
+User mistakes end in one line on stderr and exit code 2, never a traceback.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from bevkit import __version__
+
+
+class UserError(click.ClickException):
+    exit_code = 2
+
+
+def check_output_dir(path: Path) -> None:
+    """Refuse folders we cannot write, and non-empty folders that are not bevkit datasets."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise UserError(f"{path} exists and is not a folder")
+        if any(path.iterdir()) and not (path / "manifest.json").exists():
+            raise UserError(f"{path} is not empty and holds no bevkit dataset; choose another output folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise UserError(f"{path} is not writable")
+        return
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"cannot create {path}: {parent} is not writable")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="bevkit")
+def cli() -> None:
+    """bevkit: open traffic simulators -> a CarFormer research pipeline.
+
+    Each command is one stage; `bevkit COMMAND --help` explains it.
+    """
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        rv = cli.main(args=argv, prog_name="bevkit", standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
+    except click.exceptions.Exit as e:
+        return e.exit_code
+    except click.UsageError as e:  # bad option or value: one line, exit 2
+        cmd = e.ctx.command_path if e.ctx else "bevkit"
+        click.echo(f"{cmd}: error: {e.format_message()}", err=True)
+        return 2
+    except click.ClickException as e:
+        click.echo(f"bevkit: error: {e.format_message()}", err=True)
+        return e.exit_code
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        click.echo("\nbevkit: interrupted; run the same command again to resume", err=True)
+        return 130
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+from bevkit.cli import collect as _collect, info as _info  # noqa: E402,F401  (register commands)

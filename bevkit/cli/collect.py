@@ -1,0 +1,71 @@
+"""`bevkit collect`"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.backends import BACKENDS
+from bevkit.cli import UserError, check_output_dir, cli
+from bevkit.stores.manifest import StageConflict
+from bevkit.stores.schema import SchemaError
+
+
+@cli.command()
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--backend", type=click.Choice(sorted(BACKENDS)), default="sumo", show_default=True,
+              help="Simulator.")
+@click.option("--town", "towns", multiple=True, default=["grid"], show_default=True,
+              help="Town name, KIND or KIND@SEED (sumo kinds: grid, spider, random). Repeat for several.")
+@click.option("--routes", type=click.IntRange(min=1), default=8, show_default=True, help="Routes per town.")
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Traffic seeds per route (episodes = towns x routes x seeds).")
+@click.option("--route-length", type=click.FloatRange(min=0, min_open=True), default=400.0, show_default=True,
+              help="Wanted route length [m].")
+@click.option("--density", type=click.FloatRange(min=0), default=12.0, show_default=True,
+              help="Background traffic [vehicles per km of lane], mixed cars, trucks, buses, motorcycles, bicycles.")
+@click.option("--min-ds", type=click.FloatRange(0, 100), default=50.0, show_default=True,
+              help="Attempts with a lower expert driving score are discarded and repeated with a new seed.")
+@click.option("--max-attempts", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Attempts per episode before it is given up.")
+@click.option("--step-length", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
+              help="Simulation step [s]; frames are recorded at 2 per second.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Base seed: routes and traffic derive from it.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Parallel simulations (one process each).")
+@click.option("--force", is_flag=True, help="Redo the stage, discarding what this folder holds of it.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--sabotage-attempts", type=click.IntRange(min=0), default=0, hidden=True,
+              help="Testing aid: the first N attempts of each episode stand still.")
+def collect(dataset: Path, backend: str, towns: tuple[str, ...], routes: int, seeds: int, route_length: float,
+            density: float, min_ds: float, max_attempts: int, step_length: float, seed: int, workers: int,
+            force: bool, quiet: bool, sabotage_attempts: int) -> None:
+    """Collect expert driving into DATASET (a folder).
+
+    For every route x seed the expert drives the route in traffic; each attempt is scored
+    with the CARLA leaderboard metrics, and an attempt below --min-ds is discarded and
+    repeated with another seed. Every attempt is listed in DATASET/attempts.parquet.
+    Interrupted runs resume where they stopped when the same command is run again.
+    """
+    from bevkit.backends import make_backend
+    from bevkit.collect import CollectConfig, collect as run_collect
+
+    try:
+        cfg = CollectConfig(backend=backend, towns=tuple(dict.fromkeys(towns)), routes=routes, seeds=seeds,
+                            route_length=route_length, density=density, step_length=step_length,
+                            min_ds=min_ds, max_attempts=max_attempts, seed=seed,
+                            sabotage_attempts=sabotage_attempts)
+        be = make_backend(backend, **cfg.backend_options())
+        for t in cfg.towns:
+            be.check_town(t)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    check_output_dir(dataset)
+    try:
+        summary = run_collect(dataset, cfg, workers=workers, force=force, progress=not quiet)
+    except (StageConflict, SchemaError) as e:
+        raise UserError(str(e)) from None
+    for line in summary.lines():
+        click.echo(line)
+    for err in summary.errors:
+        click.echo(f"task error: {err}", err=True)

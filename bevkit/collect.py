@@ -1,0 +1,243 @@
+"""`bevkit collect`: expert rollouts over routes x seeds, with seed-repeat filtering.
+
+Every (route, seed index) pair is one task. A task runs the expert; an attempt whose driving
+score is below `min_ds` (or that hits a simulator error) is discarded and repeated with a new
+seed, up to `max_attempts`, so the dataset keeps its size. Every attempt is recorded in the
+episode index. Tasks are independent, written atomically, and skipped on resume.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import traceback
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bevkit.backends import BACKENDS, make_backend
+from bevkit.executor import make_executor
+from bevkit.progress import progress_bar
+from bevkit.stores.io import atomic_dir, atomic_write_json, read_json, remove_stale_tmp, write_parquet
+from bevkit.stores.manifest import Manifest
+from bevkit.stores import layout
+
+STAGE = "collect"
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    backend: str = "sumo"
+    towns: tuple[str, ...] = ("grid",)
+    routes: int = 8  # per town
+    seeds: int = 1  # traffic seeds per route
+    route_length: float = 400.0  # [m] wanted route length
+    density: float = 12.0  # [vehicles / km of lane]
+    step_length: float = 0.1  # [s] simulation step
+    fps: float = 2.0  # recorded frames per second
+    radius: float = 50.0  # [m] actors recorded around the ego
+    min_ds: float = 50.0  # attempts below this driving score are repeated
+    max_attempts: int = 5
+    seed: int = 0
+    sabotage_attempts: int = 0  # testing aid: the first N attempts of each task stand still
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
+        if not self.towns:
+            raise ValueError("at least one town is needed")
+        for name in ("routes", "seeds", "max_attempts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive count, got {getattr(self, name)}")
+        for name in ("route_length", "step_length", "fps", "radius"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.density < 0 or not 0 <= self.min_ds <= 100 or self.sabotage_attempts < 0:
+            raise ValueError("density and sabotage_attempts must be >= 0, min_ds within 0..100")
+        if self.fps * self.step_length > 1:
+            raise ValueError(f"fps {self.fps} is faster than the simulation step {self.step_length} s")
+
+    def params(self) -> dict:
+        d = asdict(self)
+        d["towns"] = list(self.towns)
+        return d
+
+    def backend_options(self) -> dict:
+        from bevkit.backends.sumo.traffic import TrafficConfig
+        if self.backend == "sumo":
+            return dict(step_length=self.step_length, radius=self.radius,
+                        traffic=TrafficConfig(density=self.density))
+        return dict(step_length=self.step_length, radius=self.radius)
+
+
+@dataclass(frozen=True)
+class Task:
+    root: str
+    config: CollectConfig
+    route: dict  # RouteSpec.to_dict()
+    seed_index: int
+
+    @property
+    def episode_id(self) -> str:
+        return f"{self.route['route_id']}-s{self.seed_index:02d}"
+
+
+def attempt_seed(base: int, route_id: str, seed_index: int, attempt: int) -> int:
+    """A seed per attempt, stable across runs and machines."""
+    ss = np.random.SeedSequence([base, zlib.crc32(route_id.encode()), seed_index, attempt])
+    return int(ss.generate_state(1)[0] % (2**31 - 1))
+
+
+_BACKEND = None  # one backend per worker process, reused across its tasks
+
+
+def _backend(cfg: CollectConfig):
+    global _BACKEND
+    key = (cfg.backend, json.dumps(cfg.backend_options(), default=str))
+    if _BACKEND is None or _BACKEND[0] != key:
+        _BACKEND = (key, make_backend(cfg.backend, **cfg.backend_options()))
+    return _BACKEND[1]
+
+
+def run_task(task: Task) -> dict:
+    """All attempts of one (route, seed index); writes the kept episode and its index entry."""
+    from bevkit.backends.base import RouteSpec
+    from bevkit.episode import run_episode
+
+    cfg, root = task.config, Path(task.root)
+    spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
+    backend = _backend(cfg)
+    attempts = []
+    kept = None
+    for attempt in range(cfg.max_attempts):
+        seed = attempt_seed(cfg.seed, spec.route_id, task.seed_index, attempt)
+        row = dict(episode_id=task.episode_id, route_id=spec.route_id, town=spec.town,
+                   seed_index=task.seed_index, attempt=attempt, seed=seed, route_length=spec.length)
+        t0 = time.perf_counter()
+        try:
+            ep = run_episode(backend, spec, seed, fps=cfg.fps, sabotage=attempt < cfg.sabotage_attempts)
+        except Exception as e:  # a simulator failure costs one attempt, never the run
+            row.update(status="error", reason=f"{type(e).__name__}: {e}"[:500], driving_score=0.0,
+                       route_completion=0.0, infraction_score=0.0, termination="error", infractions="[]",
+                       frames=0, steps=0, distance_driven=0.0, sim_time=0.0,
+                       wall_time=time.perf_counter() - t0, traceback=traceback.format_exc()[-2000:])
+            attempts.append(row)
+            continue
+        r = ep.result
+        good = r.driving_score >= cfg.min_ds
+        row.update(status="kept" if good else "discarded",
+                   reason="" if good else f"driving score {r.driving_score:.1f} < {cfg.min_ds:g} ({r.termination})",
+                   driving_score=r.driving_score, route_completion=r.route_completion,
+                   infraction_score=r.infraction_score, termination=r.termination,
+                   infractions=json.dumps([asdict(i) for i in r.infractions]), frames=ep.frames.num_rows,
+                   steps=ep.steps, distance_driven=r.distance_driven, sim_time=r.duration,
+                   wall_time=time.perf_counter() - t0)
+        attempts.append(row)
+        if good:
+            kept = ep
+            break
+    ep_dir = layout.episode_dir(root, task.episode_id)
+    if kept is not None:
+        with atomic_dir(ep_dir) as tmp:
+            write_parquet(kept.frames, tmp / "frames.parquet", "frames")
+            write_parquet(kept.actors, tmp / "actors.parquet", "actors")
+            write_parquet(kept.lights, tmp / "lights.parquet", "lights")
+            write_parquet(kept.route, tmp / "route.parquet", "route")
+            atomic_write_json(tmp / "episode.json", dict(route=task.route, attempt=attempts[-1],
+                                                         result=kept.result.to_dict()))
+    elif ep_dir.exists():
+        shutil.rmtree(ep_dir)
+    atomic_write_json(layout.index_entry(root, task.episode_id), dict(attempts=attempts))
+    return dict(episode_id=task.episode_id, kept=kept is not None, attempts=len(attempts),
+                frames=attempts[-1]["frames"] if kept is not None else 0)
+
+
+@dataclass
+class CollectSummary:
+    episodes: int = 0
+    kept: int = 0
+    retried: int = 0  # episodes that needed more than one attempt
+    failed: int = 0  # episodes with no good attempt
+    attempts: int = 0
+    frames: int = 0
+    skipped: int = 0  # already done before this run
+    wall_time: float = 0.0
+    mean_ds: float = float("nan")
+    errors: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        return [f"episodes {self.episodes}: kept {self.kept}, retried {self.retried}, failed {self.failed} "
+                f"({self.attempts} attempts; {self.skipped} already done)",
+                f"frames {self.frames}, expert mean DS {self.mean_ds:.1f}, wall time {self.wall_time:.1f} s"]
+
+
+def plan_routes(cfg: CollectConfig) -> list[dict]:
+    backend = make_backend(cfg.backend, **cfg.backend_options())
+    routes = []
+    for town in cfg.towns:
+        for i in range(cfg.routes):
+            rid = f"{town}-r{i:03d}"
+            routes.append(backend.plan_route(town, rid, cfg.route_length, seed=attempt_seed(cfg.seed, rid, 0, 0)).to_dict())
+    return routes
+
+
+def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = False,
+            progress: bool = True) -> CollectSummary:
+    """Run (or resume) the collect stage into dataset folder `root`."""
+    root = Path(root)
+    t0 = time.perf_counter()
+    manifest = Manifest.load(root)
+    if force and manifest.stage(STAGE):
+        layout.clear_collect(root)
+        manifest.drop(STAGE)
+    manifest.check(STAGE, cfg.params())
+    remove_stale_tmp(root)
+    backend = make_backend(cfg.backend, **cfg.backend_options())
+    for town in cfg.towns:
+        backend.check_town(town)
+    manifest.begin(STAGE, cfg.params())
+    for town in cfg.towns:  # static geometry, once per town
+        if not layout.map_path(root, town).exists():
+            layout.write_map(root, backend.map_geometry(town))
+    routes = plan_routes(cfg)
+    write_parquet(pa.Table.from_pylist([{k: r[k] for k in ("route_id", "town", "edges", "length")} for r in routes]),
+                  layout.routes_path(root), "routes")
+    tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]
+    todo = [t for t in tasks if not layout.index_entry(root, t.episode_id).exists()]
+    summary = CollectSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
+    executor = make_executor(min(workers, max(len(todo), 1)))
+    bar = progress_bar(total=len(tasks), initial=summary.skipped, desc="collect", unit="episode", enabled=progress)
+    try:
+        for task, res in executor.map_unordered(run_task, todo):
+            if isinstance(res, BaseException):  # the task itself broke (not one attempt): report, go on
+                summary.errors.append(f"{task.episode_id}: {type(res).__name__}: {res}")
+            bar.update(1)
+    finally:
+        executor.shutdown()
+        bar.close()
+    index = layout.consolidate_index(root)
+    summary.wall_time = time.perf_counter() - t0
+    _fill_summary(summary, index)
+    done = summary.kept + summary.failed == summary.episodes
+    manifest.complete(STAGE, counts=dict(episodes=summary.episodes, kept=summary.kept, retried=summary.retried,
+                                         failed=summary.failed, attempts=summary.attempts, frames=summary.frames,
+                                         expert_mean_ds=summary.mean_ds),
+                      status="complete" if done else "partial")
+    return summary
+
+
+def _fill_summary(summary: CollectSummary, index: pa.Table) -> None:
+    rows = index.to_pylist()
+    by_ep: dict[str, list[dict]] = {}
+    for r in rows:
+        by_ep.setdefault(r["episode_id"], []).append(r)
+    summary.attempts = len(rows)
+    kept = [r for r in rows if r["status"] == "kept"]
+    summary.kept = len(kept)
+    summary.failed = sum(1 for a in by_ep.values() if not any(r["status"] == "kept" for r in a))
+    summary.retried = sum(1 for a in by_ep.values() if len(a) > 1)
+    summary.frames = sum(r["frames"] for r in kept)
+    summary.mean_ds = float(np.mean([r["driving_score"] for r in kept])) if kept else float("nan")

@@ -1,0 +1,291 @@
+"""Driving score per route, following the CARLA leaderboard 1.0 rules used by PlanT / CarFormer.
+
+DS = RC x IS: route completion RC [%] times the infraction score IS (a product of per-event
+penalties and the share of the route driven inside the route lanes). `DrivingScorer.update`
+is called every simulation step, so its common path (nothing near, nothing happening) is
+kept to a handful of small numpy calls.
+"""
+from __future__ import annotations
+
+import math
+from bisect import bisect_left, bisect_right
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from bevkit.metrics.geometry import (boxes_overlap, point_segment_distance, project_to_polyline,
+                                     segments_intersect)
+from bevkit.records import PEDESTRIAN, Route, SimState, StopLine
+
+PENALTY: dict[str, float] = {
+    "collision_pedestrian": 0.50,
+    "collision_vehicle": 0.60,
+    "collision_static": 0.65,
+    "red_light": 0.70,
+    "stop_sign": 0.80,
+}
+STATIC_CLASS = -1  # actor class id a backend uses for static objects / layout
+TERMINATIONS: tuple[str, ...] = ("completed", "blocked", "route_deviation", "timeout", "ended")
+RED_LIGHT_REPEAT = 10.0  # [s] the same stop line counts at most once per this time
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    blocked_speed: float = 0.1  # [m/s]
+    blocked_time: float = 180.0  # [s]
+    max_deviation: float = 30.0  # [m] distance from the route polyline
+    timeout_per_metre: float = 0.8  # [s/m]
+    timeout_base: float = 5.0  # [s]
+    debounce_distance: float = 3.0  # [m]
+    debounce_time: float = 5.0  # [s]
+    progress_window: float = 20.0  # [m] how far ahead of the progress route points may be matched
+    progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
+    stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
+    stop_sign_distance: float = 5.0  # [m] the stop must happen within this distance of the line
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"MetricsConfig.{f.name} must be a positive number, got {value!r}")
+
+
+@dataclass
+class Infraction:
+    kind: str  # a key of PENALTY
+    time: float  # [s] simulation time
+    x: float  # [m] ego position when it happened
+    y: float  # [m]
+    actor_id: str | None  # the other actor (collisions) or stop line id (lights, signs)
+    penalty: float  # factor applied to IS
+
+
+@dataclass
+class DrivingResult:
+    route_completion: float  # RC [%] 0..100
+    infraction_score: float  # IS 0..1
+    driving_score: float  # DS = RC * IS [%] 0..100
+    termination: str  # one of TERMINATIONS, or "running" while the scorer is not done
+    infractions: list[Infraction] = field(default_factory=list)
+    route_length: float = 0.0  # [m]
+    distance_driven: float = 0.0  # [m]
+    outside_route_distance: float = 0.0  # [m] driven outside the route lanes
+    duration: float = 0.0  # [s] from the first update to the last
+
+    def counts(self) -> dict[str, int]:
+        """Number of counted infractions per kind (every kind of PENALTY present)."""
+        out = dict.fromkeys(PENALTY, 0)
+        for inf in self.infractions:
+            out[inf.kind] = out.get(inf.kind, 0) + 1
+        return out
+
+    def to_dict(self) -> dict:
+        d = asdict(self)  # infractions become plain dicts
+        d["counts"] = self.counts()
+        return d
+
+
+class DrivingScorer:
+    """Scores one route episode from a stream of `SimState`s."""
+
+    def __init__(self, route: Route, config: MetricsConfig = MetricsConfig()) -> None:
+        self.route = route
+        self.config = config
+        self._points = route.points
+        self._s = route.s
+        self._s_list = route.s.tolist()  # bisect on a list beats np.searchsorted for scalars
+        self._nseg = len(route.points) - 1
+        # Lane extent and junction flag per segment; a segment is lenient if either end is
+        # inside a junction.
+        self._left = route.left[:-1].tolist()
+        self._right = route.right[:-1].tolist()
+        self._junction = (route.in_junction[:-1] | route.in_junction[1:]).tolist()
+        self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
+
+        self._termination: str | None = None
+        self._progress = 0.0  # [m] furthest arc length reached
+        self._start_time: float | None = None
+        self._last_time: float | None = None
+        self._prev_xy: tuple[float, float] | None = None
+        self._distance = 0.0  # [m]
+        self._outside = 0.0  # [m]
+        self._still_since: float | None = None  # [s] start of the current standstill
+        self._infractions: list[Infraction] = []
+        self._overlapping: set[str] = set()  # actors overlapping the ego at the last step
+        self._last_collision: dict[str, tuple[float, float, float]] = {}  # id -> (t, x, y)
+        self._red_last: dict[str, float] = {}  # stop line id -> time of the last red_light
+        self._stop_min_speed: dict[str, float] = {}  # stop sign id -> min speed on approach
+        self._stop_cleared: set[str] = set()  # stop signs crossed, until the ego leaves them
+
+    # -- public -------------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        return self._termination is not None
+
+    @property
+    def termination(self) -> str | None:
+        return self._termination
+
+    @property
+    def progress(self) -> float:
+        """Furthest arc length along the route reached so far [m]."""
+        return self._progress
+
+    def update(self, state: SimState) -> None:
+        """Account for one simulation step; a no-op once the route has terminated."""
+        if self._termination is not None:
+            return
+        t = float(state.time)
+        ego = state.ego
+        x, y = float(ego.x), float(ego.y)
+        if self._start_time is None:
+            self._start_time = t
+        self._last_time = t
+        prev = self._prev_xy
+        step = 0.0 if prev is None else math.hypot(x - prev[0], y - prev[1])  # [m]
+        self._distance += step
+
+        if len(state.actors):
+            self._check_collisions(state, t, x, y)
+        elif self._overlapping:
+            self._overlapping = set()
+        if prev is not None and state.stop_lines:
+            self._check_stop_lines(state.stop_lines, prev, t, x, y, float(ego.speed))
+        self._prev_xy = (x, y)
+
+        cfg = self.config
+        s_proj, lateral, dist, seg = self._project_windowed(x, y)
+        if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
+            self._outside += step
+        # `dist`, not |lateral|: a projection clamped to the window's end must not count
+        # as reached while the ego is still far from that point.
+        if dist <= cfg.progress_max_lateral and s_proj > self._progress:
+            self._progress = s_proj
+        if self._progress >= self.route.length - 1e-6:
+            self._progress = self.route.length
+            self._termination = "completed"
+            return
+        if dist > cfg.max_deviation:
+            # Far from the local window; only a full check can tell it is far from the route.
+            _, _, full_dist, _ = project_to_polyline(self._points, self._s, (x, y), 0, self._nseg)
+            if full_dist > cfg.max_deviation:
+                self._termination = "route_deviation"
+                return
+        if ego.speed < cfg.blocked_speed:
+            if self._still_since is None:
+                self._still_since = t
+            elif t - self._still_since >= cfg.blocked_time:
+                self._termination = "blocked"
+                return
+        else:
+            self._still_since = None
+        if t - self._start_time > self._time_limit:
+            self._termination = "timeout"
+
+    def finish(self, reason: str = "ended") -> DrivingResult:
+        """End scoring (unless it already ended) and return the result; idempotent."""
+        if reason not in TERMINATIONS:
+            raise ValueError(f"unknown termination {reason!r}, expected one of {TERMINATIONS}")
+        if self._termination is None:
+            self._termination = reason
+        return self.result()
+
+    def result(self) -> DrivingResult:
+        """The result so far (termination "running" while not done)."""
+        length = self.route.length
+        rc = 100.0 * min(1.0, self._progress / length) if length > 0 else 100.0
+        score = 1.0
+        for inf in self._infractions:
+            score *= inf.penalty
+        if length > 0:
+            score *= 1.0 - min(1.0, self._outside / length)
+        duration = 0.0 if self._start_time is None else self._last_time - self._start_time
+        return DrivingResult(
+            route_completion=rc,
+            infraction_score=score,
+            driving_score=rc * score,
+            termination=self._termination or "running",
+            infractions=list(self._infractions),
+            route_length=length,
+            distance_driven=self._distance,
+            outside_route_distance=self._outside,
+            duration=duration,
+        )
+
+    # -- internals ----------------------------------------------------------------------
+
+    def _project_windowed(self, x: float, y: float) -> tuple[float, float, float, int]:
+        """Project the ego onto the route near the current progress only, so that a route
+        passing close to itself later cannot be matched ahead of time."""
+        lo = bisect_right(self._s_list, self._progress - 2.0) - 1
+        hi = bisect_left(self._s_list, self._progress + self.config.progress_window)
+        return project_to_polyline(self._points, self._s, (x, y), lo, hi)
+
+    def _add(self, kind: str, t: float, x: float, y: float, actor_id: str | None) -> None:
+        self._infractions.append(Infraction(kind, t, x, y, actor_id, PENALTY[kind]))
+
+    def _check_collisions(self, state: SimState, t: float, x: float, y: float) -> None:
+        ego = state.ego
+        ego_box = (x, y, float(ego.yaw), float(ego.length), float(ego.width))
+        hits = np.flatnonzero(boxes_overlap(ego_box, state.actors[:, :5]))
+        if len(hits) == 0:
+            if self._overlapping:
+                self._overlapping = set()
+            return
+        now: set[str] = set()
+        cfg = self.config
+        for i in hits.tolist():  # only the overlapping actors; usually none
+            actor_id = state.actor_ids[i]
+            now.add(actor_id)
+            if actor_id in self._overlapping:
+                continue  # the same contact as the last step
+            last = self._last_collision.get(actor_id)
+            if last is not None and (t - last[0] < cfg.debounce_time
+                                     or math.hypot(x - last[1], y - last[2]) < cfg.debounce_distance):
+                continue
+            self._last_collision[actor_id] = (t, x, y)
+            cls = int(state.actor_classes[i])
+            kind = ("collision_pedestrian" if cls == PEDESTRIAN
+                    else "collision_static" if cls == STATIC_CLASS else "collision_vehicle")
+            self._add(kind, t, x, y, actor_id)
+        self._overlapping = now
+
+    def _check_stop_lines(self, lines: list[StopLine], prev: tuple[float, float], t: float,
+                          x: float, y: float, speed: float) -> None:
+        cfg = self.config
+        seen_signs: set[str] = set()
+        for line in lines:
+            a, b = (line.x1, line.y1), (line.x2, line.y2)
+            if line.state == "r":
+                if segments_intersect(prev, (x, y), a, b):
+                    last = self._red_last.get(line.id)
+                    if last is None or t - last >= RED_LIGHT_REPEAT:
+                        self._red_last[line.id] = t
+                        self._add("red_light", t, x, y, line.id)
+            elif line.state == "s":
+                seen_signs.add(line.id)
+                self._check_stop_sign(line, a, b, prev, t, x, y, speed, cfg)
+        # Forget signs that are no longer on the ego's way.
+        if self._stop_min_speed or self._stop_cleared:
+            for sid in [k for k in self._stop_min_speed if k not in seen_signs]:
+                del self._stop_min_speed[sid]
+            self._stop_cleared &= seen_signs
+
+    def _check_stop_sign(self, line: StopLine, a, b, prev, t: float, x: float, y: float,
+                         speed: float, cfg: MetricsConfig) -> None:
+        near = point_segment_distance((x, y), a, b) <= cfg.stop_sign_distance
+        if line.id in self._stop_cleared:
+            if not near:
+                self._stop_cleared.discard(line.id)  # left the sign: a later pass counts anew
+            return
+        if segments_intersect(prev, (x, y), a, b):
+            # The samples taken on approach decide; a crossing step at standstill (stopped
+            # right on the line) also counts as having stopped.
+            if min(speed, self._stop_min_speed.pop(line.id, math.inf)) >= cfg.stop_sign_speed:
+                self._add("stop_sign", t, x, y, line.id)
+            self._stop_cleared.add(line.id)
+        elif near:
+            self._stop_min_speed[line.id] = min(speed, self._stop_min_speed.get(line.id, math.inf))
+        else:
+            self._stop_min_speed.pop(line.id, None)

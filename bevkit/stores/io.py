@@ -1,0 +1,104 @@
+"""Crash-safe writes and schema-checked Parquet: what every stage writes goes through here.
+
+Nothing half-written is ever visible: files and episode folders are written under a hidden
+temporary name and renamed into place (rename is atomic on one filesystem).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bevkit.stores.schema import SchemaError, check_table, schema_tag
+
+TMP_PREFIX = ".tmp-"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj: object) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n").encode())
+
+
+def _jsonable(o: object) -> object:
+    if hasattr(o, "item"):  # numpy scalars
+        return o.item()
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+@contextlib.contextmanager
+def atomic_dir(path: Path) -> Iterator[Path]:
+    """Yield a temporary folder; on success it replaces `path` in one rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        yield tmp
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def remove_stale_tmp(root: Path) -> int:
+    """Delete leftovers of writers that were killed; returns how many."""
+    n = 0
+    if not root.exists():
+        return 0
+    for p in root.rglob(f"{TMP_PREFIX}*"):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
+def write_parquet(table: pa.Table, path: Path, schema: str) -> None:
+    """Write `table` tagged with its schema (name/version), after checking it conforms."""
+    check_table(table, schema)
+    meta = dict(table.schema.metadata or {})
+    meta[b"bevkit.schema"] = schema_tag(schema).encode()
+    table = table.replace_schema_metadata(meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> pa.Table:
+    """Read and validate: a file of another schema or version fails with a clear message."""
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError(f"{path}: missing (expected a {schema} table)")
+    meta = pq.read_schema(path).metadata or {}
+    tag = meta.get(b"bevkit.schema", b"").decode()
+    if tag != schema_tag(schema):
+        raise SchemaError(f"{path}: schema {tag or 'untagged'!r}, this bevkit reads {schema_tag(schema)!r}")
+    table = pq.read_table(path, columns=columns)
+    if columns is None:
+        check_table(table, schema)
+    return table

@@ -1,0 +1,100 @@
+"""The dataset manifest: which stages ran, with which parameters, and what they produced.
+
+Every stage calls `begin` before writing anything: it refuses (StageConflict) to mix outputs
+made with other parameters, unless asked to redo the stage.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from pathlib import Path
+
+from bevkit import __version__
+from bevkit.stores.io import atomic_write_json, read_json
+
+FORMAT = "bevkit-dataset"
+VERSION = 1
+
+
+class StageConflict(ValueError):
+    """The folder holds this stage's output made with other parameters."""
+
+
+def params_hash(params: dict) -> str:
+    return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Manifest:
+    def __init__(self, root: Path, data: dict):
+        self.root, self.data = Path(root), data
+
+    @property
+    def path(self) -> Path:
+        return self.root / "manifest.json"
+
+    @classmethod
+    def load(cls, root: Path) -> "Manifest":
+        path = Path(root) / "manifest.json"
+        if not path.exists():
+            return cls(root, {"format": FORMAT, "version": VERSION, "stages": {}})
+        data = read_json(path)
+        if data.get("format") != FORMAT or data.get("version") != VERSION:
+            raise StageConflict(f"{path}: not a bevkit dataset manifest of version {VERSION}")
+        return cls(root, data)
+
+    @classmethod
+    def exists(cls, root: Path) -> bool:
+        return (Path(root) / "manifest.json").exists()
+
+    def stage(self, name: str) -> dict | None:
+        return self.data["stages"].get(name)
+
+    def check(self, name: str, params: dict) -> bool:
+        """True when the stage already ran (fully or partly) with these parameters."""
+        st = self.stage(name)
+        if st is None:
+            return False
+        if st["params_hash"] != params_hash(params):
+            changed = sorted(k for k in set(params) | set(st["params"])
+                             if params.get(k) != st["params"].get(k))
+            raise StageConflict(f"{self.root} holds a '{name}' stage made with other parameters "
+                                f"({', '.join(changed)}); use --force to redo it or another output folder")
+        return True
+
+    def begin(self, name: str, params: dict, inputs: dict | None = None) -> None:
+        st = self.stage(name) or {}
+        self.data["stages"][name] = {
+            "params": params, "params_hash": params_hash(params), "inputs": inputs or {},
+            "status": "running", "started": st.get("started", _now()), "finished": None,
+            "counts": st.get("counts", {}), "versions": _versions()}
+        self.save()
+
+    def complete(self, name: str, counts: dict, status: str = "complete") -> None:
+        st = self.data["stages"][name]
+        st.update(status=status, finished=_now(), counts=counts)
+        self.save()
+
+    def drop(self, name: str) -> None:
+        self.data["stages"].pop(name, None)
+        self.save()
+
+    def save(self) -> None:
+        self.data["bevkit_version"] = __version__
+        atomic_write_json(self.path, self.data)
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version(), "bevkit": __version__}
+    for mod in ("libsumo", "highway_env", "numpy", "pyarrow"):
+        try:
+            from importlib.metadata import version
+            out[mod] = version(mod.replace("_", "-"))
+        except Exception:  # not installed: not part of this run
+            pass
+    return out

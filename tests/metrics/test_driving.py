@@ -1,0 +1,400 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bevkit.metrics import PENALTY, DrivingScorer, MetricsConfig
+from bevkit.records import CLASS_ID, EgoState, Route, SimState, StopLine
+
+DT = 0.1  # [s] simulation step
+EGO_LENGTH, EGO_WIDTH = 4.5, 2.0  # [m]
+HALF_LANES = 2.0  # [m] route lanes reach this far either side of the polyline
+
+
+def straight_route(length: float = 100.0, in_junction=False) -> Route:
+    xs = np.arange(0.0, length + 0.5, 1.0)  # a point every 1 m
+    pts = np.column_stack([xs, np.zeros_like(xs)])
+    junction = in_junction(xs) if callable(in_junction) else in_junction
+    return Route(points=pts, left=HALF_LANES, right=HALF_LANES, in_junction=junction)
+
+
+def u_route(leg: float, radius: float) -> Route:
+    """East `leg` m at y=0, a left half circle of `radius`, back west at y=2*radius."""
+    east = np.column_stack([np.arange(0.0, leg, 1.0), np.zeros(int(math.ceil(leg)))])
+    n_arc = int(math.ceil(math.pi * radius))
+    a = np.linspace(-math.pi / 2, math.pi / 2, n_arc + 1)
+    arc = np.column_stack([leg + radius * np.cos(a), radius + radius * np.sin(a)])
+    west = np.column_stack([np.arange(leg - 1.0, -0.5, -1.0), np.full(int(leg), 2 * radius)])
+    pts = np.vstack([east, arc, west])
+    return Route(points=pts, left=HALF_LANES, right=HALF_LANES, in_junction=False)
+
+
+def make_state(t, x, y=0.0, speed=10.0, yaw=0.0, actors=(), stop_lines=()) -> SimState:
+    """actors: tuples (id, class id, x, y, yaw, length, width, speed)."""
+    rows = np.array([a[2:] for a in actors], dtype=np.float64).reshape(-1, 6)
+    return SimState(
+        time=t,
+        ego=EgoState(x=x, y=y, yaw=yaw, speed=speed, length=EGO_LENGTH, width=EGO_WIDTH),
+        actor_ids=[a[0] for a in actors],
+        actor_classes=np.array([a[1] for a in actors], dtype=np.int8),
+        actors=rows,
+        stop_lines=list(stop_lines),
+    )
+
+
+def drive(scorer: DrivingScorer, steps) -> int:
+    """Feed states until the scorer is done; returns the number of updates made."""
+    n = 0
+    for state in steps:
+        scorer.update(state)
+        n += 1
+        if scorer.done:
+            break
+    return n
+
+
+def cruise(speed=10.0, x0=0.0, y=0.0, n=5000, **kw):
+    for k in range(n):
+        yield make_state(k * DT, x0 + speed * k * DT, y, speed=speed, **kw)
+
+
+# -- clean run ---------------------------------------------------------------------------
+
+def test_clean_run_completes_with_full_score():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise())
+    r = scorer.result()
+    assert scorer.done and r.termination == "completed"
+    assert r.route_completion == pytest.approx(100.0)
+    assert r.infraction_score == 1.0 and r.driving_score == pytest.approx(100.0)
+    assert r.infractions == [] and r.outside_route_distance == 0.0
+    assert r.distance_driven == pytest.approx(100.0, abs=1.0)
+    assert r.duration == pytest.approx(10.0, abs=0.15)
+
+
+def test_far_actors_are_no_collision():
+    rng = np.random.default_rng(0)
+    far = [(f"v{i}", 0, float(x), float(y), 0.0, 4.5, 1.8, 5.0)
+           for i, (x, y) in enumerate(zip(rng.uniform(0, 100, 30), rng.uniform(6, 40, 30)))]
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(actors=far))
+    assert scorer.result().termination == "completed" and scorer.result().infractions == []
+
+
+# -- collisions --------------------------------------------------------------------------
+
+def _rear_end_steps(t_end: float, back_off: tuple[float, float] | None = None):
+    """Ego at 10 m/s catches up with a car doing 2 m/s, then sticks to its bumper
+    (overlapping by 0.5 m); during `back_off` = (t0, t1) it keeps 10 m behind instead."""
+    for k in range(int(round(t_end / DT))):
+        t = k * DT
+        lead_x = 30.0 + 2.0 * t
+        gap = 4.0  # [m] centre distance: the 4.5 m long boxes overlap by 0.5 m
+        if back_off and back_off[0] <= t < back_off[1]:
+            gap = 10.0
+        x = min(10.0 * t, lead_x - gap)
+        yield make_state(t, x, speed=2.0, actors=[("lead", CLASS_ID["car"], lead_x, 0.0, 0.0, 4.5, 1.8, 2.0)])
+
+
+def test_rear_end_collision_counts_once_while_overlapping():
+    scorer = DrivingScorer(straight_route())
+    # Stuck to the bumper for ~9 s and ~17 m: longer and farther than the debounce, so
+    # only the onset logic keeps this one event.
+    drive(scorer, _rear_end_steps(12.5))
+    r = scorer.result()
+    assert r.counts()["collision_vehicle"] == 1
+    assert len(r.infractions) == 1 and r.infractions[0].actor_id == "lead"
+    assert r.infractions[0].time == pytest.approx(3.2, abs=0.05)  # 10 t > 30 + 2 t - 4.5
+    assert r.infraction_score == pytest.approx(0.6)
+
+
+def test_second_collision_with_same_actor_later_and_elsewhere_counts_again():
+    scorer = DrivingScorer(straight_route())
+    # First contact at ~3.3 s (x ~ 32.6 m), apart from 5 s to 11.5 s, contact again at
+    # 11.5 s (x ~ 49 m): 8 s and 16 m later.
+    drive(scorer, _rear_end_steps(14.0, back_off=(5.0, 11.5)))
+    r = scorer.result()
+    assert r.counts()["collision_vehicle"] == 2
+    assert r.infractions[1].time == pytest.approx(11.5, abs=0.11)
+    assert r.infraction_score == pytest.approx(0.36)
+
+
+def _bump_steps(contacts: list[float], t_end: float, move: float = 0.0):
+    """Ego touching a standing car at the given contact times (0.5 s each); between
+    contacts it waits 2 m behind. `move` shifts the car forward per contact [m]."""
+    for k in range(int(round(t_end / DT))):
+        t = k * DT
+        n_before = sum(1 for c in contacts if c <= t)
+        car_x = 20.0 + move * max(0, n_before - 1)
+        touching = any(c <= t < c + 0.5 for c in contacts)
+        x = car_x - (4.0 if touching else 6.5)
+        yield make_state(t, x, speed=0.5, actors=[("car", CLASS_ID["car"], car_x, 0.0, 0.0, 4.5, 1.8, 0.0)])
+
+
+def test_collision_debounce_by_time():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _bump_steps([1.0, 3.0], 5.0, move=10.0))  # 2 s later, 10 m away
+    assert scorer.result().counts()["collision_vehicle"] == 1
+
+
+def test_collision_debounce_by_distance():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _bump_steps([1.0, 8.0], 10.0, move=1.0))  # 7 s later, 1 m away
+    assert scorer.result().counts()["collision_vehicle"] == 1
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _bump_steps([1.0, 8.0], 10.0, move=5.0))  # 7 s later, 5 m away
+    assert scorer.result().counts()["collision_vehicle"] == 2
+
+
+@pytest.mark.parametrize("cls,kind", [(CLASS_ID["pedestrian"], "collision_pedestrian"),
+                                      (CLASS_ID["bicycle"], "collision_vehicle"),
+                                      (-1, "collision_static")])
+def test_collision_kind_by_class(cls, kind):
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(actors=[("x", cls, 40.0, 0.0, 0.0, 0.5, 0.5, 0.0)]))
+    r = scorer.result()
+    assert [i.kind for i in r.infractions] == [kind]
+    assert r.infraction_score == pytest.approx(PENALTY[kind])
+    assert r.driving_score == pytest.approx(100.0 * PENALTY[kind])
+
+
+# -- traffic lights and stop signs ---------------------------------------------------------
+
+def _line(state: str, x: float = 50.0) -> StopLine:
+    return StopLine(id="tls:0", x1=x, y1=-3.0, x2=x, y2=3.0, state=state)
+
+
+def test_red_light_run():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(stop_lines=[_line("r")]))
+    r = scorer.result()
+    assert r.termination == "completed"
+    assert [i.kind for i in r.infractions] == ["red_light"]
+    assert r.infractions[0].x == pytest.approx(50.0, abs=1.0)
+    assert r.infraction_score == pytest.approx(0.7) and r.driving_score == pytest.approx(70.0)
+
+
+@pytest.mark.parametrize("state", ["g", "y"])
+def test_green_or_yellow_is_no_infraction(state):
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(stop_lines=[_line(state)]))
+    assert scorer.result().infractions == [] and scorer.result().infraction_score == 1.0
+
+
+def test_red_light_stopped_before_line_and_repeat_limit():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, (make_state(k * DT, min(45.0, k * 1.0), stop_lines=[_line("r")]) for k in range(100)))
+    assert scorer.result().infractions == []
+    # Rocking across the same red line within 10 s counts once.
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, (make_state(k * DT, 49.0 + 2.0 * (k % 2), stop_lines=[_line("r")]) for k in range(50)))
+    assert scorer.result().counts()["red_light"] == 1
+
+
+def test_stop_sign_run_and_stop():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(stop_lines=[_line("s")]))
+    r = scorer.result()
+    assert [i.kind for i in r.infractions] == ["stop_sign"]
+    assert r.infraction_score == pytest.approx(0.8)
+
+    def stop_then_go():
+        # 10 m/s to x=47 (3 m before the line), stand 2 s, then go on.
+        t, x = 0.0, 0.0
+        while x < 47.0:
+            yield make_state(t, x, speed=10.0, stop_lines=[_line("s")])
+            t, x = t + DT, x + 1.0
+        for _ in range(20):
+            yield make_state(t, 47.0, speed=0.0, stop_lines=[_line("s")])
+            t += DT
+        while True:
+            yield make_state(t, x, speed=10.0, stop_lines=[_line("s")])
+            t, x = t + DT, x + 1.0
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, stop_then_go())
+    assert scorer.result().termination == "completed" and scorer.result().infractions == []
+
+
+def test_stop_far_before_stop_sign_does_not_count():
+    def steps():
+        t = 0.0
+        for x in range(0, 101):
+            speed = 0.0 if x == 40 else 10.0  # stopped 10 m before the line: too early
+            yield make_state(t, float(x), speed=speed, stop_lines=[_line("s")])
+            t += DT
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    assert scorer.result().counts()["stop_sign"] == 1
+
+
+# -- failures: blocked, deviation, timeout -----------------------------------------------
+
+def test_blocked_when_standing_still():
+    route = straight_route(300.0)  # long enough that the timeout (245 s) comes later
+    scorer = DrivingScorer(route)
+    drive(scorer, (make_state(k * DT, 10.0, speed=0.0) for k in range(5000)))
+    r = scorer.result()
+    assert r.termination == "blocked"
+    assert r.duration == pytest.approx(180.0, abs=0.15)
+    assert r.route_completion == pytest.approx(100.0 * 10.0 / 300.0, abs=0.5)
+    assert r.driving_score == pytest.approx(r.route_completion)
+
+
+def test_blocked_timer_resets_when_moving():
+    scorer = DrivingScorer(straight_route(500.0))
+
+    def steps():
+        for k in range(6000):
+            t = k * DT
+            moving = 100.0 <= t < 101.0
+            yield make_state(t, 10.0 + max(0.0, min(t, 101.0) - 100.0), speed=1.0 if moving else 0.0)
+
+    drive(scorer, steps())
+    assert scorer.result().termination == "blocked"
+    assert scorer.result().duration == pytest.approx(281.0, abs=0.15)
+
+
+def test_route_deviation():
+    def steps():
+        for k in range(200):  # along the route to x=20, then sideways 1 m per step
+            x, y = (float(k), 0.0) if k <= 20 else (20.0, float(k - 20))
+            yield make_state(k * DT, x, y)
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    r = scorer.result()
+    assert r.termination == "route_deviation"
+    assert r.duration == pytest.approx((20 + 31) * DT)  # first step beyond 30 m: y = 31
+    assert r.route_completion == pytest.approx(20.0, abs=0.5)
+
+
+def test_no_deviation_when_far_from_window_but_near_route():
+    # U-turn route with legs 40 m apart: cutting straight across from the outbound leg
+    # towards the return leg is far from the local window but close to the route.
+    route = u_route(100.0, 20.0)
+    scorer = DrivingScorer(route)
+
+    def steps():
+        k = 0
+        for x in range(0, 51):
+            yield make_state(k * DT, float(x), 0.0)
+            k += 1
+        for y in range(1, 39):
+            yield make_state(k * DT, 50.0, float(y), yaw=math.pi / 2)
+            k += 1
+
+    drive(scorer, steps())
+    assert not scorer.done
+    assert scorer.result().route_completion == pytest.approx(100.0 * 50.0 / route.length, abs=0.5)
+
+
+def test_timeout_when_crawling():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, cruise(speed=0.5, n=3000))
+    r = scorer.result()
+    assert r.termination == "timeout"
+    assert r.duration == pytest.approx(85.0, abs=0.15)  # 0.8 s/m * 100 m + 5 s
+    assert r.route_completion == pytest.approx(0.5 * 85.0, abs=0.5)
+
+
+# -- outside route lanes -----------------------------------------------------------------
+
+def _half_left(offset: float):
+    for k in range(200):
+        x = float(k)
+        yield make_state(k * DT, x, offset if x < 50.0 else 0.0)
+
+
+@pytest.mark.parametrize("offset", [5.0, -5.0])
+def test_outside_route_lanes_half_the_route(offset):
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _half_left(offset))
+    r = scorer.result()
+    assert r.termination == "completed" and r.route_completion == pytest.approx(100.0)
+    assert r.outside_route_distance == pytest.approx(50.0, abs=1.5)
+    assert r.infraction_score == pytest.approx(0.5, abs=0.02)
+    assert r.infractions == []  # reported as a distance, not as events
+
+
+def test_inside_lane_offset_is_fine_and_junctions_are_lenient():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _half_left(1.5))  # within the 2 m lane extent
+    assert scorer.result().infraction_score == 1.0
+    scorer = DrivingScorer(straight_route(in_junction=lambda xs: xs <= 55.0))
+    drive(scorer, _half_left(5.0))  # outside the lanes, but inside a junction
+    assert scorer.result().infraction_score == 1.0
+
+
+def test_reversing_on_the_route_is_not_outside_the_lanes():
+    scorer = DrivingScorer(straight_route())
+    xs = list(range(0, 51)) + list(range(49, 19, -1))  # forward to 50 m, back to 20 m
+    drive(scorer, (make_state(k * DT, float(x)) for k, x in enumerate(xs)))
+    r = scorer.result()
+    assert r.outside_route_distance == 0.0 and r.infraction_score == 1.0
+    assert r.route_completion == pytest.approx(50.0)
+
+
+# -- progress ----------------------------------------------------------------------------
+
+def test_progress_does_not_jump_on_route_passing_near_itself():
+    route = u_route(50.0, 5.0)  # the return leg runs 10 m beside the outbound leg
+
+    def steps():
+        k = 0
+        for x in range(0, 41):  # outbound leg to x = 40
+            yield make_state(k * DT, float(x), 0.0)
+            k += 1
+        for y in (3.0, 6.0, 9.0):  # step over next to the return leg
+            yield make_state(k * DT, 40.0, y)
+            k += 1
+        for x in range(40, 0, -1):  # and drive west beside / on the return leg
+            yield make_state(k * DT, float(x), 9.0, yaw=math.pi)
+            k += 1
+
+    scorer = DrivingScorer(route)
+    drive(scorer, steps())
+    r = scorer.result()
+    assert not scorer.done
+    # Matching the return leg would claim ~75 of ~116 m.
+    assert r.route_completion == pytest.approx(100.0 * 40.0 / route.length, abs=0.5)
+
+
+def test_progress_is_monotonic():
+    scorer = DrivingScorer(straight_route())
+    for k, x in enumerate([0, 10, 20, 30, 25, 15, 10]):  # 10 m steps stay inside the window
+        scorer.update(make_state(k * DT, float(x)))
+    assert scorer.result().route_completion == pytest.approx(30.0)
+
+
+def test_progress_needs_to_be_near_the_route():
+    scorer = DrivingScorer(straight_route())
+    for k in range(30):
+        scorer.update(make_state(k * DT, float(k), 9.0))  # 9 m beside: beyond 8 m
+    assert scorer.result().route_completion == 0.0
+
+
+# -- API ---------------------------------------------------------------------------------
+
+def test_finish_is_idempotent_and_result_is_json_friendly():
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, (make_state(k * DT, float(k), stop_lines=[_line("r", 5.0)]) for k in range(10)))
+    assert scorer.result().termination == "running" and not scorer.done
+    r = scorer.finish()
+    assert r.termination == "ended" and scorer.done and scorer.termination == "ended"
+    assert scorer.finish("timeout").termination == "ended"
+    before = scorer.result().distance_driven
+    scorer.update(make_state(2.0, 30.0))  # ignored once done
+    assert scorer.result().distance_driven == before
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["termination"] == "ended" and d["route_completion"] == pytest.approx(9.0)
+    assert d["infractions"][0]["kind"] == "red_light" and d["counts"]["red_light"] == 1
+    with pytest.raises(ValueError):
+        scorer.finish("crashed")
+
+
+@pytest.mark.parametrize("name", ["blocked_time", "max_deviation", "debounce_time", "progress_window"])
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan")])
+def test_config_rejects_non_positive(name, value):
+    with pytest.raises(ValueError):
+        MetricsConfig(**{name: value})
