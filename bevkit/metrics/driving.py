@@ -42,6 +42,9 @@ class MetricsConfig:
     progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
     stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
     stop_sign_distance: float = 5.0  # [m] the stop must happen within this distance of the line
+    # [m] the route counts as completed this close to its end: an agent that stops at the
+    # final waypoint must not be scored as blocked just short of it.
+    completion_tolerance: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -162,7 +165,7 @@ class DrivingScorer:
         # as reached while the ego is still far from that point.
         if dist <= cfg.progress_max_lateral and s_proj > self._progress:
             self._progress = s_proj
-        if self._progress >= self.route.length - 1e-6:
+        if self._progress >= self.route.length - cfg.completion_tolerance:
             self._progress = self.route.length
             self._termination = "completed"
             return

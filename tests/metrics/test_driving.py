@@ -69,7 +69,8 @@ def test_clean_run_completes_with_full_score():
     assert r.route_completion == pytest.approx(100.0)
     assert r.infraction_score == 1.0 and r.driving_score == pytest.approx(100.0)
     assert r.infractions == [] and r.outside_route_distance == 0.0
-    assert r.distance_driven == pytest.approx(100.0, abs=1.0)
+    # completed within completion_tolerance (2 m) of the end
+    assert r.distance_driven == pytest.approx(98.0, abs=1.0)
     assert r.duration == pytest.approx(10.0, abs=0.15)
 
 

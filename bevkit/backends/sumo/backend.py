@@ -90,13 +90,24 @@ class SumoBackend(Backend):
         return RouteSpec(route_id=route_id, town=town, edges=ids, length=round(route.length, 3))
 
     def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
-        """The route polyline along the lanes the connections use, through the junctions."""
+        return self._route_geometry(town, edge_ids)[0]
+
+    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple[float, str, int, StopLine]]]:
+        """The route polyline along the lanes the connections use, through the junctions,
+        and the signalised stop lines it crosses: (arc length, tls, link, line across the
+        whole approach)."""
         net = _net(self._net_path(town))
         edges = [net.getEdge(i) for i in edge_ids]
         pts, left, right, junction = [], [], [], []
+        lights: list[tuple[float, str, int, StopLine]] = []
+        length = 0.0
 
         def add(shape, l_ext, r_ext, in_j):
+            nonlocal length
             dense = resample_polyline(np.asarray(shape), 1.0)
+            if pts:
+                length += float(np.linalg.norm(dense[0] - pts[-1][-1]))
+            length += float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
             pts.append(dense)
             left.append(np.full(len(dense), l_ext))
             right.append(np.full(len(dense), r_ext))
@@ -115,6 +126,9 @@ class SumoBackend(Backend):
             r_ext = sum(widths[:idx]) + widths[idx] / 2
             l_ext = sum(widths[idx + 1:]) + widths[idx] / 2
             add(lanes[idx].getShape(), l_ext, r_ext, False)
+            if conn and conn.getTLSID():
+                line = _approach_line(edge, f"{conn.getTLSID()}:{conn.getTLLinkIndex()}")
+                lights.append((length, conn.getTLSID(), conn.getTLLinkIndex(), line))
             if conn and conn.getViaLaneID():
                 via = net.getLane(conn.getViaLaneID())
                 add(via.getShape(), via.getWidth() / 2, via.getWidth() / 2, True)
@@ -124,14 +138,17 @@ class SumoBackend(Backend):
         # metrics must see the ego's centre pass the last route point first.
         end = route.length - (EGO_VTYPE["length"] / 2 + 1.5)
         keep = route.s <= end
-        return Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
+        route = Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
+        return route, [x for x in lights if x[0] <= route.length]
 
     # ---- episodes ---------------------------------------------------------------------
     def start(self, route: RouteSpec, seed: int, expert: bool = True) -> Route:
         self.close()
         net_path = self._net_path(route.town)
         net = _net(net_path)
-        dense = self._dense_route(route.town, route.edges)
+        dense, self._route_lights = self._route_geometry(route.town, route.edges)
+        self._light_s = np.array([x[0] for x in self._route_lights])
+        self._route = dense
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
         self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
@@ -172,6 +189,7 @@ class SumoBackend(Backend):
         self._stop_xy = np.array([[(s.x1 + s.x2) / 2, (s.y1 + s.y2) / 2] for s in self._stop_lines.values()]
                                  ).reshape(-1, 2)
         self._stop_keys = list(self._stop_lines)
+        self._progress = 0.0
         self._state = self._read_state()
         return dense
 
@@ -245,17 +263,39 @@ class SumoBackend(Backend):
                        r[tc.VAR_SPEED])
             classes[i] = st[0]
         return SimState(time=libsumo.simulation.getTime() - self._t0, ego=ego, actor_ids=ids,
-                        actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines())
+                        actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines(ego))
 
-    def _next_stop_lines(self) -> list[StopLine]:
+    def _next_stop_lines(self, ego: EgoState) -> list[StopLine]:
+        """The route's signalised stop lines from just behind the ego to `radius` ahead.
+
+        Taken from the route, not from SUMO's next-TLS query: that one forgets a light as
+        soon as the front bumper passes it (before the centre crosses), and knows nothing
+        once an externally driven ego has been moved off SUMO's idea of its route.
+        """
+        if not len(self._light_s):
+            return []
+        # cheap progress estimate: nearest route light by distance along the polyline
+        near = np.flatnonzero(np.abs(self._light_s - self._locate(ego)) < self.radius)
         out = []
-        for tls, link, dist, state in libsumo.vehicle.getNextTLS(EGO):
-            if dist > self.radius:
-                break
-            line = self._stop_lines.get((tls, link))
-            if line is not None:
-                out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, _STATE.get(state, "g")))
+        states: dict[str, str] = {}
+        for i in near:
+            _s, tls, link, line = self._route_lights[i]
+            if tls not in states:
+                states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
+            out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, _STATE.get(states[tls][link], "g")))
         return out
+
+    def _locate(self, ego: EgoState) -> float:
+        """Arc length of the route point nearest the ego, searched near the last estimate."""
+        pts, s = self._route.points, self._route.s
+        lo = int(np.searchsorted(s, self._progress - 20.0))
+        hi = int(np.searchsorted(s, self._progress + 60.0)) + 1
+        window = pts[lo:hi]
+        d = np.hypot(window[:, 0] - ego.x, window[:, 1] - ego.y)
+        j = int(np.argmin(d))
+        if d[j] < 15.0:
+            self._progress = max(self._progress, float(s[lo + j]))
+        return self._progress
 
     def observe(self) -> Observation:
         ego = self._state.ego
@@ -269,14 +309,31 @@ class SumoBackend(Backend):
             s = self._stop_lines[(tls, link)]
             lines.append(StopLine(s.id, s.x1, s.y1, s.x2, s.y2, _STATE.get(states[tls][link], "g")))
         hazard = False
-        for tls, link, dist, state in libsumo.vehicle.getNextTLS(EGO)[:1]:
-            hazard = dist <= self.light_distance and _STATE.get(state, "g") in ("r", "y")
+        here = self._progress + ego.length / 2  # the front bumper
+        for s0, tls, link, _line in self._route_lights:
+            if s0 >= here:
+                state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
+                hazard = s0 - here <= self.light_distance and state in ("r", "y")
+                break
         return Observation(stop_lines=lines, light_hazard=hazard)
 
     def close(self) -> None:
         if self._running:
             libsumo.close()
             self._running = False
+
+
+def _approach_line(edge, line_id: str) -> StopLine:
+    """A stop line across all lanes of `edge` at its end."""
+    lanes = edge.getLanes()
+    ends = []
+    for lane in (lanes[0], lanes[-1]):
+        shape = np.asarray(lane.getShape())
+        d = (shape[-1] - shape[-2]) / max(np.linalg.norm(shape[-1] - shape[-2]), 1e-9)
+        n = np.array([-d[1], d[0]]) * lane.getWidth() / 2  # to the lane's left
+        ends.append((shape[-1] - n) if lane is lanes[0] else (shape[-1] + n))
+    (x1, y1), (x2, y2) = ends
+    return StopLine(line_id, float(x1), float(y1), float(x2), float(y2), state="g")
 
 
 @lru_cache(maxsize=8)
