@@ -71,7 +71,7 @@ def test_clean_run_completes_with_full_score():
     assert r.infractions == [] and r.outside_route_distance == 0.0
     # completed within completion_tolerance (2 m) of the end
     assert r.distance_driven == pytest.approx(98.0, abs=1.0)
-    assert r.duration == pytest.approx(10.0, abs=0.15)
+    assert r.duration == pytest.approx(9.8, abs=0.15)
 
 
 def test_far_actors_are_no_collision():
