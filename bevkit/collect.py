@@ -35,7 +35,7 @@ class CollectConfig:
     routes: int = 8  # per town
     seeds: int = 1  # traffic seeds per route
     route_length: float = 400.0  # [m] wanted route length
-    density: float = 12.0  # [vehicles / km of lane]
+    density: float = 8.0  # [vehicles / km of lane]
     step_length: float = 0.1  # [s] simulation step
     fps: float = 2.0  # recorded frames per second
     radius: float = 50.0  # [m] actors recorded around the ego
@@ -66,11 +66,8 @@ class CollectConfig:
         return d
 
     def backend_options(self) -> dict:
-        from bevkit.backends.sumo.traffic import TrafficConfig
-        if self.backend == "sumo":
-            return dict(step_length=self.step_length, radius=self.radius,
-                        traffic=TrafficConfig(density=self.density))
-        return dict(step_length=self.step_length, radius=self.radius)
+        """Every backend takes these (see bevkit.backends.base.Backend)."""
+        return dict(step_length=self.step_length, radius=self.radius, density=self.density)
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,11 @@ class Observation:
 
 
 class Backend(ABC):
-    """One simulator. A worker process owns one backend; `start` begins an episode."""
+    """One simulator. A worker process owns one backend; `start` begins an episode.
+
+    Constructors accept at least `step_length` [s], `radius` [m] (actors seen around the
+    ego) and `density` (background traffic, backend-specific unit), all keywords.
+    """
 
     name: str = ""
     dt: float = 0.1  # [s] simulation step

@@ -18,21 +18,20 @@ class UserError(click.ClickException):
 
 
 def check_output_dir(path: Path) -> None:
-    """Refuse folders we cannot write, and non-empty folders that are not bevkit datasets."""
+    """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
+    since permission bits say little to root), non-empty folders that are not datasets."""
     path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise UserError(f"{path} exists and is not a folder")
-        if any(path.iterdir()) and not (path / "manifest.json").exists():
-            raise UserError(f"{path} is not empty and holds no bevkit dataset; choose another output folder")
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise UserError(f"{path} is not writable")
-        return
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"cannot create {path}: {parent} is not writable")
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} exists and is not a folder")
+    if path.exists() and any(path.iterdir()) and not (path / "manifest.json").exists():
+        raise UserError(f"{path} is not empty and holds no bevkit dataset; choose another output folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".bevkit-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"cannot write to {path}: {e.strerror or e}") from None
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -57,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     except click.ClickException as e:
         click.echo(f"bevkit: error: {e.format_message()}", err=True)
         return e.exit_code
+    except OSError as e:  # disk full, permissions changed mid-run: no traceback either
+        click.echo(f"bevkit: error: {e}", err=True)
+        return 1
     except (KeyboardInterrupt, click.exceptions.Abort):
         click.echo("\nbevkit: interrupted; run the same command again to resume", err=True)
         return 130

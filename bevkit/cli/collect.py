@@ -7,6 +7,7 @@ import click
 
 from bevkit.backends import BACKENDS
 from bevkit.cli import UserError, check_output_dir, cli
+from bevkit.collect import CollectConfig
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError
 
@@ -15,15 +16,19 @@ from bevkit.stores.schema import SchemaError
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--backend", type=click.Choice(sorted(BACKENDS)), default="sumo", show_default=True,
               help="Simulator.")
-@click.option("--town", "towns", multiple=True, default=["grid"], show_default=True,
-              help="Town name, KIND or KIND@SEED (sumo kinds: grid, spider, random). Repeat for several.")
+@click.option("--town", "towns", multiple=True,
+              help="Town name, KIND or KIND@SEED (sumo kinds: grid, spider, random; default grid). "
+                   "Repeat for several.")
+@click.option("--scenario", "scenarios", multiple=True,
+              help="For --backend highway: highway, merge, roundabout or intersection (same as --town).")
 @click.option("--routes", type=click.IntRange(min=1), default=8, show_default=True, help="Routes per town.")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True,
               help="Traffic seeds per route (episodes = towns x routes x seeds).")
 @click.option("--route-length", type=click.FloatRange(min=0, min_open=True), default=400.0, show_default=True,
               help="Wanted route length [m].")
-@click.option("--density", type=click.FloatRange(min=0), default=12.0, show_default=True,
-              help="Background traffic [vehicles per km of lane], mixed cars, trucks, buses, motorcycles, bicycles.")
+@click.option("--density", type=click.FloatRange(min=0), default=CollectConfig.density, show_default=True,
+              help="Background traffic, mixed cars, trucks, buses, motorcycles, bicycles "
+                   "(sumo: vehicles per km of lane).")
 @click.option("--min-ds", type=click.FloatRange(0, 100), default=50.0, show_default=True,
               help="Attempts with a lower expert driving score are discarded and repeated with a new seed.")
 @click.option("--max-attempts", type=click.IntRange(min=1), default=5, show_default=True,
@@ -37,7 +42,7 @@ from bevkit.stores.schema import SchemaError
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.option("--sabotage-attempts", type=click.IntRange(min=0), default=0, hidden=True,
               help="Testing aid: the first N attempts of each episode stand still.")
-def collect(dataset: Path, backend: str, towns: tuple[str, ...], routes: int, seeds: int, route_length: float,
+def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tuple[str, ...], routes: int, seeds: int, route_length: float,
             density: float, min_ds: float, max_attempts: int, step_length: float, seed: int, workers: int,
             force: bool, quiet: bool, sabotage_attempts: int) -> None:
     """Collect expert driving into DATASET (a folder).
@@ -48,9 +53,12 @@ def collect(dataset: Path, backend: str, towns: tuple[str, ...], routes: int, se
     Interrupted runs resume where they stopped when the same command is run again.
     """
     from bevkit.backends import make_backend
-    from bevkit.collect import CollectConfig, collect as run_collect
+    from bevkit.collect import collect as run_collect
 
+    towns = towns + scenarios
     try:
+        if not towns:
+            towns = (make_backend(backend).towns()[0],)
         cfg = CollectConfig(backend=backend, towns=tuple(dict.fromkeys(towns)), routes=routes, seeds=seeds,
                             route_length=route_length, density=density, step_length=step_length,
                             min_ds=min_ds, max_attempts=max_attempts, seed=seed,

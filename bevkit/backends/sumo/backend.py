@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -39,12 +40,14 @@ def _net(path: str) -> sumolib.net.Net:
 class SumoBackend(Backend):
     name = "sumo"
 
-    def __init__(self, step_length: float = 0.1, radius: float = 50.0,
+    def __init__(self, step_length: float = 0.1, radius: float = 50.0, density: float | None = None,
                  traffic: TrafficConfig | None = None, light_distance: float = 30.0,
                  vehicle: VehicleConfig | None = None, town_dir: Path | None = None):
         self.dt = step_length  # [s]
         self.radius = radius  # [m] actors and lights within this distance of the ego are seen
         self.traffic = traffic or TrafficConfig()
+        if density is not None:
+            self.traffic = replace(self.traffic, density=density)
         self.light_distance = light_distance  # [m] light hazard flag range
         self.vehicle_model = KinematicBicycle(vehicle or VehicleConfig())
         self.town_dir = town_dir
