@@ -4,8 +4,7 @@ Backend-agnostic: the same loop serves SUMO and highway-env.
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -13,7 +12,7 @@ import pyarrow as pa
 from bevkit.backends.base import Backend, Observation, RouteSpec
 from bevkit.control import Control, VehicleConfig
 from bevkit.metrics.driving import DrivingResult, DrivingScorer, MetricsConfig
-from bevkit.records import ACTOR_CLASSES, Route, SimState, to_ego_frame, wrap_angle
+from bevkit.records import ACTOR_CLASSES, Route, SimState, wrap_angle
 
 N_WAYPOINTS = 4  # W future waypoints, one frame (0.5 s) apart
 ROUTE_SEGMENT = 10.0  # [m] PlanT route segment length
@@ -31,100 +30,119 @@ class EpisodeData:
     steps: int
 
 
-@dataclass
-class _Buffers:
-    frames: list[dict] = field(default_factory=list)
-    actors: list[pa.Table] = field(default_factory=list)
-    lights: list[dict] = field(default_factory=list)
-
-
-def route_segments(route: Route, progress: float, ego: tuple[float, float, float]) -> np.ndarray:
-    """The two PlanT route vectors ahead of `progress`: (2, 6) x, y, yaw, id, width, length
-    in the ego frame. A segment past the route end has length 0 at the end point."""
-    out = np.zeros((2, 6))
+def route_segments(route: Route, progress: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """The two PlanT route vectors ahead of each `progress` (F,): (F, 2, 6) x, y, yaw, id,
+    width, length in the ego frame of `pose` (F, 3). Past the route end a segment shrinks
+    to length 0 at the end point."""
+    progress = np.asarray(progress, dtype=np.float64)
+    out = np.zeros((len(progress), 2, 6))
     for k in range(2):
-        a = min(progress + k * ROUTE_SEGMENT, route.length)
-        b = min(a + ROUTE_SEGMENT, route.length)
+        a = np.minimum(progress + k * ROUTE_SEGMENT, route.length)
+        b = np.minimum(a + ROUTE_SEGMENT, route.length)
         pa_, pb = route.point_at(a), route.point_at(b)
-        centre = to_ego_frame((pa_ + pb) / 2, *ego)
+        mid = (pa_ + pb) / 2
         d = pb - pa_
-        yaw = math.atan2(d[1], d[0]) if np.hypot(*d) > 1e-6 else ego[2]
-        i = min(np.searchsorted(route.s, (a + b) / 2), len(route.s) - 1)
-        out[k] = (centre[0], centre[1], wrap_angle(yaw - ego[2]), k, route.left[i] + route.right[i], b - a)
+        yaw = np.where(np.hypot(d[:, 0], d[:, 1]) > 1e-6, np.arctan2(d[:, 1], d[:, 0]), pose[:, 2])
+        i = np.minimum(np.searchsorted(route.s, (a + b) / 2), len(route.s) - 1)
+        out[:, k, 0:2] = _to_ego_many(mid, pose)
+        out[:, k, 2] = wrap_angle(yaw - pose[:, 2])
+        out[:, k, 3] = k
+        out[:, k, 4] = route.left[i] + route.right[i]
+        out[:, k, 5] = b - a
     return out
 
 
-def target_point(route: Route, progress: float, ego: tuple[float, float, float]) -> np.ndarray:
-    """The next sparse route point at least TARGET_MIN_AHEAD metres ahead, ego frame."""
+def target_points(route: Route, progress: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """The next sparse route point at least TARGET_MIN_AHEAD metres ahead, (F, 2) ego frame."""
     s_targets = np.append(np.arange(TARGET_SPACING, route.length, TARGET_SPACING), route.length)
-    ahead = s_targets[s_targets >= progress + TARGET_MIN_AHEAD]
-    s = ahead[0] if len(ahead) else route.length
-    return to_ego_frame(route.point_at(s), *ego)
+    j = np.minimum(np.searchsorted(s_targets, np.asarray(progress) + TARGET_MIN_AHEAD), len(s_targets) - 1)
+    return _to_ego_many(route.point_at(s_targets[j]), pose)
+
+
+def _to_ego_many(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (F, 2) each into its own ego frame pose (F, 3)."""
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    dx, dy = xy[:, 0] - pose[:, 0], xy[:, 1] - pose[:, 1]
+    return np.stack([dx * c + dy * s, -dx * s + dy * c], axis=-1)
 
 
 class Recorder:
-    """Collects frame rows; the future waypoints are filled in when the episode ends."""
+    """Keeps the raw per-frame state cheaply during the episode (this runs inside the
+    simulation loop) and builds the tables, vectorised, when the episode ends."""
 
     def __init__(self, route: Route, dt: float, vehicle: VehicleConfig | None = None):
         self.route, self.dt = route, dt
         self.vehicle = vehicle or VehicleConfig()
-        self.buf = _Buffers()
+        # per frame: time, x, y, yaw, speed, length, width, progress, hazard, prev speed, prev yaw
+        self._rows: list[tuple] = []
+        self._actors: list[tuple[int, list[str], np.ndarray, np.ndarray]] = []
+        self._lights: list[tuple] = []
 
     def record(self, state: SimState, prev: SimState | None, obs: Observation, progress: float) -> None:
-        ego = state.ego
-        pose = (ego.x, ego.y, ego.yaw)
-        f = len(self.buf.frames)
-        row = dict(frame=f, time=state.time, ego_x=ego.x, ego_y=ego.y, ego_yaw=ego.yaw,
-                   ego_speed=ego.speed, ego_length=ego.length, ego_width=ego.width,
-                   progress=progress, light_hazard=bool(obs.light_hazard))
-        tx, ty = target_point(self.route, progress, pose)
-        row.update(target_x=tx, target_y=ty)
-        for k, seg in enumerate(route_segments(self.route, progress, pose), start=1):
-            for name, v in zip(("x", "y", "yaw", "id", "width", "length"), seg):
-                row[f"route{k}_{name}"] = float(v)
-        row.update(self._control(state, prev))
-        self.buf.frames.append(row)
-        if len(state.actor_ids):
-            a = state.actors
-            local = to_ego_frame(a[:, :2], *pose)
-            self.buf.actors.append(pa.table({
-                "frame": pa.array(np.full(len(a), f, dtype=np.int32)),
-                "actor_id": pa.array(state.actor_ids, pa.string()),
-                "cls": pa.array(np.asarray(ACTOR_CLASSES)[state.actor_classes], pa.string()),
-                "x": a[:, 0], "y": a[:, 1], "yaw": a[:, 2], "length": a[:, 3], "width": a[:, 4],
-                "speed": a[:, 5], "ego_x": local[:, 0], "ego_y": local[:, 1],
-                "ego_yaw": wrap_angle(a[:, 2] - ego.yaw)}))
-        for s in obs.stop_lines:
-            self.buf.lights.append(dict(frame=f, id=s.id, x1=s.x1, y1=s.y1, x2=s.x2, y2=s.y2, state=s.state))
-
-    def _control(self, state: SimState, prev: SimState | None) -> dict:
-        """The expert's control, read back from its motion through the vehicle model."""
-        if prev is None:
-            return dict(accel=0.0, steer=0.0, throttle=0.0, brake=0.0)
-        accel = (state.ego.speed - prev.ego.speed) / self.dt
-        yaw_rate = wrap_angle(state.ego.yaw - prev.ego.yaw) / self.dt
-        v = max(state.ego.speed, 0.5)
-        steer = math.atan(self.vehicle.wheelbase * yaw_rate / v) / self.vehicle.max_steer
-        return dict(accel=accel, steer=float(np.clip(steer, -1, 1)),
-                    throttle=float(np.clip(accel / self.vehicle.max_accel, 0, 1)),
-                    brake=float(np.clip(-accel / self.vehicle.max_decel, 0, 1)))
+        e = state.ego
+        p = prev.ego if prev is not None else e
+        f = len(self._rows)
+        self._rows.append((state.time, e.x, e.y, e.yaw, e.speed, e.length, e.width, progress,
+                           bool(obs.light_hazard), p.speed, p.yaw))
+        if state.actor_ids:
+            self._actors.append((f, state.actor_ids, state.actor_classes, state.actors))
+        for sl in obs.stop_lines:
+            self._lights.append((f, sl.id, sl.x1, sl.y1, sl.x2, sl.y2, sl.state))
 
     def finish(self) -> tuple[pa.Table, pa.Table, pa.Table]:
-        frames = self.buf.frames
-        xy = np.array([[r["ego_x"], r["ego_y"]] for r in frames]).reshape(-1, 2)
-        n = len(frames)
-        for i, r in enumerate(frames):
-            idx = np.minimum(np.arange(i + 1, i + 1 + N_WAYPOINTS), n - 1)  # past the end: hold
-            wp = to_ego_frame(xy[idx], r["ego_x"], r["ego_y"], r["ego_yaw"])
-            r["waypoints_valid"] = int(min(N_WAYPOINTS, n - 1 - i))
-            for k in range(N_WAYPOINTS):
-                r[f"wp{k + 1}_x"], r[f"wp{k + 1}_y"] = float(wp[k, 0]), float(wp[k, 1])
-        frames_t = pa.Table.from_pylist(frames)
-        actors_t = pa.concat_tables(self.buf.actors) if self.buf.actors else pa.table(
-            {"frame": pa.array([], pa.int32()), "actor_id": pa.array([], pa.string())})
-        lights_t = pa.Table.from_pylist(self.buf.lights) if self.buf.lights else pa.table(
-            {"frame": pa.array([], pa.int64()), "id": pa.array([], pa.string())})
-        return frames_t, actors_t, lights_t
+        return self._frames(), self._actor_table(), self._light_table()
+
+    def _frames(self) -> pa.Table:
+        r = np.array([row[:8] + (float(row[8]),) + row[9:] for row in self._rows], dtype=np.float64).reshape(-1, 11)
+        n = len(r)
+        pose = r[:, 1:4]
+        cols: dict[str, np.ndarray] = {
+            "frame": np.arange(n, dtype=np.int32), "time": r[:, 0], "ego_x": r[:, 1], "ego_y": r[:, 2],
+            "ego_yaw": r[:, 3], "ego_speed": r[:, 4], "ego_length": r[:, 5], "ego_width": r[:, 6],
+            "progress": r[:, 7], "light_hazard": r[:, 8].astype(bool)}
+        tp = target_points(self.route, r[:, 7], pose)
+        cols["target_x"], cols["target_y"] = tp[:, 0], tp[:, 1]
+        seg = route_segments(self.route, r[:, 7], pose)
+        for k in range(2):
+            for j, name in enumerate(("x", "y", "yaw", "id", "width", "length")):
+                cols[f"route{k + 1}_{name}"] = seg[:, k, j]
+        # The expert's control, read back from its motion through the vehicle model.
+        accel = (r[:, 4] - r[:, 9]) / self.dt
+        yaw_rate = wrap_angle(r[:, 3] - r[:, 10]) / self.dt
+        steer = np.arctan(self.vehicle.wheelbase * yaw_rate / np.maximum(r[:, 4], 0.5)) / self.vehicle.max_steer
+        cols.update(accel=accel, steer=np.clip(steer, -1, 1),
+                    throttle=np.clip(accel / self.vehicle.max_accel, 0, 1),
+                    brake=np.clip(-accel / self.vehicle.max_decel, 0, 1))
+        # Future waypoints: the ego's own positions 1..W frames later; past the end, hold.
+        for k in range(1, N_WAYPOINTS + 1):
+            idx = np.minimum(np.arange(n) + k, n - 1)
+            wp = _to_ego_many(r[idx, 1:3], pose)
+            cols[f"wp{k}_x"], cols[f"wp{k}_y"] = wp[:, 0], wp[:, 1]
+        cols["waypoints_valid"] = np.minimum(N_WAYPOINTS, n - 1 - np.arange(n)).astype(np.int32)
+        return pa.table(cols)
+
+    def _actor_table(self) -> pa.Table:
+        if not self._actors:
+            return pa.table({"frame": pa.array([], pa.int32()), "actor_id": pa.array([], pa.string())})
+        frame = np.concatenate([np.full(len(ids), f, dtype=np.int32) for f, ids, _, _ in self._actors])
+        a = np.concatenate([arr for *_, arr in self._actors])
+        cls = np.concatenate([c for _, _, c, _ in self._actors])
+        ids = [i for _, chunk, _, _ in self._actors for i in chunk]
+        ego = np.array([self._rows[f][1:4] for f in frame]).reshape(-1, 3)
+        local = _to_ego_many(a[:, :2], ego)
+        return pa.table({
+            "frame": frame, "actor_id": pa.array(ids, pa.string()),
+            "cls": pa.array(np.asarray(ACTOR_CLASSES)[cls], pa.string()),
+            "x": a[:, 0], "y": a[:, 1], "yaw": a[:, 2], "length": a[:, 3], "width": a[:, 4], "speed": a[:, 5],
+            "ego_x": local[:, 0], "ego_y": local[:, 1], "ego_yaw": wrap_angle(a[:, 2] - ego[:, 2])})
+
+    def _light_table(self) -> pa.Table:
+        if not self._lights:
+            return pa.table({"frame": pa.array([], pa.int32()), "id": pa.array([], pa.string())})
+        cols = list(zip(*self._lights))
+        return pa.table({"frame": pa.array(cols[0], pa.int32()), "id": pa.array(cols[1], pa.string()),
+                         **{k: pa.array(v, pa.float64()) for k, v in zip(("x1", "y1", "x2", "y2"), cols[2:6])},
+                         "state": pa.array(cols[6], pa.string())})
 
 
 def route_table(route: Route) -> pa.Table:

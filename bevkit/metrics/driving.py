@@ -98,6 +98,8 @@ class DrivingScorer:
         self._s = route.s
         self._s_list = route.s.tolist()  # bisect on a list beats np.searchsorted for scalars
         self._nseg = len(route.points) - 1
+        self._pts = [tuple(p) for p in route.points.tolist()]
+        self._seg = 0  # route segment matched at the last step
         # Lane extent and junction flag per segment; a segment is lenient if either end is
         # inside a junction.
         self._left = route.left[:-1].tolist()
@@ -220,10 +222,46 @@ class DrivingScorer:
 
     def _project_windowed(self, x: float, y: float) -> tuple[float, float, float, int]:
         """Project the ego onto the route near the current progress only, so that a route
-        passing close to itself later cannot be matched ahead of time."""
-        lo = bisect_right(self._s_list, self._progress - 2.0) - 1
-        hi = bisect_left(self._s_list, self._progress + self.config.progress_window)
-        return project_to_polyline(self._points, self._s, (x, y), lo, hi)
+        passing close to itself later cannot be matched ahead of time.
+
+        This runs every simulation step, so it walks from the last matched segment to the
+        neighbouring one that holds the foot point (O(1) per step) instead of scanning the
+        window; the walk stays inside the window [progress - 2 m, progress + window]."""
+        s_list, pts = self._s_list, self._pts
+        lo = max(bisect_right(s_list, self._progress - 2.0) - 1, 0)
+        hi = min(bisect_left(s_list, self._progress + self.config.progress_window), self._nseg)
+        i = min(max(self._seg, lo), hi - 1) if hi > lo else lo
+        t = self._foot(i, x, y)
+        moved = False
+        while t > 1.0 and i + 1 < hi:
+            i += 1
+            moved = True
+            t = self._foot(i, x, y)
+        while not moved and t < 0.0 and i > lo:
+            i -= 1
+            t = self._foot(i, x, y)
+        self._seg = i
+        t = min(1.0, max(0.0, t))
+        (ax, ay), (bx, by) = pts[i], pts[i + 1]
+        ex, ey = bx - ax, by - ay
+        fx, fy = x - ax - t * ex, y - ay - t * ey
+        dist = math.hypot(fx, fy)
+        seg_len = s_list[i + 1] - s_list[i]
+        lateral = (ex * (y - ay) - ey * (x - ax)) / seg_len if seg_len > 0.0 else dist
+        if dist > max(self._left[i], self._right[i]) + 1.0:
+            # Off the route lanes, or the walk stopped at a kink of the polyline: scan the
+            # whole window (vectorised) to be sure.
+            s_proj, lateral, dist, i = project_to_polyline(self._points, self._s, (x, y), lo, hi)
+            self._seg = i
+            return s_proj, lateral, dist, i
+        return s_list[i] + t * seg_len, lateral, dist, i
+
+    def _foot(self, i: int, x: float, y: float) -> float:
+        """Position of the foot point along segment i: 0 at its start, 1 at its end."""
+        (ax, ay), (bx, by) = self._pts[i], self._pts[i + 1]
+        ex, ey = bx - ax, by - ay
+        l2 = ex * ex + ey * ey
+        return ((x - ax) * ex + (y - ay) * ey) / l2 if l2 > 0.0 else 0.0
 
     def _add(self, kind: str, t: float, x: float, y: float, actor_id: str | None) -> None:
         self._infractions.append(Infraction(kind, t, x, y, actor_id, PENALTY[kind]))

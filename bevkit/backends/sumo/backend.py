@@ -95,14 +95,14 @@ class SumoBackend(Backend):
     def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
         return self._route_geometry(town, edge_ids)[0]
 
-    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple[float, str, int, StopLine]]]:
+    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple]]:
         """The route polyline along the lanes the connections use, through the junctions,
         and the signalised stop lines it crosses: (arc length, tls, link, line across the
-        whole approach)."""
+        whole approach, its midpoint x, y)."""
         net = _net(self._net_path(town))
         edges = [net.getEdge(i) for i in edge_ids]
         pts, left, right, junction = [], [], [], []
-        lights: list[tuple[float, str, int, StopLine]] = []
+        lights: list[tuple] = []
         length = 0.0
 
         def add(shape, l_ext, r_ext, in_j):
@@ -131,7 +131,8 @@ class SumoBackend(Backend):
             add(lanes[idx].getShape(), l_ext, r_ext, False)
             if conn and conn.getTLSID():
                 line = _approach_line(edge, f"{conn.getTLSID()}:{conn.getTLLinkIndex()}")
-                lights.append((length, conn.getTLSID(), conn.getTLLinkIndex(), line))
+                lights.append((length, conn.getTLSID(), conn.getTLLinkIndex(), line,
+                               (line.x1 + line.x2) / 2, (line.y1 + line.y2) / 2))
             if conn and conn.getViaLaneID():
                 via = net.getLane(conn.getViaLaneID())
                 add(via.getShape(), via.getWidth() / 2, via.getWidth() / 2, True)
@@ -150,7 +151,6 @@ class SumoBackend(Backend):
         net_path = self._net_path(route.town)
         net = _net(net_path)
         dense, self._route_lights = self._route_geometry(route.town, route.edges)
-        self._light_s = np.array([x[0] for x in self._route_lights])
         self._route = dense
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
@@ -192,7 +192,6 @@ class SumoBackend(Backend):
         self._stop_xy = np.array([[(s.x1 + s.x2) / 2, (s.y1 + s.y2) / 2] for s in self._stop_lines.values()]
                                  ).reshape(-1, 2)
         self._stop_keys = list(self._stop_lines)
-        self._progress = 0.0
         self._state = self._read_state()
         return dense
 
@@ -252,53 +251,37 @@ class SumoBackend(Backend):
                        sub[tc.VAR_SPEED], length, width)
         ctx = libsumo.vehicle.getContextSubscriptionResults(EGO)
         ids = [v for v in ctx if v != EGO]
-        rows = np.empty((len(ids), 6))
-        classes = np.empty(len(ids), dtype=np.int8)
-        for i, vid in enumerate(ids):
-            st = self._static.get(vid)
-            if st is None:
-                st = self._static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
-                                          libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
-            r = ctx[vid]
-            a = _yaw(r[tc.VAR_ANGLE])
-            px, py = r[tc.VAR_POSITION]
-            rows[i] = (px - 0.5 * st[1] * math.cos(a), py - 0.5 * st[1] * math.sin(a), a, st[1], st[2],
-                       r[tc.VAR_SPEED])
-            classes[i] = st[0]
+        static = self._static
+        for vid in ids:
+            if vid not in static:  # class and size never change: ask SUMO once per vehicle
+                static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                               libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+        if ids:
+            raw = np.array([(*ctx[v][tc.VAR_POSITION], ctx[v][tc.VAR_ANGLE], ctx[v][tc.VAR_SPEED], static[v][1],
+                             static[v][2], static[v][0]) for v in ids])  # (N, 7)
+            yaw_a = np.radians(90.0 - raw[:, 2])
+            half = 0.5 * raw[:, 4]
+            rows = np.stack([raw[:, 0] - half * np.cos(yaw_a), raw[:, 1] - half * np.sin(yaw_a), yaw_a,
+                             raw[:, 4], raw[:, 5], raw[:, 3]], axis=1)
+            classes = raw[:, 6].astype(np.int8)
+        else:
+            rows, classes = np.empty((0, 6)), np.empty(0, dtype=np.int8)
         return SimState(time=libsumo.simulation.getTime() - self._t0, ego=ego, actor_ids=ids,
                         actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines(ego))
 
     def _next_stop_lines(self, ego: EgoState) -> list[StopLine]:
-        """The route's signalised stop lines from just behind the ego to `radius` ahead.
+        """The route's signalised stop lines near the ego (those it may be crossing).
 
         Taken from the route, not from SUMO's next-TLS query: that one forgets a light as
         soon as the front bumper passes it (before the centre crosses), and knows nothing
         once an externally driven ego has been moved off SUMO's idea of its route.
         """
-        if not len(self._light_s):
-            return []
-        # cheap progress estimate: nearest route light by distance along the polyline
-        near = np.flatnonzero(np.abs(self._light_s - self._locate(ego)) < self.radius)
         out = []
-        states: dict[str, str] = {}
-        for i in near:
-            _s, tls, link, line = self._route_lights[i]
-            if tls not in states:
-                states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
-            out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, _STATE.get(states[tls][link], "g")))
+        for _s, tls, link, line, mx, my in self._route_lights:
+            if abs(mx - ego.x) < 20.0 and abs(my - ego.y) < 20.0:  # [m] a step never moves that far
+                state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
+                out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, state))
         return out
-
-    def _locate(self, ego: EgoState) -> float:
-        """Arc length of the route point nearest the ego, searched near the last estimate."""
-        pts, s = self._route.points, self._route.s
-        lo = int(np.searchsorted(s, self._progress - 20.0))
-        hi = int(np.searchsorted(s, self._progress + 60.0)) + 1
-        window = pts[lo:hi]
-        d = np.hypot(window[:, 0] - ego.x, window[:, 1] - ego.y)
-        j = int(np.argmin(d))
-        if d[j] < 15.0:
-            self._progress = max(self._progress, float(s[lo + j]))
-        return self._progress
 
     def observe(self) -> Observation:
         ego = self._state.ego
@@ -311,12 +294,15 @@ class SumoBackend(Backend):
                 states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
             s = self._stop_lines[(tls, link)]
             lines.append(StopLine(s.id, s.x1, s.y1, s.x2, s.y2, _STATE.get(states[tls][link], "g")))
+        # The light hazard: the first route light still ahead of the front bumper, if close
+        # and red or yellow.
         hazard = False
-        here = self._progress + ego.length / 2  # the front bumper
-        for s0, tls, link, _line in self._route_lights:
-            if s0 >= here:
+        c, sn = math.cos(ego.yaw), math.sin(ego.yaw)
+        for _s, tls, link, _line, mx, my in self._route_lights:
+            ahead = (mx - ego.x) * c + (my - ego.y) * sn - ego.length / 2  # [m] along the heading
+            if ahead >= 0 and math.hypot(mx - ego.x, my - ego.y) < self.light_distance + ego.length:
                 state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
-                hazard = s0 - here <= self.light_distance and state in ("r", "y")
+                hazard = ahead <= self.light_distance and state in ("r", "y")
                 break
         return Observation(stop_lines=lines, light_hazard=hazard)
 

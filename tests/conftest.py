@@ -1,0 +1,54 @@
+"""Shared fixtures: an isolated town cache and one tiny real-SUMO dataset per session."""
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+# Small enough to collect in a couple of seconds, big enough to have lights and traffic.
+TINY = dict(towns=("grid",), routes=2, route_length=150.0)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def town_cache(tmp_path_factory) -> Path:
+    """Town nets are generated into a per-session folder, never into ~/.cache.
+
+    Set in os.environ (not monkeypatch: that is function-scoped) so subprocesses inherit it.
+    """
+    path = tmp_path_factory.mktemp("bevkit-cache")
+    old = os.environ.get("BEVKIT_CACHE")
+    os.environ["BEVKIT_CACHE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("BEVKIT_CACHE", None)
+    else:
+        os.environ["BEVKIT_CACHE"] = old
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    from bevkit.collect import CollectConfig
+
+    return CollectConfig(**TINY)
+
+
+@pytest.fixture(scope="session")
+def small_dataset(town_cache, tmp_path_factory, tiny_config):
+    """A two-episode dataset collected once, through the Python API.
+
+    Returns (root, config, summary). Tests must treat the folder as read-only.
+    """
+    from bevkit.collect import collect
+
+    root = tmp_path_factory.mktemp("small") / "ds"
+    summary = collect(root, tiny_config, workers=1, progress=False)
+    assert summary.episodes == 2 and summary.kept == 2, summary.lines()
+    return root, tiny_config, summary
+
+
+@pytest.fixture
+def make_config(tiny_config):
+    """tiny_config with some fields changed."""
+    return lambda **changes: replace(tiny_config, **changes)
