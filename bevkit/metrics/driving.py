@@ -42,9 +42,11 @@ class MetricsConfig:
     progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
     stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
     stop_sign_distance: float = 5.0  # [m] the stop must happen within this distance of the line
-    # [m] the route counts as completed this close to its end: an agent that stops at the
-    # final waypoint must not be scored as blocked just short of it.
-    completion_tolerance: float = 2.0
+    # The route counts as completed within max(tolerance, (1 - ratio) * length) of its end
+    # (the leaderboard's 99 %): an agent that stops at the final waypoint must not be scored
+    # as blocked just short of it.
+    completion_tolerance: float = 2.0  # [m]
+    completion_ratio: float = 0.99
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -105,6 +107,8 @@ class DrivingScorer:
         self._left = route.left[:-1].tolist()
         self._right = route.right[:-1].tolist()
         self._junction = (route.in_junction[:-1] | route.in_junction[1:]).tolist()
+        self._complete_at = route.length - max(config.completion_tolerance,
+                                               (1.0 - config.completion_ratio) * route.length)  # [m]
         self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
 
         self._termination: str | None = None
@@ -167,7 +171,7 @@ class DrivingScorer:
         # as reached while the ego is still far from that point.
         if dist <= cfg.progress_max_lateral and s_proj > self._progress:
             self._progress = s_proj
-        if self._progress >= self.route.length - cfg.completion_tolerance:
+        if self._progress >= self._complete_at:
             self._progress = self.route.length
             self._termination = "completed"
             return
