@@ -171,8 +171,9 @@ class CollectSummary:
                 f"frames {self.frames}, expert mean DS {self.mean_ds:.1f}, wall time {self.wall_time:.1f} s"]
 
 
-def plan_routes(cfg: CollectConfig) -> list[dict]:
-    backend = make_backend(cfg.backend, **cfg.backend_options())
+def plan_routes(cfg: CollectConfig, backend=None) -> list[dict]:
+    """The dataset's routes: `cfg.routes` per town, reproducible from `cfg.seed`."""
+    backend = backend or make_backend(cfg.backend, **cfg.backend_options())
     routes = []
     for town in cfg.towns:
         for i in range(cfg.routes):
@@ -199,7 +200,7 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     for town in cfg.towns:  # static geometry, once per town
         if not layout.map_path(root, town).exists():
             layout.write_map(root, backend.map_geometry(town))
-    routes = plan_routes(cfg)
+    routes = plan_routes(cfg, backend)
     write_parquet(pa.Table.from_pylist([{k: r[k] for k in ("route_id", "town", "edges", "length")} for r in routes]),
                   layout.routes_path(root), "routes")
     tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]

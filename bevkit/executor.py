@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator, Protocol, TypeVar
 
 T = TypeVar("T")
@@ -36,31 +37,54 @@ class InlineExecutor:
 
 
 class LocalExecutor:
-    """A pool of `workers` processes, started with spawn so no simulator state is inherited."""
+    """A pool of `workers` processes, started with spawn so no simulator state is inherited.
 
-    def __init__(self, workers: int):
+    A worker that dies (a simulator crash takes the process with it) breaks the pool: the
+    pool is rebuilt and the tasks it held are resubmitted, each at most `retries` times.
+    """
+
+    def __init__(self, workers: int, retries: int = 2):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
-        self.workers = workers
+        self.workers, self.retries = workers, retries
         self._pool: ProcessPoolExecutor | None = None
 
-    def map_unordered(self, fn, tasks):
+    def _new_pool(self) -> ProcessPoolExecutor:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
         self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        return self._pool
+
+    def map_unordered(self, fn, tasks):
+        pool = self._new_pool()
+        queue = list(tasks)
+        queue.reverse()  # pop() from the end keeps the given order
+        tries: dict[int, int] = {}
         pending: dict[Future, object] = {}
-        it = iter(tasks)
-        for task in it:  # keep the queue short so an interrupt loses little queued work
-            pending[self._pool.submit(fn, task)] = task
-            if len(pending) >= 2 * self.workers:
-                break
+
+        def fill() -> None:  # a short queue: an interrupt loses little submitted work
+            while queue and len(pending) < 2 * self.workers:
+                task = queue.pop()
+                pending[pool.submit(fn, task)] = task
+
+        fill()
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            broken = False
             for fut in done:
                 task = pending.pop(fut)
                 exc = fut.exception()
+                if isinstance(exc, BrokenProcessPool) and tries.get(id(task), 0) < self.retries:
+                    tries[id(task)] = tries.get(id(task), 0) + 1
+                    queue.append(task)
+                    broken = True
+                    continue
                 yield task, (exc if exc is not None else fut.result())
-                nxt = next(it, None)
-                if nxt is not None:
-                    pending[self._pool.submit(fn, nxt)] = nxt
+            if broken:  # every other pending future is lost with the pool: resubmit them too
+                queue.extend(pending.values())
+                pending.clear()
+                pool = self._new_pool()
+            fill()
 
     def shutdown(self) -> None:
         if self._pool is not None:
