@@ -271,7 +271,7 @@ def test_resume_after_kill(tmp_path):
     assert json.loads((root / "manifest.json").read_text())["stages"]["collect"]["status"] == "running"
     r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert f"({4 + 0} attempts; {done_before} already done)" in r.stdout, r.stdout
+    assert f"(4 attempts; {done_before} already done)" in r.stdout, r.stdout
     _check_complete(root, 4)
     # a third run has nothing left to do and changes no episode
     before = _tree(root / "episodes")

@@ -37,14 +37,6 @@ def _sumo_native_front(vehicle_id: str) -> tuple[float, float]:
     return float(x), float(y)
 
 
-def _sumo_strip_generator_header(data: bytes) -> bytes:
-    """netgenerate's leading XML comment (generation time, output path) removed."""
-    start = data.find(b"<!--")
-    end = data.find(b"-->", start)
-    assert start >= 0 and end > start, "expected a generator comment at the top of the net file"
-    return data[:start] + data[end + 3:]
-
-
 @dataclass(frozen=True)
 class Spec:
     town: str  # a valid town
@@ -54,13 +46,11 @@ class Spec:
     ego_id: str  # the simulator's id of the ego vehicle
     town_file: Callable[[str, Path], Path]  # build `town` into a folder, return its file
     native_front: Callable[[str], tuple[float, float]]  # simulator's front-bumper position
-    strip_header: Callable[[bytes], bytes]
 
 
 SPECS: dict[str, Spec] = {
     "sumo": Spec(town="grid", other_town="grid@3", bad_town="nowhere@x", dense=30.0, ego_id="ego",
-                 town_file=_sumo_town_file, native_front=_sumo_native_front,
-                 strip_header=_sumo_strip_generator_header),
+                 town_file=_sumo_town_file, native_front=_sumo_native_front,),
 }
 BACKEND_NAMES = ["sumo"]
 ROUTE_LENGTH = 150.0  # [m]
@@ -95,21 +85,16 @@ def make(backend_name):
 
 # ---- towns ------------------------------------------------------------------------------
 
-@pytest.mark.xfail(strict=True, reason="bevkit bug: netgenerate writes its run time and the temporary "
-                                       "output path into the net file header (towns.build_town)")
 def test_town_files_are_byte_identical(spec, tmp_path):
     a = spec.town_file(spec.town, tmp_path / "a").read_bytes()
     b = spec.town_file(spec.town, tmp_path / "b").read_bytes()
     assert a == b
 
 
-def test_towns_are_reproducible_and_distinct(spec, tmp_path):
+def test_towns_are_distinct(spec, tmp_path):
     a = spec.town_file(spec.town, tmp_path / "a").read_bytes()
-    b = spec.town_file(spec.town, tmp_path / "b").read_bytes()
     other = spec.town_file(spec.other_town, tmp_path / "a").read_bytes()
-    assert len(a) > 1000
-    assert spec.strip_header(a) == spec.strip_header(b)  # the road network itself is identical
-    assert spec.strip_header(other) != spec.strip_header(a)
+    assert len(a) > 1000 and other != a
 
 
 def test_map_geometry_is_reproducible(spec, make):
@@ -149,9 +134,6 @@ def test_plan_route_is_deterministic_and_about_the_length_asked(spec, make):
             assert abs(r.length - length) <= 0.5 * length, (length, s, r.length)
 
 
-@pytest.mark.xfail(strict=True, reason="bevkit bug: SumoBackend.plan_route picks the route by the sum of its "
-                                       "edge lengths, but the length it reports (the dense route) also runs "
-                                       "through the junctions, so routes come out ~20% longer than asked")
 def test_plan_route_length_is_unbiased(spec, make):
     b = make()
     for length in (300.0, 400.0):

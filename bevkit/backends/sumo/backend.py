@@ -82,7 +82,9 @@ class SumoBackend(Backend):
             path, _cost = net.getShortestPath(edges[a], edges[b], vClass="passenger")
             if not path or len(path) < 2:
                 continue
-            total = sum(e.getLength() for e in path)
+            if sum(e.getLength() for e in path) > 3 * length:  # cheap reject before the dense route
+                continue
+            total = self._dense_route(town, tuple(e.getID() for e in path)).length
             score = abs(total - length) + (0 if total >= 0.6 * length else 1e4)
             if best is None or score < best[0]:
                 best = (score, path)

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-NETGENERATE_VERSION_KEY = "sumo-1.28"  # part of the cache key: another SUMO may build other nets
+NETGENERATE_VERSION_KEY = "sumo-1.28-noheader"  # part of the cache key: another SUMO may build other nets
 
 
 def _grid(rng: np.random.Generator | None) -> list[str]:
@@ -56,6 +56,7 @@ COMMON_OPTIONS = [
     "--junctions.corner-detail", "5",
 ]
 
+_HEADER = re.compile(r"<!-- generated on .*?-->\n*", re.DOTALL)
 _NAME = re.compile(r"^(?P<kind>[a-z]+)(@(?P<seed>\d+))?$")
 
 
@@ -100,5 +101,9 @@ def build_town(spec: TownSpec, directory: Path | None = None) -> Path:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0 or not tmp.exists():
         raise RuntimeError(f"netgenerate failed for town {spec.name}: {proc.stderr.strip()[-500:]}")
+    # The header comment holds the build time and the temporary path: drop it, so the same
+    # town is the same bytes on every machine.
+    text = tmp.read_text()
+    tmp.write_text(_HEADER.sub("", text, count=1))
     os.replace(tmp, path)  # atomic: readers never see a half-written net
     return path
