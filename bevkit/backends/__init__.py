@@ -7,6 +7,7 @@ from bevkit.backends.base import Backend, SimulationError  # noqa: F401
 
 BACKENDS: dict[str, str] = {
     "sumo": "bevkit.backends.sumo.backend:SumoBackend",
+    "highway": "bevkit.backends.highway.backend:HighwayBackend",
 }
 
 

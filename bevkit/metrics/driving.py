@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from bevkit.metrics.geometry import (boxes_overlap, point_segment_distance, project_to_polyline,
+from bevkit.metrics.geometry import (overlapping_indices, point_segment_distance, project_to_polyline,
                                      segments_intersect)
 from bevkit.records import PEDESTRIAN, Route, SimState, StopLine
 
@@ -273,14 +273,14 @@ class DrivingScorer:
     def _check_collisions(self, state: SimState, t: float, x: float, y: float) -> None:
         ego = state.ego
         ego_box = (x, y, float(ego.yaw), float(ego.length), float(ego.width))
-        hits = np.flatnonzero(boxes_overlap(ego_box, state.actors[:, :5]))
-        if len(hits) == 0:
+        hits = overlapping_indices(ego_box, state.actors)
+        if not hits:
             if self._overlapping:
                 self._overlapping = set()
             return
         now: set[str] = set()
         cfg = self.config
-        for i in hits.tolist():  # only the overlapping actors; usually none
+        for i in hits:  # only the overlapping actors; usually none
             actor_id = state.actor_ids[i]
             now.add(actor_id)
             if actor_id in self._overlapping:

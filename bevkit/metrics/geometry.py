@@ -38,11 +38,11 @@ def boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
     bx, by, byaw = float(box[0]), float(box[1]), float(box[2])
     bhl, bhw = 0.5 * float(box[3]), 0.5 * float(box[4])  # half length / width [m]
 
-    # Prefilter on bounding circles: this runs every step against every nearby actor and
-    # almost all of them are far away, so skip the SAT work unless a pair can touch.
+    # Prefilter on bounding circles: skip the SAT work unless a pair can touch.
+    own = math.hypot(bhl, bhw)
     dx = others[:, 0] - bx
     dy = others[:, 1] - by
-    reach = 0.5 * np.hypot(others[:, 3], others[:, 4]) + math.hypot(bhl, bhw)
+    reach = 0.5 * np.hypot(others[:, 3], others[:, 4]) + own
     near = dx * dx + dy * dy <= reach * reach
     if not near.any():
         return near
@@ -63,6 +63,37 @@ def boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
 
     near[idx] = ~sep
     return near
+
+
+def overlapping_indices(box: tuple, others: np.ndarray) -> list[int]:
+    """Indices of `others` (N, >=5) that overlap `box` (x, y, yaw, length, width).
+
+    Same test as `boxes_overlap`, for the per-step collision check: with the usual handful
+    of nearby actors, plain Python beats numpy's per-call overhead several times over.
+    """
+    n = len(others)
+    if n > 32:
+        return np.flatnonzero(boxes_overlap(np.asarray(box), others[:, :5])).tolist()
+    bx, by, byaw, bl, bw = box
+    bhl, bhw = 0.5 * bl, 0.5 * bw
+    own = math.hypot(bhl, bhw)
+    c1, s1 = math.cos(byaw), math.sin(byaw)
+    hits = []
+    for i, (x, y, yaw, length, width) in enumerate(others[:, :5].tolist()):
+        dx, dy = x - bx, y - by
+        hl2, hw2 = 0.5 * length, 0.5 * width
+        reach = math.hypot(hl2, hw2) + own
+        if dx * dx + dy * dy > reach * reach:
+            continue
+        c2, s2 = math.cos(yaw), math.sin(yaw)
+        ac, as_ = abs(c1 * c2 + s1 * s2), abs(s2 * c1 - c2 * s1)  # |cos|, |sin| of the relative yaw
+        if (abs(dx * c1 + dy * s1) > bhl + hl2 * ac + hw2 * as_
+                or abs(-dx * s1 + dy * c1) > bhw + hl2 * as_ + hw2 * ac
+                or abs(dx * c2 + dy * s2) > hl2 + bhl * ac + bhw * as_
+                or abs(-dx * s2 + dy * c2) > hw2 + bhl * as_ + bhw * ac):
+            continue
+        hits.append(i)
+    return hits
 
 
 def _orient(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> float:

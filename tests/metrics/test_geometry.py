@@ -173,3 +173,16 @@ def test_project_clamps_at_ends():
     assert (s_proj, lat, i) == pytest.approx((0.0, 0.5, 0)) and dist == pytest.approx(math.hypot(3, 0.5))
     s_proj, lat, dist, i = project_to_polyline(pts, s, np.array([9.0, 12.0]), 0, 4)
     assert (s_proj, lat, i) == pytest.approx((20.0, 1.0, 3)) and dist == pytest.approx(math.hypot(1, 2))
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 32, 200])
+def test_overlapping_indices_agrees_with_boxes_overlap(n):
+    from bevkit.metrics.geometry import overlapping_indices
+
+    rng = np.random.default_rng(n)
+    for _ in range(40):
+        box = (rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi), 4.9, 2.1)
+        others = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-8, 8, n), rng.uniform(-np.pi, np.pi, n),
+                                  rng.uniform(0.5, 12, n), rng.uniform(0.5, 2.6, n), rng.uniform(0, 10, n)])
+        expected = np.flatnonzero(boxes_overlap(np.array(box), others[:, :5])).tolist()
+        assert overlapping_indices(box, others) == expected

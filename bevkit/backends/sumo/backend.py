@@ -258,16 +258,16 @@ class SumoBackend(Backend):
             if vid not in static:  # class and size never change: ask SUMO once per vehicle
                 static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
                                libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
-        if ids:
-            raw = np.array([(*ctx[v][tc.VAR_POSITION], ctx[v][tc.VAR_ANGLE], ctx[v][tc.VAR_SPEED], static[v][1],
-                             static[v][2], static[v][0]) for v in ids])  # (N, 7)
-            yaw_a = np.radians(90.0 - raw[:, 2])
-            half = 0.5 * raw[:, 4]
-            rows = np.stack([raw[:, 0] - half * np.cos(yaw_a), raw[:, 1] - half * np.sin(yaw_a), yaw_a,
-                             raw[:, 4], raw[:, 5], raw[:, 3]], axis=1)
-            classes = raw[:, 6].astype(np.int8)
-        else:
-            rows, classes = np.empty((0, 6)), np.empty(0, dtype=np.int8)
+        rows, cls = [], []
+        cos, sin, rad = math.cos, math.sin, math.radians
+        for vid in ids:  # plain Python: a handful of actors, numpy's call overhead would dominate
+            r = ctx[vid]
+            c, length, width = static[vid]
+            (px, py), a = r[tc.VAR_POSITION], rad(90.0 - r[tc.VAR_ANGLE])
+            rows.append((px - 0.5 * length * cos(a), py - 0.5 * length * sin(a), a, length, width, r[tc.VAR_SPEED]))
+            cls.append(c)
+        rows = np.array(rows, dtype=np.float64).reshape(-1, 6)
+        classes = np.array(cls, dtype=np.int8)
         return SimState(time=libsumo.simulation.getTime() - self._t0, ego=ego, actor_ids=ids,
                         actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines(ego))
 

@@ -1,0 +1,1 @@
+"""highway-env backend: highway, merge, roundabout and intersection scenarios."""

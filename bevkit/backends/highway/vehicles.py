@@ -1,0 +1,112 @@
+"""Ego vehicles for highway-env: the IDM/MOBIL expert and an externally driven ego.
+
+Both are made non-solid until they touch something (see `ContactTracker`): upstream
+resolves a contact it predicts one step ahead by pushing the two boxes apart before they
+overlap, so the box-overlap collision check of the driving metrics would miss many
+crashes (measured: 4 of 13 expert crashes in 60 roundabout/intersection episodes).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from bevkit.control import Control, KinematicBicycle
+from bevkit.metrics.geometry import boxes_overlap
+
+
+class ExpertEgo(IDMVehicle):
+    """IDM (longitudinal) + MOBIL (lane changes) along a planned route.
+
+    `lane_band`: lane changes stay within this many lanes of the route's lane index on the
+    same road (None: MOBIL decides freely). On the 4-lane highway a free expert can drift
+    three lanes (12 m) away from the route polyline, where route progress stops counting.
+    """
+
+    lane_band: int | None = None
+    route_lane: int = 0
+
+    def change_lane_policy(self) -> None:
+        before = self.target_lane_index
+        super().change_lane_policy()
+        if (self.lane_band is not None and self.target_lane_index != before
+                and abs(self.target_lane_index[2] - self.route_lane) > self.lane_band):
+            self.target_lane_index = before
+
+
+class ExternalEgo(Vehicle):
+    """An ego moved by bevkit's KinematicBicycle from a Control (as the SUMO backend does),
+    so a closed-loop agent meets the same vehicle model in every backend."""
+
+    def __init__(self, road, position, heading: float = 0.0, speed: float = 0.0):
+        super().__init__(road, position, heading, speed)
+        self.model = KinematicBicycle()
+        self.control = Control(steer=0.0, throttle=0.0, brake=0.0)
+
+    def act(self, action=None) -> None:  # road.act(): the control is set from outside
+        pass
+
+    def step(self, dt: float) -> None:
+        # bevkit frame: y up, yaw ccw (highway-env: y down, heading clockwise)
+        x, y, yaw, speed = self.model.step(float(self.position[0]), -float(self.position[1]),
+                                           -float(self.heading), max(float(self.speed), 0.0),
+                                           self.control, dt)
+        self.action = {"steering": -float(self.control.steer) * self.model.config.max_steer,
+                       "acceleration": (speed - self.speed) / dt}
+        self.position = np.array([x, -y])
+        self.heading = -yaw
+        self.speed = speed
+        if self.impact is not None:  # upstream contact resolution (once solid again)
+            self.position += self.impact
+            self.crashed = True
+            self.impact = None
+        self.on_state_update()
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray):
+        """Straight ahead at the current speed. Upstream's version deep-copies the vehicle,
+        and with it the whole road, for every pair the intersection's priority rules check."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        positions = [self.position + self.speed * float(t) * np.array([c, s]) for t in times]
+        return positions, [self.heading] * len(positions)
+
+
+def replace_ego(env, new) -> None:
+    """Swap `new` in for the env's controlled vehicle and rebind the env's spaces."""
+    old = env.vehicle
+    vehicles = env.road.vehicles
+    vehicles[vehicles.index(old)] = new
+    env.vehicle = new
+    env.define_spaces()
+
+
+class ContactTracker:
+    """Makes ego crashes visible as box overlap.
+
+    While `solid` is False the ego is never pushed: a contact overlaps for real and sets
+    `hit`. Then the ego and whatever it overlaps are marked crashed (upstream's crash
+    semantics: crashed cars brake to a stop) and the ego turns solid, so upstream separates
+    the pair from the next step on. Once the ego is clear of every box it turns non-solid
+    again, ready for the next contact.
+    """
+
+    def __init__(self, ego: Vehicle):
+        self.ego = ego
+        ego.solid = False
+
+    def update(self, others: list, boxes_env: np.ndarray) -> None:
+        """`others`: the other vehicles; `boxes_env`: their (N, 5) boxes, env frame."""
+        ego = self.ego
+        if not ego.hit and not ego.solid:
+            return
+        box = np.array([ego.position[0], ego.position[1], ego.heading, ego.LENGTH, ego.WIDTH])
+        touching = boxes_overlap(box, boxes_env) if len(boxes_env) else np.zeros(0, dtype=bool)
+        if ego.hit:
+            ego.hit = False
+            ego.crashed = True
+            for i in np.flatnonzero(touching):
+                others[i].crashed = True
+            ego.solid = True
+        elif not touching.any():
+            ego.solid = False
