@@ -163,8 +163,11 @@ class HighwayBackend(Backend):
             planned = [r[:2] for r in (ego.route or [])]
             if town != "highway" and planned != [x[:2] for x in lanes]:
                 raise SimulationError(f"{town}: the expert plans {planned}, the route is {route.edges}")
-            if town == "highway" and self.highway_lane_band is not None:
-                ego.lane_band, ego.route_lane = self.highway_lane_band, lanes[0][2]
+            if town == "highway":
+                # a lane-specific route would pin MOBIL to that lane; road-level lets it overtake
+                ego.route = [(lanes[0][0], lanes[0][1], None)]
+                if self.highway_lane_band is not None:
+                    ego.lane_band, ego.route_lane = self.highway_lane_band, lanes[0][2]
         else:
             ego = ExternalEgo(env.road, old.position, old.heading, old.speed)
         replace_ego(env, ego)

@@ -25,6 +25,7 @@ import sumolib  # noqa: E402
 
 EGO = "ego"
 _STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
+_GO = {"r": 0, "y": 1, "g": 2}
 
 
 def _yaw(angle_deg: float) -> float:
@@ -69,7 +70,8 @@ class SumoBackend(Backend):
         lanes = [LaneGeometry(id=lane.getID(), edge=e.getID(), in_junction=e.getFunction() == "internal",
                               width=lane.getWidth(), shape=np.asarray(lane.getShape(), dtype=np.float64))
                  for e in net.getEdges(withInternal=True) for lane in e.getLanes()]
-        return MapGeometry(town=town, lanes=lanes, stop_lines=list(_stop_lines(self._net_path(town)).values()))
+        lines = {s.id: s for s in _stop_lines(self._net_path(town)).values()}  # one per incoming lane
+        return MapGeometry(town=town, lanes=lanes, stop_lines=list(lines.values()))
 
     def plan_route(self, town: str, route_id: str, length: float, seed: int) -> RouteSpec:
         net = _net(self._net_path(town))
@@ -289,13 +291,17 @@ class SumoBackend(Backend):
         ego = self._state.ego
         near = np.flatnonzero(np.hypot(self._stop_xy[:, 0] - ego.x, self._stop_xy[:, 1] - ego.y) < self.radius)
         states: dict[str, str] = {}
-        lines = []
+        by_lane: dict[str, StopLine] = {}  # one line per incoming lane, though a lane has several links
         for i in near:
             tls, link = self._stop_keys[i]
             if tls not in states:
                 states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
             s = self._stop_lines[(tls, link)]
-            lines.append(StopLine(s.id, s.x1, s.y1, s.x2, s.y2, _STATE.get(states[tls][link], "g")))
+            state = _STATE.get(states[tls][link], "g")
+            seen = by_lane.get(s.id)
+            if seen is None or _GO[state] > _GO[seen.state]:  # a lane shows its most permissive link
+                by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
+        lines = list(by_lane.values())
         # The light hazard: the first route light still ahead of the front bumper, if close
         # and red or yellow.
         hazard = False
@@ -338,7 +344,7 @@ def _stop_lines(net_path: str) -> dict[tuple[str, int], StopLine]:
             end, before = shape[-1], shape[-2]
             d = (end - before) / max(np.linalg.norm(end - before), 1e-9)
             n = np.array([-d[1], d[0]]) * in_lane.getWidth() / 2
-            out[(tl.getID(), link)] = StopLine(f"{tl.getID()}:{link}", *(end + n), *(end - n), state="g")
+            out[(tl.getID(), link)] = StopLine(f"{tl.getID()}:{in_lane.getID()}", *(end + n), *(end - n), state="g")
     return out
 
 

@@ -1,0 +1,173 @@
+"""The BEV: 8 binary channels, 192 x 192 px at 5 px/m, ego heading up.
+
+Pixel convention: row 0 is the far front, column 0 the far left. The ego's box centre sits
+at pixel centre (row, col) = (H - 40, W / 2) (Roach: 40 px above the bottom edge), so the view
+reaches 30.4 m ahead, 8 m behind and 19.2 m to either side. Drawing uses pixel-centre
+coordinates with 2 bits of sub-pixel precision.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from bevkit.backends.base import MapGeometry
+
+CHANNELS: tuple[str, ...] = ("road", "lane_markings", "route", "vehicles", "pedestrians",
+                             "light_green", "light_yellow", "light_red")
+ROAD, MARKINGS, ROUTE, VEHICLES, PEDESTRIANS, GREEN, YELLOW, RED = range(8)
+LIGHT_CHANNEL = {"g": GREEN, "y": YELLOW, "r": RED}
+_SHIFT = 2  # sub-pixel bits for cv2 drawing
+_ONE = 1 << _SHIFT
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    size: int = 192  # [px] square
+    pixels_per_metre: float = 5.0  # [px/m]
+    ego_from_bottom: int = 40  # [px]
+    route_width: float = 3.0  # [m] drawn width of the route line
+    stop_line_width: float = 1.2  # [m]
+    marking_width: int = 1  # [px]
+
+    def __post_init__(self) -> None:
+        if self.size < 16 or self.pixels_per_metre <= 0 or not 0 <= self.ego_from_bottom < self.size:
+            raise ValueError(f"bad BEV geometry: {self}")
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """(col, row) of the ego's box centre, pixel-centre coordinates."""
+        return self.size / 2.0, float(self.size - self.ego_from_bottom)
+
+    @property
+    def reach(self) -> float:
+        """[m] distance from the ego to the farthest BEV corner: what must be drawn."""
+        cx, cy = self.centre
+        return float(np.hypot(max(cx, self.size - cx), max(cy, self.size - cy))) / self.pixels_per_metre
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def world_to_pixel_matrix(cfg: BEVConfig, ego_x: float, ego_y: float, ego_yaw: float) -> np.ndarray:
+    """2 x 3 affine map: world (x, y) [m] -> BEV pixel (col, row) for this ego pose."""
+    c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+    k = cfg.pixels_per_metre
+    cx, cy = cfg.centre
+    # ego frame: xe = c dx + s dy (forward), ye = -s dx + c dy (left); col = cx - k ye, row = cy - k xe
+    return np.array([[k * s, -k * c, cx - k * (s * ego_x - c * ego_y)],
+                     [-k * c, -k * s, cy + k * (c * ego_x + s * ego_y)]])
+
+
+def apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Affine map (2, 3) applied to points (..., 2)."""
+    return xy @ m[:, :2].T + m[:, 2]
+
+
+def _fixed(px: np.ndarray) -> np.ndarray:
+    return np.round(px * _ONE).astype(np.int32)
+
+
+def box_corners_xy(boxes: np.ndarray) -> np.ndarray:
+    """Boxes (N, >=5) x, y, yaw, length, width -> corners (N, 4, 2)."""
+    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
+    lx = np.stack([hl, hl, -hl, -hl], axis=1)
+    ly = np.stack([hw, -hw, -hw, hw], axis=1)
+    return np.stack([boxes[:, :1] + lx * c[:, None] - ly * s[:, None],
+                     boxes[:, 1:2] + lx * s[:, None] + ly * c[:, None]], axis=-1)
+
+
+def fill_boxes(img: np.ndarray, pixel_corners: np.ndarray, value: int = 1) -> None:
+    """One fillConvexPoly per box (one call with many would fill even-odd, leaving holes)."""
+    for poly in _fixed(pixel_corners):
+        cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+class MapRaster:
+    """The static layers of one town (road, lane markings) drawn once at BEV resolution in
+    world coordinates; each frame crops and rotates them with one warpAffine."""
+
+    def __init__(self, geometry: MapGeometry, cfg: BEVConfig, margin: float = 50.0):
+        self.cfg = cfg
+        k = cfg.pixels_per_metre
+        pts = np.concatenate([lane.shape for lane in geometry.lanes]) if geometry.lanes else np.zeros((1, 2))
+        self.x0, self.y0 = pts.min(axis=0) - margin  # [m] world coordinates of the image's left / bottom
+        x1, y1 = pts.max(axis=0) + margin
+        w, h = int(np.ceil((x1 - self.x0) * k)), int(np.ceil((y1 - self.y0) * k))
+        self.height = h
+        layers = np.zeros((h, w, 2), dtype=np.uint8)
+        road, marks = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+        for lane in geometry.lanes:
+            left, right = _lane_borders(lane.shape, lane.width)
+            poly = _fixed(self._to_img(np.concatenate([left, right[::-1]])))
+            cv2.fillPoly(road, [poly], 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            if not lane.in_junction:
+                for border in (left, right):
+                    cv2.polylines(marks, [_fixed(self._to_img(border))], False, 1, cfg.marking_width,
+                                  lineType=cv2.LINE_8, shift=_SHIFT)
+        layers[..., 0], layers[..., 1] = road, marks & road
+        self.layers = layers
+
+    def _to_img(self, xy: np.ndarray) -> np.ndarray:
+        k = self.cfg.pixels_per_metre
+        return np.stack([(xy[:, 0] - self.x0) * k, self.height - (xy[:, 1] - self.y0) * k], axis=1)
+
+    def crop(self, m_world: np.ndarray) -> np.ndarray:
+        """(size, size, 2) road and markings for the BEV whose world->pixel map is m_world."""
+        k = self.cfg.pixels_per_metre
+        # image pixel -> world: x = x0 + u / k, y = y0 + (height - v) / k
+        to_world = np.array([[1 / k, 0, self.x0], [0, -1 / k, self.y0 + self.height / k]])
+        m = m_world[:, :2] @ to_world[:, :2]
+        t = m_world[:, :2] @ to_world[:, 2] + m_world[:, 2]
+        full = np.concatenate([m, t[:, None]], axis=1)
+        n = self.cfg.size
+        return cv2.warpAffine(self.layers, full, (n, n), flags=cv2.INTER_NEAREST,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _lane_borders(shape: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right border polylines of a lane centreline (M, 2)."""
+    shape = np.asarray(shape, dtype=np.float64)
+    if len(shape) < 2:
+        shape = np.vstack([shape, shape + 1e-3])
+    d = np.gradient(shape, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) * (width / 2)
+    return shape + n, shape - n
+
+
+@dataclass
+class FrameObjects:
+    """What is drawn per frame, in world coordinates."""
+
+    ego: tuple[float, float, float]  # x, y, yaw
+    boxes: np.ndarray  # (N, 5) other actors: x, y, yaw, length, width
+    is_pedestrian: np.ndarray  # (N,) bool
+    route: np.ndarray  # (M, 2) route polyline near the ego
+    stop_lines: list[tuple[float, float, float, float, str]]  # x1, y1, x2, y2, state
+
+
+def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np.ndarray | None = None) -> np.ndarray:
+    """Draw the 8 channels into `out` (8, H, W) uint8 (zeroed by the caller) and return it."""
+    n = cfg.size
+    m = world_to_pixel_matrix(cfg, *obj.ego)
+    bev = np.zeros((8, n, n), dtype=np.uint8) if out is None else out
+    static = map_raster.crop(m)
+    bev[ROAD], bev[MARKINGS] = static[..., 0], static[..., 1]
+    if len(obj.route) >= 2:
+        thick = max(int(round(cfg.route_width * cfg.pixels_per_metre)), 1)
+        cv2.polylines(bev[ROUTE], [_fixed(apply(m, obj.route))], False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+    if len(obj.boxes):
+        corners = apply(m, box_corners_xy(obj.boxes))
+        fill_boxes(bev[VEHICLES], corners[~obj.is_pedestrian])
+        fill_boxes(bev[PEDESTRIANS], corners[obj.is_pedestrian])
+    if obj.stop_lines:
+        thick = max(int(round(cfg.stop_line_width * cfg.pixels_per_metre)), 1)
+        ends = _fixed(apply(m, np.array([sl[:4] for sl in obj.stop_lines], dtype=np.float64).reshape(-1, 2, 2)))
+        for (p, q), sl in zip(ends.tolist(), obj.stop_lines):
+            ch = LIGHT_CHANNEL.get(sl[4])
+            if ch is not None:
+                cv2.line(bev[ch], p, q, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+    return bev

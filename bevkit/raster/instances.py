@@ -1,0 +1,114 @@
+"""Vehicle instances for SAVi: connected components of the occupancy, enlargement, and
+colours kept consistent over time by overlap."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from bevkit.raster.bev import _SHIFT, _fixed, apply, box_corners_xy
+
+# 14 well-separated colours (RGB); index 0 of a SAVi image is the background.
+PALETTE = np.array([
+    [230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
+    [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128], [220, 190, 255],
+    [170, 110, 40], [255, 250, 200]], dtype=np.uint8)
+PALETTE_WITH_BG = np.vstack([np.zeros((1, 3), np.uint8), PALETTE])
+
+ENLARGE_METHODS = ("components", "boxes")
+MIN_AREA = 200  # [px] components grow until they pass this (8 m^2 at 5 px/m)
+MIN_BOX = (4.9, 2.12)  # [m] privileged variant: every box at least the CARLA car
+_KERNEL = np.ones((3, 3), np.uint8)
+
+
+def components(occupancy: np.ndarray) -> tuple[int, np.ndarray]:
+    """-> (count, labels (H, W) uint16 with 0 = background). (OpenCV's variant with stats
+    costs several times more; the stats are only needed for the few small components.)"""
+    n, labels = cv2.connectedComponents(occupancy, connectivity=8, ltype=cv2.CV_16U)
+    return n - 1, labels
+
+
+def enlarge_components(labels: np.ndarray, count: int, min_area: int = MIN_AREA,
+                       max_iterations: int = 40) -> np.ndarray:
+    """Dilate every component whose area is at most `min_area` until it passes it. Grown
+    pixels never take over another component's pixels."""
+    area = np.bincount(labels.ravel(), minlength=count + 1)
+    small = [i for i in range(1, count + 1) if area[i] <= min_area]
+    if not small:
+        return labels
+    out = labels.copy()
+    h, w = labels.shape
+    pad = max_iterations + 2
+    for i in small:
+        ys, xs = np.nonzero(labels == i)
+        if not len(ys):
+            continue
+        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + 1 + pad, h)
+        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + 1 + pad, w)
+        region = out[y0:y1, x0:x1]
+        free = ((region == 0) | (region == i)).astype(np.uint8)
+        mask = (labels[y0:y1, x0:x1] == i).astype(np.uint8)
+        size = int(area[i])
+        for _ in range(max_iterations):
+            grown = cv2.dilate(mask, _KERNEL) & free
+            new = int(cv2.countNonZero(grown))
+            if new == size:
+                break  # boxed in by other vehicles or the image edge
+            mask, size = grown, new
+            if size > min_area:
+                break
+        region[mask.astype(bool)] = i
+    return out
+
+
+def box_instances(boxes: np.ndarray, m_world: np.ndarray, size: int) -> np.ndarray:
+    """Privileged enlargement: each box (N, 5) world clamped to at least MIN_BOX, drawn as
+    its own instance through the world -> pixel map `m_world`."""
+    labels = np.zeros((size, size), np.uint16)
+    if not len(boxes):
+        return labels
+    grown = boxes.copy()
+    grown[:, 3] = np.maximum(grown[:, 3], MIN_BOX[0])
+    grown[:, 4] = np.maximum(grown[:, 4], MIN_BOX[1])
+    corners = apply(m_world, box_corners_xy(grown))
+    for i, poly in enumerate(_fixed(corners), start=1):
+        cv2.fillConvexPoly(labels, poly, min(i, 65535), lineType=cv2.LINE_8, shift=_SHIFT)
+    return labels
+
+
+class ColourTracker:
+    """Gives each component a palette colour (1..14), reusing the colour of the previous
+    frame's component that covers more than half of it; otherwise a random free colour."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng([seed, 2654435761])
+        self.prev_labels: np.ndarray | None = None
+        self.prev_colours = np.zeros(1, np.uint8)  # label -> colour, [0] = background
+
+    def assign(self, labels: np.ndarray, count: int) -> np.ndarray:
+        """-> colours per label (count + 1,), [0] = 0."""
+        colours = np.zeros(count + 1, np.uint8)
+        if count == 0:
+            self.prev_labels, self.prev_colours = labels, colours
+            return colours
+        fg = labels > 0
+        cur = labels[fg].astype(np.int64)
+        area = np.bincount(cur, minlength=count + 1)
+        used: set[int] = set()
+        if self.prev_labels is not None:
+            kp = len(self.prev_colours)
+            joint = np.bincount(cur * kp + self.prev_labels[fg].astype(np.int64), minlength=(count + 1) * kp).reshape(count + 1, kp)
+            joint[:, 0] = 0  # overlap with the previous background does not count
+            best = joint.argmax(axis=1)
+            for c in range(1, count + 1):
+                p = best[c]
+                colour = int(self.prev_colours[p])
+                if p > 0 and joint[c, p] * 2 > area[c] and colour not in used:
+                    colours[c] = colour
+                    used.add(colour)
+        for c in range(1, count + 1):
+            if colours[c] == 0:
+                free = [k for k in range(1, len(PALETTE) + 1) if k not in used]
+                colours[c] = self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
+                used.add(int(colours[c]))
+        self.prev_labels, self.prev_colours = labels, colours
+        return colours
