@@ -19,11 +19,9 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends import BACKENDS, make_backend
-from bevkit.executor import make_executor
-from bevkit.progress import progress_bar
-from bevkit.stores.io import atomic_dir, atomic_write_json, read_json, remove_stale_tmp, write_parquet
-from bevkit.stores.manifest import Manifest
+from bevkit.stages import prepare_stage, run_tasks
 from bevkit.stores import layout
+from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
 
 STAGE = "collect"
 
@@ -187,16 +185,10 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     """Run (or resume) the collect stage into dataset folder `root`."""
     root = Path(root)
     t0 = time.perf_counter()
-    manifest = Manifest.load(root)
-    if force and manifest.stage(STAGE):
-        layout.clear_collect(root)
-        manifest.drop(STAGE)
-    manifest.check(STAGE, cfg.params())
-    remove_stale_tmp(root)
     backend = make_backend(cfg.backend, **cfg.backend_options())
     for town in cfg.towns:
         backend.check_town(town)
-    manifest.begin(STAGE, cfg.params())
+    manifest = prepare_stage(root, STAGE, cfg.params(), force, lambda: layout.clear_collect(root))
     for town in cfg.towns:  # static geometry, once per town
         if not layout.map_path(root, town).exists():
             layout.write_map(root, backend.map_geometry(town))
@@ -206,16 +198,8 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]
     todo = [t for t in tasks if not layout.index_entry(root, t.episode_id).exists()]
     summary = CollectSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
-    executor = make_executor(min(workers, max(len(todo), 1)))
-    bar = progress_bar(total=len(tasks), initial=summary.skipped, desc="collect", unit="episode", enabled=progress)
-    try:
-        for task, res in executor.map_unordered(run_task, todo):
-            if isinstance(res, BaseException):  # the task itself broke (not one attempt): report, go on
-                summary.errors.append(f"{task.episode_id}: {type(res).__name__}: {res}")
-            bar.update(1)
-    finally:
-        executor.shutdown()
-        bar.close()
+    summary.errors = run_tasks(run_task, todo, len(tasks), workers, "collect", "episode", progress,
+                               name=lambda t: t.episode_id)
     index = layout.consolidate_index(root)
     summary.wall_time = time.perf_counter() - t0
     _fill_summary(summary, index)

@@ -161,6 +161,7 @@ class SumoBackend(Backend):
         self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
         self._target = int(round(self.traffic.density * _lane_km(net_path)))
         self._top_up_steps = max(int(round(self.traffic.top_up_every / self.dt)), 1)
+        self._jam_steps = max(int(round(5.0 / self.dt)), 1)  # check for stuck vehicles every 5 s
         self._n_added, self._n_steps = 0, 0
         write_traffic(traffic_file, self._sampler, self._target, spread=min(self.traffic.warmup, 10.0) + 1.0)
         libsumo.start(["sumo", "-n", net_path, "-r", str(traffic_file),
@@ -168,8 +169,9 @@ class SumoBackend(Backend):
                        "--no-step-log", "--no-warnings", "--ignore-route-errors",
                        "--collision.action", "warn", "--collision.check-junctions", "true",
                        "--collision.mingap-factor", "0",
-                       # background gridlocks dissolve; the ego's blocked rule (180 s) fires first
-                       "--time-to-teleport", "200", "--end", str(horizon + 600)])
+                       # SUMO's teleport would move the ego too: stuck background vehicles are
+                       # removed by _clear_jams instead
+                       "--time-to-teleport", "-1", "--end", str(horizon + 600)])
         self._running = True
         self._randomise_lights(seed)
         for _ in range(int(round(self.traffic.warmup / self.dt))):
@@ -220,6 +222,14 @@ class SumoBackend(Backend):
         self._n_steps += 1
         if self._n_steps % self._top_up_steps == 0:
             self._top_up()
+        if self._n_steps % self._jam_steps == 0:
+            self._clear_jams()
+
+    def _clear_jams(self) -> None:
+        """Remove background vehicles stuck for longer than `jam_timeout` (never the ego)."""
+        for vid in libsumo.vehicle.getIDList():
+            if vid != EGO and libsumo.vehicle.getWaitingTime(vid) > self.traffic.jam_timeout:
+                libsumo.vehicle.remove(vid)
 
     def _top_up(self) -> None:
         """Replace arrived background vehicles, so the density stays what was asked."""

@@ -30,6 +30,9 @@ class TrafficConfig:
     warmup: float = 60.0  # [s] background traffic runs this long before the ego starts
     top_up_every: float = 1.0  # [s] how often arrived vehicles are replaced
     top_up_max: int = 4  # vehicles added per top-up at most (spreads insertions)
+    # [s] a background vehicle standing this long is stuck (SUMO's lane-change deadlocks)
+    # and is removed, so it cannot block the ego for minutes; red lights last under 60 s.
+    jam_timeout: float = 90.0
 
     def __post_init__(self) -> None:
         if self.density < 0:
@@ -37,8 +40,8 @@ class TrafficConfig:
         unknown = set(self.mix) - set(VTYPES)
         if unknown:
             raise ValueError(f"unknown traffic classes {sorted(unknown)}; known: {sorted(VTYPES)}")
-        if self.warmup < 0 or self.top_up_every <= 0 or self.top_up_max < 1:
-            raise ValueError("warmup must be >= 0, top_up_every > 0 and top_up_max >= 1")
+        if self.warmup < 0 or self.top_up_every <= 0 or self.top_up_max < 1 or self.jam_timeout <= 0:
+            raise ValueError("warmup must be >= 0, top_up_every and jam_timeout > 0, top_up_max >= 1")
 
 
 class TripSampler:

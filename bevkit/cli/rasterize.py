@@ -1,0 +1,46 @@
+"""`bevkit rasterize`"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+@cli.command()
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--enlarge", is_flag=True, help="Grow small vehicles in the SAVi image and instance masks.")
+@click.option("--enlarge-method", type=click.Choice(["components", "boxes"]), default="components", show_default=True,
+              help="components: dilate connected components of the occupancy until they pass 200 px; "
+                   "boxes: clamp every box to at least 4.9 m x 2.12 m (privileged).")
+@click.option("--output", default="bev", show_default=True,
+              help="Store name inside DATASET (another name keeps several rasterisations side by side).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random colour choices.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel processes.")
+@click.option("--force", is_flag=True, help="Redo this store, discarding what it holds.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, seed: int, workers: int,
+              force: bool, quiet: bool) -> None:
+    """Rasterise every collected frame of DATASET into DATASET/OUTPUT/.
+
+    Per frame: a 192 x 192 px BEV at 5 px/m, ego heading up, 40 px above the bottom edge, with
+    8 binary channels (road, lane markings, route, vehicles, pedestrians, green / yellow / red
+    lights at stop lines); the SAVi input (other vehicles only, each in one of 14 colours kept
+    over time by overlap); and the instance ids of the same components. Resumable per episode.
+    """
+    from bevkit.rasterize import RasterConfig, rasterize as run
+    from bevkit.stores.manifest import StageConflict
+    from bevkit.stores.schema import SchemaError
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    try:
+        cfg = RasterConfig(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed)
+        summary = run(dataset, cfg, output=output, workers=workers, force=force, progress=not quiet)
+    except (ValueError, StageConflict, SchemaError) as e:
+        raise UserError(str(e)) from None
+    for line in summary.lines():
+        click.echo(line)
+    for err in summary.errors:
+        click.echo(f"task error: {err}", err=True)

@@ -1,0 +1,43 @@
+"""What every stage shares: the manifest check before work, stale-file clean-up, and the
+per-item task loop (executor + progress bar). Stages only say what one task does."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Sequence
+
+from bevkit.executor import make_executor
+from bevkit.progress import progress_bar
+from bevkit.stores.io import remove_stale_tmp
+from bevkit.stores.manifest import Manifest
+
+
+def prepare_stage(root: Path, name: str, params: dict, force: bool, clear: Callable[[], None],
+                  inputs: dict | None = None) -> Manifest:
+    """Refuse other parameters (unless `force`, which clears the stage's outputs first),
+    remove what killed writers left behind, and mark the stage as running."""
+    manifest = Manifest.load(root)
+    if force and manifest.stage(name):
+        clear()
+        manifest.drop(name)
+    manifest.check(name, params)
+    remove_stale_tmp(Path(root))
+    manifest.begin(name, params, inputs)
+    return manifest
+
+
+def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,
+              progress: bool = True, name: Callable[[object], str] = str) -> list[str]:
+    """Run `fn` over `todo` (of `total` items; the rest are already done) with a progress
+    bar; returns one line per task that raised (the others' results are on disk)."""
+    errors: list[str] = []
+    executor = make_executor(min(workers, max(len(todo), 1)))
+    bar = progress_bar(total=total, initial=total - len(todo), desc=desc, unit=unit, enabled=progress)
+    try:
+        for task, res in executor.map_unordered(fn, todo):
+            if isinstance(res, BaseException):
+                errors.append(f"{name(task)}: {type(res).__name__}: {res}")
+            bar.update(1)
+    finally:
+        executor.shutdown()
+        bar.close()
+    return errors
