@@ -1,0 +1,53 @@
+"""`bevkit viz`"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+@cli.command()
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--episode", help="Episode id (default: the first).")
+@click.option("--store", default="bev", show_default=True, help="BEV store name inside DATASET.")
+@click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
+              help="Frames in the PNG grid, evenly spread over the episode.")
+@click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")
+@click.option("--out", type=click.Path(path_type=Path), help="Output folder (default DATASET/viz).")
+def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bool, out: Path | None) -> None:
+    """Draw an episode's BEV (channels in colour, ego in white) beside its SAVi input: a PNG
+    grid of frames, and with --video an MP4 of every frame."""
+    import numpy as np
+
+    from bevkit.raster.store import BEVStore
+    from bevkit.stores.schema import SchemaError
+    from bevkit.viz import episode_video, frame_tile, grid_png
+
+    try:
+        bev_store = BEVStore(dataset, store)
+    except SchemaError as e:
+        raise UserError(str(e)) from None
+    if not bev_store.episodes:
+        raise UserError(f"{bev_store.dir} holds no rasterised episodes")
+    episode = episode or bev_store.episodes[0]
+    if episode not in bev_store.episodes:
+        raise UserError(f"no episode {episode!r} in {bev_store.dir} (e.g. {bev_store.episodes[0]})")
+    out = out or dataset / "viz"
+    count = bev_store.frames(episode)
+    idx = np.unique(np.linspace(0, count - 1, min(n_frames, count)).round().astype(int))
+    data = bev_store.read(episode, idx, ("bev", "savi"))
+    palette = bev_store.palette
+    tiles = [frame_tile(b, s, palette) for b, s in zip(data["bev"], data["savi"])]
+    png = grid_png(tiles, out / f"{episode}.{store}.png", labels=[f"frame {i}" for i in idx])
+    click.echo(f"wrote {png}")
+    if video:
+        chunk = 64
+
+        def all_tiles():
+            for start in range(0, count, chunk):
+                d = bev_store.read(episode, slice(start, start + chunk), ("bev", "savi"))
+                yield from (frame_tile(b, s, palette) for b, s in zip(d["bev"], d["savi"]))
+
+        click.echo(f"wrote {episode_video(all_tiles(), out / f'{episode}.{store}.mp4')}")

@@ -1,0 +1,71 @@
+"""Pictures of what the stages produced: BEV channels in colour beside the SAVi input."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bevkit.raster.bev import BEVConfig, CHANNELS
+
+# Drawn in this order, later over earlier (RGB).
+CHANNEL_COLOURS: dict[str, tuple[int, int, int]] = {
+    "road": (70, 70, 70), "route": (40, 70, 150), "lane_markings": (210, 210, 210),
+    "vehicles": (0, 190, 255), "pedestrians": (255, 0, 200),
+    "light_green": (0, 220, 0), "light_yellow": (255, 220, 0), "light_red": (255, 30, 30)}
+EGO_COLOUR = (255, 255, 255)
+
+
+def colour_bev(bev: np.ndarray, cfg: BEVConfig = BEVConfig()) -> np.ndarray:
+    """(8, H, W) 0/1 -> (H, W, 3) uint8 RGB, the ego drawn as a white box."""
+    h, w = bev.shape[1:]
+    img = np.zeros((h, w, 3), np.uint8)
+    for name, colour in CHANNEL_COLOURS.items():
+        img[bev[CHANNELS.index(name)].astype(bool)] = colour
+    cx, cy = cfg.centre
+    k = cfg.pixels_per_metre
+    hl, hw = 4.9 / 2 * k, 2.12 / 2 * k  # the ego's size is the same in every backend's record
+    cv2.rectangle(img, (int(cx - hw), int(cy - hl)), (int(cx + hw), int(cy + hl)), EGO_COLOUR, -1)
+    return img
+
+
+def frame_tile(bev: np.ndarray, savi: np.ndarray, palette: np.ndarray, scale: int = 2) -> np.ndarray:
+    """BEV in colour | SAVi input, side by side, upscaled."""
+    tile = np.concatenate([colour_bev(bev), np.full((bev.shape[1], 4, 3), 255, np.uint8), palette[savi]], axis=1)
+    return cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+
+def grid_png(tiles: list[np.ndarray], path: Path, columns: int = 4, labels: list[str] | None = None) -> Path:
+    """Save tiles (same size) as one PNG grid."""
+    h, w = tiles[0].shape[:2]
+    rows = (len(tiles) + columns - 1) // columns
+    canvas = np.full((rows * (h + 6), columns * (w + 6), 3), 255, np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, columns)
+        canvas[r * (h + 6):r * (h + 6) + h, c * (w + 6):c * (w + 6) + w] = t
+        if labels:
+            cv2.putText(canvas, labels[i], (c * (w + 6) + 6, r * (h + 6) + 18), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), canvas[..., ::-1]):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+def episode_video(tiles, path: Path, fps: float = 2.0) -> Path:
+    """Frames (iterable of same-size RGB tiles) -> MP4."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = None
+    try:
+        for t in tiles:
+            if writer is None:
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (t.shape[1], t.shape[0]))
+                if not writer.isOpened():
+                    raise OSError(f"could not open a video writer for {path}")
+            writer.write(np.ascontiguousarray(t[..., ::-1]))
+    finally:
+        if writer is not None:
+            writer.release()
+    return path
