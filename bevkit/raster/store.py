@@ -10,9 +10,6 @@ Chunked along time and zstd-compressed. Written under a temporary name and renam
 """
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from functools import lru_cache
 from pathlib import Path
 
@@ -23,7 +20,7 @@ from zarr.codecs import ZstdCodec
 from bevkit.raster.bev import CHANNELS
 from bevkit.raster.instances import PALETTE
 from bevkit.raster.render import EpisodeRaster
-from bevkit.stores.io import TMP_PREFIX
+from bevkit.stores.io import TMP_PREFIX, atomic_dir
 from bevkit.stores.schema import SchemaError, load_schema, schema_tag
 
 SCHEMA = "bev"
@@ -33,10 +30,8 @@ CHUNK = 64  # frames per chunk
 def write_episode(path: Path, raster: EpisodeRaster, params: dict) -> int:
     """Write one episode atomically; returns the bytes on disk."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
     count, _, h, w = raster.bev.shape
-    try:
+    with atomic_dir(path) as tmp:
         g = zarr.open_group(tmp, mode="w")
         packed = np.packbits(raster.bev.reshape(count, 8, h * w), axis=-1)
         codec = ZstdCodec(level=3)
@@ -47,12 +42,6 @@ def write_episode(path: Path, raster: EpisodeRaster, params: dict) -> int:
                 arr[:] = data
         g.attrs.update({"schema": schema_tag(SCHEMA), "channels": list(CHANNELS), "height": h, "width": w,
                         "frames": count, "palette": PALETTE.tolist(), "params": params})
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 

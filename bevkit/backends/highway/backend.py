@@ -39,7 +39,6 @@ from bevkit.records import CLASS_ID, EgoState, Route, SimState, wrap_angle  # no
 TRUCK_LENGTH = 7.5  # [m] highway-env vehicles this long or longer are reported as trucks
 END_MARGIN = 4.0  # [m] the route stops this short of its last lane's end (where the env
 # would pick a next lane on its own, e.g. a U-turn into the intersection's approach)
-PLAN_HIGHWAY_LANES = 4
 
 
 class HighwayBackend(Backend):
@@ -62,7 +61,8 @@ class HighwayBackend(Backend):
         self.density = density
         self.highway_lane_band = highway_lane_band
         self.crash_linger = crash_linger
-        self._envs: dict = {}
+        self._envs: dict = {}  # scenario -> env for episodes
+        self._plan_envs: dict = {}  # scenario -> env for plan_route, so planning never ends an episode
         self._env = None
         self._ego = None
 
@@ -79,25 +79,26 @@ class HighwayBackend(Backend):
                 "observation": {"type": "AttributesObservation", "attributes": ["time"]},
                 "duration": 10_000, "offscreen_rendering": True}
 
-    def _get_env(self, town: str):
+    def _get_env(self, town: str, plan: bool = False):
         self.check_town(town)
-        if town not in self._envs:
+        envs = self._plan_envs if plan else self._envs
+        if town not in envs:
             _restore_idm()
-            self._envs[town] = env_class(SCENARIOS[town].env_id)(config=self._base_config())
-        return self._envs[town]
+            envs[town] = env_class(SCENARIOS[town].env_id)(config=self._base_config())
+        return envs[town]
 
-    def _reset(self, town: str, seed: int, extra: dict):
-        env = self._get_env(town)
+    def _reset(self, town: str, seed: int, extra: dict, plan: bool = False):
+        env = self._get_env(town, plan)
         env.configure({**self._base_config(), **extra})
         _restore_idm()
         env.reset(seed=int(seed))
         return env
 
     def map_geometry(self, town: str) -> MapGeometry:
-        env = self._reset(town, 0, {})
+        network = self._get_env(town, plan=True).road.network  # static: the same for every seed
         sc = SCENARIOS[town]
         lanes = []
-        for a, tos in env.road.network.graph.items():
+        for a, tos in network.graph.items():
             for b, group in tos.items():
                 for i, lane in enumerate(group):
                     shape = to_bevkit(sample_lane(lane, 0.0, lane.length, 1.0))
@@ -109,14 +110,16 @@ class HighwayBackend(Backend):
     def plan_route(self, town: str, route_id: str, length: float, seed: int) -> RouteSpec:
         """The ego's route when the scenario is reset with `seed`: its start lane, and
         the scenario's destination (highway: `length` metres along the start lane)."""
-        env = self._reset(town, seed, self._traffic(town, length, plan=True))
+        env = self._reset(town, seed, self._traffic(town, length), plan=True)
         lanes = self._ego_lanes(town, env, env.vehicle)
         route = self._dense_route(town, env, lanes, env.vehicle, length)
         return RouteSpec(route_id=route_id, town=town, edges=tuple(lane_key(x) for x in lanes),
                          length=round(route.length, 3))
 
-    def _traffic(self, town: str, length: float, plan: bool = False, lanes: list | None = None) -> dict:
-        cfg = traffic_config(town, self.density, self.dt, length, PLAN_HIGHWAY_LANES)
+    def _traffic(self, town: str, length: float, lanes: list | None = None) -> dict:
+        """Per-episode env config: traffic, and what pins the ego to the planned route."""
+        n_lanes = int(self._get_env(town, plan=True).config.get("lanes_count", 4))
+        cfg = traffic_config(town, self.density, self.dt, length, n_lanes)
         if town == "highway":
             cfg["initial_lane_id"] = None if lanes is None else lanes[0][2]
         if town == "intersection":
@@ -232,9 +235,10 @@ class HighwayBackend(Backend):
     def shutdown(self) -> None:
         """Close the cached envs too (they are kept across episodes)."""
         self.close()
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
+        for envs in (self._envs, self._plan_envs):
+            for env in envs.values():
+                env.close()
+            envs.clear()
 
 
 def _restore_idm() -> None:
