@@ -56,16 +56,25 @@ class LocalExecutor:
         return self._pool
 
     def map_unordered(self, fn, tasks):
-        pool = self._new_pool()
+        self._new_pool()
         queue = list(tasks)
         queue.reverse()  # pop() from the end keeps the given order
         tries: dict[int, int] = {}
         pending: dict[Future, object] = {}
 
+        def restart() -> None:  # every pending future is lost with a broken pool: resubmit them
+            queue.extend(pending.values())
+            pending.clear()
+            self._new_pool()
+
         def fill() -> None:  # a short queue: an interrupt loses little submitted work
             while queue and len(pending) < 2 * self.workers:
                 task = queue.pop()
-                pending[pool.submit(fn, task)] = task
+                try:
+                    pending[self._pool.submit(fn, task)] = task
+                except BrokenProcessPool:  # the pool broke before we saw it in a result
+                    queue.append(task)
+                    restart()
 
         fill()
         while pending:
@@ -80,10 +89,8 @@ class LocalExecutor:
                     broken = True
                     continue
                 yield task, (exc if exc is not None else fut.result())
-            if broken:  # every other pending future is lost with the pool: resubmit them too
-                queue.extend(pending.values())
-                pending.clear()
-                pool = self._new_pool()
+            if broken:
+                restart()
             fill()
 
     def shutdown(self) -> None:

@@ -17,7 +17,6 @@ How it drives highway-env:
 """
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
@@ -29,9 +28,9 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 
 from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observation, RouteSpec,  # noqa: E402
                                   SimulationError)
-from bevkit.backends.highway.scenarios import (IDM_DEFAULTS, SCENARIOS, env_class, is_junction,  # noqa: E402
-                                               lane_key, parse_lane_key, route_polyline, sample_lane,
-                                               to_bevkit, traffic_config, choose_lanes)
+from bevkit.backends.highway.scenarios import (IDM_DEFAULTS, SCENARIOS, choose_lanes, env_class,  # noqa: E402
+                                               is_junction, lane_key, parse_lane_key, route_polyline,
+                                               sample_lane, to_bevkit, traffic_config)
 from bevkit.backends.highway.vehicles import ContactTracker, ExpertEgo, ExternalEgo, replace_ego  # noqa: E402
 from bevkit.control import Control  # noqa: E402
 from bevkit.records import CLASS_ID, EgoState, Route, SimState, wrap_angle  # noqa: E402

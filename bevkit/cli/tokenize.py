@@ -1,0 +1,44 @@
+"""`bevkit fit-tokenizers`"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+@cli.command("fit-tokenizers")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--speed-bins", type=click.IntRange(min=1), default=14, show_default=True)
+@click.option("--waypoint-bins", type=click.IntRange(min=1), default=24, show_default=True, help="Per axis.")
+@click.option("--target-bins", type=click.IntRange(min=1), default=16, show_default=True, help="Per axis.")
+@click.option("--split", "split_text", default="94/3/3", show_default=True,
+              help="train/val/test shares, by route.")
+@click.option("--split-seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="k-means seed.")
+@click.option("--force", is_flag=True, help="Refit, replacing the split and tokenizers.")
+def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bins: int, split_text: str,
+                   split_seed: int, seed: int, force: bool) -> None:
+    """Split DATASET by route (train/val/test) and fit the k-means tokenizers on the training
+    split: speed, traffic-light flag (2), waypoints and target point (per axis). Writes
+    DATASET/split.json and DATASET/tokenizers.json and prints the bins and their errors."""
+    from bevkit.fit_tokenizers import fit, tokenizers_path
+    from bevkit.stores.manifest import StageConflict
+    from bevkit.stores.schema import SchemaError
+    from bevkit.tokenize.kmeans import describe
+    from bevkit.tokenize.split import parse_fractions
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    try:
+        split = parse_fractions(split_text)
+        ts = fit(dataset, {"speed": speed_bins, "waypoints": waypoint_bins, "target_point": target_bins},
+                 split=split, split_seed=split_seed, seed=seed, force=force)
+    except (ValueError, StageConflict, SchemaError) as e:
+        raise UserError(str(e)) from None
+    f = ts.fitted_on
+    click.echo(f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames "
+               f"-> {tokenizers_path(dataset)}")
+    for line in describe(ts):
+        click.echo("  " + line)

@@ -1,0 +1,1 @@
+"""Model-ready datasets over a bevkit dataset folder."""

@@ -1,0 +1,213 @@
+"""The model-ready CarFormer dataset.
+
+A sample is the context window ending at frame t (T = `context` steps, 0.5 s apart):
+
+    target_point     (T, 2) long     quantised target point (x, y bins)
+    target_point_xy  (T, 2) float    the same, continuous [m], ego frame
+    light            (T,)   long     traffic-light flag token
+    speed            (T,)   long     quantised speed
+    speed_value      (T,)   float    [m/s]
+    route            (T, 2, 6) float the two PlanT route vectors (normalised)
+    scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
+    scene_mask       attributes only: (T, M) bool, True where an object is present
+    scene_future     the scene at t + f for every context step (when forecast > 0)
+    waypoints        (T, W, 2) float  [m], ego frame, 0.5 s apart
+    waypoint_tokens  (T, 2W) long     x1, y1, x2, y2, ... bins
+
+Everything a sample needs is gathered from in-memory arrays with one fancy index per field,
+for a whole batch at once (`__getitems__`, used by torch's DataLoader), so loading never
+loops over samples or files. Scenes keep their storage dtype (slots float16, BEV uint8): that
+halves (or eighths) what worker processes pass to the trainer, which casts on its device.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bevkit.data.attributes import object_vectors
+from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
+from bevkit.stores import layout
+from bevkit.stores.io import read_parquet
+from bevkit.stores.schema import SchemaError
+from bevkit.tokenize.kmeans import TokenizerSet
+from bevkit.tokenize.split import SPLITS, load_split
+
+REPRESENTATIONS = ("slots", "attributes", "bev")
+W = 4
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    representation: str = "slots"
+    context: int = 1  # time steps per sample
+    forecast: int = 4  # f: scene_future is t + f; 0 turns it off
+    max_objects: int = 16  # attributes: nearest vehicles kept
+    slots_name: str = "default"  # DATASET/slots/NAME
+    bev_name: str = "bev"  # DATASET/NAME
+    normalise: bool = True
+
+    def __post_init__(self) -> None:
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
+        if not 1 <= self.context <= 4:
+            raise ValueError(f"context must be 1..4, got {self.context}")
+        if self.forecast < 0 or self.max_objects < 1:
+            raise ValueError("forecast must be >= 0 and max_objects >= 1")
+
+
+class CarFormerDataset:
+    def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
+                 tokenizers: TokenizerSet | None = None):
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
+        self.root, self.split, self.cfg = Path(root), split, config
+        dataset = collect_hash(self.root)
+        self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
+        if self.tokenizers.fitted_on.get("dataset") != dataset:
+            raise SchemaError(f"the tokenizers were fitted on another dataset ({self.tokenizers.fitted_on.get('dataset')}"
+                              f", this is {dataset}); run `bevkit fit-tokenizers {self.root} --force`")
+        assignment = load_split(split_path(self.root))
+        if assignment["dataset"] != dataset:
+            raise SchemaError(f"{split_path(self.root)} belongs to another dataset; rerun `bevkit fit-tokenizers --force`")
+        routes = episode_routes(self.root)
+        self.episodes = [e for e, r in routes.items() if assignment["routes"].get(r) == split]
+        self._load()
+
+    # ---- loading: everything vectorised, once ------------------------------------------
+    def _load(self) -> None:
+        cfg = self.cfg
+        cols = ["ego_speed", "light_hazard", "target_x", "target_y", "waypoints_valid"] + ROUTE_COLUMNS + \
+            [f"wp{k}_{a}" for k in range(1, W + 1) for a in ("x", "y")]
+        tables, lengths = [], []
+        for e in self.episodes:
+            t = read_parquet(layout.episode_dir(self.root, e) / "frames.parquet", "frames", columns=cols)
+            tables.append(t)
+            lengths.append(t.num_rows)
+        self.lengths = np.array(lengths, dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
+        f = pa.concat_tables(tables) if tables else pa.table({c: pa.array([], pa.float64()) for c in cols})
+        c = {k: np.asarray(f[k]) for k in cols}
+        tk = self.tokenizers
+        self.speed_value = c["ego_speed"].astype(np.float32)
+        self.speed = tk["speed"].encode(c["ego_speed"])
+        self.light = tk["light"].encode(c["light_hazard"].astype(np.float64))
+        self.target_xy = np.column_stack([c["target_x"], c["target_y"]]).astype(np.float32)
+        self.target = tk["target_point"].encode(self.target_xy)
+        self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
+                                  axis=1).astype(np.float32)  # (N, W, 2)
+        self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
+        route = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32)
+        if cfg.normalise:
+            st = self.tokenizers.normalisation["route"]
+            route = (route - np.float32(st["mean"])) / np.float32(st["std"])
+        self.route = route.reshape(-1, 2, 6)
+        self.scene, self.scene_mask = self._load_scene()
+        # valid sample ends: a full context before, the future scene and all W waypoints after
+        valid = []
+        for e, (off, n) in enumerate(zip(self.offsets[:-1], self.lengths)):
+            t = np.arange(cfg.context - 1, n - cfg.forecast)
+            t = t[c["waypoints_valid"][off + t] >= W] if len(t) else t
+            valid.append(off + t)
+        self.index = np.concatenate(valid).astype(np.int64) if valid else np.zeros(0, np.int64)
+
+    def _load_scene(self) -> tuple[np.ndarray, np.ndarray | None]:
+        cfg = self.cfg
+        n = int(self.offsets[-1])
+        if cfg.representation == "attributes":
+            vecs, masks = [], []
+            for e, length in zip(self.episodes, self.lengths):
+                v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
+                                        int(length), cfg.max_objects)
+                vecs.append(v)
+                masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
+            v = np.concatenate(vecs) if vecs else np.zeros((0, cfg.max_objects, 6), np.float32)
+            m = np.concatenate(masks) if masks else np.zeros((0, cfg.max_objects), bool)
+            st = self.tokenizers.normalisation.get("attributes")
+            if cfg.normalise and st:
+                v = np.where(m[..., None], (v - np.float32(st["mean"])) / np.float32(st["std"]), 0).astype(np.float32)
+            return v, m
+        if cfg.representation == "slots":
+            from bevkit.slots.store import SlotStore
+            store = SlotStore(self.root, cfg.slots_name)
+            missing = [e for e in self.episodes if e not in store.episodes]
+            if missing:
+                raise SchemaError(f"{store.dir} lacks {len(missing)} episodes of the {self.split} split "
+                                  f"(e.g. {missing[0]}); run `bevkit slots extract`")
+            if len(store.checkpoints()) > 1:
+                raise SchemaError(f"{store.dir} mixes slots of several SAVi checkpoints; re-extract it")
+            arrays = [store.read(e) for e in self.episodes]
+            for e, a, length in zip(self.episodes, arrays, self.lengths):
+                if len(a) != length:
+                    raise SchemaError(f"{store.dir}/{e}: {len(a)} slot frames for {length} frames")
+            return (np.concatenate(arrays) if arrays else np.zeros((n, 1, 1), np.float16)), None
+        from bevkit.raster.store import BEVStore
+        store = BEVStore(self.root, cfg.bev_name)
+        missing = [e for e in self.episodes if e not in store.episodes]
+        if missing:
+            raise SchemaError(f"{store.dir} lacks episodes of the {self.split} split (e.g. {missing[0]}); "
+                              f"run `bevkit rasterize`")
+        self._bev_hw = (192, 192)
+        packed = [store.group(e)["bev"][:] for e in self.episodes]  # kept bit-packed in memory: 8x smaller
+        if packed:
+            g = store.group(self.episodes[0])
+            self._bev_hw = (int(g.attrs["height"]), int(g.attrs["width"]))
+        return (np.concatenate(packed) if packed else np.zeros((0, 8, 4608), np.uint8)), None
+
+    # ---- access ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _scene(self, rows: np.ndarray):
+        import torch
+        if self.cfg.representation == "bev":
+            from bevkit.raster.store import unpack_bev
+            return torch.from_numpy(unpack_bev(self.scene[rows], *self._bev_hw))
+        return torch.from_numpy(self.scene[rows])
+
+    def __getitems__(self, indices) -> dict:
+        """A whole batch with one gather per field: tensors with a leading batch dimension."""
+        import torch
+        t = self.index[np.asarray(indices, dtype=np.int64)]
+        rows = t[:, None] - np.arange(self.cfg.context - 1, -1, -1)[None, :]  # (B, T), oldest first
+        out = {
+            "target_point": torch.from_numpy(self.target[rows]),
+            "target_point_xy": torch.from_numpy(self.target_xy[rows]),
+            "light": torch.from_numpy(self.light[rows]),
+            "speed": torch.from_numpy(self.speed[rows]),
+            "speed_value": torch.from_numpy(self.speed_value[rows]),
+            "route": torch.from_numpy(self.route[rows]),
+            "waypoints": torch.from_numpy(self.waypoints[rows]),
+            "waypoint_tokens": torch.from_numpy(self.waypoint_tokens[rows]),
+            "scene": self._scene(rows),
+        }
+        if self.scene_mask is not None:
+            out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
+        if self.cfg.forecast:
+            out["scene_future"] = self._scene(rows + self.cfg.forecast)
+            if self.scene_mask is not None:
+                out["scene_future_mask"] = torch.from_numpy(self.scene_mask[rows + self.cfg.forecast])
+        return out
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return {k: v[0] for k, v in self.__getitems__([i % len(self)]).items()}
+
+    @staticmethod
+    def collate(batch: dict) -> dict:
+        """For DataLoader(collate_fn=...): `__getitems__` already returns the batch."""
+        return batch
+
+
+def make_loader(ds: CarFormerDataset, batch_size: int = 512, workers: int = 2, shuffle: bool = True,
+                seed: int = 0, drop_last: bool = False):
+    """A DataLoader that fetches whole batches through `__getitems__`."""
+    import torch
+    from torch.utils.data import DataLoader
+    g = torch.Generator().manual_seed(seed)
+    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=workers, collate_fn=ds.collate,
+                      generator=g, drop_last=drop_last, persistent_workers=workers > 0,
+                      multiprocessing_context="fork" if workers > 0 else None)

@@ -1,0 +1,89 @@
+"""`bevkit fit-tokenizers`: the route-level split and the k-means tokenizers (training split only)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bevkit.data.attributes import object_vectors
+from bevkit.stages import prepare_stage
+from bevkit.stores import layout
+from bevkit.stores.io import read_json, read_parquet
+from bevkit.stores.manifest import Manifest
+from bevkit.stores.schema import SchemaError
+from bevkit.tokenize.kmeans import DEFAULT_BINS, TokenizerSet, data_hash, fit_tokenizers
+from bevkit.tokenize.split import save_split, split_routes
+
+STAGE = "tokenize"
+ROUTE_COLUMNS = [f"route{k}_{n}" for k in (1, 2) for n in ("x", "y", "yaw", "id", "width", "length")]
+
+
+def tokenizers_path(root: Path) -> Path:
+    return Path(root) / "tokenizers.json"
+
+
+def split_path(root: Path) -> Path:
+    return Path(root) / "split.json"
+
+
+def collect_hash(root: Path) -> str:
+    st = Manifest.load(root).stage("collect")
+    if st is None or not layout.attempts_path(root).exists():
+        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
+    return st["params_hash"]
+
+
+def episode_routes(root: Path) -> dict[str, str]:
+    """kept episode -> its route id."""
+    return {e: read_json(layout.episode_dir(root, e) / "episode.json")["route"]["route_id"]
+            for e in layout.kept_episodes(root)}
+
+
+def fit(root: Path, bins: dict[str, int] | None = None, split: tuple[float, float, float] = (0.94, 0.03, 0.03),
+        split_seed: int = 0, seed: int = 0, force: bool = False) -> TokenizerSet:
+    root = Path(root)
+    bins = {**DEFAULT_BINS, **(bins or {})}
+    if any(k < 1 for k in bins.values()):
+        raise ValueError(f"bin counts must be positive, got {bins}")
+    dataset = collect_hash(root)
+    params = {"bins": bins, "split": list(split), "split_seed": split_seed, "seed": seed, "collect": dataset}
+
+    def clear() -> None:
+        tokenizers_path(root).unlink(missing_ok=True)
+        split_path(root).unlink(missing_ok=True)
+
+    manifest = prepare_stage(root, STAGE, params, force, clear, inputs={"collect": dataset})
+    routes = episode_routes(root)
+    assignment = split_routes(list(routes.values()), split, split_seed)
+    save_split(split_path(root), assignment, split, split_seed, dataset)
+    train = [e for e, r in routes.items() if assignment[r] == "train"]
+    tables = [read_parquet(layout.episode_dir(root, e) / "frames.parquet", "frames") for e in train]
+    frames = pa.concat_tables(tables) if tables else None
+    if frames is None or frames.num_rows == 0:
+        raise SchemaError("the training split holds no frames")
+    cols = {c: np.asarray(frames[c]) for c in frames.column_names}
+    toks = fit_tokenizers(cols, bins, seed)
+    fitted_on = {"dataset": dataset, "split": "train", "episodes": len(train), "frames": frames.num_rows,
+                 "data_hash": data_hash(cols)}
+    ts = TokenizerSet(toks, fitted_on, normalisation=_normalisation(root, train, cols))
+    ts.save(tokenizers_path(root))
+    manifest.complete(STAGE, counts={"train_episodes": len(train), "train_frames": frames.num_rows,
+                                     "splits": {s: sum(v == s for v in assignment.values()) for s in ("train", "val", "test")}})
+    return ts
+
+
+def _normalisation(root: Path, train: list[str], cols: dict[str, np.ndarray]) -> dict:
+    """Mean / std of the continuous inputs on the training split."""
+    route = np.column_stack([cols[c] for c in ROUTE_COLUMNS])
+    vecs = []
+    for e in train:
+        d = layout.episode_dir(root, e)
+        n = read_parquet(d / "frames.parquet", "frames", columns=["frame"]).num_rows
+        v, c = object_vectors(read_parquet(d / "actors.parquet", "actors"), n)
+        vecs.append(v[np.arange(v.shape[1])[None, :] < c[:, None]])
+    obj = np.concatenate(vecs) if vecs else np.zeros((0, 6))
+    stats = {"route": {"mean": route.mean(0).tolist(), "std": np.maximum(route.std(0), 1e-6).tolist()}}
+    if len(obj):
+        stats["attributes"] = {"mean": obj.mean(0).tolist(), "std": np.maximum(obj.std(0), 1e-6).tolist()}
+    return stats

@@ -1,0 +1,1 @@
+"""SAVi slots: the frozen object-centric scene representation."""

@@ -1,0 +1,1 @@
+"""k-means tokenizers and the deterministic route-level split."""
