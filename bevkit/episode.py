@@ -14,6 +14,7 @@ from bevkit.control import Control, VehicleConfig
 from bevkit.metrics.driving import DrivingResult, DrivingScorer, MetricsConfig
 from bevkit.records import ACTOR_CLASSES, Route, SimState, wrap_angle
 
+_CLASS_NAMES = np.asarray(ACTOR_CLASSES + ("static",))  # class id -1: static objects / layout
 N_WAYPOINTS = 4  # W future waypoints, one frame (0.5 s) apart
 ROUTE_SEGMENT = 10.0  # [m] PlanT route segment length
 TARGET_SPACING = 25.0  # [m] spacing of the sparse route target points
@@ -132,7 +133,7 @@ class Recorder:
         local = _to_ego_many(a[:, :2], ego)
         return pa.table({
             "frame": frame, "actor_id": pa.array(ids, pa.string()),
-            "cls": pa.array(np.asarray(ACTOR_CLASSES)[cls], pa.string()),
+            "cls": pa.array(_CLASS_NAMES[np.where(cls < 0, len(ACTOR_CLASSES), cls)], pa.string()),
             "x": a[:, 0], "y": a[:, 1], "yaw": a[:, 2], "length": a[:, 3], "width": a[:, 4], "speed": a[:, 5],
             "ego_x": local[:, 0], "ego_y": local[:, 1], "ego_yaw": wrap_angle(a[:, 2] - ego[:, 2])})
 

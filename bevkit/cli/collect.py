@@ -27,8 +27,9 @@ from bevkit.stores.schema import SchemaError
 @click.option("--route-length", type=click.FloatRange(min=0, min_open=True), default=400.0, show_default=True,
               help="Wanted route length [m].")
 @click.option("--density", type=click.FloatRange(min=0), default=CollectConfig.density, show_default=True,
-              help="Background traffic, mixed cars, trucks, buses, motorcycles, bicycles "
-                   "(sumo: vehicles per km of lane).")
+              help="Background traffic [vehicles per km of lane]. sumo: mixed cars, trucks, buses, motorcycles, "
+                   "bicycles; highway: the highway and intersection scenarios (merge and roundabout have "
+                   "fixed traffic).")
 @click.option("--min-ds", type=click.FloatRange(0, 100), default=50.0, show_default=True,
               help="Attempts with a lower expert driving score are discarded and repeated with a new seed.")
 @click.option("--max-attempts", type=click.IntRange(min=1), default=5, show_default=True,
