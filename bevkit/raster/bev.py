@@ -115,15 +115,27 @@ class MapRaster:
         return np.stack([(xy[:, 0] - self.x0) * k, self.height - (xy[:, 1] - self.y0) * k], axis=1)
 
     def crop(self, m_world: np.ndarray) -> np.ndarray:
-        """(size, size, 2) road and markings for the BEV whose world->pixel map is m_world."""
-        k = self.cfg.pixels_per_metre
-        # image pixel -> world: x = x0 + u / k, y = y0 + (height - v) / k
-        to_world = np.array([[1 / k, 0, self.x0], [0, -1 / k, self.y0 + self.height / k]])
+        """(size, size, 2) road and markings for the BEV whose world->pixel map is m_world.
+
+        Only the window of the town image around the view is handed to warpAffine: faster,
+        and OpenCV cannot remap from images wider than 32767 px (a long highway is)."""
+        k, n = self.cfg.pixels_per_metre, self.cfg.size
+        # the view's corners back in town-image pixels -> a bounding window
+        inv = cv2.invertAffineTransform(m_world)
+        corners = apply(inv, np.array([[0, 0], [n, 0], [0, n], [n, n]], dtype=np.float64))
+        u = (corners[:, 0] - self.x0) * k
+        v = self.height - (corners[:, 1] - self.y0) * k
+        h_img, w_img = self.layers.shape[:2]
+        u0, u1 = int(max(np.floor(u.min()) - 2, 0)), int(min(np.ceil(u.max()) + 2, w_img))
+        v0, v1 = int(max(np.floor(v.min()) - 2, 0)), int(min(np.ceil(v.max()) + 2, h_img))
+        if u1 <= u0 or v1 <= v0:
+            return np.zeros((n, n, 2), np.uint8)  # the view lies off the map
+        # window pixel (a, b) -> world: x = x0 + (a + u0) / k, y = y0 + (height - b - v0) / k
+        to_world = np.array([[1 / k, 0, self.x0 + u0 / k], [0, -1 / k, self.y0 + (self.height - v0) / k]])
         m = m_world[:, :2] @ to_world[:, :2]
         t = m_world[:, :2] @ to_world[:, 2] + m_world[:, 2]
         full = np.concatenate([m, t[:, None]], axis=1)
-        n = self.cfg.size
-        return cv2.warpAffine(self.layers, full, (n, n), flags=cv2.INTER_NEAREST,
+        return cv2.warpAffine(self.layers[v0:v1, u0:u1], full, (n, n), flags=cv2.INTER_NEAREST,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
