@@ -125,3 +125,14 @@ def test_a_jump_without_overlap_gets_a_fresh_draw():
     assert len(draws) > 3  # seeded random palette choice
     c2 = tracker.assign(b, 1)[1]
     assert 1 <= c1 <= 14 and 1 <= c2 <= 14
+
+
+def test_a_town_wider_than_opencv_can_remap_still_renders():
+    lane = LaneGeometry("l0", "e0", False, 4.0, np.array([[0.0, 0.0], [8000.0, 0.0]]))  # 40,000 px long
+    big = MapRaster(MapGeometry("long", [lane], []), CFG)
+    assert big.layers.shape[1] > 32767
+    bev = render_bev(CFG, big, frame(ego=(7000.0, 0.0, 0.0)))
+    cols = np.nonzero(bev[ROAD].any(axis=0))[0]
+    assert cols.min() == pytest.approx(CX - 10, abs=1) and cols.max() == pytest.approx(CX + 10, abs=1)
+    far = render_bev(CFG, big, frame(ego=(20000.0, 500.0, 0.0)))  # off the map entirely
+    assert far[ROAD].sum() == 0
