@@ -125,11 +125,12 @@ class Recorder:
     def _actor_table(self) -> pa.Table:
         if not self._actors:
             return pa.table({"frame": pa.array([], pa.int32()), "actor_id": pa.array([], pa.string())})
-        frame = np.concatenate([np.full(len(ids), f, dtype=np.int32) for f, ids, _, _ in self._actors])
+        counts = np.array([len(ids) for _, ids, _, _ in self._actors])
+        frame = np.repeat(np.array([f for f, *_ in self._actors], dtype=np.int32), counts)
         a = np.concatenate([arr for *_, arr in self._actors])
         cls = np.concatenate([c for _, _, c, _ in self._actors])
         ids = [i for _, chunk, _, _ in self._actors for i in chunk]
-        ego = np.array([self._rows[f][1:4] for f in frame]).reshape(-1, 3)
+        ego = np.array([row[1:4] for row in self._rows], dtype=np.float64)[frame]
         local = _to_ego_many(a[:, :2], ego)
         return pa.table({
             "frame": frame, "actor_id": pa.array(ids, pa.string()),

@@ -24,13 +24,9 @@ from libsumo import constants as tc  # noqa: E402
 import sumolib  # noqa: E402
 
 EGO = "ego"
+_POS, _ANG, _SPD = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
 _STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
 _GO = {"r": 0, "y": 1, "g": 2}
-
-
-def _yaw(angle_deg: float) -> float:
-    """SUMO angle (degrees, 0 = north, clockwise) -> yaw (radians, ccw from east)."""
-    return math.radians(90.0 - angle_deg)
 
 
 @lru_cache(maxsize=8)
@@ -189,15 +185,12 @@ class SumoBackend(Backend):
         if not expert:
             libsumo.vehicle.setSpeedMode(EGO, 0)
             libsumo.vehicle.setLaneChangeMode(EGO, 0)
-        libsumo.vehicle.subscribe(EGO, [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
         libsumo.vehicle.subscribeContext(EGO, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
                                          [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
-        self._t0 = libsumo.simulation.getTime()
+        self._step0 = self._n_steps  # the ego's clock starts here
         self._static: dict[str, tuple[int, float, float]] = {}
         self._stop_lines = _stop_lines(net_path)
-        self._stop_xy = np.array([[(s.x1 + s.x2) / 2, (s.y1 + s.y2) / 2] for s in self._stop_lines.values()]
-                                 ).reshape(-1, 2)
-        self._stop_keys = list(self._stop_lines)
+        self._tls_lines, self._tls_reach = _lines_by_tls(self._stop_lines)
         self._state = self._read_state()
         return dense
 
@@ -255,33 +248,33 @@ class SumoBackend(Backend):
         libsumo.vehicle.setSpeed(EGO, speed)
 
     def _read_state(self) -> SimState | None:
-        sub = libsumo.vehicle.getSubscriptionResults(EGO)
+        """The ego and its neighbours from this step's subscriptions (plain Python: it runs
+        every step over a handful of actors, where numpy's per-call overhead would dominate)."""
+        ctx = libsumo.vehicle.getContextSubscriptionResults(EGO)  # holds the ego itself too
+        sub = ctx.get(EGO)
         if not sub:
             return None  # arrived (or removed): the episode is over
+        cos, sin = math.cos, math.sin
         length, width = EGO_VTYPE["length"], EGO_VTYPE["width"]
-        yaw = _yaw(sub[tc.VAR_ANGLE])
-        fx, fy = sub[tc.VAR_POSITION]
-        ego = EgoState(fx - 0.5 * length * math.cos(yaw), fy - 0.5 * length * math.sin(yaw), yaw,
-                       sub[tc.VAR_SPEED], length, width)
-        ctx = libsumo.vehicle.getContextSubscriptionResults(EGO)
-        ids = [v for v in ctx if v != EGO]
-        static = self._static
-        for vid in ids:
-            if vid not in static:  # class and size never change: ask SUMO once per vehicle
-                static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
-                               libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
-        rows, cls = [], []
-        cos, sin, rad = math.cos, math.sin, math.radians
-        for vid in ids:  # plain Python: a handful of actors, numpy's call overhead would dominate
-            r = ctx[vid]
-            c, length, width = static[vid]
-            (px, py), a = r[tc.VAR_POSITION], rad(90.0 - r[tc.VAR_ANGLE])
-            rows.append((px - 0.5 * length * cos(a), py - 0.5 * length * sin(a), a, length, width, r[tc.VAR_SPEED]))
-            cls.append(c)
-        rows = np.array(rows, dtype=np.float64).reshape(-1, 6)
-        classes = np.array(cls, dtype=np.int8)
-        return SimState(time=libsumo.simulation.getTime() - self._t0, ego=ego, actor_ids=ids,
-                        actor_classes=classes, actors=rows, stop_lines=self._next_stop_lines(ego))
+        yaw = math.radians(90.0 - sub[_ANG])
+        fx, fy = sub[_POS]
+        ego = EgoState(fx - 0.5 * length * cos(yaw), fy - 0.5 * length * sin(yaw), yaw, sub[_SPD], length, width)
+        static, ids, rows, cls = self._static, [], [], []
+        for vid, r in ctx.items():
+            if vid == EGO:
+                continue
+            st = static.get(vid)
+            if st is None:  # class and size never change: ask SUMO once per vehicle
+                st = static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                                    libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+            (px, py), a = r[_POS], math.radians(90.0 - r[_ANG])
+            half = 0.5 * st[1]
+            ids.append(vid)
+            rows.append((px - half * cos(a), py - half * sin(a), a, st[1], st[2], r[_SPD]))
+            cls.append(st[0])
+        return SimState(time=(self._n_steps - self._step0) * self.dt, ego=ego, actor_ids=ids,
+                        actor_classes=np.array(cls, dtype=np.int8), actors=np.array(rows, dtype=np.float64).reshape(-1, 6),
+                        stop_lines=self._next_stop_lines(ego))
 
     def _next_stop_lines(self, ego: EgoState) -> list[StopLine]:
         """The route's signalised stop lines near the ego (those it may be crossing).
@@ -299,18 +292,20 @@ class SumoBackend(Backend):
 
     def observe(self) -> Observation:
         ego = self._state.ego
-        near = np.flatnonzero(np.hypot(self._stop_xy[:, 0] - ego.x, self._stop_xy[:, 1] - ego.y) < self.radius)
         states: dict[str, str] = {}
         by_lane: dict[str, StopLine] = {}  # one line per incoming lane, though a lane has several links
-        for i in near:
-            tls, link = self._stop_keys[i]
-            if tls not in states:
-                states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
-            s = self._stop_lines[(tls, link)]
-            state = _STATE.get(states[tls][link], "g")
-            seen = by_lane.get(s.id)
-            if seen is None or _GO[state] > _GO[seen.state]:  # a lane shows its most permissive link
-                by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
+        r2 = self.radius * self.radius
+        for tls, (tx, ty, lines) in self._tls_lines.items():
+            if (tx - ego.x) ** 2 + (ty - ego.y) ** 2 > (self.radius + self._tls_reach[tls]) ** 2:
+                continue  # no stop line of this junction can be within the radius
+            state_str = states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
+            for link, s in lines:
+                if (s.x1 - ego.x) ** 2 + (s.y1 - ego.y) ** 2 > r2:
+                    continue
+                state = _STATE.get(state_str[link], "g")
+                seen = by_lane.get(s.id)
+                if seen is None or _GO[state] > _GO[seen.state]:  # a lane shows its most permissive link
+                    by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
         lines = list(by_lane.values())
         # The light hazard: the first route light still ahead of the front bumper, if close
         # and red or yellow.
@@ -319,8 +314,8 @@ class SumoBackend(Backend):
         for _s, tls, link, _line, mx, my in self._route_lights:
             ahead = (mx - ego.x) * c + (my - ego.y) * sn - ego.length / 2  # [m] along the heading
             if ahead >= 0 and math.hypot(mx - ego.x, my - ego.y) < self.light_distance + ego.length:
-                state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
-                hazard = ahead <= self.light_distance and state in ("r", "y")
+                state_str = states.get(tls) or libsumo.trafficlight.getRedYellowGreenState(tls)
+                hazard = ahead <= self.light_distance and _STATE.get(state_str[link], "g") in ("r", "y")
                 break
         return Observation(stop_lines=lines, light_hazard=hazard)
 
@@ -356,6 +351,22 @@ def _stop_lines(net_path: str) -> dict[tuple[str, int], StopLine]:
             n = np.array([-d[1], d[0]]) * in_lane.getWidth() / 2
             out[(tl.getID(), link)] = StopLine(f"{tl.getID()}:{in_lane.getID()}", *(end + n), *(end - n), state="g")
     return out
+
+
+def _lines_by_tls(lines: dict[tuple[str, int], StopLine]) -> tuple[dict, dict]:
+    """tls -> (centre x, y, [(link, line)]), and tls -> how far its lines reach from that centre
+    [m], so that skipping a junction by its centre never skips one of its lines."""
+    groups: dict[str, list] = {}
+    for (tls, link), line in lines.items():
+        groups.setdefault(tls, []).append((link, line))
+    out, reach = {}, {}
+    for tls, items in groups.items():
+        xy = np.array([[l.x1, l.y1] for _, l in items])
+        cx, cy = xy.mean(axis=0)
+        spread = float(np.max(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy)))
+        out[tls] = (float(cx), float(cy), items)
+        reach[tls] = spread
+    return out, reach
 
 
 @lru_cache(maxsize=8)
