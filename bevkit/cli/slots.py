@@ -1,0 +1,121 @@
+"""`bevkit slots train | extract | eval`"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+def _errors():
+    from bevkit.stores.manifest import StageConflict
+    from bevkit.stores.schema import SchemaError
+    return (ValueError, StageConflict, SchemaError, FileNotFoundError)
+
+
+def _need_dataset(dataset: Path) -> None:
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+
+
+@cli.group()
+def slots() -> None:
+    """SAVi object-centric slots: train the model, extract frozen slots, evaluate."""
+
+
+@slots.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--config", "preset", default="cpu", show_default=True,
+              help="SAVi configuration: light, base (the paper's) or cpu (small, for CPU runs).")
+@click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots (default: the config's).")
+@click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] (default: the config's).")
+@click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True)
+@click.option("--lr", type=float, default=4e-4, show_default=True)
+@click.option("--warmup", type=click.IntRange(min=0), default=200, show_default=True, help="Warm-up steps.")
+@click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
+@click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
+@click.option("--quiet", is_flag=True)
+def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
+              batch_size: int, lr: float, warmup: int, bf16: bool, seed: int, name: str, bev_name: str,
+              force: bool, quiet: bool) -> None:
+    """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps).
+    Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
+    on the test split."""
+    from bevkit.slots.train import SlotTrainConfig, run_dir, train
+
+    _need_dataset(dataset)
+    try:
+        cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
+                              batch_size=batch_size, lr=lr, warmup=warmup, bf16=bf16, seed=seed)
+        result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    _print_eval(result)
+    click.echo(f"checkpoint: {run_dir(dataset, name) / 'checkpoint.pt'}")
+
+
+@slots.command("extract")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--name", default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
+@click.option("--bev", "bev_name", default="bev", show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
+@click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU.")
+@click.option("--force", is_flag=True, help="Re-extract everything.")
+@click.option("--quiet", is_flag=True)
+def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str, batch_size: int, bf16: bool,
+                force: bool, quiet: bool) -> None:
+    """Run the frozen SAVi over every rasterised episode (each frame with its 2-frame
+    context) and store the slots (frames x K x D) in DATASET/slots/NAME. The checkpoint's
+    hash is recorded: slots of another checkpoint are never mixed in."""
+    from bevkit.slots.extract import extract
+
+    _need_dataset(dataset)
+    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    try:
+        summary = extract(dataset, checkpoint, name=name, bev_name=bev_name, batch=batch_size, bf16=bf16,
+                          force=force, progress=not quiet)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    for line in summary.lines():
+        click.echo(line)
+
+
+@slots.command("eval")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
+@click.option("--clips", type=click.IntRange(min=1), default=256, show_default=True)
+@click.option("--bev", "bev_name", default="bev", show_default=True)
+@click.option("--out", type=click.Path(path_type=Path), help="Write the result as JSON here.")
+def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev_name: str, out: Path | None) -> None:
+    """FG-ARI and mIoU of SAVi's reconstruction masks against the instance ids."""
+    from bevkit.slots.train import evaluate
+    from bevkit.stores.io import atomic_write_json
+
+    _need_dataset(dataset)
+    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    if not checkpoint.exists():
+        raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
+    try:
+        result = evaluate(dataset, checkpoint, split=split, bev_name=bev_name, clips=clips)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    _print_eval(result)
+    if out:
+        atomic_write_json(out, result)
+
+
+def _print_eval(r: dict) -> None:
+    a, m = r["fg_ari"], r["miou"]
+    click.echo(f"{r['split']} split, {r['frames']} frames: FG-ARI {a['mean']:.3f} +- {a['std']:.3f} (n={a['n']}), "
+               f"mIoU {m['mean']:.3f} +- {m['std']:.3f}; {r['parameters']:,} parameters")
+
+
+__all__ = ["slots", "json"]

@@ -1,0 +1,94 @@
+"""`bevkit slots extract`: the frozen SAVi over every rasterised episode -> the slots store.
+
+Each frame's slots come from the 2-frame context the model was trained on: the clip
+(t - 1, t) (frame 0 pairs with itself), and the slots of its second frame are kept. Clips are
+independent, so a whole episode is encoded in large batches.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit.progress import progress_bar
+from bevkit.slots.data import FrameBank
+from bevkit.slots.store import slots_dir, write_slots
+from bevkit.stages import prepare_stage
+from bevkit.stores.schema import SchemaError
+
+
+def stage_name(name: str) -> str:
+    return f"slots-extract:{name}"
+
+
+@dataclass
+class ExtractSummary:
+    episodes: int = 0
+    skipped: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        fps = self.frames / self.seconds if self.seconds else float("nan")
+        return [f"episodes {self.episodes} ({self.skipped} already done), {self.frames} frames encoded "
+                f"at {fps:.1f} frames/s"]
+
+
+@torch.inference_mode()
+def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, batch: int = 64,
+                   bf16: bool = False) -> np.ndarray:
+    """Slots (F, K, D) of frames `cur`, each from the clip (prev, cur)."""
+    device = next(model.parameters()).device
+    out = []
+    for i in range(0, len(cur), batch):
+        clip = torch.stack([bank.rgb(prev[i:i + batch]), bank.rgb(cur[i:i + batch])], dim=1).to(device)
+        if device.type == "cpu":
+            clip = clip.contiguous(memory_format=torch.contiguous_format)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
+            slots = model.encode(clip)  # (B, 2, K, D)
+        out.append(slots[:, 1].float().cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_size), np.float32)
+
+
+def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,
+            bf16: bool = False, force: bool = False, progress: bool = True) -> ExtractSummary:
+    from bevkit.slots.model import checkpoint_hash, load_checkpoint
+
+    root, checkpoint = Path(root), Path(checkpoint)
+    if not checkpoint.exists():
+        raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
+    digest = checkpoint_hash(checkpoint)
+    params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
+    out = slots_dir(root, name)
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True),
+                             inputs={"checkpoint": digest})
+    model, _ = load_checkpoint(checkpoint, map_location="cuda" if torch.cuda.is_available() else "cpu")
+    model.eval()
+    bank = FrameBank(root, None, model.config.resolution, bev_name)
+    summary = ExtractSummary(episodes=len(bank.episodes))
+    bar = progress_bar(total=len(bank.episodes), desc="slots extract", unit="episode", enabled=progress)
+    try:
+        for i, ep in enumerate(bank.episodes):
+            path = out / f"{ep}.zarr"
+            if path.exists():
+                summary.skipped += 1
+                bar.update(1)
+                continue
+            prev, cur = bank.windows(i)
+            t0 = time.perf_counter()
+            slots = encode_windows(model, bank, prev, cur, batch, bf16)
+            summary.seconds += time.perf_counter() - t0
+            summary.frames += len(cur)
+            write_slots(path, slots, digest, {"bev": bev_name, "resolution": model.config.resolution})
+            bar.update(1)
+    finally:
+        bar.close()
+    manifest.complete(stage_name(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
+                                                "frames_per_second": summary.frames / summary.seconds
+                                                if summary.seconds else None})
+    return summary

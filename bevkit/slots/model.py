@@ -1,0 +1,349 @@
+"""SAVi (Kipf et al., ICLR 2022) in one file: CNN encoder -> slot attention -> transformer
+predictor -> spatial-broadcast decoder, as configured in the CarFormer supplement
+(Table "Hyper-parameters of SAVi", after SlotFormer's PyTorch SAVi).
+
+    video (B, T, 3, H, W) in [0, 1]
+      encoder: convs + soft position embedding + LayerNorm + MLP  -> inputs (B*T, N, E)
+      frame 0: learned initial slots; frame t > 0: predictor(slots of t-1)
+      slot attention (iterations rounds)                          -> slots (B, T, K, D)
+      decoder: each slot broadcast to a grid, transposed convs    -> rgb + alpha per slot
+      alphas softmaxed over slots, recon = sum_k alpha_k * rgb_k; loss = MSE(recon, video)
+
+The encoder MLP's output (the slot-attention input width E) is `enc_mlp` wide, hidden and
+output alike, as in the original SAVi's "LayerNorm + MLP(hidden=output)" position-embedding
+block; the paper's "Enc. MLP dim." (128 light, 256 base) is that width.
+
+The initial slots are a learned (K, D) parameter rather than samples from a learned Gaussian:
+extraction must be deterministic (the same episode always gives the same slots), and SAVi's
+conditional variant shows fixed per-slot initialisations work for video.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class SAViConfig:
+    resolution: int = 192  # [px] input height = width
+    num_slots: int = 30  # K
+    slot_size: int = 128  # D
+    slot_mlp: int = 256  # hidden width of the residual MLP after the GRU
+    iterations: int = 2  # slot-attention rounds per frame
+    enc_channels: tuple[int, ...] = (64, 64, 64, 64)
+    enc_kernel: int = 5
+    enc_strides: tuple[int, ...] = (2, 1, 1, 1)
+    enc_mlp: int = 128  # width of the encoder's output MLP = the slot-attention input width E
+    dec_broadcast: int = 24  # [px] each slot is broadcast to a dec_broadcast x dec_broadcast grid
+    dec_channels: tuple[int, ...] = (64, 32, 16, 8)
+    dec_kernel: int = 5
+    dec_strides: tuple[int, ...] = (2, 2, 2, 1)
+    predictor_layers: int = 2
+    predictor_heads: int = 4
+    predictor_mlp: int = 512
+
+    def __post_init__(self) -> None:
+        # from_dict / JSON give lists; tuples keep the config hashable and comparable
+        for name in ("enc_channels", "enc_strides", "dec_channels", "dec_strides"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+        for name in ("resolution", "num_slots", "slot_size", "slot_mlp", "iterations", "enc_kernel", "enc_mlp",
+                     "dec_broadcast", "dec_kernel", "predictor_layers", "predictor_heads", "predictor_mlp"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("enc_channels", "dec_channels"):
+            if not getattr(self, name) or min(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a non-empty tuple of positive widths")
+        if len(self.enc_strides) != len(self.enc_channels):
+            raise ValueError(f"enc_strides {self.enc_strides} needs one stride per conv of enc_channels "
+                             f"{self.enc_channels}")
+        if len(self.dec_strides) != len(self.dec_channels):
+            raise ValueError(f"dec_strides {self.dec_strides} needs one stride per layer of dec_channels "
+                             f"{self.dec_channels}")
+        if min(self.enc_strides + self.dec_strides) < 1:
+            raise ValueError("strides must be >= 1")
+        if self.enc_kernel % 2 == 0 or self.dec_kernel % 2 == 0:
+            raise ValueError("kernels must be odd ('same' padding keeps sizes exact)")
+        if self.resolution % math.prod(self.enc_strides):
+            raise ValueError(f"resolution {self.resolution} is not divisible by the encoder's total stride "
+                             f"{math.prod(self.enc_strides)}")
+        if self.dec_broadcast * math.prod(self.dec_strides) != self.resolution:
+            raise ValueError(f"decoder output {self.dec_broadcast} x {math.prod(self.dec_strides)} = "
+                             f"{self.dec_broadcast * math.prod(self.dec_strides)} px != resolution {self.resolution}")
+        if self.slot_size % self.predictor_heads:
+            raise ValueError(f"slot_size {self.slot_size} is not divisible by predictor_heads {self.predictor_heads}")
+
+    @property
+    def feature_size(self) -> int:
+        """Side of the encoder's feature map: N = feature_size ** 2 slot-attention inputs."""
+        return self.resolution // math.prod(self.enc_strides)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SAViConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown SAVi config keys {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS: dict[str, SAViConfig] = {
+    # SAVi-{7,14,30}-light of the paper: light decoder (filters shrink as resolution grows)
+    "light": SAViConfig(),
+    # SAVi-7-base: the original SAVi encoder/decoder widths, full-resolution features
+    "base": SAViConfig(num_slots=7, enc_strides=(1, 1, 1, 1), enc_mlp=256, dec_channels=(64, 64, 64, 64)),
+    # CPU-sized: the 192 px images downsampled 2x by the data loader. 48x48 features keep a car
+    # (12 x 5 px at 96 px) several feature cells wide; the decoder starts at 12x12, is narrow
+    # and uses 3x3 kernels because decoding K slots at full resolution is where the time goes.
+    "cpu": SAViConfig(resolution=96, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
+                      enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=12,
+                      dec_channels=(32, 32, 16, 16), dec_kernel=3, dec_strides=(2, 2, 2, 1),
+                      predictor_mlp=256),
+}
+
+
+def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:
+    """A preset by name, optionally with another slot count or input size. A new resolution
+    rescales the decoder's broadcast grid (the strides stay), so it must be a multiple of the
+    decoder's total stride."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown SAVi preset {name!r}: use one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]
+    changes: dict = {}
+    if num_slots is not None:
+        changes["num_slots"] = num_slots
+    if resolution is not None and resolution != cfg.resolution:
+        up = math.prod(cfg.dec_strides)
+        if resolution % up:
+            raise ValueError(f"resolution {resolution} is not a multiple of the {name} decoder's stride {up}")
+        changes.update(resolution=resolution, dec_broadcast=resolution // up)
+    return replace(cfg, **changes)
+
+
+def _grid(size: int) -> Tensor:
+    """(size*size, 4): (y, x, 1-y, 1-x) of every cell centre-aligned on [0, 1], row-major."""
+    lin = torch.linspace(0.0, 1.0, size)
+    y, x = torch.meshgrid(lin, lin, indexing="ij")
+    g = torch.stack([y, x], dim=-1).reshape(-1, 2)
+    return torch.cat([g, 1.0 - g], dim=-1)
+
+
+class SoftPositionEmbed(nn.Module):
+    """Adds a learned linear map of the 4-d grid to channels-last features (..., N, C)."""
+
+    def __init__(self, channels: int, size: int):
+        super().__init__()
+        self.proj = nn.Linear(4, channels)
+        self.register_buffer("grid", _grid(size), persistent=False)  # (N, 4); rebuilt from the config
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.proj(self.grid).to(x.dtype)
+
+
+class SlotAttention(nn.Module):
+    """Locatello et al. 2020: slots compete for inputs (softmax over slots), then each slot
+    takes the weighted mean of what it won and updates through a GRU and a residual MLP."""
+
+    def __init__(self, cfg: SAViConfig):
+        super().__init__()
+        d, e = cfg.slot_size, cfg.enc_mlp
+        self.iterations = cfg.iterations
+        self.scale = d ** -0.5
+        self.eps = 1e-8
+        self.norm_inputs = nn.LayerNorm(e)
+        self.norm_slots = nn.LayerNorm(d)
+        self.norm_mlp = nn.LayerNorm(d)
+        self.q = nn.Linear(d, d, bias=False)
+        self.k = nn.Linear(e, d, bias=False)
+        self.v = nn.Linear(e, d, bias=False)
+        self.gru = nn.GRUCell(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, cfg.slot_mlp), nn.ReLU(), nn.Linear(cfg.slot_mlp, d))
+
+    def forward(self, inputs: Tensor, slots: Tensor) -> Tensor:
+        # inputs (B, N, E), slots (B, K, D) -> (B, K, D)
+        B, K, D = slots.shape
+        inputs = self.norm_inputs(inputs)
+        k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
+        for _ in range(self.iterations):
+            q = self.q(self.norm_slots(slots))  # (B, K, D)
+            logits = torch.bmm(k, q.transpose(1, 2)) * self.scale  # (B, N, K)
+            # softmax and renormalisation in fp32: bf16 sums over thousands of inputs drift
+            attn = logits.float().softmax(dim=-1) + self.eps  # over slots: slots compete for each input
+            attn = attn / attn.sum(dim=1, keepdim=True)  # over inputs: a weighted mean per slot
+            updates = torch.bmm(attn.transpose(1, 2).to(v.dtype), v)  # (B, K, D)
+            slots = self.gru(updates.reshape(B * K, D), slots.reshape(B * K, D).to(updates.dtype)).reshape(B, K, D)
+            slots = slots + self.mlp(self.norm_mlp(slots))
+        return slots
+
+
+class Encoder(nn.Module):
+    """Frames (B, 3, H, W) -> slot-attention inputs (B, N, E)."""
+
+    def __init__(self, cfg: SAViConfig):
+        super().__init__()
+        layers, c_in = [], 3
+        for i, (c, s) in enumerate(zip(cfg.enc_channels, cfg.enc_strides)):
+            layers.append(nn.Conv2d(c_in, c, cfg.enc_kernel, stride=s, padding=cfg.enc_kernel // 2))
+            if i < len(cfg.enc_channels) - 1:  # ReLU between convs; the MLP below follows the last
+                layers.append(nn.ReLU())
+            c_in = c
+        self.cnn = nn.Sequential(*layers)
+        self.pos = SoftPositionEmbed(c_in, cfg.feature_size)
+        self.norm = nn.LayerNorm(c_in)
+        self.mlp = nn.Sequential(nn.Linear(c_in, cfg.enc_mlp), nn.ReLU(), nn.Linear(cfg.enc_mlp, cfg.enc_mlp))
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = (x - 0.5) * 2.0  # [0, 1] -> [-1, 1]: zero-centred inputs for the first conv
+        # channels-last runs the convs ~25% faster on CPU (oneDNN) and is what cuDNN prefers too
+        x = self.cnn(x.contiguous(memory_format=torch.channels_last))  # (B, C, h, w)
+        x = x.permute(0, 2, 3, 1).flatten(1, 2)  # (B, N, C), row-major like the grid
+        return self.mlp(self.norm(self.pos(x)))  # (B, N, E)
+
+
+class Decoder(nn.Module):
+    """Slots (M, D) -> rgb (M, 3, H, W) and alpha logits (M, 1, H, W), each slot on its own."""
+
+    def __init__(self, cfg: SAViConfig):
+        super().__init__()
+        self.size = cfg.dec_broadcast
+        self.pos = SoftPositionEmbed(cfg.slot_size, cfg.dec_broadcast)
+        layers, c_in, k = [], cfg.slot_size, cfg.dec_kernel
+        for c, s in zip(cfg.dec_channels, cfg.dec_strides):
+            # output_padding s-1 with 'same' padding makes every layer exactly s times larger
+            layers += [nn.ConvTranspose2d(c_in, c, k, stride=s, padding=k // 2, output_padding=s - 1), nn.ReLU()]
+            c_in = c
+        layers.append(nn.Conv2d(c_in, 4, 1))  # per-pixel readout: RGB + alpha logit
+        self.cnn = nn.Sequential(*layers)
+
+    def forward(self, slots: Tensor) -> tuple[Tensor, Tensor]:
+        M, D = slots.shape
+        x = self.pos(slots[:, None, :].expand(M, self.size * self.size, D))  # (M, n, D)
+        x = x.transpose(1, 2).reshape(M, D, self.size, self.size)  # (M, D, s, s)
+        x = self.cnn(x.contiguous(memory_format=torch.channels_last))  # (M, 4, H, W)
+        return x[:, :3], x[:, 3:]
+
+
+class SAVi(nn.Module):
+    def __init__(self, config: SAViConfig):
+        super().__init__()
+        self.config = cfg = config
+        self.encoder = Encoder(cfg)
+        # small init: slots start distinct (they break the symmetry) but near the GRU's range
+        self.init_slots = nn.Parameter(torch.randn(cfg.num_slots, cfg.slot_size) * cfg.slot_size ** -0.5)
+        self.slot_attention = SlotAttention(cfg)
+        layer = nn.TransformerEncoderLayer(cfg.slot_size, cfg.predictor_heads, cfg.predictor_mlp, dropout=0.0,
+                                           batch_first=True, norm_first=True)
+        # pre-norm and no final norm: the residual stream is the slot itself, so an untrained
+        # predictor starts near the identity (the object stays where it was)
+        self.predictor = nn.TransformerEncoder(layer, cfg.predictor_layers, enable_nested_tensor=False)
+        self.decoder = Decoder(cfg)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def _check(self, video: Tensor) -> None:
+        r = self.config.resolution
+        if video.ndim != 5 or tuple(video.shape[2:]) != (3, r, r):
+            raise ValueError(f"expected video (B, T, 3, {r}, {r}), got {tuple(video.shape)}")
+
+    def encode(self, video: Tensor, prev_slots: Tensor | None = None) -> Tensor:
+        """Video (B, T, 3, H, W) in [0, 1] -> slots (B, T, K, D), without decoding.
+
+        prev_slots (B, K, D): the slots of the frame before video[:, 0], to continue an episode
+        past a window; frame 0 then starts from their prediction, not from the learned slots."""
+        self._check(video)
+        B, T = video.shape[:2]
+        inputs = self.encoder(video.flatten(0, 1))  # (B*T, N, E): all frames in one batch
+        inputs = inputs.unflatten(0, (B, T))  # (B, T, N, E)
+        if prev_slots is None:
+            slots = self.init_slots.expand(B, -1, -1)  # (B, K, D)
+        else:
+            slots = self.predictor(prev_slots)
+        out = []
+        for t in range(T):
+            if t > 0:
+                slots = self.predictor(slots)  # slots of t-1 -> initial slots of t
+            slots = self.slot_attention(inputs[:, t], slots)  # (B, K, D)
+            out.append(slots)
+        return torch.stack(out, dim=1)  # (B, T, K, D)
+
+    def decode(self, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Slots (..., K, D) -> recon (..., 3, H, W), rgb (..., K, 3, H, W), masks (..., K, 1, H, W)."""
+        lead, (K, D) = slots.shape[:-2], slots.shape[-2:]
+        rgb, alpha = self.decoder(slots.reshape(-1, D))  # (M, 3, H, W), (M, 1, H, W)
+        rgb = rgb.reshape(*lead, K, *rgb.shape[1:])
+        masks = alpha.reshape(*lead, K, *alpha.shape[1:]).softmax(dim=-4)  # over slots
+        recon = (masks * rgb).sum(dim=-4)  # (..., 3, H, W)
+        return recon, rgb, masks
+
+    def forward(self, video: Tensor, prev_slots: Tensor | None = None) -> dict[str, Tensor]:
+        """Video (B, T, 3, H, W) in [0, 1] -> recon (B, T, 3, H, W), rgb (B, T, K, 3, H, W),
+        masks (B, T, K, 1, H, W) (alphas softmaxed over slots), slots (B, T, K, D)."""
+        slots = self.encode(video, prev_slots)
+        recon, rgb, masks = self.decode(slots)
+        return {"recon": recon, "rgb": rgb, "masks": masks, "slots": slots}
+
+    def loss(self, video: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        out = self(video)
+        return F.mse_loss(out["recon"].float(), video.float()), out
+
+
+def save_checkpoint(path: str | Path, model: SAVi, extra: dict | None = None) -> None:
+    """{"config", "state_dict", **extra} via torch.save, atomically (temp file + os.replace).
+    extra should hold tensors and plain Python values: loading uses weights_only=True."""
+    extra = dict(extra or {})
+    if {"config", "state_dict"} & set(extra):
+        raise ValueError("extra must not override 'config' or 'state_dict'")
+    model = getattr(model, "_orig_mod", model)  # torch.compile wraps the module
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[SAVi, dict]:
+    """-> (model rebuilt from the checkpoint's own config, on map_location, the checkpoint dict)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    model = SAVi(SAViConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    if isinstance(map_location, (str, torch.device)):
+        model = model.to(map_location)
+    return model, ckpt
+
+
+def checkpoint_hash(path: str | Path) -> str:
+    """sha256 of the checkpoint file, first 16 hex digits: names the slots extracted with it."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+if __name__ == "__main__":
+    for name in PRESETS:
+        for k in ((7, 14, 30) if name == "light" else (PRESETS[name].num_slots,)):
+            m = SAVi(preset(name, num_slots=k))
+            enc = sum(p.numel() for p in m.encoder.parameters())
+            dec = sum(p.numel() for p in m.decoder.parameters())
+            print(f"{name:6s} K={k:2d} {m.config.resolution} px: {m.num_parameters():>9,} parameters "
+                  f"(encoder {enc:,}, decoder {dec:,})")

@@ -1,0 +1,179 @@
+"""`bevkit slots train`: SAVi on the SAVi input images of the training split.
+
+Adam with linear warm-up then cosine decay, gradient-norm clipping, 2-frame clips (0.5 s
+apart, as in the paper). Checkpoints carry their config; `last.pt` makes training resumable;
+the held-out evaluation (FG-ARI, mIoU on the test split) runs at the end.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit.progress import progress_bar
+from bevkit.slots.data import FrameBank
+from bevkit.stages import prepare_stage
+from bevkit.stores.io import atomic_write_json
+
+EVAL_BATCH = 32
+
+
+@dataclass(frozen=True)
+class SlotTrainConfig:
+    preset: str = "cpu"
+    num_slots: int | None = None  # None: the preset's
+    resolution: int | None = None  # [px] None: the preset's
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 4e-4
+    warmup: int = 200  # steps
+    grad_clip: float = 0.05  # paper
+    clip_length: int = 2  # frames per clip
+    seed: int = 0
+    bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
+    eval_clips: int = 256
+
+    def __post_init__(self) -> None:
+        from bevkit.slots.model import PRESETS
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown SAVi config {self.preset!r}: use one of {', '.join(PRESETS)}")
+        for name in ("steps", "batch_size", "clip_length", "eval_clips"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.lr <= 0 or self.grad_clip <= 0 or self.warmup < 0:
+            raise ValueError("lr and grad_clip must be > 0, warmup >= 0")
+
+    def model_config(self):
+        from bevkit.slots.model import preset
+        return preset(self.preset, num_slots=self.num_slots, resolution=self.resolution)
+
+    def params(self) -> dict:
+        return asdict(self)
+
+
+def run_dir(root: Path, name: str) -> Path:
+    return Path(root) / "savi" / name
+
+
+def stage_name(name: str) -> str:
+    return f"slots-train:{name}"
+
+
+def lr_at(step: int, cfg: SlotTrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def _device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _autocast(device: torch.device, bf16: bool):
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16)
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+
+
+def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str = "bev", force: bool = False,
+          progress: bool = True, log=print) -> dict:
+    """Train (or resume) SAVi; returns the final evaluation."""
+    from bevkit.slots.model import SAVi, load_checkpoint, save_checkpoint
+
+    root = Path(root)
+    out = run_dir(root, name)
+    model_cfg = cfg.model_config()
+    params = {**cfg.params(), "bev": bev_name, "model": model_cfg.to_dict()}
+    manifest = prepare_stage(root, stage_name(name), params, force,
+                             lambda: __import__("shutil").rmtree(out, ignore_errors=True))
+    out.mkdir(parents=True, exist_ok=True)
+    device = _device()
+    torch.manual_seed(cfg.seed)
+    bank = FrameBank(root, "train", model_cfg.resolution, bev_name)
+    model = SAVi(model_cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng(cfg.seed)
+    step = 0
+    last = out / "last.pt"
+    if last.exists():  # resume exactly where the last checkpoint left off
+        model, ck = load_checkpoint(last, map_location=device)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        opt.load_state_dict(ck["optimizer"])
+        step = int(ck["step"])
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+    log(f"SAVi {cfg.preset}: {model.num_parameters():,} parameters, {model_cfg.num_slots} slots, "
+        f"{model_cfg.resolution} px; {len(bank)} training frames; device {device}")
+    bar = progress_bar(total=cfg.steps, initial=step, desc="slots train", unit="step", enabled=progress)
+    logf = open(out / "log.jsonl", "a")
+    t0, every = time.perf_counter(), max(cfg.steps // 20, 50)
+    try:
+        model.train()
+        while step < cfg.steps:
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            video = bank.sample(rng, cfg.batch_size, cfg.clip_length).to(device, non_blocking=True)
+            with _autocast(device, cfg.bf16):
+                loss, _ = model.loss(video)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.5f}")
+            if step % 10 == 0:
+                logf.write(json.dumps({"step": step, "loss": loss.item(), "grad_norm": float(gnorm),
+                                       "lr": lr_at(step, cfg), "time": time.perf_counter() - t0}) + "\n")
+            if step % every == 0 or step == cfg.steps:
+                logf.flush()
+                save_checkpoint(last, model, {"optimizer": opt.state_dict(), "step": step,
+                                              "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                                              "train": cfg.params()})
+    finally:
+        bar.close()
+        logf.close()
+    save_checkpoint(out / "checkpoint.pt", model, {"step": step, "train": cfg.params(), "bev": bev_name})
+    result = evaluate(root, out / "checkpoint.pt", bev_name=bev_name, clips=cfg.eval_clips)
+    result["train_seconds_this_run"] = time.perf_counter() - t0
+    atomic_write_json(out / "eval.json", result)
+    manifest.complete(stage_name(name), counts={"steps": step, "parameters": model.num_parameters(),
+                                                "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"]})
+    return result
+
+
+@torch.inference_mode()
+def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = "bev", clips: int = 256) -> dict:
+    """FG-ARI and mIoU of the reconstructions' masks (argmax over slots) against the
+    instance ids, over both frames of `clips` evenly spread 2-frame clips of `split`."""
+    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+    from bevkit.slots.model import load_checkpoint
+
+    device = _device()
+    model, _ = load_checkpoint(checkpoint, map_location=device)
+    model.eval()
+    try:
+        bank = FrameBank(root, split, model.config.resolution, bev_name, with_instances=True)
+    except Exception:
+        if split != "test":
+            raise
+        split = "val"  # tiny datasets may have no test routes
+        bank = FrameBank(root, split, model.config.resolution, bev_name, with_instances=True)
+    starts = bank.clip_starts[np.unique(np.linspace(0, len(bank.clip_starts) - 1, clips).round().astype(int))]
+    aris, mious = [], []
+    for i in range(0, len(starts), EVAL_BATCH):
+        s = starts[i:i + EVAL_BATCH]
+        out = model(bank.clips(s).to(device))
+        pred = masks_to_ids(out["masks"].float().cpu())  # (B, T, h, w)
+        gt = bank.instances[s[:, None] + np.arange(2)[None, :]]
+        aris.append(fg_ari_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
+        mious.append(miou_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
+    return {"split": split, "clips": int(len(starts)), "frames": int(2 * len(starts)),
+            "fg_ari": summarise(np.concatenate(aris)), "miou": summarise(np.concatenate(mious)),
+            "parameters": model.num_parameters(), "config": model.config.to_dict()}

@@ -1,0 +1,141 @@
+"""`bevkit run`: quickstart-sized pipelines run twice (the second run skips everything),
+a touched parameter reruns that stage and the later ones only, up-front validation."""
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from bevkit import pipeline
+from bevkit.cli import main
+
+COLLECT = """
+[collect]
+towns = ["grid"]
+routes = 2
+route_length = 150.0
+"""
+REST = """
+[rasterize]
+enlarge = true
+seed = {seed}
+
+[tokenize]
+split = "50/50/0"
+speed_bins = 6
+waypoint_bins = 8
+target_bins = 6
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "p.toml") -> Path:
+    path = tmp_path / name
+    path.write_text('name = "test"\ndataset = "ds"\n' + text)
+    return path
+
+
+def statuses(out: str) -> dict[str, str]:
+    """stage -> status, from the final table."""
+    lines = out.splitlines()
+    i = max(k for k, line in enumerate(lines) if line.startswith("stage ") and "status" in line)
+    return {line.split()[0]: line.split()[1] for line in lines[i + 2:] if line.strip()}
+
+
+def manifest(root: Path) -> dict:
+    return json.loads((root / "manifest.json").read_text())["stages"]
+
+
+def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_later_ones(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the dataset is relative to the current directory
+    toml = write(tmp_path, COLLECT + REST.format(seed=0))
+    assert main(["run", str(toml), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert statuses(out) == {"collect": "done", "rasterize": "done", "tokenize": "done"}
+    assert "expert mean DS" in out and "KiB/frame" in out and "bins speed 6 / waypoints 8 / target 6" in out
+    first = manifest(tmp_path / "ds")
+    assert set(first) == {"collect", "rasterize:bev", "tokenize"}
+    assert all(st["status"] == "complete" for st in first.values())
+
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "skipped", "tokenize": "skipped"}
+    assert manifest(tmp_path / "ds") == first  # nothing touched
+
+    toml = write(tmp_path, COLLECT + REST.format(seed=7))  # one rasterize parameter
+    assert main(["run", str(toml), "--dry-run"]) == 0
+    plan = capsys.readouterr().out
+    assert "rasterize  redo" in plan and "parameters changed (seed)" in plan and "tokenize   redo" in plan
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done"}
+    third = manifest(tmp_path / "ds")
+    assert third["collect"] == first["collect"]  # collect was not rerun
+    assert third["rasterize:bev"]["params"]["seed"] == 7
+    assert third["tokenize"]["finished"] >= first["tokenize"]["finished"]
+
+    assert main(["run", str(toml), "--quiet"]) == 0  # and settles again
+    assert set(statuses(capsys.readouterr().out).values()) == {"skipped"}
+
+    # --force redoes the stage and those after it; --to stops early
+    assert main(["run", str(toml), "--quiet", "--force", "tokenize", "--from", "tokenize"]) == 0
+    assert statuses(capsys.readouterr().out) == {"tokenize": "done"}
+    assert main(["run", str(toml), "--dry-run", "--force", "collect", "--to", "rasterize"]) == 0
+    plan = capsys.readouterr().out
+    assert "collect    redo" in plan and "rasterize  redo" in plan and "tokenize" not in plan.split("why")[1]
+
+
+@pytest.mark.parametrize("text, args, message", [
+    (COLLECT + "[slots]\nsteps = 3\n", [], "stage 'slots' is not available yet"),
+    (COLLECT + "[rasterise]\n", [], "unknown stage [rasterise]"),
+    (COLLECT + "rutes = 3\n", [], "[collect] rutes: unknown key"),
+    (COLLECT.replace("routes = 2", 'routes = "two"'), [], "[collect] routes: expected an integer, got a string"),
+    (COLLECT.replace("routes = 2", "routes = 0"), [], "[collect] routes: must be a positive count, got 0"),
+    (COLLECT.replace('["grid"]', '["atlantis"]'), [], "[collect] towns: unknown town 'atlantis'"),
+    (COLLECT + REST.format(seed=0).replace("enlarge = true", 'enlarge = "yes"'), [],
+     "[rasterize] enlarge: expected true or false"),
+    (COLLECT + REST.format(seed=0).replace('"50/50/0"', '"1/2"'), [], "[tokenize] split:"),
+    ("[tokenize]\n" + COLLECT, [], "[collect] comes after [tokenize]"),
+    ("[rasterize]\n", [], "[rasterize] needs [collect]"),
+    ("wokers = 2\n" + COLLECT, [], "unknown key 'wokers'"),
+    (COLLECT + "[collect\n", [], "not valid TOML"),
+    (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
+    (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
+    (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
+])
+def test_validation_errors_exit_2_with_one_line_and_write_nothing(tmp_path, monkeypatch, capsys, text, args, message):
+    monkeypatch.chdir(tmp_path)
+    toml = write(tmp_path, text)
+    assert main(["run", str(toml), "--quiet", *args]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1, err
+    assert message in err and (args or str(toml) in err), err  # file errors name the file
+    assert not (tmp_path / "ds").exists()
+
+
+def test_dry_run_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(write(tmp_path, COLLECT + REST.format(seed=0))), "--dry-run"]) == 0
+    assert "collect    run" in capsys.readouterr().out
+    assert not (tmp_path / "ds").exists()
+
+
+def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(small_dataset, tmp_path, monkeypatch,
+                                                                            capsys):
+    """Also: a dataset collected outside a pipeline, with the same parameters, is adopted."""
+    root = tmp_path / "ds"
+    shutil.copytree(small_dataset[0], root)
+    monkeypatch.chdir(tmp_path)
+    toml = write(tmp_path, COLLECT + REST.format(seed=0))
+
+    def boom(root, cfg, ctx):
+        raise RuntimeError("disk on fire")
+
+    real = pipeline.STAGES["rasterize"]
+    monkeypatch.setitem(pipeline.STAGES, "rasterize", dataclasses.replace(real, run=boom))
+    assert main(["run", str(toml), "--quiet"]) == 1
+    out, err = capsys.readouterr()
+    assert statuses(out) == {"collect": "skipped", "rasterize": "failed"}  # tokenize never started
+    assert "RuntimeError: disk on fire" in out and "stage rasterize failed" in err
+
+    monkeypatch.setitem(pipeline.STAGES, "rasterize", real)
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done"}
