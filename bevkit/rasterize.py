@@ -4,14 +4,13 @@ from __future__ import annotations
 import json
 import shutil
 import time
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 
 from bevkit.raster.bev import MapRaster
-from bevkit.raster.render import EpisodeRasterizer, RasterConfig, map_from_tables
+from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed, map_from_tables
 from bevkit.raster.store import write_episode
 from bevkit.stages import prepare_stage, run_tasks
 from bevkit.stores import layout
@@ -52,7 +51,7 @@ def rasterize_episode(task: RasterTask) -> dict:
     tables = [read_parquet(ep_dir / f"{n}.parquet", n) for n in ("frames", "actors", "lights", "route")]
     rasterizer = EpisodeRasterizer(task.config, _map_raster(root, task.town, task.config))
     t0 = time.perf_counter()
-    raster = rasterizer.run(*tables, episode_seed=task.config.seed + zlib.crc32(task.episode.encode()))
+    raster = rasterizer.run(*tables, episode_seed=colour_seed(task.config, task.episode))
     seconds = time.perf_counter() - t0
     nbytes = write_episode(bev_path(root, task.output, task.episode), raster, task.config.params())
     return dict(frames=len(raster.bev), bytes=nbytes, seconds=seconds)

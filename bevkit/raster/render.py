@@ -1,6 +1,7 @@
 """One collected episode -> BEV, SAVi image and instance masks, frame by frame."""
 from __future__ import annotations
 
+import zlib
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -32,6 +33,12 @@ class RasterConfig:
         d["bev"] = self.bev.to_dict()
         return d
 
+    @classmethod
+    def from_params(cls, params: dict) -> "RasterConfig":
+        """The inverse of `params()` (as a BEV store records it; other keys are ignored)."""
+        keys = {"enlarge", "enlarge_method", "min_area", "seed"}
+        return cls(bev=BEVConfig(**params["bev"]), **{k: v for k, v in params.items() if k in keys})
+
 
 @dataclass
 class EpisodeRaster:
@@ -47,6 +54,69 @@ def map_from_tables(town: str, lanes: pa.Table) -> MapGeometry:
         for i, e, j, w, xs, ys in zip(d["lane_id"], d["edge"], d["in_junction"], d["width"], d["xs"], d["ys"])])
 
 
+def colour_seed(cfg: RasterConfig, episode: str) -> int:
+    """The colour tracker's seed of one episode: the rasteriser's seed plus a stable hash of the
+    episode id, so recorded and live rasterisation of the same episode pick the same colours."""
+    return cfg.seed + zlib.crc32(episode.encode())
+
+
+def route_window(route_xy: np.ndarray, route_s: np.ndarray, progress: float, reach: float) -> np.ndarray:
+    """The part of the route polyline (N, 2) that can show in a BEV whose farthest corner is
+    `reach` [m] from an ego at arc length `progress` [m], one point beyond each end."""
+    lo = int(np.searchsorted(route_s, progress - reach))
+    hi = int(np.searchsorted(route_s, progress + reach))
+    return route_xy[max(lo - 1, 0):hi + 1]
+
+
+def vehicle_instances(cfg: RasterConfig, occupancy: np.ndarray, obj: FrameObjects) -> tuple[np.ndarray, int]:
+    """Instance labels (H, W) and their count for one frame: connected components of the
+    vehicle occupancy (grown when enlarging), or the privileged clamped boxes."""
+    if cfg.enlarge and cfg.enlarge_method == "boxes":
+        vehicles = obj.boxes[~obj.is_pedestrian]
+        labels = box_instances(vehicles, world_to_pixel_matrix(cfg.bev, *obj.ego), cfg.bev.size)
+        present = np.unique(labels)  # renumber to the boxes actually in view
+        present = present[present > 0]
+        lut = np.zeros(len(vehicles) + 1, np.uint16)
+        lut[present] = np.arange(1, len(present) + 1)
+        return lut[labels], len(present)
+    k, labels = components(occupancy)
+    if cfg.enlarge and k:
+        labels = enlarge_components(labels, k, cfg.min_area)
+    return labels, k
+
+
+class FrameRasterizer:
+    """One frame at a time, with the colour memory carried from frame to frame: the single
+    per-frame path shared by the recorded (`EpisodeRasterizer`) and live (agent) rasterisers,
+    so that what the agent sees in closed loop is exactly what the training data holds."""
+
+    def __init__(self, cfg: RasterConfig, map_raster: MapRaster, seed: int):
+        self.cfg, self.map_raster = cfg, map_raster
+        self.tracker = ColourTracker(seed=seed)
+        self._lut = np.zeros(256, np.uint8)
+
+    def render(self, obj: FrameObjects, bev: np.ndarray | None = None, savi: np.ndarray | None = None,
+               inst: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw one frame into zeroed `bev` (8, H, W), `savi` and `inst` (H, W) uint8 (allocated
+        when None) and return them."""
+        n = self.cfg.bev.size
+        bev = np.zeros((8, n, n), np.uint8) if bev is None else bev
+        savi = np.zeros((n, n), np.uint8) if savi is None else savi
+        inst = np.zeros((n, n), np.uint8) if inst is None else inst
+        render_bev(self.cfg.bev, self.map_raster, obj, out=bev)
+        labels, k = vehicle_instances(self.cfg, bev[VEHICLES], obj)
+        if k == 0:
+            self.tracker.assign(labels, 0)
+            return bev, savi, inst
+        labels8 = labels.astype(np.uint8) if k < 256 else np.minimum(labels, 255).astype(np.uint8)
+        colours = self.tracker.assign(labels8, min(k, 255))
+        self._lut[:] = 0
+        self._lut[:len(colours)] = colours
+        cv2.LUT(labels8, self._lut, dst=savi)
+        inst[:] = labels8
+        return bev, savi, inst
+
+
 class EpisodeRasterizer:
     """Stateful across the frames of one episode (colour memory), reusable across episodes
     of a town (the static map raster)."""
@@ -59,7 +129,7 @@ class EpisodeRasterizer:
         cfg, n = self.cfg, self.cfg.bev.size
         count = frames.num_rows
         pose = np.column_stack([np.asarray(frames[c]) for c in ("ego_x", "ego_y", "ego_yaw")]).tolist()
-        progress = np.asarray(frames["progress"])
+        progress = np.asarray(frames["progress"]).tolist()
         bev = np.zeros((count, 8, n, n), np.uint8)
         savi = np.zeros((count, n, n), np.uint8)
         inst = np.zeros((count, n, n), np.uint8)
@@ -68,41 +138,14 @@ class EpisodeRasterizer:
         l_rows = list(zip(*(lights[c].to_pylist() for c in ("x1", "y1", "x2", "y2", "state")))) if lights.num_rows else []
         r_xy = np.column_stack([np.asarray(route["x"]), np.asarray(route["y"])])
         r_s = np.asarray(route["s"])
-        r_lo = np.searchsorted(r_s, progress - cfg.bev.reach)
-        r_hi = np.searchsorted(r_s, progress + cfg.bev.reach)
-        tracker = ColourTracker(seed=episode_seed)
-        lut = np.zeros(256, np.uint8)
+        frame = FrameRasterizer(cfg, self.map_raster, episode_seed)
         for i in range(count):
             lo, hi = a_bounds[i], a_bounds[i + 1]
             obj = FrameObjects(ego=tuple(pose[i]), boxes=boxes_all[lo:hi], is_pedestrian=ped_all[lo:hi],
-                               route=r_xy[max(r_lo[i] - 1, 0):r_hi[i] + 1],
+                               route=route_window(r_xy, r_s, progress[i], cfg.bev.reach),
                                stop_lines=l_rows[l_bounds[i]:l_bounds[i + 1]])
-            render_bev(cfg.bev, self.map_raster, obj, out=bev[i])
-            labels, k = self._instances(bev[i, VEHICLES], obj)
-            if k == 0:
-                tracker.assign(labels, 0)
-                continue
-            labels8 = labels.astype(np.uint8) if k < 256 else np.minimum(labels, 255).astype(np.uint8)
-            colours = tracker.assign(labels8, min(k, 255))
-            lut[:len(colours)] = colours
-            cv2.LUT(labels8, lut, dst=savi[i])
-            inst[i] = labels8
+            frame.render(obj, bev[i], savi[i], inst[i])
         return EpisodeRaster(bev=bev, savi=savi, instances=inst)
-
-    def _instances(self, occupancy: np.ndarray, obj: FrameObjects) -> tuple[np.ndarray, int]:
-        cfg = self.cfg
-        if cfg.enlarge and cfg.enlarge_method == "boxes":
-            vehicles = obj.boxes[~obj.is_pedestrian]
-            labels = box_instances(vehicles, world_to_pixel_matrix(cfg.bev, *obj.ego), cfg.bev.size)
-            present = np.unique(labels)  # renumber to the boxes actually in view
-            present = present[present > 0]
-            lut = np.zeros(len(vehicles) + 1, np.uint16)
-            lut[present] = np.arange(1, len(present) + 1)
-            return lut[labels], len(present)
-        k, labels = components(occupancy)
-        if cfg.enlarge and k:
-            labels = enlarge_components(labels, k, cfg.min_area)
-        return labels, k
 
 
 def _by_frame(actors: pa.Table, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
