@@ -58,6 +58,29 @@ class SampleConfig:
             raise ValueError("forecast must be >= 0 and max_objects >= 1")
 
 
+def frame_inputs(c: dict[str, np.ndarray], tokenizers: TokenizerSet, normalise: bool = True) -> dict[str, np.ndarray]:
+    """Per-frame model inputs from frame columns (N rows): the dataset and the closed-loop
+    agent (bevkit.agent.inputs) both call this, so training and driving see the same values."""
+    speed = np.asarray(c["ego_speed"])
+    target_xy = np.column_stack([c["target_x"], c["target_y"]]).astype(np.float32)
+    route = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32)
+    if normalise:
+        st = tokenizers.normalisation["route"]
+        route = (route - np.float32(st["mean"])) / np.float32(st["std"])
+    return {"speed_value": speed.astype(np.float32), "speed": tokenizers["speed"].encode(speed),
+            "light": tokenizers["light"].encode(np.asarray(c["light_hazard"]).astype(np.float64)),
+            "target_point_xy": target_xy, "target_point": tokenizers["target_point"].encode(target_xy),
+            "route": route.reshape(-1, 2, 6)}
+
+
+def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerSet, normalise: bool = True) -> np.ndarray:
+    """Object vectors (N, M, 6) -> normalised with the training split's statistics, zero where absent."""
+    st = tokenizers.normalisation.get("attributes")
+    if normalise and st:
+        return np.where(mask[..., None], (v - np.float32(st["mean"])) / np.float32(st["std"]), 0).astype(np.float32)
+    return v
+
+
 class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
                  tokenizers: TokenizerSet | None = None):
@@ -91,19 +114,12 @@ class CarFormerDataset:
         f = pa.concat_tables(tables) if tables else pa.table({c: pa.array([], pa.float64()) for c in cols})
         c = {k: np.asarray(f[k]) for k in cols}
         tk = self.tokenizers
-        self.speed_value = c["ego_speed"].astype(np.float32)
-        self.speed = tk["speed"].encode(c["ego_speed"])
-        self.light = tk["light"].encode(c["light_hazard"].astype(np.float64))
-        self.target_xy = np.column_stack([c["target_x"], c["target_y"]]).astype(np.float32)
-        self.target = tk["target_point"].encode(self.target_xy)
+        inputs = frame_inputs(c, tk, cfg.normalise)
+        self.speed_value, self.speed, self.light = inputs["speed_value"], inputs["speed"], inputs["light"]
+        self.target_xy, self.target, self.route = inputs["target_point_xy"], inputs["target_point"], inputs["route"]
         self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
                                   axis=1).astype(np.float32)  # (N, W, 2)
         self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
-        route = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32)
-        if cfg.normalise:
-            st = self.tokenizers.normalisation["route"]
-            route = (route - np.float32(st["mean"])) / np.float32(st["std"])
-        self.route = route.reshape(-1, 2, 6)
         self.scene, self.scene_mask = self._load_scene()
         # valid sample ends: a full context before, the future scene and all W waypoints after
         valid = []
@@ -125,10 +141,7 @@ class CarFormerDataset:
                 masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
             v = np.concatenate(vecs) if vecs else np.zeros((0, cfg.max_objects, 6), np.float32)
             m = np.concatenate(masks) if masks else np.zeros((0, cfg.max_objects), bool)
-            st = self.tokenizers.normalisation.get("attributes")
-            if cfg.normalise and st:
-                v = np.where(m[..., None], (v - np.float32(st["mean"])) / np.float32(st["std"]), 0).astype(np.float32)
-            return v, m
+            return normalise_attributes(v, m, self.tokenizers, cfg.normalise), m
         if cfg.representation == "slots":
             from bevkit.slots.store import SlotStore
             store = SlotStore(self.root, cfg.slots_name)
