@@ -1,0 +1,62 @@
+"""`bevkit vqvae train`: the scene-level representation (BEV -> 12 x 12 VQ-VAE codes)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+def _errors():
+    from bevkit.stores.manifest import StageConflict
+    from bevkit.stores.schema import SchemaError
+    return (ValueError, StageConflict, SchemaError, FileNotFoundError)
+
+
+@cli.group()
+def vqvae() -> None:
+    """VQ-VAE over the 8-channel BEV: CarFormer's scene-level representation (12 x 12 codes)."""
+
+
+@vqvae.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--config", "preset_name", default="cpu", show_default=True,
+              help="Model size: cpu (small, trains on a CPU) or paper (wider, for a GPU).")
+@click.option("--codebook-size", type=click.IntRange(min=2), help="Codes in the codebook (default: the config's).")
+@click.option("--steps", type=click.IntRange(min=1), default=2000, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default="default", show_default=True, help="Run name: DATASET/vqvae/NAME.")
+@click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps: int, batch_size: int, lr: float,
+              seed: int, name: str, bev_name: str, force: bool, quiet: bool) -> None:
+    """Train the VQ-VAE on DATASET's BEV frames (training split; needs `bevkit rasterize` and
+    `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
+    checkpoint. Writes DATASET/vqvae/NAME/{checkpoint.pt, last.pt, log.jsonl, eval.json} and
+    ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
+    from bevkit.vqvae import preset, run_dir, train_vqvae
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    if not (dataset / bev_name).is_dir():
+        raise UserError(f"{dataset / bev_name}: no BEV store (run `bevkit rasterize {dataset}` first)")
+    try:
+        cfg = preset(preset_name, codebook_size=codebook_size)
+        result = train_vqvae(dataset, cfg, steps=steps, batch_size=batch_size, lr=lr, name=name, force=force,
+                             progress=not quiet, seed=seed, bev_name=bev_name, log=click.echo)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    print_eval(result)
+    click.echo(f"checkpoint: {run_dir(dataset, name) / 'checkpoint.pt'}")
+
+
+def print_eval(r: dict) -> None:
+    ious = ", ".join(f"{k} {'-' if v is None else f'{v:.3f}'}" for k, v in r["iou"].items())
+    miou = "-" if r["miou"] is None else f"{r['miou']:.3f}"
+    click.echo(f"{r['split']} split, {r['frames']} frames: mIoU {miou} ({ious})")
+    click.echo(f"codebook: perplexity {r['perplexity']:.1f}, {r['codes_used']}/{r['codebook_size']} codes used; "
+               f"{r['parameters']:,} parameters")
