@@ -5,6 +5,7 @@ Backend-agnostic: the same loop serves SUMO and highway-env.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -152,28 +153,58 @@ def route_table(route: Route) -> pa.Table:
                      "left": route.left, "right": route.right, "in_junction": route.in_junction})
 
 
+class Driver(Protocol):
+    """A closed-loop driver plugged into `run_episode` (the evaluation agent, bevkit.agent).
+
+    `frame` sees every recorded frame (`fps`, the policy rate) with its observation;
+    `control` is asked after every simulation step for the next step's control."""
+
+    expert: bool  # True: the backend's own expert drives (`control` returns None)
+
+    def begin(self, backend: Backend, route: Route) -> None: ...
+
+    def frame(self, state: SimState, obs: Observation, progress: float) -> None: ...
+
+    def control(self, state: SimState) -> Control | None: ...
+
+
 def run_episode(backend: Backend, spec: RouteSpec, seed: int, fps: float = 2.0,
-                metrics: MetricsConfig | None = None, sabotage: bool = False) -> EpisodeData:
+                metrics: MetricsConfig | None = None, sabotage: bool = False,
+                driver: Driver | None = None) -> EpisodeData:
     """Run the expert on `spec` with traffic `seed` until the route ends, fails or times out.
 
     `sabotage` makes the ego stand still under external control (full brake) instead:
-    a deliberately bad attempt, used to exercise seed-repeat filtering.
+    a deliberately bad attempt, used to exercise seed-repeat filtering. `driver` drives the
+    ego instead of the expert (closed-loop evaluation): the same loop, scorer and recorder.
     """
-    route = backend.start(spec, seed, expert=not sabotage)
+    if sabotage and driver is not None:
+        raise ValueError("sabotage and driver exclude each other")
+    external = sabotage or (driver is not None and not driver.expert)
+    route = backend.start(spec, seed, expert=not external)
     scorer = DrivingScorer(route, metrics or MetricsConfig())
     every = max(int(round(1.0 / (fps * backend.dt))), 1)
     rec = Recorder(route, backend.dt)
     prev: SimState | None = None
     brake = Control(steer=0.0, throttle=0.0, brake=1.0)
+    if driver is not None:
+        driver.begin(backend, route)
+    # An external driver has seen no state before the first step: the ego, inserted at rest,
+    # holds still for that one step.
+    control = brake if external else None
     step = 0
     try:
         while True:
-            state = backend.step(brake if sabotage else None)
+            state = backend.step(control)
             if state is None:  # the simulator removed the ego (arrived, or teleported away)
                 break
             scorer.update(state)
             if step % every == 0:
-                rec.record(state, prev, backend.observe(), scorer.progress)
+                obs = backend.observe()
+                rec.record(state, prev, obs, scorer.progress)
+                if driver is not None:
+                    driver.frame(state, obs, scorer.progress)
+            if driver is not None:
+                control = driver.control(state)
             prev = state
             step += 1
             if scorer.done:

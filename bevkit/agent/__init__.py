@@ -1,0 +1,1 @@
+"""The closed-loop agent: live rasterisation, model inputs, policies and the control loop."""

@@ -1,0 +1,126 @@
+"""Driving policies behind one small interface, chosen by name.
+
+A policy sees one `AgentFrame` per policy step (2 Hz) and answers ego-frame waypoints
+(W, 2) [m], 0.5 s apart; the control loop (bevkit.agent.loop) turns them into controls.
+An `expert` policy instead lets the backend's own expert drive (the same harness, scorer and
+recorder), which is how the expert is benchmarked beside the learned policies.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Callable, ClassVar
+
+import numpy as np
+
+from bevkit.backends.base import Backend, Observation
+from bevkit.records import Route, SimState, to_ego_frame
+
+N_WAYPOINTS = 4
+WAYPOINT_DT = 0.5  # [s] between predicted waypoints
+
+
+@dataclass
+class EpisodeInfo:
+    episode: str  # unique id of this rollout (route id and run), seeds the raster colours
+    town: str
+    route: Route
+    backend: Backend
+    sim_dt: float  # [s] simulation step
+
+
+@dataclass
+class AgentFrame:
+    """What a policy sees at one policy step."""
+
+    index: int  # policy step within the episode, from 0
+    state: SimState
+    obs: Observation
+    progress: float  # [m] along the route, as the scorer measures it
+    route: Route
+    sim_dt: float  # [s]
+
+
+class DrivingPolicy(ABC):
+    name: ClassVar[str] = ""
+    expert: ClassVar[bool] = False  # True: the backend's expert drives; `act` is never called
+
+    def reset(self, episode: EpisodeInfo) -> None:
+        """A new episode begins (clear any memory)."""
+
+    @abstractmethod
+    def act(self, frame: AgentFrame) -> np.ndarray:
+        """-> waypoints (W, 2) [m] in the ego frame at this step, WAYPOINT_DT apart."""
+
+    def describe(self) -> dict:
+        """What identifies this policy in a result file."""
+        return {"policy": self.name}
+
+
+class ExpertPolicy(DrivingPolicy):
+    """SUMO's car-following / highway-env's IDM expert, as collected."""
+
+    name = "expert"
+    expert = True
+
+    def act(self, frame: AgentFrame) -> np.ndarray:
+        raise RuntimeError("the expert drives inside the simulator; it predicts no waypoints")
+
+
+class ConstantVelocityPolicy(DrivingPolicy):
+    """Keeps its current speed along the route, blind to traffic and lights: the floor any
+    learned policy must clear.
+
+    The ego starts at rest, where a pure constant-velocity extrapolation would never move, so
+    the speed used is at least `min_speed` [m/s]."""
+
+    name = "constant-velocity"
+
+    def __init__(self, min_speed: float = 5.0, along_route: bool = True):
+        if min_speed < 0:
+            raise ValueError(f"min_speed must be >= 0, got {min_speed}")
+        self.min_speed, self.along_route = float(min_speed), along_route
+
+    def act(self, frame: AgentFrame) -> np.ndarray:
+        e = frame.state.ego
+        ahead = max(e.speed, self.min_speed) * WAYPOINT_DT * np.arange(1, N_WAYPOINTS + 1)  # [m]
+        if not self.along_route:
+            return np.stack([ahead, np.zeros(N_WAYPOINTS)], axis=-1)
+        # along the route from the ego's place on it; clamped at the route end (-> brake)
+        world = frame.route.point_at(frame.progress + ahead)
+        return to_ego_frame(world, e.x, e.y, e.yaw)
+
+    def describe(self) -> dict:
+        return {"policy": self.name, "min_speed": self.min_speed, "along_route": self.along_route}
+
+
+def _carformer(**options) -> DrivingPolicy:
+    from bevkit.agent.carformer import CarFormerPolicy  # torch is only imported when used
+
+    return CarFormerPolicy(**options)
+
+
+POLICIES: dict[str, Callable[..., DrivingPolicy]] = {
+    "expert": ExpertPolicy,
+    "constant-velocity": ConstantVelocityPolicy,
+    "carformer": _carformer,
+}
+NEEDS_CHECKPOINT = {"carformer"}
+
+
+def make_policy(name: str, **options) -> DrivingPolicy:
+    """A policy by its registry name; ValueError naming the known ones otherwise."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}: use one of {', '.join(POLICIES)}")
+    return POLICIES[name](**options)
+
+
+def register_policy(name: str, factory: Callable[..., DrivingPolicy], needs_checkpoint: bool = False) -> None:
+    """Add a policy (e.g. a new baseline) to the registry."""
+    POLICIES[name] = factory
+    if needs_checkpoint:
+        NEEDS_CHECKPOINT.add(name)
+
+
+__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "ExpertPolicy", "ConstantVelocityPolicy", "POLICIES",
+           "make_policy", "register_policy"]

@@ -1,0 +1,93 @@
+"""The frozen SAVi in closed loop: each policy step's SAVi image -> slots (K, D), encoded
+with the same 2-frame context as `bevkit slots extract` (the clip (t-1, t), the first frame
+paired with itself), through extraction's own `encode_windows` and `FrameBank.rgb`."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bevkit.stores.manifest import Manifest
+from bevkit.stores.schema import SchemaError
+
+
+class _ClipBank:
+    """The two frames of the current clip in `FrameBank`'s layout, so that the palette ->
+    RGB conversion is FrameBank's very own (`rgb` below is borrowed, not rewritten)."""
+
+    def __init__(self, palette) -> None:
+        self.palette = palette  # (15, 3) float32 torch tensor in [0, 1]
+        self.images: np.ndarray | None = None  # (2, h, w) uint8 palette indices
+
+    def rgb(self, idx: np.ndarray):
+        from bevkit.slots.data import FrameBank
+
+        return FrameBank.rgb(self, idx)  # type: ignore[arg-type]  # duck-typed: images + palette
+
+
+class LiveSlotEncoder:
+    """Carries the previous frame's image from one policy step to the next."""
+
+    def __init__(self, model, palette: np.ndarray, bev_size: int, bf16: bool = False):
+        import torch
+
+        self.model = model.eval()
+        res = model.config.resolution
+        if bev_size % res:
+            raise SchemaError(f"SAVi resolution {res} does not divide the BEV size {bev_size}")
+        self.stride = bev_size // res
+        self.bf16 = bf16
+        self._bank = _ClipBank(torch.from_numpy(np.asarray(palette, np.uint8).astype(np.float32) / 255.0))
+        self._prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def encode(self, savi: np.ndarray) -> np.ndarray:
+        """SAVi image (H, W) uint8 palette indices -> slots (K, D) float16 (the store's dtype)."""
+        from bevkit.slots.extract import encode_windows
+
+        s = self.stride
+        img = np.ascontiguousarray(savi[s // 2::s, s // 2::s])  # nearest-neighbour, as FrameBank
+        prev = img if self._prev is None else self._prev
+        self._bank.images = np.stack([prev, img])
+        slots = encode_windows(self.model, self._bank, np.array([0]), np.array([1]), batch=1, bf16=self.bf16)
+        self._prev = img
+        return slots[0].astype(np.float16)
+
+
+def find_savi_checkpoint(root: Path, slots_name: str = "default") -> tuple[Path, bool]:
+    """The SAVi checkpoint the slots store DATASET/slots/NAME was extracted with (found among
+    DATASET/savi/*/checkpoint.pt by hash) and whether extraction ran under bf16."""
+    from bevkit.slots.model import checkpoint_hash
+    from bevkit.slots.store import SlotStore
+
+    store = SlotStore(root, slots_name)
+    digests = store.checkpoints() if store.episodes else set()
+    if len(digests) != 1:
+        raise SchemaError(f"{store.dir}: expected slots of exactly one SAVi checkpoint, found {len(digests)}")
+    digest = digests.pop()
+    for path in sorted(Path(root).glob("savi/*/checkpoint.pt")):
+        if checkpoint_hash(path) == digest:
+            return path, extraction_bf16(root, slots_name)
+    raise SchemaError(f"no SAVi checkpoint under {Path(root) / 'savi'} matches the slots store {store.dir} "
+                      f"(checkpoint {digest}); pass --savi PATH")
+
+
+def extraction_bf16(root: Path, slots_name: str = "default") -> bool:
+    stage = Manifest.load(root).stage(f"slots-extract:{slots_name}")
+    return bool(stage and stage.get("params", {}).get("bf16", False))
+
+
+def check_savi_checkpoint(root: Path, path: Path, slots_name: str = "default") -> None:
+    """A SAVi checkpoint given by hand must be the one the slots were extracted with."""
+    from bevkit.slots.model import checkpoint_hash
+    from bevkit.slots.store import SlotStore
+
+    if not Path(path).exists():
+        raise SchemaError(f"{path}: no such SAVi checkpoint")
+    store = SlotStore(root, slots_name)
+    digest = checkpoint_hash(path)
+    if store.episodes and digest not in store.checkpoints():
+        raise SchemaError(f"SAVi checkpoint {path} ({digest}) is not the one the slots store {store.dir} was "
+                          f"extracted with ({', '.join(sorted(store.checkpoints()))})")

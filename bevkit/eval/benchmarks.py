@@ -1,0 +1,107 @@
+"""Named closed-loop benchmarks: which routes, in which towns, under which traffic.
+
+A benchmark names its routes by how to plan them (town, length asked, planning seeds), not by
+stored edge lists: `plan_route` is deterministic, so the same name gives the same routes on
+every machine, and the planned edges are written into every result for the record.
+
+Held-out towns: the collected datasets use the plain town names (`grid`, `spider`, `random`,
+i.e. seed 0 of each kind, see bevkit.backends.sumo.towns); a town `KIND@SEED` with SEED > 0
+is another netgenerate draw of shape parameters and another net, which training never saw.
+`seen_towns` checks that against a dataset's collect parameters.
+"""
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bevkit.backends.base import Backend, RouteSpec
+
+LONGEST = 1e5  # [m] asked of plan_route: farther than any route, so its closest pick is the longest
+
+
+@dataclass(frozen=True)
+class BenchmarkRoute:
+    town: str
+    route_id: str
+    length: float = LONGEST  # [m] wanted; LONGEST: the longest route plan_route finds
+    plan_seeds: tuple[int, ...] = (0,)  # several: plan with each, keep the longest
+
+    def plan(self, backend: Backend) -> RouteSpec:
+        specs = [backend.plan_route(self.town, self.route_id, self.length, seed=s) for s in self.plan_seeds]
+        if self.length >= LONGEST:
+            return max(specs, key=lambda r: r.length)
+        return min(specs, key=lambda r: abs(r.length - self.length))
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    name: str
+    description: str
+    backend: str
+    routes: tuple[BenchmarkRoute, ...]
+    density: float  # background traffic (backend unit; SUMO: vehicles per km of lane)
+    step_length: float = 0.1  # [s]
+    radius: float = 50.0  # [m] actors seen around the ego
+    fps: float = 2.0  # policy steps (and recorded frames) per second
+    seed: int = 0  # base of the per-(route, run) traffic seeds
+    options: dict = field(default_factory=dict)  # further backend options
+
+    def backend_options(self) -> dict:
+        return dict(step_length=self.step_length, radius=self.radius, density=self.density, **self.options)
+
+    def traffic_seed(self, route_id: str, run: int) -> int:
+        """Run r of a route always meets the same traffic, whatever the policy."""
+        ss = np.random.SeedSequence([self.seed, zlib.crc32(route_id.encode()), run, 2718281])
+        return int(ss.generate_state(1)[0] % (2**31 - 1))
+
+    @property
+    def towns(self) -> list[str]:
+        return sorted({r.town for r in self.routes})
+
+    def plan(self, backend: Backend) -> list[RouteSpec]:
+        return [r.plan(backend) for r in self.routes]
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "description": self.description, "backend": self.backend,
+                "density": self.density, "step_length": self.step_length, "radius": self.radius, "fps": self.fps,
+                "seed": self.seed, "towns": self.towns,
+                "routes": [{"town": r.town, "route_id": r.route_id, "length": r.length,
+                            "plan_seeds": list(r.plan_seeds)} for r in self.routes]}
+
+
+_LONGEST6_TOWNS = ("grid@1", "grid@2", "spider@1", "spider@2", "random@1", "random@2")
+
+BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (
+    Benchmark(
+        name="sumo-longest6",
+        description="the longest route (of 3 x 60 planned) in each of six SUMO towns training never saw "
+                    "(grid@1, grid@2, spider@1, spider@2, random@1, random@2), dense mixed traffic "
+                    "(15 vehicles / lane-km: cars, trucks, buses, motorcycles, bicycles)",
+        backend="sumo",
+        routes=tuple(BenchmarkRoute(t, f"longest-{t.replace('@', '')}", LONGEST, (0, 1, 2)) for t in _LONGEST6_TOWNS),
+        density=15.0),
+    Benchmark(
+        name="sumo-smoke",
+        description="two short routes (about 150 m) in a held-out grid town, light traffic: tests and quickstart",
+        backend="sumo",
+        routes=(BenchmarkRoute("grid@1", "smoke-a", 150.0, (0,)), BenchmarkRoute("grid@1", "smoke-b", 150.0, (1,))),
+        density=8.0),
+)}
+
+
+def get_benchmark(name: str) -> Benchmark:
+    """A benchmark by name; ValueError listing the known names otherwise."""
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r}: use one of {', '.join(sorted(BENCHMARKS))}")
+    return BENCHMARKS[name]
+
+
+def seen_towns(benchmark: Benchmark, dataset_towns: list[str]) -> list[str]:
+    """The benchmark's towns that the dataset also collected in (empty: all held out).
+    `grid` and `grid@0` are the same town."""
+    def norm(t: str) -> str:
+        return t[:-2] if t.endswith("@0") else t
+    seen = {norm(t) for t in dataset_towns}
+    return [t for t in benchmark.towns if norm(t) in seen]

@@ -1,0 +1,271 @@
+"""`bevkit eval drive`: a policy over a benchmark's routes x runs, in closed loop, scored by the
+same episode loop and DrivingScorer that scored the expert during collection.
+
+Every (route, run) pair is one task, run in a worker process (one simulator per process);
+run r of a route meets the same traffic seed whatever the policy, so variants are compared
+on equal terms. Results: DS / RC / IS as mean +- std over runs (each run's score is the mean
+over its routes), a per-route table, infraction and failure counts per km driven.
+"""
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bevkit.eval.benchmarks import Benchmark, get_benchmark, seen_towns
+from bevkit.metrics.driving import PENALTY
+
+FAILURES = ("blocked", "route_deviation", "timeout")
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    policy: str = "expert"
+    checkpoint: str | None = None
+    savi: str | None = None  # SAVi checkpoint override (slots policies)
+    benchmark: str = "sumo-smoke"
+    runs: int = 3
+    creep: bool = True
+    video: bool = False
+    device: str = "cpu"
+    mode: str = "gru"  # carformer: GRU head or greedy LM decoding
+    min_speed: float = 5.0  # [m/s] constant-velocity: speed floor (it starts at rest)
+    name: str | None = None  # variant name in the results (default from policy / checkpoint / creep)
+
+    def __post_init__(self) -> None:
+        if self.runs < 1:
+            raise ValueError(f"runs must be >= 1, got {self.runs}")
+        if self.mode not in ("gru", "lm"):
+            raise ValueError(f"unknown mode {self.mode!r}: use gru or lm")
+
+    def variant(self) -> str:
+        if self.name:
+            return self.name
+        base = self.policy
+        if self.checkpoint:
+            p = Path(self.checkpoint)
+            base += f"-{p.parent.name}" if p.parent.name else f"-{p.stem}"
+            if self.mode != "gru":
+                base += f"-{self.mode}"
+        return base + ("" if self.creep or self.policy == "expert" else "-nocreep")
+
+    def policy_options(self, root: Path) -> dict:
+        if self.policy == "carformer":
+            return dict(dataset=str(root), checkpoint=self.checkpoint, savi=self.savi, device=self.device,
+                        mode=self.mode)
+        if self.policy == "constant-velocity":
+            return dict(min_speed=self.min_speed)
+        return {}
+
+
+@dataclass(frozen=True)
+class DriveTask:
+    root: str
+    config: DriveConfig
+    benchmark: str
+    route: dict  # RouteSpec.to_dict()
+    run: int
+    seed: int
+    video_dir: str | None = None
+
+
+# ---- worker side ---------------------------------------------------------------------------
+_BACKEND: tuple | None = None
+_POLICY: tuple | None = None
+
+
+def _backend(bench: Benchmark):
+    global _BACKEND
+    from bevkit.backends import make_backend
+
+    key = (bench.backend, json.dumps(bench.backend_options(), sort_keys=True))
+    if _BACKEND is None or _BACKEND[0] != key:
+        _BACKEND = (key, make_backend(bench.backend, **bench.backend_options()))
+    return _BACKEND[1]
+
+
+def _policy(task: DriveTask):
+    """One policy per worker process, reused across its episodes (a model loads once)."""
+    global _POLICY
+    from bevkit.agent.policies import make_policy
+
+    options = task.config.policy_options(Path(task.root))
+    key = (task.config.policy, json.dumps(options, sort_keys=True, default=str))
+    if _POLICY is None or _POLICY[0] != key:
+        _POLICY = (key, make_policy(task.config.policy, **options))
+    return _POLICY[1]
+
+
+def drive_task(task: DriveTask) -> dict:
+    """One closed-loop episode; never raises for a simulator or policy failure (the row says)."""
+    import cv2
+
+    from bevkit.agent.loop import AgentDriver
+    from bevkit.backends.base import RouteSpec
+    from bevkit.episode import run_episode
+
+    cv2.setNumThreads(1)
+    bench = get_benchmark(task.benchmark)
+    spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
+    row = dict(route_id=spec.route_id, town=spec.town, run=task.run, seed=task.seed, route_length=spec.length)
+    t0 = time.perf_counter()
+    try:
+        backend = _backend(bench)
+        policy = _policy(task)
+        driver = AgentDriver(policy, f"{spec.route_id}-run{task.run}", spec.town, creep=task.config.creep)
+        ep = run_episode(backend, spec, task.seed, fps=bench.fps, driver=driver)
+    except Exception as e:  # one failed episode must not end the evaluation
+        row.update(status="error", error=f"{type(e).__name__}: {e}"[:500], traceback=traceback.format_exc()[-2000:],
+                   wall_time=time.perf_counter() - t0)
+        return row
+    r = ep.result
+    row.update(status="ok", driving_score=r.driving_score, route_completion=r.route_completion,
+               infraction_score=r.infraction_score, termination=r.termination, counts=r.counts(),
+               infractions=[asdict(i) for i in r.infractions], distance_driven=r.distance_driven,
+               outside_route_distance=r.outside_route_distance, sim_time=r.duration, steps=ep.steps,
+               frames=ep.frames.num_rows, wall_time=time.perf_counter() - t0, **driver.stats())
+    if task.video_dir:
+        row["video"] = str(_write_video(task, ep, backend))
+    return row
+
+
+def _write_video(task: DriveTask, ep, backend) -> Path:
+    """The rollout's frames rasterised (offline, the same per-frame path as live) -> MP4."""
+    from bevkit.agent.raster import recorded_raster_config
+    from bevkit.raster.bev import MapRaster
+    from bevkit.raster.instances import PALETTE_WITH_BG
+    from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed
+    from bevkit.viz import episode_video, frame_tile
+
+    try:
+        cfg = recorded_raster_config(Path(task.root))
+    except Exception:  # a dataset without a BEV store still gets a video, with the defaults
+        cfg = RasterConfig(enlarge=True)
+    raster = EpisodeRasterizer(cfg, MapRaster(backend.map_geometry(task.route["town"]), cfg.bev)).run(
+        ep.frames, ep.actors, ep.lights, ep.route, colour_seed(cfg, f"{task.route['route_id']}-run{task.run}"))
+    path = Path(task.video_dir) / f"{task.route['route_id']}-run{task.run}.mp4"
+    tiles = (frame_tile(b, s, PALETTE_WITH_BG) for b, s in zip(raster.bev, raster.savi))
+    return episode_video(tiles, path, fps=get_benchmark(task.benchmark).fps)
+
+
+# ---- main side -----------------------------------------------------------------------------
+@dataclass
+class DriveResult:
+    variant: str
+    config: dict
+    benchmark: dict
+    routes: list[dict]  # planned RouteSpecs
+    episodes: list[dict]  # one row per (route, run)
+    summary: dict = field(default_factory=dict)
+    per_route: list[dict] = field(default_factory=list)
+    per_km: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    command: str = ""
+    wall_time: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mean_std(values: list[float]) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    if not len(v):
+        return {"mean": float("nan"), "std": float("nan"), "n": 0}
+    # sample std over runs (ddof 1) when there are several; 0 for a single run
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+
+def _score(row: dict, key: str) -> float:
+    """An episode that errored counts as 0 (the leaderboard scores a crashed route so)."""
+    if row["status"] != "ok":
+        return 0.0 if key != "infraction_score" else 1.0
+    return float(row[key])
+
+
+def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict, list[dict], dict]:
+    """-> summary (DS/RC/IS mean +- std over runs), per-route rows, per-km counts."""
+    keys = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_score"}
+    by_run: dict[int, list[dict]] = {}
+    for e in episodes:
+        by_run.setdefault(e["run"], []).append(e)
+    summary = {name: _mean_std([np.mean([_score(e, k) for e in by_run[r]]) for r in sorted(by_run)])
+               for name, k in keys.items()}
+    summary["episodes"] = len(episodes)
+    summary["errors"] = sum(e["status"] != "ok" for e in episodes)
+    summary["runs"] = runs
+    per_route = []
+    for spec in routes:
+        rows = sorted((e for e in episodes if e["route_id"] == spec["route_id"]), key=lambda e: e["run"])
+        ok = [e for e in rows if e["status"] == "ok"]
+        per_route.append({"route_id": spec["route_id"], "town": spec["town"], "length": spec["length"],
+                          **{name: _mean_std([_score(e, k) for e in rows]) for name, k in keys.items()},
+                          "terminations": [e.get("termination", "error") for e in rows],
+                          "infractions": int(sum(sum(e["counts"].values()) for e in ok)),
+                          "creeps": int(sum(e.get("creeps", 0) for e in ok))})
+    ok = [e for e in episodes if e["status"] == "ok"]
+    km = sum(e["distance_driven"] for e in ok) / 1000.0
+    counts = {k: int(sum(e["counts"].get(k, 0) for e in ok)) for k in PENALTY}
+    counts.update({f: int(sum(e["termination"] == f for e in ok)) for f in FAILURES})
+    counts["outside_route_km"] = sum(e["outside_route_distance"] for e in ok) / 1000.0
+    per_km = {"km_driven": km, "counts": counts,
+              "per_km": {k: (v / km if km > 0 else float("nan")) for k, v in counts.items() if k != "outside_route_km"}}
+    return summary, per_route, per_km
+
+
+def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = True, command: str = "",
+             log=print) -> DriveResult:
+    """Run the benchmark and return the result (written by `write_results`)."""
+    from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES, make_policy
+    from bevkit.backends import make_backend
+    from bevkit.executor import make_executor
+    from bevkit.progress import progress_bar
+    from bevkit.stores.manifest import Manifest
+
+    root = Path(root)
+    bench = get_benchmark(cfg.benchmark)
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"unknown policy {cfg.policy!r}: use one of {', '.join(POLICIES)}")
+    if cfg.policy in NEEDS_CHECKPOINT and not cfg.checkpoint:
+        raise ValueError(f"--policy {cfg.policy} needs --checkpoint")
+    if cfg.policy not in NEEDS_CHECKPOINT and cfg.checkpoint:
+        raise ValueError(f"--policy {cfg.policy} takes no checkpoint")
+    t0 = time.perf_counter()
+    # Build the policy once here: a checkpoint that does not fit the dataset fails now, in one
+    # line, not in every worker.
+    make_policy(cfg.policy, **cfg.policy_options(root))
+    warnings = []
+    collect = Manifest.load(root).stage("collect")
+    if collect is not None:
+        seen = seen_towns(bench, list(collect["params"].get("towns", [])))
+        if seen:
+            warnings.append(f"benchmark towns {', '.join(seen)} were also collected in {root}: not held out")
+    backend = make_backend(bench.backend, **bench.backend_options())
+    specs = [s.to_dict() for s in bench.plan(backend)]
+    variant = cfg.variant()
+    video_dir = str(root / "results" / "videos" / f"drive-{bench.name}-{variant}") if cfg.video else None
+    tasks = [DriveTask(str(root), cfg, bench.name, s, run, bench.traffic_seed(s["route_id"], run), video_dir)
+             for run in range(cfg.runs) for s in specs]
+    executor = make_executor(min(workers, len(tasks)))
+    bar = progress_bar(total=len(tasks), desc=f"eval drive {variant}", unit="episode", enabled=progress)
+    episodes = []
+    try:
+        for task, res in executor.map_unordered(drive_task, tasks):
+            if isinstance(res, BaseException):  # the worker process itself failed
+                res = dict(route_id=task.route["route_id"], town=task.route["town"], run=task.run, seed=task.seed,
+                           route_length=task.route["length"], status="error", error=f"{type(res).__name__}: {res}")
+            if res["status"] != "ok":
+                log(f"episode {res['route_id']} run {res['run']} failed: {res['error']}")
+            episodes.append(res)
+            bar.update(1)
+    finally:
+        executor.shutdown()
+        bar.close()
+    episodes.sort(key=lambda e: (e["run"], [s["route_id"] for s in specs].index(e["route_id"])))
+    summary, per_route, per_km = aggregate(episodes, specs, cfg.runs)
+    return DriveResult(variant=variant, config=asdict(cfg), benchmark=bench.to_dict(), routes=specs,
+                       episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
+                       command=command, wall_time=time.perf_counter() - t0)

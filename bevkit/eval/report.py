@@ -1,0 +1,136 @@
+"""Eval results on disk: JSON (everything), Markdown (the tables), PNG (DS / RC / IS per variant).
+
+    DATASET/results/drive-BENCHMARK-VARIANT.json   one evaluation, every episode
+    DATASET/results/drive-BENCHMARK-VARIANT.md     its tables and the command that made it
+    DATASET/results/drive-BENCHMARK.md             all variants evaluated on BENCHMARK so far
+    DATASET/results/drive-BENCHMARK.png            their DS / RC / IS bars (mean +- std)
+
+The plot is drawn with OpenCV, a dependency already (matplotlib is not one).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bevkit.stores.io import atomic_write_json, read_json
+
+METRICS = ("DS", "RC", "IS")
+
+
+def results_dir(root: Path) -> Path:
+    return Path(root) / "results"
+
+
+def _pm(d: dict, scale: float = 1.0, digits: int = 1) -> str:
+    if not d or d.get("n", 0) == 0 or math.isnan(d["mean"]):
+        return "-"
+    return f"{d['mean'] * scale:.{digits}f} ± {d['std'] * scale:.{digits}f}"
+
+
+def markdown(result: dict) -> str:
+    b, s = result["benchmark"], result["summary"]
+    cfg = result["config"]
+    lines = [f"# Closed-loop driving: {result['variant']} on {b['name']}", "",
+             f"{b['description']}.", "",
+             f"Command: `{result['command']}`" if result.get("command") else "", "",
+             f"Policy `{cfg['policy']}`" + (f", checkpoint `{cfg['checkpoint']}`" if cfg.get("checkpoint") else "")
+             + f", creeping {'on' if cfg['creep'] else 'off'}, {s['runs']} run(s), {s['episodes']} episodes"
+             + (f", **{s['errors']} failed to run**" if s["errors"] else "")
+             + f"; wall time {result['wall_time']:.0f} s.", ""]
+    for w in result.get("warnings", []):
+        lines += [f"> warning: {w}", ""]
+    lines += ["| | DS | RC | IS |", "|---|---|---|---|",
+              f"| mean ± std over runs | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} |", "",
+              "## Per route (mean ± std over runs)", "",
+              "| route | town | length [m] | DS | RC | IS | terminations | infractions | creeps |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["per_route"]:
+        lines.append(f"| {r['route_id']} | {r['town']} | {r['length']:.0f} | {_pm(r['DS'])} | {_pm(r['RC'])} | "
+                     f"{_pm(r['IS'], digits=3)} | {', '.join(r['terminations'])} | {r['infractions']} | {r['creeps']} |")
+    k = result["per_km"]
+    lines += ["", f"## Infractions and failures per km ({k['km_driven']:.2f} km driven)", "",
+              "| kind | count | per km |", "|---|---|---|"]
+    for name, per in k["per_km"].items():
+        lines.append(f"| {name} | {k['counts'][name]} | {per:.3f} |")
+    lines.append(f"| outside route lanes [km] | {k['counts']['outside_route_km']:.3f} | |")
+    errors = [e for e in result["episodes"] if e["status"] != "ok"]
+    if errors:
+        lines += ["", "## Episodes that failed to run (scored DS 0)", ""]
+        lines += [f"- {e['route_id']} run {e['run']}: {e['error']}" for e in errors]
+    return "\n".join(lines) + "\n"
+
+
+def variant_table(results: list[dict]) -> str:
+    b = results[0]["benchmark"]
+    lines = [f"# Closed-loop driving on {b['name']}", "", f"{b['description']}.", "",
+             "| variant | DS | RC | IS | runs | command |", "|---|---|---|---|---|---|"]
+    for r in results:
+        s = r["summary"]
+        lines.append(f"| {r['variant']} | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} | {s['runs']} | "
+                     f"`{r.get('command', '')}` |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_plot(results: list[dict], path: Path) -> Path:
+    """Grouped bars: per variant DS, RC (0..100) and IS x 100, whiskers at +- std."""
+    colours = {"DS": (200, 90, 40), "RC": (70, 160, 60), "IS": (40, 120, 220)}  # BGR
+    n = len(results)
+    group = 3 * 34 + 30  # [px] width per variant
+    left, top, height = 60, 40, 300
+    w, h = max(left + n * group + 20, 420), top + height + 90
+    img = np.full((h, w, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for v in range(0, 101, 20):  # y axis, 0..100
+        y = top + height - int(v / 100 * height)
+        cv2.line(img, (left - 5, y), (w - 10, y), (225, 225, 225), 1)
+        cv2.putText(img, str(v), (left - 40, y + 5), font, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
+    for i, r in enumerate(results):
+        x0 = left + i * group + 15
+        for j, m in enumerate(METRICS):
+            d = r["summary"][m]
+            scale = 100.0 if m == "IS" else 1.0
+            mean, std = (d["mean"] * scale, d["std"] * scale) if d["n"] else (0.0, 0.0)
+            x = x0 + j * 34
+            y = top + height - int(np.clip(mean, 0, 100) / 100 * height)
+            cv2.rectangle(img, (x, y), (x + 28, top + height), colours[m], -1)
+            lo = top + height - int(np.clip(mean - std, 0, 100) / 100 * height)
+            hi = top + height - int(np.clip(mean + std, 0, 100) / 100 * height)
+            cv2.line(img, (x + 14, lo), (x + 14, hi), (0, 0, 0), 1)
+            cv2.putText(img, f"{mean:.0f}", (x + 2, y - 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, r["variant"][:18], (x0, top + height + 20), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, m in enumerate(METRICS):  # legend
+        cv2.rectangle(img, (left + j * 110, h - 35), (left + j * 110 + 14, h - 21), colours[m], -1)
+        cv2.putText(img, m + (" x100" if m == "IS" else ""), (left + j * 110 + 20, h - 23), font, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    cv2.putText(img, f"{results[0]['benchmark']['name']}: mean +- std over runs", (left, 25), font, 0.55, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+def write_results(root: Path, result: dict) -> dict[str, Path]:
+    """Write one evaluation's JSON and Markdown, then refresh the benchmark's variant table and plot."""
+    out = results_dir(root)
+    out.mkdir(parents=True, exist_ok=True)
+    bench = result["benchmark"]["name"]
+    stem = out / f"drive-{bench}-{result['variant']}"
+    atomic_write_json(stem.with_suffix(".json"), result)
+    stem.with_suffix(".md").write_text(markdown(result))
+    everything = []
+    for p in sorted(out.glob(f"drive-{bench}-*.json")):
+        try:
+            d = read_json(p)
+        except (OSError, ValueError):
+            continue
+        if d.get("benchmark", {}).get("name") == bench and "summary" in d:
+            everything.append(d)
+    table = out / f"drive-{bench}.md"
+    table.write_text(variant_table(everything))
+    plot = bar_plot(everything, out / f"drive-{bench}.png")
+    return {"json": stem.with_suffix(".json"), "markdown": stem.with_suffix(".md"), "table": table, "plot": plot}
