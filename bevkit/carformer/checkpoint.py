@@ -1,0 +1,82 @@
+"""CarFormer checkpoints (atomic, self-describing) and moving a dataset batch onto the model.
+
+A checkpoint holds the model config and weights plus what inference needs to rebuild the
+exact inputs: the sample config, the tokenizer set (JSON), the VQ-VAE path (bev), the training
+config and the code version. Loading uses weights_only=True, so everything else is plain data.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from bevkit import __version__
+from bevkit.carformer.model import CarFormer, CarFormerConfig
+
+SCENE_FLOAT = ("scene", "scene_future")
+
+
+def code_version() -> str:
+    """bevkit's version plus `git describe` of the source tree when it is a checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        desc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True,
+                              text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        desc = ""
+    return f"{__version__}+{desc}" if desc else __version__
+
+
+def save_checkpoint(path: str | Path, model: CarFormer, extra: dict | None = None) -> None:
+    """{"config", "state_dict", **extra} written to a temp file and renamed into place."""
+    extra = dict(extra or {})
+    if {"config", "state_dict"} & set(extra):
+        raise ValueError("extra must not override 'config' or 'state_dict'")
+    model = getattr(model, "module", model)  # DDP wrapper
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[CarFormer, dict]:
+    """-> (model rebuilt from the checkpoint's own config, on map_location, eval mode; the dict)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such CarFormer checkpoint")
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(ckpt, dict) or "config" not in ckpt or "sample_config" not in ckpt:
+        raise ValueError(f"{path}: not a CarFormer checkpoint")
+    model = CarFormer(CarFormerConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    return model.to(map_location).eval(), ckpt
+
+
+def to_device(batch: dict[str, Tensor], device: torch.device, vqvae=None) -> dict[str, Tensor]:
+    """Dataset batch -> model inputs on `device`: scenes as float32 (slots are stored fp16),
+    BEV frames (B, T, 8, H, W) uint8 turned into VQ-VAE codes (B, T, g*g) long."""
+    out = {}
+    for k, v in batch.items():
+        v = v.to(device, non_blocking=True)
+        if k in SCENE_FLOAT:
+            if vqvae is not None:
+                B, T = v.shape[:2]
+                codes = vqvae.encode_codes(v.flatten(0, 1))  # (B*T, g, g)
+                v = codes.reshape(B, T, -1).to(device)
+            elif v.is_floating_point():
+                v = v.float()
+        out[k] = v
+    return out

@@ -1,0 +1,404 @@
+"""The CarFormer network: a compact GPT-2 decoder with block attention and three heads.
+
+Sequence per time step (S tokens), T steps oldest first, L = T * S positions:
+
+    g_x g_y l v | z_1 .. z_K | r_1 r_2 | q_1 .. q_2W
+    discrete      scene        route     waypoint tokens x1 y1 x2 y2 ...
+
+Discrete tokens (target point bins, light flag, speed bin, waypoint bins, VQ-VAE codes) are
+looked up in one table (`transformer.wte`) at per-type offsets; continuous vectors (slots,
+attribute vectors, route vectors) go through small MLPs. A token-type embedding and learned
+positions are added. Parameter names of the backbone follow HF GPT-2 so a GPT-2 / distilgpt2
+state dict can initialise it (`load_gpt2`).
+
+Heads:
+  GRU (PlanT's): hidden state of r_2 (the last token of the block, which sees the whole
+    step) -> Linear to 64, concat light flag -> GRUCell(65) fed (current waypoint, target
+    point) per step -> W cumulative deltas [m].
+  LM: outputs at r_2, q_1 .. q_2W-1 predict q_1 .. q_2W (teacher forcing).
+  forecast: outputs at the scene tokens predict the scene at t + f (MSE on slots/attribute
+    vectors, cross-entropy on VQ-VAE codes).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
+# token types (the token-type embedding's rows)
+TT_TPX, TT_TPY, TT_LIGHT, TT_SPEED, TT_OBJ, TT_ROUTE, TT_WPX, TT_WPY = range(8)
+ROUTE_DIM = 6
+STEP_SECONDS = 0.5  # waypoints are 0.5 s apart
+INPUT_SCALE = 0.1  # GRU inputs in units of 10 m: keeps its gates out of saturation
+
+
+@dataclass(frozen=True)
+class CarFormerConfig:
+    representation: str = "slots"  # slots | attributes | bev
+    context: int = 1  # T time steps
+    num_objects: int = 14  # K slots / M attribute vectors / codes of the grid (144 for bev)
+    scene_dim: int = 64  # slot size D / 6 attributes / VQ-VAE codebook size C (bev)
+    target_bins: tuple[int, int] = (16, 16)
+    light_bins: int = 2
+    speed_bins: int = 14
+    waypoint_bins: tuple[int, int] = (24, 24)
+    waypoints: int = 4  # W
+    n_layer: int = 4
+    n_head: int = 4
+    n_embd: int = 128  # H
+    n_inner: int = 512  # MLP width
+    dropout: float = 0.1
+    block_attention: bool = True
+    block_members: tuple[str, ...] = ("objects", "route")
+    gru_hidden: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("target_bins", "waypoint_bins", "block_members"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if self.representation not in ("slots", "attributes", "bev"):
+            raise ValueError(f"unknown representation {self.representation!r}")
+        for name in ("context", "num_objects", "scene_dim", "speed_bins", "light_bins", "waypoints", "n_layer",
+                     "n_head", "n_embd", "n_inner", "gru_hidden"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_embd % self.n_head:
+            raise ValueError(f"n_embd {self.n_embd} is not divisible by n_head {self.n_head}")
+        bad = [m for m in self.block_members if m not in BLOCK_MEMBERS]
+        if bad:
+            raise ValueError(f"unknown block members {bad}: use some of {', '.join(BLOCK_MEMBERS)}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError("dropout must be in [0, 1)")
+
+    @property
+    def step_len(self) -> int:  # S
+        return 4 + self.num_objects + 2 + 2 * self.waypoints
+
+    @property
+    def seq_len(self) -> int:  # L
+        return self.context * self.step_len
+
+    @property
+    def obj_start(self) -> int:
+        return 4
+
+    @property
+    def route_start(self) -> int:
+        return 4 + self.num_objects
+
+    @property
+    def q_start(self) -> int:
+        return self.route_start + 2
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CarFormerConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown CarFormer config keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def attention_mask(cfg: CarFormerConfig) -> Tensor:
+    """(L, L) bool, True where query i may attend to key j: causal, plus (with block attention)
+    every pair of the same step's block members both ways."""
+    L, S = cfg.seq_len, cfg.step_len
+    allowed = torch.ones(L, L, dtype=torch.bool).tril()
+    if cfg.block_attention and cfg.block_members:
+        spans = {"target_point": (0, 2), "light": (2, 3), "speed": (3, 4),
+                 "objects": (cfg.obj_start, cfg.route_start), "route": (cfg.route_start, cfg.q_start)}
+        inside = torch.zeros(S, dtype=torch.bool)
+        for m in cfg.block_members:
+            inside[slice(*spans[m])] = True
+        member = inside.repeat(cfg.context)  # (L,)
+        step = torch.arange(L) // S
+        allowed |= member[:, None] & member[None, :] & (step[:, None] == step[None, :])
+    return allowed
+
+
+def token_types(cfg: CarFormerConfig) -> Tensor:
+    K, W = cfg.num_objects, cfg.waypoints
+    step = [TT_TPX, TT_TPY, TT_LIGHT, TT_SPEED] + [TT_OBJ] * K + [TT_ROUTE] * 2 + [TT_WPX, TT_WPY] * W
+    return torch.tensor(step * cfg.context, dtype=torch.long)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: CarFormerConfig):
+        super().__init__()
+        self.n_head = cfg.n_head
+        self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # HF: Conv1D, weight stored transposed
+        self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+        self.dropout = cfg.dropout
+        self.resid_dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        B, L, H = x.shape
+        q, k, v = self.c_attn(x).split(H, dim=2)  # each (B, L, H)
+        q, k, v = (t.view(B, L, self.n_head, H // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, L, hd)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        y = y.transpose(1, 2).reshape(B, L, H)
+        return self.resid_dropout(self.c_proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: CarFormerConfig):
+        super().__init__()
+        self.c_fc = nn.Linear(cfg.n_embd, cfg.n_inner)
+        self.c_proj = nn.Linear(cfg.n_inner, cfg.n_embd)
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x), approximate="tanh")))  # GPT-2's gelu_new
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block (GPT-2)."""
+
+    def __init__(self, cfg: CarFormerConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd, eps=1e-5)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd, eps=1e-5)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        x = x + self.attn(self.ln_1(x), mask)
+        return x + self.mlp(self.ln_2(x))
+
+
+def _mlp(d_in: int, h: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, h), nn.GELU(), nn.Linear(h, h))
+
+
+class GRUHead(nn.Module):
+    """PlanT's waypoint head: W waypoints one by one as cumulative deltas [m]."""
+
+    def __init__(self, n_embd: int, hidden: int, waypoints: int):
+        super().__init__()
+        self.waypoints = waypoints
+        self.proj = nn.Linear(n_embd, hidden)
+        self.cell = nn.GRUCell(input_size=4, hidden_size=hidden + 1)  # +1: the light flag
+        self.out = nn.Linear(hidden + 1, 2)
+
+    def forward(self, h: Tensor, light: Tensor, target: Tensor) -> Tensor:
+        """h (N, H), light (N,) 0/1, target (N, 2) [m] -> waypoints (N, W, 2) [m]."""
+        z = torch.cat([self.proj(h), light[:, None].to(h.dtype)], dim=1)  # (N, hidden + 1)
+        x = h.new_zeros(h.shape[0], 2)  # current waypoint [m], starts at the ego
+        tp = target.to(h.dtype) * INPUT_SCALE
+        out = []
+        for _ in range(self.waypoints):
+            z = self.cell(torch.cat([x * INPUT_SCALE, tp], dim=1), z)
+            x = x + self.out(z)
+            out.append(x)
+        return torch.stack(out, dim=1)
+
+
+class CarFormer(nn.Module):
+    def __init__(self, config: CarFormerConfig):
+        super().__init__()
+        self.config = cfg = config
+        H = cfg.n_embd
+        # offsets of each discrete token type in the shared table
+        sizes = [cfg.target_bins[0], cfg.target_bins[1], cfg.light_bins, cfg.speed_bins,
+                 cfg.waypoint_bins[0], cfg.waypoint_bins[1], cfg.scene_dim if cfg.representation == "bev" else 0]
+        off = [0]
+        for s in sizes:
+            off.append(off[-1] + s)
+        self.off_tpx, self.off_tpy, self.off_light, self.off_speed, self.off_wpx, self.off_wpy, self.off_code = off[:7]
+        self.transformer = nn.ModuleDict(dict(
+            wte=nn.Embedding(off[-1], H), wpe=nn.Embedding(cfg.seq_len, H), drop=nn.Dropout(cfg.dropout),
+            h=nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)]), ln_f=nn.LayerNorm(H, eps=1e-5)))
+        self.type_emb = nn.Embedding(8, H)
+        if cfg.representation != "bev":
+            self.obj_mlp = _mlp(cfg.scene_dim, H)
+        if cfg.representation == "attributes":
+            self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
+        self.route_mlp = _mlp(ROUTE_DIM, H)
+        self.gru = GRUHead(H, cfg.gru_hidden, cfg.waypoints)
+        self.lm_head = nn.Linear(H, cfg.waypoint_bins[0] + cfg.waypoint_bins[1], bias=False)
+        # slots / attributes: regress the vector; bev: logits over the codebook
+        self.forecast_head = nn.Sequential(nn.LayerNorm(H), nn.Linear(H, cfg.scene_dim))
+        self.apply(self._init)
+        for name, p in self.named_parameters():  # GPT-2: scaled init of residual projections
+            if name.endswith("c_proj.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * cfg.n_layer))
+        # built once: the mask, token types and positions never change between calls
+        self.register_buffer("attn_mask", attention_mask(cfg), persistent=False)
+        self.register_buffer("token_type", token_types(cfg), persistent=False)
+        self.register_buffer("positions", torch.arange(cfg.seq_len), persistent=False)
+        wp_off = torch.tensor([self.off_wpx, self.off_wpy] * cfg.waypoints)
+        self.register_buffer("wp_offsets", wp_off, persistent=False)
+
+    @staticmethod
+    def _init(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, mean=0.0, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, mean=0.0, std=0.02)
+
+    def num_parameters(self, trainable_only: bool = True) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+    # ---- embedding -------------------------------------------------------------------------
+    def embed(self, batch: dict[str, Tensor]) -> Tensor:
+        """Batch (see bevkit.data.carformer) -> token embeddings (B, L, H).
+
+        `scene` is float (B, T, K, D) for slots/attributes, codes (B, T, K) long for bev.
+        `waypoint_tokens` may be absent (inference): zeros stand in; causality keeps them from
+        influencing any position before them."""
+        cfg, wte = self.config, self.transformer.wte
+        tp = batch["target_point"]  # (B, T, 2)
+        B, T = tp.shape[:2]
+        if T != cfg.context:
+            raise ValueError(f"expected {cfg.context} context steps, got {T}")
+        disc = torch.stack([tp[..., 0] + self.off_tpx, tp[..., 1] + self.off_tpy,
+                            batch["light"] + self.off_light, batch["speed"] + self.off_speed], dim=2)  # (B, T, 4)
+        scene = batch["scene"]
+        if tuple(scene.shape[2:3]) != (cfg.num_objects,):
+            raise ValueError(f"expected {cfg.num_objects} scene tokens per step, got scene {tuple(scene.shape)}")
+        if cfg.representation == "bev":
+            obj = wte(scene.long() + self.off_code)  # (B, T, K, H)
+        else:
+            obj = self.obj_mlp(scene.to(wte.weight.dtype))  # (B, T, K, H)
+            if cfg.representation == "attributes" and "scene_mask" in batch:
+                obj = torch.where(batch["scene_mask"][..., None], obj, self.empty_object.to(obj.dtype))
+        route = self.route_mlp(batch["route"].to(wte.weight.dtype))  # (B, T, 2, H)
+        q = batch.get("waypoint_tokens")
+        if q is None:
+            q = torch.zeros(B, T, 2 * cfg.waypoints, dtype=torch.long, device=tp.device)
+        x = torch.cat([wte(disc), obj, route, wte(q + self.wp_offsets)], dim=2)  # (B, T, S, H)
+        x = x.reshape(B, T * cfg.step_len, -1)  # (B, L, H)
+        return x + self.transformer.wpe(self.positions) + self.type_emb(self.token_type)
+
+    def backbone(self, x: Tensor) -> Tensor:
+        """(B, L, H) embeddings -> (B, L, H) final hidden states (after ln_f)."""
+        x = self.transformer.drop(x)
+        for block in self.transformer.h:
+            x = block(x, self.attn_mask)
+        return self.transformer.ln_f(x)
+
+    def forward(self, batch: dict[str, Tensor], heads: tuple[str, ...] = ("gru", "lm", "forecast")) -> dict:
+        """-> {"waypoints": (B, T, W, 2) [m], "lm_x"/"lm_y": (B, T, W, bins) logits,
+        "forecast": (B, T, K, D) vectors or (B, T, K, C) code logits}, only the heads asked for."""
+        cfg = self.config
+        h = self.backbone(self.embed(batch))
+        B = h.shape[0]
+        h = h.view(B, cfg.context, cfg.step_len, -1)  # (B, T, S, H)
+        out: dict[str, Tensor] = {}
+        if "gru" in heads:
+            last = h[:, :, cfg.q_start - 1]  # r_2: last block token, sees the whole step
+            wp = self.gru(last.reshape(-1, last.shape[-1]), batch["light"].reshape(-1),
+                          batch["target_point_xy"].reshape(-1, 2))
+            out["waypoints"] = wp.view(B, cfg.context, cfg.waypoints, 2)
+        if "lm" in heads:
+            logits = self.lm_head(h[:, :, cfg.q_start - 1:cfg.step_len - 1])  # (B, T, 2W, nx + ny)
+            nx = cfg.waypoint_bins[0]
+            out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
+        if "forecast" in heads:
+            out["forecast"] = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])
+        return out
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    gru: float = 1.0  # 0 switches a term off
+    lm: float = 1.0
+    forecast: float = 40.0  # alpha (paper)
+
+    def heads(self) -> tuple[str, ...]:
+        return tuple(n for n in ("gru", "lm", "forecast") if getattr(self, n) > 0)
+
+
+def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeights, representation: str
+                 ) -> tuple[Tensor, dict[str, float]]:
+    """Total = gru * L1(waypoints) + lm * CE(waypoint tokens) + forecast * L_forecast, each a mean
+    over the context steps (and waypoints, dimensions or objects); parts are returned detached."""
+    parts: dict[str, Tensor] = {}
+    if "waypoints" in out:
+        parts["gru"] = F.l1_loss(out["waypoints"].float(), batch["waypoints"].float())
+    if "lm_x" in out:
+        q = batch["waypoint_tokens"]
+        parts["lm"] = 0.5 * (F.cross_entropy(out["lm_x"].flatten(0, 2).float(), q[..., 0::2].reshape(-1))
+                             + F.cross_entropy(out["lm_y"].flatten(0, 2).float(), q[..., 1::2].reshape(-1)))
+    if "forecast" in out:
+        pred, target = out["forecast"].float(), batch["scene_future"]
+        if representation == "bev":
+            parts["forecast"] = F.cross_entropy(pred.flatten(0, 2), target.reshape(-1).long())
+        elif representation == "attributes" and "scene_future_mask" in batch:
+            m = batch["scene_future_mask"][..., None].float()  # only vehicles present at t + f
+            parts["forecast"] = ((pred - target.float()) ** 2 * m).sum() / (m.sum() * pred.shape[-1]).clamp(min=1)
+        else:
+            parts["forecast"] = F.mse_loss(pred, target.float())
+    if not parts:
+        raise ValueError("every loss term is switched off")
+    total = sum(getattr(w, k) * v for k, v in parts.items())
+    return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+# ---- GPT-2 initialisation ----------------------------------------------------------------
+_CONV1D = ("attn.c_attn.weight", "attn.c_proj.weight", "mlp.c_fc.weight", "mlp.c_proj.weight")
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """A GPT-2-style state dict from a local .bin / .pt / .pth or .safetensors file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.suffix == ".safetensors":
+        try:
+            from safetensors.torch import load_file
+        except ImportError:
+            raise ValueError(f"{path}: reading .safetensors needs the safetensors package; "
+                             f"convert it to .bin or install safetensors") from None
+        return load_file(str(path))
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
+        sd = sd["state_dict"]
+    if not isinstance(sd, dict):
+        raise ValueError(f"{path}: not a state dict")
+    return sd
+
+
+def load_gpt2(model: CarFormer, state: dict[str, Tensor]) -> dict:
+    """Copy GPT-2 backbone weights (HF naming, Conv1D weights (in, out) transposed) into the
+    model. Token embeddings (another vocabulary) are skipped; positions take the first L rows;
+    a checkpoint with more layers gives its first n_layer. -> {"loaded": [...], "skipped": [...]}"""
+    cfg = model.config
+    sd = {(k[len("transformer."):] if k.startswith("transformer.") else k): v for k, v in state.items()}
+    if "wpe.weight" not in sd or "h.0.ln_1.weight" not in sd:
+        raise ValueError("not a GPT-2 state dict (no wpe.weight / h.0.ln_1.weight)")
+    width = sd["wpe.weight"].shape[1]
+    if width != cfg.n_embd:
+        raise ValueError(f"the GPT-2 checkpoint has hidden size {width}, this model {cfg.n_embd}: "
+                         f"use a preset with n_embd {width} (e.g. paper)")
+    layers = 1 + max(int(k.split(".")[1]) for k in sd if k.startswith("h."))
+    if layers < cfg.n_layer:
+        raise ValueError(f"the GPT-2 checkpoint has {layers} layers, this model needs {cfg.n_layer}")
+    if sd["wpe.weight"].shape[0] < cfg.seq_len:
+        raise ValueError(f"the checkpoint has {sd['wpe.weight'].shape[0]} positions, the sequence is {cfg.seq_len}")
+    ours = model.transformer.state_dict()
+    new, loaded = {}, []
+    for k, v in sd.items():
+        if k not in ours or k == "wte.weight":
+            continue  # attn.bias / masked_bias buffers, lm_head, wte (another vocabulary)
+        if k == "wpe.weight":
+            v = v[:cfg.seq_len]
+        elif k.endswith(_CONV1D):
+            v = v.t()
+        if tuple(v.shape) != tuple(ours[k].shape):
+            raise ValueError(f"{k}: checkpoint shape {tuple(v.shape)}, model {tuple(ours[k].shape)}")
+        new[k] = v.to(ours[k].dtype)
+        loaded.append(k)
+    # the head count is not in a state dict: the config must match the checkpoint's (12 for distilgpt2)
+    model.transformer.load_state_dict(new, strict=False)
+    skipped = sorted(set(ours) - set(new))
+    return {"loaded": sorted(loaded), "skipped": skipped, "layers_in_checkpoint": layers}

@@ -1,0 +1,392 @@
+"""`bevkit train`: CarFormer on a dataset's training split, best validation loss kept.
+
+AdamW with linear warm-up (in epochs) then cosine or linear decay, gradient-norm clipping,
+gradient accumulation up to an effective batch, CUDA mixed precision, DDP under `torchrun`
+(WORLD_SIZE set). Output: DATASET/carformer/NAME/{best.pt, last.pt, metrics.jsonl, result.json}.
+Resumable at epoch boundaries from last.pt.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
+from bevkit.carformer.checkpoint import code_version, load_checkpoint, save_checkpoint, to_device
+from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, compute_loss, load_gpt2, read_state_dict
+from bevkit.data.carformer import CarFormerDataset, SampleConfig
+from bevkit.progress import progress_bar
+from bevkit.stages import prepare_stage
+from bevkit.stores.schema import SchemaError
+
+SCHEDULES = ("cosine", "linear")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "quickstart"
+    representation: str = "slots"
+    context: int = 1
+    forecast: int = 4  # f: forecast the scene at t + f
+    forecast_weight: float = 40.0  # alpha; 0 switches forecasting off
+    gru_weight: float = 1.0
+    lm_weight: float = 1.0
+    block_attention: bool = True
+    block_members: tuple[str, ...] = ("objects", "route")
+    n_layer: int = 2
+    n_head: int = 2
+    n_embd: int = 64
+    n_inner: int = 256
+    dropout: float = 0.0
+    epochs: int = 3
+    batch_size: int = 64  # per process and micro-step
+    effective_batch: int = 64  # per optimizer step, over accumulation and processes
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_epochs: float = 0.5
+    schedule: str = "cosine"
+    grad_clip: float = 1.0
+    seed: int = 0
+    workers: int = 0  # DataLoader workers: batches are gathered vectorised, 0 is fine on CPU
+    max_objects: int = 16  # attributes
+    slots_name: str = "default"
+    bev_name: str = "bev"
+    vqvae: str | None = None  # bev: VQ-VAE checkpoint (default DATASET/vqvae/default/checkpoint.pt)
+    init: str | None = None  # GPT-2 / distilgpt2 state dict to start the backbone from
+    bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "block_members", tuple(self.block_members))
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}: use one of {', '.join(PRESETS)}")
+        SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast)
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}: use one of {', '.join(SCHEDULES)}")
+        for name in ("epochs", "batch_size", "effective_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.effective_batch % self.batch_size:
+            raise ValueError(f"effective_batch {self.effective_batch} must be a multiple of batch_size {self.batch_size}")
+        if min(self.forecast_weight, self.gru_weight, self.lm_weight) < 0 or \
+                max(self.forecast_weight, self.gru_weight, self.lm_weight) == 0:
+            raise ValueError("loss weights must be >= 0 and not all 0")
+        if self.forecast_weight > 0 and self.forecast == 0:
+            raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
+        if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
+            raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
+        CarFormerConfig(n_layer=self.n_layer, n_head=self.n_head, n_embd=self.n_embd, n_inner=self.n_inner,
+                        dropout=self.dropout, block_members=self.block_members)
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
+        """The preset's values, then every override that is not None."""
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
+        known = {f.name for f in fields(cls)}
+        bad = set(overrides) - known
+        if bad:
+            raise ValueError(f"unknown training options {sorted(bad)}")
+        return cls(**{**PRESETS[preset], "preset": preset, **{k: v for k, v in overrides.items() if v is not None}})
+
+    def weights(self) -> LossWeights:
+        return LossWeights(gru=self.gru_weight, lm=self.lm_weight, forecast=self.forecast_weight)
+
+    def sample_config(self) -> SampleConfig:
+        return SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
+                            max_objects=self.max_objects, slots_name=self.slots_name, bev_name=self.bev_name)
+
+    def params(self) -> dict:
+        d = asdict(self)
+        d["block_members"] = list(self.block_members)
+        return d
+
+
+# sizes only: the switches (representation, context, ablations) stay the caller's
+PRESETS: dict[str, dict] = {
+    # plumbing check: a couple of minutes on 2 CPU cores
+    "quickstart": dict(n_layer=2, n_head=2, n_embd=64, n_inner=256, dropout=0.0, epochs=3, batch_size=64,
+                       effective_batch=64, lr=1e-3, warmup_epochs=0.5),
+    # learns on data/cpu-ref (~10k frames) in ~20-30 min on 2 CPU cores
+    "cpu-reference": dict(n_layer=4, n_head=4, n_embd=128, n_inner=512, dropout=0.1, epochs=30, batch_size=64,
+                          effective_batch=64, lr=5e-4, warmup_epochs=1.0),
+    # the paper (supplement): distilgpt2 size, AdamW 5e-5, wd 1e-4, 5 warm-up of 100 epochs, batch 512
+    "paper": dict(n_layer=6, n_head=12, n_embd=768, n_inner=3072, dropout=0.1, epochs=100, batch_size=128,
+                  effective_batch=512, lr=5e-5, weight_decay=1e-4, warmup_epochs=5.0, grad_clip=1.0),
+}
+
+
+def run_dir(root: Path, name: str) -> Path:
+    return Path(root) / "carformer" / name
+
+
+def stage_name(name: str) -> str:
+    return f"train:{name}"
+
+
+def default_name(cfg: TrainConfig) -> str:
+    return f"{cfg.representation}-{cfg.preset}"
+
+
+def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
+    if step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    t = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return cfg.lr * (0.5 * (1 + math.cos(math.pi * t)) if cfg.schedule == "cosine" else 1 - t)
+
+
+def default_vqvae(root: Path) -> Path:
+    return Path(root) / "vqvae" / "default" / "checkpoint.pt"
+
+
+def load_frozen_vqvae(path: str | Path, device: torch.device):
+    """The frozen VQ-VAE of the bev representation (bevkit.vqvae interface: load_vqvae, encode_codes)."""
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError(f"{path}: no VQ-VAE checkpoint (train one with `bevkit vqvae train` or pass --vqvae)")
+    from bevkit.vqvae import load_vqvae
+    vq, _ = load_vqvae(path, map_location=device)
+    for p in vq.parameters():
+        p.requires_grad_(False)
+    return vq.eval()
+
+
+def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarFormerConfig:
+    tk = ds.tokenizers
+    if cfg.representation == "bev":
+        num_objects, scene_dim = vqvae.config.grid ** 2, vqvae.config.codebook_size
+    else:
+        num_objects, scene_dim = int(ds.scene.shape[1]), int(ds.scene.shape[2])
+    return CarFormerConfig(
+        representation=cfg.representation, context=cfg.context, num_objects=num_objects, scene_dim=scene_dim,
+        target_bins=tuple(tk["target_point"].bins), light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
+        waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
+        n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
+        block_members=cfg.block_members)
+
+
+def _autocast(device: torch.device, bf16: bool):
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16)
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+
+
+def _dist() -> tuple[int, int, int]:
+    """(rank, local_rank, world) from torchrun's environment; (0, 0, 1) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def _loader(ds: CarFormerDataset, cfg: TrainConfig, shuffle: bool, rank: int, world: int):
+    from torch.utils.data import DataLoader, DistributedSampler
+    # DistributedSampler with world 1 is a seeded, per-epoch reshuffled permutation: the same
+    # order after a resume, and one code path for one or many processes
+    sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=shuffle, seed=cfg.seed, drop_last=False)
+    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
+                      collate_fn=ds.collate, persistent_workers=cfg.workers > 0,
+                      multiprocessing_context="fork" if cfg.workers > 0 else None), sampler
+
+
+def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = False, progress: bool = True,
+          log=print) -> dict:
+    """Train (or resume) CarFormer; returns the final result (best validation metrics and the
+    constant-velocity baseline on the same samples)."""
+    root = Path(root)
+    name = name or default_name(cfg)
+    out = run_dir(root, name)
+    rank, local_rank, world = _dist()
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    main_proc = rank == 0
+    if world > 1 and (cfg.effective_batch // cfg.batch_size) % world:
+        raise ValueError(f"effective_batch / batch_size = {cfg.effective_batch // cfg.batch_size} micro-batches "
+                         f"do not split over {world} processes")
+    accum = cfg.effective_batch // (cfg.batch_size * world)
+
+    sample = cfg.sample_config()
+    train_ds = CarFormerDataset(root, "train", sample)
+    val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
+    if len(train_ds) == 0 or len(val_ds) == 0:
+        raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "
+                          f"{cfg.context} and forecast {cfg.forecast}; need both > 0")
+    vqvae = None
+    if cfg.representation == "bev":
+        vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)
+        vqvae = load_frozen_vqvae(vqvae_path, device)
+        cfg = replace(cfg, vqvae=str(vqvae_path.resolve()))
+    mcfg = model_config(cfg, train_ds, vqvae)
+    tokenizers = train_ds.tokenizers.to_json()
+    params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"]}
+    if main_proc:
+        manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
+        out.mkdir(parents=True, exist_ok=True)
+    if world > 1:
+        torch.distributed.barrier()
+
+    torch.manual_seed(cfg.seed)
+    model = CarFormer(mcfg).to(device)
+    if cfg.init:
+        report = load_gpt2(model, read_state_dict(cfg.init))
+        log(f"initialised {len(report['loaded'])} backbone tensors from {cfg.init} "
+            f"(not from it: {', '.join(report['skipped']) or 'none'})")
+    decay = [p for n, p in model.named_parameters() if p.dim() >= 2]  # no decay on biases, norms, gains
+    no_decay = [p for n, p in model.named_parameters() if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
+                            fused=device.type == "cuda")
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and not torch.cuda.is_bf16_supported())
+    epoch, step, best = 0, 0, float("inf")
+    last = out / "last.pt"
+    if last.exists():  # resume at the epoch boundary the last checkpoint recorded
+        _, ck = load_checkpoint(last)
+        check_compatible(ck, mcfg, tokenizers, last)
+        model.load_state_dict(ck["state_dict"])
+        opt.load_state_dict(ck["optimizer"])
+        epoch, step, best = int(ck["epoch"]), int(ck["step"]), float(ck["best_val"])
+        torch.set_rng_state(ck["torch_rng"])
+    trainable = model.num_parameters()
+    if main_proc:
+        log(f"CarFormer {cfg.preset} ({cfg.representation}, K={mcfg.num_objects}, context {cfg.context}): "
+            f"{trainable:,} trainable parameters, {mcfg.seq_len} tokens; {len(train_ds)} training / "
+            f"{len(val_ds)} validation samples; device {device}, {world} process(es), "
+            f"{accum} accumulation step(s), effective batch {cfg.effective_batch}"
+            + (f"; resuming after epoch {epoch}" if epoch else ""))
+    heads, weights = cfg.weights().heads(), cfg.weights()
+    net = model
+    if world > 1:  # heads switched off leave parameters without gradients: DDP must be told
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda"
+                                                        else None, find_unused_parameters=len(heads) < 3)
+    loader, sampler = _loader(train_ds, cfg, True, rank, world)
+    micro = len(loader)
+    per_epoch = math.ceil(micro / accum)
+    total, warmup = cfg.epochs * per_epoch, round(cfg.warmup_epochs * per_epoch)
+    baseline = constant_velocity_baseline(val_ds) if main_proc else {}
+    bar = progress_bar(total=total, initial=step, desc=f"train {name}", unit="step", enabled=progress and main_proc)
+    logf = open(out / "metrics.jsonl", "a") if main_proc else None
+    t0 = time.perf_counter()
+    try:
+        while epoch < cfg.epochs:
+            model.train()
+            sampler.set_epoch(epoch)
+            sums: dict[str, float] = {}
+            for i, batch in enumerate(loader):
+                group = min(accum, micro - (i // accum) * accum)  # the last group of an epoch may be short
+                if i % accum == 0:
+                    for g in opt.param_groups:
+                        g["lr"] = lr_at(step, total, warmup, cfg)
+                b = to_device(batch, device, vqvae)
+                sync = (i % accum == accum - 1) or i == micro - 1
+                with (net.no_sync() if world > 1 and not sync else nullcontext()), _autocast(device, cfg.bf16):
+                    loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation)
+                    scaler.scale(loss / group).backward()
+                for k, v in {**parts, "loss": float(loss.detach())}.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                if sync:
+                    scaler.unscale_(opt)
+                    gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                    scaler.step(opt)
+                    scaler.update()
+                    opt.zero_grad(set_to_none=True)
+                    step += 1
+                    bar.update(1)
+                    bar.set_postfix(epoch=epoch + 1, **{k: f"{v:.3f}" for k, v in {**parts, "loss": float(loss)}.items()})
+            epoch += 1
+            train_means = {k: v / micro for k, v in sums.items()}
+            if main_proc:
+                val = evaluate(model, val_ds, cfg, device, vqvae)
+                rec = {"epoch": epoch, "step": step, "lr": lr_at(step - 1, total, warmup, cfg),
+                       "grad_norm": float(gnorm), "train": train_means, "val": val,
+                       "time": time.perf_counter() - t0}
+                logf.write(json.dumps(rec) + "\n")
+                logf.flush()
+                extra = {"train_config": cfg.params(), "sample_config": asdict(sample), "tokenizers": tokenizers,
+                         "version": code_version(), "epoch": epoch, "step": step, "val": val}
+                if val["loss"] < best:
+                    best = val["loss"]
+                    save_checkpoint(out / "best.pt", model, {**extra, "best_val": best})
+                save_checkpoint(last, model, {**extra, "best_val": best, "optimizer": opt.state_dict(),
+                                              "torch_rng": torch.get_rng_state()})
+                bar.write(f"epoch {epoch}/{cfg.epochs}: train loss {train_means['loss']:.4f}, val loss "
+                          f"{val['loss']:.4f}, val waypoint L1 {val.get('waypoint_l1', float('nan')):.3f} m"
+                          + (" (best)" if val["loss"] == best else ""))
+            if world > 1:
+                torch.distributed.barrier()
+    finally:
+        bar.close()
+        if logf:
+            logf.close()
+    if not main_proc:
+        return {}
+    _, ck = load_checkpoint(out / "best.pt")
+    result = {"name": name, "epochs": epoch, "steps": step, "trainable_parameters": trainable,
+              "best_epoch": ck["epoch"], "val": ck["val"], "constant_velocity": baseline,
+              "train_seconds_this_run": time.perf_counter() - t0}
+    if "waypoint_l1" in ck["val"]:
+        result["l1_vs_constant_velocity"] = 1 - ck["val"]["waypoint_l1"] / baseline["waypoint_l1"]
+    from bevkit.stores.io import atomic_write_json
+    from bevkit.stores.manifest import Manifest
+    atomic_write_json(out / "result.json", result)
+    # reload: other stages (e.g. SAVi training) may have written the manifest since we began
+    m = Manifest.load(root)
+    if m.stage(stage_name(name)) is None:
+        m.begin(stage_name(name), params)
+    m.complete(stage_name(name), counts={"epochs": epoch, "steps": step, "parameters": trainable,
+                                         "best_val_loss": ck["best_val"]})
+    return result
+
+
+def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path) -> None:
+    """Refuse to resume a checkpoint of another representation, model or tokenizer set."""
+    theirs = ck["config"].get("representation")
+    if theirs != mcfg.representation:
+        raise ValueError(f"{path} is a {theirs} checkpoint, this run trains {mcfg.representation}; "
+                         f"use another --name or --force")
+    if ck.get("tokenizers", {}).get("fitted_on") != tokenizers["fitted_on"]:
+        raise SchemaError(f"{path} was trained with another tokenizer set (refitted since?); use --force to start over")
+    if CarFormerConfig.from_dict(ck["config"]) != mcfg:
+        raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
+
+
+@torch.inference_mode()
+def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: torch.device, vqvae=None,
+             batch_size: int = 256) -> dict:
+    """Validation loss (same weights as training) and waypoint errors of the GRU head at the
+    last context step, over the whole split."""
+    model.eval()
+    weights, heads = cfg.weights(), cfg.weights().heads()
+    sums: dict[str, float] = {}
+    preds, targets, n = [], [], 0
+    for s in range(0, len(ds), batch_size):
+        b = to_device(ds.__getitems__(np.arange(s, min(s + batch_size, len(ds)))), device, vqvae)
+        with _autocast(device, cfg.bf16):
+            o = model(b, heads)
+            loss, parts = compute_loss(o, b, weights, cfg.representation)
+        m = b["target_point"].shape[0]
+        for k, v in {**parts, "loss": float(loss)}.items():
+            sums[k] = sums.get(k, 0.0) + v * m
+        n += m
+        if "waypoints" in o:
+            preds.append(o["waypoints"][:, -1].float().cpu().numpy())
+            targets.append(b["waypoints"][:, -1].float().cpu().numpy())
+    out = {k: v / n for k, v in sums.items()}
+    if preds:
+        p, t = np.concatenate(preds), np.concatenate(targets)
+        out.update(waypoint_l1=waypoint_l1(p, t), waypoint_ade=waypoint_ade(p, t))
+    return out
+
+
+def constant_velocity_baseline(ds: CarFormerDataset) -> dict:
+    """The constant-velocity extrapolation's errors on the same samples (last context step)."""
+    t = ds.index  # the last context step of every sample is the sample's own frame
+    cv = constant_velocity(ds.speed_value[t], ds.waypoints.shape[1])
+    return {"waypoint_l1": waypoint_l1(cv, ds.waypoints[t]), "waypoint_ade": waypoint_ade(cv, ds.waypoints[t])}

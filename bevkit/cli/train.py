@@ -1,0 +1,112 @@
+"""`bevkit train`: the CarFormer policy / world model."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError, cli
+
+
+def _errors():
+    from bevkit.stores.manifest import StageConflict
+    from bevkit.stores.schema import SchemaError
+    return (ValueError, StageConflict, SchemaError, FileNotFoundError)
+
+
+@cli.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--representation", type=click.Choice(["slots", "attributes", "bev"]), default="slots",
+              show_default=True, help="Scene input: SAVi slots (needs a slots store), PlanT attribute vectors "
+              "(from the recorded actors), or BEV as VQ-VAE codes (needs a VQ-VAE checkpoint).")
+@click.option("--preset", default="quickstart", show_default=True,
+              help="Model and optimisation sizes: quickstart (tiny, minutes on CPU), cpu-reference "
+              "(learns on a ~10k-frame dataset in ~30 min on 2 CPU cores) or paper (distilgpt2 size, "
+              "the paper's hyper-parameters, for a GPU).")
+@click.option("--context", type=click.IntRange(1, 4), default=1, show_default=True, help="Time steps per sample.")
+@click.option("--forecast", "horizon", type=click.IntRange(min=1), default=4, show_default=True,
+              help="Forecast the scene at t + f (steps of 0.5 s).")
+@click.option("--forecast-weight", type=click.FloatRange(min=0), help="alpha of the forecasting loss [default: 40].")
+@click.option("--no-forecast", is_flag=True, help="Ablation: switch the forecasting loss off.")
+@click.option("--no-gru", is_flag=True, help="Switch the GRU waypoint loss off.")
+@click.option("--no-lm", is_flag=True, help="Switch the quantised-waypoint (LM) loss off.")
+@click.option("--no-block-attention", is_flag=True, help="Ablation: plain causal attention.")
+@click.option("--block", "block_members", metavar="MEMBERS",
+              help="Comma-separated block members among target_point, light, speed, objects, route "
+                   "[default: objects,route].")
+@click.option("--init", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+              help="Initialise the backbone from a local GPT-2 / distilgpt2 state dict (.bin, .pt, "
+                   ".safetensors); its hidden size and head count must match the preset (paper: distilgpt2).")
+@click.option("--epochs", type=click.IntRange(min=1), help="Override the preset's epochs.")
+@click.option("--batch-size", type=click.IntRange(min=1), help="Per-process micro-batch (preset's by default).")
+@click.option("--effective-batch", type=click.IntRange(min=1),
+              help="Samples per optimizer step; gradients are accumulated over micro-batches and processes.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Peak learning rate (preset's by default).")
+@click.option("--schedule", type=click.Choice(["cosine", "linear"]), help="Decay after warm-up [default: cosine].")
+@click.option("--slots-name", default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
+@click.option("--vqvae", type=click.Path(path_type=Path),
+              help="bev: VQ-VAE checkpoint [default: DATASET/vqvae/default/checkpoint.pt].")
+@click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
+@click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
+@click.option("--seed", type=int, help="Random seed [default: 0].")
+@click.option("--name", help="Run name: DATASET/carformer/NAME [default: REPRESENTATION-PRESET].")
+@click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train_cmd(dataset: Path, representation: str, preset: str, context: int, horizon: int,
+              forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
+              block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
+              effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
+              vqvae: Path | None, bf16: bool, workers: int | None, seed: int | None, name: str | None, force: bool,
+              quiet: bool) -> None:
+    """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
+
+    Each time step is the token sequence  g_x g_y l v | z_1..z_K | r_1 r_2 | q_1..q_2W
+    (target point, light, speed, scene tokens, route vectors, waypoint tokens). The loss is
+    L1 of the GRU waypoints + cross-entropy of the waypoint tokens + alpha x forecasting of
+    the scene at t + f (MSE on slots / attribute vectors, cross-entropy on VQ-VAE codes).
+
+    Writes DATASET/carformer/NAME/{best.pt, last.pt, metrics.jsonl, result.json}; the same
+    command resumes from last.pt. Under `torchrun --nproc-per-node N bevkit train ...` it
+    trains with DDP. Ends with validation waypoint L1 next to a constant-velocity baseline.
+
+    \b
+    Examples:
+      bevkit train data/ds --representation attributes --preset cpu-reference
+      bevkit train data/ds --representation slots --preset paper --init distilgpt2.bin
+      bevkit train data/ds --representation slots --no-block-attention --name slots-noba
+    """
+    from bevkit.carformer.train import PRESETS, TrainConfig, run_dir, train
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
+    if no_forecast and forecast_weight:
+        raise UserError("--no-forecast and --forecast-weight contradict each other")
+    members = None
+    if block_members is not None:
+        members = tuple(m.strip() for m in block_members.split(",") if m.strip())
+    overrides = dict(
+        representation=representation, context=context, forecast=horizon,
+        forecast_weight=0.0 if no_forecast else forecast_weight, gru_weight=0.0 if no_gru else None,
+        lm_weight=0.0 if no_lm else None, block_attention=not no_block_attention, block_members=members,
+        init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
+        lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
+        workers=workers, seed=seed)
+    try:
+        cfg = TrainConfig.from_preset(preset, **overrides)
+        if batch_size and not effective_batch and cfg.effective_batch % batch_size:
+            cfg = TrainConfig.from_preset(preset, **{**overrides, "effective_batch": batch_size})
+        result = train(dataset, cfg, name=name, force=force, progress=not quiet, log=click.echo)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    if not result:  # a DDP worker other than rank 0
+        return
+    v, cv = result["val"], result["constant_velocity"]
+    click.echo(f"best epoch {result['best_epoch']}/{result['epochs']}: val loss {v['loss']:.4f}"
+               + "".join(f", {k} {v[k]:.4f}" for k in ("gru", "lm", "forecast") if k in v))
+    if "waypoint_l1" in v:
+        click.echo(f"val waypoint L1 {v['waypoint_l1']:.3f} m (ADE {v['waypoint_ade']:.3f} m); constant velocity "
+                   f"{cv['waypoint_l1']:.3f} m (ADE {cv['waypoint_ade']:.3f} m): "
+                   f"{100 * result['l1_vs_constant_velocity']:.1f}% lower")
+    click.echo(f"checkpoint: {run_dir(dataset, result['name']) / 'best.pt'}")

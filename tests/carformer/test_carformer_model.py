@@ -1,0 +1,188 @@
+"""CarFormer network: the block mask, no leaks from later tokens, overfitting a batch per
+representation, GPT-2 state dicts."""
+import pytest
+import torch
+
+from bevkit.carformer.model import (CarFormer, CarFormerConfig, LossWeights, attention_mask, compute_loss, load_gpt2,
+                                    read_state_dict)
+
+
+def tiny(rep="slots", **kw):
+    base = dict(representation=rep, context=2, num_objects=5, scene_dim=8 if rep != "attributes" else 6,
+                target_bins=(4, 5), speed_bins=6, waypoint_bins=(7, 8), n_layer=2, n_head=2, n_embd=32, n_inner=64,
+                dropout=0.0)
+    return CarFormerConfig(**{**base, **kw})
+
+
+def batch(cfg, B=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    T, K, W = cfg.context, cfg.num_objects, cfg.waypoints
+    b = dict(target_point=torch.stack([torch.randint(0, cfg.target_bins[i], (B, T), generator=g) for i in (0, 1)], -1),
+             target_point_xy=torch.randn(B, T, 2, generator=g) * 10, light=torch.randint(0, 2, (B, T), generator=g),
+             speed=torch.randint(0, cfg.speed_bins, (B, T), generator=g), route=torch.randn(B, T, 2, 6, generator=g),
+             waypoints=torch.randn(B, T, W, 2, generator=g).cumsum(2),
+             waypoint_tokens=torch.stack([torch.randint(0, cfg.waypoint_bins[i % 2], (B, T), generator=g)
+                                          for i in range(2 * W)], -1))
+    if cfg.representation == "bev":
+        b["scene"] = torch.randint(0, cfg.scene_dim, (B, T, K), generator=g)
+        b["scene_future"] = torch.randint(0, cfg.scene_dim, (B, T, K), generator=g)
+    else:
+        b["scene"] = torch.randn(B, T, K, cfg.scene_dim, generator=g)
+        b["scene_future"] = torch.randn(B, T, K, cfg.scene_dim, generator=g)
+    if cfg.representation == "attributes":
+        b["scene_mask"] = torch.rand(B, T, K, generator=g) > 0.3
+        b["scene_future_mask"] = torch.rand(B, T, K, generator=g) > 0.3
+    return b
+
+
+def test_block_mask_members_see_each_other_and_the_rest_is_causal():
+    cfg = tiny(context=2)
+    m = attention_mask(cfg)
+    S, K = cfg.step_len, cfg.num_objects
+    block = list(range(4, 4 + K + 2))  # z_1..z_K, r_1, r_2 of step 0
+    for i in block:
+        for j in block:
+            assert m[i, j], (i, j)
+    causal = torch.ones_like(m).tril()
+    extra = m & ~causal
+    # the only non-causal entries are inside one step's block
+    for i, j in extra.nonzero().tolist():
+        assert i // S == j // S and (i % S) in block and (j % S) in block
+    assert extra.sum() == 2 * (len(block) * (len(block) - 1) // 2)  # every pair, per step
+    assert not m[3, 4] and not m[4 + K + 2, 4 + K + 3]  # speed cannot see z_1; q_1 cannot see q_2
+    assert not m[4, S + 4]  # a block never sees the next step's block
+    assert torch.equal(attention_mask(tiny(block_attention=False)), causal)
+    m2 = attention_mask(tiny(context=1, block_members=("speed", "objects")))
+    assert m2[3, 4 + K - 1] and not m2[3, 4 + K] and not m2[4, 4 + K]  # route left out of the block
+
+
+def test_later_tokens_never_leak_backwards():
+    torch.manual_seed(0)
+    cfg = tiny(context=2)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    S, K = cfg.step_len, cfg.num_objects
+    with torch.no_grad():
+        ref = model.backbone(model.embed(b))
+        # a future step's speed: every position of step 0, and step 1 up to g_x..l, unchanged
+        b2 = {**b, "speed": b["speed"].clone()}
+        b2["speed"][:, 1] = (b2["speed"][:, 1] + 1) % cfg.speed_bins
+        out = model.backbone(model.embed(b2))
+        assert torch.allclose(out[:, :S + 3], ref[:, :S + 3], atol=1e-6)
+        assert not torch.allclose(out[:, S + 3:], ref[:, S + 3:], atol=1e-4)
+        # the last slot of step 0: its block (z_1 .. r_2) changes, what came before does not
+        b3 = {**b, "scene": b["scene"].clone()}
+        b3["scene"][:, 0, K - 1] += 1.0
+        out = model.backbone(model.embed(b3))
+        assert torch.allclose(out[:, :4], ref[:, :4], atol=1e-6)
+        assert not torch.allclose(out[:, 4], ref[:, 4], atol=1e-4)  # z_1 sees z_K: block attention
+        # a waypoint token: nothing before it moves
+        b4 = {**b, "waypoint_tokens": b["waypoint_tokens"].clone()}
+        b4["waypoint_tokens"][:, 0, 3] = (b4["waypoint_tokens"][:, 0, 3] + 1) % 7
+        out = model.backbone(model.embed(b4))
+        p = cfg.q_start + 3
+        assert torch.allclose(out[:, :p], ref[:, :p], atol=1e-6) and not torch.allclose(out[:, p], ref[:, p])
+    causal = CarFormer(tiny(context=2, block_attention=False)).eval()
+    with torch.no_grad():
+        r = causal.backbone(causal.embed(b))
+        o = causal.backbone(causal.embed(b3))
+    assert torch.allclose(o[:, :4 + K - 1], r[:, :4 + K - 1], atol=1e-6)  # causal: z_1 no longer sees z_K
+
+
+def test_mask_is_a_buffer_built_once():
+    model = CarFormer(tiny())
+    assert "attn_mask" not in model.state_dict()  # derived from the config, not saved
+    ptr = model.attn_mask.data_ptr()
+    b = batch(model.config)
+    with torch.no_grad():
+        model(b)
+        model(b)
+    assert model.attn_mask.data_ptr() == ptr
+
+
+@pytest.mark.parametrize("rep", ["slots", "attributes", "bev"])
+def test_tiny_model_overfits_a_small_batch(rep):
+    torch.manual_seed(0)
+    cfg = tiny(rep, context=1, n_embd=48, n_inner=96)
+    model = CarFormer(cfg)
+    b = batch(cfg, B=8)
+    w = LossWeights(forecast=1.0)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for step in range(250):
+        loss, parts = compute_loss(model(b), b, w, rep)
+        first = first or parts
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert set(parts) == {"gru", "lm", "forecast"}
+    assert parts["gru"] < 0.2 * first["gru"], (first, parts)
+    assert parts["lm"] < 0.1 * first["lm"], (first, parts)
+    assert parts["forecast"] < 0.5 * first["forecast"], (first, parts)
+    with torch.no_grad():
+        out = model(b, heads=("lm",))
+    assert torch.equal(out["lm_x"].argmax(-1), b["waypoint_tokens"][..., 0::2])  # memorised tokens
+
+
+def test_loss_terms_switch_off():
+    cfg = tiny("attributes")
+    model = CarFormer(cfg)
+    b = batch(cfg)
+    w = LossWeights(gru=1.0, lm=0.0, forecast=0.0)
+    assert w.heads() == ("gru",)
+    out = model(b, heads=w.heads())
+    assert set(out) == {"waypoints"}
+    _, parts = compute_loss(out, b, w, "attributes")
+    assert set(parts) == {"gru"}
+
+
+def gpt2_state_dict(n_layer=3, H=32, positions=128, vocab=50, prefix="transformer."):
+    """Random tensors in HF GPT-2 naming and shapes (Conv1D weights are (in, out))."""
+    g = torch.Generator().manual_seed(1)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    sd = {f"{prefix}wte.weight": r(vocab, H), f"{prefix}wpe.weight": r(positions, H),
+          f"{prefix}ln_f.weight": r(H), f"{prefix}ln_f.bias": r(H), "lm_head.weight": r(vocab, H)}
+    for i in range(n_layer):
+        p = f"{prefix}h.{i}."
+        sd.update({p + "ln_1.weight": r(H), p + "ln_1.bias": r(H), p + "ln_2.weight": r(H), p + "ln_2.bias": r(H),
+                   p + "attn.c_attn.weight": r(H, 3 * H), p + "attn.c_attn.bias": r(3 * H),
+                   p + "attn.c_proj.weight": r(H, H), p + "attn.c_proj.bias": r(H),
+                   p + "mlp.c_fc.weight": r(H, 4 * H), p + "mlp.c_fc.bias": r(4 * H),
+                   p + "mlp.c_proj.weight": r(4 * H, H), p + "mlp.c_proj.bias": r(H),
+                   p + "attn.bias": torch.ones(1, 1, positions, positions).tril(), p + "attn.masked_bias": r(1)})
+    return sd
+
+
+@pytest.mark.parametrize("prefix", ["transformer.", ""])
+def test_gpt2_state_dict_initialises_the_backbone(tmp_path, prefix):
+    sd = gpt2_state_dict(prefix=prefix)
+    path = tmp_path / "pytorch_model.bin"
+    torch.save(sd, path)
+    model = CarFormer(tiny(n_embd=32, n_inner=128, n_layer=2))
+    wte_before = model.transformer.wte.weight.clone()
+    report = load_gpt2(model, read_state_dict(path))
+    assert report["layers_in_checkpoint"] == 3 and "wte.weight" in report["skipped"]
+    t = model.transformer
+    assert torch.equal(t.wte.weight, wte_before)  # another vocabulary: left alone
+    assert torch.equal(t.wpe.weight, sd[prefix + "wpe.weight"][:model.config.seq_len])
+    assert torch.equal(t.h[1].ln_2.bias, sd[prefix + "h.1.ln_2.bias"])
+    # Conv1D computes x @ W + b: our Linear must give the same
+    x = torch.randn(3, 32)
+    for name, mod in (("attn.c_attn", t.h[0].attn.c_attn), ("mlp.c_fc", t.h[1].mlp.c_fc),
+                      ("mlp.c_proj", t.h[0].mlp.c_proj)):
+        w, bias = sd[f"{prefix}h.{0 if mod is not t.h[1].mlp.c_fc else 1}.{name}.weight"], \
+            sd[f"{prefix}h.{0 if mod is not t.h[1].mlp.c_fc else 1}.{name}.bias"]
+        xin = torch.randn(3, w.shape[0])
+        assert torch.allclose(mod(xin), xin @ w + bias, atol=1e-5)
+    with torch.no_grad():
+        assert torch.isfinite(model.backbone(model.embed(batch(model.config)))).all()
+
+
+def test_gpt2_of_another_width_is_refused(tmp_path):
+    path = tmp_path / "gpt2.pt"
+    torch.save(gpt2_state_dict(H=48), path)
+    with pytest.raises(ValueError, match="hidden size 48"):
+        load_gpt2(CarFormer(tiny(n_embd=32)), read_state_dict(path))
+    torch.save({"foo": torch.zeros(1)}, path)
+    with pytest.raises(ValueError, match="not a GPT-2"):
+        load_gpt2(CarFormer(tiny()), read_state_dict(path))
