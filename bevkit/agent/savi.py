@@ -49,9 +49,11 @@ class LiveSlotEncoder:
 
         s = self.stride
         img = np.ascontiguousarray(savi[s // 2::s, s // 2::s])  # nearest-neighbour, as FrameBank
-        prev = img if self._prev is None else self._prev
-        self._bank.images = np.stack([prev, img])
-        slots = encode_windows(self.model, self._bank, np.array([0]), np.array([1]), batch=1, bf16=self.bf16)
+        if self._prev is None:  # the episode's first frame pairs with itself, as in extraction
+            self._bank.images, prev, cur = img[None], np.array([0]), np.array([0])
+        else:
+            self._bank.images, prev, cur = np.stack([self._prev, img]), np.array([0]), np.array([1])
+        slots = encode_windows(self.model, self._bank, prev, cur, batch=1, bf16=self.bf16)
         self._prev = img
         return slots[0].astype(np.float16)
 

@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop driving benchmarks and reports."""
