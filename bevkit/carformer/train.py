@@ -289,7 +289,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                 with (net.no_sync() if world > 1 and not sync else nullcontext()), _autocast(device, cfg.bf16):
                     loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation)
                     scaler.scale(loss / group).backward()
-                for k, v in {**parts, "loss": float(loss.detach())}.items():
+                parts["loss"] = float(loss.detach())
+                for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + v
                 if sync:
                     scaler.unscale_(opt)
@@ -299,7 +300,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                     opt.zero_grad(set_to_none=True)
                     step += 1
                     bar.update(1)
-                    bar.set_postfix(epoch=epoch + 1, **{k: f"{v:.3f}" for k, v in {**parts, "loss": float(loss)}.items()})
+                    bar.set_postfix(epoch=epoch + 1, **{k: f"{v:.3f}" for k, v in parts.items()})
             epoch += 1
             train_means = {k: v / micro for k, v in sums.items()}
             if main_proc:

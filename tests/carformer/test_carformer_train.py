@@ -1,0 +1,171 @@
+"""`bevkit train` on the tiny dataset: each representation trains and its checkpoint drives the
+inference policy; resume; bad input exits 2."""
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from bevkit.cli import main
+
+from test_carformer_model import gpt2_state_dict
+
+FAST = ["--epochs", "2", "--quiet", "--batch-size", "16"]
+
+
+@pytest.fixture(scope="module")
+def fitted(small_dataset, tmp_path_factory):
+    """The tiny dataset with random slots (K=5, D=12) and tokenizers, split 50/50/0 by route."""
+    from bevkit.slots.store import slots_dir, write_slots
+    from bevkit.stores import layout
+
+    root = tmp_path_factory.mktemp("cf") / "ds"
+    shutil.copytree(small_dataset[0], root)
+    for e in layout.kept_episodes(root):
+        n = pq.ParquetFile(layout.episode_dir(root, e) / "frames.parquet").metadata.num_rows
+        write_slots(slots_dir(root) / f"{e}.zarr", np.random.default_rng(0).standard_normal((n, 5, 12)), "ckpt")
+    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
+                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
+    return root
+
+
+@pytest.fixture
+def ds(fitted, tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(fitted, root)
+    return root
+
+
+def _batch(root, rep, context=1, n=3):
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    d = CarFormerDataset(root, "val", SampleConfig(representation=rep, context=context))
+    b = d.__getitems__(np.arange(n))
+    return {k: v for k, v in b.items() if k not in ("waypoints", "waypoint_tokens") and not k.startswith("scene_future")}
+
+
+@pytest.mark.parametrize("rep", ["attributes", "slots"])
+def test_train_writes_checkpoints_and_the_policy_predicts(ds, rep, capsys):
+    from bevkit.carformer.infer import load_policy
+
+    assert main(["train", str(ds), "--representation", rep, *FAST]) == 0
+    out = capsys.readouterr().out
+    assert "trainable parameters" in out and "constant velocity" in out
+    run = ds / "carformer" / f"{rep}-quickstart"
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1, 2] and "waypoint_l1" in lines[-1]["val"]
+    ck = torch.load(run / "best.pt", weights_only=True)
+    assert ck["sample_config"]["representation"] == rep and ck["version"].startswith("0.")
+    assert ck["tokenizers"]["attributes"]["speed"]["bins"] == [6] and ck["train_config"]["preset"] == "quickstart"
+    manifest = json.loads((ds / "manifest.json").read_text())
+    assert manifest["stages"][f"train:{rep}-quickstart"]["status"] == "complete"
+
+    policy = load_policy(run / "best.pt")
+    assert policy.representation == rep and policy.sample_config.representation == rep
+    assert policy.tokenizers["waypoints"].bins == [8, 8]
+    b = _batch(ds, rep)
+    ptr = policy.model.attn_mask.data_ptr()
+    wp = policy.predict(b)
+    assert wp.shape == (3, 4, 2) and np.isfinite(wp).all()
+    with torch.no_grad():  # the GRU head of the model itself at the last step
+        ref = policy.model({k: (v.float() if k == "scene" else v) for k, v in b.items()}, heads=("gru",))
+    assert np.allclose(wp, ref["waypoints"][:, -1].numpy(), atol=1e-5)
+    lm = policy.predict(b, mode="lm")
+    centroids = np.array(policy.tokenizers["waypoints"].axes[0].centroids)
+    assert lm.shape == (3, 4, 2) and (np.abs(lm[..., 0, None] - centroids).min(-1) < 1e-5).all()
+    assert policy.model.attn_mask.data_ptr() == ptr
+    with pytest.raises(ValueError):
+        policy.predict(b, mode="beam")
+
+
+def test_context_and_gpt2_init_through_the_cli(ds, tmp_path, capsys):
+    from bevkit.carformer.infer import load_policy
+
+    sd = gpt2_state_dict(n_layer=2, H=64, positions=256)
+    torch.save(sd, tmp_path / "gpt2.bin")
+    assert main(["train", str(ds), "--representation", "attributes", "--context", "2", "--init",
+                 str(tmp_path / "gpt2.bin"), "--epochs", "1", "--quiet", "--name", "ctx2",
+                 "--no-block-attention", "--lr", "1e-9"]) == 0
+    assert "initialised" in capsys.readouterr().out
+    policy = load_policy(ds / "carformer" / "ctx2" / "best.pt")
+    assert not policy.model.config.block_attention and policy.model.config.context == 2
+    # lr 1e-9: the backbone still holds the GPT-2 weights (Conv1D transposed)
+    w = policy.model.transformer.h[1].attn.c_attn.weight
+    assert torch.allclose(w, sd["transformer.h.1.attn.c_attn.weight"].t(), atol=1e-4)
+    b = _batch(ds, "attributes", context=2)
+    assert policy.predict(b).shape == (3, 4, 2)  # earlier steps' waypoint tokens decoded greedily
+
+
+def test_resume_continues_where_it_stopped(ds, monkeypatch, capsys):
+    import bevkit.carformer.train as tr
+
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "whole"]) == 0
+    real = tr.save_checkpoint
+
+    def crash_after_first_epoch(path, model, extra=None):
+        real(path, model, extra)
+        if path.name == "last.pt":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(tr, "save_checkpoint", crash_after_first_epoch)
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "cut"]) == 130
+    monkeypatch.setattr(tr, "save_checkpoint", real)
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "cut"]) == 0
+    assert "resuming after epoch 1" in capsys.readouterr().out
+    epochs = [json.loads(x)["epoch"] for x in (ds / "carformer" / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert epochs == [1, 2]
+    a = torch.load(ds / "carformer" / "whole" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(ds / "carformer" / "cut" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)  # same result as the uninterrupted run
+
+
+def test_bad_input_exits_2(ds, tmp_path, capsys):
+    run = ["train", str(ds), "--quiet", "--epochs", "1"]
+    assert main(run + ["--preset", "huge"]) == 2
+    assert "unknown preset" in capsys.readouterr().err
+    assert main(run + ["--representation", "slots", "--slots-name", "missing"]) == 2
+    assert "no slots store" in capsys.readouterr().err
+    assert main(run + ["--representation", "bev"]) == 2  # not rasterised, no VQ-VAE
+    assert main(run + ["--block", "objects,wheels"]) == 2
+    assert main(["train", str(tmp_path / "nothing")]) == 2
+    # a run name that holds another representation's checkpoint
+    assert main(run + ["--representation", "attributes", "--name", "x"]) == 0
+    capsys.readouterr()
+    assert main(run + ["--representation", "slots", "--name", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "other parameters" in err
+    from bevkit.carformer.model import CarFormerConfig
+    from bevkit.carformer.train import check_compatible
+    ck = torch.load(ds / "carformer" / "x" / "last.pt", weights_only=True)
+    with pytest.raises(ValueError, match="attributes checkpoint"):
+        check_compatible(ck, CarFormerConfig(representation="slots"), ck["tokenizers"], ds / "x")
+    other = {**ck["tokenizers"], "fitted_on": {**ck["tokenizers"]["fitted_on"], "data_hash": "else"}}
+    with pytest.raises(ValueError, match="another tokenizer set"):
+        check_compatible(ck, CarFormerConfig.from_dict(ck["config"]), other, ds / "x")
+    # tokenizers refitted since: resuming the run is refused
+    assert main(["fit-tokenizers", str(ds), "--split", "50/50/0", "--speed-bins", "5", "--waypoint-bins", "8",
+                 "--target-bins", "6", "--force"]) == 0
+    capsys.readouterr()
+    assert main(run + ["--representation", "attributes", "--name", "x"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_bev_trains_through_a_frozen_vqvae(ds, capsys):
+    from bevkit.carformer.infer import load_policy
+    from bevkit.raster.render import RasterConfig
+    from bevkit.rasterize import rasterize
+    from bevkit.vqvae import VQVAE, VQVAEConfig, save_vqvae
+
+    rasterize(ds, RasterConfig(), progress=False)
+    torch.manual_seed(0)
+    vq = VQVAE(VQVAEConfig(codebook_size=16, code_dim=4, hidden=(4, 4, 4, 4), res_blocks=0))
+    save_vqvae(ds / "vqvae" / "default" / "checkpoint.pt", vq)
+    assert main(["train", str(ds), "--representation", "bev", "--epochs", "1", "--quiet"]) == 0
+    assert "K=144" in capsys.readouterr().out  # a 12 x 12 code grid per step
+    policy = load_policy(ds / "carformer" / "bev-quickstart" / "best.pt")
+    assert policy.vqvae is not None and policy.model.config.scene_dim == 16
+    b = _batch(ds, "bev")
+    assert b["scene"].dtype == torch.uint8 and b["scene"].shape[-3:] == (8, 192, 192)
+    assert policy.predict(b).shape == (3, 4, 2) and policy.predict(b, mode="lm").shape == (3, 4, 2)
