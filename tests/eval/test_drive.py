@@ -1,0 +1,105 @@
+"""`bevkit eval drive`: benchmarks, real SUMO closed-loop runs on sumo-smoke, results, bad input."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from bevkit.cli import main
+from bevkit.eval.benchmarks import BENCHMARKS, get_benchmark, seen_towns
+
+
+@pytest.fixture(scope="module")
+def dataset(small_dataset, tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval") / "ds"
+    shutil.copytree(small_dataset[0], root)
+    return root
+
+
+def test_benchmarks_by_name_and_a_clear_error_otherwise():
+    b = get_benchmark("sumo-longest6")
+    assert len(b.routes) == 6 and len(b.towns) == 6 and b.backend == "sumo"
+    # held out: no plain town name (what datasets collect in), all towns different nets
+    assert all("@" in t and not t.endswith("@0") for t in b.towns)
+    assert seen_towns(b, ["grid", "spider", "random"]) == []
+    assert seen_towns(b, ["grid@1", "random"]) == ["grid@1"]
+    assert b.density > 10.0  # denser than collection's default
+    assert {"sumo-longest6", "sumo-smoke"} <= set(BENCHMARKS)
+    with pytest.raises(ValueError, match="unknown benchmark 'nope': use one of .*sumo-longest6.*sumo-smoke"):
+        get_benchmark("nope")
+
+
+def test_traffic_seeds_are_stable_and_differ_per_route_and_run():
+    b = get_benchmark("sumo-smoke")
+    seeds = {b.traffic_seed(r.route_id, run) for r in b.routes for run in range(3)}
+    assert len(seeds) == 6 and b.traffic_seed("smoke-a", 1) == b.traffic_seed("smoke-a", 1)
+
+
+def test_longest6_plans_the_longest_route_of_each_town():
+    from bevkit.backends import make_backend
+
+    b = get_benchmark("sumo-longest6")
+    backend = make_backend("sumo", **b.backend_options())
+    r = b.routes[0]
+    spec = r.plan(backend)
+    others = [backend.plan_route(r.town, r.route_id, 400.0, seed=s).length for s in r.plan_seeds]
+    assert spec.town == r.town and spec.length >= max(others) and spec.length > 500.0
+    assert spec == r.plan(backend)  # the same routes on every run and machine
+
+
+def test_expert_and_constant_velocity_drive_sumo_smoke_and_are_scored(dataset):
+    from bevkit.eval.drive import DriveConfig, evaluate
+    from bevkit.eval.report import write_results
+
+    expert = evaluate(dataset, DriveConfig(policy="expert", benchmark="sumo-smoke", runs=1), progress=False)
+    cv = evaluate(dataset, DriveConfig(policy="constant-velocity", benchmark="sumo-smoke", runs=1, creep=False),
+                  progress=False)
+    for res in (expert, cv):
+        assert res.summary["episodes"] == 2 and res.summary["errors"] == 0
+        for e in res.episodes:
+            assert e["status"] == "ok" and 0 <= e["driving_score"] <= 100 and e["distance_driven"] > 50
+            assert e["driving_score"] == pytest.approx(e["route_completion"] * e["infraction_score"])
+        assert [r["route_id"] for r in res.per_route] == ["smoke-a", "smoke-b"]
+        assert res.per_km["km_driven"] > 0.1
+    assert expert.summary["DS"]["mean"] >= 90 and expert.summary["RC"]["mean"] == 100
+    assert all(e["policy_steps"] == 0 for e in expert.episodes)  # the simulator's expert drove
+    assert all(e["policy_steps"] > 10 for e in cv.episodes)  # the agent drove, at 2 Hz
+    assert cv.variant == "constant-velocity-nocreep"
+    write_results(dataset, expert.to_dict())
+    paths = write_results(dataset, cv.to_dict())
+    saved = json.loads(paths["json"].read_text())
+    assert saved["summary"]["DS"]["mean"] == pytest.approx(cv.summary["DS"]["mean"])
+    table = paths["table"].read_text()
+    assert "| expert |" in table and "| constant-velocity-nocreep |" in table
+    assert "DS" in paths["markdown"].read_text() and paths["plot"].stat().st_size > 1000
+
+
+def test_cli_drives_and_writes_the_report(dataset, capsys):
+    assert main(["eval", "drive", str(dataset), "--policy", "constant-velocity", "--benchmark", "sumo-smoke",
+                 "--runs", "2", "--workers", "2", "--quiet", "--video"]) == 0
+    out = capsys.readouterr().out
+    assert "constant-velocity on sumo-smoke: DS" in out and "(2 runs, 4 episodes" in out
+    res = json.loads((dataset / "results" / "drive-sumo-smoke-constant-velocity.json").read_text())
+    assert res["command"].startswith("bevkit eval drive") and "--runs 2" in res["command"]
+    assert sorted({e["run"] for e in res["episodes"]}) == [0, 1]
+    videos = sorted((dataset / "results" / "videos" / "drive-sumo-smoke-constant-velocity").glob("*.mp4"))
+    assert len(videos) == 4 and all(v.stat().st_size > 0 for v in videos)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--policy", "expert", "--benchmark", "nope"], "unknown benchmark 'nope'"),
+    (["--policy", "nope", "--benchmark", "sumo-smoke"], "unknown policy 'nope'"),
+    (["--policy", "carformer", "--benchmark", "sumo-smoke"], "needs --checkpoint"),
+    (["--policy", "carformer", "--checkpoint", "/no/such.pt"], "no such checkpoint"),
+    (["--policy", "expert", "--runs", "0"], "runs"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(dataset, capsys, args, message):
+    assert main(["eval", "drive", str(dataset), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_refuses_a_folder_that_is_no_dataset(tmp_path, capsys):
+    assert main(["eval", "drive", str(tmp_path), "--policy", "expert"]) == 2
+    assert "no bevkit dataset" in capsys.readouterr().err
