@@ -115,7 +115,7 @@ PRESETS: dict[str, dict] = {
     "quickstart": dict(n_layer=2, n_head=2, n_embd=64, n_inner=256, dropout=0.0, epochs=3, batch_size=64,
                        effective_batch=64, lr=1e-3, warmup_epochs=0.5),
     # learns on data/cpu-ref (~10k frames) in ~20-30 min on 2 CPU cores
-    "cpu-reference": dict(n_layer=4, n_head=4, n_embd=128, n_inner=512, dropout=0.1, epochs=30, batch_size=64,
+    "cpu-reference": dict(n_layer=4, n_head=4, n_embd=128, n_inner=512, dropout=0.1, epochs=20, batch_size=64,
                           effective_batch=64, lr=5e-4, warmup_epochs=1.0),
     # the paper (supplement): distilgpt2 size, AdamW 5e-5, wd 1e-4, 5 warm-up of 100 epochs, batch 512
     "paper": dict(n_layer=6, n_head=12, n_embd=768, n_inner=3072, dropout=0.1, epochs=100, batch_size=128,

@@ -48,6 +48,9 @@ def _errors():
               help="bev: VQ-VAE checkpoint [default: DATASET/vqvae/default/checkpoint.pt].")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
+@click.option("--threads", type=click.IntRange(min=1),
+              help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs, 1 is "
+                   "often much faster than one per core (OpenMP threads spin waiting for busy cores).")
 @click.option("--seed", type=int, help="Random seed [default: 0].")
 @click.option("--name", help="Run name: DATASET/carformer/NAME [default: REPRESENTATION-PRESET].")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
@@ -56,7 +59,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
-              vqvae: Path | None, bf16: bool, workers: int | None, seed: int | None, name: str | None, force: bool,
+              vqvae: Path | None, bf16: bool, workers: int | None, threads: int | None, seed: int | None, name: str | None, force: bool,
               quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -83,6 +86,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     if no_forecast and forecast_weight:
         raise UserError("--no-forecast and --forecast-weight contradict each other")
+    if threads:
+        import torch
+        torch.set_num_threads(threads)
     members = None
     if block_members is not None:
         members = tuple(m.strip() for m in block_members.split(",") if m.strip())
@@ -108,5 +114,6 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
     if "waypoint_l1" in v:
         click.echo(f"val waypoint L1 {v['waypoint_l1']:.3f} m (ADE {v['waypoint_ade']:.3f} m); constant velocity "
                    f"{cv['waypoint_l1']:.3f} m (ADE {cv['waypoint_ade']:.3f} m): "
-                   f"{100 * result['l1_vs_constant_velocity']:.1f}% lower")
+                   + (f"{100 * gain:.1f}% lower" if (gain := result['l1_vs_constant_velocity']) >= 0
+                      else f"{-100 * gain:.1f}% higher"))
     click.echo(f"checkpoint: {run_dir(dataset, result['name']) / 'best.pt'}")

@@ -1,0 +1,143 @@
+"""Batch-1 inference latency of CarFormer, in the layout of the paper's timing table
+(supplement, "Inference Time and Number of Parameters").
+
+Rows per model size (cpu-reference, paper): object attributes, VQ-VAE codes, 7 / 14 / 30 slots
+with SAVi (SAVi-K-light encoding one 192 px frame from the previous frame's slots, as the
+closed-loop agent does) and without (slots given). Each time is one `Policy.predict` call (GRU
+head) on a batch of one, plus the encoder where there is one; random weights (timing only).
+Reported: median over --runs after --warmup calls, as wall time and as this process's CPU time
+(CPU time is what a shared machine's load does not inflate; with one thread they agree on an
+idle machine). #Params: all (trainable in parentheses: SAVi / the VQ-VAE are frozen).
+
+    python bench/carformer_latency.py [--runs 50] [--threads 1] [--sizes cpu-reference,paper]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from bevkit.carformer.infer import Policy
+from bevkit.carformer.model import CarFormer, CarFormerConfig
+from bevkit.carformer.train import PRESETS
+from bevkit.data.carformer import SampleConfig
+from bevkit.tokenize.kmeans import AxisBins, Tokenizer, TokenizerSet
+
+SIZE_KEYS = ("n_layer", "n_head", "n_embd", "n_inner")
+
+
+def tokenizers() -> TokenizerSet:
+    """Paper bin counts (supplement): speed 14, light 2, waypoints 24 x 2, target point 16 x 2."""
+    axes = lambda k, lo, hi: AxisBins(np.linspace(lo, hi, k))  # noqa: E731
+    toks = {"speed": Tokenizer("speed", [axes(14, 0, 14)]), "light": Tokenizer("light", [AxisBins([0.0, 1.0])]),
+            "waypoints": Tokenizer("waypoints", [axes(24, 0, 28), axes(24, -15, 15)]),
+            "target_point": Tokenizer("target_point", [axes(16, -5, 32), axes(16, -30, 28)])}
+    return TokenizerSet(toks, {"dataset": "bench"}, {})
+
+
+def policy(size: str, rep: str, num_objects: int, scene_dim: int) -> Policy:
+    cfg = CarFormerConfig(representation=rep, num_objects=num_objects, scene_dim=scene_dim, dropout=0.0,
+                          **{k: PRESETS[size][k] for k in SIZE_KEYS})
+    ckpt = {"sample_config": asdict(SampleConfig(representation=rep)), "tokenizers": tokenizers().to_json()}
+    return Policy(CarFormer(cfg).eval(), ckpt, torch.device("cpu"))
+
+
+def inputs(rep: str, num_objects: int, scene_dim: int) -> dict[str, torch.Tensor]:
+    b = {"target_point": torch.randint(0, 16, (1, 1, 2)), "target_point_xy": torch.randn(1, 1, 2) * 10,
+         "light": torch.zeros(1, 1, dtype=torch.long), "speed": torch.randint(0, 14, (1, 1)),
+         "speed_value": torch.rand(1, 1) * 10, "route": torch.randn(1, 1, 2, 6)}
+    if rep == "bev":
+        b["scene"] = (torch.rand(1, 1, 8, 192, 192) > 0.9).to(torch.uint8)
+    else:
+        b["scene"] = torch.randn(1, 1, num_objects, scene_dim).half()  # slots are stored fp16
+    if rep == "attributes":
+        b["scene_mask"] = torch.ones(1, 1, num_objects, dtype=torch.bool)
+    return b
+
+
+def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
+    """-> (median wall ms, median CPU ms) of fn()."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(runs):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+
+
+def params(m: torch.nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float, str]]:
+    from bevkit.slots.model import SAVi, preset as savi_preset
+    from bevkit.vqvae import VQVAE, preset as vq_preset
+
+    rows = []
+    p = policy(size, "attributes", 16, 6)
+    b = inputs("attributes", 16, 6)
+    n = params(p.model)
+    rows.append(("Obj. Attributes", *timed(lambda: p.predict(b), runs, warmup), f"{n / 1e6:.1f}M"))
+
+    vq = VQVAE(vq_preset("paper" if size == "paper" else "cpu")).eval()
+    p = policy(size, "bev", vq.config.grid ** 2, vq.config.codebook_size)
+    p.vqvae = vq  # Policy encodes the BEV with it, as load_policy would set up
+    b = inputs("bev", 0, 0)
+    n = params(p.model)
+    rows.append(("VQ-VAE", *timed(lambda: p.predict(b), runs, warmup),
+                 f"{(n + params(vq)) / 1e6:.1f}M ({n / 1e6:.1f}M)"))
+
+    slot_rows, plain_rows = [], []
+    for k in (7, 14, 30):
+        savi = SAVi(savi_preset("light", num_slots=k)).eval()
+        d = savi.config.slot_size
+        p = policy(size, "slots", k, d)
+        b = inputs("slots", k, d)
+        frame = torch.rand(1, 1, 3, savi.config.resolution, savi.config.resolution)
+        prev = torch.randn(1, k, d)
+        n, ns = params(p.model), params(savi)
+
+        @torch.inference_mode()
+        def with_savi():
+            slots = savi.encode(frame, prev_slots=prev)  # (1, 1, K, D)
+            return p.predict({**b, "scene": slots})
+
+        label = f"{k} Slots"
+        count = f"{(n + ns) / 1e6:.1f}M ({n / 1e6:.1f}M)"
+        slot_rows.append((label, *timed(with_savi, runs, warmup), count))
+        plain_rows.append((f"{label} w/o SAVi", *timed(lambda: p.predict(b), runs, warmup), count))
+    return rows + slot_rows + plain_rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (batch 1: 1 is usually best)")
+    ap.add_argument("--sizes", default="cpu-reference,paper")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, {a.threads} thread(s), {os.cpu_count()} CPUs, load average {load:.1f}; "
+          f"batch 1, GRU head, median of {a.runs} runs")
+    for size in a.sizes.split(","):
+        cfg = PRESETS[size]
+        print(f"\n### CarFormer {size} (H {cfg['n_embd']}, {cfg['n_layer']} layers, {cfg['n_head']} heads, "
+              f"MLP {cfg['n_inner']})\n")
+        print("| Model | Time (ms) | CPU time (ms) | #Params |")
+        print("|---|---:|---:|---|")
+        for label, wall, cpu, count in rows_for(size, a.runs, a.warmup):
+            print(f"| {label} | {wall:.2f} | {cpu:.2f} | {count} |")
+
+
+if __name__ == "__main__":
+    main()
