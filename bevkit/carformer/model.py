@@ -402,3 +402,15 @@ def load_gpt2(model: CarFormer, state: dict[str, Tensor]) -> dict:
     model.transformer.load_state_dict(new, strict=False)
     skipped = sorted(set(ours) - set(new))
     return {"loaded": sorted(loaded), "skipped": skipped, "layers_in_checkpoint": layers}
+
+
+if __name__ == "__main__":  # parameter counts of the presets' sizes: python -m bevkit.carformer.model
+    from bevkit.carformer.train import PRESETS
+
+    for size in ("cpu-reference", "paper"):
+        p = PRESETS[size]
+        for rep, k, d in (("attributes", 16, 6), ("slots", 7, 128), ("slots", 14, 128), ("slots", 30, 128)):
+            m = CarFormer(CarFormerConfig(representation=rep, num_objects=k, scene_dim=d, n_layer=p["n_layer"],
+                                          n_head=p["n_head"], n_embd=p["n_embd"], n_inner=p["n_inner"]))
+            print(f"{size:13s} {rep:10s} K={k:2d} D={d:3d}: {m.num_parameters():>11,} trainable parameters, "
+                  f"{m.config.seq_len} tokens")

@@ -271,6 +271,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     per_epoch = math.ceil(micro / accum)
     total, warmup = cfg.epochs * per_epoch, round(cfg.warmup_epochs * per_epoch)
     baseline = constant_velocity_baseline(val_ds) if main_proc else {}
+    bev_params = recorded_bev_params(root, cfg) if main_proc else {}
     bar = progress_bar(total=total, initial=step, desc=f"train {name}", unit="step", enabled=progress and main_proc)
     logf = open(out / "metrics.jsonl", "a") if main_proc else None
     t0 = time.perf_counter()
@@ -311,7 +312,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                 logf.write(json.dumps(rec) + "\n")
                 logf.flush()
                 extra = {"train_config": cfg.params(), "sample_config": asdict(sample), "tokenizers": tokenizers,
-                         "version": code_version(), "epoch": epoch, "step": step, "val": val}
+                         "version": code_version(), "epoch": epoch, "step": step, "val": val, **bev_params}
                 if val["loss"] < best:
                     best = val["loss"]
                     save_checkpoint(out / "best.pt", model, {**extra, "best_val": best})
@@ -344,6 +345,18 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     m.complete(stage_name(name), counts={"epochs": epoch, "steps": step, "parameters": trainable,
                                          "best_val_loss": ck["best_val"]})
     return result
+
+
+def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
+    """slots / bev: the raster parameters of the BEV store the scene came from, so the
+    closed-loop agent can check it rasterises the same way; {} where there is none."""
+    if cfg.representation == "attributes":
+        return {}
+    try:
+        from bevkit.agent.raster import recorded_raster_config
+        return {"bev_params": recorded_raster_config(root, cfg.bev_name).params()}
+    except (SchemaError, ImportError, FileNotFoundError):
+        return {}
 
 
 def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path) -> None:
