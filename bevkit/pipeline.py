@@ -91,6 +91,9 @@ def dataclass_keys(cls: type, exclude: tuple[str, ...] = ()) -> dict[str, Key]:
         if f.name in exclude:
             continue
         t = hints[f.name]
+        args = typing.get_args(t)
+        if len(args) == 2 and type(None) in args:  # `int | None`: the key may be left out, not set to none
+            t = next(a for a in args if a is not type(None))
         if dataclasses.is_dataclass(t):
             keys[f.name] = Key(t, dataclass_keys(t))
         elif t in (bool, int, float, str):
@@ -339,6 +342,31 @@ def _tokenize_figures(entry: dict) -> str:
             f"waypoints {b.get('waypoints', '?')} / target {b.get('target_point', '?')}")
 
 
+# slots ------------------------------------------------------------------------------------
+
+def _slots():
+    from bevkit.slots import stage
+    return stage
+
+
+def _slots_config_cls() -> type:
+    return _slots().SlotsStageConfig
+
+
+def _slots_keys() -> dict[str, Key]:
+    return dataclass_keys(_slots_config_cls())
+
+
+def _slots_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    return StageRun(_slots().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None))
+
+
+def _slots_figures(entry: dict) -> str:
+    c = entry.get("counts", {})
+    f = lambda k: f"{c[k]:.3f}" if isinstance(c.get(k), (int, float)) else "-"  # noqa: E731
+    return f"SAVi {c.get('eval_split', '?')} FG-ARI {f('fg_ari')}, mIoU {f('miou')}, {c.get('parameters', '?')} params"
+
+
 STAGES: dict[str, StageSpec] = {
     "collect": StageSpec(
         keys=_collect_keys(), build=_collect_build, params=lambda cfg, hash_of: cfg.params(),
@@ -350,7 +378,11 @@ STAGES: dict[str, StageSpec] = {
         keys=dataclass_keys(TokenizeConfig), build=lambda v: build_dataclass(TokenizeConfig, v),
         params=_tokenize_params, record=lambda cfg: "tokenize", run=_tokenize_run, figures=_tokenize_figures,
         requires=("collect",)),
-    # slots, train, eval: add their entries here as the stages land.
+    "slots": StageSpec(
+        keys=_slots_keys(), build=lambda v: build_dataclass(_slots_config_cls(), v),
+        params=lambda cfg, hash_of: _slots().params(cfg), record=lambda cfg: _slots().record(cfg),
+        run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize")),
+    # train, eval: add their entries here as the stages land.
 }
 
 

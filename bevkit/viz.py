@@ -69,3 +69,32 @@ def episode_video(tiles, path: Path, fps: float = 2.0) -> Path:
         if writer is not None:
             writer.release()
     return path
+
+
+def id_colours(ids: np.ndarray, seed: int = 7) -> np.ndarray:
+    """Integer id map (H, W) -> RGB (H, W, 3); id 0 black, every other id a fixed random colour."""
+    table = np.random.default_rng(seed).integers(60, 256, (int(ids.max()) + 1, 3)).astype(np.uint8)
+    table[0] = 0
+    return table[ids]
+
+
+def reconstruction_tiles(model, savi_prev: np.ndarray, savi_cur: np.ndarray, instances: np.ndarray,
+                         palette: np.ndarray, size: int = 192) -> list[np.ndarray]:
+    """Per frame: SAVi input | reconstruction | per-slot masks (argmax, one colour per slot) |
+    ground-truth instances, at the model's resolution, upscaled to `size` px each.
+
+    savi_prev / savi_cur (F, h, w) palette indices at the model's resolution (the clip
+    (t - 1, t) the model sees), instances (F, h, w) the ids of frame t."""
+    import torch
+
+    pal = torch.from_numpy(palette.astype(np.float32) / 255.0)
+    clip = torch.stack([pal[torch.from_numpy(savi_prev.astype(np.int64))],
+                        pal[torch.from_numpy(savi_cur.astype(np.int64))]], dim=1).movedim(-1, -3)  # (F, 2, 3, h, w)
+    with torch.inference_mode():
+        out = model(clip)
+    recon = (out["recon"][:, 1].clamp(0, 1).movedim(-3, -1).numpy() * 255).astype(np.uint8)  # (F, h, w, 3)
+    slot_ids = out["masks"][:, 1, :, 0].argmax(dim=1).numpy() + 1  # (F, h, w)
+    up = lambda img: cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    bar = np.full((size, 4, 3), 255, np.uint8)
+    return [np.concatenate([up(palette[s]), bar, up(r), bar, up(id_colours(k)), bar, up(id_colours(g))], axis=1)
+            for s, r, k, g in zip(savi_cur, recon, slot_ids, instances)]

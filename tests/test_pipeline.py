@@ -26,6 +26,15 @@ split = "50/50/0"
 speed_bins = 6
 waypoint_bins = 8
 target_bins = 6
+
+[slots]
+[slots.train]
+num_slots = 3
+resolution = 32
+steps = 4
+batch_size = 2
+warmup = 1
+eval_clips = 4
 """
 
 
@@ -51,14 +60,17 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
     toml = write(tmp_path, COLLECT + REST.format(seed=0))
     assert main(["run", str(toml), "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert statuses(out) == {"collect": "done", "rasterize": "done", "tokenize": "done"}
+    assert statuses(out) == {"collect": "done", "rasterize": "done", "tokenize": "done", "slots": "done"}
     assert "expert mean DS" in out and "KiB/frame" in out and "bins speed 6 / waypoints 8 / target 6" in out
+    assert "FG-ARI" in out
     first = manifest(tmp_path / "ds")
-    assert set(first) == {"collect", "rasterize:bev", "tokenize"}
+    assert set(first) == {"collect", "rasterize:bev", "tokenize", "slots:default", "slots-train:default",
+                          "slots-extract:default"}
     assert all(st["status"] == "complete" for st in first.values())
 
     assert main(["run", str(toml), "--quiet"]) == 0
-    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "skipped", "tokenize": "skipped"}
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "skipped", "tokenize": "skipped",
+                                                 "slots": "skipped"}
     assert manifest(tmp_path / "ds") == first  # nothing touched
 
     toml = write(tmp_path, COLLECT + REST.format(seed=7))  # one rasterize parameter
@@ -66,7 +78,8 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
     plan = capsys.readouterr().out
     assert "rasterize  redo" in plan and "parameters changed (seed)" in plan and "tokenize   redo" in plan
     assert main(["run", str(toml), "--quiet"]) == 0
-    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done"}
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done",
+                                                 "slots": "done"}
     third = manifest(tmp_path / "ds")
     assert third["collect"] == first["collect"]  # collect was not rerun
     assert third["rasterize:bev"]["params"]["seed"] == 7
@@ -77,14 +90,16 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
 
     # --force redoes the stage and those after it; --to stops early
     assert main(["run", str(toml), "--quiet", "--force", "tokenize", "--from", "tokenize"]) == 0
-    assert statuses(capsys.readouterr().out) == {"tokenize": "done"}
+    assert statuses(capsys.readouterr().out) == {"tokenize": "done", "slots": "done"}
     assert main(["run", str(toml), "--dry-run", "--force", "collect", "--to", "rasterize"]) == 0
     plan = capsys.readouterr().out
     assert "collect    redo" in plan and "rasterize  redo" in plan and "tokenize" not in plan.split("why")[1]
 
 
 @pytest.mark.parametrize("text, args, message", [
-    (COLLECT + "[slots]\nsteps = 3\n", [], "stage 'slots' is not available yet"),
+    (COLLECT + "[eval]\nsteps = 3\n", [], "stage 'eval' is not available yet"),
+    (COLLECT + REST.format(seed=0).replace("steps = 4", "stepz = 4"), [], "[slots] train.stepz: unknown key"),
+    (COLLECT + REST.format(seed=0).replace("num_slots = 3", "num_slots = 0"), [], "[slots] train.num_slots:"),
     (COLLECT + "[rasterise]\n", [], "unknown stage [rasterise]"),
     (COLLECT + "rutes = 3\n", [], "[collect] rutes: unknown key"),
     (COLLECT.replace("routes = 2", 'routes = "two"'), [], "[collect] routes: expected an integer, got a string"),

@@ -37,12 +37,14 @@ def slots() -> None:
 @click.option("--warmup", type=click.IntRange(min=0), default=200, show_default=True, help="Warm-up steps.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=250, show_default=True,
+              help="Steps between resumable checkpoints and a validation FG-ARI in log.jsonl.")
 @click.option("--name", default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
 @click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True)
 def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
-              batch_size: int, lr: float, warmup: int, bf16: bool, seed: int, name: str, bev_name: str,
+              batch_size: int, lr: float, warmup: int, bf16: bool, seed: int, checkpoint_every: int, name: str, bev_name: str,
               force: bool, quiet: bool) -> None:
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
@@ -52,7 +54,8 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
     _need_dataset(dataset)
     try:
         cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
-                              batch_size=batch_size, lr=lr, warmup=warmup, bf16=bf16, seed=seed)
+                              batch_size=batch_size, lr=lr, warmup=warmup, bf16=bf16, seed=seed,
+                              checkpoint_every=checkpoint_every)
         result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
     except _errors() as e:
         raise UserError(str(e)) from None

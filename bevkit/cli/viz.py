@@ -15,10 +15,15 @@ from bevkit.cli import UserError, cli
 @click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
               help="Frames in the PNG grid, evenly spread over the episode.")
 @click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")
+@click.option("--checkpoint", type=click.Path(path_type=Path),
+              help="A SAVi checkpoint: draw input | reconstruction | slot masks | true instances instead.")
 @click.option("--out", type=click.Path(path_type=Path), help="Output folder (default DATASET/viz).")
-def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bool, out: Path | None) -> None:
+def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bool, checkpoint: Path | None,
+        out: Path | None) -> None:
     """Draw an episode's BEV (channels in colour, ego in white) beside its SAVi input: a PNG
-    grid of frames, and with --video an MP4 of every frame."""
+    grid of frames, and with --video an MP4 of every frame. With --checkpoint, SAVi's view of
+    the same frames: its input, its reconstruction, the per-slot masks (argmax of the alphas,
+    one colour per slot) and the ground-truth instances."""
     import numpy as np
 
     from bevkit.raster.store import BEVStore
@@ -37,8 +42,11 @@ def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bo
     out = out or dataset / "viz"
     count = bev_store.frames(episode)
     idx = np.unique(np.linspace(0, count - 1, min(n_frames, count)).round().astype(int))
-    data = bev_store.read(episode, idx, ("bev", "savi"))
     palette = bev_store.palette
+    if checkpoint is not None:
+        _reconstructions(bev_store, episode, idx, checkpoint, out)
+        return
+    data = bev_store.read(episode, idx, ("bev", "savi"))
     tiles = [frame_tile(b, s, palette) for b, s in zip(data["bev"], data["savi"])]
     png = grid_png(tiles, out / f"{episode}.{store}.png", labels=[f"frame {i}" for i in idx])
     click.echo(f"wrote {png}")
@@ -51,3 +59,27 @@ def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bo
                 yield from (frame_tile(b, s, palette) for b, s in zip(d["bev"], d["savi"]))
 
         click.echo(f"wrote {episode_video(all_tiles(), out / f'{episode}.{store}.mp4')}")
+
+
+def _reconstructions(bev_store, episode: str, idx, checkpoint: Path, out: Path) -> None:
+    import numpy as np
+
+    from bevkit.slots.model import load_checkpoint
+    from bevkit.viz import grid_png, reconstruction_tiles
+
+    if not checkpoint.exists():
+        raise UserError(f"{checkpoint}: no such SAVi checkpoint")
+    try:
+        model = load_checkpoint(checkpoint)[0].eval()
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise UserError(f"{checkpoint}: not a SAVi checkpoint ({e})") from None
+    size = int(bev_store.group(episode).attrs["height"])
+    s = size // model.config.resolution
+    if size % model.config.resolution:
+        raise UserError(f"the model's {model.config.resolution} px does not divide the BEV size {size}")
+    prev = bev_store.read(episode, np.maximum(idx - 1, 0), ("savi",))["savi"][:, s // 2::s, s // 2::s]
+    cur = bev_store.read(episode, idx, ("savi", "instances"))
+    tiles = reconstruction_tiles(model, prev, cur["savi"][:, s // 2::s, s // 2::s],
+                                 cur["instances"][:, s // 2::s, s // 2::s], bev_store.palette)
+    png = grid_png(tiles, out / f"{episode}.savi.png", columns=2, labels=[f"frame {i}" for i in idx])
+    click.echo(f"wrote {png} (input | reconstruction | slot masks | true instances)")

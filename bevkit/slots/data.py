@@ -30,6 +30,7 @@ class FrameBank:
     def __init__(self, root, split: str | None, resolution: int, bev_name: str = "bev", with_instances: bool = False,
                  max_episodes: int | None = None):
         store = BEVStore(root, bev_name)
+        self.split = split
         self.episodes = split_episodes(root, split, store)[:max_episodes]
         if not self.episodes:
             raise SchemaError(f"no rasterised episodes in the {split} split of {root}")

@@ -42,15 +42,19 @@ class ExtractSummary:
 @torch.inference_mode()
 def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, batch: int = 64,
                    bf16: bool = False) -> np.ndarray:
-    """Slots (F, K, D) of frames `cur`, each from the clip (prev, cur)."""
+    """Slots (F, K, D) of frames `cur`, each from the clip (prev, cur).
+
+    Consecutive windows share a frame, so the encoder (most of the cost) runs once per
+    distinct frame of a chunk and the slot attention gathers its features per window."""
     device = next(model.parameters()).device
     out = []
     for i in range(0, len(cur), batch):
-        clip = torch.stack([bank.rgb(prev[i:i + batch]), bank.rgb(cur[i:i + batch])], dim=1).to(device)
-        if device.type == "cpu":
-            clip = clip.contiguous(memory_format=torch.contiguous_format)
+        p, c = prev[i:i + batch], cur[i:i + batch]
+        frames, inverse = np.unique(np.concatenate([p, c]), return_inverse=True)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
-            slots = model.encode(clip)  # (B, 2, K, D)
+            feats = model.features(bank.rgb(frames).to(device))  # (U, N, E), U <= batch + 1
+            idx = torch.from_numpy(inverse.reshape(2, -1).T.copy()).to(device)  # (B, 2)
+            slots = model.attend(feats[idx])  # (B, 2, K, D)
         out.append(slots[:, 1].float().cpu().numpy())
     return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_size), np.float32)
 

@@ -102,12 +102,14 @@ PRESETS: dict[str, SAViConfig] = {
     "light": SAViConfig(),
     # SAVi-7-base: the original SAVi encoder/decoder widths, full-resolution features
     "base": SAViConfig(num_slots=7, enc_strides=(1, 1, 1, 1), enc_mlp=256, dec_channels=(64, 64, 64, 64)),
-    # CPU-sized: the 192 px images downsampled 2x by the data loader. 48x48 features keep a car
-    # (12 x 5 px at 96 px) several feature cells wide; the decoder starts at 12x12, is narrow
-    # and uses 3x3 kernels because decoding K slots at full resolution is where the time goes.
-    "cpu": SAViConfig(resolution=96, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
-                      enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=12,
-                      dec_channels=(32, 32, 16, 16), dec_kernel=3, dec_strides=(2, 2, 2, 1),
+    # CPU-sized: the 192 px images downsampled 3x (nearest) by the data loader. At 64 px a car
+    # is ~8 x 4 px, still 4 x 2 cells of the 32 x 32 feature map. Decoding K slots at full
+    # resolution is where a CPU step goes (memory-bound: B*T*K images of C channels), so the
+    # decoder narrows to 8 channels at the two full-size layers, as the paper's light decoder
+    # does, and uses 3x3 kernels. Measured with bench/savi_step.py.
+    "cpu": SAViConfig(resolution=64, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
+                      enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=8,
+                      dec_channels=(32, 16, 8, 8), dec_kernel=3, dec_strides=(2, 2, 2, 1),
                       predictor_mlp=256),
 }
 
@@ -256,15 +258,19 @@ class SAVi(nn.Module):
         if video.ndim != 5 or tuple(video.shape[2:]) != (3, r, r):
             raise ValueError(f"expected video (B, T, 3, {r}, {r}), got {tuple(video.shape)}")
 
-    def encode(self, video: Tensor, prev_slots: Tensor | None = None) -> Tensor:
-        """Video (B, T, 3, H, W) in [0, 1] -> slots (B, T, K, D), without decoding.
+    def features(self, frames: Tensor) -> Tensor:
+        """Frames (B, 3, H, W) in [0, 1] -> slot-attention inputs (B, N, E). Per frame: a clip
+        that shares frames with another (extraction's overlapping windows) reuses them."""
+        r = self.config.resolution
+        if frames.ndim != 4 or tuple(frames.shape[1:]) != (3, r, r):
+            raise ValueError(f"expected frames (B, 3, {r}, {r}), got {tuple(frames.shape)}")
+        return self.encoder(frames)
 
-        prev_slots (B, K, D): the slots of the frame before video[:, 0], to continue an episode
-        past a window; frame 0 then starts from their prediction, not from the learned slots."""
-        self._check(video)
-        B, T = video.shape[:2]
-        inputs = self.encoder(video.flatten(0, 1))  # (B*T, N, E): all frames in one batch
-        inputs = inputs.unflatten(0, (B, T))  # (B, T, N, E)
+    def attend(self, inputs: Tensor, prev_slots: Tensor | None = None) -> Tensor:
+        """Encoder features (B, T, N, E) -> slots (B, T, K, D): frame 0 starts from the learned
+        slots (or the prediction from prev_slots (B, K, D), the frame before), frame t > 0 from
+        the predictor's forecast of frame t - 1."""
+        B, T = inputs.shape[:2]
         if prev_slots is None:
             slots = self.init_slots.expand(B, -1, -1)  # (B, K, D)
         else:
@@ -276,6 +282,16 @@ class SAVi(nn.Module):
             slots = self.slot_attention(inputs[:, t], slots)  # (B, K, D)
             out.append(slots)
         return torch.stack(out, dim=1)  # (B, T, K, D)
+
+    def encode(self, video: Tensor, prev_slots: Tensor | None = None) -> Tensor:
+        """Video (B, T, 3, H, W) in [0, 1] -> slots (B, T, K, D), without decoding.
+
+        prev_slots (B, K, D): the slots of the frame before video[:, 0], to continue an episode
+        past a window; frame 0 then starts from their prediction, not from the learned slots."""
+        self._check(video)
+        B, T = video.shape[:2]
+        inputs = self.encoder(video.flatten(0, 1))  # (B*T, N, E): all frames in one batch
+        return self.attend(inputs.unflatten(0, (B, T)), prev_slots)
 
     def decode(self, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Slots (..., K, D) -> recon (..., 3, H, W), rgb (..., K, 3, H, W), masks (..., K, 1, H, W)."""

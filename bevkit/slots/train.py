@@ -19,8 +19,10 @@ from bevkit.progress import progress_bar
 from bevkit.slots.data import FrameBank
 from bevkit.stages import prepare_stage
 from bevkit.stores.io import atomic_write_json
+from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
+VAL_CLIPS = 64  # clips of the periodic validation
 
 
 @dataclass(frozen=True)
@@ -37,12 +39,13 @@ class SlotTrainConfig:
     seed: int = 0
     bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
     eval_clips: int = 256
+    checkpoint_every: int = 250  # steps between last.pt saves (and validation FG-ARI)
 
     def __post_init__(self) -> None:
         from bevkit.slots.model import PRESETS
         if self.preset not in PRESETS:
             raise ValueError(f"unknown SAVi config {self.preset!r}: use one of {', '.join(PRESETS)}")
-        for name in ("steps", "batch_size", "clip_length", "eval_clips"):
+        for name in ("steps", "batch_size", "clip_length", "eval_clips", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.grad_clip <= 0 or self.warmup < 0:
@@ -53,7 +56,10 @@ class SlotTrainConfig:
         return preset(self.preset, num_slots=self.num_slots, resolution=self.resolution)
 
     def params(self) -> dict:
-        return asdict(self)
+        """What decides the result (the manifest compares these): not how often it is saved."""
+        p = asdict(self)
+        p.pop("checkpoint_every")
+        return p
 
 
 def run_dir(root: Path, name: str) -> Path:
@@ -96,6 +102,10 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     device = _device()
     torch.manual_seed(cfg.seed)
     bank = FrameBank(root, "train", model_cfg.resolution, bev_name)
+    try:
+        val_bank = FrameBank(root, "val", model_cfg.resolution, bev_name, with_instances=True)
+    except SchemaError:
+        val_bank = None  # no val routes in a tiny dataset
     model = SAVi(model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
@@ -112,7 +122,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
         f"{model_cfg.resolution} px; {len(bank)} training frames; device {device}")
     bar = progress_bar(total=cfg.steps, initial=step, desc="slots train", unit="step", enabled=progress)
     logf = open(out / "log.jsonl", "a")
-    t0, every = time.perf_counter(), max(cfg.steps // 20, 50)
+    t0, every = time.perf_counter(), cfg.checkpoint_every
     try:
         model.train()
         while step < cfg.steps:
@@ -132,6 +142,11 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
                 logf.write(json.dumps({"step": step, "loss": loss.item(), "grad_norm": float(gnorm),
                                        "lr": lr_at(step, cfg), "time": time.perf_counter() - t0}) + "\n")
             if step % every == 0 or step == cfg.steps:
+                if val_bank is not None:  # a learning curve in object terms, not only the loss
+                    ev = evaluate_model(model, val_bank, VAL_CLIPS)
+                    logf.write(json.dumps({"step": step, "val_fg_ari": ev["fg_ari"]["mean"],
+                                           "val_miou": ev["miou"]["mean"]}) + "\n")
+                    bar.set_postfix(loss=f"{loss.item():.5f}", val_fg_ari=f"{ev['fg_ari']['mean']:.3f}")
                 logf.flush()
                 save_checkpoint(last, model, {"optimizer": opt.state_dict(), "step": step,
                                               "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
@@ -148,23 +163,24 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     return result
 
 
-@torch.inference_mode()
-def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = "bev", clips: int = 256) -> dict:
-    """FG-ARI and mIoU of the reconstructions' masks (argmax over slots) against the
-    instance ids, over both frames of `clips` evenly spread 2-frame clips of `split`."""
-    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
-    from bevkit.slots.model import load_checkpoint
-
-    device = _device()
-    model, _ = load_checkpoint(checkpoint, map_location=device)
-    model.eval()
+def _eval_bank(root: Path, split: str, resolution: int, bev_name: str) -> "FrameBank":
     try:
-        bank = FrameBank(root, split, model.config.resolution, bev_name, with_instances=True)
-    except Exception:
+        return FrameBank(root, split, resolution, bev_name, with_instances=True)
+    except SchemaError:
         if split != "test":
             raise
-        split = "val"  # tiny datasets may have no test routes
-        bank = FrameBank(root, split, model.config.resolution, bev_name, with_instances=True)
+        return FrameBank(root, "val", resolution, bev_name, with_instances=True)  # tiny datasets: no test routes
+
+
+@torch.inference_mode()
+def evaluate_model(model, bank: FrameBank, clips: int = 256) -> dict:
+    """FG-ARI and mIoU of the reconstructions' masks (argmax over slots) against the instance
+    ids, over both frames of `clips` evenly spread 2-frame clips of the bank."""
+    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
     starts = bank.clip_starts[np.unique(np.linspace(0, len(bank.clip_starts) - 1, clips).round().astype(int))]
     aris, mious = [], []
     for i in range(0, len(starts), EVAL_BATCH):
@@ -174,6 +190,17 @@ def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = 
         gt = bank.instances[s[:, None] + np.arange(2)[None, :]]
         aris.append(fg_ari_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
         mious.append(miou_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
-    return {"split": split, "clips": int(len(starts)), "frames": int(2 * len(starts)),
-            "fg_ari": summarise(np.concatenate(aris)), "miou": summarise(np.concatenate(mious)),
-            "parameters": model.num_parameters(), "config": model.config.to_dict()}
+    model.train(was_training)
+    return {"clips": int(len(starts)), "frames": int(2 * len(starts)),
+            "fg_ari": summarise(np.concatenate(aris)), "miou": summarise(np.concatenate(mious))}
+
+
+def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = "bev", clips: int = 256) -> dict:
+    """evaluate_model on `split` (the test split; val when a tiny dataset has no test routes)."""
+    from bevkit.slots.model import load_checkpoint
+
+    model, _ = load_checkpoint(checkpoint, map_location=_device())
+    bank = _eval_bank(Path(root), split, model.config.resolution, bev_name)
+    split = bank.split
+    return {"split": split, **evaluate_model(model, bank, clips), "parameters": model.num_parameters(),
+            "config": model.config.to_dict()}

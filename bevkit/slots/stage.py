@@ -1,0 +1,67 @@
+"""The slots stage as a pipeline runs it: train SAVi, then extract its slots with the checkpoint
+it just made. Each half keeps its own manifest entry (so `bevkit slots train` / `extract`
+and the pipeline see the same state); the stage's own entry records both halves' parameters,
+so a pipeline can tell before any work whether the slots it would make are already there."""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bevkit.slots.train import SlotTrainConfig
+
+
+@dataclass(frozen=True)
+class SlotsStageConfig:
+    train: SlotTrainConfig = field(default_factory=SlotTrainConfig)
+    name: str = "default"  # DATASET/savi/NAME and DATASET/slots/NAME
+    bev: str = "bev"  # the BEV store whose SAVi images it learns from
+    extract_batch: int = 64  # frames per extraction batch
+    extract_bf16: bool = False  # bfloat16 autocast for extraction on CPU
+
+    def __post_init__(self) -> None:
+        if not self.name or "/" in self.name or self.name.startswith("."):
+            raise ValueError(f"name must be a plain folder name, got {self.name!r}")
+        if self.extract_batch < 1:
+            raise ValueError(f"extract_batch must be >= 1, got {self.extract_batch}")
+
+
+def record(cfg: SlotsStageConfig) -> str:
+    return f"slots:{cfg.name}"
+
+
+def params(cfg: SlotsStageConfig) -> dict:
+    """What the stage's manifest entry records (the pipeline compares it before running)."""
+    return {"train": cfg.train.params(), "model": cfg.train.model_config().to_dict(), "bev": cfg.bev,
+            "extract_bf16": cfg.extract_bf16}
+
+
+def run(root: Path, cfg: SlotsStageConfig, force: bool = False, progress: bool = True, log=print) -> list[str]:
+    """Train (or resume) SAVi, extract every episode's slots; returns summary lines."""
+    from bevkit.slots.extract import extract, stage_name as extract_stage
+    from bevkit.slots.store import slots_dir
+    from bevkit.slots.train import run_dir, stage_name as train_stage, train
+    from bevkit.stages import prepare_stage
+    from bevkit.stores.manifest import Manifest
+
+    root = Path(root)
+
+    def clear() -> None:
+        shutil.rmtree(run_dir(root, cfg.name), ignore_errors=True)
+        shutil.rmtree(slots_dir(root, cfg.name), ignore_errors=True)
+
+    manifest = prepare_stage(root, record(cfg), params(cfg), force, clear)
+    result = train(root, cfg.train, name=cfg.name, bev_name=cfg.bev, force=force, progress=progress, log=log)
+    ckpt = run_dir(root, cfg.name) / "checkpoint.pt"
+    summary = extract(root, ckpt, name=cfg.name, bev_name=cfg.bev, batch=cfg.extract_batch, bf16=cfg.extract_bf16,
+                      force=force, progress=progress)
+    manifest = Manifest.load(root)  # the halves wrote their own entries in the meantime
+    manifest.complete(record(cfg), counts={
+        "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"], "eval_split": result["split"],
+        "parameters": result["parameters"], "episodes": summary.episodes,
+        "train_entry": train_stage(cfg.name), "extract_entry": extract_stage(cfg.name)})
+    a, m = result["fg_ari"], result["miou"]
+    return [f"SAVi {cfg.train.preset}: {result['parameters']:,} parameters; {result['split']} split FG-ARI "
+            f"{a['mean']:.3f} +- {a['std']:.3f}, mIoU {m['mean']:.3f} +- {m['std']:.3f}", *summary.lines()]
+
+

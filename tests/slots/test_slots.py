@@ -1,0 +1,191 @@
+"""SAVi: the model learns, checkpoints round-trip, training resumes, extraction is
+deterministic and feeds the CarFormer Dataset, the CLI refuses bad input."""
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit.cli import main
+from bevkit.slots.model import SAVi, SAViConfig, checkpoint_hash, load_checkpoint, preset, save_checkpoint
+
+# 32 px, 4 slots: a model small enough to train for a few hundred steps in seconds
+TINY = SAViConfig(resolution=32, num_slots=4, slot_size=32, slot_mlp=64, enc_channels=(16, 16), enc_strides=(1, 1),
+                  enc_mlp=32, dec_broadcast=8, dec_channels=(16, 16), dec_kernel=3, dec_strides=(2, 2),
+                  predictor_mlp=64)
+
+
+def boxes_video(n: int, seed: int = 0) -> torch.Tensor:
+    """(n, 2, 3, 32, 32): two coloured squares on black that move one pixel between frames."""
+    rng = np.random.default_rng(seed)
+    v = np.zeros((n, 2, 3, 32, 32), np.float32)
+    for i in range(n):
+        for colour in rng.uniform(0.3, 1.0, (2, 3)):
+            y, x = rng.integers(2, 22, 2)
+            for t in range(2):
+                v[i, t, :, y + t:y + t + 7, x:x + 7] = colour[:, None, None]
+    return torch.from_numpy(v)
+
+
+def test_presets_match_the_paper_table():
+    light, base = preset("light", num_slots=30), preset("base")
+    assert light.enc_strides == (2, 1, 1, 1) and light.enc_mlp == 128 and light.dec_channels == (64, 32, 16, 8)
+    assert base.enc_strides == (1, 1, 1, 1) and base.enc_mlp == 256 and base.dec_channels == (64, 64, 64, 64)
+    assert light.dec_broadcast == base.dec_broadcast == 24 and light.iterations == 2 and light.slot_size == 128
+    assert preset("light", num_slots=7).num_slots == 7
+    with pytest.raises(ValueError, match="unknown SAVi preset"):
+        preset("huge")
+    with pytest.raises(ValueError, match="decoder output"):
+        SAViConfig(resolution=100)
+
+
+def test_shapes_and_masks_sum_to_one():
+    model = SAVi(TINY)
+    out = model(boxes_video(3))
+    assert out["recon"].shape == (3, 2, 3, 32, 32) and out["slots"].shape == (3, 2, 4, 32)
+    assert out["masks"].shape == (3, 2, 4, 1, 32, 32)
+    assert torch.allclose(out["masks"].sum(dim=2), torch.ones(3, 2, 1, 32, 32), atol=1e-5)
+    with pytest.raises(ValueError, match="expected video"):
+        model(torch.zeros(1, 2, 3, 16, 16))
+
+
+def test_tiny_model_overfits_a_handful_of_frames():
+    torch.manual_seed(0)
+    model = SAVi(TINY)
+    video = boxes_video(4)
+    opt = torch.optim.Adam(model.parameters(), lr=6e-3)
+    first = model.loss(video)[0].item()
+    for _ in range(300):
+        loss, _ = model.loss(video)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first / 4, (first, loss.item())
+
+
+def test_shared_feature_path_equals_plain_encode():
+    torch.manual_seed(1)
+    model = SAVi(TINY).eval()
+    video = boxes_video(3)
+    with torch.inference_mode():
+        plain = model.encode(video)
+        feats = model.features(video.flatten(0, 1)).unflatten(0, (3, 2))
+        shared = model.attend(feats)
+        cont = model.encode(video[:, 1:], prev_slots=plain[:, 0])  # continuing past a window
+    assert torch.allclose(plain, shared, atol=1e-6)
+    assert torch.allclose(cont[:, 0], plain[:, 1], atol=1e-6)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    model = SAVi(TINY).eval()
+    save_checkpoint(tmp_path / "c.pt", model, {"step": 3})
+    again, ck = load_checkpoint(tmp_path / "c.pt")
+    assert again.config == TINY and ck["step"] == 3
+    video = boxes_video(2)
+    with torch.inference_mode():
+        assert torch.equal(model.encode(video), again.eval().encode(video))
+    assert len(checkpoint_hash(tmp_path / "c.pt")) == 16
+    with pytest.raises(ValueError, match="must not override"):
+        save_checkpoint(tmp_path / "d.pt", model, {"config": {}})
+    assert not list(tmp_path.glob(".tmp-*"))  # nothing half-written left behind
+
+
+# ---- on a real (tiny) rasterised dataset ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rastered(small_dataset, tmp_path_factory):
+    from bevkit.raster.render import RasterConfig
+    from bevkit.rasterize import rasterize
+
+    root = tmp_path_factory.mktemp("slots") / "ds"
+    shutil.copytree(small_dataset[0], root)
+    rasterize(root, RasterConfig(enlarge=True), progress=False)
+    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
+                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
+    return root
+
+
+def _cfg(**kw):
+    from bevkit.slots.train import SlotTrainConfig
+    return SlotTrainConfig(**{"preset": "cpu", "num_slots": 4, "resolution": 32, "steps": 6, "batch_size": 2,
+                              "warmup": 2, "eval_clips": 4, "checkpoint_every": 3, **kw})
+
+
+def test_train_resumes_after_a_crash_to_the_same_weights(rastered, tmp_path, monkeypatch):
+    from bevkit.slots import train as train_mod
+    from bevkit.slots.data import FrameBank
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        shutil.copytree(rastered, d)
+    result = train_mod.train(a, _cfg(), progress=False, log=lambda *_: None)
+    assert 0.0 <= result["miou"]["mean"] <= 1.0 and result["split"] == "val"
+
+    real, calls = FrameBank.sample, {"n": 0}
+
+    def crash_at_step_5(self, *args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(FrameBank, "sample", crash_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        train_mod.train(b, _cfg(), progress=False, log=lambda *_: None)
+    assert not (train_mod.run_dir(b, "default") / "checkpoint.pt").exists()
+    monkeypatch.setattr(FrameBank, "sample", real)
+    train_mod.train(b, _cfg(), progress=False, log=lambda *_: None)  # resumes from step 3
+    wa = load_checkpoint(train_mod.run_dir(a, "default") / "checkpoint.pt")[0].state_dict()
+    wb = load_checkpoint(train_mod.run_dir(b, "default") / "checkpoint.pt")[0].state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+@pytest.fixture(scope="module")
+def trained(rastered, tmp_path_factory):
+    from bevkit.slots.train import run_dir, train
+
+    root = tmp_path_factory.mktemp("trained") / "ds"
+    shutil.copytree(rastered, root)
+    train(root, _cfg(), progress=False, log=lambda *_: None)
+    return root, run_dir(root, "default") / "checkpoint.pt"
+
+
+def test_extraction_is_deterministic_matches_the_model_and_feeds_the_dataset(trained, tmp_path):
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    from bevkit.raster.store import BEVStore
+    from bevkit.slots.data import FrameBank
+    from bevkit.slots.extract import extract
+    from bevkit.slots.store import SlotStore
+
+    root, ckpt = trained
+    s1 = extract(root, ckpt, name="one", batch=5, progress=False)
+    s2 = extract(root, ckpt, name="two", batch=64, progress=False)
+    assert s1.frames == s2.frames == sum(BEVStore(root).frames(e) for e in BEVStore(root).episodes)
+    one, two = SlotStore(root, "one"), SlotStore(root, "two")
+    assert one.checkpoints() == {checkpoint_hash(ckpt)}
+    for e in one.episodes:
+        assert np.array_equal(one.read(e), two.read(e))  # batching does not change a slot
+    # frame t's slots are those of the clip (t-1, t) through the plain model
+    model = load_checkpoint(ckpt)[0].eval()
+    bank = FrameBank(root, None, model.config.resolution)
+    prev, cur = bank.windows(0)
+    with torch.inference_mode():
+        ref = model.encode(torch.stack([bank.rgb(prev[:4]), bank.rgb(cur[:4])], dim=1))[:, 1]
+    assert np.allclose(one.read(bank.episodes[0])[:4], ref.numpy(), atol=2e-3)  # float16 store
+    assert extract(root, ckpt, name="one", progress=False).skipped == len(one.episodes)  # resumable
+    ds = CarFormerDataset(root, "train", SampleConfig(representation="slots", slots_name="one"))
+    assert ds[0]["scene"].shape == (1, 4, model.config.slot_size)
+
+
+def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
+    root, ckpt = trained
+    assert main(["slots", "eval", str(root), "--checkpoint", str(ckpt), "--clips", "4",
+                 "--out", str(tmp_path / "e.json")]) == 0
+    assert "FG-ARI" in capsys.readouterr().out and (tmp_path / "e.json").exists()
+    assert main(["slots", "extract", str(root), "--checkpoint", str(ckpt), "--name", "cli", "--quiet"]) == 0
+    assert main(["slots", "train", str(tmp_path / "nowhere")]) == 2
+    assert main(["slots", "extract", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert main(["slots", "eval", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert main(["slots", "train", str(root), "--config", "huge"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "unknown SAVi" in err
