@@ -637,7 +637,7 @@ class Runner:
                                   else f"stage left {entry.get('status') if entry else 'unrecorded'}")
                 return self.results
             entry["pipeline"] = {"name": self.pipe.name, "upstream": upstream}
-            manifest.save()
+            manifest.annotate(record, "pipeline", entry["pipeline"])
             result.status, result.figures = "done", st.spec.figures(entry)
         return self.results
 

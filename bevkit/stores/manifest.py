@@ -5,6 +5,7 @@ made with other parameters, unless asked to redo the stage.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import platform
@@ -64,25 +65,43 @@ class Manifest:
         return True
 
     def begin(self, name: str, params: dict, inputs: dict | None = None) -> None:
-        st = self.stage(name) or {}
-        self.data["stages"][name] = {
-            "params": params, "params_hash": params_hash(params), "inputs": inputs or {},
-            "status": "running", "started": st.get("started", _now()), "finished": None,
-            "counts": st.get("counts", {}), "versions": _versions()}
-        self.save()
+        def change(stages: dict) -> None:
+            st = stages.get(name) or {}
+            stages[name] = {
+                "params": params, "params_hash": params_hash(params), "inputs": inputs or {},
+                "status": "running", "started": st.get("started", _now()), "finished": None,
+                "counts": st.get("counts", {}), "versions": _versions()}
+        self._update(change)
 
     def complete(self, name: str, counts: dict, status: str = "complete") -> None:
-        st = self.data["stages"][name]
-        st.update(status=status, finished=_now(), counts=counts)
-        self.save()
+        def change(stages: dict) -> None:
+            if name not in stages:  # dropped by a --force elsewhere meanwhile: record what we know
+                stages[name] = dict(self.data["stages"][name])
+            stages[name].update(status=status, finished=_now(), counts=counts)
+        self._update(change)
 
     def drop(self, name: str) -> None:
-        self.data["stages"].pop(name, None)
-        self.save()
+        self._update(lambda stages: stages.pop(name, None))
 
-    def save(self) -> None:
-        self.data["bevkit_version"] = __version__
-        atomic_write_json(self.path, self.data)
+    def annotate(self, name: str, key: str, value) -> None:
+        """Set one field of a stage's entry (e.g. which pipeline made it)."""
+        self._update(lambda stages: stages[name].__setitem__(key, value) if name in stages else None)
+
+    def _update(self, change) -> None:
+        """Read-modify-write under an exclusive lock, from the file as it is now: stages that
+        run at the same time on one dataset (SAVi training beside a CarFormer run) each
+        change only their own entries and never write back a stale copy of the others'."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".manifest.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                fresh = Manifest.load(self.root).data
+                change(fresh["stages"])
+                fresh["bevkit_version"] = __version__
+                atomic_write_json(self.path, fresh)
+                self.data = fresh
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _now() -> str:
