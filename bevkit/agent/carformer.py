@@ -66,8 +66,10 @@ class CarFormerPolicy(DrivingPolicy):
 
             try:
                 policy = load_policy(checkpoint, device=device)
-            except (KeyError, RuntimeError) as e:  # a state dict of another model, or a stray file
-                raise SchemaError(f"{checkpoint}: cannot load as a CarFormer checkpoint ({e})") from None
+            except Exception as e:  # a stray file, another model's state dict, an old format
+                first = str(e).splitlines()[0][:200] if str(e) else ""
+                raise SchemaError(f"{checkpoint}: cannot load as a CarFormer checkpoint "
+                                  f"({type(e).__name__}: {first})") from None
         check_policy_matches_dataset(self.root, policy)
         self.policy, self.checkpoint, self.mode = policy, checkpoint, mode
         self.cfg = policy.sample_config

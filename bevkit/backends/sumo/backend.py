@@ -182,6 +182,7 @@ class SumoBackend(Backend):
         else:
             raise SimulationError("the ego could not be inserted within 60 s")
         self._expert = expert
+        self._destination = route.edges[-1]
         if not expert:
             libsumo.vehicle.setSpeedMode(EGO, 0)
             libsumo.vehicle.setLaneChangeMode(EGO, 0)
@@ -207,8 +208,21 @@ class SumoBackend(Backend):
         if control is not None:
             self._apply_control(control)
         self._advance()
+        if control is not None:
+            self._keep_destination()
         self._state = self._read_state()
         return self._state
+
+    def _keep_destination(self) -> None:
+        """An external ego placed (moveToXY) on an edge off its route gets that edge as its
+        whole route, and SUMO would remove it on "arriving" at the edge's end: route it on to
+        the planned destination instead (the metrics judge the deviation, not SUMO)."""
+        try:
+            edges = libsumo.vehicle.getRoute(EGO)
+            if edges and edges[-1] != self._destination:
+                libsumo.vehicle.changeTarget(EGO, self._destination)
+        except libsumo.TraCIException:
+            pass  # no path from where it is (or the ego is gone): SUMO's own handling applies
 
     def _advance(self) -> None:
         libsumo.simulationStep()
@@ -253,7 +267,12 @@ class SumoBackend(Backend):
         ctx = libsumo.vehicle.getContextSubscriptionResults(EGO)  # holds the ego itself too
         sub = ctx.get(EGO)
         if not sub:
-            return None  # arrived (or removed): the episode is over
+            if self._expert or EGO not in libsumo.vehicle.getIDList():
+                return None  # arrived (or removed): the episode is over
+            # An external ego placed off the lanes is still there, but its context
+            # subscription gives nothing until it is back on a lane: read the area directly.
+            ctx = self._context_by_hand()
+            sub = ctx[EGO]
         cos, sin = math.cos, math.sin
         length, width = EGO_VTYPE["length"], EGO_VTYPE["width"]
         yaw = math.radians(90.0 - sub[_ANG])
@@ -275,6 +294,18 @@ class SumoBackend(Backend):
         return SimState(time=(self._n_steps - self._step0) * self.dt, ego=ego, actor_ids=ids,
                         actor_classes=np.array(cls, dtype=np.int8), actors=np.array(rows, dtype=np.float64).reshape(-1, 6),
                         stop_lines=self._next_stop_lines(ego))
+
+    def _context_by_hand(self) -> dict[str, dict]:
+        """What the ego's context subscription holds (position, angle, speed of the ego and of
+        every vehicle within the radius), from direct queries: the slow path, for off-lane moments."""
+        v = libsumo.vehicle
+        ex, ey = v.getPosition(EGO)
+        out = {}
+        for vid in v.getIDList():
+            x, y = v.getPosition(vid)
+            if vid == EGO or (x - ex) ** 2 + (y - ey) ** 2 <= self.radius ** 2:
+                out[vid] = {_POS: (x, y), _ANG: v.getAngle(vid), _SPD: v.getSpeed(vid)}
+        return out
 
     def _next_stop_lines(self, ego: EgoState) -> list[StopLine]:
         """The route's signalised stop lines near the ego (those it may be crossing).

@@ -1,0 +1,68 @@
+"""A real (tiny, untrained) CarFormer checkpoint through `load_policy` driving in closed loop,
+and checkpoints that do not fit the dataset refused with exit code 2."""
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import asdict
+
+import pytest
+
+from bevkit.cli import main
+
+pytest.importorskip("bevkit.carformer.infer")
+
+
+def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, num_objects=4, scene_dim=32):
+    from bevkit.carformer.checkpoint import save_checkpoint
+    from bevkit.carformer.model import CarFormer, CarFormerConfig
+    from bevkit.data.carformer import SampleConfig
+    from bevkit.fit_tokenizers import tokenizers_path
+    from bevkit.tokenize.kmeans import TokenizerSet
+
+    tk = TokenizerSet.load(tokenizers_path(root))
+    cfg = CarFormerConfig(representation=representation, context=context, num_objects=num_objects,
+                          scene_dim=scene_dim, target_bins=tuple(tk["target_point"].bins),
+                          light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
+                          waypoint_bins=tuple(tk["waypoints"].bins), n_layer=1, n_head=2, n_embd=32, n_inner=64,
+                          dropout=0.0)
+    sample = SampleConfig(representation=representation, context=context)
+    save_checkpoint(path, CarFormer(cfg), {"sample_config": asdict(sample), "tokenizers": tokenizers or tk.to_json(),
+                                           "train_config": {}})
+    return path
+
+
+@pytest.mark.parametrize("representation,shape", [("slots", (4, 32)), ("attributes", (16, 6))])
+def test_an_untrained_carformer_drives_sumo_smoke_through_the_harness(pipeline_dataset, tmp_path, representation,
+                                                                      shape):
+    from bevkit.eval.drive import DriveConfig, evaluate
+
+    ckpt = _checkpoint(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
+    res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="sumo-smoke",
+                                                 runs=1), progress=False)
+    assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
+    assert res.variant == f"carformer-{representation}"
+    for e in res.episodes:
+        assert e["policy_steps"] > 5 and 0 <= e["driving_score"] <= 100
+
+
+def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_path, capsys):
+    from bevkit.fit_tokenizers import tokenizers_path
+    from bevkit.tokenize.kmeans import TokenizerSet
+
+    tk = TokenizerSet.load(tokenizers_path(pipeline_dataset)).to_json()
+    other = copy.deepcopy(tk)
+    other["fitted_on"]["dataset"] = "0123456789abcdef"
+    refitted = copy.deepcopy(tk)
+    refitted["attributes"]["speed"]["centroids"][0][0] -= 0.5
+    wrong_slots = _checkpoint(pipeline_dataset, tmp_path / "k" / "best.pt", num_objects=7)
+    stray = tmp_path / "stray.pt"
+    stray.write_text(json.dumps({"not": "a checkpoint"}))
+    cases = [(_checkpoint(pipeline_dataset, tmp_path / "a" / "best.pt", tokenizers=other), "fitted on dataset"),
+             (_checkpoint(pipeline_dataset, tmp_path / "b" / "best.pt", tokenizers=refitted), "'speed' tokenizer"),
+             (wrong_slots, "expects 7 slots"), (stray, "stray.pt")]
+    for path, message in cases:
+        assert main(["eval", "drive", str(pipeline_dataset), "--checkpoint", str(path), "--benchmark", "sumo-smoke",
+                     "--quiet"]) == 2, message
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
