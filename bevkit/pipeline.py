@@ -367,6 +367,48 @@ def _slots_figures(entry: dict) -> str:
     return f"SAVi {c.get('eval_split', '?')} FG-ARI {f('fg_ari')}, mIoU {f('miou')}, {c.get('parameters', '?')} params"
 
 
+# train ------------------------------------------------------------------------------------
+
+def _train():
+    from bevkit.carformer import stage
+    return stage
+
+
+def _train_keys() -> dict[str, Key]:
+    from bevkit.carformer.train import TrainConfig
+    return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]")}
+
+
+def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    lines, _ = _train().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None)
+    return StageRun(lines)
+
+
+# eval -------------------------------------------------------------------------------------
+
+def _eval():
+    from bevkit.eval import stage
+    return stage
+
+
+def _eval_keys() -> dict[str, Key]:
+    return dataclass_keys(_eval().EvalStageConfig)
+
+
+def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    lines, _ = _eval().run(root, cfg, list(cfg.checkpoints), workers=ctx.workers, force=ctx.force,
+                           progress=ctx.progress)
+    return StageRun(lines)
+
+
+def _link(stages: list["Stage"]) -> None:
+    """Cross-stage defaults: [eval] drives every run the [train] stage makes unless it names its own."""
+    by_name = {s.name: s for s in stages}
+    if "eval" in by_name and not by_name["eval"].config.checkpoints and "train" in by_name:
+        runs = tuple(name for name, _ in by_name["train"].config.runs())
+        by_name["eval"].config = dataclasses.replace(by_name["eval"].config, checkpoints=runs)
+
+
 STAGES: dict[str, StageSpec] = {
     "collect": StageSpec(
         keys=_collect_keys(), build=_collect_build, params=lambda cfg, hash_of: cfg.params(),
@@ -382,7 +424,14 @@ STAGES: dict[str, StageSpec] = {
         keys=_slots_keys(), build=lambda v: build_dataclass(_slots_config_cls(), v),
         params=lambda cfg, hash_of: _slots().params(cfg), record=lambda cfg: _slots().record(cfg),
         run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize")),
-    # train, eval: add their entries here as the stages land.
+    "train": StageSpec(
+        keys=_train_keys(), build=lambda v: _train().build(v), params=lambda cfg, hash_of: _train().params(cfg),
+        record=lambda cfg: _train().RECORD, run=_train_run, figures=lambda e: _train().figures(e),
+        requires=("tokenize",)),
+    "eval": StageSpec(
+        keys=_eval_keys(), build=lambda v: build_dataclass(_eval().EvalStageConfig, v),
+        params=lambda cfg, hash_of: _eval().params(cfg, list(cfg.checkpoints)), record=lambda cfg: _eval().RECORD,
+        run=_eval_run, figures=lambda e: _eval().figures(e), requires=("tokenize",)),
 }
 
 
@@ -474,6 +523,7 @@ def load_pipeline(path: Path | str) -> Pipeline:
     if not stages:
         raise PipelineError(f"{path}: no stages (add tables such as [collect])")
     names = [s.name for s in stages]
+    _link(stages)
     for st in stages:
         for req in st.spec.requires:
             if req not in names:

@@ -35,7 +35,8 @@ class RasterTask:
 _MAPS: dict[tuple[str, str], MapRaster] = {}  # per worker process: (root, town) -> static raster
 
 
-def _map_raster(root: Path, town: str, cfg: RasterConfig) -> MapRaster:
+def map_raster_for(root: Path, town: str, cfg: RasterConfig) -> MapRaster:
+    """The town's static map raster (cached per process)."""
     key = (str(root), town, json.dumps(cfg.bev.to_dict(), sort_keys=True))
     if key not in _MAPS:
         lanes = read_parquet(layout.map_path(root, town), "map_lanes")
@@ -44,12 +45,18 @@ def _map_raster(root: Path, town: str, cfg: RasterConfig) -> MapRaster:
     return _MAPS[key]
 
 
+def episode_tables(root: Path, episode: str) -> tuple[list, str]:
+    """The recorded tables the rasteriser reads (frames, actors, lights, route) and the town."""
+    ep_dir = layout.episode_dir(root, episode)
+    town = read_json(ep_dir / "episode.json")["route"]["town"]
+    return [read_parquet(ep_dir / f"{n}.parquet", n) for n in ("frames", "actors", "lights", "route")], town
+
+
 def rasterize_episode(task: RasterTask) -> dict:
     cv2.setNumThreads(1)  # one core per worker; the pool provides the parallelism
     root = Path(task.root)
-    ep_dir = layout.episode_dir(root, task.episode)
-    tables = [read_parquet(ep_dir / f"{n}.parquet", n) for n in ("frames", "actors", "lights", "route")]
-    rasterizer = EpisodeRasterizer(task.config, _map_raster(root, task.town, task.config))
+    tables, _ = episode_tables(root, task.episode)
+    rasterizer = EpisodeRasterizer(task.config, map_raster_for(root, task.town, task.config))
     t0 = time.perf_counter()
     raster = rasterizer.run(*tables, episode_seed=colour_seed(task.config, task.episode))
     seconds = time.perf_counter() - t0

@@ -97,7 +97,8 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
 
 
 @pytest.mark.parametrize("text, args, message", [
-    (COLLECT + "[eval]\nsteps = 3\n", [], "stage 'eval' is not available yet"),
+    (COLLECT + REST.format(seed=0) + '[eval]\nbenchmark = "moon"\n', [], "[eval] benchmark: unknown benchmark"),
+    (COLLECT + REST.format(seed=0) + '[eval]\nbaselines = ["carformer"]\n', [], "[eval] baselines:"),
     (COLLECT + REST.format(seed=0).replace("steps = 4", "stepz = 4"), [], "[slots] train.stepz: unknown key"),
     (COLLECT + REST.format(seed=0).replace("num_slots = 3", "num_slots = 0"), [], "[slots] train.num_slots:"),
     (COLLECT + "[rasterise]\n", [], "unknown stage [rasterise]"),
@@ -153,4 +154,5 @@ def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(smal
 
     monkeypatch.setitem(pipeline.STAGES, "rasterize", real)
     assert main(["run", str(toml), "--quiet"]) == 0
-    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done"}
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done",
+                                                 "slots": "done"}

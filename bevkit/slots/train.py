@@ -50,6 +50,9 @@ class SlotTrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.grad_clip <= 0 or self.warmup < 0:
             raise ValueError("lr and grad_clip must be > 0, warmup >= 0")
+        if self.num_slots is not None and self.num_slots < 1:
+            raise ValueError(f"num_slots must be >= 1, got {self.num_slots}")
+        self.model_config()  # the SAVi configuration it asks for must exist
 
     def model_config(self):
         from bevkit.slots.model import preset

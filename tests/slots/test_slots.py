@@ -51,6 +51,8 @@ def test_shapes_and_masks_sum_to_one():
 
 def test_tiny_model_overfits_a_handful_of_frames():
     torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # hundreds of tiny ops per step: threads only add synchronisation
     model = SAVi(TINY)
     video = boxes_video(4)
     opt = torch.optim.Adam(model.parameters(), lr=6e-3)
@@ -60,6 +62,7 @@ def test_tiny_model_overfits_a_handful_of_frames():
         opt.zero_grad()
         loss.backward()
         opt.step()
+    torch.set_num_threads(threads)
     assert loss.item() < first / 4, (first, loss.item())
 
 

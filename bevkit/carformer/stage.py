@@ -1,0 +1,80 @@
+"""The train stage as a pipeline runs it: one CarFormer per representation, same settings.
+
+Each run keeps its own manifest entry (`train:REPRESENTATION-PRESET`, as `bevkit train`
+writes it); the stage's entry `train` records the settings of all of them, so a pipeline can
+tell before any work whether the checkpoints it would make are already there."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from bevkit.carformer.train import TrainConfig
+
+
+@dataclass(frozen=True)
+class TrainStageConfig:
+    config: TrainConfig = field(default_factory=TrainConfig)
+    representations: tuple[str, ...] = ()  # empty: config.representation alone
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "representations", tuple(self.representations) or (self.config.representation,))
+        if len(set(self.representations)) != len(self.representations):
+            raise ValueError(f"representations: one is named twice in {list(self.representations)}")
+        for rep in self.representations:
+            replace(self.config, representation=rep)  # validates the name
+
+    def runs(self) -> list[tuple[str, TrainConfig]]:
+        """(run name, config) per representation, named as `bevkit train` names them."""
+        from bevkit.carformer.train import default_name
+        out = []
+        for rep in self.representations:
+            cfg = replace(self.config, representation=rep)
+            out.append((default_name(cfg), cfg))
+        return out
+
+
+def build(values: dict) -> TrainStageConfig:
+    """From a pipeline table: `config` is applied over its preset's sizes, as `bevkit train --preset` does."""
+    values = dict(values)
+    config = dict(values.pop("config", {}))
+    preset = config.pop("preset", "quickstart")
+    return TrainStageConfig(config=TrainConfig.from_preset(preset, **config), **values)
+
+
+RECORD = "train"
+
+
+def params(cfg: TrainStageConfig) -> dict:
+    return {name: c.params() for name, c in cfg.runs()}
+
+
+def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool = True, log=print) -> tuple[list[str], dict]:
+    """Train (or resume) every run; returns summary lines and the stage's counts."""
+    from bevkit.carformer.train import train
+    from bevkit.stages import prepare_stage
+    from bevkit.stores.manifest import Manifest
+
+    root = Path(root)
+    prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
+    lines, counts = [], {}
+    for name, c in cfg.runs():
+        r = train(root, c, name=name, force=force, progress=progress, log=log)
+        l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
+        counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],
+                        "best_epoch": r["best_epoch"]}
+        lines.append(f"{name}: {r['trainable_parameters']:,} parameters, best epoch {r['best_epoch']}/{r['epochs']}, "
+                     f"val waypoint L1 {l1:.3f} m (constant velocity {cv:.3f} m, "
+                     f"{100 * (1 - l1 / cv):+.0f}% better)")
+    Manifest.load(root).complete(RECORD, counts=counts)
+    return lines, counts
+
+
+def figures(entry: dict) -> str:
+    parts = []
+    for name, c in (entry.get("counts") or {}).items():
+        l1, cv = c.get("val_waypoint_l1"), c.get("constant_velocity_l1")
+        if isinstance(l1, (int, float)) and isinstance(cv, (int, float)) and cv:
+            parts.append(f"{name} L1 {l1:.2f} m ({100 * (1 - l1 / cv):.0f}% below CV)")
+    return ", ".join(parts) or "-"
+
+

@@ -1,0 +1,93 @@
+"""`bevkit eval forecast` (slot forecasting decoded by the frozen SAVi) and `bevkit eval timing`."""
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+import click
+
+from bevkit.cli import UserError
+from bevkit.cli.eval import _errors, eval_group
+
+
+@eval_group.command("forecast")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--checkpoint", type=click.Path(path_type=Path), required=True,
+              help="A slots CarFormer checkpoint trained with forecasting (DATASET/carformer/NAME/best.pt).")
+@click.option("--savi", type=click.Path(path_type=Path),
+              help="The SAVi checkpoint its slots came from [default: DATASET/savi/SLOTS_NAME/checkpoint.pt].")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
+@click.option("--samples", type=click.IntRange(min=1), default=256, show_default=True,
+              help="Evenly spread samples of the split.")
+@click.option("--overlays", type=click.IntRange(min=0), default=8, show_default=True,
+              help="R/G/B overlay pictures (truth, SAVi, forecast) to draw.")
+def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str, samples: int, overlays: int) -> None:
+    """FG-ARI and mIoU of CarFormer's forecast slots at t+f (f: the checkpoint's horizon),
+    decoded by the frozen SAVi decoder, beside Input-Copy (the slots of t) and SAVi on the true
+    frame t+f, as in the paper's forecasting table. Writes DATASET/results/forecast-NAME.json /
+    .md and an R/G/B overlay PNG (red truth, green SAVi, blue forecast)."""
+    from bevkit.eval.forecast import evaluate_forecast, markdown, overlay_png
+    from bevkit.eval.report import results_dir
+    from bevkit.stores.io import atomic_write_bytes, atomic_write_json
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    if not checkpoint.exists():
+        raise UserError(f"{checkpoint}: no such checkpoint")
+    try:
+        result = evaluate_forecast(dataset, checkpoint, savi, split=split, samples=samples, keep_overlays=overlays)
+    except (*_errors(), KeyError) as e:
+        raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    command = "bevkit eval forecast " + " ".join(shlex.quote(a) for a in (
+        [str(dataset), "--checkpoint", str(checkpoint)] + (["--savi", str(savi)] if savi else []) +
+        ["--split", split, "--samples", str(samples)]))
+    out = results_dir(dataset)
+    stem = f"forecast-{checkpoint.parent.name}-t{result['horizon']}"
+    pics = result.pop("overlays")
+    result["command"] = command
+    atomic_write_json(out / f"{stem}.json", result)
+    atomic_write_bytes(out / f"{stem}.md", markdown(result, command).encode())
+    f = result["horizon"]
+    for row, m in result["rows"].items():
+        click.echo(f"{row:18s} FG-ARI t+{f} {m['fg_ari']['mean']:.3f}  mIoU t+{f} {m['miou']['mean']:.3f}")
+    if pics:
+        click.echo(f"overlay: {overlay_png(pics, out / f'{stem}.png')}")
+    click.echo(f"results: {out / (stem + '.json')}, {out / (stem + '.md')}")
+
+
+@eval_group.command("timing")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--checkpoint", "checkpoints", type=click.Path(path_type=Path), multiple=True, required=True,
+              help="CarFormer checkpoint(s); repeat to put several variants in one table.")
+@click.option("--savi", type=click.Path(path_type=Path), help="SAVi checkpoint for slots models [default: by hash].")
+@click.option("--frames", type=click.IntRange(min=5), default=40, show_default=True, help="Frames timed per part.")
+@click.option("--lm", is_flag=True, help="Also time greedy LM decoding of the waypoint tokens.")
+@click.option("--threads", type=click.IntRange(min=1), help="Torch threads [default: torch's].")
+def timing_cmd(dataset: Path, checkpoints: tuple[Path, ...], savi: Path | None, frames: int, lm: bool,
+               threads: int | None) -> None:
+    """Per-step latency (batch 1) of rasterising, SAVi and CarFormer as the closed-loop agent
+    runs them, with parameter counts, as in the paper's timing table. Writes
+    DATASET/results/timing.json / .md."""
+    from bevkit.eval.report import results_dir
+    from bevkit.eval.timing import markdown, measure
+    from bevkit.stores.io import atomic_write_bytes, atomic_write_json
+
+    if not (dataset / "manifest.json").exists():
+        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    rows = []
+    for ck in checkpoints:
+        if not ck.exists():
+            raise UserError(f"{ck}: no such checkpoint")
+        try:
+            rows.append(measure(dataset, ck, savi, frames=frames, lm=lm, threads=threads))
+        except (*_errors(), KeyError) as e:
+            raise UserError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    command = "bevkit eval timing " + " ".join(shlex.quote(a) for a in (
+        [str(dataset)] + [x for ck in checkpoints for x in ("--checkpoint", str(ck))] +
+        (["--savi", str(savi)] if savi else []) + ["--frames", str(frames)] + (["--lm"] if lm else []) +
+        (["--threads", str(threads)] if threads else [])))
+    out = results_dir(dataset)
+    atomic_write_json(out / "timing.json", {"command": command, "rows": rows})
+    text = markdown(rows, command)
+    atomic_write_bytes(out / "timing.md", text.encode())
+    click.echo(text)

@@ -1,0 +1,115 @@
+"""The eval stage as a pipeline runs it: closed-loop driving of the baselines and of every
+trained CarFormer, forecasting of the slots models, the timing table, and one summary report.
+
+Each drive writes its own results (DATASET/results/drive-BENCHMARK-VARIANT.*, as `bevkit eval
+drive` does); an interrupted stage resumes at the first variant whose result is missing."""
+from __future__ import annotations
+
+import shlex
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+RECORD = "eval"
+
+
+@dataclass(frozen=True)
+class EvalStageConfig:
+    benchmark: str = "sumo-smoke"
+    runs: int = 3
+    baselines: tuple[str, ...] = ("expert", "constant-velocity")
+    checkpoints: tuple[str, ...] = ()  # CarFormer runs (DATASET/carformer/NAME); empty: every run of [train]
+    creep: bool = True
+    forecast: bool = True  # `eval forecast` for the slots models
+    timing: bool = True  # `eval timing` over the CarFormer models
+    forecast_samples: int = 256
+
+    def __post_init__(self) -> None:
+        from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
+        from bevkit.eval.benchmarks import get_benchmark
+
+        get_benchmark(self.benchmark)  # unknown names fail here, before any work
+        object.__setattr__(self, "baselines", tuple(self.baselines))
+        object.__setattr__(self, "checkpoints", tuple(self.checkpoints))
+        for b in self.baselines:
+            if b not in POLICIES or b in NEEDS_CHECKPOINT:
+                raise ValueError(f"baselines: {b!r} is not a checkpoint-free policy "
+                                 f"({', '.join(p for p in POLICIES if p not in NEEDS_CHECKPOINT)})")
+        if self.runs < 1 or self.forecast_samples < 1:
+            raise ValueError("runs and forecast_samples must be >= 1")
+
+
+def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
+    return {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs}
+
+
+def _drive_command(root: Path, cfg, workers: int) -> str:
+    args = [str(root), "--policy", cfg.policy] + (["--checkpoint", cfg.checkpoint] if cfg.checkpoint else []) + \
+        ["--benchmark", cfg.benchmark, "--runs", str(cfg.runs), "--workers", str(workers)] + \
+        ([] if cfg.creep else ["--no-creep"])
+    return "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
+
+
+def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, force: bool = False,
+        progress: bool = True) -> tuple[list[str], dict]:
+    """Drive, forecast, time; returns summary lines and the stage's counts."""
+    from bevkit.eval.drive import DriveConfig, evaluate
+    from bevkit.eval.report import results_dir, write_results
+    from bevkit.stages import prepare_stage
+    from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
+    from bevkit.stores.manifest import Manifest
+
+    root = Path(root)
+    prepare_stage(root, RECORD, params(cfg, runs), force, lambda: None)
+    out = results_dir(root)
+    drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
+    for name in runs:
+        ck = root / "carformer" / name / "best.pt"
+        if not ck.exists():
+            raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
+        drives.append(DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
+                                  creep=cfg.creep))
+    lines, counts = [], {"drive": {}}
+    for d in drives:
+        path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
+        if path.exists() and not force and read_json(path).get("config") == asdict(d):
+            result = read_json(path)  # done before an interruption
+        else:
+            result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
+                              log=lambda *_: None).to_dict()
+            write_results(root, result)
+        s = result["summary"]
+        counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \
+            {"DS_std": s["DS"]["std"], "runs": s["runs"]}
+        lines.append(f"{d.variant()}: DS {s['DS']['mean']:.1f} ± {s['DS']['std']:.1f}, RC {s['RC']['mean']:.1f}, "
+                     f"IS {s['IS']['mean']:.3f} ({s['runs']} runs)")
+    checkpoints = [root / "carformer" / n / "best.pt" for n in runs]
+    if cfg.forecast:
+        from bevkit.carformer.infer import load_policy
+        from bevkit.eval.forecast import evaluate_forecast, markdown
+        counts["forecast"] = {}
+        for ck in checkpoints:
+            sc = load_policy(ck).sample_config
+            if sc.representation != "slots" or sc.forecast < 1:
+                continue
+            r = evaluate_forecast(root, ck, samples=cfg.forecast_samples)
+            r.pop("overlays")
+            stem = out / f"forecast-{ck.parent.name}-t{r['horizon']}"
+            atomic_write_json(stem.with_suffix(".json"), r)
+            atomic_write_bytes(stem.with_suffix(".md"), markdown(r).encode())
+            counts["forecast"][ck.parent.name] = {row: m["fg_ari"]["mean"] for row, m in r["rows"].items()}
+            lines.append(f"{ck.parent.name} forecast t+{r['horizon']} FG-ARI: " + ", ".join(
+                f"{row} {m['fg_ari']['mean']:.3f}" for row, m in r["rows"].items()))
+    if cfg.timing and checkpoints:
+        from bevkit.eval.timing import markdown as timing_md, measure
+        rows = [measure(root, ck) for ck in checkpoints]
+        atomic_write_json(out / "timing.json", {"rows": rows})
+        atomic_write_bytes(out / "timing.md", timing_md(rows).encode())
+        counts["timing_ms"] = {r["representation"]: r["total_ms"] for r in rows}
+        lines.append("per-step latency: " + ", ".join(f"{r['representation']} {r['total_ms']:.1f} ms" for r in rows))
+    Manifest.load(root).complete(RECORD, counts=counts)
+    return lines, counts
+
+
+def figures(entry: dict) -> str:
+    d = (entry.get("counts") or {}).get("drive", {})
+    return ", ".join(f"{v} DS {c['DS']:.1f}" for v, c in d.items()) or "-"

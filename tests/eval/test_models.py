@@ -1,0 +1,73 @@
+"""`bevkit eval forecast` on the tiny dataset: a real (tiny) SAVi, its slots, a slots CarFormer."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from bevkit.cli import main
+
+
+@pytest.fixture(scope="module")
+def trained(small_dataset, tmp_path_factory):
+    from bevkit.raster.render import RasterConfig
+    from bevkit.rasterize import rasterize
+    from bevkit.slots.stage import SlotsStageConfig, run
+    from bevkit.slots.train import SlotTrainConfig
+
+    root = tmp_path_factory.mktemp("fc") / "ds"
+    shutil.copytree(small_dataset[0], root)
+    rasterize(root, RasterConfig(enlarge=True), progress=False)
+    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
+                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
+    run(root, SlotsStageConfig(train=SlotTrainConfig(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1,
+                                                     eval_clips=4)), progress=False, log=lambda *_: None)
+    assert main(["train", str(root), "--representation", "slots", "--epochs", "1", "--quiet", "--batch-size", "16"]) == 0
+    return root, root / "carformer" / "slots-quickstart" / "best.pt"
+
+
+def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys):
+    from bevkit.eval.forecast import ROWS, evaluate_forecast
+
+    root, ckpt = trained
+    r = evaluate_forecast(root, ckpt, samples=8, keep_overlays=2)
+    assert r["horizon"] == 4 and r["split"] == "val" and set(r["rows"]) == set(ROWS)
+    for row in r["rows"].values():
+        m = row["miou"]["mean"]
+        assert 0.0 <= m <= 1.0
+        assert -1.0 <= row["fg_ari"]["mean"] <= 1.0 or np.isnan(row["fg_ari"]["mean"])
+    assert len(r["overlays"]) == 2 and r["overlays"][0].shape == (32, 32, 3)
+    assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--samples", "8", "--overlays", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "Input-Copy" in out and "SAVi (true frame)" in out
+    saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
+    assert saved["rows"] == json.loads(json.dumps(r["rows"])) and "bevkit eval forecast" in saved["command"]
+    assert (root / "results" / "forecast-slots-quickstart-t4.png").exists()
+
+
+def test_forecast_refuses_a_mismatched_savi_and_non_slots_models(trained, tmp_path, capsys):
+    from bevkit.slots.model import SAVi, preset, save_checkpoint
+
+    root, ckpt = trained
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, SAVi(preset("cpu", num_slots=3, resolution=32)))
+    assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--savi", str(other)]) == 2
+    assert "is not the one the slots store" in capsys.readouterr().err
+    assert main(["train", str(root), "--representation", "attributes", "--epochs", "1", "--quiet",
+                 "--batch-size", "16"]) == 0
+    att = root / "carformer" / "attributes-quickstart" / "best.pt"
+    assert main(["eval", "forecast", str(root), "--checkpoint", str(att)]) == 2
+    assert "slots models" in capsys.readouterr().err
+
+
+def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
+    root, ckpt = trained
+    assert main(["eval", "timing", str(root), "--checkpoint", str(ckpt), "--frames", "5", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| model | params (M)" in out and "slots (3 slots, SAVi 32 px)" in out
+    row = json.loads((root / "results" / "timing.json").read_text())["rows"][0]
+    for k in ("rasterise_ms", "savi_ms", "carformer_ms"):
+        assert row[k] > 0
+    assert row["total_ms"] == pytest.approx(row["rasterise_ms"] + row["savi_ms"] + row["carformer_ms"])
+    assert row["savi_parameters"] > 0 and row["carformer_parameters"] > 0
+    assert main(["eval", "timing", str(root), "--checkpoint", str(root / "missing.pt")]) == 2
