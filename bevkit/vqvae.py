@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -30,6 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from bevkit.stores.checkpoint import save_model_checkpoint
 
 
 @dataclass(frozen=True)
@@ -222,24 +222,8 @@ def perplexity(hist: np.ndarray) -> float:
 
 
 def save_vqvae(path: str | Path, model: VQVAE, extra: dict | None = None) -> None:
-    """{"config", "state_dict", **extra} via torch.save, atomically (temp file + os.replace).
-    extra should hold tensors and plain Python values: loading uses weights_only=True."""
-    extra = dict(extra or {})
-    if {"config", "state_dict"} & set(extra):
-        raise ValueError("extra must not override 'config' or 'state_dict'")
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """{"config", "state_dict", **extra}, atomically (see bevkit.stores.checkpoint)."""
+    save_model_checkpoint(path, model, extra)
 
 
 def load_vqvae(path: str | Path, map_location="cpu") -> tuple[VQVAE, dict]:

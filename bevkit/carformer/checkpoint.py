@@ -6,9 +6,7 @@ config and the code version. Loading uses weights_only=True, so everything else 
 """
 from __future__ import annotations
 
-import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 import torch
@@ -16,6 +14,7 @@ from torch import Tensor
 
 from bevkit import __version__
 from bevkit.carformer.model import CarFormer, CarFormerConfig
+from bevkit.stores.checkpoint import save_model_checkpoint
 
 SCENE_FLOAT = ("scene", "scene_future")
 
@@ -33,23 +32,7 @@ def code_version() -> str:
 
 def save_checkpoint(path: str | Path, model: CarFormer, extra: dict | None = None) -> None:
     """{"config", "state_dict", **extra} written to a temp file and renamed into place."""
-    extra = dict(extra or {})
-    if {"config", "state_dict"} & set(extra):
-        raise ValueError("extra must not override 'config' or 'state_dict'")
-    model = getattr(model, "module", model)  # DDP wrapper
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    save_model_checkpoint(path, model, extra)
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[CarFormer, dict]:

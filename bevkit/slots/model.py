@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from bevkit.stores.checkpoint import save_model_checkpoint
 
 
 @dataclass(frozen=True)
@@ -315,25 +315,8 @@ class SAVi(nn.Module):
 
 
 def save_checkpoint(path: str | Path, model: SAVi, extra: dict | None = None) -> None:
-    """{"config", "state_dict", **extra} via torch.save, atomically (temp file + os.replace).
-    extra should hold tensors and plain Python values: loading uses weights_only=True."""
-    extra = dict(extra or {})
-    if {"config", "state_dict"} & set(extra):
-        raise ValueError("extra must not override 'config' or 'state_dict'")
-    model = getattr(model, "_orig_mod", model)  # torch.compile wraps the module
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """{"config", "state_dict", **extra}, atomically (see bevkit.stores.checkpoint)."""
+    save_model_checkpoint(path, model, extra)
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[SAVi, dict]:

@@ -1,0 +1,34 @@
+"""Model checkpoints, one format for every model (SAVi, CarFormer, VQ-VAE): a torch file
+{"config": model.config.to_dict(), "state_dict": ..., **extra}, written atomically, so a
+crash mid-save never leaves a half-written checkpoint where a resume would read it."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from bevkit.stores.io import TMP_PREFIX
+
+
+def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict | None = None) -> None:
+    """extra should hold tensors and plain Python values: loading uses weights_only=True."""
+    extra = dict(extra or {})
+    if {"config", "state_dict"} & set(extra):
+        raise ValueError("extra must not override 'config' or 'state_dict'")
+    for wrapper in ("module", "_orig_mod"):  # DDP / torch.compile wrap the module
+        model = getattr(model, wrapper, model)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
