@@ -39,11 +39,13 @@ def eval_group() -> None:
 @click.option("--min-speed", type=click.FloatRange(min=0), default=5.0, show_default=True,
               help="constant-velocity: speed floor [m/s] (the ego starts at rest).")
 @click.option("--device", default="cpu", show_default=True, help="Torch device of the models.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Torch threads per episode process (batch-1 inference: 1 is usually fastest on CPU).")
 @click.option("--name", help="Variant name in the results (default: from policy, checkpoint and creeping).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: str, runs: int, workers: int,
               no_creep: bool, video: bool, savi: Path | None, mode: str, min_speed: float, device: str,
-              name: str | None, quiet: bool) -> None:
+              threads: int, name: str | None, quiet: bool) -> None:
     """Drive POLICY over a benchmark's routes in closed loop and score it with the expert's
     metrics (DS = RC x IS, CARLA leaderboard rules). Writes DATASET/results/drive-BENCHMARK-VARIANT
     .json / .md, and refreshes DATASET/results/drive-BENCHMARK.md / .png with every variant so far."""
@@ -60,12 +62,13 @@ def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: st
         (["--no-creep"] if no_creep else []) + (["--savi", str(savi)] if savi else []) + \
         (["--mode", mode] if mode != "gru" else []) + \
         (["--min-speed", f"{min_speed:g}"] if policy == "constant-velocity" and min_speed != 5.0 else []) + \
-        (["--name", name] if name else [])
+        (["--threads", str(threads)] if threads != 1 else []) + (["--name", name] if name else [])
     command = "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
     try:
         cfg = DriveConfig(policy=policy, checkpoint=str(checkpoint) if checkpoint else None,
                           savi=str(savi) if savi else None, benchmark=benchmark, runs=runs, creep=not no_creep,
-                          video=video, device=device, mode=mode, min_speed=min_speed, name=name)
+                          video=video, device=device, mode=mode, min_speed=min_speed, name=name,
+                          threads=threads)
         result = evaluate(dataset, cfg, workers=workers, progress=not quiet, command=command,
                           log=lambda m: click.echo(m, err=True))
     except _errors() as e:

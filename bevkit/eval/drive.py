@@ -9,6 +9,7 @@ over its routes), a per-route table, infraction and failure counts per km driven
 from __future__ import annotations
 
 import json
+import sys
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -35,10 +36,13 @@ class DriveConfig:
     mode: str = "gru"  # carformer: GRU head or greedy LM decoding
     min_speed: float = 5.0  # [m/s] constant-velocity: speed floor (it starts at rest)
     name: str | None = None  # variant name in the results (default from policy / checkpoint / creep)
+    # torch threads per episode process: the agent runs batch-1 inference, where thread hand-off
+    # costs more than it gains (measured here: 7 ms per step on 1 thread, 176 ms on 2 under load)
+    threads: int = 1
 
     def __post_init__(self) -> None:
-        if self.runs < 1:
-            raise ValueError(f"runs must be >= 1, got {self.runs}")
+        if self.runs < 1 or self.threads < 1:
+            raise ValueError(f"runs and threads must be >= 1, got {self.runs}, {self.threads}")
         if self.mode not in ("gru", "lm"):
             raise ValueError(f"unknown mode {self.mode!r}: use gru or lm")
 
@@ -71,6 +75,7 @@ class DriveTask:
     run: int
     seed: int
     video_dir: str | None = None
+    threads: int | None = None  # torch threads per episode process (None: torch's default)
 
 
 # ---- worker side ---------------------------------------------------------------------------
@@ -88,15 +93,16 @@ def _backend(bench: Benchmark):
     return _BACKEND[1]
 
 
-def _policy(task: DriveTask):
-    """One policy per worker process, reused across its episodes (a model loads once)."""
+def _policy(cfg: DriveConfig, root: Path):
+    """One policy per process, reused across its episodes (a model loads once)."""
     global _POLICY
     from bevkit.agent.policies import make_policy
 
-    options = task.config.policy_options(Path(task.root))
-    key = (task.config.policy, json.dumps(options, sort_keys=True, default=str))
+    options = cfg.policy_options(Path(root))
+    key = (cfg.policy, json.dumps(options, sort_keys=True, default=str))
     if _POLICY is None or _POLICY[0] != key:
-        _POLICY = (key, make_policy(task.config.policy, **options))
+        _POLICY = None  # free the old model before loading the next
+        _POLICY = (key, make_policy(cfg.policy, **options))
     return _POLICY[1]
 
 
@@ -115,7 +121,9 @@ def drive_task(task: DriveTask) -> dict:
     t0 = time.perf_counter()
     try:
         backend = _backend(bench)
-        policy = _policy(task)
+        policy = _policy(task.config, Path(task.root))
+        if task.threads and "torch" in sys.modules:  # only a model policy has imported torch
+            sys.modules["torch"].set_num_threads(task.threads)
         driver = AgentDriver(policy, f"{spec.route_id}-run{task.run}", spec.town, creep=task.config.creep)
         ep = run_episode(backend, spec, task.seed, fps=bench.fps, driver=driver)
     except Exception as e:  # one failed episode must not end the evaluation
@@ -219,7 +227,7 @@ def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict
 def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = True, command: str = "",
              log=print) -> DriveResult:
     """Run the benchmark and return the result (written by `write_results`)."""
-    from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES, make_policy
+    from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
     from bevkit.backends import make_backend
     from bevkit.executor import make_executor
     from bevkit.progress import progress_bar
@@ -235,8 +243,8 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
         raise ValueError(f"--policy {cfg.policy} takes no checkpoint")
     t0 = time.perf_counter()
     # Build the policy once here: a checkpoint that does not fit the dataset fails now, in one
-    # line, not in every worker.
-    make_policy(cfg.policy, **cfg.policy_options(root))
+    # line, not in every worker (and with one worker the episodes run on this very policy).
+    _policy(cfg, root)
     warnings = []
     collect = Manifest.load(root).stage("collect")
     if collect is not None:
@@ -247,9 +255,11 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     specs = [s.to_dict() for s in bench.plan(backend)]
     variant = cfg.variant()
     video_dir = str(root / "results" / "videos" / f"drive-{bench.name}-{variant}") if cfg.video else None
-    tasks = [DriveTask(str(root), cfg, bench.name, s, run, bench.traffic_seed(s["route_id"], run), video_dir)
+    workers = min(workers, cfg.runs * len(specs))
+    tasks = [DriveTask(str(root), cfg, bench.name, s, run, bench.traffic_seed(s["route_id"], run), video_dir,
+                       cfg.threads)
              for run in range(cfg.runs) for s in specs]
-    executor = make_executor(min(workers, len(tasks)))
+    executor = make_executor(workers)
     bar = progress_bar(total=len(tasks), desc=f"eval drive {variant}", unit="episode", enabled=progress)
     episodes = []
     try:
