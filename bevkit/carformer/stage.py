@@ -62,9 +62,10 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],
                         "best_epoch": r["best_epoch"]}
+        pct = 100 * (1 - l1 / cv)
         lines.append(f"{name}: {r['trainable_parameters']:,} parameters, best epoch {r['best_epoch']}/{r['epochs']}, "
-                     f"val waypoint L1 {l1:.3f} m (constant velocity {cv:.3f} m, "
-                     f"{100 * (1 - l1 / cv):+.0f}% better)")
+                     f"val waypoint L1 {l1:.3f} m, {abs(pct):.0f}% {'below' if pct >= 0 else 'above'} "
+                     f"constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
     return lines, counts
 
@@ -74,7 +75,8 @@ def figures(entry: dict) -> str:
     for name, c in (entry.get("counts") or {}).items():
         l1, cv = c.get("val_waypoint_l1"), c.get("constant_velocity_l1")
         if isinstance(l1, (int, float)) and isinstance(cv, (int, float)) and cv:
-            parts.append(f"{name} L1 {l1:.2f} m ({100 * (1 - l1 / cv):.0f}% below CV)")
+            pct = 100 * (1 - l1 / cv)
+            parts.append(f"{name} L1 {l1:.2f} m ({abs(pct):.0f}% {'below' if pct >= 0 else 'above'} CV)")
     return ", ".join(parts) or "-"
 
 
