@@ -33,13 +33,20 @@ def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, 
 
 
 @pytest.mark.parametrize("representation,shape", [("slots", (4, 32)), ("attributes", (16, 6))])
-def test_an_untrained_carformer_drives_sumo_smoke_through_the_harness(pipeline_dataset, tmp_path, representation,
-                                                                      shape):
+def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp_path, monkeypatch, representation,
+                                                           shape):
+    from dataclasses import replace
+
+    from bevkit.eval import benchmarks
     from bevkit.eval.drive import DriveConfig, evaluate
 
+    # one short route: an untrained model mostly stands, so the episode lasts until the timeout
+    smoke = benchmarks.get_benchmark("sumo-smoke")
+    tiny = replace(smoke, name="tiny", routes=(replace(smoke.routes[0], length=80.0),))
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", tiny)
     ckpt = _checkpoint(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
-    res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="sumo-smoke",
-                                                 runs=1), progress=False)
+    res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny", runs=1),
+                   progress=False)
     assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
     assert res.variant == f"carformer-{representation}"
     for e in res.episodes:
