@@ -13,7 +13,8 @@ from bevkit.cli import main
 pytest.importorskip("bevkit.carformer.infer")
 
 
-def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, num_objects=4, scene_dim=32):
+def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, num_objects=4, scene_dim=32,
+                extra=None):
     from bevkit.carformer.checkpoint import save_checkpoint
     from bevkit.carformer.model import CarFormer, CarFormerConfig
     from bevkit.data.carformer import SampleConfig
@@ -28,7 +29,7 @@ def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, 
                           dropout=0.0)
     sample = SampleConfig(representation=representation, context=context)
     save_checkpoint(path, CarFormer(cfg), {"sample_config": asdict(sample), "tokenizers": tokenizers or tk.to_json(),
-                                           "train_config": {}})
+                                           "train_config": {}, **(extra or {})})
     return path
 
 
@@ -63,13 +64,22 @@ def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_pa
     refitted = copy.deepcopy(tk)
     refitted["attributes"]["speed"]["centroids"][0][0] -= 0.5
     wrong_slots = _checkpoint(pipeline_dataset, tmp_path / "k" / "best.pt", num_objects=7)
+    from bevkit.agent.raster import recorded_raster_config
+    plain = recorded_raster_config(pipeline_dataset).params()
+    plain["enlarge"] = False  # trained on a rasterisation without enlargement
+    wrong_bev = _checkpoint(pipeline_dataset, tmp_path / "e" / "best.pt", extra={"bev_params": plain})
+    right_bev = _checkpoint(pipeline_dataset, tmp_path / "f" / "best.pt",
+                            extra={"bev_params": recorded_raster_config(pipeline_dataset).params()})
     stray = tmp_path / "stray.pt"
     stray.write_text(json.dumps({"not": "a checkpoint"}))
     cases = [(_checkpoint(pipeline_dataset, tmp_path / "a" / "best.pt", tokenizers=other), "fitted on dataset"),
              (_checkpoint(pipeline_dataset, tmp_path / "b" / "best.pt", tokenizers=refitted), "'speed' tokenizer"),
-             (wrong_slots, "expects 7 slots"), (stray, "stray.pt")]
+             (wrong_slots, "expects 7 slots"), (wrong_bev, "trained on BEV parameters"), (stray, "stray.pt")]
     for path, message in cases:
         assert main(["eval", "drive", str(pipeline_dataset), "--checkpoint", str(path), "--benchmark", "sumo-smoke",
                      "--quiet"]) == 2, message
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
+
+    from bevkit.agent.carformer import CarFormerPolicy
+    assert CarFormerPolicy(pipeline_dataset, checkpoint=right_bev).representation == "slots"  # the same params pass
