@@ -62,9 +62,10 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
 @click.option("--savi", type=click.Path(path_type=Path), help="SAVi checkpoint for slots models [default: by hash].")
 @click.option("--frames", type=click.IntRange(min=5), default=40, show_default=True, help="Frames timed per part.")
 @click.option("--lm", is_flag=True, help="Also time greedy LM decoding of the waypoint tokens.")
-@click.option("--threads", type=click.IntRange(min=1), help="Torch threads [default: torch's].")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Torch threads: 1, as each closed-loop episode process runs (batch 1 gains nothing from more).")
 def timing_cmd(dataset: Path, checkpoints: tuple[Path, ...], savi: Path | None, frames: int, lm: bool,
-               threads: int | None) -> None:
+               threads: int) -> None:
     """Per-step latency (batch 1) of rasterising, SAVi and CarFormer as the closed-loop agent
     runs them, with parameter counts, as in the paper's timing table. Writes
     DATASET/results/timing.json / .md."""
@@ -85,7 +86,7 @@ def timing_cmd(dataset: Path, checkpoints: tuple[Path, ...], savi: Path | None, 
     command = "bevkit eval timing " + " ".join(shlex.quote(a) for a in (
         [str(dataset)] + [x for ck in checkpoints for x in ("--checkpoint", str(ck))] +
         (["--savi", str(savi)] if savi else []) + ["--frames", str(frames)] + (["--lm"] if lm else []) +
-        (["--threads", str(threads)] if threads else [])))
+        (["--threads", str(threads)] if threads != 1 else [])))
     out = results_dir(dataset)
     atomic_write_json(out / "timing.json", {"command": command, "rows": rows})
     text = markdown(rows, command)

@@ -28,7 +28,7 @@ def _median_ms(fn, items, warmup: int = 3) -> float:
 
 
 def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int = 40, lm: bool = False,
-            threads: int | None = None) -> dict:
+            threads: int | None = 1) -> dict:
     from bevkit.agent.carformer import CarFormerPolicy
     from bevkit.carformer.infer import load_policy
     from bevkit.data.carformer import CarFormerDataset
