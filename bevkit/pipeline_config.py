@@ -1,0 +1,129 @@
+"""Pipeline files: the types of their keys, checked against the stage configs' dataclasses,
+and the one-line errors that name the key at fault."""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass
+from typing import Any
+
+
+class PipelineError(ValueError):
+    """The pipeline file (or how it is run) is wrong; one line, nothing was written."""
+
+
+class ConfigError(ValueError):
+    """A bad value in one stage table; `key` names the key when it is known."""
+
+    def __init__(self, message: str, key: str | None = None):
+        super().__init__(message)
+        self.key = key
+
+
+# ---------------------------------------------------------------------------- keys and types
+
+@dataclass(frozen=True)
+class Key:
+    """One allowed key of a stage table. `type`: bool, int, float, str, "list[str]", or a
+    dataclass (a nested table whose keys are `keys`)."""
+    type: Any
+    keys: dict[str, "Key"] | None = None
+
+
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+               "list[str]": "a list of strings"}
+
+
+def _type_word(t: Any) -> str:
+    return _TYPE_WORDS.get(t, "a table")
+
+
+def _value_word(v: Any) -> str:
+    kinds = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+             dict: "a table"}
+    return f"{kinds.get(type(v), type(v).__name__)} ({v!r})" if not isinstance(v, dict) else "a table"
+
+
+def dataclass_keys(cls: type, exclude: tuple[str, ...] = ()) -> dict[str, Key]:
+    """The keys of a config dataclass, typed from its annotations (nested dataclasses become
+    nested tables)."""
+    hints = typing.get_type_hints(cls)
+    keys: dict[str, Key] = {}
+    for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
+        t = hints[f.name]
+        args = typing.get_args(t)
+        if len(args) == 2 and type(None) in args:  # `int | None`: the key may be left out, not set to none
+            t = next(a for a in args if a is not type(None))
+        if dataclasses.is_dataclass(t):
+            keys[f.name] = Key(t, dataclass_keys(t))
+        elif t in (bool, int, float, str):
+            keys[f.name] = Key(t)
+        elif typing.get_origin(t) in (tuple, list) and typing.get_args(t)[:1] == (str,):
+            keys[f.name] = Key("list[str]")
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name}: no TOML type for {t!r}")
+    return keys
+
+
+def coerce(table: dict, keys: dict[str, Key], where: str) -> dict:
+    """Check names and types of a TOML table; returns the values in their Python types
+    (nested tables as dicts, lists of strings as tuples). ConfigError names the key."""
+    out: dict[str, Any] = {}
+    for name, value in table.items():
+        key = keys.get(name)
+        path = f"{where}{name}"
+        if key is None:
+            raise ConfigError(f"unknown key (allowed: {', '.join(keys)})", path)
+        t = key.type
+        if t is bool:
+            ok = isinstance(value, bool)
+        elif t is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif t is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        elif t is str:
+            ok = isinstance(value, str)
+        elif t == "list[str]":
+            ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+            value = tuple(value) if ok else value
+        else:
+            ok = isinstance(value, dict)
+            if ok:
+                value = coerce(value, key.keys or {}, f"{path}.")
+        if not ok:
+            raise ConfigError(f"expected {_type_word(t)}, got {_value_word(value)}", path)
+        out[name] = value
+    return out
+
+
+def build_dataclass(cls: type, values: dict) -> Any:
+    """cls(**values), nested tables built into their dataclasses. A ValueError from a
+    __post_init__ becomes a ConfigError naming the key that alone causes it, if one does."""
+    hints = typing.get_type_hints(cls)
+
+    def make(vals: dict) -> Any:
+        kw = {}
+        for k, v in vals.items():
+            if isinstance(v, dict):
+                try:
+                    v = build_dataclass(hints[k], v)
+                except ConfigError as e:
+                    raise ConfigError(str(e), f"{k}.{e.key}" if e.key else k) from None
+            kw[k] = v
+        return cls(**kw)
+
+    try:
+        return make(values)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        for k in values:
+            try:
+                make({k: values[k]})
+            except ValueError as alone:
+                msg = str(alone)
+                raise ConfigError(msg[len(k) + 1:] if msg.startswith(k + " ") else msg, k) from None
+        raise ConfigError(str(e)) from None

@@ -1,0 +1,280 @@
+"""The stages a pipeline can name: one `StageSpec` per stage (its keys, how its config is built,
+the parameters it records, how it runs, its key figures), each a thin adapter over the stage's
+own Python API. Adding a stage = one entry in `STAGES` and its name in `ORDER`."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_keys
+
+# The canonical order; stages not in STAGES yet give "not available yet" when a pipeline names them.
+ORDER: tuple[str, ...] = ("collect", "rasterize", "tokenize", "slots", "train", "eval")
+
+
+@dataclass
+class StageRun:
+    """What a stage's run function returns: lines to print, and per-item errors (any error
+    means the stage failed; what succeeded stays on disk and resumes next time)."""
+    lines: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class RunContext:
+    workers: int = 1
+    force: bool = False  # discard what the dataset holds of this stage first
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage a pipeline can name.
+
+    keys      the allowed keys of its table, with types (`dataclass_keys(Config)` for a
+              config dataclass).
+    build     typed values (only the keys the file gives) -> the stage's config object;
+              raises ValueError / ConfigError for bad values (use `build_dataclass`).
+    params    (config, hash_of) -> the parameters the stage records in the manifest, exactly
+              as its own function computes them; `hash_of(stage)` is the params hash another
+              stage of the pipeline will have (for parameters that name their inputs).
+    record    config -> the stage's name in the manifest (e.g. "rasterize:bev").
+    run       (dataset root, config, RunContext) -> StageRun; does or resumes the work and
+              leaves the manifest entry "complete" when everything is done.
+    figures   manifest entry (params, counts, ...) -> the key figures for the final table.
+    requires  stages whose outputs it reads; they must come before it in the pipeline.
+    """
+    keys: dict[str, Key]
+    build: Callable[[dict], Any]
+    params: Callable[[Any, Callable[[str], str]], dict]
+    record: Callable[[Any], str]
+    run: Callable[[Path, Any, RunContext], StageRun]
+    figures: Callable[[dict], str]
+    requires: tuple[str, ...] = ()
+
+
+# collect ---------------------------------------------------------------------------------
+
+def _collect_keys() -> dict[str, Key]:
+    from bevkit.collect import CollectConfig
+    return dataclass_keys(CollectConfig, exclude=("sabotage_attempts",))
+
+
+def _collect_build(values: dict) -> Any:
+    from bevkit.backends import make_backend
+    from bevkit.collect import CollectConfig
+
+    cfg = build_dataclass(CollectConfig, values)
+    backend = make_backend(cfg.backend, **cfg.backend_options())
+    if "towns" not in values:  # the backend's first town, as `bevkit collect` does
+        cfg = dataclasses.replace(cfg, towns=(backend.towns()[0],))
+    if len(set(cfg.towns)) != len(cfg.towns):
+        raise ConfigError(f"a town is named twice: {list(cfg.towns)}", "towns")
+    for town in cfg.towns:
+        try:
+            backend.check_town(town)
+        except ValueError as e:
+            raise ConfigError(str(e), "towns") from None
+    return cfg
+
+
+def _collect_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    from bevkit.collect import collect
+    s = collect(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
+    return StageRun(s.lines(), s.errors)
+
+
+def _collect_figures(entry: dict) -> str:
+    c = entry.get("counts", {})
+    ds = c.get("expert_mean_ds")
+    ds_text = f"{ds:.1f}" if isinstance(ds, (int, float)) and ds == ds else "-"
+    return (f"episodes {c.get('kept', '?')}/{c.get('episodes', '?')}, frames {c.get('frames', '?')}, "
+            f"expert mean DS {ds_text}")
+
+
+# rasterize -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RasterizeStage:
+    raster: Any  # RasterConfig
+    output: str = "bev"
+
+
+def _rasterize_keys() -> dict[str, Key]:
+    from bevkit.raster.render import RasterConfig
+    return {**dataclass_keys(RasterConfig), "output": Key(str)}
+
+
+def _rasterize_build(values: dict) -> RasterizeStage:
+    from bevkit.raster.render import RasterConfig
+
+    values = dict(values)
+    output = values.pop("output", "bev")
+    if not output or "/" in output or output.startswith(".") or output in ("episodes", "index", "maps"):
+        raise ConfigError(f"bad store name {output!r}", "output")
+    return RasterizeStage(build_dataclass(RasterConfig, values), output)
+
+
+def _rasterize_params(cfg: RasterizeStage, hash_of: Callable[[str], str]) -> dict:
+    return {**cfg.raster.params(), "collect": hash_of("collect")}  # as bevkit.rasterize.rasterize
+
+
+def _rasterize_record(cfg: RasterizeStage) -> str:
+    return f"rasterize:{cfg.output}"  # bevkit.rasterize.stage_name
+
+
+def _rasterize_run(root: Path, cfg: RasterizeStage, ctx: RunContext) -> StageRun:
+    from bevkit.rasterize import rasterize
+    s = rasterize(root, cfg.raster, output=cfg.output, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
+    return StageRun(s.lines(), s.errors)
+
+
+def _rasterize_figures(entry: dict) -> str:
+    c = entry.get("counts", {})
+    bpf = c.get("bytes_per_frame")
+    return f"frames {c.get('frames', '?')}, " + (f"{bpf / 1024:.1f} KiB/frame" if bpf is not None else "? KiB/frame")
+
+
+# tokenize --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TokenizeConfig:
+    """The split by route and the k-means tokenizers (as `bevkit fit-tokenizers`)."""
+    speed_bins: int = 14
+    waypoint_bins: int = 24  # per axis
+    target_bins: int = 16  # per axis
+    split: str = "94/3/3"  # train/val/test shares, by route
+    split_seed: int = 0
+    seed: int = 0  # k-means
+
+    def __post_init__(self) -> None:
+        for name in ("speed_bins", "waypoint_bins", "target_bins"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive count, got {getattr(self, name)}")
+        self.fractions()
+
+    def fractions(self) -> tuple[float, float, float]:
+        from bevkit.tokenize.split import parse_fractions
+        return parse_fractions(self.split)
+
+    def bins(self) -> dict[str, int]:
+        from bevkit.tokenize.kmeans import DEFAULT_BINS
+        return {**DEFAULT_BINS, "speed": self.speed_bins, "waypoints": self.waypoint_bins,
+                "target_point": self.target_bins}
+
+
+def _tokenize_params(cfg: TokenizeConfig, hash_of: Callable[[str], str]) -> dict:
+    # as bevkit.fit_tokenizers.fit
+    return {"bins": cfg.bins(), "split": list(cfg.fractions()), "split_seed": cfg.split_seed, "seed": cfg.seed,
+            "collect": hash_of("collect")}
+
+
+def _tokenize_run(root: Path, cfg: TokenizeConfig, ctx: RunContext) -> StageRun:
+    from bevkit.fit_tokenizers import fit
+    from bevkit.tokenize.kmeans import describe
+
+    ts = fit(root, cfg.bins(), split=cfg.fractions(), split_seed=cfg.split_seed, seed=cfg.seed, force=ctx.force)
+    f = ts.fitted_on
+    return StageRun([f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames",
+                     *("  " + line for line in describe(ts))])
+
+
+def _tokenize_figures(entry: dict) -> str:
+    c, b = entry.get("counts", {}), entry.get("params", {}).get("bins", {})
+    return (f"train frames {c.get('train_frames', '?')}, bins speed {b.get('speed', '?')} / "
+            f"waypoints {b.get('waypoints', '?')} / target {b.get('target_point', '?')}")
+
+
+# slots ------------------------------------------------------------------------------------
+
+def _slots():
+    from bevkit.slots import stage
+    return stage
+
+
+def _slots_config_cls() -> type:
+    return _slots().SlotsStageConfig
+
+
+def _slots_keys() -> dict[str, Key]:
+    return dataclass_keys(_slots_config_cls())
+
+
+def _slots_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    return StageRun(_slots().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None))
+
+
+def _slots_figures(entry: dict) -> str:
+    c = entry.get("counts", {})
+    f = lambda k: f"{c[k]:.3f}" if isinstance(c.get(k), (int, float)) else "-"  # noqa: E731
+    return f"SAVi {c.get('eval_split', '?')} FG-ARI {f('fg_ari')}, mIoU {f('miou')}, {c.get('parameters', '?')} params"
+
+
+# train ------------------------------------------------------------------------------------
+
+def _train():
+    from bevkit.carformer import stage
+    return stage
+
+
+def _train_keys() -> dict[str, Key]:
+    from bevkit.carformer.train import TrainConfig
+    return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]")}
+
+
+def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    lines, _ = _train().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None)
+    return StageRun(lines)
+
+
+# eval -------------------------------------------------------------------------------------
+
+def _eval():
+    from bevkit.eval import stage
+    return stage
+
+
+def _eval_keys() -> dict[str, Key]:
+    return dataclass_keys(_eval().EvalStageConfig)
+
+
+def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    lines, _ = _eval().run(root, cfg, list(cfg.checkpoints), workers=ctx.workers, force=ctx.force,
+                           progress=ctx.progress)
+    return StageRun(lines)
+
+
+def link(stages: list) -> None:
+    """Cross-stage defaults: [eval] drives every run the [train] stage makes unless it names its own."""
+    by_name = {s.name: s for s in stages}
+    if "eval" in by_name and not by_name["eval"].config.checkpoints and "train" in by_name:
+        runs = tuple(name for name, _ in by_name["train"].config.runs())
+        by_name["eval"].config = dataclasses.replace(by_name["eval"].config, checkpoints=runs)
+
+
+STAGES: dict[str, StageSpec] = {
+    "collect": StageSpec(
+        keys=_collect_keys(), build=_collect_build, params=lambda cfg, hash_of: cfg.params(),
+        record=lambda cfg: "collect", run=_collect_run, figures=_collect_figures),
+    "rasterize": StageSpec(
+        keys=_rasterize_keys(), build=_rasterize_build, params=_rasterize_params, record=_rasterize_record,
+        run=_rasterize_run, figures=_rasterize_figures, requires=("collect",)),
+    "tokenize": StageSpec(
+        keys=dataclass_keys(TokenizeConfig), build=lambda v: build_dataclass(TokenizeConfig, v),
+        params=_tokenize_params, record=lambda cfg: "tokenize", run=_tokenize_run, figures=_tokenize_figures,
+        requires=("collect",)),
+    "slots": StageSpec(
+        keys=_slots_keys(), build=lambda v: build_dataclass(_slots_config_cls(), v),
+        params=lambda cfg, hash_of: _slots().params(cfg), record=lambda cfg: _slots().record(cfg),
+        run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize")),
+    "train": StageSpec(
+        keys=_train_keys(), build=lambda v: _train().build(v), params=lambda cfg, hash_of: _train().params(cfg),
+        record=lambda cfg: _train().RECORD, run=_train_run, figures=lambda e: _train().figures(e),
+        requires=("tokenize",)),
+    "eval": StageSpec(
+        keys=_eval_keys(), build=lambda v: build_dataclass(_eval().EvalStageConfig, v),
+        params=lambda cfg, hash_of: _eval().params(cfg, list(cfg.checkpoints)), record=lambda cfg: _eval().RECORD,
+        run=_eval_run, figures=lambda e: _eval().figures(e), requires=("tokenize",)),
+}
