@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.stores.checkpoint import save_model_checkpoint
+from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
 
 
 @dataclass(frozen=True)
@@ -228,11 +228,7 @@ def save_vqvae(path: str | Path, model: VQVAE, extra: dict | None = None) -> Non
 
 def load_vqvae(path: str | Path, map_location="cpu") -> tuple[VQVAE, dict]:
     """-> (model rebuilt from the checkpoint's own config, in eval mode, the checkpoint dict)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    model = VQVAE(VQVAEConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    if isinstance(map_location, (str, torch.device)):
-        model = model.to(map_location)
+    model, ckpt = load_model_checkpoint(path, lambda c: VQVAE(VQVAEConfig.from_dict(c)), map_location)
     return model.eval(), ckpt
 
 

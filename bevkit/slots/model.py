@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.stores.checkpoint import save_model_checkpoint
+from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
 
 
 @dataclass(frozen=True)
@@ -321,12 +321,7 @@ def save_checkpoint(path: str | Path, model: SAVi, extra: dict | None = None) ->
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[SAVi, dict]:
     """-> (model rebuilt from the checkpoint's own config, on map_location, the checkpoint dict)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    model = SAVi(SAViConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    if isinstance(map_location, (str, torch.device)):
-        model = model.to(map_location)
-    return model, ckpt
+    return load_model_checkpoint(path, lambda c: SAVi(SAViConfig.from_dict(c)), map_location)
 
 
 def checkpoint_hash(path: str | Path) -> str:

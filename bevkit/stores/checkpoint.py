@@ -32,3 +32,13 @@ def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict 
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def load_model_checkpoint(path: str | Path, from_config, map_location="cpu") -> tuple[torch.nn.Module, dict]:
+    """-> (from_config(checkpoint["config"]) with the saved weights, on map_location; the dict)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    model = from_config(ckpt["config"])
+    model.load_state_dict(ckpt["state_dict"])
+    if isinstance(map_location, (str, torch.device)):
+        model = model.to(map_location)
+    return model, ckpt
