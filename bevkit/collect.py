@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bevkit.backends import BACKENDS, make_backend
+from bevkit.backends import BACKENDS, make_backend, worker_backend
 from bevkit.stages import prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
@@ -86,17 +86,6 @@ def attempt_seed(base: int, route_id: str, seed_index: int, attempt: int) -> int
     return int(ss.generate_state(1)[0] % (2**31 - 1))
 
 
-_BACKEND = None  # one backend per worker process, reused across its tasks
-
-
-def _backend(cfg: CollectConfig):
-    global _BACKEND
-    key = (cfg.backend, json.dumps(cfg.backend_options(), default=str))
-    if _BACKEND is None or _BACKEND[0] != key:
-        _BACKEND = (key, make_backend(cfg.backend, **cfg.backend_options()))
-    return _BACKEND[1]
-
-
 def run_task(task: Task) -> dict:
     """All attempts of one (route, seed index); writes the kept episode and its index entry."""
     from bevkit.backends.base import RouteSpec
@@ -104,7 +93,7 @@ def run_task(task: Task) -> dict:
 
     cfg, root = task.config, Path(task.root)
     spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
-    backend = _backend(cfg)
+    backend = worker_backend(cfg.backend, **cfg.backend_options())
     attempts = []
     kept = None
     for attempt in range(cfg.max_attempts):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 
 from bevkit.backends.base import Backend, SimulationError  # noqa: F401
 
@@ -16,3 +17,16 @@ def make_backend(name: str, **options) -> Backend:
         raise ValueError(f"unknown backend {name!r}: use one of {', '.join(BACKENDS)}")
     module, cls = BACKENDS[name].split(":")
     return getattr(importlib.import_module(module), cls)(**options)
+
+
+_WORKER_BACKEND: tuple[tuple, Backend] | None = None
+
+
+def worker_backend(name: str, **options) -> Backend:
+    """The backend of this worker process, made once and reused across its tasks (a new one
+    only when the name or options change): stages that run one episode per task share it."""
+    global _WORKER_BACKEND
+    key = (name, json.dumps(options, sort_keys=True, default=str))
+    if _WORKER_BACKEND is None or _WORKER_BACKEND[0] != key:
+        _WORKER_BACKEND = (key, make_backend(name, **options))
+    return _WORKER_BACKEND[1]

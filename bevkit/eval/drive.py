@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bevkit.eval.benchmarks import Benchmark, get_benchmark, seen_towns
+from bevkit.backends import worker_backend
+from bevkit.eval.benchmarks import get_benchmark, seen_towns
 from bevkit.metrics.driving import PENALTY
 
 FAILURES = ("blocked", "route_deviation", "timeout")
@@ -79,18 +80,7 @@ class DriveTask:
 
 
 # ---- worker side ---------------------------------------------------------------------------
-_BACKEND: tuple | None = None
 _POLICY: tuple | None = None
-
-
-def _backend(bench: Benchmark):
-    global _BACKEND
-    from bevkit.backends import make_backend
-
-    key = (bench.backend, json.dumps(bench.backend_options(), sort_keys=True))
-    if _BACKEND is None or _BACKEND[0] != key:
-        _BACKEND = (key, make_backend(bench.backend, **bench.backend_options()))
-    return _BACKEND[1]
 
 
 def _policy(cfg: DriveConfig, root: Path):
@@ -120,7 +110,7 @@ def drive_task(task: DriveTask) -> dict:
     row = dict(route_id=spec.route_id, town=spec.town, run=task.run, seed=task.seed, route_length=spec.length)
     t0 = time.perf_counter()
     try:
-        backend = _backend(bench)
+        backend = worker_backend(bench.backend, **bench.backend_options())
         policy = _policy(task.config, Path(task.root))
         if task.threads and "torch" in sys.modules:  # only a model policy has imported torch
             sys.modules["torch"].set_num_threads(task.threads)

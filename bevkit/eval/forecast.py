@@ -31,35 +31,32 @@ def savi_for(root: Path, slots_name: str, savi: Path | None = None):
     return load_checkpoint(path)[0].eval()
 
 
-def _frame_of(ds, rows: np.ndarray) -> list[tuple[str, int]]:
-    """Global dataset rows -> (episode, frame)."""
-    e = np.searchsorted(ds.offsets, rows, side="right") - 1
-    return [(ds.episodes[i], int(r - ds.offsets[i])) for i, r in zip(e, rows)]
-
-
-def _truth(root: Path, ds, rows: np.ndarray, resolution: int, bev_name: str) -> np.ndarray:
-    """Instance ids (B, h, w) of the given rows at the SAVi resolution (nearest, as training)."""
-    from bevkit.raster.store import BEVStore
-    store = BEVStore(root, bev_name)
-    out = []
-    for ep, f in _frame_of(ds, rows):
-        ins = store.read(ep, np.array([f]), ("instances",))["instances"][0]
-        s = ins.shape[0] // resolution
-        out.append(ins[s // 2::s, s // 2::s])
-    return np.stack(out)
+def _truth(store, ds, rows: np.ndarray, resolution: int) -> np.ndarray:
+    """Instance ids (B, h, w) of global dataset rows at the SAVi resolution (nearest, as in
+    training), read with one store access per episode of the batch."""
+    ep = np.searchsorted(ds.offsets, rows, side="right") - 1
+    out = np.zeros((len(rows), resolution, resolution), np.uint8)
+    for e in np.unique(ep):
+        sel = np.flatnonzero(ep == e)
+        ins = store.read(ds.episodes[e], rows[sel] - ds.offsets[e], ("instances",))["instances"]
+        s = ins.shape[-1] // resolution
+        out[sel] = ins[:, s // 2::s, s // 2::s]
+    return out
 
 
 @torch.inference_mode()
 def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, split: str = "test",
-                      samples: int = 256, batch: int = 32, keep_overlays: int = 0) -> dict:
+                      samples: int = 256, batch: int = 32, keep_overlays: int = 0, policy=None) -> dict:
     """FG-ARI / mIoU of the three rows at the checkpoint's horizon f on `samples` evenly spread
-    samples of `split` (val when a tiny dataset has no test routes)."""
+    samples of `split` (val when a tiny dataset has no test routes). `policy`: the checkpoint
+    already loaded (`load_policy`), if the caller has it."""
     from bevkit.carformer.infer import load_policy
     from bevkit.data.carformer import CarFormerDataset
     from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+    from bevkit.raster.store import BEVStore
 
     root = Path(root)
-    policy = load_policy(checkpoint)
+    policy = policy or load_policy(checkpoint)
     sc = policy.sample_config
     if sc.representation != "slots" or sc.forecast < 1:
         raise SchemaError(f"{checkpoint}: forecasting is evaluated on slots models trained with a forecast horizon "
@@ -74,6 +71,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
             raise
         split = "val"
         ds = CarFormerDataset(root, split, sc, tokenizers=policy.tokenizers)
+    store = BEVStore(root, sc.bev_name)
     pick = np.unique(np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(int))
     scores = {r: {"fg_ari": [], "miou": []} for r in ROWS}
     overlays = []
@@ -83,7 +81,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
         pred = policy.model(policy._inputs(b), heads=("forecast",))["forecast"][:, -1].float().cpu()  # (B, K, D)
         slots = {"CarFormer": pred, "Input-Copy": b["scene"][:, -1].float(),
                  "SAVi (true frame)": b["scene_future"][:, -1].float()}
-        gt = _truth(root, ds, ds.index[idx] + sc.forecast, model.config.resolution, sc.bev_name)
+        gt = _truth(store, ds, ds.index[idx] + sc.forecast, model.config.resolution)
         recons = {}
         for row, z in slots.items():
             recon, _, masks = model.decode(z)

@@ -88,10 +88,10 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         from bevkit.eval.forecast import evaluate_forecast, markdown
         counts["forecast"] = {}
         for ck in checkpoints:
-            sc = load_policy(ck).sample_config
-            if sc.representation != "slots" or sc.forecast < 1:
+            policy = load_policy(ck)
+            if policy.representation != "slots" or policy.sample_config.forecast < 1:
                 continue
-            r = evaluate_forecast(root, ck, samples=cfg.forecast_samples)
+            r = evaluate_forecast(root, ck, samples=cfg.forecast_samples, policy=policy)
             r.pop("overlays")
             stem = out / f"forecast-{ck.parent.name}-t{r['horizon']}"
             atomic_write_json(stem.with_suffix(".json"), r)

@@ -105,17 +105,24 @@ def _check_pair(gt: Any, pred: Any) -> tuple[np.ndarray, np.ndarray]:
     return gt.reshape(-1), pred.reshape(-1)
 
 
-def fg_ari(gt: np.ndarray, pred: np.ndarray) -> float:
-    """Foreground adjusted Rand index of one frame; see the module docstring for edge cases."""
+def _frame_tables(gt: Any, pred: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(whole-frame contingency table, its gt-object rows) of one frame; None without foreground.
+    Label 0 collects all background pixels (gt <= 0); its row is the one dropped."""
     gt, pred = _check_pair(gt, pred)
     fg = gt > 0
     if not fg.any():
-        return float("nan")
-    # Whole-frame table, then drop the background row (label 0 after folding gt <= 0 onto 0);
-    # columns of ids seen only on background are all zero there and change no sum below.
+        return None
     table, labels = _contingency(gt if gt.min() >= 0 else np.where(fg, gt, 0), pred)
-    if labels[0] == 0:
-        table = table[1:]
+    return table, (table[1:] if labels[0] == 0 else table)
+
+
+def fg_ari(gt: np.ndarray, pred: np.ndarray) -> float:
+    """Foreground adjusted Rand index of one frame; see the module docstring for edge cases."""
+    tables = _frame_tables(gt, pred)
+    if tables is None:
+        return float("nan")
+    # Columns of ids seen only on background are all zero in the object rows and change no sum.
+    table = tables[1]
     n = int(table.sum())
     # Ordered-pair counts (i != j), as in sklearn.metrics.cluster.pair_confusion_matrix.
     sum_sq = int(np.square(table).sum())
@@ -133,13 +140,10 @@ def fg_ari(gt: np.ndarray, pred: np.ndarray) -> float:
 
 def miou(gt: np.ndarray, pred: np.ndarray) -> float:
     """Mean IoU of gt objects after Hungarian matching to predicted ids (see module docstring)."""
-    gt, pred = _check_pair(gt, pred)
-    fg = gt > 0
-    if not fg.any():
+    tables = _frame_tables(gt, pred)
+    if tables is None:
         return float("nan")
-    # Label 0 collects all background pixels (gt <= 0); the other rows are the gt objects.
-    table, labels = _contingency(gt if gt.min() >= 0 else np.where(fg, gt, 0), pred)
-    inter = table[1:] if labels[0] == 0 else table
+    table, inter = tables
     gt_area = inter.sum(axis=1)
     pred_area = table.sum(axis=0)
     iou = inter / (gt_area[:, None] + pred_area[None, :] - inter)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,7 +19,8 @@ import torch
 from bevkit.progress import progress_bar
 from bevkit.slots.data import FrameBank
 from bevkit.stages import prepare_stage
-from bevkit.stores.io import atomic_write_json
+from bevkit.stores.io import atomic_write_json, read_json
+from bevkit.stores.manifest import Manifest, params_hash
 from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
@@ -99,8 +101,12 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     out = run_dir(root, name)
     model_cfg = cfg.model_config()
     params = {**cfg.params(), "bev": bev_name, "model": model_cfg.to_dict()}
-    manifest = prepare_stage(root, stage_name(name), params, force,
-                             lambda: __import__("shutil").rmtree(out, ignore_errors=True))
+    done = Manifest.load(root).stage(stage_name(name))
+    if not force and done and done["status"] == "complete" and done["params_hash"] == params_hash(params) \
+            and (out / "eval.json").exists():
+        # finished before: rewriting checkpoint.pt would change the hash its slots were extracted with
+        return read_json(out / "eval.json")
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
     out.mkdir(parents=True, exist_ok=True)
     device = _device()
     torch.manual_seed(cfg.seed)
