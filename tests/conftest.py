@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -52,3 +53,19 @@ def small_dataset(town_cache, tmp_path_factory, tiny_config):
 def make_config(tiny_config):
     """tiny_config with some fields changed."""
     return lambda **changes: replace(tiny_config, **changes)
+
+
+@pytest.fixture(scope="session")
+def rastered_dataset(small_dataset, tmp_path_factory) -> Path:
+    """small_dataset rasterised with --enlarge and tokenised (split 50/50/0 by route), once per
+    session. Read-only: tests that write copy it first."""
+    from bevkit.cli import main
+    from bevkit.raster.render import RasterConfig
+    from bevkit.rasterize import rasterize
+
+    root = tmp_path_factory.mktemp("rastered") / "ds"
+    shutil.copytree(small_dataset[0], root)
+    rasterize(root, RasterConfig(enlarge=True), progress=False)
+    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
+                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
+    return root

@@ -9,17 +9,12 @@ from bevkit.cli import main
 
 
 @pytest.fixture(scope="module")
-def trained(small_dataset, tmp_path_factory):
-    from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+def trained(rastered_dataset, tmp_path_factory):
     from bevkit.slots.stage import SlotsStageConfig, run
     from bevkit.slots.train import SlotTrainConfig
 
     root = tmp_path_factory.mktemp("fc") / "ds"
-    shutil.copytree(small_dataset[0], root)
-    rasterize(root, RasterConfig(enlarge=True), progress=False)
-    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
-                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
+    shutil.copytree(rastered_dataset, root)
     run(root, SlotsStageConfig(train=SlotTrainConfig(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1,
                                                      eval_clips=4)), progress=False, log=lambda *_: None)
     assert main(["train", str(root), "--representation", "slots", "--epochs", "1", "--quiet", "--batch-size", "16"]) == 0

@@ -95,32 +95,19 @@ def test_checkpoint_round_trip(tmp_path):
 
 # ---- on a real (tiny) rasterised dataset ---------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def rastered(small_dataset, tmp_path_factory):
-    from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
-
-    root = tmp_path_factory.mktemp("slots") / "ds"
-    shutil.copytree(small_dataset[0], root)
-    rasterize(root, RasterConfig(enlarge=True), progress=False)
-    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
-                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
-    return root
-
-
 def _cfg(**kw):
     from bevkit.slots.train import SlotTrainConfig
     return SlotTrainConfig(**{"preset": "cpu", "num_slots": 4, "resolution": 32, "steps": 6, "batch_size": 2,
                               "warmup": 2, "eval_clips": 4, "checkpoint_every": 3, **kw})
 
 
-def test_train_resumes_after_a_crash_to_the_same_weights(rastered, tmp_path, monkeypatch):
+def test_train_resumes_after_a_crash_to_the_same_weights(rastered_dataset, tmp_path, monkeypatch):
     from bevkit.slots import train as train_mod
     from bevkit.slots.data import FrameBank
 
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
-        shutil.copytree(rastered, d)
+        shutil.copytree(rastered_dataset, d)
     result = train_mod.train(a, _cfg(), progress=False, log=lambda *_: None)
     assert 0.0 <= result["miou"]["mean"] <= 1.0 and result["split"] == "val"
 
@@ -144,11 +131,11 @@ def test_train_resumes_after_a_crash_to_the_same_weights(rastered, tmp_path, mon
 
 
 @pytest.fixture(scope="module")
-def trained(rastered, tmp_path_factory):
+def trained(rastered_dataset, tmp_path_factory):
     from bevkit.slots.train import run_dir, train
 
     root = tmp_path_factory.mktemp("trained") / "ds"
-    shutil.copytree(rastered, root)
+    shutil.copytree(rastered_dataset, root)
     train(root, _cfg(), progress=False, log=lambda *_: None)
     return root, run_dir(root, "default") / "checkpoint.pt"
 
