@@ -56,6 +56,9 @@ class CarFormerConfig:
     block_attention: bool = True
     block_members: tuple[str, ...] = ("objects", "route")
     gru_hidden: int = 64
+    # the paper feeds the speed as a k-means bin only; the bins are ~0.5-1 m/s wide, which at
+    # 2 s is metres of waypoint error. True adds an MLP of the exact speed to the speed token.
+    continuous_speed: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -221,6 +224,8 @@ class CarFormer(nn.Module):
         if cfg.representation == "attributes":
             self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
         self.route_mlp = _mlp(ROUTE_DIM, H)
+        if cfg.continuous_speed:
+            self.speed_mlp = _mlp(1, H)
         self.gru = GRUHead(H, cfg.gru_hidden, cfg.waypoints)
         self.lm_head = nn.Linear(H, cfg.waypoint_bins[0] + cfg.waypoint_bins[1], bias=False)
         # slots / attributes: regress the vector; bev: logits over the codebook
@@ -275,7 +280,11 @@ class CarFormer(nn.Module):
         q = batch.get("waypoint_tokens")
         if q is None:
             q = torch.zeros(B, T, 2 * cfg.waypoints, dtype=torch.long, device=tp.device)
-        x = torch.cat([wte(disc), obj, route, wte(q + self.wp_offsets)], dim=2)  # (B, T, S, H)
+        tokens = wte(disc)  # (B, T, 4, H)
+        if cfg.continuous_speed:
+            speed = self.speed_mlp(batch["speed_value"].to(tokens.dtype)[..., None] * INPUT_SCALE)  # (B, T, H)
+            tokens = torch.cat([tokens[:, :, :3], (tokens[:, :, 3] + speed)[:, :, None]], dim=2)
+        x = torch.cat([tokens, obj, route, wte(q + self.wp_offsets)], dim=2)  # (B, T, S, H)
         x = x.reshape(B, T * cfg.step_len, -1)  # (B, L, H)
         return x + self.transformer.wpe(self.positions) + self.type_emb(self.token_type)
 

@@ -62,6 +62,7 @@ class TrainConfig:
     vqvae: str | None = None  # bev: VQ-VAE checkpoint (default DATASET/vqvae/default/checkpoint.pt)
     init: str | None = None  # GPT-2 / distilgpt2 state dict to start the backbone from
     bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
+    continuous_speed: bool = False  # exact speed beside its bin (see CarFormerConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -169,7 +170,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         target_bins=tuple(tk["target_point"].bins), light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
         waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
-        block_members=cfg.block_members)
+        block_members=cfg.block_members, continuous_speed=cfg.continuous_speed)
 
 
 def _autocast(device: torch.device, bf16: bool):

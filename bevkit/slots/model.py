@@ -49,6 +49,10 @@ class SAViConfig:
     predictor_layers: int = 2
     predictor_heads: int = 4
     predictor_mlp: int = 512
+    # BO-QSA (Jia et al., ICLR 2023): the rounds before the last run without gradient and the
+    # last one takes the initial slots straight through, so learned (deterministic) initial
+    # slots learn to be object queries instead of collapsing into a spatial partition
+    bilevel: bool = False
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -160,6 +164,7 @@ class SlotAttention(nn.Module):
         super().__init__()
         d, e = cfg.slot_size, cfg.enc_mlp
         self.iterations = cfg.iterations
+        self.bilevel = cfg.bilevel
         self.scale = d ** -0.5
         self.eps = 1e-8
         self.norm_inputs = nn.LayerNorm(e)
@@ -176,16 +181,28 @@ class SlotAttention(nn.Module):
         B, K, D = slots.shape
         inputs = self.norm_inputs(inputs)
         k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
-        for _ in range(self.iterations):
-            q = self.q(self.norm_slots(slots))  # (B, K, D)
-            logits = torch.bmm(k, q.transpose(1, 2)) * self.scale  # (B, N, K)
-            # softmax and renormalisation in fp32: bf16 sums over thousands of inputs drift
-            attn = logits.float().softmax(dim=-1) + self.eps  # over slots: slots compete for each input
-            attn = attn / attn.sum(dim=1, keepdim=True)  # over inputs: a weighted mean per slot
-            updates = torch.bmm(attn.transpose(1, 2).to(v.dtype), v)  # (B, K, D)
-            slots = self.gru(updates.reshape(B * K, D), slots.reshape(B * K, D).to(updates.dtype)).reshape(B, K, D)
-            slots = slots + self.mlp(self.norm_mlp(slots))
+        start = slots
+        for i in range(self.iterations):
+            if self.bilevel and i < self.iterations - 1:
+                with torch.no_grad():
+                    slots = self._round(k, v, slots)
+                continue
+            if self.bilevel and i > 0:
+                # value of the refined slots, gradient of the initial ones (straight-through)
+                slots = slots.detach() + start - start.detach()
+            slots = self._round(k, v, slots)
         return slots
+
+    def _round(self, k: Tensor, v: Tensor, slots: Tensor) -> Tensor:
+        B, K, D = slots.shape
+        q = self.q(self.norm_slots(slots))  # (B, K, D)
+        logits = torch.bmm(k, q.transpose(1, 2)) * self.scale  # (B, N, K)
+        # softmax and renormalisation in fp32: bf16 sums over thousands of inputs drift
+        attn = logits.float().softmax(dim=-1) + self.eps  # over slots: slots compete for each input
+        attn = attn / attn.sum(dim=1, keepdim=True)  # over inputs: a weighted mean per slot
+        updates = torch.bmm(attn.transpose(1, 2).to(v.dtype), v)  # (B, K, D)
+        slots = self.gru(updates.reshape(B * K, D), slots.reshape(B * K, D).to(updates.dtype)).reshape(B, K, D)
+        return slots + self.mlp(self.norm_mlp(slots))
 
 
 class Encoder(nn.Module):

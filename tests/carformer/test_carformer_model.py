@@ -186,3 +186,15 @@ def test_gpt2_of_another_width_is_refused(tmp_path):
     torch.save({"foo": torch.zeros(1)}, path)
     with pytest.raises(ValueError, match="not a GPT-2"):
         load_gpt2(CarFormer(tiny()), read_state_dict(path))
+
+
+def test_continuous_speed_reads_the_exact_speed_only_when_switched_on():
+    torch.manual_seed(0)
+    b = batch(tiny())
+    b["speed_value"] = torch.rand(4, 2) * 10
+    faster = {**b, "speed_value": b["speed_value"] + 3.0}  # same bins, other exact speeds
+    for on in (False, True):
+        model = CarFormer(tiny(continuous_speed=on)).eval()
+        with torch.no_grad():
+            a, c = model(b)["waypoints"], model(faster)["waypoints"]
+        assert torch.allclose(a, c) != on

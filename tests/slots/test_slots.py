@@ -1,6 +1,7 @@
 """SAVi: the model learns, checkpoints round-trip, training resumes, extraction is
 deterministic and feeds the CarFormer Dataset, the CLI refuses bad input."""
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -64,6 +65,20 @@ def test_tiny_model_overfits_a_handful_of_frames():
         opt.step()
     torch.set_num_threads(threads)
     assert loss.item() < first / 4, (first, loss.item())
+
+
+def test_bilevel_slot_attention_trains_the_initial_slots_through_the_last_round_only():
+    torch.manual_seed(0)
+    video = boxes_video(2)
+    plain, bilevel = SAVi(TINY), SAVi(replace(TINY, bilevel=True))
+    bilevel.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(plain(video)["slots"], bilevel(video)["slots"], atol=1e-6)  # same forward
+    grads = []
+    for model in (plain, bilevel):
+        model.loss(video)[0].backward()
+        grads.append(model.init_slots.grad.clone())
+    assert grads[1].abs().sum() > 0 and not torch.allclose(grads[0], grads[1])
 
 
 def test_shared_feature_path_equals_plain_encode():
