@@ -41,17 +41,23 @@ def slots() -> None:
               help="Steps between resumable checkpoints and a validation FG-ARI in log.jsonl.")
 @click.option("--name", default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
 @click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--threads", type=click.IntRange(min=1),
+              help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs use 1: "
+                   "OpenMP threads spin waiting for busy cores (measured 0.9 s/step on 1 thread, 4.3 on 2).")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True)
 def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
               batch_size: int, lr: float, warmup: int, bf16: bool, seed: int, checkpoint_every: int, name: str, bev_name: str,
-              force: bool, quiet: bool) -> None:
+              threads: int | None, force: bool, quiet: bool) -> None:
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split."""
     from bevkit.slots.train import SlotTrainConfig, run_dir, train
 
     _need_dataset(dataset)
+    if threads:
+        import torch
+        torch.set_num_threads(threads)
     try:
         cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
                               batch_size=batch_size, lr=lr, warmup=warmup, bf16=bf16, seed=seed,

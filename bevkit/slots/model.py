@@ -53,6 +53,11 @@ class SAViConfig:
     # last one takes the initial slots straight through, so learned (deterministic) initial
     # slots learn to be object queries instead of collapsing into a spatial partition
     bilevel: bool = False
+    # "learned": a (K, D) parameter. "gaussian": K draws from a learned N(mu, sigma^2) (SlotFormer's
+    # SAVi): exchangeable slots cannot specialise to image regions, so they bind to objects. In
+    # training each clip draws afresh; in eval one fixed draw (seeded) keeps extraction and the
+    # live agent deterministic and identical to each other.
+    slot_init: str = "learned"
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -81,6 +86,8 @@ class SAViConfig:
         if self.dec_broadcast * math.prod(self.dec_strides) != self.resolution:
             raise ValueError(f"decoder output {self.dec_broadcast} x {math.prod(self.dec_strides)} = "
                              f"{self.dec_broadcast * math.prod(self.dec_strides)} px != resolution {self.resolution}")
+        if self.slot_init not in ("learned", "gaussian"):
+            raise ValueError(f"slot_init must be 'learned' or 'gaussian', got {self.slot_init!r}")
         if self.slot_size % self.predictor_heads:
             raise ValueError(f"slot_size {self.slot_size} is not divisible by predictor_heads {self.predictor_heads}")
 
@@ -114,7 +121,7 @@ PRESETS: dict[str, SAViConfig] = {
     "cpu": SAViConfig(resolution=64, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
                       enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=8,
                       dec_channels=(32, 16, 8, 8), dec_kernel=3, dec_strides=(2, 2, 2, 1),
-                      predictor_mlp=256),
+                      predictor_mlp=256, slot_init="gaussian"),
 }
 
 
@@ -258,7 +265,13 @@ class SAVi(nn.Module):
         self.config = cfg = config
         self.encoder = Encoder(cfg)
         # small init: slots start distinct (they break the symmetry) but near the GRU's range
-        self.init_slots = nn.Parameter(torch.randn(cfg.num_slots, cfg.slot_size) * cfg.slot_size ** -0.5)
+        if cfg.slot_init == "learned":
+            self.init_slots = nn.Parameter(torch.randn(cfg.num_slots, cfg.slot_size) * cfg.slot_size ** -0.5)
+        else:
+            self.slots_mu = nn.Parameter(torch.randn(cfg.slot_size) * cfg.slot_size ** -0.5)
+            self.slots_log_sigma = nn.Parameter(torch.full((cfg.slot_size,), math.log(cfg.slot_size ** -0.5)))
+            eval_noise = torch.randn(cfg.num_slots, cfg.slot_size, generator=torch.Generator().manual_seed(0))
+            self.register_buffer("eval_noise", eval_noise, persistent=False)  # (K, D), rebuilt from the config
         self.slot_attention = SlotAttention(cfg)
         layer = nn.TransformerEncoderLayer(cfg.slot_size, cfg.predictor_heads, cfg.predictor_mlp, dropout=0.0,
                                            batch_first=True, norm_first=True)
@@ -283,13 +296,24 @@ class SAVi(nn.Module):
             raise ValueError(f"expected frames (B, 3, {r}, {r}), got {tuple(frames.shape)}")
         return self.encoder(frames)
 
+    def initial_slots(self, batch: int) -> Tensor:
+        """(B, K, D): the slots frame 0 starts from."""
+        cfg = self.config
+        if cfg.slot_init == "learned":
+            return self.init_slots.expand(batch, -1, -1)
+        if self.training:
+            noise = torch.randn(batch, cfg.num_slots, cfg.slot_size, device=self.slots_mu.device)
+        else:
+            noise = self.eval_noise.expand(batch, -1, -1)
+        return self.slots_mu + self.slots_log_sigma.exp() * noise
+
     def attend(self, inputs: Tensor, prev_slots: Tensor | None = None) -> Tensor:
         """Encoder features (B, T, N, E) -> slots (B, T, K, D): frame 0 starts from the learned
         slots (or the prediction from prev_slots (B, K, D), the frame before), frame t > 0 from
         the predictor's forecast of frame t - 1."""
         B, T = inputs.shape[:2]
         if prev_slots is None:
-            slots = self.init_slots.expand(B, -1, -1)  # (B, K, D)
+            slots = self.initial_slots(B)  # (B, K, D)
         else:
             slots = self.predictor(prev_slots)
         out = []

@@ -81,6 +81,20 @@ def test_bilevel_slot_attention_trains_the_initial_slots_through_the_last_round_
     assert grads[1].abs().sum() > 0 and not torch.allclose(grads[0], grads[1])
 
 
+def test_gaussian_initial_slots_are_drawn_in_training_and_fixed_in_eval():
+    model = SAVi(replace(TINY, slot_init="gaussian"))
+    first, second = model.initial_slots(3), model.initial_slots(3)
+    assert first.shape == (3, 4, 32) and not torch.allclose(first, second)  # fresh draws per clip
+    model.eval()
+    fixed = model.initial_slots(3)
+    assert torch.equal(fixed, model.initial_slots(3)) and torch.equal(fixed[0], fixed[2])
+    other = SAVi(replace(TINY, slot_init="gaussian")).eval()
+    other.load_state_dict(model.state_dict())
+    assert torch.equal(other.initial_slots(1), fixed[:1])  # the same draw in every process
+    with pytest.raises(ValueError, match="slot_init"):
+        replace(TINY, slot_init="random")
+
+
 def test_shared_feature_path_equals_plain_encode():
     torch.manual_seed(1)
     model = SAVi(TINY).eval()
