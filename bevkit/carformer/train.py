@@ -105,8 +105,15 @@ class TrainConfig:
                             max_objects=self.max_objects, slots_name=self.slots_name, bev_name=self.bev_name)
 
     def params(self) -> dict:
+        """What decides the result (the manifest compares these): the slots store only for slots,
+        the BEV store and VQ-VAE only for bev, so retraining SAVi leaves attribute runs current."""
         d = asdict(self)
         d["block_members"] = list(self.block_members)
+        if self.representation != "slots":
+            d.pop("slots_name")
+        if self.representation != "bev":
+            d.pop("bev_name")
+            d.pop("vqvae")
         return d
 
 

@@ -102,8 +102,10 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--clips", type=click.IntRange(min=1), default=256, show_default=True)
 @click.option("--bev", "bev_name", default="bev", show_default=True)
+@click.option("--bf16", is_flag=True, help="Run SAVi under bfloat16 autocast on CPU, as `slots extract --bf16` does.")
 @click.option("--out", type=click.Path(path_type=Path), help="Write the result as JSON here.")
-def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev_name: str, out: Path | None) -> None:
+def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev_name: str, bf16: bool,
+             out: Path | None) -> None:
     """FG-ARI and mIoU of SAVi's reconstruction masks against the instance ids."""
     from bevkit.slots.train import evaluate
     from bevkit.stores.io import atomic_write_json
@@ -113,7 +115,7 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
     try:
-        result = evaluate(dataset, checkpoint, split=split, bev_name=bev_name, clips=clips)
+        result = evaluate(dataset, checkpoint, split=split, bev_name=bev_name, clips=clips, bf16=bf16)
     except _errors() as e:
         raise UserError(str(e)) from None
     _print_eval(result)
