@@ -261,28 +261,28 @@ def _check_complete(root: Path, n: int) -> None:
 
 def test_resume_after_kill(tmp_path):
     root = tmp_path / "ds"
-    args = ["collect", str(root), "--routes", "4", "--route-length", "150", "--workers", "1", "--quiet"]
+    args = ["collect", str(root), "--routes", "12", "--route-length", "150", "--workers", "1", "--quiet"]
     proc = _start(args)
     _wait_for_index(root, proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     done_before = len([p for p in (root / "index").glob("*.json") if not p.name.startswith(TMP_PREFIX)])
-    assert 1 <= done_before < 4, "the run finished before it could be killed; the test proves nothing"
+    assert 1 <= done_before < 12, "the run finished before it could be killed; the test proves nothing"
     assert json.loads((root / "manifest.json").read_text())["stages"]["collect"]["status"] == "running"
     r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert f"(4 attempts; {done_before} already done)" in r.stdout, r.stdout
-    _check_complete(root, 4)
+    assert f"(12 attempts; {done_before} already done)" in r.stdout, r.stdout
+    _check_complete(root, 12)
     # a third run has nothing left to do and changes no episode
     before = _tree(root / "episodes")
     r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "4 already done" in r.stdout, r.stdout
+    assert r.returncode == 0 and "12 already done" in r.stdout, r.stdout
     assert _tree(root / "episodes") == before
 
 
 def test_interrupt_exits_130_with_one_line(tmp_path):
     root = tmp_path / "ds"
-    args = ["collect", str(root), "--routes", "4", "--route-length", "150", "--workers", "1", "--quiet"]
+    args = ["collect", str(root), "--routes", "12", "--route-length", "150", "--workers", "1", "--quiet"]
     proc = _start(args)
     _wait_for_index(root, proc)
     proc.send_signal(signal.SIGINT)
@@ -295,7 +295,7 @@ def test_interrupt_exits_130_with_one_line(tmp_path):
     r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "already done" in r.stdout and "; 0 already done" not in r.stdout, r.stdout
-    _check_complete(root, 4)
+    _check_complete(root, 12)
 
 
 # ---- bad input ---------------------------------------------------------------------------
