@@ -115,9 +115,10 @@ PRESETS: dict[str, SAViConfig] = {
     "base": SAViConfig(num_slots=7, enc_strides=(1, 1, 1, 1), enc_mlp=256, dec_channels=(64, 64, 64, 64)),
     # CPU-sized: the 192 px images downsampled 3x (nearest) by the data loader. At 64 px a car
     # is ~8 x 4 px, still 4 x 2 cells of the 32 x 32 feature map. The decoder broadcasts to
-    # 16 x 16 (4 px cells, smaller than a car: from an 8 x 8 grid, whose cells are larger than
-    # a car, it drew blurred blobs) and upsamples twice with narrow 3x3 layers, because decoding
-    # B*T*K slot images at full size is where a CPU step goes.
+    # 16 x 16 (4 px cells, smaller than a car; an 8 x 8 grid has cells larger than one) and
+    # upsamples twice with narrow 3x3 layers: decoding B*T*K slot images at full size is where
+    # a CPU step goes. Neither grid leaves the all-black reconstruction within ~1,500 steps of
+    # batch 16 (reports/slots.md).
     "cpu": SAViConfig(resolution=64, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
                       enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=16,
                       dec_channels=(16, 16, 8), dec_kernel=3, dec_strides=(2, 2, 1), predictor_mlp=256),
