@@ -49,6 +49,21 @@ def _drive_command(root: Path, cfg, workers: int) -> str:
     return "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
 
 
+def _checkpoint_sha(d) -> str | None:
+    from bevkit.stores.checkpoint import file_hash
+    return file_hash(d.checkpoint) if d.checkpoint else None
+
+
+def stored_result(path: Path, d) -> dict | None:
+    """The drive result at `path` if it was made with config `d` and, for a checkpoint, with
+    this very file: a checkpoint retrained at the same path is not that result."""
+    from bevkit.stores.io import read_json
+    if not path.exists():
+        return None
+    old = read_json(path)
+    return old if old.get("config") == asdict(d) and old.get("checkpoint_sha") == _checkpoint_sha(d) else None
+
+
 def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, force: bool = False,
         progress: bool = True) -> tuple[list[str], dict]:
     """Drive, forecast, time; returns summary lines and the stage's counts."""
@@ -71,11 +86,11 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
-        if path.exists() and not force and read_json(path).get("config") == asdict(d):
-            result = read_json(path)  # done before an interruption
-        else:
+        result = None if force else stored_result(path, d)  # done before an interruption
+        if result is None:
             result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
                               log=lambda *_: None).to_dict()
+            result["checkpoint_sha"] = _checkpoint_sha(d)
             write_results(root, result)
         s = result["summary"]
         counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \

@@ -19,7 +19,6 @@ conditional variant shows fixed per-slot initialisations work for video.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -28,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
+from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_model_checkpoint
 
 
 @dataclass(frozen=True)
@@ -365,13 +364,7 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[SAVi, dict]:
     return load_model_checkpoint(path, lambda c: SAVi(SAViConfig.from_dict(c)), map_location)
 
 
-def checkpoint_hash(path: str | Path) -> str:
-    """sha256 of the checkpoint file, first 16 hex digits: names the slots extracted with it."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+checkpoint_hash = file_hash  # names the slots extracted with a checkpoint
 
 
 if __name__ == "__main__":

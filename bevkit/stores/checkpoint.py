@@ -3,6 +3,7 @@
 crash mid-save never leaves a half-written checkpoint where a resume would read it."""
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -42,3 +43,13 @@ def load_model_checkpoint(path: str | Path, from_config, map_location="cpu") -> 
     if isinstance(map_location, (str, torch.device)):
         model = model.to(map_location)
     return model, ckpt
+
+
+def file_hash(path: str | Path) -> str:
+    """sha256 of a checkpoint file, first 16 hex digits: names what was made with it (slots
+    extracted, closed-loop results) so that a retrained file at the same path never passes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]

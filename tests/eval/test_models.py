@@ -66,3 +66,23 @@ def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
     assert row["total_ms"] == pytest.approx(row["rasterise_ms"] + row["savi_ms"] + row["carformer_ms"])
     assert row["savi_parameters"] > 0 and row["carformer_parameters"] > 0
     assert main(["eval", "timing", str(root), "--checkpoint", str(root / "missing.pt")]) == 2
+
+
+def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(tmp_path):
+    from dataclasses import asdict
+
+    from bevkit.eval.drive import DriveConfig
+    from bevkit.eval.stage import _checkpoint_sha, stored_result
+    from bevkit.stores.io import atomic_write_json
+
+    ck = tmp_path / "best.pt"
+    ck.write_bytes(b"weights v1")
+    d = DriveConfig(policy="carformer", checkpoint=str(ck), benchmark="sumo-smoke", runs=1)
+    path = tmp_path / "drive.json"
+    assert stored_result(path, d) is None
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {}})
+    assert stored_result(path, d) is not None
+    ck.write_bytes(b"weights v2")  # retrained at the same path
+    assert stored_result(path, d) is None
+    atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash
+    assert stored_result(path, d) is None
