@@ -230,8 +230,15 @@ def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config):
 
 # ---- resume ------------------------------------------------------------------------------
 
+def _default_sigint() -> None:
+    # a shell starting pytest in the background (`cmd &`) hands its children SIGINT ignored,
+    # and Python then installs no KeyboardInterrupt handler: give the CLI a terminal's Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
 
 
 def _wait_for_index(root: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
