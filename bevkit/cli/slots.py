@@ -43,7 +43,7 @@ def slots() -> None:
 @click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
 @click.option("--threads", type=click.IntRange(min=1),
               help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs use 1: "
-                   "OpenMP threads spin waiting for busy cores (measured 0.9 s/step on 1 thread, 4.3 on 2).")
+                   "OpenMP threads spin waiting for busy cores.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True)
 def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,

@@ -54,14 +54,14 @@ def _checkpoint_sha(d) -> str | None:
     return file_hash(d.checkpoint) if d.checkpoint else None
 
 
-def stored_result(path: Path, d) -> dict | None:
+def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d` and, for a checkpoint, with
-    this very file: a checkpoint retrained at the same path is not that result."""
+    the file whose hash is `sha`: a checkpoint retrained at the same path is not that result."""
     from bevkit.stores.io import read_json
     if not path.exists():
         return None
     old = read_json(path)
-    return old if old.get("config") == asdict(d) and old.get("checkpoint_sha") == _checkpoint_sha(d) else None
+    return old if old.get("config") == asdict(d) and old.get("checkpoint_sha") == sha else None
 
 
 def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, force: bool = False,
@@ -70,7 +70,7 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     from bevkit.eval.drive import DriveConfig, evaluate
     from bevkit.eval.report import results_dir, write_results
     from bevkit.stages import prepare_stage
-    from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
+    from bevkit.stores.io import atomic_write_bytes, atomic_write_json
     from bevkit.stores.manifest import Manifest
 
     root = Path(root)
@@ -86,11 +86,12 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
-        result = None if force else stored_result(path, d)  # done before an interruption
+        sha = _checkpoint_sha(d)
+        result = None if force else stored_result(path, d, sha)  # done before an interruption
         if result is None:
             result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
                               log=lambda *_: None).to_dict()
-            result["checkpoint_sha"] = _checkpoint_sha(d)
+            result["checkpoint_sha"] = sha
             write_results(root, result)
         s = result["summary"]
         counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \

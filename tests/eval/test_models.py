@@ -79,10 +79,10 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     ck.write_bytes(b"weights v1")
     d = DriveConfig(policy="carformer", checkpoint=str(ck), benchmark="sumo-smoke", runs=1)
     path = tmp_path / "drive.json"
-    assert stored_result(path, d) is None
+    assert stored_result(path, d, _checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {}})
-    assert stored_result(path, d) is not None
+    assert stored_result(path, d, _checkpoint_sha(d)) is not None
     ck.write_bytes(b"weights v2")  # retrained at the same path
-    assert stored_result(path, d) is None
+    assert stored_result(path, d, _checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash
-    assert stored_result(path, d) is None
+    assert stored_result(path, d, _checkpoint_sha(d)) is None

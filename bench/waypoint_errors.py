@@ -1,0 +1,57 @@
+"""Where waypoint error comes from: constant velocity per split (standing vs moving frames),
+and, with --checkpoint, how much of the expert's braking and starting a CarFormer predicts.
+
+    python bench/waypoint_errors.py data/cpu-ref
+    python bench/waypoint_errors.py data/cpu-ref --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
+
+Speeds are what the agent's controller reads from waypoints: 2 x ||wp1 - wp0|| [m/s].
+"""
+import argparse
+
+import numpy as np
+import torch
+
+from bevkit.carformer.baselines import constant_velocity
+from bevkit.data.carformer import CarFormerDataset, SampleConfig
+
+STANDING = 0.1  # [m/s]
+
+
+def controller_speed(wp: np.ndarray) -> np.ndarray:
+    return 2.0 * np.linalg.norm(wp[:, 1] - wp[:, 0], axis=-1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--checkpoint", help="a CarFormer best.pt: compare its speed changes with the expert's (val)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    for split in ("train", "val", "test"):
+        ds = CarFormerDataset(args.dataset, split, SampleConfig(representation="attributes", forecast=0))
+        t = ds.index
+        v, wp = ds.speed_value[t], ds.waypoints[t]
+        err = np.abs(constant_velocity(v, wp.shape[1]) - wp)
+        still = v < STANDING
+        print(f"{split:5s} {len(t):5d} samples: constant velocity L1 {err.mean():.3f} m; standing {still.mean():.0%} "
+              f"(L1 {err[still].mean():.3f} m), moving L1 {err[~still].mean():.3f} m")
+    if not args.checkpoint:
+        return
+    from bevkit.carformer.infer import load_policy
+    policy = load_policy(args.checkpoint)
+    ds = CarFormerDataset(args.dataset, "val", policy.sample_config, tokenizers=policy.tokenizers)
+    pred = np.concatenate([policy.predict(ds.__getitems__(np.arange(s, min(s + 256, len(ds)))))
+                           for s in range(0, len(ds), 256)])
+    t = ds.index
+    v, truth = ds.speed_value[t], ds.waypoints[t]
+    want, got = controller_speed(truth), controller_speed(pred)
+    cases = {"expert brakes (desired < 0.8 x speed, speed > 2)": (want < 0.8 * v) & (v > 2),
+             "expert starts (speed < 0.5, desired > speed + 1)": (want > v + 1) & (v < 0.5),
+             "steady (|desired - speed| < 0.3, speed > 2)": (np.abs(want - v) < 0.3) & (v > 2)}
+    for name, m in cases.items():
+        print(f"{name}: n={m.sum()}, speed {v[m].mean():.2f}, expert desired {want[m].mean():.2f}, "
+              f"model desired {got[m].mean():.2f} m/s")
+
+
+if __name__ == "__main__":
+    main()
