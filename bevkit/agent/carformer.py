@@ -96,9 +96,9 @@ class CarFormerPolicy(DrivingPolicy):
         model, _ = load_checkpoint(path, map_location=device)
         mcfg = getattr(self.policy, "config", None)
         if mcfg is not None and (getattr(mcfg, "num_objects", model.config.num_slots) != model.config.num_slots
-                                 or getattr(mcfg, "scene_dim", model.config.slot_size) != model.config.slot_size):
+                                 or getattr(mcfg, "scene_dim", model.config.slot_dim) != model.config.slot_dim):
             raise SchemaError(f"the checkpoint expects {mcfg.num_objects} slots of size {mcfg.scene_dim}, "
-                              f"SAVi {path} gives {model.config.num_slots} of size {model.config.slot_size}")
+                              f"SAVi {path} gives {model.config.num_slots} of size {model.config.slot_dim}")
         palette = BEVStore(self.root, self.cfg.bev_name).palette
         return LiveSlotEncoder(model, palette, self.raster_config.bev.size, bf16=bf16)
 

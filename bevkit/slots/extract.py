@@ -56,7 +56,7 @@ def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, ba
             idx = torch.from_numpy(inverse.reshape(2, -1).T.copy()).to(device)  # (B, 2)
             slots = model.attend(feats[idx])  # (B, 2, K, D)
         out.append(slots[:, 1].float().cpu().numpy())
-    return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_size), np.float32)
+    return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_dim), np.float32)
 
 
 def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,

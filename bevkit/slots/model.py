@@ -30,6 +30,10 @@ from torch import Tensor, nn
 from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_model_checkpoint
 
 
+POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
+MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
+
+
 @dataclass(frozen=True)
 class SAViConfig:
     resolution: int = 192  # [px] input height = width
@@ -57,6 +61,12 @@ class SAViConfig:
     # training each clip draws afresh; in eval one fixed draw (seeded) keeps extraction and the
     # live agent deterministic and identical to each other.
     slot_init: str = "learned"
+    # Invariant Slot Attention's position (Biza et al., ICML 2023), decoder side: each slot
+    # carries the centroid (y, x) and spread (sy, sx) of the inputs it attends to, and the
+    # decoder sees its grid relative to them. Drawing an object where its slot attends then
+    # needs no learning, and the all-black plateau of a decoder that must first learn to
+    # place tiny objects is gone (reports/slots.md). The slot vector grows by those 4 numbers.
+    slot_position: bool = False
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -89,6 +99,12 @@ class SAViConfig:
             raise ValueError(f"slot_init must be 'learned' or 'gaussian', got {self.slot_init!r}")
         if self.slot_size % self.predictor_heads:
             raise ValueError(f"slot_size {self.slot_size} is not divisible by predictor_heads {self.predictor_heads}")
+
+    @property
+    def slot_dim(self) -> int:
+        """Width of the slot vectors the model outputs (and the store keeps): the slot, then
+        its centroid and spread when slot_position."""
+        return self.slot_size + (POSITION_DIM if self.slot_position else 0)
 
     @property
     def feature_size(self) -> int:
@@ -182,8 +198,9 @@ class SlotAttention(nn.Module):
         self.gru = nn.GRUCell(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, cfg.slot_mlp), nn.ReLU(), nn.Linear(cfg.slot_mlp, d))
 
-    def forward(self, inputs: Tensor, slots: Tensor) -> Tensor:
-        # inputs (B, N, E), slots (B, K, D) -> (B, K, D)
+    def forward(self, inputs: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+        # inputs (B, N, E), slots (B, K, D) -> slots (B, K, D), last round's attention (B, N, K)
+        # (each slot's weights over the inputs, summing to 1)
         B, K, D = slots.shape
         inputs = self.norm_inputs(inputs)
         k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
@@ -191,15 +208,15 @@ class SlotAttention(nn.Module):
         for i in range(self.iterations):
             if self.bilevel and i < self.iterations - 1:
                 with torch.no_grad():
-                    slots = self._round(k, v, slots)
+                    slots, _ = self._round(k, v, slots)
                 continue
             if self.bilevel and i > 0:
                 # value of the refined slots, gradient of the initial ones (straight-through)
                 slots = slots.detach() + start - start.detach()
-            slots = self._round(k, v, slots)
-        return slots
+            slots, attn = self._round(k, v, slots)
+        return slots, attn
 
-    def _round(self, k: Tensor, v: Tensor, slots: Tensor) -> Tensor:
+    def _round(self, k: Tensor, v: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
         B, K, D = slots.shape
         q = self.q(self.norm_slots(slots))  # (B, K, D)
         logits = torch.bmm(k, q.transpose(1, 2)) * self.scale  # (B, N, K)
@@ -208,7 +225,7 @@ class SlotAttention(nn.Module):
         attn = attn / attn.sum(dim=1, keepdim=True)  # over inputs: a weighted mean per slot
         updates = torch.bmm(attn.transpose(1, 2).to(v.dtype), v)  # (B, K, D)
         slots = self.gru(updates.reshape(B * K, D), slots.reshape(B * K, D).to(updates.dtype)).reshape(B, K, D)
-        return slots + self.mlp(self.norm_mlp(slots))
+        return slots + self.mlp(self.norm_mlp(slots)), attn
 
 
 class Encoder(nn.Module):
@@ -236,12 +253,18 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """Slots (M, D) -> rgb (M, 3, H, W) and alpha logits (M, 1, H, W), each slot on its own."""
+    """Slots (M, slot_dim) -> rgb (M, 3, H, W) and alpha logits (M, 1, H, W), each slot on its own."""
 
     def __init__(self, cfg: SAViConfig):
         super().__init__()
         self.size = cfg.dec_broadcast
-        self.pos = SoftPositionEmbed(cfg.slot_size, cfg.dec_broadcast)
+        self.slot_size = cfg.slot_size
+        self.relative = cfg.slot_position
+        if self.relative:  # position relative to the slot's centroid, in units of its spread
+            self.rel = nn.Sequential(nn.Linear(2, cfg.slot_size), nn.ReLU(), nn.Linear(cfg.slot_size, cfg.slot_size))
+            self.register_buffer("grid", _grid(cfg.dec_broadcast)[:, :2], persistent=False)  # (n, 2) y, x
+        else:
+            self.pos = SoftPositionEmbed(cfg.slot_size, cfg.dec_broadcast)
         layers, c_in, k = [], cfg.slot_size, cfg.dec_kernel
         for c, s in zip(cfg.dec_channels, cfg.dec_strides):
             # output_padding s-1 with 'same' padding makes every layer exactly s times larger
@@ -251,8 +274,14 @@ class Decoder(nn.Module):
         self.cnn = nn.Sequential(*layers)
 
     def forward(self, slots: Tensor) -> tuple[Tensor, Tensor]:
-        M, D = slots.shape
-        x = self.pos(slots[:, None, :].expand(M, self.size * self.size, D))  # (M, n, D)
+        M, D = slots.shape[0], self.slot_size
+        z = slots[:, :D]
+        if self.relative:
+            centre, spread = slots[:, D:D + 2], slots[:, D + 2:D + 4]  # (M, 2) each
+            rel = (self.grid[None].to(z.dtype) - centre[:, None]) / (2.0 * spread[:, None])  # (M, n, 2)
+            x = z[:, None, :] + self.rel(rel)  # (M, n, D)
+        else:
+            x = self.pos(z[:, None, :].expand(M, self.size * self.size, D))  # (M, n, D)
         x = x.transpose(1, 2).reshape(M, D, self.size, self.size)  # (M, D, s, s)
         x = self.cnn(x.contiguous(memory_format=torch.channels_last))  # (M, 4, H, W)
         return x[:, :3], x[:, 3:]
@@ -272,6 +301,7 @@ class SAVi(nn.Module):
             eval_noise = torch.randn(cfg.num_slots, cfg.slot_size, generator=torch.Generator().manual_seed(0))
             self.register_buffer("eval_noise", eval_noise, persistent=False)  # (K, D), rebuilt from the config
         self.slot_attention = SlotAttention(cfg)
+        self.register_buffer("input_grid", _grid(cfg.feature_size)[:, :2], persistent=False)  # (N, 2) y, x
         layer = nn.TransformerEncoderLayer(cfg.slot_size, cfg.predictor_heads, cfg.predictor_mlp, dropout=0.0,
                                            batch_first=True, norm_first=True)
         # pre-norm and no final norm: the residual stream is the slot itself, so an untrained
@@ -307,26 +337,37 @@ class SAVi(nn.Module):
         return self.slots_mu + self.slots_log_sigma.exp() * noise
 
     def attend(self, inputs: Tensor, prev_slots: Tensor | None = None) -> Tensor:
-        """Encoder features (B, T, N, E) -> slots (B, T, K, D): frame 0 starts from the learned
-        slots (or the prediction from prev_slots (B, K, D), the frame before), frame t > 0 from
-        the predictor's forecast of frame t - 1."""
+        """Encoder features (B, T, N, E) -> slots (B, T, K, slot_dim): frame 0 starts from the
+        learned slots (or the prediction from prev_slots (B, K, slot_dim), the frame before),
+        frame t > 0 from the predictor's forecast of frame t - 1. With slot_position each slot
+        ends in its attention's centroid and spread; the predictor carries only the slot."""
         B, T = inputs.shape[:2]
+        D = self.config.slot_size
         if prev_slots is None:
             slots = self.initial_slots(B)  # (B, K, D)
         else:
-            slots = self.predictor(prev_slots)
+            slots = self.predictor(prev_slots[..., :D])
         out = []
         for t in range(T):
             if t > 0:
                 slots = self.predictor(slots)  # slots of t-1 -> initial slots of t
-            slots = self.slot_attention(inputs[:, t], slots)  # (B, K, D)
-            out.append(slots)
-        return torch.stack(out, dim=1)  # (B, T, K, D)
+            slots, attn = self.slot_attention(inputs[:, t], slots)  # (B, K, D), (B, N, K)
+            out.append(torch.cat([slots, self._position(attn).to(slots.dtype)], -1)
+                       if self.config.slot_position else slots)
+        return torch.stack(out, dim=1)  # (B, T, K, slot_dim)
+
+    def _position(self, attn: Tensor) -> Tensor:
+        """Attention (B, N, K), summing to 1 over N -> centroid and spread (B, K, 4)."""
+        g = self.input_grid  # (N, 2)
+        centre = torch.einsum("bnk,nc->bkc", attn, g)  # (B, K, 2)
+        var = torch.einsum("bnk,bknc->bkc", attn, (g[None, None] - centre[:, :, None]) ** 2)
+        spread = var.clamp_min(MIN_SPREAD ** 2).sqrt().clamp_max(MAX_SPREAD)
+        return torch.cat([centre, spread], -1)
 
     def encode(self, video: Tensor, prev_slots: Tensor | None = None) -> Tensor:
-        """Video (B, T, 3, H, W) in [0, 1] -> slots (B, T, K, D), without decoding.
+        """Video (B, T, 3, H, W) in [0, 1] -> slots (B, T, K, slot_dim), without decoding.
 
-        prev_slots (B, K, D): the slots of the frame before video[:, 0], to continue an episode
+        prev_slots (B, K, slot_dim): the slots of the frame before video[:, 0], to continue an episode
         past a window; frame 0 then starts from their prediction, not from the learned slots."""
         self._check(video)
         B, T = video.shape[:2]
@@ -334,7 +375,7 @@ class SAVi(nn.Module):
         return self.attend(inputs.unflatten(0, (B, T)), prev_slots)
 
     def decode(self, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Slots (..., K, D) -> recon (..., 3, H, W), rgb (..., K, 3, H, W), masks (..., K, 1, H, W)."""
+        """Slots (..., K, slot_dim) -> recon (..., 3, H, W), rgb (..., K, 3, H, W), masks (..., K, 1, H, W)."""
         lead, (K, D) = slots.shape[:-2], slots.shape[-2:]
         rgb, alpha = self.decoder(slots.reshape(-1, D))  # (M, 3, H, W), (M, 1, H, W)
         rgb = rgb.reshape(*lead, K, *rgb.shape[1:])
@@ -344,7 +385,7 @@ class SAVi(nn.Module):
 
     def forward(self, video: Tensor, prev_slots: Tensor | None = None) -> dict[str, Tensor]:
         """Video (B, T, 3, H, W) in [0, 1] -> recon (B, T, 3, H, W), rgb (B, T, K, 3, H, W),
-        masks (B, T, K, 1, H, W) (alphas softmaxed over slots), slots (B, T, K, D)."""
+        masks (B, T, K, 1, H, W) (alphas softmaxed over slots), slots (B, T, K, slot_dim)."""
         slots = self.encode(video, prev_slots)
         recon, rgb, masks = self.decode(slots)
         return {"recon": recon, "rgb": rgb, "masks": masks, "slots": slots}

@@ -50,11 +50,12 @@ def test_shapes_and_masks_sum_to_one():
         model(torch.zeros(1, 2, 3, 16, 16))
 
 
-def test_tiny_model_overfits_a_handful_of_frames():
+@pytest.mark.parametrize("slot_position", [False, True])
+def test_tiny_model_overfits_a_handful_of_frames(slot_position):
     torch.manual_seed(0)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # hundreds of tiny ops per step: threads only add synchronisation
-    model = SAVi(TINY)
+    model = SAVi(replace(TINY, slot_position=slot_position))
     video = boxes_video(4)
     opt = torch.optim.Adam(model.parameters(), lr=6e-3)
     first = model.loss(video)[0].item()
@@ -93,6 +94,30 @@ def test_gaussian_initial_slots_are_drawn_in_training_and_fixed_in_eval():
     assert torch.equal(other.initial_slots(1), fixed[:1])  # the same draw in every process
     with pytest.raises(ValueError, match="slot_init"):
         replace(TINY, slot_init="random")
+
+
+def test_slot_position_ends_each_slot_in_the_centroid_and_spread_of_its_attention():
+    torch.manual_seed(0)
+    model = SAVi(replace(TINY, slot_position=True)).eval()
+    assert model.config.slot_dim == 32 + 4
+    video = boxes_video(2)
+    with torch.inference_mode():
+        out = model(video)
+        slots = out["slots"]  # (2, 2, 4, 36)
+        assert slots.shape == (2, 2, 4, 36) and out["masks"].shape == (2, 2, 4, 1, 32, 32)
+        # the centroid is the attention-weighted mean of the feature grid: recompute it
+        inputs = model.features(video[:, 0])
+        _, attn = model.slot_attention(inputs, model.initial_slots(2))  # (2, N, 4)
+        g = model.input_grid
+        assert torch.allclose(slots[:, 0, :, 32:34], torch.einsum("bnk,nc->bkc", attn, g), atol=1e-5)
+        assert ((slots[..., 34:] >= 0.02 - 1e-6) & (slots[..., 34:] <= 0.5 + 1e-6)).all()
+        # the decoder reads the position: moving a slot's centroid moves what it draws
+        z = slots[:, 0].clone()
+        shifted = z.clone()
+        shifted[..., 32:34] = (shifted[..., 32:34] + 0.25).clamp(0, 1)
+        assert not torch.allclose(model.decode(z)[2], model.decode(shifted)[2])
+        cont = model.encode(video[:, 1:], prev_slots=slots[:, 0])  # continuing past a window
+    assert torch.allclose(cont[:, 0], slots[:, 1], atol=1e-5)
 
 
 def test_shared_feature_path_equals_plain_encode():
