@@ -128,15 +128,16 @@ PRESETS: dict[str, SAViConfig] = {
     "light": SAViConfig(),
     # SAVi-7-base: the original SAVi encoder/decoder widths, full-resolution features
     "base": SAViConfig(num_slots=7, enc_strides=(1, 1, 1, 1), enc_mlp=256, dec_channels=(64, 64, 64, 64)),
-    # CPU-sized: the 192 px images downsampled 3x (nearest) by the data loader. At 64 px a car
-    # is ~8 x 4 px, still 4 x 2 cells of the 32 x 32 feature map. The decoder broadcasts to
-    # 16 x 16 (4 px cells, smaller than a car; an 8 x 8 grid has cells larger than one) and
-    # upsamples twice with narrow 3x3 layers: decoding B*T*K slot images at full size is where
-    # a CPU step goes. Neither grid leaves the all-black reconstruction within ~1,500 steps of
-    # batch 16 (reports/slots.md).
-    "cpu": SAViConfig(resolution=64, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
-                      enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=16,
-                      dec_channels=(16, 16, 8), dec_kernel=3, dec_strides=(2, 2, 1), predictor_mlp=256),
+    # CPU-sized: the 192 px images downsampled 6x (nearest) by the data loader; at 32 px a car
+    # is ~4 x 2 px, one or two cells of the 16 x 16 feature map. A CPU step goes on decoding
+    # B*T*K slot images at full size, and 32 px makes it ~6x cheaper than 64 px. Each slot
+    # carries its attention's centroid and spread (slot_position), without which no 64 px
+    # recipe left the all-black reconstruction within 2,000 steps, and its initial slots are
+    # Gaussian draws (reports/slots.md).
+    "cpu": SAViConfig(resolution=32, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
+                      enc_kernel=5, enc_strides=(2, 1, 1, 1), enc_mlp=64, dec_broadcast=8,
+                      dec_channels=(16, 16, 8), dec_kernel=3, dec_strides=(2, 2, 1), predictor_mlp=256,
+                      slot_init="gaussian", slot_position=True),
 }
 
 
@@ -277,7 +278,8 @@ class Decoder(nn.Module):
         M, D = slots.shape[0], self.slot_size
         z = slots[:, :D]
         if self.relative:
-            centre, spread = slots[:, D:D + 2], slots[:, D + 2:D + 4]  # (M, 2) each
+            # clamped again: forecast slots (CarFormer's predictions) come from a regression
+            centre, spread = slots[:, D:D + 2], slots[:, D + 2:D + 4].clamp(MIN_SPREAD, MAX_SPREAD)  # (M, 2) each
             rel = (self.grid[None].to(z.dtype) - centre[:, None]) / (2.0 * spread[:, None])  # (M, n, 2)
             x = z[:, None, :] + self.rel(rel)  # (M, n, D)
         else:

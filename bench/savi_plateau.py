@@ -1,0 +1,70 @@
+"""Does a SAVi recipe leave the all-black plateau? Trains SAVi variants of the `cpu` preset
+on the very same batches and prints validation FG-ARI and loss every --every steps.
+
+    python bench/savi_plateau.py data/cpu-ref --steps 1000
+
+Variants: `plain` (absolute decoder grid, learned initial slots: the preset before
+slot_position), `position` (slot_position, learned initial slots) and `position-gaussian`
+(the preset now). Each variant gets one thread; run it on an otherwise idle machine.
+"""
+import argparse
+import json
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from bevkit.slots.data import FrameBank
+from bevkit.slots.model import SAVi, preset
+from bevkit.slots.train import SlotTrainConfig, evaluate_model, lr_at
+
+VARIANTS = {
+    "plain": dict(slot_position=False, slot_init="learned"),
+    "position": dict(slot_position=True, slot_init="learned"),
+    "position-gaussian": dict(slot_position=True, slot_init="gaussian"),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--every", type=int, default=100)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cfg = SlotTrainConfig(preset="cpu", steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=200)
+    base = preset("cpu")
+    bank = FrameBank(args.dataset, "train", base.resolution)
+    val = FrameBank(args.dataset, "val", base.resolution, with_instances=True)
+    models, opts = {}, {}
+    for name in args.variants:
+        torch.manual_seed(0)
+        models[name] = SAVi(replace(base, **VARIANTS[name]))
+        opts[name] = torch.optim.Adam(models[name].parameters(), lr=args.lr)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        video = bank.sample(rng, args.batch_size)  # one batch for every variant
+        row = {"step": step}
+        for name, model in models.items():
+            for g in opts[name].param_groups:
+                g["lr"] = lr_at(step - 1, cfg)
+            loss, _ = model.loss(video)
+            opts[name].zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opts[name].step()
+            row[f"{name} loss"] = round(loss.item(), 5)
+        if step % args.every == 0:
+            for name, model in models.items():
+                row[f"{name} val FG-ARI"] = round(evaluate_model(model, val, 64)["fg_ari"]["mean"], 3)
+            row["seconds"] = round(time.perf_counter() - t0)
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
