@@ -218,7 +218,7 @@ def test_extraction_is_deterministic_matches_the_model_and_feeds_the_dataset(tra
     assert np.allclose(one.read(bank.episodes[0])[:4], ref.numpy(), atol=2e-3)  # float16 store
     assert extract(root, ckpt, name="one", progress=False).skipped == len(one.episodes)  # resumable
     ds = CarFormerDataset(root, "train", SampleConfig(representation="slots", slots_name="one"))
-    assert ds[0]["scene"].shape == (1, 4, model.config.slot_size)
+    assert ds[0]["scene"].shape == (1, 4, model.config.slot_dim)
 
 
 def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
