@@ -13,9 +13,9 @@ The encoder MLP's output (the slot-attention input width E) is `enc_mlp` wide, h
 output alike, as in the original SAVi's "LayerNorm + MLP(hidden=output)" position-embedding
 block; the paper's "Enc. MLP dim." (128 light, 256 base) is that width.
 
-The initial slots are a learned (K, D) parameter rather than samples from a learned Gaussian:
-extraction must be deterministic (the same episode always gives the same slots), and SAVi's
-conditional variant shows fixed per-slot initialisations work for video.
+The initial slots are a learned (K, D) parameter by default, or (`slot_init="gaussian"`, the
+cpu preset) draws from a learned Gaussian with one fixed seeded draw in eval: either way
+extraction is deterministic (the same episode always gives the same slots).
 """
 from __future__ import annotations
 
