@@ -152,6 +152,9 @@ class Step:
     stage: str
     action: str
     reason: str
+    # a redo for changed parameters: the keys that changed (a stage made of parts, such as
+    # [train]'s runs, keeps the parts whose own records still match); None: redo all of it
+    changed: tuple[str, ...] | None = None
 
     @property
     def force(self) -> bool:
@@ -179,7 +182,7 @@ def decide(stage: str, entry: dict | None, expected: dict, upstream: str, forced
     if entry.get("params_hash") != params_hash(expected):
         old = entry.get("params", {})
         changed = sorted(k for k in set(expected) | set(old) if expected.get(k) != old.get(k))
-        return Step(stage, "redo", f"parameters changed ({', '.join(changed) or 'hash'})")
+        return Step(stage, "redo", f"parameters changed ({', '.join(changed) or 'hash'})", tuple(changed) or None)
     if entry.get("status") != "complete":
         return Step(stage, "resume", f"status {entry.get('status')}")
     record = entry.get("pipeline")
@@ -275,7 +278,7 @@ class Runner:
             self.results.append(result)
             try:
                 out = st.spec.run(self.root, st.config, RunContext(workers=workers, force=step.force,
-                                                                   progress=progress))
+                                                                   progress=progress, changed=step.changed))
             except KeyboardInterrupt:
                 result.seconds = time.perf_counter() - t0
                 raise

@@ -27,6 +27,7 @@ class RunContext:
     workers: int = 1
     force: bool = False  # discard what the dataset holds of this stage first
     progress: bool = True
+    changed: tuple[str, ...] | None = None  # with force for changed parameters: the keys that changed
 
 
 @dataclass(frozen=True)
@@ -225,7 +226,8 @@ def _train_keys() -> dict[str, Key]:
 
 
 def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
-    lines, _ = _train().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None)
+    lines, _ = _train().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None,
+                            changed=ctx.changed)
     return StageRun(lines)
 
 

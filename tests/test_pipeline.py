@@ -156,3 +156,27 @@ def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(smal
     assert main(["run", str(toml), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done",
                                                  "slots": "done"}
+
+
+def test_a_changed_train_run_is_redone_alone(tmp_path, monkeypatch, capsys):
+    """Renaming the slots store changes the slots run's parameters only: the attributes run,
+    whose record still matches, keeps its checkpoint."""
+    monkeypatch.chdir(tmp_path)
+    train = ('[train]\nrepresentations = ["slots", "attributes"]\n[train.config]\npreset = "quickstart"\n'
+             'slots_name = "{name}"\nepochs = 1\n')
+    first = COLLECT + REST.format(seed=0).replace("[slots]\n", '[slots]\nname = "a"\n') + train.format(name="a")
+    assert main(["run", str(write(tmp_path, first)), "--quiet"]) == 0
+    capsys.readouterr()
+    runs = tmp_path / "ds" / "carformer"
+    before = {d.name: (d / "best.pt").read_bytes() for d in runs.iterdir()}
+    assert len(before) == 2
+
+    second = first.replace('name = "a"', 'name = "b"').replace('slots_name = "a"', 'slots_name = "b"')
+    assert main(["run", str(write(tmp_path, second)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["train"] == "done"
+    after = {d.name: (d / "best.pt").read_bytes() for d in runs.iterdir()}
+    attributes = next(n for n in before if n.startswith("attributes"))
+    slots = next(n for n in before if n.startswith("slots"))
+    assert after[attributes] == before[attributes]  # kept
+    assert after[slots] != before[slots]  # retrained on the new store
+    assert manifest(tmp_path / "ds")[f"train:{slots}"]["params"]["slots_name"] == "b"

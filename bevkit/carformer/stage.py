@@ -48,17 +48,28 @@ def params(cfg: TrainStageConfig) -> dict:
     return {name: c.params() for name, c in cfg.runs()}
 
 
-def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool = True, log=print) -> tuple[list[str], dict]:
-    """Train (or resume) every run; returns summary lines and the stage's counts."""
+def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool = True, log=print,
+        changed: tuple[str, ...] | None = None) -> tuple[list[str], dict]:
+    """Train (or resume) every run; returns summary lines and the stage's counts.
+
+    changed: with force, the runs whose parameters changed (a pipeline's redo for changed
+    parameters). Any other run is kept if its own record still matches (its tokenizers and
+    model included), and redone otherwise. None: force redoes every run."""
     from bevkit.carformer.train import train
     from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest
+    from bevkit.stores.manifest import Manifest, StageConflict
 
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
     lines, counts = [], {}
     for name, c in cfg.runs():
-        r = train(root, c, name=name, force=force, progress=progress, log=log)
+        if force and changed is not None and name not in changed:
+            try:  # unchanged: a finished run only reloads its best checkpoint
+                r = train(root, c, name=name, force=False, progress=progress, log=log)
+            except StageConflict:  # its own parameters moved after all (say, refitted tokenizers)
+                r = train(root, c, name=name, force=True, progress=progress, log=log)
+        else:
+            r = train(root, c, name=name, force=force, progress=progress, log=log)
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],
                         "best_epoch": r["best_epoch"]}
