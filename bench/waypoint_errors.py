@@ -4,7 +4,7 @@ and, with --checkpoint, how much of the expert's braking and starting a CarForme
     python bench/waypoint_errors.py data/cpu-ref
     python bench/waypoint_errors.py data/cpu-ref --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
 
-Speeds are what the agent's controller reads from waypoints: 2 x ||wp1 - wp0|| [m/s].
+Speeds are what the agent's controller reads from waypoints (`bevkit.control.desired_speed`).
 """
 import argparse
 
@@ -12,13 +12,10 @@ import numpy as np
 import torch
 
 from bevkit.carformer.baselines import constant_velocity
+from bevkit.control import desired_speed
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 
 STANDING = 0.1  # [m/s]
-
-
-def controller_speed(wp: np.ndarray) -> np.ndarray:
-    return 2.0 * np.linalg.norm(wp[:, 1] - wp[:, 0], axis=-1)
 
 
 def main() -> None:
@@ -44,7 +41,7 @@ def main() -> None:
                            for s in range(0, len(ds), 256)])
     t = ds.index
     v, truth = ds.speed_value[t], ds.waypoints[t]
-    want, got = controller_speed(truth), controller_speed(pred)
+    want, got = desired_speed(truth), desired_speed(pred)
     cases = {"expert brakes (desired < 0.8 x speed, speed > 2)": (want < 0.8 * v) & (v > 2),
              "expert starts (speed < 0.5, desired > speed + 1)": (want > v + 1) & (v < 0.5),
              "steady (|desired - speed| < 0.3, speed > 2)": (np.abs(want - v) < 0.3) & (v > 2)}

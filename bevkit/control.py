@@ -109,6 +109,14 @@ class Control:
             raise ValueError(f"brake must be in [0, 1], got {self.brake}")
 
 
+def desired_speed(waypoints: np.ndarray, waypoint_dt: float = 0.5) -> np.ndarray:
+    """The speed the controller aims for: waypoints (..., W >= 2, 2) -> (...) [m/s], from the
+    gap between the first two waypoints (PlanT ignores the gap from the car to wp0, which
+    mixes in the current speed)."""
+    wp = np.asarray(waypoints, dtype=np.float64)
+    return np.linalg.norm(wp[..., 1, :] - wp[..., 0, :], axis=-1) / waypoint_dt
+
+
 class WaypointController:
     """PlanT-style controller: predicted ego-frame waypoints + speed -> Control."""
 
@@ -126,9 +134,7 @@ class WaypointController:
             raise ValueError(f"waypoints must be (W >= 2, 2), got {wp.shape}")
         c = self.config
 
-        # Desired speed from the gap between the first two waypoints (PlanT ignores the
-        # gap from the car to wp0, which mixes in the current speed).
-        desired = float(np.linalg.norm(wp[0] - wp[1])) / c.waypoint_dt  # [m/s]
+        desired = float(desired_speed(wp, c.waypoint_dt))  # [m/s]
         brake = desired < c.brake_speed or speed > c.brake_ratio * desired
 
         # Only positive speed errors drive the PID: slowing down is left to drag and
