@@ -17,7 +17,7 @@ import torch
 
 from bevkit.slots.data import FrameBank
 from bevkit.slots.model import SAVi, preset
-from bevkit.slots.train import SlotTrainConfig, evaluate_model, lr_at
+from bevkit.slots.train import SlotTrainConfig, evaluate_model, train_step
 
 VARIANTS = {
     "plain": dict(slot_position=False, slot_init="learned"),
@@ -40,6 +40,8 @@ def main() -> None:
     base = preset("cpu")
     bank = FrameBank(args.dataset, "train", base.resolution)
     val = FrameBank(args.dataset, "val", base.resolution, with_instances=True)
+    print(f"{len(bank)} training frames at {base.resolution} px; vehicles cover "
+          f"{(bank.images > 0).mean():.1%} of their pixels", flush=True)
     models, opts = {}, {}
     for name in args.variants:
         torch.manual_seed(0)
@@ -51,13 +53,7 @@ def main() -> None:
         video = bank.sample(rng, args.batch_size)  # one batch for every variant
         row = {"step": step}
         for name, model in models.items():
-            for g in opts[name].param_groups:
-                g["lr"] = lr_at(step - 1, cfg)
-            loss, _ = model.loss(video)
-            opts[name].zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opts[name].step()
+            loss, _ = train_step(model, opts[name], video, step - 1, cfg)
             row[f"{name} loss"] = round(loss.item(), 5)
         if step % args.every == 0:
             for name, model in models.items():

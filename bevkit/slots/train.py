@@ -82,6 +82,20 @@ def lr_at(step: int, cfg: SlotTrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
+def train_step(model, opt: torch.optim.Optimizer, video: torch.Tensor, step: int,
+               cfg: SlotTrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimiser step on `video` at schedule position `step` -> (loss, gradient norm)."""
+    for g in opt.param_groups:
+        g["lr"] = lr_at(step, cfg)
+    with _autocast(video.device, cfg.bf16):
+        loss, _ = model.loss(video)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    return loss, gnorm
+
+
 def _device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
@@ -135,15 +149,8 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     try:
         model.train()
         while step < cfg.steps:
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg)
             video = bank.sample(rng, cfg.batch_size, cfg.clip_length).to(device, non_blocking=True)
-            with _autocast(device, cfg.bf16):
-                loss, _ = model.loss(video)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
+            loss, gnorm = train_step(model, opt, video, step, cfg)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.5f}")
