@@ -130,8 +130,8 @@ PRESETS: dict[str, SAViConfig] = {
     "base": SAViConfig(num_slots=7, enc_strides=(1, 1, 1, 1), enc_mlp=256, dec_channels=(64, 64, 64, 64)),
     # CPU-sized: the 192 px images downsampled 6x (nearest) by the data loader; at 32 px a car
     # is ~4 x 2 px, one or two cells of the 16 x 16 feature map. A CPU step goes on decoding
-    # B*T*K slot images at full size, and 32 px makes it ~6x cheaper than 64 px. Each slot
-    # carries its attention's centroid and spread (slot_position), without which no 64 px
+    # B*T*K slot images at full size; 32 px makes it ~5x cheaper than 64 px (bench/savi_step.py).
+    # Each slot carries its attention's centroid and spread (slot_position), without which no 64 px
     # recipe left the all-black reconstruction within 2,000 steps, and its initial slots are
     # Gaussian draws (reports/slots.md).
     "cpu": SAViConfig(resolution=32, num_slots=14, slot_size=64, slot_mlp=128, enc_channels=(32, 32, 32, 32),
