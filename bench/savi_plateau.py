@@ -5,7 +5,8 @@ on the very same batches and prints validation FG-ARI and loss every --every ste
 
 Variants: `plain` (absolute decoder grid, learned initial slots: the preset before
 slot_position), `position` (slot_position, learned initial slots) and `position-gaussian`
-(the preset now). Each variant gets one thread; run it on an otherwise idle machine.
+(the preset now), and `stride1` / `stride1-iter3` (the preset with a stride-1 encoder, and 3
+slot-attention rounds). Each variant gets one thread; run it on an otherwise idle machine.
 """
 import argparse
 import json
@@ -23,6 +24,9 @@ VARIANTS = {
     "plain": dict(slot_position=False, slot_init="learned"),
     "position": dict(slot_position=True, slot_init="learned"),
     "position-gaussian": dict(slot_position=True, slot_init="gaussian"),
+    # the preset with a full-resolution (32 x 32) encoder map: a car covers ~7 cells, not ~2
+    "stride1": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1)),
+    "stride1-iter3": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1), iterations=3),
 }
 
 
@@ -49,16 +53,20 @@ def main() -> None:
         opts[name] = torch.optim.Adam(models[name].parameters(), lr=args.lr)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
+    spent = dict.fromkeys(models, 0.0)  # [s] training time of each variant
     for step in range(1, args.steps + 1):
         video = bank.sample(rng, args.batch_size)  # one batch for every variant
         row = {"step": step}
         for name, model in models.items():
+            t = time.perf_counter()
             loss, _ = train_step(model, opts[name], video, step - 1, cfg)
+            spent[name] += time.perf_counter() - t
             row[f"{name} loss"] = round(loss.item(), 5)
         if step % args.every == 0:
             for name, model in models.items():
                 row[f"{name} val FG-ARI"] = round(evaluate_model(model, val, 64)["fg_ari"]["mean"], 3)
             row["seconds"] = round(time.perf_counter() - t0)
+            row.update({f"{name} s/step": round(spent[name] / step, 3) for name in models})
             print(json.dumps(row), flush=True)
 
 

@@ -13,6 +13,15 @@ TINY = dict(towns=("grid",), routes=2, route_length=150.0)
 
 
 @pytest.fixture(scope="session", autouse=True)
+def one_torch_thread_per_worker():
+    """Under pytest-xdist each worker gets one core: torch's default of a thread per core
+    would have the workers fight over them."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+        torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session", autouse=True)
 def town_cache(tmp_path_factory) -> Path:
     """Town nets are generated into a per-session folder, never into ~/.cache.
 

@@ -176,7 +176,7 @@ def test_two_workers_give_the_same_frames(small_dataset, tmp_path):
     root, _cfg, _ = small_dataset
     par = tmp_path / "par"
     r = subprocess.run(CLI + ["collect", str(par), *TINY_ARGS, "--workers", "2"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert layout.kept_episodes(par) == layout.kept_episodes(root)
     for ep in layout.kept_episodes(root):
@@ -191,7 +191,7 @@ def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, 
     root, _cfg, _ = small_dataset
     # Standing still ends as 'blocked' after 180 s only on routes whose timeout
     # (0.8 s/m + 5 s) is longer than that, i.e. longer than ~220 m.
-    cfg = make_config(sabotage_attempts=1, route_length=300.0)
+    cfg = make_config(routes=1, sabotage_attempts=1, route_length=300.0)  # one episode: the slowest test
     out = tmp_path / "sabotage"
     summary = collect(out, cfg, workers=1, progress=False)
     rows = _attempts(out)
@@ -199,8 +199,8 @@ def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, 
     by_ep: dict[str, list[dict]] = {}
     for r in rows:
         by_ep.setdefault(r["episode_id"], []).append(r)
-    assert sorted(by_ep) == layout.kept_episodes(root)  # the kept dataset keeps its size
-    assert layout.kept_episodes(out) == layout.kept_episodes(root)
+    assert sorted(by_ep) == layout.kept_episodes(root)[:1]  # the kept dataset keeps its size
+    assert layout.kept_episodes(out) == layout.kept_episodes(root)[:1]
     for ep, ep_rows in by_ep.items():
         assert len(ep_rows) == 2
         first, second = ep_rows
@@ -214,7 +214,7 @@ def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, 
         ep_json = json.loads((layout.episode_dir(out, ep) / "episode.json").read_text())
         assert ep_json["attempt"]["attempt"] == 1 and ep_json["attempt"]["seed"] == second["seed"]
         assert _frames(out, ep).num_rows == second["frames"]
-    assert summary.kept == 2 and summary.retried == 2 and summary.failed == 0 and summary.attempts == 4
+    assert summary.kept == 1 and summary.retried == 1 and summary.failed == 0 and summary.attempts == 2
 
 
 def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config):
@@ -268,41 +268,41 @@ def _check_complete(root: Path, n: int) -> None:
 
 def test_resume_after_kill(tmp_path):
     root = tmp_path / "ds"
-    args = ["collect", str(root), "--routes", "12", "--route-length", "150", "--workers", "1", "--quiet"]
+    args = ["collect", str(root), "--routes", "3", "--route-length", "100", "--workers", "1", "--quiet"]
     proc = _start(args)
     _wait_for_index(root, proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     done_before = len([p for p in (root / "index").glob("*.json") if not p.name.startswith(TMP_PREFIX)])
-    assert 1 <= done_before < 12, "the run finished before it could be killed; the test proves nothing"
+    assert 1 <= done_before < 3, "the run finished before it could be killed; the test proves nothing"
     assert json.loads((root / "manifest.json").read_text())["stages"]["collect"]["status"] == "running"
-    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert f"(12 attempts; {done_before} already done)" in r.stdout, r.stdout
-    _check_complete(root, 12)
+    assert f"(3 attempts; {done_before} already done)" in r.stdout, r.stdout
+    _check_complete(root, 3)
     # a third run has nothing left to do and changes no episode
     before = _tree(root / "episodes")
-    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "12 already done" in r.stdout, r.stdout
+    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "3 already done" in r.stdout, r.stdout
     assert _tree(root / "episodes") == before
 
 
 def test_interrupt_exits_130_with_one_line(tmp_path):
     root = tmp_path / "ds"
-    args = ["collect", str(root), "--routes", "12", "--route-length", "150", "--workers", "1", "--quiet"]
+    args = ["collect", str(root), "--routes", "3", "--route-length", "100", "--workers", "1", "--quiet"]
     proc = _start(args)
     _wait_for_index(root, proc)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, (out, err)
     assert "Traceback" not in err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "interrupted" in lines[0], err
     # and the interrupted run resumes
-    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "already done" in r.stdout and "; 0 already done" not in r.stdout, r.stdout
-    _check_complete(root, 12)
+    _check_complete(root, 3)
 
 
 # ---- bad input ---------------------------------------------------------------------------

@@ -158,9 +158,10 @@ def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(smal
                                                  "slots": "done"}
 
 
-def test_a_changed_train_run_is_redone_alone(tmp_path, monkeypatch, capsys):
+def test_a_changed_train_run_is_redone_alone(small_dataset, tmp_path, monkeypatch, capsys):
     """Renaming the slots store changes the slots run's parameters only: the attributes run,
     whose record still matches, keeps its checkpoint."""
+    shutil.copytree(small_dataset[0], tmp_path / "ds")  # adopted: the same [collect] parameters
     monkeypatch.chdir(tmp_path)
     train = ('[train]\nrepresentations = ["slots", "attributes"]\n[train.config]\npreset = "quickstart"\n'
              'slots_name = "{name}"\nepochs = 1\n')

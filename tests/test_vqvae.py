@@ -73,7 +73,10 @@ def _small(frames: np.ndarray) -> torch.Tensor:
     return F.max_pool2d(torch.from_numpy(frames).float(), 4).to(torch.uint8)
 
 
-def test_tiny_model_overfits_a_few_frames(frames):
+@pytest.fixture(scope="module")
+def overfitted(frames):
+    """(TINY model after 80 steps on six frames, those frames (6, 8, 48, 48), BCE per step),
+    trained once for the tests below."""
     torch.manual_seed(0)
     model = VQVAE(TINY)
     bev = _small(frames)
@@ -86,28 +89,24 @@ def test_tiny_model_overfits_a_few_frames(frames):
         loss.backward()
         opt.step()
         losses.append(stats["bce"])
+    return model.eval(), bev, losses
+
+
+def test_tiny_model_overfits_a_few_frames(overfitted):
+    model, bev, losses = overfitted
     assert losses[-1] < 0.3 * losses[0], (losses[0], losses[-1])
-    model.eval()
     pred = model.decode_codes(model.encode_codes(bev)) > 0
     road = bev[:, 0].bool()
     iou = (pred[:, 0] & road).sum() / (pred[:, 0] | road).sum()
     assert iou > 0.25, float(iou)  # 0.34 here (seeded): above chance, far from converged
 
 
-
 @pytest.mark.xfail(strict=True, reason="known bug: on a few near-identical frames the EMA codebook collapses "
                    "to one code (dead-code restarts churn); the 10k-frame run keeps ~90 codes")
-def test_codebook_stays_in_use_when_overfitting(frames):
-    torch.manual_seed(0)
-    model = VQVAE(TINY)
-    bev = _small(frames)
-    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
-    for _ in range(80):
-        loss, _ = model.loss(bev)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert len(torch.unique(model.eval().encode_codes(bev))) > 2
+def test_codebook_stays_in_use_when_overfitting(overfitted):
+    model, bev, _ = overfitted
+    assert len(torch.unique(model.encode_codes(bev))) > 2
+
 
 def test_straight_through_gradient_reaches_the_encoder(frames):
     torch.manual_seed(0)

@@ -43,7 +43,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
 
     # one short route: an untrained model mostly stands, so the episode lasts until the timeout
     smoke = benchmarks.get_benchmark("sumo-smoke")
-    tiny = replace(smoke, name="tiny", routes=(replace(smoke.routes[0], length=80.0),))
+    tiny = replace(smoke, name="tiny", routes=(replace(smoke.routes[0], length=60.0),))
     monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", tiny)
     ckpt = _checkpoint(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
     res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny", runs=1),

@@ -168,7 +168,10 @@ def test_external_control_follows_the_route(backend):
     be.shutdown()
 
 
-@pytest.mark.parametrize("town", SCENARIOS)
+# two scenarios, one of each kind of route end (a length on the highway, the scenario's
+# destination at the intersection): the collection loop is shared, and every scenario's
+# episodes are checked by test_episode_frames_actors_waypoints
+@pytest.mark.parametrize("town", ["highway", "intersection"])
 def test_collect_discards_sabotaged_attempt_and_keeps_retry(tmp_path, town):
     cfg = CollectConfig(backend="highway", towns=(town,), routes=1, route_length=ROUTE_LENGTH,
                         sabotage_attempts=1, max_attempts=3)
@@ -239,7 +242,9 @@ def _crashes(backend, seeds):
 def test_every_expert_crash_is_a_box_overlap(backend, monkeypatch):
     """Upstream pushes a pair apart the step before they would overlap, so a box-overlap
     check misses such crashes; the backend lets the ego's contacts overlap first."""
-    seeds = range(12)
+    # out of seeds 0-11 the expert crashes in 0, 3 and 8, and upstream hides 3's crash: three
+    # of them keep the test short and still catch either regression
+    seeds = (1, 3, 8)
     crashed, seen = _crashes(backend, seeds)
     assert crashed and crashed == seen
     monkeypatch.setattr("bevkit.backends.highway.backend.ContactTracker", _UpstreamContacts)

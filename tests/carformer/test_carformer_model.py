@@ -105,11 +105,11 @@ def test_tiny_model_overfits_a_small_batch(rep):
     torch.manual_seed(0)
     cfg = tiny(rep, context=1, n_embd=48, n_inner=96)
     model = CarFormer(cfg)
-    b = batch(cfg, B=8)
+    b = batch(cfg, B=4)
     w = LossWeights(forecast=1.0)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=6e-3)
     first = None
-    for step in range(250):
+    for step in range(120):
         loss, parts = compute_loss(model(b), b, w, rep)
         first = first or parts
         opt.zero_grad()

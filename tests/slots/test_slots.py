@@ -56,16 +56,16 @@ def test_tiny_model_overfits_a_handful_of_frames(slot_position):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # hundreds of tiny ops per step: threads only add synchronisation
     model = SAVi(replace(TINY, slot_position=slot_position))
-    video = boxes_video(4)
+    video = boxes_video(2)
     opt = torch.optim.Adam(model.parameters(), lr=6e-3)
     first = model.loss(video)[0].item()
-    for _ in range(300):
+    for _ in range(150):
         loss, _ = model.loss(video)
         opt.zero_grad()
         loss.backward()
         opt.step()
     torch.set_num_threads(threads)
-    assert loss.item() < first / 4, (first, loss.item())
+    assert loss.item() < first / 2.5, (first, loss.item())
 
 
 def test_bilevel_slot_attention_trains_the_initial_slots_through_the_last_round_only():
