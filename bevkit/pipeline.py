@@ -155,6 +155,7 @@ class Step:
     # a redo for changed parameters: the keys that changed (a stage made of parts, such as
     # [train]'s runs, keeps the parts whose own records still match); None: redo all of it
     changed: tuple[str, ...] | None = None
+    requested: bool = False  # the user named the stage in --force
 
     @property
     def force(self) -> bool:
@@ -174,7 +175,7 @@ def decide(stage: str, entry: dict | None, expected: dict, upstream: str, forced
            upstream_forced: bool, upstream_ran: bool) -> Step:
     """The skip / run / resume / redo rule for one stage (see the module docstring)."""
     if forced:
-        return Step(stage, "redo", "--force")
+        return Step(stage, "redo", "--force", requested=True)
     if upstream_forced:
         return Step(stage, "redo", "an earlier stage was redone")
     if entry is None:
@@ -278,7 +279,8 @@ class Runner:
             self.results.append(result)
             try:
                 out = st.spec.run(self.root, st.config, RunContext(workers=workers, force=step.force,
-                                                                   progress=progress, changed=step.changed))
+                                                                   progress=progress, changed=step.changed,
+                                                                   requested=step.requested))
             except KeyboardInterrupt:
                 result.seconds = time.perf_counter() - t0
                 raise

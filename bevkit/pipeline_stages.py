@@ -28,6 +28,7 @@ class RunContext:
     force: bool = False  # discard what the dataset holds of this stage first
     progress: bool = True
     changed: tuple[str, ...] | None = None  # with force for changed parameters: the keys that changed
+    requested: bool = False  # with force: the user asked for it (--force STAGE), not the stages before
 
 
 @dataclass(frozen=True)
@@ -243,8 +244,11 @@ def _eval_keys() -> dict[str, Key]:
 
 
 def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    # a drive result records what it depends on (its policy's config, the checkpoint's hash),
+    # so a redo because earlier stages changed keeps those that still match: the baselines and
+    # every model that was not retrained. --force eval drives everything again.
     lines, _ = _eval().run(root, cfg, list(cfg.checkpoints), workers=ctx.workers, force=ctx.force,
-                           progress=ctx.progress)
+                           progress=ctx.progress, redrive=ctx.requested)
     return StageRun(lines)
 
 

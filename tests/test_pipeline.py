@@ -181,3 +181,12 @@ def test_a_changed_train_run_is_redone_alone(small_dataset, tmp_path, monkeypatc
     assert after[attributes] == before[attributes]  # kept
     assert after[slots] != before[slots]  # retrained on the new store
     assert manifest(tmp_path / "ds")[f"train:{slots}"]["params"]["slots_name"] == "b"
+
+
+def test_only_a_stage_named_in_force_is_requested():
+    """Stages redone because an earlier one was get force but not `requested`: the eval stage
+    then keeps its still-valid drive results."""
+    step = pipeline.decide("eval", None, {}, "u", forced=True, upstream_forced=False, upstream_ran=False)
+    assert step.force and step.requested
+    step = pipeline.decide("eval", None, {}, "u", forced=False, upstream_forced=True, upstream_ran=True)
+    assert step.force and not step.requested

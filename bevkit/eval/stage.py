@@ -2,7 +2,8 @@
 trained CarFormer, forecasting of the slots models, the timing table, and one summary report.
 
 Each drive writes its own results (DATASET/results/drive-BENCHMARK-VARIANT.*, as `bevkit eval
-drive` does); an interrupted stage resumes at the first variant whose result is missing."""
+drive` does); an interrupted stage resumes at the first variant whose result is missing, and
+a redo keeps every result whose policy config and checkpoint are unchanged."""
 from __future__ import annotations
 
 import shlex
@@ -65,8 +66,12 @@ def stored_result(path: Path, d, sha: str | None) -> dict | None:
 
 
 def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, force: bool = False,
-        progress: bool = True) -> tuple[list[str], dict]:
-    """Drive, forecast, time; returns summary lines and the stage's counts."""
+        progress: bool = True, redrive: bool | None = None) -> tuple[list[str], dict]:
+    """Drive, forecast, time; returns summary lines and the stage's counts.
+
+    A drive whose stored result matches its config and checkpoint hash is not driven again,
+    unless `redrive` (default: `force`)."""
+    redrive = force if redrive is None else redrive
     from bevkit.eval.drive import DriveConfig, evaluate
     from bevkit.eval.report import results_dir, write_results
     from bevkit.stages import prepare_stage
@@ -87,7 +92,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     for d in drives:
         path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
         sha = _checkpoint_sha(d)
-        result = None if force else stored_result(path, d, sha)  # done before an interruption
+        result = None if redrive else stored_result(path, d, sha)  # done before an interruption or redo
+        stored = result is not None
         if result is None:
             result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
                               log=lambda *_: None).to_dict()
@@ -97,7 +103,7 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \
             {"DS_std": s["DS"]["std"], "runs": s["runs"]}
         lines.append(f"{d.variant()}: DS {s['DS']['mean']:.1f} ± {s['DS']['std']:.1f}, RC {s['RC']['mean']:.1f}, "
-                     f"IS {s['IS']['mean']:.3f} ({s['runs']} runs)")
+                     f"IS {s['IS']['mean']:.3f} ({s['runs']} runs{', stored result' if stored else ''})")
     checkpoints = [root / "carformer" / n / "best.pt" for n in runs]
     if cfg.forecast:
         from bevkit.carformer.infer import load_policy

@@ -86,3 +86,27 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     assert stored_result(path, d, _checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash
     assert stored_result(path, d, _checkpoint_sha(d)) is None
+
+
+def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tmp_path, monkeypatch):
+    """A redo because earlier stages changed keeps the stored baseline result; --force eval
+    (redrive) drives it again."""
+    from dataclasses import replace
+
+    from bevkit.eval import benchmarks, drive
+    from bevkit.eval.stage import EvalStageConfig, run
+
+    smoke = benchmarks.get_benchmark("sumo-smoke")
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", replace(smoke, name="tiny", routes=smoke.routes[:1]))
+    root = tmp_path / "ds"
+    shutil.copytree(rastered_dataset, root)
+    calls = []
+    real = drive.evaluate
+    monkeypatch.setattr(drive, "evaluate", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    cfg = EvalStageConfig(benchmark="tiny", runs=1, baselines=("constant-velocity",), forecast=False, timing=False)
+    first, _ = run(root, cfg, [], progress=False)
+    assert len(calls) == 1 and "stored" not in first[0]
+    again, _ = run(root, cfg, [], force=True, redrive=False, progress=False)  # an earlier stage was redone
+    assert len(calls) == 1 and again[0] == first[0].replace(" runs)", " runs, stored result)")
+    run(root, cfg, [], force=True, redrive=True, progress=False)  # --force eval
+    assert len(calls) == 2
