@@ -266,11 +266,17 @@ def _check_complete(root: Path, n: int) -> None:
     assert json.loads((root / "manifest.json").read_text())["stages"]["collect"]["status"] == "complete"
 
 
-def test_resume_after_kill(tmp_path):
-    root = tmp_path / "ds"
+def _collect_until_first_episode(root: Path) -> tuple[list[str], subprocess.Popen]:
+    """Start a 3-route collect and return (its arguments, the process) once an episode is indexed."""
     args = ["collect", str(root), "--routes", "3", "--route-length", "100", "--workers", "1", "--quiet"]
     proc = _start(args)
     _wait_for_index(root, proc)
+    return args, proc
+
+
+def test_resume_after_kill(tmp_path):
+    root = tmp_path / "ds"
+    args, proc = _collect_until_first_episode(root)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     done_before = len([p for p in (root / "index").glob("*.json") if not p.name.startswith(TMP_PREFIX)])
@@ -289,9 +295,7 @@ def test_resume_after_kill(tmp_path):
 
 def test_interrupt_exits_130_with_one_line(tmp_path):
     root = tmp_path / "ds"
-    args = ["collect", str(root), "--routes", "3", "--route-length", "100", "--workers", "1", "--quiet"]
-    proc = _start(args)
-    _wait_for_index(root, proc)
+    args, proc = _collect_until_first_episode(root)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, (out, err)
