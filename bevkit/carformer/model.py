@@ -17,7 +17,7 @@ Heads:
     point) per step -> W cumulative deltas [m].
   LM: outputs at r_2, q_1 .. q_2W-1 predict q_1 .. q_2W (teacher forcing).
   forecast: outputs at the scene tokens predict the scene at t + f (MSE on slots/attribute
-    vectors, cross-entropy on VQ-VAE codes).
+    vectors, cross-entropy on VQ-VAE codes); with forecast_residual, the slots' change from t.
 """
 from __future__ import annotations
 
@@ -59,6 +59,10 @@ class CarFormerConfig:
     # the paper feeds the speed as a k-means bin only; the bins are ~0.5-1 m/s wide, which at
     # 2 s is metres of waypoint error. True adds an MLP of the exact speed to the speed token.
     continuous_speed: bool = False
+    # slots only: the forecast is the slot now plus a predicted change. SAVi's predictor keeps
+    # each object in its slot from frame to frame, so slot k at t + f is slot k at t moved;
+    # the head starts from Input-Copy instead of having to learn to reproduce 68 numbers.
+    forecast_residual: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -76,6 +80,9 @@ class CarFormerConfig:
             raise ValueError(f"unknown block members {bad}: use some of {', '.join(BLOCK_MEMBERS)}")
         if not 0 <= self.dropout < 1:
             raise ValueError("dropout must be in [0, 1)")
+        if self.forecast_residual and self.representation != "slots":
+            raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
+                             "do not keep their objects in order)")
 
     @property
     def step_len(self) -> int:  # S
@@ -313,7 +320,8 @@ class CarFormer(nn.Module):
             nx = cfg.waypoint_bins[0]
             out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
         if "forecast" in heads:
-            out["forecast"] = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])
+            f = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])  # (B, T, K, D)
+            out["forecast"] = batch["scene"].to(f.dtype) + f if cfg.forecast_residual else f
         return out
 
 

@@ -63,6 +63,7 @@ class TrainConfig:
     init: str | None = None  # GPT-2 / distilgpt2 state dict to start the backbone from
     bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
     continuous_speed: bool = False  # exact speed beside its bin (see CarFormerConfig)
+    forecast_residual: bool = False  # slots: forecast the change from t (see CarFormerConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -83,8 +84,9 @@ class TrainConfig:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
-        CarFormerConfig(n_layer=self.n_layer, n_head=self.n_head, n_embd=self.n_embd, n_inner=self.n_inner,
-                        dropout=self.dropout, block_members=self.block_members)
+        CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
+                        n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
+                        block_members=self.block_members, forecast_residual=self.forecast_residual)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -114,6 +116,8 @@ class TrainConfig:
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
+        if not self.forecast_residual:  # added later: runs recorded before it stay current
+            d.pop("forecast_residual")
         return d
 
 
@@ -177,7 +181,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         target_bins=tuple(tk["target_point"].bins), light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
         waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
-        block_members=cfg.block_members, continuous_speed=cfg.continuous_speed)
+        block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
+        forecast_residual=cfg.forecast_residual)
 
 
 def _autocast(device: torch.device, bf16: bool):

@@ -48,6 +48,9 @@ def _errors():
               help="bev: VQ-VAE checkpoint [default: DATASET/vqvae/default/checkpoint.pt].")
 @click.option("--continuous-speed", is_flag=True,
               help="Add the exact speed [m/s] to the speed token's embedding (the paper: its k-means bin only).")
+@click.option("--forecast-residual", is_flag=True,
+              help="slots: forecast each slot's change from t, not the slot itself (Input-Copy is then "
+                   "where the head starts).")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
 @click.option("--threads", type=click.IntRange(min=1),
@@ -61,7 +64,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
-              vqvae: Path | None, continuous_speed: bool, bf16: bool, workers: int | None, threads: int | None, seed: int | None, name: str | None, force: bool,
+              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, bf16: bool, workers: int | None, threads: int | None, seed: int | None, name: str | None, force: bool,
               quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -100,7 +103,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         lm_weight=0.0 if no_lm else None, block_attention=not no_block_attention, block_members=members,
         init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
-        continuous_speed=continuous_speed or None, workers=workers, seed=seed)
+        continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None, workers=workers,
+        seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)
         if batch_size and not effective_batch and cfg.effective_batch % batch_size:

@@ -198,3 +198,23 @@ def test_continuous_speed_reads_the_exact_speed_only_when_switched_on():
         with torch.no_grad():
             a, c = model(b)["waypoints"], model(faster)["waypoints"]
         assert torch.allclose(a, c) != on
+
+
+def test_a_residual_forecast_starts_from_the_slots_it_sees():
+    torch.manual_seed(0)
+    cfg = tiny("slots", forecast_residual=True)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    with torch.no_grad():
+        moved = model(b, heads=("forecast",))["forecast"]
+        model.forecast_head[1].weight.zero_()
+        model.forecast_head[1].bias.zero_()
+        copied = model(b, heads=("forecast",))["forecast"]
+    assert torch.equal(copied, b["scene"].float())  # a zero change is Input-Copy
+    assert not torch.allclose(moved, copied)
+    plain = CarFormer(tiny("slots")).eval()
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert torch.equal(plain(b, heads=("forecast",))["forecast"], torch.zeros_like(copied))
+    with pytest.raises(ValueError, match="forecast_residual needs the slots"):
+        tiny("attributes", forecast_residual=True)
