@@ -63,7 +63,9 @@ class TrainConfig:
     init: str | None = None  # GPT-2 / distilgpt2 state dict to start the backbone from
     bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
     continuous_speed: bool = False  # exact speed beside its bin (see CarFormerConfig)
-    forecast_residual: bool = False  # slots: forecast the change from t (see CarFormerConfig)
+    # slots: forecast the change from t (see CarFormerConfig); like slots_name, other
+    # representations ignore it, so one [train.config] can serve slots and attribute runs
+    forecast_residual: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -86,7 +88,7 @@ class TrainConfig:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
                         n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
-                        block_members=self.block_members, forecast_residual=self.forecast_residual)
+                        block_members=self.block_members, forecast_residual=self.residual)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -98,6 +100,11 @@ class TrainConfig:
         if bad:
             raise ValueError(f"unknown training options {sorted(bad)}")
         return cls(**{**PRESETS[preset], "preset": preset, **{k: v for k, v in overrides.items() if v is not None}})
+
+    @property
+    def residual(self) -> bool:
+        """forecast_residual where it applies (slots)."""
+        return self.forecast_residual and self.representation == "slots"
 
     def weights(self) -> LossWeights:
         return LossWeights(gru=self.gru_weight, lm=self.lm_weight, forecast=self.forecast_weight)
@@ -116,7 +123,7 @@ class TrainConfig:
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
-        if not self.forecast_residual:  # added later: runs recorded before it stay current
+        if not self.residual:  # added later: runs recorded before it stay current
             d.pop("forecast_residual")
         return d
 
@@ -182,7 +189,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
-        forecast_residual=cfg.forecast_residual)
+        forecast_residual=cfg.residual)
 
 
 def _autocast(device: torch.device, bf16: bool):

@@ -91,6 +91,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     if no_forecast and forecast_weight:
         raise UserError("--no-forecast and --forecast-weight contradict each other")
+    if forecast_residual and representation != "slots":
+        raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
     if threads:
         import torch
         torch.set_num_threads(threads)

@@ -218,3 +218,14 @@ def test_a_residual_forecast_starts_from_the_slots_it_sees():
         assert torch.equal(plain(b, heads=("forecast",))["forecast"], torch.zeros_like(copied))
     with pytest.raises(ValueError, match="forecast_residual needs the slots"):
         tiny("attributes", forecast_residual=True)
+
+
+def test_forecast_residual_is_a_slots_only_training_switch():
+    from bevkit.carformer.train import TrainConfig
+
+    slots = TrainConfig(representation="slots", forecast_residual=True)
+    attributes = TrainConfig(representation="attributes", forecast_residual=True)  # one [train.config] for both
+    assert slots.residual and not attributes.residual
+    assert slots.params()["forecast_residual"] is True
+    # recorded only where it applies: attribute runs and runs from before the switch keep their hash
+    assert attributes.params() == TrainConfig(representation="attributes").params()

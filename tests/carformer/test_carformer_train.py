@@ -129,6 +129,8 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     assert "no slots store" in capsys.readouterr().err
     assert main(run + ["--representation", "bev"]) == 2  # not rasterised, no VQ-VAE
     assert main(run + ["--block", "objects,wheels"]) == 2
+    assert main(run + ["--representation", "attributes", "--forecast-residual"]) == 2
+    assert "--forecast-residual is for slots" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "nothing")]) == 2
     # a run name that holds another representation's checkpoint
     assert main(run + ["--representation", "attributes", "--name", "x"]) == 0

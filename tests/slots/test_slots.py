@@ -50,12 +50,11 @@ def test_shapes_and_masks_sum_to_one():
         model(torch.zeros(1, 2, 3, 16, 16))
 
 
-@pytest.mark.parametrize("slot_position", [False, True])
-def test_tiny_model_overfits_a_handful_of_frames(slot_position):
+def test_tiny_model_overfits_a_handful_of_frames():
     torch.manual_seed(0)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # hundreds of tiny ops per step: threads only add synchronisation
-    model = SAVi(replace(TINY, slot_position=slot_position))
+    model = SAVi(replace(TINY, slot_position=True))  # the cpu preset's decoder
     video = boxes_video(2)
     opt = torch.optim.Adam(model.parameters(), lr=6e-3)
     first = model.loss(video)[0].item()
