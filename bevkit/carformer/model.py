@@ -59,9 +59,10 @@ class CarFormerConfig:
     # the paper feeds the speed as a k-means bin only; the bins are ~0.5-1 m/s wide, which at
     # 2 s is metres of waypoint error. True adds an MLP of the exact speed to the speed token.
     continuous_speed: bool = False
-    # slots only: the forecast is the slot now plus a predicted change. SAVi's predictor keeps
-    # each object in its slot from frame to frame, so slot k at t + f is slot k at t moved;
-    # the head starts from Input-Copy instead of having to learn to reproduce 68 numbers.
+    # slots only: the forecast is the slot now plus a predicted change, so an untrained head
+    # starts from Input-Copy instead of having to reproduce the whole slot vector. It helps as
+    # far as slot k at t + f is slot k at t moved: within a SAVi clip the predictor keeps it so,
+    # across the store's independent 2-frame windows only partly (bench/slot_identity.py).
     forecast_residual: bool = False
 
     def __post_init__(self) -> None:
