@@ -15,6 +15,18 @@ import numpy as np
 from bevkit.slots.store import SlotStore
 
 
+def index_kept(s: np.ndarray, max_spread: float = 0.1) -> tuple[int, int]:
+    """Slots (F, K, D) of one episode -> (object-slot steps whose nearest slot of the frame
+    before, by attention centroid, has their index; all object-slot steps)."""
+    centre = s[..., -4:-2]  # (F, K, 2)
+    d = np.linalg.norm(centre[1:, :, None] - centre[:-1, None, :], axis=-1)  # (F-1, K next, K now)
+    nearest = d.argmin(-1)  # each next-frame slot's nearest slot of the frame before
+    # object slots only: a slot spread over the background has a centroid near the middle
+    # wherever it is, so its nearest neighbour says nothing
+    compact = s[1:, :, -2:].mean(-1) < max_spread  # (F-1, K)
+    return int(((nearest == np.arange(s.shape[1])) & compact).sum()), int(compact.sum())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset")
@@ -27,14 +39,8 @@ def main() -> None:
     same, other = [], []
     for ep in store.episodes[:args.episodes]:
         s = store.read(ep)  # (F, K, D)
-        centre = s[..., -4:-2]  # (F, K, 2)
-        d = np.linalg.norm(centre[1:, :, None] - centre[:-1, None, :], axis=-1)  # (F-1, K next, K now)
-        nearest = d.argmin(-1)  # each next-frame slot's nearest slot of the frame before
-        # object slots only: a slot spread over the background has a centroid near the middle
-        # wherever it is, so its nearest neighbour says nothing
-        compact = s[1:, :, -2:].mean(-1) < args.max_spread  # (F-1, K)
-        kept += int(((nearest == np.arange(s.shape[1])) & compact).sum())
-        total += int(compact.sum())
+        k_, t_ = index_kept(s, args.max_spread)
+        kept, total = kept + k_, total + t_
         delta = np.linalg.norm(s[1:, :, None, :-4] - s[:-1, None, :, :-4], axis=-1)  # (F-1, K, K)
         k = np.arange(s.shape[1])
         same.append(delta[:, k, k].ravel())
