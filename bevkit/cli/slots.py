@@ -35,6 +35,9 @@ def slots() -> None:
 @click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True)
 @click.option("--lr", type=float, default=4e-4, show_default=True)
 @click.option("--warmup", type=click.IntRange(min=0), default=200, show_default=True, help="Warm-up steps.")
+@click.option("--clip-length", type=click.IntRange(min=2), default=2, show_default=True,
+              help="Frames per training clip, 0.5 s apart (the paper: 2). Longer clips train the predictor "
+                   "to carry each object in its slot for more than one step.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=250, show_default=True,
@@ -47,9 +50,10 @@ def slots() -> None:
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True)
 def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
-              batch_size: int, lr: float, warmup: int, bf16: bool, seed: int, checkpoint_every: int, name: str, bev_name: str,
+              batch_size: int, lr: float, warmup: int, clip_length: int, bf16: bool, seed: int, checkpoint_every: int,
+              name: str, bev_name: str,
               threads: int | None, force: bool, quiet: bool) -> None:
-    """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps).
+    """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps by default).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split."""
     from bevkit.slots.train import SlotTrainConfig, run_dir, train
@@ -60,8 +64,8 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
         torch.set_num_threads(threads)
     try:
         cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
-                              batch_size=batch_size, lr=lr, warmup=warmup, bf16=bf16, seed=seed,
-                              checkpoint_every=checkpoint_every)
+                              batch_size=batch_size, lr=lr, warmup=warmup, clip_length=clip_length, bf16=bf16,
+                              seed=seed, checkpoint_every=checkpoint_every)
         result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
     except _errors() as e:
         raise UserError(str(e)) from None

@@ -230,5 +230,6 @@ def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
     assert main(["slots", "extract", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert main(["slots", "eval", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert main(["slots", "train", str(root), "--config", "huge"]) == 2
+    assert main(["slots", "train", str(root), "--clip-length", "1"]) == 2  # a clip needs a frame to carry to
     err = capsys.readouterr().err
     assert "Traceback" not in err and "unknown SAVi" in err
