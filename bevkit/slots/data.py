@@ -49,8 +49,13 @@ class FrameBank:
         lengths = np.array([len(d["savi"]) for d in data])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.palette = torch.from_numpy(store.palette.astype(np.float32) / 255.0)  # (15, 3)
-        starts = [np.arange(o, o + n - 1) for o, n in zip(self.offsets[:-1], lengths) if n >= 2]
-        self.clip_starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        self.clip_starts = self.starts(2)
+
+    def starts(self, length: int) -> np.ndarray:
+        """Global indices of the frames a `length`-frame clip can start at without leaving its episode."""
+        lengths = np.diff(self.offsets)
+        starts = [np.arange(o, o + n - length + 1) for o, n in zip(self.offsets[:-1], lengths) if n >= length]
+        return np.concatenate(starts) if starts else np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return len(self.images)
@@ -65,7 +70,10 @@ class FrameBank:
         return self.rgb(starts[:, None] + np.arange(length)[None, :])
 
     def sample(self, rng: np.random.Generator, batch: int, length: int = 2) -> torch.Tensor:
-        return self.clips(rng.choice(self.clip_starts, size=batch), length)
+        starts = self.clip_starts if length == 2 else self.starts(length)
+        if not len(starts):
+            raise SchemaError(f"no episode of the {self.split} split has {length} frames for a clip")
+        return self.clips(rng.choice(starts, size=batch), length)
 
     def windows(self, episode_index: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame pairs (t-1, t) of one episode (t = 0 pairs with itself): (F,), (F,) global indices."""

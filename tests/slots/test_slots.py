@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from bevkit.cli import main
+from bevkit.stores.schema import SchemaError
 from bevkit.slots.model import SAVi, SAViConfig, checkpoint_hash, load_checkpoint, preset, save_checkpoint
 
 # 32 px, 4 slots: a model small enough to train for a few hundred steps in seconds
@@ -191,6 +192,21 @@ def trained(rastered_dataset, tmp_path_factory):
     shutil.copytree(rastered_dataset, root)
     train(root, _cfg(), progress=False, log=lambda *_: None)
     return root, run_dir(root, "default") / "checkpoint.pt"
+
+
+@pytest.mark.parametrize("length", [2, 4])
+def test_sampled_clips_stay_inside_one_episode(rastered_dataset, length):
+    from bevkit.slots.data import FrameBank
+
+    bank = FrameBank(rastered_dataset, None, 32)
+    starts = bank.starts(length)
+    episode = np.searchsorted(bank.offsets, starts, side="right")
+    assert (np.searchsorted(bank.offsets, starts + length - 1, side="right") == episode).all()
+    assert len(starts) == sum(max(n - length + 1, 0) for n in np.diff(bank.offsets))  # every such start
+    video = bank.sample(np.random.default_rng(0), 64, length)
+    assert video.shape == (64, length, 3, 32, 32)
+    with pytest.raises(SchemaError, match="frames for a clip"):
+        bank.sample(np.random.default_rng(0), 1, 10_000)
 
 
 def test_extraction_is_deterministic_matches_the_model_and_feeds_the_dataset(trained, tmp_path):
