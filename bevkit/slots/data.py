@@ -49,13 +49,16 @@ class FrameBank:
         lengths = np.array([len(d["savi"]) for d in data])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.palette = torch.from_numpy(store.palette.astype(np.float32) / 255.0)  # (15, 3)
+        self._starts: dict[int, np.ndarray] = {}  # clip length -> its starts, built once (sample runs every step)
         self.clip_starts = self.starts(2)
 
     def starts(self, length: int) -> np.ndarray:
         """Global indices of the frames a `length`-frame clip can start at without leaving its episode."""
-        lengths = np.diff(self.offsets)
-        starts = [np.arange(o, o + n - length + 1) for o, n in zip(self.offsets[:-1], lengths) if n >= length]
-        return np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        if length not in self._starts:
+            lengths = np.diff(self.offsets)
+            starts = [np.arange(o, o + n - length + 1) for o, n in zip(self.offsets[:-1], lengths) if n >= length]
+            self._starts[length] = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        return self._starts[length]
 
     def __len__(self) -> int:
         return len(self.images)
@@ -70,7 +73,7 @@ class FrameBank:
         return self.rgb(starts[:, None] + np.arange(length)[None, :])
 
     def sample(self, rng: np.random.Generator, batch: int, length: int = 2) -> torch.Tensor:
-        starts = self.clip_starts if length == 2 else self.starts(length)
+        starts = self.starts(length)
         if not len(starts):
             raise SchemaError(f"no episode of the {self.split} split has {length} frames for a clip")
         return self.clips(rng.choice(starts, size=batch), length)
