@@ -123,7 +123,7 @@ class TrainConfig:
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
-        if not self.residual:  # added later: runs recorded before it stay current
+        if not self.residual:  # an attributes run's parameters are the same whatever the switch says
             d.pop("forecast_residual")
         return d
 

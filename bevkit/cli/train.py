@@ -64,8 +64,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
-              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, bf16: bool, workers: int | None, threads: int | None, seed: int | None, name: str | None, force: bool,
-              quiet: bool) -> None:
+              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, bf16: bool, workers: int | None,
+              threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
     Each time step is the token sequence  g_x g_y l v | z_1..z_K | r_1 r_2 | q_1..q_2W

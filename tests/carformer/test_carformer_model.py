@@ -227,5 +227,5 @@ def test_forecast_residual_is_a_slots_only_training_switch():
     attributes = TrainConfig(representation="attributes", forecast_residual=True)  # one [train.config] for both
     assert slots.residual and not attributes.residual
     assert slots.params()["forecast_residual"] is True
-    # recorded only where it applies: attribute runs and runs from before the switch keep their hash
+    # recorded only where it applies: an attributes run has the same parameters with or without it
     assert attributes.params() == TrainConfig(representation="attributes").params()
