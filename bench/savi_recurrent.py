@@ -15,7 +15,7 @@ import time
 import numpy as np
 import torch
 
-from bevkit.metrics.objects import fg_ari_batch, masks_to_ids
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
 from bevkit.slots.data import FrameBank
 from bevkit.slots.extract import encode_windows
 from bevkit.slots.model import load_checkpoint
@@ -50,26 +50,25 @@ def main() -> None:
     model.eval()
     bank = FrameBank(args.dataset, args.split, model.config.resolution, with_instances=True,
                      max_episodes=args.episodes)
-    rows = {"windowed": [[], 0, 0, 0.0], "recurrent": [[], 0, 0, 0.0]}
+    encoders = {"windowed": lambda prev, cur: encode_windows(model, bank, prev, cur),
+                "recurrent": lambda prev, cur: recurrent(model, bank, cur)}
+    aris = {name: [] for name in encoders}
+    kept, total, seconds = dict.fromkeys(encoders, 0), dict.fromkeys(encoders, 0), dict.fromkeys(encoders, 0.0)
     for e in range(len(bank.episodes)):
         prev, cur = bank.windows(e)
-        gt = bank.instances[cur]
-        for name in rows:
+        for name, encode in encoders.items():
             t = time.perf_counter()
-            slots = encode_windows(model, bank, prev, cur) if name == "windowed" else recurrent(model, bank, cur)
-            rows[name][3] += time.perf_counter() - t
-            rows[name][0].append(fg_ari(model, slots, gt))
-            kept, total = index_kept(slots)
-            rows[name][1] += kept
-            rows[name][2] += total
-    n = sum(len(a) for a in rows["windowed"][0])
-    print(f"{len(bank.episodes)} {args.split} episodes, {n} frames at {model.config.resolution} px")
-    for name, (aris, kept, total, secs) in rows.items():
-        a = np.concatenate(aris)
-        a = a[~np.isnan(a)]
-        print(f"{name:9s}  FG-ARI {a.mean():.3f} ± {a.std():.3f}  slots keeping their index {kept / total:.1%}"
-              f"  ({secs:.1f} s)")
-
+            slots = encode(prev, cur)
+            seconds[name] += time.perf_counter() - t
+            aris[name].append(fg_ari(model, slots, bank.instances[cur]))
+            k, n = index_kept(slots)
+            kept[name], total[name] = kept[name] + k, total[name] + n
+    frames = sum(len(a) for a in aris["windowed"])
+    print(f"{len(bank.episodes)} {args.split} episodes, {frames} frames at {model.config.resolution} px")
+    for name in encoders:
+        a = summarise(np.concatenate(aris[name]))
+        print(f"{name:9s}  FG-ARI {a['mean']:.3f} ± {a['std']:.3f}  slots keeping their index "
+              f"{kept[name] / total[name]:.1%}  ({seconds[name]:.1f} s)")
 
 if __name__ == "__main__":
     main()
