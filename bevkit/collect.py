@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bevkit.backends import BACKENDS, make_backend, worker_backend
+from bevkit.backends import BACKENDS, BEHAVIOUR, make_backend, worker_backend
 from bevkit.stages import prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
@@ -61,6 +61,8 @@ class CollectConfig:
     def params(self) -> dict:
         d = asdict(self)
         d["towns"] = list(self.towns)
+        if BEHAVIOUR[self.backend] > 1:
+            d["backend_behaviour"] = BEHAVIOUR[self.backend]
         return d
 
     def backend_options(self) -> dict:

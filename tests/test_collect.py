@@ -405,3 +405,20 @@ def test_config_validation():
         CollectConfig(towns=())
     with pytest.raises(ValueError):
         CollectConfig(fps=20.0, step_length=0.1)
+
+
+def test_the_expert_drives_along_the_route_polyline(small_dataset):
+    """The policies get the route polyline and no lane markings: an expert a lane beside it
+    would teach them that a lane's offset is as good as none (bench/route_offset.py)."""
+    from bevkit.stores.io import read_parquet
+    from bevkit.stores.layout import episode_dir, kept_episodes
+
+    root, _cfg, _summary = small_dataset
+    far = total = 0
+    for ep in kept_episodes(root):
+        frames = read_parquet(episode_dir(root, ep) / "frames.parquet", "frames").to_pandas()
+        route = read_parquet(episode_dir(root, ep) / "route.parquet", "route").to_pandas()
+        ego = frames[["ego_x", "ego_y"]].to_numpy()
+        d = np.sqrt(((ego[:, None] - route[["x", "y"]].to_numpy()[None]) ** 2).sum(-1)).min(1)
+        far, total = far + int((d > 1.5).sum()), total + len(d)
+    assert far <= 0.02 * total, f"{far} of {total} frames more than 1.5 m from the route polyline"

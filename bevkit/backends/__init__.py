@@ -11,6 +11,13 @@ BACKENDS: dict[str, str] = {
     "highway": "bevkit.backends.highway.backend:HighwayBackend",
 }
 
+# What each backend records, as a version: bump it when a change to the backend makes it drive
+# or record episodes differently (expert, routes, traffic), so that datasets and drive results
+# made before are seen as stale. Version 1 adds nothing to the stages' parameters, which keeps
+# datasets from before this table up to date.
+#   sumo 2: lane-true route polylines and an expert that changes lane only where its route needs it
+BEHAVIOUR: dict[str, int] = {"sumo": 2, "highway": 1}
+
 
 def make_backend(name: str, **options) -> Backend:
     if name not in BACKENDS:

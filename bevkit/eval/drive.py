@@ -164,6 +164,7 @@ class DriveResult:
     warnings: list[str] = field(default_factory=list)
     command: str = ""
     wall_time: float = 0.0
+    backend_behaviour: int = 1  # bevkit.backends.BEHAVIOUR of the benchmark's backend
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -218,7 +219,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
              log=print) -> DriveResult:
     """Run the benchmark and return the result (written by `write_results`)."""
     from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
-    from bevkit.backends import make_backend
+    from bevkit.backends import BEHAVIOUR, make_backend
     from bevkit.executor import make_executor
     from bevkit.progress import progress_bar
     from bevkit.stores.manifest import Manifest
@@ -268,4 +269,5 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     summary, per_route, per_km = aggregate(episodes, specs, cfg.runs)
     return DriveResult(variant=variant, config=asdict(cfg), benchmark=bench.to_dict(), routes=specs,
                        episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
-                       command=command, wall_time=time.perf_counter() - t0)
+                       command=command, wall_time=time.perf_counter() - t0,
+                       backend_behaviour=BEHAVIOUR[bench.backend])

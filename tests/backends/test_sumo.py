@@ -288,3 +288,27 @@ def test_braking_waypoints_keep_the_ego_stopped(spec, make):
     assert math.hypot(st.ego.x - x0, st.ego.y - y0) < 0.5
     assert scorer.result().route_completion < 5.0
 
+
+
+# ---- SUMO only ------------------------------------------------------------------------
+def test_sumo_route_lanes_need_the_fewest_lane_changes():
+    """The route polyline follows `route_connections`: fewer lane changes than taking each
+    edge's rightmost connection, and never more (the expert only changes lane where the
+    polyline does, so every change in it is one the expert must make)."""
+    from bevkit.backends.sumo.backend import _net, route_connections
+
+    def changes(conns) -> int:
+        return sum(abs(p.getToLane().getIndex() - c.getFromLane().getIndex()) for p, c in zip(conns, conns[1:]))
+
+    b = make_backend("sumo", step_length=STEP, radius=50.0, density=8.0)
+    net = _net(b._net_path("spider"))
+    ours = rightmost = 0
+    for seed in range(6):
+        edges = [net.getEdge(e) for e in b.plan_route("spider", "r", 400.0, seed=seed).edges]
+        conns = route_connections(edges)
+        assert [(c.getFrom(), c.getTo()) for c in conns] == list(zip(edges, edges[1:]))
+        right = [min(a.getOutgoing()[z], key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
+                 for a, z in zip(edges, edges[1:])]
+        assert changes(conns) <= changes(right)
+        ours, rightmost = ours + changes(conns), rightmost + changes(right)
+    assert ours < rightmost

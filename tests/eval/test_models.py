@@ -71,6 +71,7 @@ def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
 def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(tmp_path):
     from dataclasses import asdict
 
+    from bevkit.backends import BEHAVIOUR
     from bevkit.eval.drive import DriveConfig
     from bevkit.eval.stage import _checkpoint_sha, stored_result
     from bevkit.stores.io import atomic_write_json
@@ -80,8 +81,14 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     d = DriveConfig(policy="carformer", checkpoint=str(ck), benchmark="sumo-smoke", runs=1)
     path = tmp_path / "drive.json"
     assert stored_result(path, d, _checkpoint_sha(d)) is None
-    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {}})
+    now = BEHAVIOUR["sumo"]
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+                             "backend_behaviour": now})
     assert stored_result(path, d, _checkpoint_sha(d)) is not None
+    # driven by the backend as it drove before a change to its expert or routes
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+                             "backend_behaviour": now - 1})
+    assert stored_result(path, d, _checkpoint_sha(d)) is None
     ck.write_bytes(b"weights v2")  # retrained at the same path
     assert stored_result(path, d, _checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash

@@ -28,6 +28,11 @@ EGO = "ego"
 _POS, _ANG, _SPD = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
 _STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
 _GO = {"r": 0, "y": 1, "g": 2}
+# The SUMO expert's lane changes (TraCI lane change mode bits): strategic ones only (1), so it
+# changes lane where its route needs it and never for speed, to cooperate or to keep right,
+# which would take it off the route polyline (`route_connections`); TraCI requests respect
+# others' gaps (2 << 8) and the sublane default (1 << 10) is kept. SUMO's default is 1621.
+EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
 
 
 @lru_cache(maxsize=8)
@@ -117,15 +122,11 @@ class SumoBackend(Backend):
             right.append(np.full(len(dense), r_ext))
             junction.append(np.full(len(dense), in_j))
 
+        conns = route_connections(edges)
         for k, edge in enumerate(edges):
             lanes = edge.getLanes()
-            conn = None
-            if k + 1 < len(edges):
-                conns = edge.getOutgoing().get(edges[k + 1], [])
-                if not conns:
-                    raise SimulationError(f"route edges {edge.getID()} -> {edges[k + 1].getID()} are not connected")
-                conn = min(conns, key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
-            idx = conn.getFromLane().getIndex() if conn else 0
+            conn = conns[k] if k < len(conns) else None
+            idx = route_lane_index(conns, k)
             widths = [lane.getWidth() for lane in lanes]
             r_ext = sum(widths[:idx]) + widths[idx] / 2
             l_ext = sum(widths[idx + 1:]) + widths[idx] / 2
@@ -174,7 +175,8 @@ class SumoBackend(Backend):
         for _ in range(int(round(self.traffic.warmup / self.dt))):
             self._advance()
         libsumo.route.add("ego_route", list(route.edges))
-        libsumo.vehicle.add(EGO, "ego_route", typeID="ego", depart="now", departLane="best",
+        start_lane = route_lane_index(route_connections([net.getEdge(e) for e in route.edges]), 0)
+        libsumo.vehicle.add(EGO, "ego_route", typeID="ego", depart="now", departLane=str(start_lane),
                             departPos="base", departSpeed="0")
         for _ in range(int(60 / self.dt)):  # insertion waits while the start lane is occupied
             self._advance()
@@ -184,7 +186,9 @@ class SumoBackend(Backend):
             raise SimulationError("the ego could not be inserted within 60 s")
         self._expert = expert
         self._destination = route.edges[-1]
-        if not expert:
+        if expert:
+            libsumo.vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
+        else:
             libsumo.vehicle.setSpeedMode(EGO, 0)
             libsumo.vehicle.setLaneChangeMode(EGO, 0)
         libsumo.vehicle.subscribeContext(EGO, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
@@ -358,6 +362,54 @@ class SumoBackend(Backend):
         if self._running:
             libsumo.close()
             self._running = False
+
+
+def route_connections(edges: list) -> list:
+    """The connection the route leaves each edge by (one fewer than the edges), chosen so the
+    route changes lane as seldom as possible, and then keeps as far right as it can.
+
+    The SUMO expert changes lanes only where its route needs it (see `EXPERT_LANE_CHANGE_MODE`),
+    so with these connections it drives along the polyline the policies are given: lane
+    changes for speed, which no route input could explain, would teach a policy that a lane
+    beside the route is as good as the route's own.
+    """
+    options = []
+    for a, b in zip(edges, edges[1:]):
+        found = a.getOutgoing().get(b, [])
+        if not found:
+            raise SimulationError(f"route edges {a.getID()} -> {b.getID()} are not connected")
+        options.append(found)
+    if not options:
+        return []
+    # best[k][j]: (lane changes, lanes right of the rightmost) of the cheapest way to leave
+    # edge k by options[k][j]; back[k][j]: the previous edge's connection on that way
+    best = [[(0, c.getFromLane().getIndex() + c.getToLane().getIndex()) for c in options[0]]]
+    back: list[list[int]] = [[]]
+    for k in range(1, len(options)):
+        row, links = [], []
+        for c in options[k]:
+            cost = [(best[k - 1][i][0] + abs(p.getToLane().getIndex() - c.getFromLane().getIndex()),
+                     best[k - 1][i][1] + c.getFromLane().getIndex() + c.getToLane().getIndex(), i)
+                    for i, p in enumerate(options[k - 1])]
+            changes, right, i = min(cost)
+            row.append((changes, right))
+            links.append(i)
+        best.append(row)
+        back.append(links)
+    j = min(range(len(best[-1])), key=lambda i: best[-1][i])
+    chosen = [j]
+    for k in range(len(options) - 1, 0, -1):
+        j = back[k][j]
+        chosen.append(j)
+    return [options[k][j] for k, j in enumerate(reversed(chosen))]
+
+
+def route_lane_index(conns: list, k: int) -> int:
+    """The lane of route edge k the polyline runs along: the one its connection leaves from;
+    on the last edge, the one the route enters it by."""
+    if k < len(conns):
+        return conns[k].getFromLane().getIndex()
+    return conns[-1].getToLane().getIndex() if conns else 0
 
 
 def _approach_line(edge, line_id: str) -> StopLine:
