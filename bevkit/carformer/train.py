@@ -22,6 +22,7 @@ import torch
 from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
 from bevkit.carformer.checkpoint import code_version, load_checkpoint, save_checkpoint, to_device
 from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, compute_loss, load_gpt2, read_state_dict
+from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
@@ -66,6 +67,11 @@ class TrainConfig:
     # slots: forecast the change from t (see CarFormerConfig); like slots_name, other
     # representations ignore it, so one [train.config] can serve slots and attribute runs
     forecast_residual: bool = False
+    # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
+    # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
+    # Other representations ignore it, as they do slots_name.
+    augment_shift: float = 0.0
+    augment_turn: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -84,6 +90,8 @@ class TrainConfig:
             raise ValueError("loss weights must be >= 0 and not all 0")
         if self.forecast_weight > 0 and self.forecast == 0:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
+        if self.augment_shift < 0 or self.augment_turn < 0:
+            raise ValueError("augment_shift and augment_turn must be >= 0")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
@@ -106,6 +114,12 @@ class TrainConfig:
         """forecast_residual where it applies (slots)."""
         return self.forecast_residual and self.representation == "slots"
 
+    def augmentation(self) -> PoseShift | None:
+        """The recovery augmentation where it applies (attributes) and is asked for."""
+        if self.representation != "attributes" or not (self.augment_shift or self.augment_turn):
+            return None
+        return PoseShift(shift=self.augment_shift, turn=self.augment_turn, seed=self.seed)
+
     def weights(self) -> LossWeights:
         return LossWeights(gru=self.gru_weight, lm=self.lm_weight, forecast=self.forecast_weight)
 
@@ -125,6 +139,9 @@ class TrainConfig:
             d.pop("vqvae")
         if not self.residual:  # an attributes run's parameters are the same whatever the switch says
             d.pop("forecast_residual")
+        if self.augmentation() is None:  # and runs without it keep the parameters they had
+            d.pop("augment_shift")
+            d.pop("augment_turn")
         return d
 
 
@@ -234,7 +251,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
-    train_ds = CarFormerDataset(root, "train", sample)
+    train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation())
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "

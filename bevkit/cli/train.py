@@ -51,6 +51,11 @@ def _errors():
 @click.option("--forecast-residual", is_flag=True,
               help="slots: forecast each slot's change from t, not the slot itself (Input-Copy is then "
                    "where the head starts).")
+@click.option("--augment-shift", type=click.FloatRange(min=0.0), metavar="METRES",
+              help="attributes: move the ego of half the training samples up to this far sideways, so the "
+                   "model learns to steer back onto its path [default: 0, off].")
+@click.option("--augment-turn", type=click.FloatRange(min=0.0), metavar="DEGREES",
+              help="attributes: and turn it up to this much [default: 0].")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
 @click.option("--threads", type=click.IntRange(min=1),
@@ -64,7 +69,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
-              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, bf16: bool, workers: int | None,
+              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, augment_shift: float | None,
+              augment_turn: float | None, bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -93,6 +99,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         raise UserError("--no-forecast and --forecast-weight contradict each other")
     if forecast_residual and representation != "slots":
         raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
+    if (augment_shift or augment_turn) and representation != "attributes":
+        raise UserError(f"--augment-shift / --augment-turn are for attributes (a {representation} model's scene "
+                        f"comes from a rendered image, which they do not move)")
     if threads:
         import torch
         torch.set_num_threads(threads)
@@ -105,8 +114,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         lm_weight=0.0 if no_lm else None, block_attention=not no_block_attention, block_members=members,
         init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
-        continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None, workers=workers,
-        seed=seed)
+        continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
+        augment_shift=augment_shift, augment_turn=augment_turn, workers=workers, seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)
         if batch_size and not effective_batch and cfg.effective_batch % batch_size:

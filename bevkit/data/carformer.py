@@ -28,6 +28,7 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.data.attributes import object_vectors
+from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
@@ -83,10 +84,14 @@ def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerS
 
 class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
-                 tokenizers: TokenizerSet | None = None):
+                 tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None):
+        """`augment` moves the ego of some samples off the expert's path (bevkit.data.augment):
+        for training, and only where every input is an ego-frame vector (attributes)."""
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
-        self.root, self.split, self.cfg = Path(root), split, config
+        if augment is not None and config.representation != "attributes":
+            raise ValueError(f"pose augmentation needs the attributes representation, not {config.representation}")
+        self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
         if self.tokenizers.fitted_on.get("dataset") != dataset:
@@ -117,6 +122,8 @@ class CarFormerDataset:
         inputs = frame_inputs(c, tk, cfg.normalise)
         self.speed_value, self.speed, self.light = inputs["speed_value"], inputs["speed"], inputs["light"]
         self.target_xy, self.target, self.route = inputs["target_point_xy"], inputs["target_point"], inputs["route"]
+        if self.augment is not None:  # moved samples are normalised after the move
+            self._route_raw = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32).reshape(-1, 2, 6)
         self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
                                   axis=1).astype(np.float32)  # (N, W, 2)
         self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
@@ -141,6 +148,8 @@ class CarFormerDataset:
                 masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
             v = np.concatenate(vecs) if vecs else np.zeros((0, cfg.max_objects, 6), np.float32)
             m = np.concatenate(masks) if masks else np.zeros((0, cfg.max_objects), bool)
+            if self.augment is not None:
+                self._objects_raw = v
             return normalise_attributes(v, m, self.tokenizers, cfg.normalise), m
         if cfg.representation == "slots":
             from bevkit.slots.store import SlotStore
@@ -198,11 +207,30 @@ class CarFormerDataset:
         }
         if self.scene_mask is not None:
             out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
+        if self.augment is not None:
+            out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
         if self.cfg.forecast:
             out["scene_future"] = self._scene(rows + self.cfg.forecast)
             if self.scene_mask is not None:
                 out["scene_future_mask"] = torch.from_numpy(self.scene_mask[rows + self.cfg.forecast])
         return out
+
+    def _moved(self, indices: np.ndarray, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The ego-frame fields of a batch with each sample's ego moved (`self.augment`); the
+        future scene stays in the frame of t + f, which the move does not touch."""
+        dy, dyaw = self.augment.draw(indices)  # (B,)
+        tk, (b, t) = self.tokenizers, rows.shape
+        target = move_points(self.target_xy[rows], dy, dyaw)  # (B, T, 2)
+        waypoints = move_points(self.waypoints[rows], dy, dyaw)  # (B, T, W, 2)
+        route = move_vectors(self._route_raw[rows], dy, dyaw)  # (B, T, 2, 6)
+        if self.cfg.normalise:
+            st = tk.normalisation["route"]
+            route = ((route.reshape(b, t, 12) - np.float32(st["mean"])) / np.float32(st["std"])).reshape(b, t, 2, 6)
+        mask = self.scene_mask[rows]
+        scene = normalise_attributes(move_vectors(self._objects_raw[rows], dy, dyaw), mask, tk, self.cfg.normalise)
+        return {"target_point_xy": target, "target_point": tk["target_point"].encode(target.reshape(-1, 2)).reshape(b, t, 2),
+                "waypoints": waypoints, "route": route.astype(np.float32), "scene": scene,
+                "waypoint_tokens": tk["waypoints"].encode(waypoints.reshape(-1, W, 2)).reshape(b, t, 2 * W)}
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):

@@ -229,3 +229,16 @@ def test_forecast_residual_is_a_slots_only_training_switch():
     assert slots.params()["forecast_residual"] is True
     # recorded only where it applies: an attributes run has the same parameters with or without it
     assert attributes.params() == TrainConfig(representation="attributes").params()
+
+
+def test_pose_augmentation_is_an_attributes_only_training_switch():
+    from bevkit.carformer.train import TrainConfig
+
+    on = TrainConfig(representation="attributes", augment_shift=1.0, augment_turn=5.0, seed=4)
+    assert (on.augmentation().shift, on.augmentation().turn, on.augmentation().seed) == (1.0, 5.0, 4)
+    assert on.params()["augment_shift"] == 1.0
+    slots = TrainConfig(representation="slots", augment_shift=1.0)
+    assert slots.augmentation() is None and slots.params() == TrainConfig(representation="slots").params()
+    assert "augment_shift" not in TrainConfig(representation="attributes").params()  # older runs stay current
+    with pytest.raises(ValueError):
+        TrainConfig(representation="attributes", augment_shift=-1.0)

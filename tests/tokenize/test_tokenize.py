@@ -113,6 +113,45 @@ def test_dataset_samples_have_the_documented_shapes(fitted, rep, scene_shape, co
     assert tuple(batch["scene"].shape) == (8, T, *scene_shape)
 
 
+def test_pose_augmentation_moves_the_ego_rigidly_and_keeps_the_labels_its_path(fitted):
+    """Objects, route, target and waypoints all move as one rigid body, so the scene around
+    the labels stays what was recorded; the tokens follow their moved values."""
+    from bevkit.data.augment import PoseShift
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+
+    cfg = SampleConfig(representation="attributes", context=2, normalise=False)
+    plain = CarFormerDataset(fitted, "train", cfg)
+    moved = CarFormerDataset(fitted, "train", cfg, augment=PoseShift(shift=1.5, turn=8.0, share=1.0))
+    idx = list(range(0, len(plain), 7))
+    a, b = plain.__getitems__(idx), moved.__getitems__(idx)
+    assert not np.allclose(a["waypoints"], b["waypoints"], atol=1e-3)  # the ego did move
+
+    def gaps(batch):  # every waypoint to every object, route vector and the target point [m]
+        wp = batch["waypoints"].numpy()[:, :, :, None]  # (B, T, W, 1, 2)
+        others = np.concatenate([batch["scene"].numpy()[..., :2], batch["route"].numpy()[..., :2],
+                                 batch["target_point_xy"].numpy()[:, :, None]], axis=2)[:, :, None]
+        return np.linalg.norm(wp - others, axis=-1)
+
+    mask = a["scene_mask"].numpy()
+    keep = np.concatenate([mask, np.ones(mask.shape[:2] + (3,), bool)], axis=2)[:, :, None].repeat(4, axis=2)
+    assert np.allclose(gaps(a)[keep], gaps(b)[keep], atol=1e-3)
+    # headings relative to the route's stay too
+    rel = lambda batch: (batch["scene"].numpy()[..., 2] - batch["route"].numpy()[:, :, :1, 2])  # noqa: E731
+    assert np.allclose(np.cos(rel(a))[mask], np.cos(rel(b))[mask], atol=1e-4)
+    tk = moved.tokenizers
+    assert np.array_equal(b["waypoint_tokens"].numpy(), tk["waypoints"].encode(b["waypoints"].numpy()).reshape(len(idx), 2, 8))
+    assert np.array_equal(b["target_point"].numpy(), tk["target_point"].encode(b["target_point_xy"].numpy()))
+    assert np.array_equal(a["speed"].numpy(), b["speed"].numpy())
+    assert np.array_equal(moved.__getitems__(idx)["waypoints"].numpy(), b["waypoints"].numpy())  # seeded by batch
+    none = CarFormerDataset(fitted, "train", cfg, augment=PoseShift(share=0.0)).__getitems__(idx)
+    heading = lambda batch: np.exp(1j * batch["scene"][..., 2].numpy())  # noqa: E731  (+pi and -pi alike)
+    assert np.allclose(heading(none), heading(a), atol=1e-5)
+    assert [k for k in a if k != "scene" and not np.allclose(none[k].numpy(), a[k].numpy(), atol=1e-5)] == []
+    assert np.allclose(none["scene"][..., [0, 1, 3, 4, 5]].numpy(), a["scene"][..., [0, 1, 3, 4, 5]].numpy())
+    with pytest.raises(ValueError, match="attributes"):
+        CarFormerDataset(fitted, "train", SampleConfig(representation="slots"), augment=PoseShift())
+
+
 def test_dataset_values_line_up_with_the_frames(fitted):
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
     from bevkit.slots.store import SlotStore
