@@ -72,6 +72,9 @@ class TrainConfig:
     # Other representations ignore it, as they do slots_name.
     augment_shift: float = 0.0
     augment_turn: float = 0.0
+    # share of the training samples kept in which the ego stands and stays standing
+    # (CarFormerDataset); validation keeps them all, so val L1 stays comparable
+    keep_standing: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -92,6 +95,8 @@ class TrainConfig:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
         if self.augment_shift < 0 or self.augment_turn < 0:
             raise ValueError("augment_shift and augment_turn must be >= 0")
+        if not 0.0 < self.keep_standing <= 1.0:
+            raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
@@ -142,6 +147,8 @@ class TrainConfig:
         if self.augmentation() is None:  # and runs without it keep the parameters they had
             d.pop("augment_shift")
             d.pop("augment_turn")
+        if self.keep_standing == 1.0:
+            d.pop("keep_standing")
         return d
 
 
@@ -251,7 +258,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
-    train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation())
+    train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
+                                seed=cfg.seed)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "

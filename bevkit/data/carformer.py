@@ -38,6 +38,8 @@ from bevkit.tokenize.split import SPLITS, load_split
 
 REPRESENTATIONS = ("slots", "attributes", "bev")
 W = 4
+STANDING = 0.1  # [m/s] the ego stands below this speed
+STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is nearer than this
 
 
 @dataclass(frozen=True)
@@ -84,9 +86,18 @@ def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerS
 
 class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
-                 tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None):
-        """`augment` moves the ego of some samples off the expert's path (bevkit.data.augment):
-        for training, and only where every input is an ego-frame vector (attributes)."""
+                 tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None,
+                 keep_standing: float = 1.0, seed: int = 0):
+        """Training options:
+        - `augment` moves the ego of some samples off the expert's path (bevkit.data.augment),
+          only where every input is an ego-frame vector (attributes);
+        - `keep_standing` keeps this share (by `seed`) of the samples in which the ego stands
+          and goes on standing for all W waypoints: most of a recorded drive is waiting at
+          lights and in queues, and those samples all say the same (stay), while the few in
+          which the expert starts off are what teaches a model when to go."""
+        if not 0.0 < keep_standing <= 1.0:
+            raise ValueError(f"keep_standing must be within (0, 1], got {keep_standing}")
+        self.keep_standing, self.seed = keep_standing, seed
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
         if augment is not None and config.representation != "attributes":
@@ -135,6 +146,11 @@ class CarFormerDataset:
             t = t[c["waypoints_valid"][off + t] >= W] if len(t) else t
             valid.append(off + t)
         self.index = np.concatenate(valid).astype(np.int64) if valid else np.zeros(0, np.int64)
+        if self.keep_standing < 1.0:
+            waiting = (self.speed_value[self.index] < STANDING) & \
+                (np.linalg.norm(self.waypoints[self.index, -1], axis=-1) < STANDING_TRAVEL)
+            drop = waiting & (np.random.default_rng([self.seed, 7919]).random(len(self.index)) >= self.keep_standing)
+            self.index = self.index[~drop]
 
     def _load_scene(self) -> tuple[np.ndarray, np.ndarray | None]:
         cfg = self.cfg

@@ -152,6 +152,22 @@ def test_pose_augmentation_moves_the_ego_rigidly_and_keeps_the_labels_its_path(f
         CarFormerDataset(fitted, "train", SampleConfig(representation="slots"), augment=PoseShift())
 
 
+def test_keep_standing_drops_only_samples_that_stand_and_stay(fitted):
+    from bevkit.data.carformer import STANDING, CarFormerDataset, SampleConfig
+
+    cfg = SampleConfig(representation="attributes")
+    full = CarFormerDataset(fitted, "train", cfg)
+    half = CarFormerDataset(fitted, "train", cfg, keep_standing=0.5, seed=1)
+    waiting = (full.speed_value[full.index] < STANDING) & (np.linalg.norm(full.waypoints[full.index, -1], axis=-1) < 0.5)
+    assert waiting.sum() >= 20  # the tiny dataset waits at lights and behind others too
+    dropped = np.setdiff1d(full.index, half.index)
+    assert set(dropped) <= set(full.index[waiting]) and set(full.index[~waiting]) <= set(half.index)
+    assert 0.3 < len(dropped) / waiting.sum() < 0.7
+    assert np.array_equal(CarFormerDataset(fitted, "train", cfg, keep_standing=0.5, seed=1).index, half.index)
+    with pytest.raises(ValueError):
+        CarFormerDataset(fitted, "train", cfg, keep_standing=0.0)
+
+
 def test_dataset_values_line_up_with_the_frames(fitted):
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
     from bevkit.slots.store import SlotStore

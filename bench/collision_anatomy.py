@@ -1,0 +1,94 @@
+"""Where a policy's vehicle collisions come from, on one run of a benchmark's routes.
+
+    python bench/collision_anatomy.py data/cpu-ref --policy carformer \
+        --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
+
+For every collision: how far the ego was from the route polyline (beyond half a lane, 1.6 m,
+it is in another lane), whether the other vehicle was ahead of, beside or behind the ego,
+and the ego's speed. Also the share of the drive spent off the route's lane. The same
+harness as `bevkit eval drive` (run 0's traffic seeds), one process.
+"""
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from bevkit.agent.loop import AgentDriver
+from bevkit.agent.policies import make_policy
+from bevkit.backends import make_backend
+from bevkit.eval.benchmarks import get_benchmark
+from bevkit.episode import run_episode
+from bevkit.records import to_ego_frame
+
+OFF_LANE = 1.6  # [m] from the polyline: half a lane (3.2 m), so the ego's centre is in another lane
+
+
+class WatchingDriver(AgentDriver):
+    """The evaluation's driver, noting at each simulation step where the ego and others are."""
+
+    def begin(self, backend, route) -> None:
+        super().begin(backend, route)
+        self.steps: dict[float, tuple] = {}  # sim time -> (offset [m], speed [m/s], {actor: ego-frame x, y})
+
+    def control(self, state):
+        e = state.ego
+        offset = float(np.min(np.hypot(self.route.points[:, 0] - e.x, self.route.points[:, 1] - e.y)))
+        rel = to_ego_frame(state.actors[:, :2], e.x, e.y, e.yaw) if len(state.actors) else np.zeros((0, 2))
+        self.steps[round(state.time, 3)] = (offset, e.speed, dict(zip(state.actor_ids, map(tuple, rel))))
+        return super().control(state)
+
+
+def side(x: float, ego_length: float) -> str:
+    """ahead / beside / behind, by the other vehicle's centre along the ego's axis."""
+    if x > 0.5 * ego_length:
+        return "ahead"
+    return "behind" if x < -0.5 * ego_length else "beside"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--policy", default="carformer")
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--benchmark", default="sumo-longest6")
+    ap.add_argument("--routes", help="comma-separated route ids [default: all]")
+    args = ap.parse_args()
+    bench = get_benchmark(args.benchmark)
+    backend = make_backend(bench.backend, **bench.backend_options())
+    opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
+    policy = make_policy(args.policy, **opts)
+    wanted = set(args.routes.split(",")) if args.routes else None
+    rows, steps_off, steps_all = [], 0, 0
+    print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "
+          f"{'behind':>6}  time off lane")
+    for spec in bench.plan(backend):
+        if wanted and spec.route_id not in wanted:
+            continue
+        driver = WatchingDriver(policy, f"{spec.route_id}-run0", spec.town)
+        ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0), fps=bench.fps, driver=driver)
+        r = ep.result
+        times = np.array(sorted(driver.steps))
+        mine = []
+        for inf in (i for i in r.infractions if i.kind == "collision_vehicle"):
+            offset, speed, rel = driver.steps[times[np.abs(times - inf.time).argmin()]]
+            where = side(rel[inf.actor_id][0], 4.9) if inf.actor_id in rel else "unknown"
+            mine.append(dict(offset=offset, speed=speed, side=where))
+        offsets = np.array([v[0] for v in driver.steps.values()])
+        steps_off, steps_all = steps_off + int((offsets > OFF_LANE).sum()), steps_all + len(offsets)
+        count = lambda key, value: sum(m[key] == value for m in mine)  # noqa: E731
+        print(f"{spec.route_id:<18} {r.driving_score:5.1f} {r.route_completion:5.1f} "
+              f"{r.distance_driven / 1000:5.2f} {len(mine):5d} {sum(m['offset'] > OFF_LANE for m in mine):8d} "
+              f"{count('side', 'ahead'):5d} {count('side', 'beside'):6d} {count('side', 'behind'):6d}  "
+              f"{100 * (offsets > OFF_LANE).mean():.1f}%")
+        rows += mine
+    n = max(len(rows), 1)
+    print(f"all: {len(rows)} collisions; {100 * sum(m['offset'] > OFF_LANE for m in rows) / n:.0f}% with the ego "
+          f"more than {OFF_LANE} m from the route polyline (it was there {100 * steps_off / max(steps_all, 1):.1f}% "
+          f"of the time); other vehicle ahead {100 * sum(m['side'] == 'ahead' for m in rows) / n:.0f}%, "
+          f"beside {100 * sum(m['side'] == 'beside' for m in rows) / n:.0f}%, "
+          f"behind {100 * sum(m['side'] == 'behind' for m in rows) / n:.0f}%; "
+          f"median ego speed {np.median([m['speed'] for m in rows]) if rows else 0:.1f} m/s")
+
+
+if __name__ == "__main__":
+    main()
