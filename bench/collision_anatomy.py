@@ -18,7 +18,7 @@ from bevkit.agent.policies import make_policy
 from bevkit.backends import make_backend
 from bevkit.eval.benchmarks import get_benchmark
 from bevkit.episode import run_episode
-from bevkit.records import to_ego_frame
+from bevkit.records import to_ego_frame, wrap_angle
 
 OFF_LANE = 1.6  # [m] from the polyline: half a lane (3.2 m), so the ego's centre is in another lane
 
@@ -28,13 +28,16 @@ class WatchingDriver(AgentDriver):
 
     def begin(self, backend, route) -> None:
         super().begin(backend, route)
-        self.steps: dict[float, tuple] = {}  # sim time -> (offset [m], speed [m/s], {actor: ego-frame x, y})
+        # sim time -> (offset [m], speed [m/s], {actor: (ego-frame x, y [m], heading off the ego's [deg], speed)})
+        self.steps: dict[float, tuple] = {}
 
     def control(self, state):
         e = state.ego
         offset = float(np.min(np.hypot(self.route.points[:, 0] - e.x, self.route.points[:, 1] - e.y)))
         rel = to_ego_frame(state.actors[:, :2], e.x, e.y, e.yaw) if len(state.actors) else np.zeros((0, 2))
-        self.steps[round(state.time, 3)] = (offset, e.speed, dict(zip(state.actor_ids, map(tuple, rel))))
+        heading = np.degrees(np.abs(wrap_angle(state.actors[:, 2] - e.yaw))) if len(state.actors) else np.zeros(0)
+        rows = np.column_stack([rel, heading, state.actors[:, 5]]) if len(state.actors) else np.zeros((0, 4))
+        self.steps[round(state.time, 3)] = (offset, e.speed, dict(zip(state.actor_ids, map(tuple, rows))))
         return super().control(state)
 
 
@@ -43,6 +46,11 @@ def side(x: float, ego_length: float) -> str:
     if x > 0.5 * ego_length:
         return "ahead"
     return "behind" if x < -0.5 * ego_length else "beside"
+
+
+def course(heading: float) -> str:
+    """same way / crossing / oncoming, by the other vehicle's heading off the ego's [deg]."""
+    return "same way" if heading < 30 else ("oncoming" if heading > 150 else "crossing")
 
 
 def main() -> None:
@@ -71,8 +79,9 @@ def main() -> None:
         mine = []
         for inf in (i for i in r.infractions if i.kind == "collision_vehicle"):
             offset, speed, rel = driver.steps[times[np.abs(times - inf.time).argmin()]]
-            where = side(rel[inf.actor_id][0], 4.9) if inf.actor_id in rel else "unknown"
-            mine.append(dict(offset=offset, speed=speed, side=where))
+            other = rel.get(inf.actor_id)
+            mine.append(dict(offset=offset, speed=speed, side=side(other[0], 4.9) if other else "unknown",
+                             course=course(other[2]) if other else "unknown", other_speed=other[3] if other else 0.0))
         offsets = np.array([v[0] for v in driver.steps.values()])
         steps_off, steps_all = steps_off + int((offsets > OFF_LANE).sum()), steps_all + len(offsets)
         count = lambda key, value: sum(m[key] == value for m in mine)  # noqa: E731
@@ -88,6 +97,12 @@ def main() -> None:
           f"beside {100 * sum(m['side'] == 'beside' for m in rows) / n:.0f}%, "
           f"behind {100 * sum(m['side'] == 'behind' for m in rows) / n:.0f}%; "
           f"median ego speed {np.median([m['speed'] for m in rows]) if rows else 0:.1f} m/s")
+    for c in ("same way", "crossing", "oncoming"):
+        mine = [m for m in rows if m["course"] == c]
+        if mine:
+            print(f"  {c}: {len(mine)} collisions, other vehicle standing (< 0.5 m/s) in "
+                  f"{sum(m['other_speed'] < 0.5 for m in mine)}, median ego speed "
+                  f"{np.median([m['speed'] for m in mine]):.1f} m/s")
 
 
 if __name__ == "__main__":

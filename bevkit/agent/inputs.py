@@ -39,7 +39,7 @@ def live_frame_tables(route: Route, dt: float, state: SimState, obs: Observation
 
 def attribute_scene(actors: pa.Table, cfg: SampleConfig, tokenizers: TokenizerSet) -> tuple[np.ndarray, np.ndarray]:
     """One frame's actors table -> PlanT object vectors (M, 6) float32 and mask (M,) bool."""
-    v, count = object_vectors(actors, 1, cfg.max_objects)
+    v, count = object_vectors(actors, 1, cfg.max_objects, cfg.object_radius)
     mask = np.arange(cfg.max_objects)[None, :] < count[:, None]
     return normalise_attributes(v, mask, tokenizers, cfg.normalise)[0], mask[0]
 

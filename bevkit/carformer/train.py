@@ -58,6 +58,7 @@ class TrainConfig:
     seed: int = 0
     workers: int = 0  # DataLoader workers: batches are gathered vectorised, 0 is fine on CPU
     max_objects: int = 16  # attributes
+    object_radius: float = 30.0  # [m] attributes: vehicles this near the ego are objects
     slots_name: str = "default"
     bev_name: str = "bev"
     vqvae: str | None = None  # bev: VQ-VAE checkpoint (default DATASET/vqvae/default/checkpoint.pt)
@@ -80,7 +81,8 @@ class TrainConfig:
         object.__setattr__(self, "block_members", tuple(self.block_members))
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}: use one of {', '.join(PRESETS)}")
-        SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast)
+        SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
+                     object_radius=self.object_radius)
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown schedule {self.schedule!r}: use one of {', '.join(SCHEDULES)}")
         for name in ("epochs", "batch_size", "effective_batch"):
@@ -130,7 +132,8 @@ class TrainConfig:
 
     def sample_config(self) -> SampleConfig:
         return SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
-                            max_objects=self.max_objects, slots_name=self.slots_name, bev_name=self.bev_name)
+                            max_objects=self.max_objects, object_radius=self.object_radius,
+                            slots_name=self.slots_name, bev_name=self.bev_name)
 
     def params(self) -> dict:
         """What decides the result (the manifest compares these): the slots store only for slots,
@@ -149,6 +152,8 @@ class TrainConfig:
             d.pop("augment_turn")
         if self.keep_standing == 1.0:
             d.pop("keep_standing")
+        if self.representation != "attributes" or self.object_radius == 30.0:  # runs from before it stay current
+            d.pop("object_radius")
         return d
 
 

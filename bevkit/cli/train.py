@@ -56,6 +56,9 @@ def _errors():
                    "model learns to steer back onto its path [default: 0, off].")
 @click.option("--augment-turn", type=click.FloatRange(min=0.0), metavar="DEGREES",
               help="attributes: and turn it up to this much [default: 0].")
+@click.option("--object-radius", type=click.FloatRange(min=0.0, min_open=True), metavar="METRES",
+              help="attributes: vehicles within this distance are the model's objects [default: 30, PlanT's; "
+                   "the data records 50].")
 @click.option("--keep-standing", type=click.FloatRange(min=0.0, max=1.0, min_open=True), metavar="SHARE",
               help="Keep this share of the training samples in which the ego stands and stays standing "
                    "(most of a drive is waiting; the few start-offs teach when to go) [default: 1, all].")
@@ -73,7 +76,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, augment_shift: float | None,
-              augment_turn: float | None, keep_standing: float | None, bf16: bool, workers: int | None,
+              augment_turn: float | None, object_radius: float | None,
+              keep_standing: float | None, bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -118,7 +122,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
-        augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing, workers=workers,
+        augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
+        object_radius=object_radius, workers=workers,
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)

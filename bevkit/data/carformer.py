@@ -48,6 +48,7 @@ class SampleConfig:
     context: int = 1  # time steps per sample
     forecast: int = 4  # f: scene_future is t + f; 0 turns it off
     max_objects: int = 16  # attributes: nearest vehicles kept
+    object_radius: float = 30.0  # [m] attributes: vehicles this near the ego (PlanT's 30; recorded: 50)
     slots_name: str = "default"  # DATASET/slots/NAME
     bev_name: str = "bev"  # DATASET/NAME
     normalise: bool = True
@@ -57,8 +58,8 @@ class SampleConfig:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
         if not 1 <= self.context <= 4:
             raise ValueError(f"context must be 1..4, got {self.context}")
-        if self.forecast < 0 or self.max_objects < 1:
-            raise ValueError("forecast must be >= 0 and max_objects >= 1")
+        if self.forecast < 0 or self.max_objects < 1 or self.object_radius <= 0:
+            raise ValueError("forecast must be >= 0, max_objects >= 1 and object_radius > 0")
 
 
 def frame_inputs(c: dict[str, np.ndarray], tokenizers: TokenizerSet, normalise: bool = True) -> dict[str, np.ndarray]:
@@ -159,7 +160,7 @@ class CarFormerDataset:
             vecs, masks = [], []
             for e, length in zip(self.episodes, self.lengths):
                 v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
-                                        int(length), cfg.max_objects)
+                                        int(length), cfg.max_objects, cfg.object_radius)
                 vecs.append(v)
                 masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
             v = np.concatenate(vecs) if vecs else np.zeros((0, cfg.max_objects, 6), np.float32)

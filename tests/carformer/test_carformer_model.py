@@ -242,6 +242,9 @@ def test_pose_augmentation_is_an_attributes_only_training_switch():
     assert "augment_shift" not in TrainConfig(representation="attributes").params()  # older runs stay current
     with pytest.raises(ValueError):
         TrainConfig(representation="attributes", augment_shift=-1.0)
+    assert "object_radius" not in TrainConfig(representation="attributes").params()
+    far = TrainConfig(representation="attributes", object_radius=50.0)
+    assert far.params()["object_radius"] == 50.0 and far.sample_config().object_radius == 50.0
     assert "keep_standing" not in TrainConfig().params()
     assert TrainConfig(keep_standing=0.25).params()["keep_standing"] == 0.25
     with pytest.raises(ValueError):
