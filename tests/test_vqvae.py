@@ -101,8 +101,9 @@ def test_tiny_model_overfits_a_few_frames(overfitted):
     assert iou > 0.25, float(iou)  # 0.34 here (seeded): above chance, far from converged
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: on a few near-identical frames the EMA codebook collapses "
-                   "to one code (dead-code restarts churn); the 10k-frame run keeps ~90 codes")
+@pytest.mark.xfail(strict=False, reason="known bug: on a few near-identical frames the EMA codebook can collapse "
+                   "to one code (dead-code restarts churn); the 10k-frame run keeps ~90 codes. Whether the tiny "
+                   "dataset's frames trigger it depends on what it collected, so a pass is not a fix")
 def test_codebook_stays_in_use_when_overfitting(overfitted):
     model, bev, _ = overfitted
     assert len(torch.unique(model.encode_codes(bev))) > 2

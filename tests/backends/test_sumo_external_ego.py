@@ -97,14 +97,18 @@ def backend():
 
 
 def test_car_stops_behind_ego_straddling_two_lanes(backend):
+    from bevkit.backends.sumo.backend import route_connections, route_lane_index
+
     b = backend
     spec = b.plan_route("grid", "r0", 300.0, seed=1)
     route = b.start(spec, seed=5, expert=False)
-    # half a lane to the left of the route lane: the body covers both lanes of the edge
-    st, scorer = _drive_and_stand(b, route, 50.0, offset=1.6)
+    net = sumolib.net.readNet(b._net_path("grid"))
+    first = route_lane_index(route_connections([net.getEdge(e) for e in spec.edges]), 0)
+    # half a lane towards the edge's other lane: the body covers both lanes of the edge
+    offset = 1.6 if first == 0 else -1.6
+    st, scorer = _drive_and_stand(b, route, 50.0, offset=offset)
     edge = libsumo.vehicle.getRoadID("ego")
     assert edge == spec.edges[0]
-    net = sumolib.net.readNet(b._net_path("grid"))
     lanes = net.getEdge(edge).getLanes()
     assert len(lanes) == 2
     other = 1 - libsumo.vehicle.getLaneIndex("ego")  # the lane SUMO did not put the ego on
@@ -114,7 +118,7 @@ def test_car_stops_behind_ego_straddling_two_lanes(backend):
     assert not got["contact"], "the car drove into the standing ego"
     assert got["speed"] < 0.1 and got["distance"] < 15.0, got
     assert scorer.result().counts()["collision_vehicle"] == 0
-    assert _drives_on_after_the_ego(b, route, scorer, got["state"], offset=1.6) > 2.0, \
+    assert _drives_on_after_the_ego(b, route, scorer, got["state"], offset=offset) > 2.0, \
         "the car stayed capped after the ego left"
 
 

@@ -222,8 +222,12 @@ def test_extraction_is_deterministic_matches_the_model_and_feeds_the_dataset(tra
     assert s1.frames == s2.frames == sum(BEVStore(root).frames(e) for e in BEVStore(root).episodes)
     one, two = SlotStore(root, "one"), SlotStore(root, "two")
     assert one.checkpoints() == {checkpoint_hash(ckpt)}
+    extract(root, ckpt, name="again", batch=5, progress=False)
+    again = SlotStore(root, "again")
     for e in one.episodes:
-        assert np.array_equal(one.read(e), two.read(e))  # batching does not change a slot
+        assert np.array_equal(one.read(e), again.read(e))  # the same run, the same slots
+        # another batch size may pick other conv kernels: the same slots up to float16 rounding
+        np.testing.assert_allclose(one.read(e).astype(np.float32), two.read(e).astype(np.float32), rtol=0, atol=2e-3)
     # frame t's slots are those of the clip (t-1, t) through the plain model
     model = load_checkpoint(ckpt)[0].eval()
     bank = FrameBank(root, None, model.config.resolution)
