@@ -49,6 +49,12 @@ def run(root: Path, cfg: SlotsStageConfig, force: bool = False, progress: bool =
     def clear() -> None:
         shutil.rmtree(run_dir(root, cfg.name), ignore_errors=True)
         shutil.rmtree(slots_dir(root, cfg.name), ignore_errors=True)
+        # and the halves' own entries: a redo interrupted after training would otherwise
+        # resume into the old extraction's entry, made with the old checkpoint
+        done = Manifest.load(root)
+        for half in (train_stage(cfg.name), extract_stage(cfg.name)):
+            if done.stage(half) is not None:
+                done.drop(half)
 
     manifest = prepare_stage(root, record(cfg), params(cfg), force, clear)
     result = train(root, cfg.train, name=cfg.name, bev_name=cfg.bev, force=force, progress=progress, log=log)

@@ -253,3 +253,31 @@ def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
     assert main(["slots", "train", str(root), "--clip-length", "1"]) == 2  # a clip needs a frame to carry to
     err = capsys.readouterr().err
     assert "Traceback" not in err and "unknown SAVi" in err
+
+
+def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction(rastered_dataset, tmp_path,
+                                                                                 monkeypatch):
+    """The pipeline redoes the stage when what it depends on changed; killed between the
+    halves, the next run must extract with the new checkpoint, not meet the old one's entry."""
+    import bevkit.slots.extract as extract_module
+    from bevkit.slots.stage import SlotsStageConfig, run
+    from bevkit.slots.store import SlotStore
+    from bevkit.slots.train import SlotTrainConfig, run_dir
+
+    root = tmp_path / "ds"
+    shutil.copytree(rastered_dataset, root)
+    tiny = dict(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1, eval_clips=4)
+    quiet = dict(progress=False, log=lambda *_: None)
+    run(root, SlotsStageConfig(train=SlotTrainConfig(**tiny)), **quiet)
+    redo = SlotsStageConfig(train=SlotTrainConfig(**tiny, seed=1))
+
+    def killed(*_a, **_k):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(extract_module, "extract", killed)
+        with pytest.raises(KeyboardInterrupt):
+            run(root, redo, force=True, **quiet)
+    run(root, redo, **quiet)  # resumes: training is done, extraction starts afresh
+    ckpt = run_dir(root, redo.name) / "checkpoint.pt"
+    assert SlotStore(root, redo.name).checkpoints() == {checkpoint_hash(ckpt)}
