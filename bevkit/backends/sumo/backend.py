@@ -101,10 +101,10 @@ class SumoBackend(Backend):
     def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
         return self._route_geometry(town, edge_ids)[0]
 
-    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple]]:
+    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple], int]:
         """The route polyline along the lanes the connections use, through the junctions,
-        and the signalised stop lines it crosses: (arc length, tls, link, line across the
-        whole approach, its midpoint x, y)."""
+        the signalised stop lines it crosses: (arc length, tls, link, line across the
+        whole approach, its midpoint x, y), and the lane index it starts on."""
         net = _net(self._net_path(town))
         edges = [net.getEdge(i) for i in edge_ids]
         pts, left, right, junction = [], [], [], []
@@ -145,14 +145,14 @@ class SumoBackend(Backend):
         end = route.length - (EGO_VTYPE["length"] / 2 + 1.5)
         keep = route.s <= end
         route = Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
-        return route, [x for x in lights if x[0] <= route.length]
+        return route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0)
 
     # ---- episodes ---------------------------------------------------------------------
     def start(self, route: RouteSpec, seed: int, expert: bool = True) -> Route:
         self.close()
         net_path = self._net_path(route.town)
         net = _net(net_path)
-        dense, self._route_lights = self._route_geometry(route.town, route.edges)
+        dense, self._route_lights, start_lane = self._route_geometry(route.town, route.edges)
         self._route = dense
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
@@ -175,7 +175,6 @@ class SumoBackend(Backend):
         for _ in range(int(round(self.traffic.warmup / self.dt))):
             self._advance()
         libsumo.route.add("ego_route", list(route.edges))
-        start_lane = route_lane_index(route_connections([net.getEdge(e) for e in route.edges]), 0)
         libsumo.vehicle.add(EGO, "ego_route", typeID="ego", depart="now", departLane=str(start_lane),
                             departPos="base", departSpeed="0")
         for _ in range(int(60 / self.dt)):  # insertion waits while the start lane is occupied
