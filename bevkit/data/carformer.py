@@ -67,14 +67,25 @@ def frame_inputs(c: dict[str, np.ndarray], tokenizers: TokenizerSet, normalise: 
     agent (bevkit.agent.inputs) both call this, so training and driving see the same values."""
     speed = np.asarray(c["ego_speed"])
     target_xy = np.column_stack([c["target_x"], c["target_y"]]).astype(np.float32)
-    route = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32)
+    route = route_vectors(c)
     if normalise:
-        st = tokenizers.normalisation["route"]
-        route = (route - np.float32(st["mean"])) / np.float32(st["std"])
+        route = normalise_route(route, tokenizers)
     return {"speed_value": speed.astype(np.float32), "speed": tokenizers["speed"].encode(speed),
             "light": tokenizers["light"].encode(np.asarray(c["light_hazard"]).astype(np.float64)),
             "target_point_xy": target_xy, "target_point": tokenizers["target_point"].encode(target_xy),
-            "route": route.reshape(-1, 2, 6)}
+            "route": route}
+
+
+def route_vectors(c: dict[str, np.ndarray]) -> np.ndarray:
+    """The two PlanT route vectors of each frame, (N, 2, 6) float32, as recorded."""
+    return np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32).reshape(-1, 2, 6)
+
+
+def normalise_route(route: np.ndarray, tokenizers: TokenizerSet) -> np.ndarray:
+    """Route vectors (..., 2, 6) -> normalised with the training split's statistics."""
+    st = tokenizers.normalisation["route"]
+    flat = route.reshape(*route.shape[:-2], 12)
+    return ((flat - np.float32(st["mean"])) / np.float32(st["std"])).reshape(route.shape).astype(np.float32)
 
 
 def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerSet, normalise: bool = True) -> np.ndarray:
@@ -135,7 +146,7 @@ class CarFormerDataset:
         self.speed_value, self.speed, self.light = inputs["speed_value"], inputs["speed"], inputs["light"]
         self.target_xy, self.target, self.route = inputs["target_point_xy"], inputs["target_point"], inputs["route"]
         if self.augment is not None:  # moved samples are normalised after the move
-            self._route_raw = np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32).reshape(-1, 2, 6)
+            self._route_raw = route_vectors(c)
         self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
                                   axis=1).astype(np.float32)  # (N, W, 2)
         self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
@@ -241,8 +252,7 @@ class CarFormerDataset:
         waypoints = move_points(self.waypoints[rows], dy, dyaw)  # (B, T, W, 2)
         route = move_vectors(self._route_raw[rows], dy, dyaw)  # (B, T, 2, 6)
         if self.cfg.normalise:
-            st = tk.normalisation["route"]
-            route = ((route.reshape(b, t, 12) - np.float32(st["mean"])) / np.float32(st["std"])).reshape(b, t, 2, 6)
+            route = normalise_route(route, tk)
         mask = self.scene_mask[rows]
         scene = normalise_attributes(move_vectors(self._objects_raw[rows], dy, dyaw), mask, tk, self.cfg.normalise)
         return {"target_point_xy": target, "target_point": tk["target_point"].encode(target.reshape(-1, 2)).reshape(b, t, 2),
