@@ -95,8 +95,7 @@ class TrainConfig:
             raise ValueError("loss weights must be >= 0 and not all 0")
         if self.forecast_weight > 0 and self.forecast == 0:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
-        if self.augment_shift < 0 or self.augment_turn < 0:
-            raise ValueError("augment_shift and augment_turn must be >= 0")
+        PoseShift(shift=self.augment_shift, turn=self.augment_turn)  # validates them
         if not 0.0 < self.keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
@@ -145,16 +144,19 @@ class TrainConfig:
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
-        if not self.residual:  # an attributes run's parameters are the same whatever the switch says
-            d.pop("forecast_residual")
-        if self.augmentation() is None:  # and runs without it keep the parameters they had
-            d.pop("augment_shift")
-            d.pop("augment_turn")
-        if self.keep_standing == 1.0:
-            d.pop("keep_standing")
-        if self.representation != "attributes" or self.object_radius == 30.0:  # runs from before it stay current
-            d.pop("object_radius")
+        defaults = {f.name: f.default for f in fields(self)}
+        for key, applies_to in LATER_KEYS.items():  # without effect: recorded as if they did not exist
+            if self.representation not in applies_to or d[key] == defaults[key]:
+                d.pop(key)
         return d
+
+
+# Options added after runs were recorded, and the representations they act on. A run on which
+# one has no effect (its default, or another representation: one [train.config] serves slots
+# and attribute runs) records its parameters without it, so runs recorded before stay current.
+LATER_KEYS: dict[str, tuple[str, ...]] = {
+    "forecast_residual": ("slots",), "augment_shift": ("attributes",), "augment_turn": ("attributes",),
+    "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",)}
 
 
 # sizes only: the switches (representation, context, ablations) stay the caller's
