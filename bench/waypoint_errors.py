@@ -13,9 +13,7 @@ import torch
 
 from bevkit.carformer.baselines import constant_velocity
 from bevkit.control import desired_speed
-from bevkit.data.carformer import CarFormerDataset, SampleConfig
-
-STANDING = 0.1  # [m/s]
+from bevkit.data.carformer import STANDING, STANDING_TRAVEL, CarFormerDataset, SampleConfig
 
 
 def main() -> None:
@@ -32,6 +30,8 @@ def main() -> None:
         still = v < STANDING
         print(f"{split:5s} {len(t):5d} samples: constant velocity L1 {err.mean():.3f} m; standing {still.mean():.0%} "
               f"(L1 {err[still].mean():.3f} m), moving L1 {err[~still].mean():.3f} m")
+        stays = still & (np.linalg.norm(wp[:, -1], axis=-1) < STANDING_TRAVEL)  # what --keep-standing thins
+        print(f"      standing and staying so {stays.mean():.0%}, starting off {int((still & ~stays).sum())}")
     if not args.checkpoint:
         return
     from bevkit.carformer.infer import load_policy
