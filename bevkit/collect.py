@@ -127,18 +127,22 @@ def run_task(task: Task) -> dict:
             break
     ep_dir = layout.episode_dir(root, task.episode_id)
     if kept is not None:
-        with atomic_dir(ep_dir) as tmp:
-            write_parquet(kept.frames, tmp / "frames.parquet", "frames")
-            write_parquet(kept.actors, tmp / "actors.parquet", "actors")
-            write_parquet(kept.lights, tmp / "lights.parquet", "lights")
-            write_parquet(kept.route, tmp / "route.parquet", "route")
-            atomic_write_json(tmp / "episode.json", dict(route=task.route, attempt=attempts[-1],
-                                                         result=kept.result.to_dict()))
+        write_episode(ep_dir, kept, dict(route=task.route, attempt=attempts[-1]))
     elif ep_dir.exists():
         shutil.rmtree(ep_dir)
     atomic_write_json(layout.index_entry(root, task.episode_id), dict(attempts=attempts))
     return dict(episode_id=task.episode_id, kept=kept is not None, attempts=len(attempts),
                 frames=attempts[-1]["frames"] if kept is not None else 0)
+
+
+def write_episode(ep_dir: Path, ep, meta: dict) -> None:
+    """One episode's tables and its episode.json (`meta` and the driving result), atomically."""
+    with atomic_dir(ep_dir) as tmp:
+        write_parquet(ep.frames, tmp / "frames.parquet", "frames")
+        write_parquet(ep.actors, tmp / "actors.parquet", "actors")
+        write_parquet(ep.lights, tmp / "lights.parquet", "lights")
+        write_parquet(ep.route, tmp / "route.parquet", "route")
+        atomic_write_json(tmp / "episode.json", dict(meta, result=ep.result.to_dict()))
 
 
 @dataclass

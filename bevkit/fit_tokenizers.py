@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -34,10 +35,17 @@ def collect_hash(root: Path) -> str:
     return st["params_hash"]
 
 
-def episode_routes(root: Path) -> dict[str, str]:
-    """kept episode -> its route id."""
-    return {e: read_json(layout.episode_dir(root, e) / "episode.json")["route"]["route_id"]
-            for e in layout.kept_episodes(root)}
+def episode_routes(root: Path, dagger: Sequence[str] = ()) -> dict[str, str]:
+    """kept episode -> its route id: the expert's episodes, and those of the DAgger rounds
+    named in `dagger` (bevkit.dagger; by default none, so a round leaves every user of the
+    expert data as it was)."""
+    out = {}
+    for e in layout.kept_episodes(root):
+        meta = read_json(layout.episode_dir(root, e) / "episode.json")
+        driver = meta.get("driver")
+        if driver is None or driver.get("name") in dagger:
+            out[e] = meta["route"]["route_id"]
+    return out
 
 
 def fit(root: Path, bins: dict[str, int] | None = None, split: tuple[float, float, float] = (0.94, 0.03, 0.03),

@@ -96,6 +96,11 @@ class Backend(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def expert_waypoints(self, count: int, every: int) -> np.ndarray:
+        """DAgger's oracle: the ego's box centres (N <= count, 2) [m, world] every `every`
+        steps had the expert driven from the current state, the simulation left as it was."""
+        raise NotImplementedError(f"the {self.name} backend cannot fork its simulation for an expert label")
+
     # Closed-loop entry point shared by all backends: waypoints -> controller -> vehicle model.
     def drive_waypoints(self, waypoints: np.ndarray, speed: float,
                         controller: WaypointController | None = None) -> SimState | None:

@@ -76,9 +76,13 @@ class TrainConfig:
     # share of the training samples kept in which the ego stands and stays standing
     # (CarFormerDataset); validation keeps them all, so val L1 stays comparable
     keep_standing: float = 1.0
+    # DAgger rounds (bevkit.dagger) whose learner-driven, expert-labelled episodes join the
+    # training split
+    dagger: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
+        object.__setattr__(self, "dagger", tuple(self.dagger))
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}: use one of {', '.join(PRESETS)}")
         SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
@@ -139,12 +143,13 @@ class TrainConfig:
         the BEV store and VQ-VAE only for bev, so retraining SAVi leaves attribute runs current."""
         d = asdict(self)
         d["block_members"] = list(self.block_members)
+        d["dagger"] = list(self.dagger)
         if self.representation != "slots":
             d.pop("slots_name")
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
-        defaults = {f.name: f.default for f in fields(self)}
+        defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default for f in fields(self)}
         for key, applies_to in LATER_KEYS.items():  # without effect: recorded as if they did not exist
             if self.representation not in applies_to or d[key] == defaults[key]:
                 d.pop(key)
@@ -156,7 +161,8 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "augment_shift": ("attributes",), "augment_turn": ("attributes",),
-    "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",)}
+    "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
+    "dagger": ("slots", "attributes", "bev")}
 
 
 # sizes only: the switches (representation, context, ablations) stay the caller's
@@ -194,6 +200,20 @@ def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
 
 def default_vqvae(root: Path) -> Path:
     return Path(root) / "vqvae" / "default" / "checkpoint.pt"
+
+
+def dagger_inputs(root: Path, names: tuple[str, ...]) -> dict[str, str]:
+    """Each DAgger round's parameter hash: a redone round makes the runs trained on it stale."""
+    from bevkit.dagger import stage_name as dagger_stage
+    from bevkit.stores.manifest import Manifest
+
+    manifest, out = Manifest.load(root), {}
+    for n in names:
+        st = manifest.stage(dagger_stage(n))
+        if st is None or st.get("status") != "complete":
+            raise SchemaError(f"{root} has no complete DAgger round {n!r} (run `bevkit dagger {root} --name {n} ...`)")
+        out[n] = st["params_hash"]
+    return out
 
 
 def load_frozen_vqvae(path: str | Path, device: torch.device):
@@ -266,7 +286,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     sample = cfg.sample_config()
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
-                                seed=cfg.seed)
+                                seed=cfg.seed, dagger=cfg.dagger)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "
@@ -278,7 +298,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
         cfg = replace(cfg, vqvae=str(vqvae_path.resolve()))
     mcfg = model_config(cfg, train_ds, vqvae)
     tokenizers = train_ds.tokenizers.to_json()
-    params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"]}
+    params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],
+              **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {})}
     if main_proc:
         manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
         out.mkdir(parents=True, exist_ok=True)

@@ -71,3 +71,4 @@ def entry() -> None:
 from bevkit.cli import collect as _collect, info as _info, rasterize as _rasterize, run as _run, slots as _slots, tokenize as _tokenize, viz as _viz, vqvae as _vqvae, eval as _eval  # noqa: E402,F401,E501
 from bevkit.cli import train as _train  # noqa: E402,F401
 from bevkit.cli import eval_models as _eval_models  # noqa: E402,F401
+from bevkit.cli import dagger as _dagger  # noqa: E402,F401

@@ -62,6 +62,9 @@ def _errors():
 @click.option("--keep-standing", type=click.FloatRange(min=0.0, max=1.0, min_open=True), metavar="SHARE",
               help="Keep this share of the training samples in which the ego stands and stays standing "
                    "(most of a drive is waiting; the few start-offs teach when to go) [default: 1, all].")
+@click.option("--dagger", "dagger", multiple=True, metavar="ROUND",
+              help="Add the learner-driven, expert-labelled episodes of this DAgger round (`bevkit dagger`) "
+                   "to the training split; repeatable.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
 @click.option("--threads", type=click.IntRange(min=1),
@@ -77,7 +80,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, augment_shift: float | None,
               augment_turn: float | None, object_radius: float | None,
-              keep_standing: float | None, bf16: bool, workers: int | None,
+              keep_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -123,7 +126,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
-        object_radius=object_radius, workers=workers,
+        object_radius=object_radius, dagger=dagger or None, workers=workers,
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -99,14 +100,15 @@ def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerS
 class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
                  tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None,
-                 keep_standing: float = 1.0, seed: int = 0):
+                 keep_standing: float = 1.0, seed: int = 0, dagger: Sequence[str] = ()):
         """Training options:
         - `augment` moves the ego of some samples off the expert's path (bevkit.data.augment),
           only where every input is an ego-frame vector (attributes);
         - `keep_standing` keeps this share (by `seed`) of the samples in which the ego stands
           and goes on standing for all W waypoints: most of a recorded drive is waiting at
           lights and in queues, and those samples all say the same (stay), while the few in
-          which the expert starts off are what teaches a model when to go."""
+          which the expert starts off are what teaches a model when to go;
+        - `dagger` adds the episodes of these DAgger rounds (bevkit.dagger) to the split."""
         if not 0.0 < keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {keep_standing}")
         self.keep_standing, self.seed = keep_standing, seed
@@ -123,7 +125,7 @@ class CarFormerDataset:
         assignment = load_split(split_path(self.root))
         if assignment["dataset"] != dataset:
             raise SchemaError(f"{split_path(self.root)} belongs to another dataset; rerun `bevkit fit-tokenizers --force`")
-        routes = episode_routes(self.root)
+        routes = episode_routes(self.root, dagger)
         self.episodes = [e for e, r in routes.items() if assignment["routes"].get(r) == split]
         self._load()
 

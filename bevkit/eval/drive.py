@@ -83,7 +83,7 @@ class DriveTask:
 _POLICY: tuple | None = None
 
 
-def _policy(cfg: DriveConfig, root: Path):
+def worker_policy(cfg: DriveConfig, root: Path):
     """One policy per process, reused across its episodes (a model loads once)."""
     global _POLICY
     from bevkit.agent.policies import make_policy
@@ -111,7 +111,7 @@ def drive_task(task: DriveTask) -> dict:
     t0 = time.perf_counter()
     try:
         backend = worker_backend(bench.backend, **bench.backend_options())
-        policy = _policy(task.config, Path(task.root))
+        policy = worker_policy(task.config, Path(task.root))
         if task.threads and "torch" in sys.modules:  # only a model policy has imported torch
             sys.modules["torch"].set_num_threads(task.threads)
         driver = AgentDriver(policy, f"{spec.route_id}-run{task.run}", spec.town, creep=task.config.creep)
@@ -235,7 +235,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     t0 = time.perf_counter()
     # Build the policy once here: a checkpoint that does not fit the dataset fails now, in one
     # line, not in every worker (and with one worker the episodes run on this very policy).
-    _policy(cfg, root)
+    worker_policy(cfg, root)
     warnings = []
     collect = Manifest.load(root).stage("collect")
     if collect is not None:

@@ -33,6 +33,7 @@ _GO = {"r": 0, "y": 1, "g": 2}
 # which would take it off the route polyline (`route_connections`); TraCI requests respect
 # others' gaps (2 << 8) and the sublane default (1 << 10) is kept. SUMO's default is 1621.
 EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
+SUMO_DEFAULT_SPEED_MODE = 31  # every safety check on (an external ego has 0: none)
 
 
 @lru_cache(maxsize=8)
@@ -169,7 +170,10 @@ class SumoBackend(Backend):
                        "--collision.mingap-factor", "0",
                        # SUMO's teleport would move the ego too: stuck background vehicles are
                        # removed by _clear_jams instead
-                       "--time-to-teleport", "-1", "--end", str(horizon + 600)])
+                       "--time-to-teleport", "-1", "--end", str(horizon + 600),
+                       # the expert fork (expert_waypoints) saves and restores the whole state:
+                       # with the random generators, and positions to the micrometre
+                       "--save-state.rng", "true", "--save-state.precision", "6"])
         self._running = True
         self._randomise_lights(seed)
         for _ in range(int(round(self.traffic.warmup / self.dt))):
@@ -185,13 +189,7 @@ class SumoBackend(Backend):
             raise SimulationError("the ego could not be inserted within 60 s")
         self._expert = expert
         self._destination = route.edges[-1]
-        if expert:
-            libsumo.vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
-        else:
-            libsumo.vehicle.setSpeedMode(EGO, 0)
-            libsumo.vehicle.setLaneChangeMode(EGO, 0)
-        libsumo.vehicle.subscribeContext(EGO, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
-                                         [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
+        self._hand_ego(expert)
         self._step0 = self._n_steps  # the ego's clock starts here
         self._static: dict[str, tuple[int, float, float]] = {}
         self._yielding = EgoYielding(EGO)  # background traffic braking for an external ego
@@ -199,6 +197,48 @@ class SumoBackend(Backend):
         self._tls_lines, self._tls_reach = _lines_by_tls(self._stop_lines)
         self._state = self._read_state()
         return dense
+
+    def _hand_ego(self, expert: bool) -> None:
+        """Give the ego to SUMO's expert or take it under external control, and subscribe to
+        its surroundings (a loaded state has no subscriptions)."""
+        if expert:
+            libsumo.vehicle.setSpeed(EGO, -1.0)
+            libsumo.vehicle.setSpeedMode(EGO, SUMO_DEFAULT_SPEED_MODE)
+            libsumo.vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
+        else:
+            libsumo.vehicle.setSpeedMode(EGO, 0)
+            libsumo.vehicle.setLaneChangeMode(EGO, 0)
+        libsumo.vehicle.subscribeContext(EGO, tc.CMD_GET_VEHICLE_VARIABLE, self.radius,
+                                         [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED])
+
+    def expert_waypoints(self, count: int, every: int) -> np.ndarray:
+        """What the expert would do from here (DAgger's oracle): the ego's box centres [m,
+        world] after every `every`, 2 `every`, ... `count` x `every` steps if SUMO's expert
+        drove it from the current state; fewer rows where the ego arrives first. The
+        simulation is saved, run forward in a fork and restored, so the episode goes on from
+        exactly this state; background vehicles that yield to an external ego keep their
+        caps (the next step recomputes them)."""
+        if self._expert:
+            raise RuntimeError("expert_waypoints needs an externally driven ego")
+        path = str(Path(self._tmp.name) / "fork.xml")
+        libsumo.simulation.saveState(path)
+        out = []
+        try:
+            self._hand_ego(True)
+            length = EGO_VTYPE["length"]
+            for k in range(count * every):
+                libsumo.simulationStep()
+                if (k + 1) % every:
+                    continue
+                if EGO not in libsumo.simulation.getArrivedIDList() and EGO in libsumo.vehicle.getIDList():
+                    (fx, fy), a = libsumo.vehicle.getPosition(EGO), math.radians(90.0 - libsumo.vehicle.getAngle(EGO))
+                    out.append((fx - 0.5 * length * math.cos(a), fy - 0.5 * length * math.sin(a)))
+                else:
+                    break
+        finally:
+            libsumo.simulation.loadState(path)
+            self._hand_ego(False)
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
     def _randomise_lights(self, seed: int) -> None:
         """Per-episode phase offsets, so lights are not all in step across the town."""

@@ -1,0 +1,243 @@
+"""`bevkit dagger`: a DAgger round. The learner drives, the expert labels what it sees.
+
+A model trained on expert driving never sees the states its own mistakes lead to (a fast ego
+close behind a standing queue, in this toolkit's SUMO runs: reports/cpu-reference.md). A
+round lets a trained CarFormer drive the training split's routes in closed loop, with the
+agent of `bevkit eval drive`, and at every recorded frame forks the simulation: SUMO's
+expert drives the ego on from exactly that state for W x 0.5 s (`Backend.expert_waypoints`),
+and those positions become the frame's waypoint labels in place of the episode's own
+future. With probability `beta` per policy step the car follows the expert's waypoints
+instead of the model's (DAgger's policy mixture, Ross et al. 2011), so a round still gets
+past the first queue it would have driven into.
+
+Episodes are written as ROUTE-NAME-sSS beside the expert's, with a `driver` entry in their
+episode.json and no index entry (the collect stage's counts stay the expert's). Tokenizers,
+the split and SAVi's training frames stay expert-only; `bevkit train --dagger NAME` adds a
+round's episodes to the training split, so runs trained before are unchanged.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from bevkit.agent.loop import AgentDriver
+from bevkit.collect import CollectConfig, attempt_seed, write_episode
+from bevkit.episode import N_WAYPOINTS
+from bevkit.records import to_ego_frame
+from bevkit.stages import prepare_stage, run_tasks
+from bevkit.stores import layout
+from bevkit.stores.checkpoint import file_hash
+from bevkit.stores.io import read_json
+from bevkit.stores.manifest import Manifest
+from bevkit.stores.schema import SchemaError
+
+STAGE = "dagger"
+_SEED_SALT = 0xDA66E  # DAgger traffic seeds differ from the expert's seeds of the same route
+
+
+def stage_name(name: str) -> str:
+    return f"{STAGE}:{name}"
+
+
+def episode_name(route_id: str, name: str, seed_index: int) -> str:
+    return f"{route_id}-{name}-s{seed_index:02d}"
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    checkpoint: str  # the CarFormer that drives
+    name: str = "d1"  # the round: episodes ROUTE-NAME-sSS, `bevkit train --dagger NAME`
+    beta: float = 0.25  # chance per policy step that the expert's waypoints drive instead
+    seeds: int = 1  # traffic seeds per training route
+    seed: int = 0
+    creep: bool = True
+    savi: str | None = None  # SAVi override for a slots model (its recorded one by default)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must be within 0..1, got {self.beta}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if not self.name or not self.name.replace("-", "").replace("_", "").isalnum() or self.name[0] == "s":
+            raise ValueError(f"bad round name {self.name!r}: letters, digits, - and _, not starting with 's'")
+
+    def params(self, checkpoint_hash: str, collect: str) -> dict:
+        d = asdict(self)
+        d.pop("checkpoint")
+        d.update(checkpoint_hash=checkpoint_hash, collect=collect)
+        return d
+
+
+class DaggerDriver(AgentDriver):
+    """The agent's driver, with the expert's fork at every frame: its waypoints are kept as
+    the frame's labels and, with probability `beta`, driven instead of the policy's."""
+
+    def __init__(self, policy, episode: str, town: str, beta: float, seed: int, every: int, creep: bool = True):
+        super().__init__(policy, episode, town, creep=creep)
+        self.beta, self.every = beta, every
+        self.rng = np.random.default_rng([seed, 0xDA66E])
+        self.labels: list[np.ndarray] = []  # per frame: (n <= W, 2) ego frame [m]
+        self.expert_steps = 0  # policy steps driven by the expert's waypoints
+
+    def frame(self, state, obs, progress: float) -> None:
+        world = self.backend.expert_waypoints(N_WAYPOINTS, self.every)  # (n, 2) world [m]
+        e = state.ego
+        self.labels.append(to_ego_frame(world, e.x, e.y, e.yaw) if len(world) else world)
+        super().frame(state, obs, progress)
+        if len(world) >= 2 and self.rng.random() < self.beta:
+            self._world_wp = world
+            self.expert_steps += 1
+
+    def stats(self) -> dict:
+        return {**super().stats(), "expert_steps": self.expert_steps}
+
+
+def relabel(frames, labels: list[np.ndarray]):
+    """The frames table with the expert's waypoints (past a short fork, the last one held)."""
+    import pyarrow as pa
+
+    n = frames.num_rows
+    if len(labels) != n:
+        raise RuntimeError(f"{len(labels)} expert labels for {n} frames")
+    wp = np.zeros((n, N_WAYPOINTS, 2))
+    valid = np.array([len(lab) for lab in labels], dtype=np.int32)
+    for i, lab in enumerate(labels):
+        if len(lab):
+            wp[i, :len(lab)] = lab
+            wp[i, len(lab):] = lab[-1]
+    cols = {c: frames[c] for c in frames.column_names}
+    for k in range(N_WAYPOINTS):
+        cols[f"wp{k + 1}_x"], cols[f"wp{k + 1}_y"] = pa.array(wp[:, k, 0]), pa.array(wp[:, k, 1])
+    cols["waypoints_valid"] = pa.array(valid)
+    return pa.table(cols)
+
+
+@dataclass(frozen=True)
+class DaggerTask:
+    root: str
+    config: DaggerConfig
+    collect: CollectConfig
+    route: dict  # RouteSpec.to_dict()
+    seed_index: int
+    stage_hash: str
+
+    @property
+    def episode_id(self) -> str:
+        return episode_name(self.route["route_id"], self.config.name, self.seed_index)
+
+
+def run_dagger_task(task: DaggerTask) -> dict:
+    """One learner-driven, expert-labelled episode, written with its `driver` entry."""
+    import torch
+
+    from bevkit.backends import worker_backend
+    from bevkit.backends.base import RouteSpec
+    from bevkit.episode import run_episode
+    from bevkit.eval.drive import DriveConfig, worker_policy
+
+    cfg, col = task.config, task.collect
+    torch.set_num_threads(1)  # batch-1 inference: threads cost more than they give (eval.drive)
+    spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
+    seed = attempt_seed(col.seed + _SEED_SALT + cfg.seed, spec.route_id, task.seed_index, 0)
+    backend = worker_backend(col.backend, **col.backend_options())
+    policy = worker_policy(DriveConfig(policy="carformer", checkpoint=cfg.checkpoint, savi=cfg.savi), Path(task.root))
+    every = max(int(round(1.0 / (col.fps * backend.dt))), 1)
+    driver = DaggerDriver(policy, task.episode_id, spec.town, cfg.beta, seed, every, creep=cfg.creep)
+    t0 = time.perf_counter()
+    ep = run_episode(backend, spec, seed, fps=col.fps, driver=driver)
+    ep.frames = relabel(ep.frames, driver.labels)
+    r = ep.result
+    meta = dict(route=task.route,
+                driver=dict(kind=STAGE, name=cfg.name, stage_hash=task.stage_hash, seed=seed, beta=cfg.beta,
+                            checkpoint=str(cfg.checkpoint), wall_time=time.perf_counter() - t0, **driver.stats()))
+    write_episode(layout.episode_dir(task.root, task.episode_id), ep, meta)
+    return dict(episode_id=task.episode_id, frames=ep.frames.num_rows, driving_score=r.driving_score)
+
+
+@dataclass
+class DaggerSummary:
+    episodes: int = 0
+    skipped: int = 0
+    frames: int = 0
+    learner_ds: float = float("nan")  # mean driving score of the mixed driver (not a benchmark)
+    expert_share: float = float("nan")  # share of policy steps the expert's waypoints drove
+    wall_time: float = 0.0
+    errors: list[str] | None = None
+
+    def lines(self) -> list[str]:
+        return [f"episodes {self.episodes} ({self.skipped} already done), {self.frames} frames relabelled",
+                f"mixed driver mean DS {self.learner_ds:.1f}, expert-driven steps {100 * self.expert_share:.0f}%, "
+                f"wall time {self.wall_time:.1f} s"]
+
+
+def dagger_episodes(root: Path, name: str) -> list[str]:
+    """The episodes of round `name` on disk."""
+    return [e for e in layout.kept_episodes(root) if (d := episode_driver(root, e)) and d.get("name") == name]
+
+
+def episode_driver(root: Path, episode: str) -> dict | None:
+    """An episode's `driver` entry: None for the expert's own episodes."""
+    return read_json(layout.episode_dir(root, episode) / "episode.json").get("driver")
+
+
+def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False, progress: bool = True) -> DaggerSummary:
+    """Run (or resume) DAgger round `cfg.name` over the training split's routes."""
+    from bevkit.fit_tokenizers import split_path
+    from bevkit.tokenize.split import load_split
+
+    root = Path(root)
+    t0 = time.perf_counter()
+    manifest = Manifest.load(root)
+    collect = manifest.stage("collect")
+    if collect is None or not layout.routes_path(root).exists():
+        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
+    if not split_path(root).exists():
+        raise SchemaError(f"{root} has no split (run `bevkit fit-tokenizers` first)")
+    if not Path(cfg.checkpoint).is_file():
+        raise SchemaError(f"no checkpoint at {cfg.checkpoint}")
+    known = {f.name for f in fields(CollectConfig)}
+    col = CollectConfig(**{k: (tuple(v) if k == "towns" else v) for k, v in collect["params"].items() if k in known})
+    if col.backend != "sumo":
+        raise ValueError(f"DAgger needs the sumo backend's expert fork; {root} was collected with {col.backend}")
+    from bevkit.eval.drive import DriveConfig, worker_policy
+    # the policy once here: a checkpoint that does not fit the dataset fails in one line, not per worker
+    worker_policy(DriveConfig(policy="carformer", checkpoint=cfg.checkpoint, savi=cfg.savi), root)
+    params = cfg.params(file_hash(cfg.checkpoint), collect["params_hash"])
+    stage = stage_name(cfg.name)
+
+    def clear() -> None:
+        import shutil
+        for e in dagger_episodes(root, cfg.name):
+            shutil.rmtree(layout.episode_dir(root, e))
+
+    manifest = prepare_stage(root, stage, params, force, clear, inputs={"collect": collect["params_hash"]})
+    stage_hash = manifest.stage(stage)["params_hash"]
+    split = load_split(split_path(root))["routes"]
+    import pyarrow.parquet as pq
+    routes = [r for r in pq.read_table(layout.routes_path(root)).to_pylist() if split.get(r["route_id"]) == "train"]
+    tasks = [DaggerTask(str(root), cfg, col, r, j, stage_hash) for r in routes for j in range(cfg.seeds)]
+    todo = [t for t in tasks if not layout.episode_dir(root, t.episode_id).exists()]
+    summary = DaggerSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
+    summary.errors = run_tasks(run_dagger_task, todo, len(tasks), workers, f"dagger {cfg.name}", "episode", progress,
+                               name=lambda t: t.episode_id)
+    done = [t for t in tasks if layout.episode_dir(root, t.episode_id).exists()]
+    ds, steps, expert = [], 0, 0
+    for t in done:
+        meta = read_json(layout.episode_dir(root, t.episode_id) / "episode.json")
+        ds.append(meta["result"]["driving_score"])
+        steps += meta["driver"]["policy_steps"]
+        expert += meta["driver"]["expert_steps"]
+        summary.frames += meta["driver"]["policy_steps"]
+    summary.learner_ds = float(np.mean(ds)) if ds else float("nan")
+    summary.expert_share = expert / steps if steps else float("nan")
+    summary.wall_time = time.perf_counter() - t0
+    manifest.complete(stage, counts=dict(episodes=len(done), frames=summary.frames, mixed_mean_ds=summary.learner_ds,
+                                         expert_share=summary.expert_share),
+                      status="complete" if len(done) == len(tasks) else "partial")
+    return summary
+
+
+__all__ = ["DaggerConfig", "DaggerDriver", "dagger", "dagger_episodes", "episode_driver", "relabel"]

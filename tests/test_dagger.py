@@ -1,0 +1,117 @@
+"""DAgger rounds on the tiny dataset: SUMO's expert fork, the relabelled episodes, and that
+they join training only when asked."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from bevkit.cli import main
+
+
+def test_the_expert_fork_leaves_the_simulation_as_it_was():
+    from bevkit.backends.sumo.backend import SumoBackend
+    from bevkit.control import Control
+
+    b = SumoBackend(density=10)
+    spec = b.plan_route("grid", "fork", 300.0, seed=1)
+    b.start(spec, 0, expert=False)
+    for _ in range(30):
+        st = b.step(Control(0.0, 0.6, 0.0))
+    before = (st.ego.x, st.ego.y, st.ego.speed)
+    first = b.expert_waypoints(4, 5)
+    again = b.expert_waypoints(4, 5)
+    after = b.step(Control(0.0, 0.0, 0.5))
+    b.close()
+    assert first.shape == (4, 2) and np.allclose(first, again, atol=1e-3)
+    # 2 s of the expert ahead of an ego going ~5 m/s: forward, along its heading
+    ahead = (first - np.array(before[:2])) @ np.array([np.cos(st.ego.yaw), np.sin(st.ego.yaw)])
+    assert np.all(np.diff(ahead) > 0) and ahead[-1] > 3.0
+    # the episode went on from the saved state: the ego is where the vehicle model put it
+    moved = np.hypot(after.ego.x - before[0], after.ego.y - before[1])
+    assert moved == pytest.approx(before[2] * 0.1, abs=0.05)
+    assert len(after.actor_ids) == len(st.actor_ids) or len(after.actors) > 0  # subscriptions came back
+
+
+def test_relabel_holds_the_last_expert_waypoint_past_a_short_fork():
+    import pyarrow as pa
+
+    from bevkit.dagger import relabel
+
+    frames = pa.table({"frame": [0, 1], **{f"wp{k}_{a}": [9.0, 9.0] for k in range(1, 5) for a in "xy"},
+                       "waypoints_valid": pa.array([4, 4], pa.int32())})
+    labels = [np.array([[1.0, 0], [2, 0], [3, 0], [4, 0]]), np.array([[1.0, 0.5]])]
+    out = relabel(frames, labels)
+    assert out["waypoints_valid"].to_pylist() == [4, 1]
+    assert out["wp4_x"].to_pylist() == [4.0, 1.0] and out["wp3_y"].to_pylist() == [0.0, 0.5]
+    with pytest.raises(RuntimeError):
+        relabel(frames, labels[:1])
+
+
+@pytest.fixture(scope="module")
+def round_one(rastered_dataset, tmp_path_factory):
+    root = tmp_path_factory.mktemp("dagger") / "ds"
+    shutil.copytree(rastered_dataset, root)
+    assert main(["train", str(root), "--representation", "attributes", "--epochs", "1", "--quiet",
+                 "--batch-size", "16"]) == 0
+    ckpt = root / "carformer" / "attributes-quickstart" / "best.pt"
+    assert main(["dagger", str(root), "--checkpoint", str(ckpt), "--beta", "0.5", "--quiet"]) == 0
+    return root, ckpt
+
+
+def test_a_round_writes_relabelled_episodes_on_the_training_routes(round_one, capsys):
+    from bevkit.dagger import dagger_episodes
+    from bevkit.stores.manifest import Manifest
+
+    root, _ = round_one
+    split = json.loads((root / "split.json").read_text())["routes"]
+    eps = dagger_episodes(root, "d1")
+    assert eps == [f"{r}-d1-s00" for r in sorted(split) if split[r] == "train"]
+    meta = json.loads((root / "episodes" / eps[0] / "episode.json").read_text())
+    d = meta["driver"]
+    assert d["kind"] == "dagger" and d["beta"] == 0.5 and 0 < d["expert_steps"] < d["policy_steps"]
+    import pyarrow.parquet as pq
+    f = pq.read_table(root / "episodes" / eps[0] / "frames.parquet")
+    assert f.num_rows == d["policy_steps"]
+    # the labels are the expert's fork, not the learner's own future (the recorder's labels)
+    from bevkit.records import to_ego_frame
+    x, y, yaw = (np.asarray(f[c]) for c in ("ego_x", "ego_y", "ego_yaw"))
+    own = np.array([to_ego_frame(np.array([[x[i + 1], y[i + 1]]]), x[i], y[i], yaw[i])[0] for i in range(len(x) - 1)])
+    label = np.column_stack([np.asarray(f["wp1_x"]), np.asarray(f["wp1_y"])])[:-1]
+    assert np.sum(np.linalg.norm(label - own, axis=1) > 0.2) >= 3
+    assert Manifest.load(root).stage("dagger:d1")["status"] == "complete"
+    assert (root / "index").is_dir() and not any("d1" in p.name for p in (root / "index").iterdir())
+
+
+def test_rounds_join_training_only_when_named(round_one, capsys):
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    from bevkit.fit_tokenizers import episode_routes
+
+    root, ckpt = round_one
+    plain = episode_routes(root)
+    assert not any("-d1-" in e for e in plain)
+    with_round = episode_routes(root, ("d1",))
+    assert set(with_round) - set(plain) and all("-d1-" in e for e in set(with_round) - set(plain))
+    cfg = SampleConfig(representation="attributes")
+    assert len(CarFormerDataset(root, "train", cfg, dagger=("d1",))) > len(CarFormerDataset(root, "train", cfg))
+    assert main(["train", str(root), "--representation", "attributes", "--epochs", "1", "--quiet",
+                 "--batch-size", "16", "--dagger", "d1", "--name", "att-d1"]) == 0
+    params = json.loads((root / "manifest.json").read_text())["stages"]["train:att-d1"]["params"]
+    assert params["dagger"] == ["d1"] and "d1" in params["dagger_rounds"]
+    # the run trained before the round records no round and stays current
+    assert "dagger" not in json.loads((root / "manifest.json").read_text())["stages"]["train:attributes-quickstart"]["params"]
+    assert main(["train", str(root), "--representation", "attributes", "--epochs", "1", "--quiet",
+                 "--batch-size", "16", "--dagger", "d9", "--name", "att-d9"]) == 2
+    assert "no complete DAgger round 'd9'" in capsys.readouterr().err
+
+
+def test_a_second_run_of_the_round_is_skipped_and_bad_input_exits_2(round_one, capsys, tmp_path):
+    root, ckpt = round_one
+    assert main(["dagger", str(root), "--checkpoint", str(ckpt), "--beta", "0.5", "--quiet"]) == 0
+    assert "episodes 1 (1 already done)" in capsys.readouterr().out
+    assert main(["dagger", str(root), "--checkpoint", str(ckpt), "--beta", "0.2", "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["dagger", str(root), "--checkpoint", str(bad), "--name", "d2", "--quiet"]) == 2
+    assert main(["dagger", str(root), "--checkpoint", str(ckpt), "--name", "s1", "--quiet"]) == 2
