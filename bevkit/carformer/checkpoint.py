@@ -50,12 +50,13 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[CarFormer, di
 
 def to_device(batch: dict[str, Tensor], device: torch.device, vqvae=None) -> dict[str, Tensor]:
     """Dataset batch -> model inputs on `device`: scenes as float32 (slots are stored fp16),
-    BEV frames (B, T, 8, H, W) uint8 turned into VQ-VAE codes (B, T, g*g) long."""
+    BEV frames (B, T, 8, H, W) uint8 turned into VQ-VAE codes (B, T, g*g) long (codes that a
+    dataset encoded beforehand, `CarFormerDataset.encode_bev`, pass as they are)."""
     out = {}
     for k, v in batch.items():
         v = v.to(device, non_blocking=True)
         if k in SCENE_FLOAT:
-            if vqvae is not None:
+            if vqvae is not None and v.dim() == 5:
                 B, T = v.shape[:2]
                 codes = vqvae.encode_codes(v.flatten(0, 1))  # (B*T, g, g)
                 v = codes.reshape(B, T, -1).to(device)

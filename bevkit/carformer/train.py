@@ -296,6 +296,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
         vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)
         vqvae = load_frozen_vqvae(vqvae_path, device)
         cfg = replace(cfg, vqvae=str(vqvae_path.resolve()))
+        train_ds.encode_bev(vqvae)
+        val_ds.encode_bev(vqvae)
     mcfg = model_config(cfg, train_ds, vqvae)
     tokenizers = train_ds.tokenizers.to_json()
     params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],

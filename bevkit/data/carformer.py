@@ -212,8 +212,25 @@ class CarFormerDataset:
     def __len__(self) -> int:
         return len(self.index)
 
+    def encode_bev(self, vqvae, batch_size: int = 256) -> None:
+        """bev: replace the frames by their codes under the frozen `vqvae`, once, rather than
+        every epoch (the VQ-VAE encoder costs far more than CarFormer on a CPU)."""
+        import torch
+        from bevkit.raster.store import unpack_bev
+        if self.cfg.representation != "bev" or self.scene.dtype == np.int16:
+            return
+        device = next(vqvae.parameters()).device
+        codes = np.zeros((len(self.scene), vqvae.config.grid ** 2), np.int16)
+        with torch.inference_mode():
+            for s in range(0, len(self.scene), batch_size):
+                bev = torch.from_numpy(unpack_bev(self.scene[s:s + batch_size], *self._bev_hw)).to(device)
+                codes[s:s + batch_size] = vqvae.encode_codes(bev).flatten(1).cpu().numpy()
+        self.scene = codes
+
     def _scene(self, rows: np.ndarray):
         import torch
+        if self.cfg.representation == "bev" and self.scene.dtype == np.int16:  # encoded (encode_bev)
+            return torch.from_numpy(self.scene[rows].astype(np.int64))
         if self.cfg.representation == "bev":
             from bevkit.raster.store import unpack_bev
             return torch.from_numpy(unpack_bev(self.scene[rows], *self._bev_hw))

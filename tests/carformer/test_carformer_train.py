@@ -173,3 +173,12 @@ def test_bev_trains_through_a_frozen_vqvae(ds, capsys):
     b = _batch(ds, "bev")
     assert b["scene"].dtype == torch.uint8 and b["scene"].shape[-3:] == (8, 192, 192)
     assert policy.predict(b).shape == (3, 4, 2) and policy.predict(b, mode="lm").shape == (3, 4, 2)
+    # training encodes the frames once (encode_bev): the same codes as encoding each batch
+    from bevkit.carformer.checkpoint import to_device
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    d = CarFormerDataset(ds, "val", SampleConfig(representation="bev"))
+    raw = to_device(d.__getitems__(np.arange(5)), torch.device("cpu"), policy.vqvae)
+    d.encode_bev(policy.vqvae)
+    pre = to_device(d.__getitems__(np.arange(5)), torch.device("cpu"), policy.vqvae)
+    assert pre["scene"].dtype == torch.int64 and torch.equal(pre["scene"], raw["scene"])
+    assert torch.equal(pre["scene_future"], raw["scene_future"])
