@@ -115,3 +115,13 @@ def test_a_second_run_of_the_round_is_skipped_and_bad_input_exits_2(round_one, c
     bad.write_bytes(b"not a checkpoint")
     assert main(["dagger", str(root), "--checkpoint", str(bad), "--name", "d2", "--quiet"]) == 2
     assert main(["dagger", str(root), "--checkpoint", str(ckpt), "--name", "s1", "--quiet"]) == 2
+
+
+def test_lane_change_states_that_sumo_doubles_per_fork_are_cut_back(tmp_path):
+    from bevkit.backends.sumo.backend import _trim_lane_change_states
+
+    p = tmp_path / "state.xml"
+    grown = " ".join(["262144.000000"] * 1000)
+    p.write_text(f'<v id="a" lcStateBase="9.000000" x="1"/>\n<v id="b" lcStateBase="2316.000000 1.2 {grown}" y="2"/>\n')
+    _trim_lane_change_states(str(p))
+    assert p.read_text() == '<v id="a" lcStateBase="9.000000" x="1"/>\n<v id="b" lcStateBase="2316.000000" y="2"/>\n'

@@ -182,3 +182,33 @@ def test_bev_trains_through_a_frozen_vqvae(ds, capsys):
     pre = to_device(d.__getitems__(np.arange(5)), torch.device("cpu"), policy.vqvae)
     assert pre["scene"].dtype == torch.int64 and torch.equal(pre["scene"], raw["scene"])
     assert torch.equal(pre["scene_future"], raw["scene_future"])
+
+
+def test_ddp_on_two_cpu_processes_matches_one_process_with_the_same_effective_batch(ds):
+    """torchrun with gloo: rank r takes every other sample of the same seeded permutation, so
+    two processes of micro-batch 16 see, per optimizer step, the 32 samples that one process
+    accumulates over two micro-batches, and the averaged gradients agree. Not to the last
+    digit: the loss terms are means over each micro-batch's valid objects and tokens, and an
+    odd sample count pads one rank and shortens the last group differently."""
+    import os
+    import subprocess
+    import sys
+
+    run = ["train", str(ds), "--representation", "attributes", "--epochs", "2", "--quiet", "--batch-size", "16",
+           "--effective-batch", "32", "--threads", "1"]
+    assert main(run + ["--name", "one"]) == 0
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                "-m", "bevkit"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run(torchrun + run + ["--name", "two"], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    # a one-process run with half the effective batch: what a DDP that did not average over
+    # its ranks would resemble
+    assert main(run[:-4] + ["--effective-batch", "16", "--threads", "1", "--name", "half"]) == 0
+    one, two, half = ([json.loads(line)["val"]["loss"] for line in (ds / "carformer" / n / "metrics.jsonl").open()]
+                      for n in ("one", "two", "half"))
+    assert len(one) == len(two) == 2
+    assert two == pytest.approx(one, rel=2e-2)
+    gap = max(abs(a - b) for a, b in zip(one, two))
+    assert gap < 0.5 * min(abs(a - b) for a, b in zip(one, half))
+    assert "2 process(es)" in p.stdout

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from dataclasses import replace
 from functools import lru_cache
@@ -222,6 +223,7 @@ class SumoBackend(Backend):
             raise RuntimeError("expert_waypoints needs an externally driven ego")
         path = str(Path(self._tmp.name) / "fork.xml")
         libsumo.simulation.saveState(path)
+        _trim_lane_change_states(path)
         out = []
         try:
             self._hand_ego(True)
@@ -401,6 +403,20 @@ class SumoBackend(Backend):
         if self._running:
             libsumo.close()
             self._running = False
+
+
+_LC_STATE = re.compile(r'lcStateBase="([^" ]+)(?: [^"]*)"')
+
+
+def _trim_lane_change_states(path: str) -> None:
+    """Work around a SUMO 1.28 state-file bug: a vehicle's lane-change state (`lcStateBase`,
+    one number) sometimes carries a list that every save / load round trip doubles, so that
+    after twenty forks one bus holds millions of numbers and each fork takes seconds. The list
+    is cut back to the state number: that vehicle may forget one pending lane-change advice."""
+    text = Path(path).read_text()
+    trimmed, n = _LC_STATE.subn(r'lcStateBase="\1"', text)
+    if n:
+        Path(path).write_text(trimmed)
 
 
 def route_connections(edges: list) -> list:
