@@ -133,7 +133,10 @@ def load_pipeline(path: Path | str) -> Pipeline:
     if not stages:
         raise PipelineError(f"{path}: no stages (add tables such as [collect])")
     names = [s.name for s in stages]
-    link(stages)
+    try:
+        link(stages)
+    except ValueError as e:
+        raise PipelineError(f"{path}: {e}") from None
     for st in stages:
         for req in st.spec.requires:
             if req not in names:

@@ -11,7 +11,7 @@ from typing import Any, Callable
 from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_keys
 
 # The canonical order; stages not in STAGES yet give "not available yet" when a pipeline names them.
-ORDER: tuple[str, ...] = ("collect", "rasterize", "tokenize", "slots", "train", "eval")
+ORDER: tuple[str, ...] = ("collect", "rasterize", "tokenize", "slots", "train", "dagger", "eval")
 
 
 @dataclass
@@ -232,6 +232,21 @@ def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
     return StageRun(lines)
 
 
+# dagger -----------------------------------------------------------------------------------
+
+def _dagger():
+    from bevkit import dagger_stage
+    return dagger_stage
+
+
+def _dagger_keys() -> dict[str, Key]:
+    return dataclass_keys(_dagger().DaggerStageConfig, exclude=("train",))
+
+
+def _dagger_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
+    return StageRun(*_dagger().run(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress))
+
+
 # eval -------------------------------------------------------------------------------------
 
 def _eval():
@@ -253,10 +268,20 @@ def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
 
 
 def link(stages: list) -> None:
-    """Cross-stage defaults: [eval] drives every run the [train] stage makes unless it names its own."""
+    """Cross-stage defaults: [dagger] retrains runs of [train]; [eval] drives every run the
+    [train] and [dagger] stages make unless it names its own. ValueError on a mismatch."""
     by_name = {s.name: s for s in stages}
+    if "dagger" in by_name:
+        if "train" not in by_name:
+            raise ValueError("[dagger] needs [train] before it")
+        try:
+            by_name["dagger"].config = _dagger().link(by_name["dagger"].config, by_name["train"].config)
+        except ValueError as e:
+            raise ValueError(f"[dagger] {e}") from None
     if "eval" in by_name and not by_name["eval"].config.checkpoints and "train" in by_name:
         runs = tuple(name for name, _ in by_name["train"].config.runs())
+        if "dagger" in by_name:
+            runs += tuple(name for name, _ in by_name["dagger"].config.runs())
         by_name["eval"].config = dataclasses.replace(by_name["eval"].config, checkpoints=runs)
 
 
@@ -279,6 +304,10 @@ STAGES: dict[str, StageSpec] = {
         keys=_train_keys(), build=lambda v: _train().build(v), params=lambda cfg, hash_of: _train().params(cfg),
         record=lambda cfg: _train().RECORD, run=_train_run, figures=lambda e: _train().figures(e),
         requires=("tokenize",)),
+    "dagger": StageSpec(
+        keys=_dagger_keys(), build=lambda v: build_dataclass(_dagger().DaggerStageConfig, v),
+        params=lambda cfg, hash_of: _dagger().params(cfg), record=lambda cfg: _dagger().RECORD,
+        run=_dagger_run, figures=lambda e: _dagger().figures(e), requires=("train",)),
     "eval": StageSpec(
         keys=_eval_keys(), build=lambda v: build_dataclass(_eval().EvalStageConfig, v),
         params=lambda cfg, hash_of: _eval().params(cfg, list(cfg.checkpoints)), record=lambda cfg: _eval().RECORD,

@@ -113,6 +113,11 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
     ("[rasterize]\n", [], "[rasterize] needs [collect]"),
     ("wokers = 2\n" + COLLECT, [], "unknown key 'wokers'"),
     (COLLECT + "[collect\n", [], "not valid TOML"),
+    (COLLECT + REST.format(seed=0) + '[dagger]\npolicy = "attributes-quickstart"\n', [], "[dagger] needs [train]"),
+    (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[dagger]\npolicy = "slots-x"\n', [],
+     "[dagger] policy: 'slots-x' is not a run of [train] (attributes-quickstart)"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["slots"]\n',
+     [], "[dagger] representations: 'slots' runs need the round rasterised"),
     (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
     (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
     (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
@@ -190,3 +195,24 @@ def test_only_a_stage_named_in_force_is_requested():
     assert step.force and step.requested
     step = pipeline.decide("eval", None, {}, "u", forced=False, upstream_forced=True, upstream_ran=True)
     assert step.force and not step.requested
+
+
+def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tmp_path, monkeypatch, capsys):
+    """[dagger]: the [train] run drives a round, the attributes run is retrained on it under
+    its own name, [eval] picks that run up; a second run of the pipeline skips it all."""
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[train.config]\n'
+            'preset = "quickstart"\nepochs = 1\n[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\n')
+    toml = write(tmp_path, text)
+    assert main(["run", str(toml), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert statuses(out)["dagger"] == "done" and "mixed driver DS" in out
+    m = manifest(tmp_path / "ds")
+    assert m["dagger"]["status"] == m["dagger:d1"]["status"] == "complete"
+    assert m["train:attributes-quickstart-d1"]["params"]["dagger"] == ["d1"]
+    assert (tmp_path / "ds" / "carformer" / "attributes-quickstart-d1" / "best.pt").exists()
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["dagger"] == "skipped"
+    p = pipeline.load_pipeline(write(tmp_path, text + '[eval]\nbenchmark = "sumo-smoke"\n', "e.toml"))
+    assert p.stage("eval").config.checkpoints == ("attributes-quickstart", "attributes-quickstart-d1")

@@ -1,0 +1,119 @@
+"""The dagger stage as a pipeline runs it: one DAgger round driven by a [train] run, then the
+[train] runs of the named representations trained again with the round's episodes.
+
+    [dagger]
+    policy = "attributes-cpu-reference"   # the [train] run that drives
+    name = "d1"
+    beta = 0.25
+    representations = ["attributes"]      # retrained as attributes-cpu-reference-d1
+
+The round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does) and each run
+its own (`train:RUN-NAME`); the stage's entry `dagger` records all their settings, so a
+pipeline knows before any work whether they are done. Slots and BEV runs would need the
+round's episodes rasterised and their slots extracted first: not done here yet (the CLI does
+it: `bevkit rasterize`, `bevkit slots extract`, `bevkit train --dagger`)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from bevkit.carformer.stage import TrainStageConfig
+
+RECORD = "dagger"
+
+
+@dataclass(frozen=True)
+class DaggerStageConfig:
+    policy: str = ""  # the [train] run (DATASET/carformer/NAME) that drives the round
+    name: str = "d1"
+    beta: float = 0.25
+    seeds: int = 1
+    seed: int = 0
+    creep: bool = True
+    representations: tuple[str, ...] = ("attributes",)  # the [train] runs retrained with the round
+    train: TrainStageConfig | None = field(default=None, compare=False)  # from [train] (link)
+
+    def __post_init__(self) -> None:
+        from bevkit.dagger import DaggerConfig
+
+        DaggerConfig(checkpoint=self.policy, name=self.name, beta=self.beta, seeds=self.seeds, seed=self.seed)
+        object.__setattr__(self, "representations", tuple(self.representations))
+        for rep in self.representations:
+            if rep != "attributes":
+                raise ValueError(f"{rep!r} runs need the round rasterised and its slots "
+                                 "extracted first; only attributes are retrained here so far")
+        if not self.policy:
+            raise ValueError("name the [train] run that drives the round (e.g. attributes-cpu-reference)")
+
+    def round(self, root: Path):
+        from bevkit.dagger import DaggerConfig
+        return DaggerConfig(checkpoint=str(Path(root) / "carformer" / self.policy / "best.pt"), name=self.name,
+                            beta=self.beta, seeds=self.seeds, seed=self.seed, creep=self.creep)
+
+    def runs(self) -> list[tuple[str, object]]:
+        """(run name, TrainConfig): the [train] runs of `representations` with the round added."""
+        if self.train is None:
+            raise ValueError("the dagger stage needs a [train] stage before it")
+        return [(f"{name}-{self.name}", replace(c, dagger=(*c.dagger, self.name)))
+                for name, c in self.train.runs() if c.representation in self.representations]
+
+
+def link(dagger: DaggerStageConfig, train: TrainStageConfig) -> DaggerStageConfig:
+    cfg = replace(dagger, train=train)
+    names = [n for n, _ in train.runs()]
+    if cfg.policy not in names:
+        raise ValueError(f"policy: {cfg.policy!r} is not a run of [train] ({', '.join(names)})")
+    if not cfg.runs():
+        raise ValueError(f"representations: [train] has no run of {list(cfg.representations)}")
+    return cfg
+
+
+def params(cfg: DaggerStageConfig) -> dict:
+    """The round's settings, the [train] stage's parameters hash (its runs drive the round) and
+    the retrained runs' parameters."""
+    from bevkit.carformer import stage as train_stage
+    from bevkit.stores.manifest import params_hash
+
+    d = {k: v for k, v in asdict(cfg).items() if k != "train"}
+    d["representations"] = list(cfg.representations)
+    return {**d, "train": params_hash(train_stage.params(cfg.train)),
+            "runs": {name: c.params() for name, c in cfg.runs()}}
+
+
+def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False,
+        progress: bool = True) -> tuple[list[str], list[str]]:
+    """The round, then its runs; -> (summary lines, the round's per-episode errors)."""
+    from bevkit.carformer.train import train
+    from bevkit.dagger import dagger
+    from bevkit.stages import prepare_stage
+    from bevkit.stores.manifest import Manifest
+
+    root = Path(root)
+    prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # parts clear their own on force
+    summary = dagger(root, cfg.round(root), workers=workers, force=force, progress=progress)
+    lines = [f"round {cfg.name}: " + line for line in summary.lines()]
+    if summary.errors:
+        return lines, list(summary.errors)
+    counts = {"round": {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
+                        "expert_share": summary.expert_share}}
+    for name, c in cfg.runs():
+        r = train(root, c, name=name, force=force, progress=progress, log=lambda *_: None)
+        l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
+        counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
+        lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")
+    Manifest.load(root).complete(RECORD, counts=counts)
+    return lines, []
+
+
+def figures(entry: dict) -> str:
+    c = entry.get("counts") or {}
+    r = c.get("round", {})
+    parts = []
+    if isinstance(r.get("mixed_mean_ds"), (int, float)):
+        parts.append(f"round of {r.get('episodes')} episodes, mixed driver DS {r['mixed_mean_ds']:.1f}")
+    for name, v in c.items():
+        if name != "round" and isinstance(v.get("val_waypoint_l1"), (int, float)) and v.get("constant_velocity_l1"):
+            pct = 100 * (1 - v["val_waypoint_l1"] / v["constant_velocity_l1"])
+            parts.append(f"{name} L1 {v['val_waypoint_l1']:.2f} m ({abs(pct):.0f}% "
+                         f"{'below' if pct >= 0 else 'above'} CV)")
+    return ", ".join(parts) or "-"
