@@ -27,11 +27,10 @@ from bevkit.agent.loop import AgentDriver
 from bevkit.collect import CollectConfig, attempt_seed, write_episode
 from bevkit.episode import N_WAYPOINTS
 from bevkit.records import to_ego_frame
-from bevkit.stages import prepare_stage, run_tasks
+from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.checkpoint import file_hash
 from bevkit.stores.io import read_json
-from bevkit.stores.manifest import Manifest
 from bevkit.stores.schema import SchemaError
 
 STAGE = "dagger"
@@ -190,10 +189,7 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
 
     root = Path(root)
     t0 = time.perf_counter()
-    manifest = Manifest.load(root)
-    collect = manifest.stage("collect")
-    if collect is None or not layout.routes_path(root).exists():
-        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
+    collect = collect_entry(root)
     if not split_path(root).exists():
         raise SchemaError(f"{root} has no split (run `bevkit fit-tokenizers` first)")
     if not Path(cfg.checkpoint).is_file():

@@ -8,10 +8,9 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.data.attributes import object_vectors
-from bevkit.stages import prepare_stage
+from bevkit.stages import collect_entry, prepare_stage
 from bevkit.stores import layout
 from bevkit.stores.io import read_json, read_parquet
-from bevkit.stores.manifest import Manifest
 from bevkit.stores.schema import SchemaError
 from bevkit.tokenize.kmeans import DEFAULT_BINS, TokenizerSet, data_hash, fit_tokenizers
 from bevkit.tokenize.split import save_split, split_routes
@@ -29,10 +28,7 @@ def split_path(root: Path) -> Path:
 
 
 def collect_hash(root: Path) -> str:
-    st = Manifest.load(root).stage("collect")
-    if st is None or not layout.attempts_path(root).exists():
-        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
-    return st["params_hash"]
+    return collect_entry(root)["params_hash"]
 
 
 def episode_routes(root: Path, dagger: Sequence[str] = ()) -> dict[str, str]:

@@ -12,11 +12,9 @@ import cv2
 from bevkit.raster.bev import MapRaster
 from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed, map_from_tables
 from bevkit.raster.store import write_episode
-from bevkit.stages import prepare_stage, run_tasks
+from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import TMP_PREFIX, read_json, read_parquet
-from bevkit.stores.manifest import Manifest
-from bevkit.stores.schema import SchemaError
 
 
 def stage_name(output: str) -> str:
@@ -87,10 +85,7 @@ def rasterize(root: Path, cfg: RasterConfig, output: str = "bev", workers: int =
               progress: bool = True) -> RasterSummary:
     root = Path(root)
     t0 = time.perf_counter()
-    manifest = Manifest.load(root)
-    collect = manifest.stage("collect")
-    if collect is None or not layout.attempts_path(root).exists():
-        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
+    collect = collect_entry(root)
     if not output or "/" in output or output.startswith(".") or output in ("episodes", "index", "maps"):
         raise ValueError(f"bad output name {output!r}")
     params = {**cfg.params(), "collect": collect["params_hash"]}

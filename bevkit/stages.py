@@ -25,6 +25,17 @@ def prepare_stage(root: Path, name: str, params: dict, force: bool, clear: Calla
     return manifest
 
 
+def collect_entry(root: Path) -> dict:
+    """The collect stage's manifest entry; SchemaError if the folder holds no collected episodes."""
+    from bevkit.stores import layout
+    from bevkit.stores.schema import SchemaError
+
+    st = Manifest.load(root).stage("collect")
+    if st is None or not layout.attempts_path(root).exists():
+        raise SchemaError(f"{root} holds no collected episodes (run `bevkit collect` first)")
+    return st
+
+
 def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,
               progress: bool = True, name: Callable[[object], str] = str) -> list[str]:
     """Run `fn` over `todo` (of `total` items; the rest are already done) with a progress
