@@ -1,0 +1,52 @@
+"""What a DAgger round adds: how often its labels brake hard from speed, against the expert's
+own episodes (the states a learner reaches and the expert avoids).
+
+    python bench/dagger_labels.py DATASET --round d1
+
+Per training-split frame: the speed the label asks for over its first 0.5 s (|wp1| / 0.5 s)
+against the ego's speed. "Hard braking" is a label at most half the current speed from above
+5 m/s. Prints counts and shares for the expert's episodes and for the round's.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from bevkit.dagger import dagger_episodes
+from bevkit.fit_tokenizers import episode_routes, split_path
+from bevkit.stores import layout
+from bevkit.tokenize.split import load_split
+
+
+def label_speeds(root: Path, episodes: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    speed, asked = [], []
+    for e in episodes:
+        f = pq.read_table(layout.episode_dir(root, e) / "frames.parquet",
+                          columns=["ego_speed", "wp1_x", "wp1_y", "waypoints_valid"])
+        ok = np.asarray(f["waypoints_valid"]) >= 1
+        speed.append(np.asarray(f["ego_speed"])[ok])
+        asked.append(np.hypot(np.asarray(f["wp1_x"]), np.asarray(f["wp1_y"]))[ok] / 0.5)
+    return np.concatenate(speed), np.concatenate(asked)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--round", default="d1")
+    a = ap.parse_args()
+    split = load_split(split_path(a.dataset))["routes"]
+    expert = [e for e, r in episode_routes(a.dataset).items() if split.get(r) == "train"]
+    rows = [("expert episodes", expert), (f"round {a.round}", dagger_episodes(a.dataset, a.round))]
+    print(f"{'':18} {'frames':>8} {'moving >5 m/s':>14} {'hard braking':>13} {'share of moving':>16}")
+    for name, eps in rows:
+        v, asked = label_speeds(a.dataset, eps)
+        moving = v > 5.0
+        hard = moving & (asked <= 0.5 * v)
+        print(f"{name:18} {len(v):8d} {moving.sum():14d} {hard.sum():13d} {100 * hard.sum() / max(moving.sum(), 1):15.1f}%")
+
+
+if __name__ == "__main__":
+    main()
