@@ -30,7 +30,7 @@ def test_the_expert_fork_leaves_the_simulation_as_it_was():
     # the episode went on from the saved state: the ego is where the vehicle model put it
     moved = np.hypot(after.ego.x - before[0], after.ego.y - before[1])
     assert moved == pytest.approx(before[2] * 0.1, abs=0.05)
-    assert len(after.actor_ids) == len(st.actor_ids) or len(after.actors) > 0  # subscriptions came back
+    assert st.actor_ids and after.actor_ids  # the context subscription came back after the load
 
 
 def test_relabel_holds_the_last_expert_waypoint_past_a_short_fork():
