@@ -77,7 +77,7 @@ class DaggerDriver(AgentDriver):
     def __init__(self, policy, episode: str, town: str, beta: float, seed: int, every: int, creep: bool = True):
         super().__init__(policy, episode, town, creep=creep)
         self.beta, self.every = beta, every
-        self.rng = np.random.default_rng([seed, 0xDA66E])
+        self.rng = np.random.default_rng([seed, _SEED_SALT])
         self.labels: list[np.ndarray] = []  # per frame: (n <= W, 2) ego frame [m]
         self.expert_steps = 0  # policy steps driven by the expert's waypoints
 
