@@ -17,6 +17,7 @@ round's episodes to the training split, so runs trained before are unchanged.
 """
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -30,7 +31,7 @@ from bevkit.records import to_ego_frame
 from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.checkpoint import file_hash
-from bevkit.stores.io import read_json
+from bevkit.stores.io import read_json, read_parquet
 from bevkit.stores.schema import SchemaError
 
 STAGE = "dagger"
@@ -62,6 +63,11 @@ class DaggerConfig:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum() or self.name[0] == "s":
             raise ValueError(f"bad round name {self.name!r}: letters, digits, - and _, not starting with 's'")
+
+    def drive_config(self):
+        """The policy as `bevkit eval drive` builds it (bevkit.eval.drive.worker_policy)."""
+        from bevkit.eval.drive import DriveConfig
+        return DriveConfig(policy="carformer", checkpoint=self.checkpoint, savi=self.savi)
 
     def params(self, checkpoint_hash: str, collect: str) -> dict:
         d = asdict(self)
@@ -135,14 +141,14 @@ def run_dagger_task(task: DaggerTask) -> dict:
     from bevkit.backends import worker_backend
     from bevkit.backends.base import RouteSpec
     from bevkit.episode import run_episode
-    from bevkit.eval.drive import DriveConfig, worker_policy
+    from bevkit.eval.drive import worker_policy
 
     cfg, col = task.config, task.collect
     torch.set_num_threads(1)  # batch-1 inference: threads cost more than they give (eval.drive)
     spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
     seed = attempt_seed(col.seed + _SEED_SALT + cfg.seed, spec.route_id, task.seed_index, 0)
     backend = worker_backend(col.backend, **col.backend_options())
-    policy = worker_policy(DriveConfig(policy="carformer", checkpoint=cfg.checkpoint, savi=cfg.savi), Path(task.root))
+    policy = worker_policy(cfg.drive_config(), Path(task.root))
     every = max(int(round(1.0 / (col.fps * backend.dt))), 1)
     driver = DaggerDriver(policy, task.episode_id, spec.town, cfg.beta, seed, every, creep=cfg.creep)
     t0 = time.perf_counter()
@@ -198,37 +204,34 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
     col = CollectConfig(**{k: (tuple(v) if k == "towns" else v) for k, v in collect["params"].items() if k in known})
     if col.backend != "sumo":
         raise ValueError(f"DAgger needs the sumo backend's expert fork; {root} was collected with {col.backend}")
-    from bevkit.eval.drive import DriveConfig, worker_policy
+    from bevkit.eval.drive import worker_policy
     # the policy once here: a checkpoint that does not fit the dataset fails in one line, not per worker
-    worker_policy(DriveConfig(policy="carformer", checkpoint=cfg.checkpoint, savi=cfg.savi), root)
+    worker_policy(cfg.drive_config(), root)
     params = cfg.params(file_hash(cfg.checkpoint), collect["params_hash"])
     stage = stage_name(cfg.name)
 
     def clear() -> None:
-        import shutil
         for e in dagger_episodes(root, cfg.name):
             shutil.rmtree(layout.episode_dir(root, e))
 
     manifest = prepare_stage(root, stage, params, force, clear, inputs={"collect": collect["params_hash"]})
     stage_hash = manifest.stage(stage)["params_hash"]
     split = load_split(split_path(root))["routes"]
-    import pyarrow.parquet as pq
-    routes = [r for r in pq.read_table(layout.routes_path(root)).to_pylist() if split.get(r["route_id"]) == "train"]
+    routes = [r for r in read_parquet(layout.routes_path(root), "routes").to_pylist() if split.get(r["route_id"]) == "train"]
     tasks = [DaggerTask(str(root), cfg, col, r, j, stage_hash) for r in routes for j in range(cfg.seeds)]
     todo = [t for t in tasks if not layout.episode_dir(root, t.episode_id).exists()]
     summary = DaggerSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
     summary.errors = run_tasks(run_dagger_task, todo, len(tasks), workers, f"dagger {cfg.name}", "episode", progress,
                                name=lambda t: t.episode_id)
     done = [t for t in tasks if layout.episode_dir(root, t.episode_id).exists()]
-    ds, steps, expert = [], 0, 0
+    ds, expert = [], 0
     for t in done:
         meta = read_json(layout.episode_dir(root, t.episode_id) / "episode.json")
         ds.append(meta["result"]["driving_score"])
-        steps += meta["driver"]["policy_steps"]
         expert += meta["driver"]["expert_steps"]
-        summary.frames += meta["driver"]["policy_steps"]
+        summary.frames += meta["driver"]["policy_steps"]  # one policy step per recorded frame
     summary.learner_ds = float(np.mean(ds)) if ds else float("nan")
-    summary.expert_share = expert / steps if steps else float("nan")
+    summary.expert_share = expert / summary.frames if summary.frames else float("nan")
     summary.wall_time = time.perf_counter() - t0
     manifest.complete(stage, counts=dict(episodes=len(done), frames=summary.frames, mixed_mean_ds=summary.learner_ds,
                                          expert_share=summary.expert_share),

@@ -117,6 +117,7 @@ class CarFormerDataset:
         if augment is not None and config.representation != "attributes":
             raise ValueError(f"pose augmentation needs the attributes representation, not {config.representation}")
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
+        self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
         if self.tokenizers.fitted_on.get("dataset") != dataset:
@@ -217,19 +218,19 @@ class CarFormerDataset:
         every epoch (the VQ-VAE encoder costs far more than CarFormer on a CPU)."""
         import torch
         from bevkit.raster.store import unpack_bev
-        if self.cfg.representation != "bev" or self.scene.dtype == np.int16:
+        if self.cfg.representation != "bev" or self.bev_encoded:
             return
         device = next(vqvae.parameters()).device
-        codes = np.zeros((len(self.scene), vqvae.config.grid ** 2), np.int16)
+        codes = np.zeros((len(self.scene), vqvae.config.grid ** 2), np.int32)  # codes < codebook_size
         with torch.inference_mode():
             for s in range(0, len(self.scene), batch_size):
                 bev = torch.from_numpy(unpack_bev(self.scene[s:s + batch_size], *self._bev_hw)).to(device)
                 codes[s:s + batch_size] = vqvae.encode_codes(bev).flatten(1).cpu().numpy()
-        self.scene = codes
+        self.scene, self.bev_encoded = codes, True
 
     def _scene(self, rows: np.ndarray):
         import torch
-        if self.cfg.representation == "bev" and self.scene.dtype == np.int16:  # encoded (encode_bev)
+        if self.bev_encoded:
             return torch.from_numpy(self.scene[rows].astype(np.int64))
         if self.cfg.representation == "bev":
             from bevkit.raster.store import unpack_bev
