@@ -33,7 +33,7 @@ def dagger_cmd(dataset: Path, checkpoint: Path, name: str, beta: float, seeds: i
     At every recorded frame (2 Hz) the simulation is forked and SUMO's expert drives the ego
     on from that very state for 2 s; its positions become the frame's waypoint labels. With
     probability --beta per step the car follows the expert's waypoints instead of the
-    model's. Each fork costs about 0.15 s, so a round takes a few times as long as
+    model's. The forks make a round take a few times as long as
     `bevkit collect`. The episodes join training only with `bevkit train --dagger NAME`;
     tokenizers, the split and SAVi's frames stay the expert's. Resumable; rasterise the new
     episodes (`bevkit rasterize` again) and extract their slots before training a slots

@@ -411,7 +411,7 @@ _LC_STATE = re.compile(r'lcStateBase="([^" ]+)(?: [^"]*)"')
 def _trim_lane_change_states(path: str) -> None:
     """Work around a SUMO 1.28 state-file bug: a vehicle's lane-change state (`lcStateBase`,
     one number) sometimes carries a list that every save / load round trip doubles, so that
-    after twenty forks one bus holds millions of numbers and each fork takes seconds. The list
+    within one episode a bus holds millions of numbers and each fork takes seconds. The list
     is cut back to the state number: that vehicle may forget one pending lane-change advice."""
     text = Path(path).read_text()
     trimmed, n = _LC_STATE.subn(r'lcStateBase="\1"', text)
