@@ -27,6 +27,18 @@ VARIANTS = {
     # the preset with a full-resolution (32 x 32) encoder map: a car covers ~7 cells, not ~2
     "stride1": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1)),
     "stride1-iter3": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1), iterations=3),
+    # a per-pixel decoder: each slot broadcast to the full 32 x 32 grid (relative to its own
+    # centroid and spread) and read out by 1 x 1 convs, so a mask edge can fall on any pixel
+    # rather than being interpolated from an 8 x 8 grid in which a car is one cell
+    # slot attention reads only the cells of non-black patches (SAViConfig.attend_foreground)
+    "foreground": dict(attend_foreground=True),
+    "foreground-stride1": dict(attend_foreground=True, enc_strides=(1, 1, 1, 1), enc_kernel=3),
+    "foreground-bilevel": dict(attend_foreground=True, slot_init="learned", bilevel=True),
+    "foreground-iter3": dict(attend_foreground=True, iterations=3),
+    "foreground-share": dict(attend_foreground=True, slot_share=True),
+    "pixel": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1)),
+    "pixel-stride1": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1),
+                          enc_strides=(1, 1, 1, 1), enc_kernel=3),
 }
 
 
@@ -37,10 +49,12 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--fg-weight", type=float, default=1.0, help="weight of the non-black pixels in the loss")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = SlotTrainConfig(preset="cpu", steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=200)
+    cfg = SlotTrainConfig(preset="cpu", steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=200,
+                          fg_weight=args.fg_weight)
     base = preset("cpu")
     bank = FrameBank(args.dataset, "train", base.resolution)
     val = FrameBank(args.dataset, "val", base.resolution, with_instances=True)

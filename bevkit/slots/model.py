@@ -32,6 +32,7 @@ from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_mode
 
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
+MIN_SHARE = 1e-4  # a slot that won nothing still has a finite alpha logit
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,17 @@ class SAViConfig:
     # needs no learning, and the all-black plateau of a decoder that must first learn to
     # place tiny objects is gone (reports/slots.md). The slot vector grows by those 4 numbers.
     slot_position: bool = False
+    # Slot attention reads only the feature cells whose input patch is not black. On these
+    # images (vehicles on black, ~4% of the pixels) the black cells differ only by their
+    # position, so slots that may take them split the frame into regions instead of binding to
+    # vehicles; without them each slot's centroid is a vehicle's. The background is still
+    # reconstructed: every slot draws black away from its own object.
+    attend_foreground: bool = False
+    # The share of the (read) inputs each slot won in the last round rides along with its
+    # position, and offsets its alpha logits by its log: of two slots on one vehicle the one
+    # holding more of it draws it everywhere, and a slot that won nothing draws nothing.
+    # Without it such duplicates (more slots than vehicles) tie, and the argmax splits the vehicle.
+    slot_share: bool = False
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -97,6 +109,8 @@ class SAViConfig:
                              f"{self.dec_broadcast * math.prod(self.dec_strides)} px != resolution {self.resolution}")
         if self.slot_init not in ("learned", "gaussian"):
             raise ValueError(f"slot_init must be 'learned' or 'gaussian', got {self.slot_init!r}")
+        if self.slot_share and not self.slot_position:
+            raise ValueError("slot_share rides along with the slot's position: it needs slot_position")
         if self.slot_size % self.predictor_heads:
             raise ValueError(f"slot_size {self.slot_size} is not divisible by predictor_heads {self.predictor_heads}")
 
@@ -104,7 +118,7 @@ class SAViConfig:
     def slot_dim(self) -> int:
         """Width of the slot vectors the model outputs (and the store keeps): the slot, then
         its centroid and spread when slot_position."""
-        return self.slot_size + (POSITION_DIM if self.slot_position else 0)
+        return self.slot_size + (POSITION_DIM if self.slot_position else 0) + int(self.slot_share)
 
     @property
     def feature_size(self) -> int:
@@ -199,34 +213,40 @@ class SlotAttention(nn.Module):
         self.gru = nn.GRUCell(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, cfg.slot_mlp), nn.ReLU(), nn.Linear(cfg.slot_mlp, d))
 
-    def forward(self, inputs: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
-        # inputs (B, N, E), slots (B, K, D) -> slots (B, K, D), last round's attention (B, N, K)
-        # (each slot's weights over the inputs, summing to 1)
+    def forward(self, inputs: Tensor, slots: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        # inputs (B, N, E), slots (B, K, D), mask (B, N) of the inputs to read, or None: all
+        # -> slots (B, K, D), last round's attention (B, N, K) (each slot's weights over the
+        # inputs, summing to 1), and the share (B, K) of the read inputs each slot won in it
         B, K, D = slots.shape
+        mask = None if mask is None else mask[:, :, None].float()  # (B, N, 1)
         inputs = self.norm_inputs(inputs)
         k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
         start = slots
         for i in range(self.iterations):
             if self.bilevel and i < self.iterations - 1:
                 with torch.no_grad():
-                    slots, _ = self._round(k, v, slots)
+                    slots, _, _ = self._round(k, v, slots, mask)
                 continue
             if self.bilevel and i > 0:
                 # value of the refined slots, gradient of the initial ones (straight-through)
                 slots = slots.detach() + start - start.detach()
-            slots, attn = self._round(k, v, slots)
-        return slots, attn
+            slots, attn, share = self._round(k, v, slots, mask)
+        return slots, attn, share
 
-    def _round(self, k: Tensor, v: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+    def _round(self, k: Tensor, v: Tensor, slots: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         B, K, D = slots.shape
         q = self.q(self.norm_slots(slots))  # (B, K, D)
         logits = torch.bmm(k, q.transpose(1, 2)) * self.scale  # (B, N, K)
         # softmax and renormalisation in fp32: bf16 sums over thousands of inputs drift
         attn = logits.float().softmax(dim=-1) + self.eps  # over slots: slots compete for each input
-        attn = attn / attn.sum(dim=1, keepdim=True)  # over inputs: a weighted mean per slot
+        if mask is not None:
+            attn = attn * mask
+        won = attn.sum(dim=1)  # (B, K)
+        share = won / won.sum(dim=1, keepdim=True)
+        attn = attn / won[:, None]  # over inputs: a weighted mean per slot
         updates = torch.bmm(attn.transpose(1, 2).to(v.dtype), v)  # (B, K, D)
         slots = self.gru(updates.reshape(B * K, D), slots.reshape(B * K, D).to(updates.dtype)).reshape(B, K, D)
-        return slots + self.mlp(self.norm_mlp(slots)), attn
+        return slots + self.mlp(self.norm_mlp(slots)), attn, share
 
 
 class Encoder(nn.Module):
@@ -261,6 +281,7 @@ class Decoder(nn.Module):
         self.size = cfg.dec_broadcast
         self.slot_size = cfg.slot_size
         self.relative = cfg.slot_position
+        self.share = cfg.slot_share
         if self.relative:  # position relative to the slot's centroid, in units of its spread
             self.rel = nn.Sequential(nn.Linear(2, cfg.slot_size), nn.ReLU(), nn.Linear(cfg.slot_size, cfg.slot_size))
             self.register_buffer("grid", _grid(cfg.dec_broadcast)[:, :2], persistent=False)  # (n, 2) y, x
@@ -286,7 +307,10 @@ class Decoder(nn.Module):
             x = self.pos(z[:, None, :].expand(M, self.size * self.size, D))  # (M, n, D)
         x = x.transpose(1, 2).reshape(M, D, self.size, self.size)  # (M, D, s, s)
         x = self.cnn(x.contiguous(memory_format=torch.channels_last))  # (M, 4, H, W)
-        return x[:, :3], x[:, 3:]
+        alpha = x[:, 3:]
+        if self.share:  # clamped: forecast shares are regressed too
+            alpha = alpha + slots[:, D + POSITION_DIM].clamp(MIN_SHARE, 1.0).log()[:, None, None, None].to(alpha.dtype)
+        return x[:, :3], alpha
 
 
 class SAVi(nn.Module):
@@ -325,7 +349,18 @@ class SAVi(nn.Module):
         r = self.config.resolution
         if frames.ndim != 4 or tuple(frames.shape[1:]) != (3, r, r):
             raise ValueError(f"expected frames (B, 3, {r}, {r}), got {tuple(frames.shape)}")
-        return self.encoder(frames)
+        inputs = self.encoder(frames)  # (B, N, E)
+        if not self.config.attend_foreground:
+            return inputs
+        # the mask travels as a last channel, so features of shared frames are reused as one tensor
+        return torch.cat([inputs, self._foreground(frames)[..., None].to(inputs.dtype)], -1)  # (B, N, E + 1)
+
+    def _foreground(self, frames: Tensor) -> Tensor:
+        """(B, 3, H, W) -> (B, N) bool: the feature cells whose input patch has a non-black pixel;
+        a frame without one reads all its cells (slots then take the background, as without)."""
+        stride = self.config.resolution // self.config.feature_size
+        fg = F.max_pool2d((frames.amax(dim=1, keepdim=True) > 0).float(), stride).flatten(1) > 0  # (B, N)
+        return fg | ~fg.any(dim=1, keepdim=True)
 
     def initial_slots(self, batch: int) -> Tensor:
         """(B, K, D): the slots frame 0 starts from."""
@@ -345,6 +380,9 @@ class SAVi(nn.Module):
         ends in its attention's centroid and spread; the predictor carries only the slot."""
         B, T = inputs.shape[:2]
         D = self.config.slot_size
+        mask = None
+        if self.config.attend_foreground:
+            inputs, mask = inputs[..., :-1], inputs[..., -1] > 0.5  # (B, T, N, E), (B, T, N)
         if prev_slots is None:
             slots = self.initial_slots(B)  # (B, K, D)
         else:
@@ -353,9 +391,12 @@ class SAVi(nn.Module):
         for t in range(T):
             if t > 0:
                 slots = self.predictor(slots)  # slots of t-1 -> initial slots of t
-            slots, attn = self.slot_attention(inputs[:, t], slots)  # (B, K, D), (B, N, K)
-            out.append(torch.cat([slots, self._position(attn).to(slots.dtype)], -1)
-                       if self.config.slot_position else slots)
+            slots, attn, share = self.slot_attention(inputs[:, t], slots, None if mask is None else mask[:, t])
+            if self.config.slot_position:
+                extra = [self._position(attn)] + ([share[..., None]] if self.config.slot_share else [])
+                out.append(torch.cat([slots] + [e.to(slots.dtype) for e in extra], -1))
+            else:
+                out.append(slots)
         return torch.stack(out, dim=1)  # (B, T, K, slot_dim)
 
     def _position(self, attn: Tensor) -> Tensor:
@@ -373,7 +414,7 @@ class SAVi(nn.Module):
         past a window; frame 0 then starts from their prediction, not from the learned slots."""
         self._check(video)
         B, T = video.shape[:2]
-        inputs = self.encoder(video.flatten(0, 1))  # (B*T, N, E): all frames in one batch
+        inputs = self.features(video.flatten(0, 1))  # (B*T, N, E): all frames in one batch
         return self.attend(inputs.unflatten(0, (B, T)), prev_slots)
 
     def decode(self, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -392,9 +433,16 @@ class SAVi(nn.Module):
         recon, rgb, masks = self.decode(slots)
         return {"recon": recon, "rgb": rgb, "masks": masks, "slots": slots}
 
-    def loss(self, video: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, video: Tensor, fg_weight: float = 1.0) -> tuple[Tensor, dict[str, Tensor]]:
+        """Reconstruction MSE; fg_weight > 1 weighs the pixels that are not black (the vehicles,
+        ~4% of a frame) that many times more than the background, so what tells two touching
+        vehicles apart (their colours) is not drowned by the black pixels."""
         out = self(video)
-        return F.mse_loss(out["recon"].float(), video.float()), out
+        err = (out["recon"].float() - video.float()) ** 2  # (B, T, 3, H, W)
+        if fg_weight == 1.0:
+            return err.mean(), out
+        w = 1.0 + (fg_weight - 1.0) * (video.amax(dim=-3, keepdim=True) > 0).float()  # (B, T, 1, H, W)
+        return (w * err).mean() / w.mean(), out
 
 
 def save_checkpoint(path: str | Path, model: SAVi, extra: dict | None = None) -> None:

@@ -25,6 +25,7 @@ from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
 VAL_CLIPS = 64  # clips of the periodic validation
+LATER_KEYS = ("fg_weight",)  # options added after runs were recorded
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,7 @@ class SlotTrainConfig:
     warmup: int = 200  # steps
     grad_clip: float = 0.05  # paper
     clip_length: int = 2  # frames per clip
+    fg_weight: float = 1.0  # loss weight of the non-black (vehicle) pixels against the background's 1
     seed: int = 0
     bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
     eval_clips: int = 256
@@ -50,6 +52,8 @@ class SlotTrainConfig:
         for name in ("steps", "batch_size", "clip_length", "eval_clips", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.fg_weight < 1:
+            raise ValueError(f"fg_weight must be >= 1, got {self.fg_weight}")
         if self.lr <= 0 or self.grad_clip <= 0 or self.warmup < 0:
             raise ValueError("lr and grad_clip must be > 0, warmup >= 0")
         if self.num_slots is not None and self.num_slots < 1:
@@ -64,6 +68,9 @@ class SlotTrainConfig:
         """What decides the result (the manifest compares these): not how often it is saved."""
         p = asdict(self)
         p.pop("checkpoint_every")
+        for key in LATER_KEYS:  # at their default: recorded as if they did not exist, so older runs stay current
+            if p[key] == SlotTrainConfig.__dataclass_fields__[key].default:
+                p.pop(key)
         return p
 
 
@@ -88,7 +95,7 @@ def train_step(model, opt: torch.optim.Optimizer, video: torch.Tensor, step: int
     for g in opt.param_groups:
         g["lr"] = lr_at(step, cfg)
     with _autocast(video.device, cfg.bf16):
-        loss, _ = model.loss(video)
+        loss, _ = model.loss(video, cfg.fg_weight)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -107,7 +107,7 @@ def test_slot_position_ends_each_slot_in_the_centroid_and_spread_of_its_attentio
         assert slots.shape == (2, 2, 4, 36) and out["masks"].shape == (2, 2, 4, 1, 32, 32)
         # the centroid is the attention-weighted mean of the feature grid: recompute it
         inputs = model.features(video[:, 0])
-        _, attn = model.slot_attention(inputs, model.initial_slots(2))  # (2, N, 4)
+        _, attn, _ = model.slot_attention(inputs, model.initial_slots(2))  # (2, N, 4)
         g = model.input_grid
         assert torch.allclose(slots[:, 0, :, 32:34], torch.einsum("bnk,nc->bkc", attn, g), atol=1e-5)
         assert ((slots[..., 34:] >= 0.02 - 1e-6) & (slots[..., 34:] <= 0.5 + 1e-6)).all()
@@ -118,6 +118,49 @@ def test_slot_position_ends_each_slot_in_the_centroid_and_spread_of_its_attentio
         assert not torch.allclose(model.decode(z)[2], model.decode(shifted)[2])
         cont = model.encode(video[:, 1:], prev_slots=slots[:, 0])  # continuing past a window
     assert torch.allclose(cont[:, 0], slots[:, 1], atol=1e-5)
+
+
+def test_attend_foreground_gives_black_cells_no_attention_and_keeps_empty_frames_finite():
+    torch.manual_seed(0)
+    model = SAVi(replace(TINY, slot_position=True, attend_foreground=True)).eval()
+    video = boxes_video(2)
+    video[1, 1] = 0.0  # a frame without any vehicle
+    with torch.inference_mode():
+        feats = model.features(video.flatten(0, 1))  # (4, N, E + 1): the mask rides along
+        assert feats.shape[-1] == TINY.enc_mlp + 1
+        inputs, mask = feats[..., :-1], feats[..., -1] > 0.5
+        _, attn, share = model.slot_attention(inputs, model.initial_slots(4), mask)  # (4, N, K)
+        black = video.flatten(0, 1).amax(dim=1).flatten(1) == 0  # (4, N): TINY's encoder has stride 1
+        assert attn[:3][black[:3]].abs().max() < 1e-6  # frames with vehicles: black cells get nothing
+        assert torch.allclose(attn.sum(dim=1), torch.ones(4, 4), atol=1e-5)
+        assert mask[3].all() and torch.isfinite(attn[3]).all()  # the empty frame reads every cell
+        out = model(video)
+        # the position of every slot is a weighted mean of vehicle cells only
+        assert torch.isfinite(out["slots"]).all() and torch.isfinite(out["recon"]).all()
+        assert torch.allclose(model.attend(feats.unflatten(0, (2, 2))), out["slots"], atol=1e-6)
+
+
+def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
+    torch.manual_seed(0)
+    model = SAVi(TINY)
+    video = boxes_video(2)
+    torch.manual_seed(1)
+    plain, out = model.loss(video)
+    assert torch.allclose(plain, ((out["recon"] - video) ** 2).mean())
+    torch.manual_seed(1)
+    weighted, out = model.loss(video, fg_weight=10.0)
+    err = ((out["recon"] - video) ** 2).sum(dim=2)  # (B, T, H, W)
+    fg = video.amax(dim=2) > 0
+    expected = (10 * err[fg].sum() + err[~fg].sum()) / (3 * (10 * fg.sum() + (~fg).sum()))
+    assert torch.allclose(weighted, expected)
+
+
+def test_a_default_foreground_weight_is_not_recorded_so_older_runs_stay_current():
+    from bevkit.slots.train import SlotTrainConfig
+    assert "fg_weight" not in SlotTrainConfig().params()
+    assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
+    with pytest.raises(ValueError, match="fg_weight"):
+        SlotTrainConfig(fg_weight=0.5)
 
 
 def test_shared_feature_path_equals_plain_encode():
