@@ -36,6 +36,9 @@ VARIANTS = {
     "foreground-bilevel": dict(attend_foreground=True, slot_init="learned", bilevel=True),
     "foreground-iter3": dict(attend_foreground=True, iterations=3),
     "foreground-share": dict(attend_foreground=True, slot_share=True),
+    # 1 x 1 convs at full resolution: each slot-attention input is one pixel's colour and position,
+    # so two touching vehicles of different colours never share an input's receptive field
+    "foreground-pointwise": dict(attend_foreground=True, enc_kernel=1, enc_strides=(1, 1, 1, 1)),
     "pixel": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1)),
     "pixel-stride1": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1),
                           enc_strides=(1, 1, 1, 1), enc_kernel=3),

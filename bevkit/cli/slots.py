@@ -28,7 +28,8 @@ def slots() -> None:
 @slots.command("train")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--config", "preset", default="cpu", show_default=True,
-              help="SAVi configuration: light, base (the paper's) or cpu (small, for CPU runs).")
+              help="SAVi configuration: light, base (the paper's), cpu (small, for CPU runs) or cpu-fg (cpu, "
+                   "with slot attention reading only the cells of non-black patches).")
 @click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots (default: the config's).")
 @click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] (default: the config's).")
 @click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
@@ -38,6 +39,8 @@ def slots() -> None:
 @click.option("--clip-length", type=click.IntRange(min=2), default=2, show_default=True,
               help="Frames per training clip, 0.5 s apart (the paper: 2). Longer clips train the predictor "
                    "to carry each object in its slot for more than one step.")
+@click.option("--fg-weight", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
+              help="Loss weight of the non-black (vehicle) pixels; the background's is 1.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=250, show_default=True,
@@ -50,8 +53,8 @@ def slots() -> None:
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True)
 def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
-              batch_size: int, lr: float, warmup: int, clip_length: int, bf16: bool, seed: int, checkpoint_every: int,
-              name: str, bev_name: str,
+              batch_size: int, lr: float, warmup: int, clip_length: int, fg_weight: float, bf16: bool, seed: int,
+              checkpoint_every: int, name: str, bev_name: str,
               threads: int | None, force: bool, quiet: bool) -> None:
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps by default).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
@@ -65,7 +68,7 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
     try:
         cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
                               batch_size=batch_size, lr=lr, warmup=warmup, clip_length=clip_length, bf16=bf16,
-                              seed=seed, checkpoint_every=checkpoint_every)
+                              fg_weight=fg_weight, seed=seed, checkpoint_every=checkpoint_every)
         result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
     except _errors() as e:
         raise UserError(str(e)) from None

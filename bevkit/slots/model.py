@@ -153,6 +153,9 @@ PRESETS: dict[str, SAViConfig] = {
                       dec_channels=(16, 16, 8), dec_kernel=3, dec_strides=(2, 2, 1), predictor_mlp=256,
                       slot_init="gaussian", slot_position=True),
 }
+# The cpu preset whose slot attention reads only the cells of non-black patches: with the black
+# cells out, slots bind to vehicles instead of splitting the frame into regions (reports/slots.md).
+PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 
 
 def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:

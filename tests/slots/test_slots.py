@@ -140,6 +140,22 @@ def test_attend_foreground_gives_black_cells_no_attention_and_keeps_empty_frames
         assert torch.allclose(model.attend(feats.unflatten(0, (2, 2))), out["slots"], atol=1e-6)
 
 
+def test_slot_share_is_the_share_of_inputs_won_and_a_slot_that_won_nothing_draws_nothing():
+    torch.manual_seed(0)
+    model = SAVi(replace(TINY, slot_position=True, attend_foreground=True, slot_share=True)).eval()
+    assert model.config.slot_dim == 32 + 4 + 1
+    with torch.inference_mode():
+        slots = model(boxes_video(2))["slots"]  # (2, 2, 4, 37)
+        share = slots[..., -1]
+        assert torch.allclose(share.sum(dim=-1), torch.ones(2, 2), atol=1e-5) and (share >= 0).all()
+        z = slots[0, 0].clone()  # (4, 37)
+        z[0, -1] = 0.0  # slot 0 won nothing
+        masks = model.decode(z)[2]  # (4, 1, H, W)
+        assert masks[0].max() < 1e-3 * masks[1:].sum(dim=0).min()
+    with pytest.raises(ValueError, match="slot_share"):
+        replace(TINY, slot_share=True)
+
+
 def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     torch.manual_seed(0)
     model = SAVi(TINY)
