@@ -6,7 +6,10 @@ on the very same batches and prints validation FG-ARI and loss every --every ste
 Variants: `plain` (absolute decoder grid, learned initial slots: the preset before
 slot_position), `position` (slot_position, learned initial slots) and `position-gaussian`
 (the preset now), and `stride1` / `stride1-iter3` (the preset with a stride-1 encoder, and 3
-slot-attention rounds). Each variant gets one thread; run it on an otherwise idle machine.
+slot-attention rounds). The `foreground*` variants have slot attention read only the cells of
+non-black patches (`SAViConfig.attend_foreground`, the `cpu-fg` preset), alone or with another
+change; `pixel*` decode every slot at full resolution with 1 x 1 convs. `--fg-weight` weighs
+the vehicle pixels in the loss. Each variant gets one thread; run it on an otherwise idle machine.
 """
 import argparse
 import json
@@ -39,6 +42,10 @@ VARIANTS = {
     # 1 x 1 convs at full resolution: each slot-attention input is one pixel's colour and position,
     # so two touching vehicles of different colours never share an input's receptive field
     "foreground-pointwise": dict(attend_foreground=True, enc_kernel=1, enc_strides=(1, 1, 1, 1)),
+    # the decoder's grid at 16 x 16 (2 px per cell, a car about 2 x 1 cells) instead of 8 x 8
+    "foreground-b16": dict(attend_foreground=True, dec_broadcast=16, dec_channels=(16, 8), dec_strides=(2, 1)),
+    # four learned position-free inputs for the slots left over once every vehicle has one
+    "foreground-empty": dict(attend_foreground=True, empty_inputs=4),
     "pixel": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1)),
     "pixel-stride1": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1),
                           enc_strides=(1, 1, 1, 1), enc_kernel=3),
@@ -53,12 +60,13 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--fg-weight", type=float, default=1.0, help="weight of the non-black pixels in the loss")
+    ap.add_argument("--resolution", type=int, help="input size [px] (default: the preset's 32); the decoder grid scales")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = SlotTrainConfig(preset="cpu", steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=200,
                           fg_weight=args.fg_weight)
-    base = preset("cpu")
+    base = preset("cpu", resolution=args.resolution)
     bank = FrameBank(args.dataset, "train", base.resolution)
     val = FrameBank(args.dataset, "val", base.resolution, with_instances=True)
     print(f"{len(bank)} training frames at {base.resolution} px; vehicles cover "
@@ -66,7 +74,10 @@ def main() -> None:
     models, opts = {}, {}
     for name in args.variants:
         torch.manual_seed(0)
-        models[name] = SAVi(replace(base, **VARIANTS[name]))
+        variant = dict(VARIANTS[name])
+        if args.resolution and "dec_broadcast" in variant:  # a full grid of its own: scale it with the input
+            variant["dec_broadcast"] = variant["dec_broadcast"] * args.resolution // 32
+        models[name] = SAVi(replace(base, **variant))
         opts[name] = torch.optim.Adam(models[name].parameters(), lr=args.lr)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()

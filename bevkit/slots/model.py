@@ -79,6 +79,10 @@ class SAViConfig:
     # holding more of it draws it everywhere, and a slot that won nothing draws nothing.
     # Without it such duplicates (more slots than vehicles) tie, and the argmax splits the vehicle.
     slot_share: bool = False
+    # Learned inputs without a position, appended to every frame's slot-attention inputs: with
+    # attend_foreground a frame holds fewer vehicles than slots, and the slots left over need
+    # something other than a vehicle to take, or they split one with its own slot.
+    empty_inputs: int = 0
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -109,6 +113,8 @@ class SAViConfig:
                              f"{self.dec_broadcast * math.prod(self.dec_strides)} px != resolution {self.resolution}")
         if self.slot_init not in ("learned", "gaussian"):
             raise ValueError(f"slot_init must be 'learned' or 'gaussian', got {self.slot_init!r}")
+        if self.empty_inputs < 0:
+            raise ValueError(f"empty_inputs must be >= 0, got {self.empty_inputs}")
         if self.slot_share and not self.slot_position:
             raise ValueError("slot_share rides along with the slot's position: it needs slot_position")
         if self.slot_size % self.predictor_heads:
@@ -213,14 +219,20 @@ class SlotAttention(nn.Module):
         self.q = nn.Linear(d, d, bias=False)
         self.k = nn.Linear(e, d, bias=False)
         self.v = nn.Linear(e, d, bias=False)
+        self.empty = nn.Parameter(torch.randn(cfg.empty_inputs, e)) if cfg.empty_inputs else None  # (M, E)
         self.gru = nn.GRUCell(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, cfg.slot_mlp), nn.ReLU(), nn.Linear(cfg.slot_mlp, d))
 
     def forward(self, inputs: Tensor, slots: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         # inputs (B, N, E), slots (B, K, D), mask (B, N) of the inputs to read, or None: all
-        # -> slots (B, K, D), last round's attention (B, N, K) (each slot's weights over the
-        # inputs, summing to 1), and the share (B, K) of the read inputs each slot won in it
+        # -> slots (B, K, D), last round's attention (B, N + M, K) (each slot's weights over the
+        # inputs and then the M empty inputs, summing to 1), and the share (B, K) of the read
+        # inputs each slot won in it
         B, K, D = slots.shape
+        if self.empty is not None:
+            inputs = torch.cat([inputs, self.empty.to(inputs.dtype).expand(B, -1, -1)], 1)  # (B, N + M, E)
+            if mask is not None:
+                mask = torch.cat([mask, mask.new_ones(B, self.empty.shape[0])], 1)
         mask = None if mask is None else mask[:, :, None].float()  # (B, N, 1)
         inputs = self.norm_inputs(inputs)
         k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
@@ -403,8 +415,12 @@ class SAVi(nn.Module):
         return torch.stack(out, dim=1)  # (B, T, K, slot_dim)
 
     def _position(self, attn: Tensor) -> Tensor:
-        """Attention (B, N, K), summing to 1 over N -> centroid and spread (B, K, 4)."""
+        """Attention (B, N (+ M empty inputs), K), summing to 1 over its rows -> centroid and
+        spread (B, K, 4) of the weights on the N cells."""
         g = self.input_grid  # (N, 2)
+        if attn.shape[1] > g.shape[0]:  # the empty inputs have no position
+            attn = attn[:, :g.shape[0]]
+            attn = attn / attn.sum(dim=1, keepdim=True).clamp_min(1e-12)
         centre = torch.einsum("bnk,nc->bkc", attn, g)  # (B, K, 2)
         var = torch.einsum("bnk,bknc->bkc", attn, (g[None, None] - centre[:, :, None]) ** 2)
         spread = var.clamp_min(MIN_SPREAD ** 2).sqrt().clamp_max(MAX_SPREAD)

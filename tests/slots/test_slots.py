@@ -156,6 +156,23 @@ def test_slot_share_is_the_share_of_inputs_won_and_a_slot_that_won_nothing_draws
         replace(TINY, slot_share=True)
 
 
+def test_empty_inputs_take_attention_but_not_part_in_a_slots_position():
+    torch.manual_seed(0)
+    model = SAVi(replace(TINY, slot_position=True, attend_foreground=True, empty_inputs=3)).eval()
+    video = boxes_video(2)
+    with torch.inference_mode():
+        feats = model.features(video[:, 0])
+        inputs, mask = feats[..., :-1], feats[..., -1] > 0.5
+        _, attn, _ = model.slot_attention(inputs, model.initial_slots(2), mask)
+        N = inputs.shape[1]
+        assert attn.shape == (2, N + 3, 4) and (attn[:, N:] > 0).all()  # the empty inputs are always read
+        on_cells = attn[:, :N] / attn[:, :N].sum(dim=1, keepdim=True)
+        centre = torch.einsum("bnk,nc->bkc", on_cells, model.input_grid)
+        assert torch.allclose(model.encode(video[:, :1])[:, 0, :, 32:34], centre, atol=1e-5)
+    with pytest.raises(ValueError, match="empty_inputs"):
+        replace(TINY, empty_inputs=-1)
+
+
 def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     torch.manual_seed(0)
     model = SAVi(TINY)
