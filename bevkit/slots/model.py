@@ -33,6 +33,7 @@ from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_mode
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
 MIN_SHARE = 1e-4  # a slot that won nothing still has a finite alpha logit
+LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs")  # SAViConfig fields added after runs were recorded
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,11 @@ class SAViConfig:
         return self.resolution // math.prod(self.enc_strides)
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        for key in LATER_KEYS:  # at their default: left out, so runs recorded before them stay current
+            if d[key] == SAViConfig.__dataclass_fields__[key].default:
+                d.pop(key)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SAViConfig":

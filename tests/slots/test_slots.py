@@ -188,9 +188,13 @@ def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     assert torch.allclose(weighted, expected)
 
 
-def test_a_default_foreground_weight_is_not_recorded_so_older_runs_stay_current():
+def test_options_at_their_default_are_not_recorded_so_older_runs_stay_current():
     from bevkit.slots.train import SlotTrainConfig
     assert "fg_weight" not in SlotTrainConfig().params()
+    recorded = preset("cpu").to_dict()
+    assert not {"attend_foreground", "slot_share", "empty_inputs"} & set(recorded)
+    assert SAViConfig.from_dict(recorded) == preset("cpu")
+    assert preset("cpu-fg").to_dict()["attend_foreground"] is True
     assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
     with pytest.raises(ValueError, match="fg_weight"):
         SlotTrainConfig(fg_weight=0.5)
