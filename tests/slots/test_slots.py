@@ -331,6 +331,7 @@ def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
     assert main(["slots", "eval", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert main(["slots", "train", str(root), "--config", "huge"]) == 2
     assert main(["slots", "train", str(root), "--clip-length", "1"]) == 2  # a clip needs a frame to carry to
+    assert main(["slots", "train", str(root), "--fg-weight", "0.5"]) == 2  # vehicles weigh at least as much as black
     err = capsys.readouterr().err
     assert "Traceback" not in err and "unknown SAVi" in err
 
