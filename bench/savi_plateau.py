@@ -46,6 +46,9 @@ VARIANTS = {
     "foreground-b16": dict(attend_foreground=True, dec_broadcast=16, dec_channels=(16, 8), dec_strides=(2, 1)),
     # four learned position-free inputs for the slots left over once every vehicle has one
     "foreground-empty": dict(attend_foreground=True, empty_inputs=4),
+    # sharper competition between slots (logits x 4)
+    "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
+    "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),
     "pixel": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1)),
     "pixel-stride1": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1),
                           enc_strides=(1, 1, 1, 1), enc_kernel=3),

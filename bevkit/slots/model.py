@@ -33,7 +33,7 @@ from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_mode
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
 MIN_SHARE = 1e-4  # a slot that won nothing still has a finite alpha logit
-LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs")  # SAViConfig fields added after runs were recorded
+LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs", "attention_temperature")  # SAViConfig fields added after runs were recorded
 
 
 @dataclass(frozen=True)
@@ -84,6 +84,9 @@ class SAViConfig:
     # attend_foreground a frame holds fewer vehicles than slots, and the slots left over need
     # something other than a vehicle to take, or they split one with its own slot.
     empty_inputs: int = 0
+    # Divides slot attention's logits (q . k / sqrt(D)): below 1, each input goes more wholly to
+    # the slot it matches best, from the first round on.
+    attention_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -114,6 +117,8 @@ class SAViConfig:
                              f"{self.dec_broadcast * math.prod(self.dec_strides)} px != resolution {self.resolution}")
         if self.slot_init not in ("learned", "gaussian"):
             raise ValueError(f"slot_init must be 'learned' or 'gaussian', got {self.slot_init!r}")
+        if self.attention_temperature <= 0:
+            raise ValueError(f"attention_temperature must be > 0, got {self.attention_temperature}")
         if self.empty_inputs < 0:
             raise ValueError(f"empty_inputs must be >= 0, got {self.empty_inputs}")
         if self.slot_share and not self.slot_position:
@@ -216,7 +221,7 @@ class SlotAttention(nn.Module):
         d, e = cfg.slot_size, cfg.enc_mlp
         self.iterations = cfg.iterations
         self.bilevel = cfg.bilevel
-        self.scale = d ** -0.5
+        self.scale = d ** -0.5 / cfg.attention_temperature
         self.eps = 1e-8
         self.norm_inputs = nn.LayerNorm(e)
         self.norm_slots = nn.LayerNorm(d)

@@ -173,6 +173,24 @@ def test_empty_inputs_take_attention_but_not_part_in_a_slots_position():
         replace(TINY, empty_inputs=-1)
 
 
+def test_a_lower_attention_temperature_gives_each_input_more_wholly_to_one_slot():
+    torch.manual_seed(0)
+    video = boxes_video(2)[:, 0]
+    shares = []
+    for temperature in (1.0, 0.1):
+        torch.manual_seed(0)
+        model = SAVi(replace(TINY, attention_temperature=temperature)).eval()
+        with torch.inference_mode():
+            inputs = model.features(video)
+            k = model.slot_attention.k(model.slot_attention.norm_inputs(inputs))
+            q = model.slot_attention.q(model.slot_attention.norm_slots(model.initial_slots(2)))
+            logits = torch.bmm(k, q.transpose(1, 2)) * model.slot_attention.scale  # (B, N, K)
+        shares.append(logits.softmax(-1).amax(-1).mean())  # how much of an input its top slot takes
+    assert shares[1] > shares[0]
+    with pytest.raises(ValueError, match="attention_temperature"):
+        replace(TINY, attention_temperature=0.0)
+
+
 def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     torch.manual_seed(0)
     model = SAVi(TINY)
@@ -192,7 +210,7 @@ def test_options_at_their_default_are_not_recorded_so_older_runs_stay_current():
     from bevkit.slots.train import SlotTrainConfig
     assert "fg_weight" not in SlotTrainConfig().params()
     recorded = preset("cpu").to_dict()
-    assert not {"attend_foreground", "slot_share", "empty_inputs"} & set(recorded)
+    assert not {"attend_foreground", "slot_share", "empty_inputs", "attention_temperature"} & set(recorded)
     assert SAViConfig.from_dict(recorded) == preset("cpu")
     assert preset("cpu-fg").to_dict()["attend_foreground"] is True
     assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
