@@ -8,11 +8,14 @@ On evenly spread 2-frame clips of the test split, both frames:
 - `decoder`: FG-ARI of the argmax over slots of the decoded alphas (as `bevkit slots eval`);
 - `attention`: FG-ARI of the argmax over slots of the last slot-attention round's share of
   each feature cell (nearest-upsampled to the input size);
-- split: vehicles whose most frequent slot (in the decoded masks) holds under 80% of their
-  pixels; merges: slots holding over half of each of two or more vehicles.
+- `components`: no model, the colour-connected components of the input itself (each
+  connected region of one palette colour a segment): what the input resolution allows;
+- split: vehicles whose most frequent segment holds under 80% of their pixels; merges:
+  segments holding over half of each of two or more vehicles.
 """
 import argparse
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -42,6 +45,18 @@ def segmentations(model, video: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     return decoder, attention
 
 
+def colour_components(images: np.ndarray) -> np.ndarray:
+    """Palette images (F, H, W) -> segment ids (F, H, W): one per 4-connected region of one colour."""
+    out = np.zeros(images.shape, np.int32)
+    for f, img in enumerate(images):
+        n = 0
+        for colour in np.unique(img):
+            count, labels = cv2.connectedComponents((img == colour).astype(np.uint8), connectivity=4)
+            out[f][labels > 0] = labels[labels > 0] + n
+            n += count
+    return out
+
+
 def failures(gt: np.ndarray, pred: np.ndarray) -> tuple[int, int, int]:
     """(vehicles, split vehicles, merging slots) over frames of instance ids and slot ids."""
     vehicles = split = merges = 0
@@ -69,11 +84,15 @@ def main() -> None:
     bank = FrameBank(args.dataset, args.split, model.config.resolution, with_instances=True)
     starts = bank.clip_starts[np.unique(np.linspace(0, len(bank.clip_starts) - 1, args.clips).round().astype(int))]
     decoder, attention = segmentations(model, bank.clips(starts))
-    gt = bank.instances[starts[:, None] + np.arange(2)[None, :]].reshape(decoder.shape)
-    for name, pred in (("decoder", decoder), ("attention", attention)):
+    frames = (starts[:, None] + np.arange(2)[None, :]).reshape(-1)
+    gt = bank.instances[frames]
+    counts = np.array([len(np.unique(g[g > 0])) for g in gt])
+    print(f"{len(gt)} frames: {counts.mean():.1f} vehicles per frame on average, at most {counts.max()}; "
+          f"{model.config.num_slots} slots")
+    for name, pred in (("decoder", decoder), ("attention", attention), ("components", colour_components(bank.images[frames]))):
         ari = summarise(fg_ari_batch(gt, pred))
         vehicles, split, merges = failures(gt, pred)
-        print(f"{name:9s} FG-ARI {ari['mean']:.3f} ± {ari['std']:.3f} ({ari['n']} frames with vehicles); "
+        print(f"{name:10s} FG-ARI {ari['mean']:.3f} ± {ari['std']:.3f} ({ari['n']} frames with vehicles); "
               f"{split} of {vehicles} vehicles split, {merges} merging slots")
 
 
