@@ -30,9 +30,6 @@ VARIANTS = {
     # the preset with a full-resolution (32 x 32) encoder map: a car covers ~7 cells, not ~2
     "stride1": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1)),
     "stride1-iter3": dict(slot_position=True, slot_init="gaussian", enc_strides=(1, 1, 1, 1), iterations=3),
-    # a per-pixel decoder: each slot broadcast to the full 32 x 32 grid (relative to its own
-    # centroid and spread) and read out by 1 x 1 convs, so a mask edge can fall on any pixel
-    # rather than being interpolated from an 8 x 8 grid in which a car is one cell
     # slot attention reads only the cells of non-black patches (SAViConfig.attend_foreground)
     "foreground": dict(attend_foreground=True),
     "foreground-stride1": dict(attend_foreground=True, enc_strides=(1, 1, 1, 1), enc_kernel=3),
@@ -49,6 +46,9 @@ VARIANTS = {
     # sharper competition between slots (logits x 4)
     "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
     "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),
+    # a per-pixel decoder: each slot broadcast to the full 32 x 32 grid (relative to its own
+    # centroid and spread) and read out by 1 x 1 convs, so a mask edge can fall on any pixel
+    # rather than being interpolated from an 8 x 8 grid in which a car is one cell
     "pixel": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1)),
     "pixel-stride1": dict(dec_broadcast=32, dec_channels=(64, 64), dec_kernel=1, dec_strides=(1, 1),
                           enc_strides=(1, 1, 1, 1), enc_kernel=3),
