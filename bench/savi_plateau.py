@@ -43,6 +43,9 @@ VARIANTS = {
     "foreground-b16": dict(attend_foreground=True, dec_broadcast=16, dec_channels=(16, 8), dec_strides=(2, 1)),
     # four learned position-free inputs for the slots left over once every vehicle has one
     "foreground-empty": dict(attend_foreground=True, empty_inputs=4),
+    # fewer slots: fewer left over to split a vehicle, but a crowded frame must merge some
+    "foreground-k7": dict(attend_foreground=True, num_slots=7),
+    "foreground-k10": dict(attend_foreground=True, num_slots=10),
     # sharper competition between slots (logits x 4)
     "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
     "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),
