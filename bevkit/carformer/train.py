@@ -26,6 +26,7 @@ from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
+from bevkit.stores.manifest import omit_at_default
 from bevkit.stores.schema import SchemaError
 
 SCHEDULES = ("cosine", "linear")
@@ -149,10 +150,10 @@ class TrainConfig:
         if self.representation != "bev":
             d.pop("bev_name")
             d.pop("vqvae")
-        defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default for f in fields(self)}
-        for key, applies_to in LATER_KEYS.items():  # without effect: recorded as if they did not exist
-            if self.representation not in applies_to or d[key] == defaults[key]:
-                d.pop(key)
+        omit_at_default(d, self, LATER_KEYS)
+        for key, applies_to in LATER_KEYS.items():  # on another representation, without effect too
+            if self.representation not in applies_to:
+                d.pop(key, None)
         return d
 
 

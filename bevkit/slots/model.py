@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_model_checkpoint
+from bevkit.stores.manifest import omit_at_default
 
 
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
@@ -139,10 +140,7 @@ class SAViConfig:
 
     def to_dict(self) -> dict:
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-        for key in LATER_KEYS:  # at their default: left out, so runs recorded before them stay current
-            if d[key] == SAViConfig.__dataclass_fields__[key].default:
-                d.pop(key)
-        return d
+        return omit_at_default(d, self, LATER_KEYS)
 
     @classmethod
     def from_dict(cls, d: dict) -> "SAViConfig":

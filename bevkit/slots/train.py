@@ -20,7 +20,7 @@ from bevkit.progress import progress_bar
 from bevkit.slots.data import FrameBank
 from bevkit.stages import prepare_stage
 from bevkit.stores.io import atomic_write_json, read_json
-from bevkit.stores.manifest import Manifest, params_hash
+from bevkit.stores.manifest import Manifest, omit_at_default, params_hash
 from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
@@ -68,10 +68,7 @@ class SlotTrainConfig:
         """What decides the result (the manifest compares these): not how often it is saved."""
         p = asdict(self)
         p.pop("checkpoint_every")
-        for key in LATER_KEYS:  # at their default: recorded as if they did not exist, so older runs stay current
-            if p[key] == SlotTrainConfig.__dataclass_fields__[key].default:
-                p.pop(key)
-        return p
+        return omit_at_default(p, self, LATER_KEYS)
 
 
 def run_dir(root: Path, name: str) -> Path:

@@ -5,12 +5,14 @@ made with other parameters, unless asked to redo the stage.
 """
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import hashlib
 import json
 import platform
 import time
 from pathlib import Path
+from typing import Iterable
 
 from bevkit import __version__
 from bevkit.stores.io import atomic_write_json, read_json
@@ -25,6 +27,17 @@ class StageConflict(ValueError):
 
 def params_hash(params: dict) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def omit_at_default(record: dict, config, keys: Iterable[str]) -> dict:
+    """`record` (a dataclass config's parameters) without those of `keys` that `config` leaves
+    at their default. For options added after runs were recorded: a run that does not use one
+    records what it recorded before the option existed, so its params_hash stays the same."""
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    for key in keys:
+        if getattr(config, key) == defaults[key]:
+            record.pop(key, None)
+    return record
 
 
 class Manifest:
