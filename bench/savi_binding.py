@@ -87,8 +87,8 @@ def main() -> None:
     frames = (starts[:, None] + np.arange(2)[None, :]).reshape(-1)
     gt = bank.instances[frames]
     counts = np.array([len(np.unique(g[g > 0])) for g in gt])
-    print(f"{len(gt)} frames: {counts.mean():.1f} vehicles per frame on average, at most {counts.max()}; "
-          f"{model.config.num_slots} slots")
+    print(f"{len(gt)} frames: {counts.mean():.1f} vehicles per frame on average, at most {counts.max()}, "
+          f"{(gt > 0).sum() / counts.sum():.1f} px each at {model.config.resolution} px; {model.config.num_slots} slots")
     for name, pred in (("decoder", decoder), ("attention", attention), ("components", colour_components(bank.images[frames]))):
         ari = summarise(fg_ari_batch(gt, pred))
         vehicles, split, merges = failures(gt, pred)

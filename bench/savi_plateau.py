@@ -82,7 +82,7 @@ def main() -> None:
         torch.manual_seed(0)
         variant = dict(VARIANTS[name])
         if args.resolution and "dec_broadcast" in variant:  # a full grid of its own: scale it with the input
-            variant["dec_broadcast"] = variant["dec_broadcast"] * args.resolution // 32
+            variant["dec_broadcast"] = variant["dec_broadcast"] * args.resolution // preset("cpu").resolution
         models[name] = SAVi(replace(base, **variant))
         opts[name] = torch.optim.Adam(models[name].parameters(), lr=args.lr)
     rng = np.random.default_rng(0)
