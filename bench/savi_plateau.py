@@ -46,6 +46,26 @@ VARIANTS = {
     # fewer slots: fewer left over to split a vehicle, but a crowded frame must merge some
     "foreground-k7": dict(attend_foreground=True, num_slots=7),
     "foreground-k10": dict(attend_foreground=True, num_slots=10),
+    # learned (K, D) initial slots: a slot may specialise to one palette colour, and on these
+    # images each colour is one vehicle of the frame
+    "foreground-learned": dict(attend_foreground=True, slot_init="learned"),
+    "foreground-learned-pointwise": dict(attend_foreground=True, slot_init="learned", enc_kernel=1,
+                                         enc_strides=(1, 1, 1, 1)),
+    "foreground-learned-iter3": dict(attend_foreground=True, slot_init="learned", iterations=3),
+    # no position embedding in the encoder: slot attention tells the cells apart by colour only
+    "foreground-nopos": dict(attend_foreground=True, encoder_position=False),
+    "foreground-nopos-pointwise": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                       enc_strides=(1, 1, 1, 1)),
+    "foreground-learned-nopos-pointwise": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                               enc_strides=(1, 1, 1, 1), slot_init="learned"),
+    # and learned position-free inputs, which a slot whose colour is not in the frame takes
+    # instead of copying a vehicle another slot holds
+    "foreground-nopos-pointwise-empty": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                             enc_strides=(1, 1, 1, 1), empty_inputs=4),
+    "foreground-nopos-pointwise-empty-share": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                                   enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_share=True),
+    "foreground-learned-nopos-pointwise-empty": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                                     enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_init="learned"),
     # sharper competition between slots (logits x 4)
     "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
     "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),

@@ -34,7 +34,8 @@ from bevkit.stores.manifest import omit_at_default
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
 MIN_SHARE = 1e-4  # a slot that won nothing still has a finite alpha logit
-LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs", "attention_temperature")  # SAViConfig fields added after runs were recorded
+LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
+              "encoder_position")  # SAViConfig fields added after runs were recorded
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,12 @@ class SAViConfig:
     # Divides slot attention's logits (q . k / sqrt(D)): below 1, each input goes more wholly to
     # the slot it matches best, from the first round on.
     attention_temperature: float = 1.0
+    # The encoder's soft position embedding. Off, slot attention compares the inputs by what
+    # they show only (here: a vehicle's colour, unique in its frame), so the cells of one vehicle
+    # look alike wherever they are and a slot is not pulled towards a region; where each slot
+    # is then comes from its attention's centroid (slot_position), as in Invariant Slot
+    # Attention, whose encoder has no absolute positions either.
+    encoder_position: bool = True
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -122,6 +129,8 @@ class SAViConfig:
             raise ValueError(f"attention_temperature must be > 0, got {self.attention_temperature}")
         if self.empty_inputs < 0:
             raise ValueError(f"empty_inputs must be >= 0, got {self.empty_inputs}")
+        if not self.encoder_position and not self.slot_position:
+            raise ValueError("without encoder_position only slot_position tells the decoder where a slot is: set it")
         if self.slot_share and not self.slot_position:
             raise ValueError("slot_share rides along with the slot's position: it needs slot_position")
         if self.slot_size % self.predictor_heads:
@@ -284,7 +293,7 @@ class Encoder(nn.Module):
                 layers.append(nn.ReLU())
             c_in = c
         self.cnn = nn.Sequential(*layers)
-        self.pos = SoftPositionEmbed(c_in, cfg.feature_size)
+        self.pos = SoftPositionEmbed(c_in, cfg.feature_size) if cfg.encoder_position else nn.Identity()
         self.norm = nn.LayerNorm(c_in)
         self.mlp = nn.Sequential(nn.Linear(c_in, cfg.enc_mlp), nn.ReLU(), nn.Linear(cfg.enc_mlp, cfg.enc_mlp))
 

@@ -191,6 +191,22 @@ def test_a_lower_attention_temperature_gives_each_input_more_wholly_to_one_slot(
         replace(TINY, attention_temperature=0.0)
 
 
+def test_without_encoder_position_one_colour_gives_one_input_wherever_it_is():
+    video = boxes_video(1)[:, 0]  # (1, 3, 32, 32): two squares of two colours
+    colour = video[0, :, :, :].flatten(1).T  # (H*W, 3)
+    first = colour[(colour > 0).any(1)][0]
+    same = (colour == first).all(1)  # the pixels of the first square
+    for position, alike in ((True, False), (False, True)):
+        torch.manual_seed(0)
+        cfg = replace(TINY, enc_kernel=1, slot_position=True, encoder_position=position)
+        with torch.inference_mode():
+            inputs = SAVi(cfg).features(video)[0]  # (N, E), one input per pixel
+        spread = inputs[same].std(0).max()
+        assert (spread < 1e-5) == alike, (position, spread)
+    with pytest.raises(ValueError, match="slot_position"):
+        replace(TINY, encoder_position=False)
+
+
 def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     torch.manual_seed(0)
     model = SAVi(TINY)
@@ -210,7 +226,8 @@ def test_options_at_their_default_are_not_recorded_so_older_runs_stay_current():
     from bevkit.slots.train import SlotTrainConfig
     assert "fg_weight" not in SlotTrainConfig().params()
     recorded = preset("cpu").to_dict()
-    assert not {"attend_foreground", "slot_share", "empty_inputs", "attention_temperature"} & set(recorded)
+    assert not {"attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
+                "encoder_position"} & set(recorded)
     assert SAViConfig.from_dict(recorded) == preset("cpu")
     assert preset("cpu-fg").to_dict()["attend_foreground"] is True
     assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
