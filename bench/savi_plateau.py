@@ -8,7 +8,9 @@ slot_position), `position` (slot_position, learned initial slots) and `position-
 (the preset now), and `stride1` / `stride1-iter3` (the preset with a stride-1 encoder, and 3
 slot-attention rounds). The `foreground*` variants have slot attention read only the cells of
 non-black patches (`SAViConfig.attend_foreground`, the `cpu-fg` preset), alone or with another
-change; `pixel*` decode every slot at full resolution with 1 x 1 convs. `--fg-weight` weighs
+change; `-learned` has learned initial slots, `-nopos` no position embedding in the encoder,
+`-pointwise` 1 x 1 convs at full resolution (`foreground-learned-nopos-pointwise-empty` is the
+`cpu-colour` preset); `pixel*` decode every slot at full resolution with 1 x 1 convs. `--fg-weight` weighs
 the vehicle pixels in the loss. Each variant gets one thread; run it on an otherwise idle machine.
 """
 import argparse

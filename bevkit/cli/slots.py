@@ -28,8 +28,9 @@ def slots() -> None:
 @slots.command("train")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--config", "preset", default="cpu", show_default=True,
-              help="SAVi configuration: light, base (the paper's), cpu (small, for CPU runs) or cpu-fg (cpu, "
-                   "with slot attention reading only the cells of non-black patches).")
+              help="SAVi configuration: light, base (the paper's), cpu (small, for CPU runs), cpu-fg (cpu, "
+                   "with slot attention reading only the cells of non-black patches) or cpu-colour (cpu-fg "
+                   "comparing the cells by colour alone, with learned initial slots).")
 @click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots (default: the config's).")
 @click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] (default: the config's).")
 @click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)

@@ -179,6 +179,14 @@ PRESETS: dict[str, SAViConfig] = {
 # The cpu preset whose slot attention reads only the cells of non-black patches: with the black
 # cells out, slots bind to vehicles instead of splitting the frame into regions (reports/slots.md).
 PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
+# Slots that bind by colour: on these images each vehicle of a frame has its own palette colour,
+# so slot attention compares the cells by colour alone (1 x 1 convs at full resolution, no
+# position embedding; a slot's place is its attention's centroid), 14 learned initial slots can
+# each come to stand for one of the 14 colours, and learned position-free inputs give the slots
+# whose colour is not in the frame something to take other than a copy of a vehicle
+# (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
+PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
+                                enc_strides=(1, 1, 1, 1), empty_inputs=4)
 
 
 def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:

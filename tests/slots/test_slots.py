@@ -35,6 +35,10 @@ def test_presets_match_the_paper_table():
     assert base.enc_strides == (1, 1, 1, 1) and base.enc_mlp == 256 and base.dec_channels == (64, 64, 64, 64)
     assert light.dec_broadcast == base.dec_broadcast == 24 and light.iterations == 2 and light.slot_size == 128
     assert preset("light", num_slots=7).num_slots == 7
+    colour, fg = preset("cpu-colour"), preset("cpu-fg")
+    assert (colour.resolution, colour.num_slots, colour.slot_size) == (fg.resolution, fg.num_slots, fg.slot_size)
+    assert colour.attend_foreground and not colour.encoder_position and colour.slot_init == "learned"
+    assert colour.feature_size == colour.resolution and colour.enc_kernel == 1  # one input per pixel
     with pytest.raises(ValueError, match="unknown SAVi preset"):
         preset("huge")
     with pytest.raises(ValueError, match="decoder output"):
