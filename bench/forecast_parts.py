@@ -6,7 +6,10 @@ forecast or from frame t (Input-Copy) and scores them against frame t + f.
 
 Rows: `forecast` (the head's slots), `copy` (frame t's), `forecast position` (frame t's vector
 with the forecast centroid and spread), `forecast vector` (the forecast vector at frame t's
-position), and `true frame` (SAVi on frame t + f). Needs a SAVi with slot positions.
+position), and `true frame` (SAVi on frame t + f). Then, for the slots that own vehicle pixels
+at frame t (in the argmax of their decoded alphas) and for the rest: how far their centroid
+moves from t to t + f, how far the forecast's is from t + f's, and the same for the slot vector
+(mean over slots, in grid units and in the vector's own units). Needs a SAVi with slot positions.
 """
 import argparse
 from pathlib import Path
@@ -39,6 +42,7 @@ def main() -> None:
     pick = np.unique(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).round().astype(int))
     rows = ("forecast", "copy", "forecast position", "forecast vector", "true frame")
     scores = {r: [] for r in rows}
+    moves = {True: [], False: []}  # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move, forecast vector error)
     for i in range(0, len(pick), 32):
         idx = pick[i:i + 32]
         b = ds.__getitems__(idx)
@@ -49,12 +53,27 @@ def main() -> None:
                  "forecast vector": torch.cat([pred[..., :d], copy[..., d:]], -1),
                  "true frame": b["scene_future"][:, -1].float()}
         gt = _truth(store, ds, ds.index[idx] + sc.forecast, savi.config.resolution)
+        now = _truth(store, ds, ds.index[idx], savi.config.resolution)
+        ids = masks_to_ids(savi.decode(copy)[2])  # (B, h, w)
+        fut = slots["true frame"]
+        for j in range(len(idx)):
+            owners = set(np.unique(ids[j][now[j] > 0]).tolist())
+            for k in range(copy.shape[1]):
+                moves[k in owners].append([float((fut[j, k, d:d + 2] - copy[j, k, d:d + 2]).norm()),
+                                           float((fut[j, k, d:d + 2] - pred[j, k, d:d + 2]).norm()),
+                                           float((fut[j, k, :d] - copy[j, k, :d]).norm()),
+                                           float((fut[j, k, :d] - pred[j, k, :d]).norm())])
         for r, z in slots.items():
             scores[r].append(fg_ari_batch(gt, masks_to_ids(savi.decode(z)[2])))
     print(f"{len(pick)} test samples, t+{sc.forecast}, {args.checkpoint}")
     for r in rows:
         s = summarise(np.concatenate(scores[r]))
         print(f"{r:18s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}")
+    for owns, m in moves.items():
+        a = np.asarray(m)
+        print(f"slots {'owning' if owns else 'without'} vehicle pixels at t ({len(a)}): centroid moves {a[:, 0].mean():.4f}, "
+              f"forecast centroid off by {a[:, 1].mean():.4f}; vector moves {a[:, 2].mean():.3f}, forecast vector "
+              f"off by {a[:, 3].mean():.3f}")
 
 
 if __name__ == "__main__":

@@ -336,10 +336,11 @@ class LossWeights:
         return tuple(n for n in ("gru", "lm", "forecast") if getattr(self, n) > 0)
 
 
-def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeights, representation: str
-                 ) -> tuple[Tensor, dict[str, float]]:
+def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeights, representation: str,
+                 forecast_scale: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
     """Total = gru * L1(waypoints) + lm * CE(waypoint tokens) + forecast * L_forecast, each a mean
-    over the context steps (and waypoints, dimensions or objects); parts are returned detached."""
+    over the context steps (and waypoints, dimensions or objects); parts are returned detached.
+    forecast_scale (D,): slots' forecast errors are divided by it per dimension first."""
     parts: dict[str, Tensor] = {}
     if "waypoints" in out:
         parts["gru"] = F.l1_loss(out["waypoints"].float(), batch["waypoints"].float())
@@ -354,6 +355,9 @@ def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeight
         elif representation == "attributes" and "scene_future_mask" in batch:
             m = batch["scene_future_mask"][..., None].float()  # only vehicles present at t + f
             parts["forecast"] = ((pred - target.float()) ** 2 * m).sum() / (m.sum() * pred.shape[-1]).clamp(min=1)
+        elif forecast_scale is not None:
+            scale = forecast_scale.to(pred.device, pred.dtype)
+            parts["forecast"] = F.mse_loss(pred / scale, target.float() / scale)
         else:
             parts["forecast"] = F.mse_loss(pred, target.float())
     if not parts:

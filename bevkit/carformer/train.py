@@ -69,6 +69,11 @@ class TrainConfig:
     # slots: forecast the change from t (see CarFormerConfig); like slots_name, other
     # representations ignore it, so one [train.config] can serve slots and attribute runs
     forecast_residual: bool = False
+    # slots: the forecast's MSE in units of each dimension's spread over the training samples
+    # (of its change from t, with forecast_residual). Raw, the 64 wide slot vector, which changes
+    # a lot and hardly predictably between SAVi windows, holds nearly all of the error, and the
+    # 4 numbers of where the slot is (what moves predictably) almost none (bench/forecast_parts.py).
+    forecast_standardise: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -161,7 +166,7 @@ class TrainConfig:
 # one has no effect (its default, or another representation: one [train.config] serves slots
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
-    "forecast_residual": ("slots",), "augment_shift": ("attributes",), "augment_turn": ("attributes",),
+    "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev")}
 
@@ -292,6 +297,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "
                           f"{cfg.context} and forecast {cfg.forecast}; need both > 0")
+    fscale = forecast_scale(train_ds, cfg.residual) if cfg.forecast_standardise and cfg.representation == "slots" \
+        else None
     vqvae = None
     if cfg.representation == "bev":
         vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)
@@ -364,7 +371,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                 b = to_device(batch, device, vqvae)
                 sync = (i % accum == accum - 1) or i == micro - 1
                 with (net.no_sync() if world > 1 and not sync else nullcontext()), _autocast(device, cfg.bf16):
-                    loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation)
+                    loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation, fscale)
                     scaler.scale(loss / group).backward()
                 parts["loss"] = float(loss.detach())
                 for k, v in parts.items():
@@ -381,7 +388,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
             epoch += 1
             train_means = {k: v / micro for k, v in sums.items()}
             if main_proc:
-                val = evaluate(model, val_ds, cfg, device, vqvae)
+                val = evaluate(model, val_ds, cfg, device, vqvae, forecast_scale=fscale)
                 rec = {"epoch": epoch, "step": step, "lr": lr_at(step - 1, total, warmup, cfg),
                        "grad_norm": float(gnorm), "train": train_means, "val": val,
                        "time": time.perf_counter() - t0}
@@ -447,9 +454,19 @@ def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Pa
         raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
 
 
+def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) -> torch.Tensor:
+    """(D,) the spread of each slot dimension's forecast target over ds's samples: of the slot
+    at t + f, or of its change from t with `residual`; at least 1e-3."""
+    rows = ds.index[np.linspace(0, len(ds.index) - 1, min(max_rows, len(ds.index))).astype(np.int64)]
+    target = ds.scene[rows + ds.cfg.forecast].astype(np.float64)  # (n, K, D)
+    if residual:
+        target = target - ds.scene[rows].astype(np.float64)
+    return torch.from_numpy(np.maximum(target.reshape(-1, target.shape[-1]).std(axis=0), 1e-3).astype(np.float32))
+
+
 @torch.inference_mode()
 def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: torch.device, vqvae=None,
-             batch_size: int = 256) -> dict:
+             batch_size: int = 256, forecast_scale: torch.Tensor | None = None) -> dict:
     """Validation loss (same weights as training) and waypoint errors of the GRU head at the
     last context step, over the whole split."""
     model.eval()
@@ -460,7 +477,7 @@ def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: t
         b = to_device(ds.__getitems__(np.arange(s, min(s + batch_size, len(ds)))), device, vqvae)
         with _autocast(device, cfg.bf16):
             o = model(b, heads)
-            loss, parts = compute_loss(o, b, weights, cfg.representation)
+            loss, parts = compute_loss(o, b, weights, cfg.representation, forecast_scale)
         m = b["target_point"].shape[0]
         for k, v in {**parts, "loss": float(loss)}.items():
             sums[k] = sums.get(k, 0.0) + v * m

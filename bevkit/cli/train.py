@@ -51,6 +51,9 @@ def _errors():
 @click.option("--forecast-residual", is_flag=True,
               help="slots: forecast each slot's change from t, not the slot itself (Input-Copy is then "
                    "where the head starts).")
+@click.option("--forecast-standardise", is_flag=True,
+              help="slots: the forecast's MSE in units of each slot dimension's spread over the training "
+                   "samples, so where a slot is weighs as much as what it holds.")
 @click.option("--augment-shift", type=click.FloatRange(min=0.0), metavar="METRES",
               help="attributes: move the ego of half the training samples up to this far sideways, so the "
                    "model learns to steer back onto its path [default: 0, off].")
@@ -78,7 +81,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
-              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, augment_shift: float | None,
+              vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
+              augment_shift: float | None,
               augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -107,6 +111,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     if no_forecast and forecast_weight:
         raise UserError("--no-forecast and --forecast-weight contradict each other")
+    if forecast_standardise and representation != "slots":
+        raise UserError(f"--forecast-standardise is for slots (a {representation} model's forecast has its own loss)")
     if forecast_residual and representation != "slots":
         raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
     if (augment_shift or augment_turn) and representation != "attributes":
@@ -125,6 +131,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
+        forecast_standardise=forecast_standardise or None,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, workers=workers,
         seed=seed)

@@ -231,6 +231,33 @@ def test_forecast_residual_is_a_slots_only_training_switch():
     assert attributes.params() == TrainConfig(representation="attributes").params()
 
 
+def test_a_standardised_forecast_weighs_each_dimension_by_its_spread():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from bevkit.carformer.train import TrainConfig, forecast_scale
+
+    cfg = tiny("slots")
+    b = batch(cfg)
+    out = {"forecast": b["scene_future"] + torch.tensor([1.0] * 7 + [0.1])}  # off by 1 in 7 dims, by 0.1 in one
+    scale = torch.tensor([1.0] * 7 + [0.1])
+    _, raw = compute_loss(out, b, LossWeights(gru=0, lm=0, forecast=1), "slots")
+    _, std = compute_loss(out, b, LossWeights(gru=0, lm=0, forecast=1), "slots", forecast_scale=scale)
+    assert raw["forecast"] == pytest.approx((7 + 0.01) / 8, rel=1e-5)
+    assert std["forecast"] == pytest.approx(1.0, rel=1e-5)  # the small dimension counts as much as the others
+    # the scale is each dimension's spread over the training rows: of the change from t when residual
+    rng = np.random.default_rng(0)
+    scene = rng.normal(size=(1000, 3, 2)).cumsum(0) * np.array([1.0, 0.01])  # dimension 1 moves 100x less
+    ds = SimpleNamespace(index=np.arange(999), scene=scene, cfg=SimpleNamespace(forecast=1))
+    change = forecast_scale(ds, residual=True)
+    assert change[0] == pytest.approx(1.0, rel=0.1) and change[1] == pytest.approx(0.01, rel=0.1)
+    assert forecast_scale(ds, residual=False)[0] > 3 * change[0]  # the slot itself wanders far more
+    assert TrainConfig(representation="slots", forecast_standardise=True).params()["forecast_standardise"] is True
+    assert "forecast_standardise" not in TrainConfig(representation="slots").params()  # older runs stay current
+    assert "forecast_standardise" not in TrainConfig(representation="attributes", forecast_standardise=True).params()
+
+
 def test_pose_augmentation_is_an_attributes_only_training_switch():
     from bevkit.carformer.train import TrainConfig
 

@@ -131,6 +131,8 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     assert main(run + ["--block", "objects,wheels"]) == 2
     assert main(run + ["--representation", "attributes", "--forecast-residual"]) == 2
     assert "--forecast-residual is for slots" in capsys.readouterr().err
+    assert main(run + ["--representation", "attributes", "--forecast-standardise"]) == 2
+    assert "--forecast-standardise is for slots" in capsys.readouterr().err
     assert main(run + ["--representation", "slots", "--augment-shift", "1"]) == 2
     assert "are for attributes" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "nothing")]) == 2
