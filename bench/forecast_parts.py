@@ -9,7 +9,9 @@ with the forecast centroid and spread), `forecast vector` (the forecast vector a
 position), and `true frame` (SAVi on frame t + f). Then, for the slots that own vehicle pixels
 at frame t (in the argmax of their decoded alphas) and for the rest: how far their centroid
 moves from t to t + f, how far the forecast's is from t + f's, and the same for the slot vector
-(mean over slots, in grid units and in the vector's own units). Needs a SAVi with slot positions.
+(mean over slots, in grid units and in the vector's own units); and the spread of each part's
+forecast target over the training samples (what `--forecast-standardise` divides by). Needs a
+SAVi with slot positions.
 """
 import argparse
 from pathlib import Path
@@ -18,6 +20,7 @@ import numpy as np
 import torch
 
 from bevkit.carformer.infer import load_policy
+from bevkit.carformer.train import forecast_scale
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.eval.forecast import _truth, savi_for
 from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
@@ -69,6 +72,10 @@ def main() -> None:
     for r in rows:
         s = summarise(np.concatenate(scores[r]))
         print(f"{r:18s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}")
+    train = CarFormerDataset(args.dataset, "train", sc, tokenizers=policy.tokenizers)
+    scale = forecast_scale(train, policy.model.config.forecast_residual).numpy()
+    print(f"spread of the training targets: vector dimensions {scale[:d].mean():.3f} on average, position "
+          + " / ".join(f"{v:.3f}" for v in scale[d:d + 4]) + " (y, x, sy, sx)")
     for owns, m in moves.items():
         a = np.asarray(m)
         print(f"slots {'owning' if owns else 'without'} vehicle pixels at t ({len(a)}): centroid moves {a[:, 0].mean():.4f}, "
