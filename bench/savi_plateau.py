@@ -68,6 +68,11 @@ VARIANTS = {
                                                    enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_share=True),
     "foreground-learned-nopos-pointwise-empty": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
                                                      enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_init="learned"),
+    # cpu-colour whose slots also carry the share of the inputs they won: tells CarFormer which
+    # slots hold a vehicle (a slot whose colour is absent still has a centroid somewhere)
+    "foreground-learned-nopos-pointwise-empty-share": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
+                                                           enc_strides=(1, 1, 1, 1), empty_inputs=4,
+                                                           slot_init="learned", slot_share=True),
     # sharper competition between slots (logits x 4)
     "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
     "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),
