@@ -70,9 +70,9 @@ class TrainConfig:
     # representations ignore it, so one [train.config] can serve slots and attribute runs
     forecast_residual: bool = False
     # slots: the forecast's MSE in units of each dimension's spread over the training samples
-    # (of its change from t, with forecast_residual). Raw, the 64 wide slot vector, which changes
-    # a lot and hardly predictably between SAVi windows, holds nearly all of the error, and the
-    # 4 numbers of where the slot is (what moves predictably) almost none (bench/forecast_parts.py).
+    # (of its change from t, with forecast_residual). Raw, the wide slot vector holds nearly all
+    # of the error and the 4 numbers of where the slot is almost none (bench/forecast_parts.py);
+    # on col32's slots this did not make the forecast beat Input-Copy (reports/cpu-reference.md).
     forecast_standardise: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
@@ -166,7 +166,8 @@ class TrainConfig:
 # one has no effect (its default, or another representation: one [train.config] serves slots
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
-    "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "augment_shift": ("attributes",), "augment_turn": ("attributes",),
+    "forecast_residual": ("slots",), "forecast_standardise": ("slots",),
+    "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev")}
 
