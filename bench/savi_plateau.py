@@ -25,6 +25,9 @@ from bevkit.slots.data import FrameBank
 from bevkit.slots.model import SAVi, preset
 from bevkit.slots.train import SlotTrainConfig, evaluate_model, train_step
 
+POINTWISE = dict(enc_kernel=1, enc_strides=(1, 1, 1, 1))  # 1 x 1 convs at full resolution: one input per pixel
+COLOUR = dict(attend_foreground=True, encoder_position=False, **POINTWISE)  # inputs that differ by colour only
+
 VARIANTS = {
     "plain": dict(slot_position=False, slot_init="learned"),
     "position": dict(slot_position=True, slot_init="learned"),
@@ -40,7 +43,7 @@ VARIANTS = {
     "foreground-share": dict(attend_foreground=True, slot_share=True),
     # 1 x 1 convs at full resolution: each slot-attention input is one pixel's colour and position,
     # so two touching vehicles of different colours never share an input's receptive field
-    "foreground-pointwise": dict(attend_foreground=True, enc_kernel=1, enc_strides=(1, 1, 1, 1)),
+    "foreground-pointwise": dict(attend_foreground=True, **POINTWISE),
     # the decoder's grid at 16 x 16 (2 px per cell, a car about 2 x 1 cells) instead of 8 x 8
     "foreground-b16": dict(attend_foreground=True, dec_broadcast=16, dec_channels=(16, 8), dec_strides=(2, 1)),
     # four learned position-free inputs for the slots left over once every vehicle has one
@@ -51,28 +54,21 @@ VARIANTS = {
     # learned (K, D) initial slots: a slot may specialise to one palette colour, and on these
     # images each colour is one vehicle of the frame
     "foreground-learned": dict(attend_foreground=True, slot_init="learned"),
-    "foreground-learned-pointwise": dict(attend_foreground=True, slot_init="learned", enc_kernel=1,
-                                         enc_strides=(1, 1, 1, 1)),
+    "foreground-learned-pointwise": dict(attend_foreground=True, slot_init="learned", **POINTWISE),
     "foreground-learned-iter3": dict(attend_foreground=True, slot_init="learned", iterations=3),
     # no position embedding in the encoder: slot attention tells the cells apart by colour only
     "foreground-nopos": dict(attend_foreground=True, encoder_position=False),
-    "foreground-nopos-pointwise": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                       enc_strides=(1, 1, 1, 1)),
-    "foreground-learned-nopos-pointwise": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                               enc_strides=(1, 1, 1, 1), slot_init="learned"),
+    "foreground-nopos-pointwise": dict(COLOUR),
+    "foreground-learned-nopos-pointwise": dict(COLOUR, slot_init="learned"),
     # and learned position-free inputs, which a slot whose colour is not in the frame takes
     # instead of copying a vehicle another slot holds
-    "foreground-nopos-pointwise-empty": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                             enc_strides=(1, 1, 1, 1), empty_inputs=4),
-    "foreground-nopos-pointwise-empty-share": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                                   enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_share=True),
-    "foreground-learned-nopos-pointwise-empty": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                                     enc_strides=(1, 1, 1, 1), empty_inputs=4, slot_init="learned"),
+    "foreground-nopos-pointwise-empty": dict(COLOUR, empty_inputs=4),
+    "foreground-nopos-pointwise-empty-share": dict(COLOUR, empty_inputs=4, slot_share=True),
+    "foreground-learned-nopos-pointwise-empty": dict(COLOUR, empty_inputs=4, slot_init="learned"),  # cpu-colour
     # cpu-colour whose slots also carry the share of the inputs they won: tells CarFormer which
     # slots hold a vehicle (a slot whose colour is absent still has a centroid somewhere)
-    "foreground-learned-nopos-pointwise-empty-share": dict(attend_foreground=True, encoder_position=False, enc_kernel=1,
-                                                           enc_strides=(1, 1, 1, 1), empty_inputs=4,
-                                                           slot_init="learned", slot_share=True),
+    "foreground-learned-nopos-pointwise-empty-share": dict(COLOUR, empty_inputs=4, slot_init="learned",
+                                                           slot_share=True),
     # sharper competition between slots (logits x 4)
     "foreground-sharp": dict(attend_foreground=True, attention_temperature=0.25),
     "foreground-empty-sharp": dict(attend_foreground=True, empty_inputs=4, attention_temperature=0.25),
