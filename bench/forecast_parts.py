@@ -45,7 +45,9 @@ def main() -> None:
     pick = np.unique(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).round().astype(int))
     rows = ("forecast", "copy", "forecast position", "forecast vector", "true frame")
     scores = {r: [] for r in rows}
-    moves = {True: [], False: []}  # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move, forecast vector error)
+    # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move,
+    # forecast vector error)
+    moves = {True: [], False: []}
     for i in range(0, len(pick), 32):
         idx = pick[i:i + 32]
         b = ds.__getitems__(idx)

@@ -355,9 +355,8 @@ def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeight
         elif representation == "attributes" and "scene_future_mask" in batch:
             m = batch["scene_future_mask"][..., None].float()  # only vehicles present at t + f
             parts["forecast"] = ((pred - target.float()) ** 2 * m).sum() / (m.sum() * pred.shape[-1]).clamp(min=1)
-        elif forecast_scale is not None:
-            scale = forecast_scale.to(pred.device, pred.dtype)
-            parts["forecast"] = F.mse_loss(pred / scale, target.float() / scale)
+        elif forecast_scale is not None:  # (D,) float32 on pred's device (the caller moves it once)
+            parts["forecast"] = F.mse_loss(pred / forecast_scale, target.float() / forecast_scale)
         else:
             parts["forecast"] = F.mse_loss(pred, target.float())
     if not parts:

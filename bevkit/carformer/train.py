@@ -298,8 +298,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "
                           f"{cfg.context} and forecast {cfg.forecast}; need both > 0")
-    fscale = forecast_scale(train_ds, cfg.residual) if cfg.forecast_standardise and cfg.representation == "slots" \
-        else None
+    standardise = cfg.forecast_standardise and cfg.representation == "slots"
+    fscale = forecast_scale(train_ds, cfg.residual).to(device) if standardise else None  # (D,), once per run
     vqvae = None
     if cfg.representation == "bev":
         vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)

@@ -82,8 +82,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
               block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
-              augment_shift: float | None,
-              augment_turn: float | None, object_radius: float | None,
+              augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
