@@ -33,6 +33,34 @@ def test_the_expert_fork_leaves_the_simulation_as_it_was():
     assert st.actor_ids and after.actor_ids  # the context subscription came back after the load
 
 
+def _traffic_after(steps: int, fork_every: int | None) -> dict:
+    """Background vehicle positions after `steps` steps of a braking-then-driving ego, with
+    the expert's fork asked every `fork_every` steps (None: never)."""
+    from bevkit.backends.sumo.backend import SumoBackend
+    from bevkit.control import Control
+
+    b = SumoBackend(density=15)
+    spec = b.plan_route("grid", "fork-traffic", 300.0, seed=2)
+    b.start(spec, 3, expert=False)
+    try:
+        for k in range(steps):
+            st = b.step(Control(0.0, 0.5, 0.0) if k % 60 < 30 else Control(0.0, 0.0, 1.0))
+            if fork_every and k % fork_every == 0:
+                b.expert_waypoints(4, 5)
+        return {vid: tuple(xy) for vid, xy in zip(st.actor_ids, st.actors[:, :2].tolist())}
+    finally:
+        b.close()
+
+
+def test_the_expert_fork_does_not_change_how_the_traffic_moves():
+    # Reloading the saved state into the episode's own simulation made vehicles inside
+    # junctions freeze and the traffic drift from what it does without forks.
+    plain, forked = _traffic_after(240, None), _traffic_after(240, 5)
+    assert plain and plain.keys() == forked.keys()
+    for vid, xy in plain.items():
+        assert forked[vid] == pytest.approx(xy, abs=1e-6), vid
+
+
 def test_relabel_holds_the_last_expert_waypoint_past_a_short_fork():
     import pyarrow as pa
 

@@ -94,6 +94,29 @@ class ConstantVelocityPolicy(DrivingPolicy):
         return {"policy": self.name, "min_speed": self.min_speed, "along_route": self.along_route}
 
 
+class ExpertWaypointsPolicy(DrivingPolicy):
+    """The expert's own next waypoints, driven through the agent's controller: at each policy
+    step the simulation is forked and the backend's expert drives the ego on for W x 0.5 s
+    (`Backend.expert_waypoints`, DAgger's oracle). A perfect waypoint predictor would drive
+    like this, so its score is the ceiling the controller and vehicle model leave to any
+    learned policy (it sees the future: a diagnostic, not a baseline to beat)."""
+
+    name = "expert-waypoints"
+
+    def reset(self, episode: EpisodeInfo) -> None:
+        self.backend = episode.backend
+        self.every = max(int(round(WAYPOINT_DT / episode.sim_dt)), 1)  # simulation steps per waypoint
+
+    def act(self, frame: AgentFrame) -> np.ndarray:
+        e = frame.state.ego
+        world = self.backend.expert_waypoints(N_WAYPOINTS, self.every)  # (n <= W, 2) world [m]
+        if len(world) == 0:  # the expert arrives within one step: stand where it is
+            world = np.array([[e.x, e.y]])
+        # fewer rows where the expert arrives first: hold the last (the controller brakes)
+        world = np.concatenate([world, np.repeat(world[-1:], N_WAYPOINTS - len(world), axis=0)])
+        return to_ego_frame(world, e.x, e.y, e.yaw)
+
+
 def _carformer(**options) -> DrivingPolicy:
     from bevkit.agent.carformer import CarFormerPolicy  # torch is only imported when used
 
@@ -103,6 +126,7 @@ def _carformer(**options) -> DrivingPolicy:
 POLICIES: dict[str, Callable[..., DrivingPolicy]] = {
     "expert": ExpertPolicy,
     "constant-velocity": ConstantVelocityPolicy,
+    "expert-waypoints": ExpertWaypointsPolicy,
     "carformer": _carformer,
 }
 NEEDS_CHECKPOINT = {"carformer"}
@@ -122,5 +146,6 @@ def register_policy(name: str, factory: Callable[..., DrivingPolicy], needs_chec
         NEEDS_CHECKPOINT.add(name)
 
 
-__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "ExpertPolicy", "ConstantVelocityPolicy", "POLICIES",
+__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "ExpertPolicy", "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
+           "POLICIES",
            "make_policy", "register_policy"]

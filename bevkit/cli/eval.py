@@ -24,7 +24,9 @@ def eval_group() -> None:
 @eval_group.command("drive")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--policy", default="carformer", show_default=True,
-              help="Registered policy: carformer (needs --checkpoint), expert, constant-velocity.")
+              help="Registered policy: carformer (needs --checkpoint), expert, constant-velocity, or "
+                   "expert-waypoints (the expert's own next waypoints through the agent's controller: "
+                   "the ceiling the controller leaves to a learned policy).")
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="CarFormer checkpoint (e.g. DATASET/carformer/NAME/best.pt).")
 @click.option("--benchmark", default="sumo-longest6", show_default=True, help="Named benchmark (sumo-longest6, sumo-smoke).")
 @click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True,

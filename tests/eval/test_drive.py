@@ -75,6 +75,22 @@ def test_expert_and_constant_velocity_drive_sumo_smoke_and_are_scored(dataset):
     assert "DS" in paths["markdown"].read_text() and paths["plot"].stat().st_size > 1000
 
 
+def test_the_expert_waypoints_through_the_controller_complete_the_route(dataset):
+    # smoke-a, run 0: with the fork reloaded into the episode a vehicle froze inside the
+    # junction ahead and this episode timed out at RC 37
+    from bevkit.eval.drive import DriveConfig, DriveTask, drive_task
+
+    bench = get_benchmark("sumo-smoke")
+    from bevkit.backends import make_backend
+
+    spec = bench.plan(make_backend(bench.backend, **bench.backend_options()))[0]
+    cfg = DriveConfig(policy="expert-waypoints", benchmark="sumo-smoke", runs=1)
+    row = drive_task(DriveTask(root=str(dataset), config=cfg, benchmark="sumo-smoke", route=spec.to_dict(), run=0,
+                               seed=bench.traffic_seed(spec.route_id, 0)))
+    assert row["status"] == "ok" and row["termination"] == "completed"
+    assert row["driving_score"] >= 90 and row["policy_steps"] > 10
+
+
 def test_cli_drives_and_writes_the_report(dataset, capsys):
     assert main(["eval", "drive", str(dataset), "--policy", "constant-velocity", "--benchmark", "sumo-smoke",
                  "--runs", "2", "--workers", "2", "--quiet", "--video"]) == 0

@@ -15,6 +15,7 @@ import numpy as np
 from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observation, RouteSpec,
                                   SimulationError, resample_polyline)
 from bevkit.backends.sumo.towns import TOWN_KINDS, build_town, parse_town
+from bevkit.backends.sumo.fork import ExpertFork
 from bevkit.backends.sumo.traffic import EGO_VTYPE, VCLASS_TO_CLASS, TrafficConfig, TripSampler, write_traffic
 from bevkit.backends.sumo.yielding import EgoYielding
 from bevkit.control import Control, KinematicBicycle, VehicleConfig
@@ -57,6 +58,7 @@ class SumoBackend(Backend):
         self.vehicle_model = KinematicBicycle(vehicle or VehicleConfig())
         self.town_dir = town_dir
         self._running = False
+        self._fork: ExpertFork | None = None  # the expert's look-ahead process, started on first use
         self._tmp = tempfile.TemporaryDirectory(prefix="bevkit-sumo-")
 
     # ---- towns and routes -------------------------------------------------------------
@@ -164,17 +166,18 @@ class SumoBackend(Backend):
         self._jam_steps = max(int(round(5.0 / self.dt)), 1)  # check for stuck vehicles every 5 s
         self._n_added, self._n_steps = 0, 0
         write_traffic(traffic_file, self._sampler, self._target, spread=min(self.traffic.warmup, 10.0) + 1.0)
-        libsumo.start(["sumo", "-n", net_path, "-r", str(traffic_file),
-                       "--step-length", str(self.dt), "--seed", str(seed % (2**31)),
-                       "--no-step-log", "--no-warnings", "--ignore-route-errors",
-                       "--collision.action", "warn", "--collision.check-junctions", "true",
-                       "--collision.mingap-factor", "0",
-                       # SUMO's teleport would move the ego too: stuck background vehicles are
-                       # removed by _clear_jams instead
-                       "--time-to-teleport", "-1", "--end", str(horizon + 600),
-                       # the expert fork (expert_waypoints) saves and restores the whole state:
-                       # with the random generators, and positions to the micrometre
-                       "--save-state.rng", "true", "--save-state.precision", "6"])
+        self._sumo_args = ["sumo", "-n", net_path, "-r", str(traffic_file),
+                           "--step-length", str(self.dt), "--seed", str(seed % (2**31)),
+                           "--no-step-log", "--no-warnings", "--ignore-route-errors",
+                           "--collision.action", "warn", "--collision.check-junctions", "true",
+                           "--collision.mingap-factor", "0",
+                           # SUMO's teleport would move the ego too: stuck background vehicles
+                           # are removed by _clear_jams instead
+                           "--time-to-teleport", "-1", "--end", str(horizon + 600),
+                           # the expert's fork (expert_waypoints) replays the whole state: with
+                           # the random generators, and positions to the micrometre
+                           "--save-state.rng", "true", "--save-state.precision", "6"]
+        libsumo.start(self._sumo_args)
         self._running = True
         self._randomise_lights(seed)
         for _ in range(int(round(self.traffic.warmup / self.dt))):
@@ -215,32 +218,25 @@ class SumoBackend(Backend):
     def expert_waypoints(self, count: int, every: int) -> np.ndarray:
         """What the expert would do from here (DAgger's oracle): the ego's box centres [m,
         world] after every `every`, 2 `every`, ... `count` x `every` steps if SUMO's expert
-        drove it from the current state; fewer rows where the ego arrives first. The
-        simulation is saved, run forward in a fork and restored, so the episode goes on from
-        exactly this state; background vehicles that yield to an external ego keep their
-        caps (the next step recomputes them)."""
+        drove it from the current state; fewer rows where the ego arrives first. The state is
+        saved and played forward in a second SUMO process (`bevkit.backends.sumo.fork`: loading
+        it back here corrupted the episode), so the episode goes on untouched. Background
+        vehicles that yield to the external ego drive freely there: SUMO's own ego needs no
+        yielding, and one held inside a junction would block the expert."""
         if self._expert:
             raise RuntimeError("expert_waypoints needs an externally driven ego")
         path = str(Path(self._tmp.name) / "fork.xml")
         libsumo.simulation.saveState(path)
         _trim_lane_change_states(path)
-        out = []
-        try:
-            self._hand_ego(True)
-            length = EGO_VTYPE["length"]
-            for k in range(count * every):
-                libsumo.simulationStep()
-                if (k + 1) % every:
-                    continue
-                if EGO not in libsumo.simulation.getArrivedIDList() and EGO in libsumo.vehicle.getIDList():
-                    (fx, fy), a = libsumo.vehicle.getPosition(EGO), math.radians(90.0 - libsumo.vehicle.getAngle(EGO))
-                    out.append((fx - 0.5 * length * math.cos(a), fy - 0.5 * length * math.sin(a)))
-                else:
-                    break
-        finally:
-            libsumo.simulation.loadState(path)
-            self._hand_ego(False)
-        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+        if self._fork is None:
+            self._fork = ExpertFork(self._sumo_args)
+
+        def expert(vehicle) -> None:
+            vehicle.setSpeed(EGO, -1.0)
+            vehicle.setSpeedMode(EGO, SUMO_DEFAULT_SPEED_MODE)
+            vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
+
+        return self._fork.look_ahead(path, EGO, count, every, self._yielding.capped, expert, EGO_VTYPE["length"])
 
     def _randomise_lights(self, seed: int) -> None:
         """Per-episode phase offsets, so lights are not all in step across the town."""
@@ -400,6 +396,9 @@ class SumoBackend(Backend):
         return Observation(stop_lines=lines, light_hazard=hazard)
 
     def close(self) -> None:
+        if self._fork is not None:
+            self._fork.close()
+            self._fork = None
         if self._running:
             libsumo.close()
             self._running = False

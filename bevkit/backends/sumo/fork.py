@@ -1,0 +1,85 @@
+"""The expert's fork in a second SUMO process, so the episode's own simulation is never reloaded.
+
+`SumoBackend.expert_waypoints` (DAgger's oracle, the `expert-waypoints` policy) asks what
+SUMO's expert would do from the current state. Saving the state and loading it back into the
+episode's own simulation after the look-ahead corrupted it (SUMO 1.28, seen on
+`sumo-smoke`, smoke-a, run 0): a vehicle on an internal junction lane stood frozen from the
+first reload on (its position unchanged for minutes, its speed stuck at 1.44 m/s), the
+expert in the later forks waited behind it, and the episode timed out; driven without
+forks, the same vehicle crossed. Repeated `loadState` calls into one process do not reset
+it fully either: three loads of one state, each followed by the same 20 steps, put a
+vehicle at three different places. So the fork runs in a separate `sumo` process over TraCI
+and restarts its simulation from the saved state for every look-ahead (`load` with
+`--load-state`: the same vehicle then lands where the episode itself puts it, to the
+micrometre, every time). Whatever happens in the fork does not reach the episode.
+
+One fork process per backend (per episode process), started on first use and closed with
+the backend.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import itertools
+import math
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+_LABELS = itertools.count()
+
+
+def sumo_binary() -> str:
+    """The `sumo` executable of the installed eclipse-sumo wheel (libsumo needs none)."""
+    import sumo
+
+    path = Path(sumo.SUMO_HOME) / "bin" / "sumo"
+    if not path.exists():
+        raise FileNotFoundError(f"no sumo executable at {path} (the expert's fork needs one)")
+    return str(path)
+
+
+class ExpertFork:
+    """A second simulation of the same network that replays saved states for look-aheads."""
+
+    def __init__(self, sumo_args: list[str]):
+        from traci import main as traci  # the socket client: `import traci` is libsumo here (LIBSUMO_AS_TRACI)
+
+        self.label = f"bevkit-fork-{os.getpid()}-{next(_LABELS)}"
+        # the episode's own arguments (network, traffic, collision rules) without its first
+        # element, the program name libsumo ignores
+        self.args = list(sumo_args[1:])
+        # traci prints "Retrying" while the server starts up; sumo's own output is not ours either
+        with contextlib.redirect_stdout(io.StringIO()):
+            traci.start([sumo_binary(), *self.args], label=self.label, stdout=subprocess.DEVNULL, doSwitch=False)
+        self.conn = traci.getConnection(self.label)
+
+    def look_ahead(self, state_file: str, ego: str, steps: int, every: int, release: set[str],
+                   ego_setup, ego_length: float) -> np.ndarray:
+        """Load `state_file`, let SUMO's expert drive `ego` (`ego_setup(vehicle_domain)` hands
+        it over), lift the speed caps of `release`, and step `steps` x `every` times: the
+        ego's box centres [m, world] after every `every` steps, fewer rows where it arrives."""
+        c = self.conn
+        c.load([*self.args, "--load-state", state_file])
+        ego_setup(c.vehicle)
+        present = set(c.vehicle.getIDList())
+        for vid in release & present:
+            c.vehicle.setSpeed(vid, -1.0)
+        out = []
+        for k in range(steps * every):
+            c.simulationStep()
+            if (k + 1) % every:
+                continue
+            if ego in c.simulation.getArrivedIDList() or ego not in c.vehicle.getIDList():
+                break
+            (fx, fy), a = c.vehicle.getPosition(ego), math.radians(90.0 - c.vehicle.getAngle(ego))
+            out.append((fx - 0.5 * ego_length * math.cos(a), fy - 0.5 * ego_length * math.sin(a)))
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:  # the process may be gone already (interpreter shutdown)
+            pass
