@@ -5,7 +5,11 @@ own episodes (the states a learner reaches and the expert avoids).
 
 Per training-split frame: the speed the label asks for over its first 0.5 s (|wp1| / 0.5 s)
 against the ego's speed. "Hard braking" is a label at most half the current speed from above
-5 m/s. Prints counts and shares for the expert's episodes and for the round's.
+5 m/s. "Stops dead" is a label that covers under 0.25 m in its first 0.5 s from above 5 m/s,
+which no SUMO vehicle can brake to (even at its 9 m/s^2 emergency deceleration it covers
+1.4 m): such labels are artefacts of the fork, as the rounds made before the fork moved into
+its own process had (bevkit.backends.sumo.fork). Prints counts and shares for the expert's
+episodes and for the round's.
 """
 from __future__ import annotations
 
@@ -40,12 +44,16 @@ def main() -> None:
     split = load_split(split_path(a.dataset))["routes"]
     expert = [e for e, r in episode_routes(a.dataset).items() if split.get(r) == "train"]
     rows = [("expert episodes", expert), (f"round {a.round}", dagger_episodes(a.dataset, a.round))]
-    print(f"{'':18} {'frames':>8} {'moving >5 m/s':>14} {'hard braking':>13} {'share of moving':>16}")
+    print(f"{'':18} {'frames':>8} {'moving >5 m/s':>14} {'hard braking':>13} {'share of moving':>16} "
+          f"{'stops dead':>11} {'share':>7}")
     for name, eps in rows:
         v, asked = label_speeds(a.dataset, eps)
         moving = v > 5.0
         hard = moving & (asked <= 0.5 * v)
-        print(f"{name:18} {len(v):8d} {moving.sum():14d} {hard.sum():13d} {100 * hard.sum() / max(moving.sum(), 1):15.1f}%")
+        dead = moving & (asked < 0.5)
+        n = max(moving.sum(), 1)
+        print(f"{name:18} {len(v):8d} {moving.sum():14d} {hard.sum():13d} {100 * hard.sum() / n:15.1f}% "
+              f"{dead.sum():11d} {100 * dead.sum() / n:6.1f}%")
 
 
 if __name__ == "__main__":
