@@ -331,16 +331,18 @@ class LossWeights:
     gru: float = 1.0  # 0 switches a term off
     lm: float = 1.0
     forecast: float = 40.0  # alpha (paper)
+    forecast_decoded: float = 0.0  # slots: the forecast's decoded masks (bevkit.carformer.decoded)
 
     def heads(self) -> tuple[str, ...]:
         return tuple(n for n in ("gru", "lm", "forecast") if getattr(self, n) > 0)
 
 
 def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeights, representation: str,
-                 forecast_scale: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+                 forecast_scale: Tensor | None = None, decoded=None) -> tuple[Tensor, dict[str, float]]:
     """Total = gru * L1(waypoints) + lm * CE(waypoint tokens) + forecast * L_forecast, each a mean
     over the context steps (and waypoints, dimensions or objects); parts are returned detached.
-    forecast_scale (D,): slots' forecast errors are divided by it per dimension first."""
+    forecast_scale (D,): slots' forecast errors are divided by it per dimension first.
+    decoded: slots, a `DecodedForecastLoss`, adding forecast_decoded * its value."""
     parts: dict[str, Tensor] = {}
     if "waypoints" in out:
         parts["gru"] = F.l1_loss(out["waypoints"].float(), batch["waypoints"].float())
@@ -359,6 +361,8 @@ def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeight
             parts["forecast"] = F.mse_loss(pred / forecast_scale, target.float() / forecast_scale)
         else:
             parts["forecast"] = F.mse_loss(pred, target.float())
+        if decoded is not None and w.forecast_decoded > 0:
+            parts["forecast_decoded"] = decoded(pred, target)
     if not parts:
         raise ValueError("every loss term is switched off")
     total = sum(getattr(w, k) * v for k, v in parts.items())

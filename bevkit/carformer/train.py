@@ -74,6 +74,9 @@ class TrainConfig:
     # of the error and the 4 numbers of where the slot is almost none (bench/forecast_parts.py);
     # on col32's slots this did not make the forecast beat Input-Copy (reports/cpu-reference.md).
     forecast_standardise: bool = False
+    # slots: weight of the forecast's loss in mask space (bevkit.carformer.decoded), next to
+    # its MSE; 0: off. Other representations ignore it.
+    forecast_decoded: float = 0.0
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -105,6 +108,8 @@ class TrainConfig:
             raise ValueError("loss weights must be >= 0 and not all 0")
         if self.forecast_weight > 0 and self.forecast == 0:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
+        if self.forecast_decoded < 0:
+            raise ValueError(f"forecast_decoded must be >= 0, got {self.forecast_decoded}")
         PoseShift(shift=self.augment_shift, turn=self.augment_turn)  # validates them
         if not 0.0 < self.keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
@@ -137,7 +142,8 @@ class TrainConfig:
         return PoseShift(shift=self.augment_shift, turn=self.augment_turn, seed=self.seed)
 
     def weights(self) -> LossWeights:
-        return LossWeights(gru=self.gru_weight, lm=self.lm_weight, forecast=self.forecast_weight)
+        return LossWeights(gru=self.gru_weight, lm=self.lm_weight, forecast=self.forecast_weight,
+                           forecast_decoded=self.forecast_decoded if self.representation == "slots" else 0.0)
 
     def sample_config(self) -> SampleConfig:
         return SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
@@ -166,7 +172,7 @@ class TrainConfig:
 # one has no effect (its default, or another representation: one [train.config] serves slots
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
-    "forecast_residual": ("slots",), "forecast_standardise": ("slots",),
+    "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev")}
@@ -300,6 +306,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                           f"{cfg.context} and forecast {cfg.forecast}; need both > 0")
     standardise = cfg.forecast_standardise and cfg.representation == "slots"
     fscale = forecast_scale(train_ds, cfg.residual).to(device) if standardise else None  # (D,), once per run
+    decoded = decoded_loss(root, cfg, device)
     vqvae = None
     if cfg.representation == "bev":
         vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)
@@ -320,9 +327,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     torch.manual_seed(cfg.seed)
     model = CarFormer(mcfg).to(device)
     if cfg.init:
-        report = load_gpt2(model, read_state_dict(cfg.init))
-        log(f"initialised {len(report['loaded'])} backbone tensors from {cfg.init} "
-            f"(not from it: {', '.join(report['skipped']) or 'none'})")
+        init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2]  # no decay on biases, norms, gains
     no_decay = [p for n, p in model.named_parameters() if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -372,7 +377,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                 b = to_device(batch, device, vqvae)
                 sync = (i % accum == accum - 1) or i == micro - 1
                 with (net.no_sync() if world > 1 and not sync else nullcontext()), _autocast(device, cfg.bf16):
-                    loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation, fscale)
+                    loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation, fscale, decoded)
                     scaler.scale(loss / group).backward()
                 parts["loss"] = float(loss.detach())
                 for k, v in parts.items():
@@ -389,7 +394,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
             epoch += 1
             train_means = {k: v / micro for k, v in sums.items()}
             if main_proc:
-                val = evaluate(model, val_ds, cfg, device, vqvae, forecast_scale=fscale)
+                val = evaluate(model, val_ds, cfg, device, vqvae, forecast_scale=fscale, decoded=decoded)
                 rec = {"epoch": epoch, "step": step, "lr": lr_at(step - 1, total, warmup, cfg),
                        "grad_norm": float(gnorm), "train": train_means, "val": val,
                        "time": time.perf_counter() - t0}
@@ -455,6 +460,35 @@ def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Pa
         raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
 
 
+def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: Path, log) -> None:
+    """Start from a CarFormer checkpoint of the same model and tokenizers (fine-tuning: every
+    weight), or from a GPT-2 / distilgpt2 state dict (the backbone only)."""
+    ck = None
+    if path.suffix != ".safetensors":
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # not a torch file: read_state_dict below says what it is
+            ck = None
+    if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
+        check_compatible(ck, mcfg, tokenizers, path)
+        model.load_state_dict(ck["state_dict"])
+        log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
+        return
+    report = load_gpt2(model, read_state_dict(path))
+    log(f"initialised {len(report['loaded'])} backbone tensors from {path} "
+        f"(not from it: {', '.join(report['skipped']) or 'none'})")
+
+
+def decoded_loss(root: Path, cfg: TrainConfig, device: torch.device):
+    """The frozen SAVi decoder's loss on the forecast, where asked for (slots), else None."""
+    if cfg.weights().forecast_decoded <= 0 or cfg.forecast_weight <= 0:
+        return None
+    from bevkit.carformer.decoded import DecodedForecastLoss
+    from bevkit.eval.forecast import savi_for
+
+    return DecodedForecastLoss(savi_for(root, cfg.slots_name)).to(device)
+
+
 def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) -> torch.Tensor:
     """(D,) the spread of each slot dimension's forecast target over ds's samples: of the slot
     at t + f, or of its change from t with `residual`; at least 1e-3."""
@@ -467,7 +501,7 @@ def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) 
 
 @torch.inference_mode()
 def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: torch.device, vqvae=None,
-             batch_size: int = 256, forecast_scale: torch.Tensor | None = None) -> dict:
+             batch_size: int = 256, forecast_scale: torch.Tensor | None = None, decoded=None) -> dict:
     """Validation loss (same weights as training) and waypoint errors of the GRU head at the
     last context step, over the whole split."""
     model.eval()
@@ -478,7 +512,7 @@ def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: t
         b = to_device(ds.__getitems__(np.arange(s, min(s + batch_size, len(ds)))), device, vqvae)
         with _autocast(device, cfg.bf16):
             o = model(b, heads)
-            loss, parts = compute_loss(o, b, weights, cfg.representation, forecast_scale)
+            loss, parts = compute_loss(o, b, weights, cfg.representation, forecast_scale, decoded)
         m = b["target_point"].shape[0]
         for k, v in {**parts, "loss": float(loss)}.items():
             sums[k] = sums.get(k, 0.0) + v * m

@@ -36,7 +36,9 @@ def _errors():
                    "[default: objects,route].")
 @click.option("--init", type=click.Path(path_type=Path, exists=True, dir_okay=False),
               help="Initialise the backbone from a local GPT-2 / distilgpt2 state dict (.bin, .pt, "
-                   ".safetensors); its hidden size and head count must match the preset (paper: distilgpt2).")
+                   ".safetensors; its hidden size and head count must match the preset, paper: distilgpt2), "
+                   "or every weight from a CarFormer checkpoint of the same model and tokenizers (fine-tuning).")
+@click.option("--warmup-epochs", type=click.FloatRange(min=0.0), help="Override the preset's learning-rate warm-up.")
 @click.option("--epochs", type=click.IntRange(min=1), help="Override the preset's epochs.")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Per-process micro-batch (preset's by default).")
 @click.option("--effective-batch", type=click.IntRange(min=1),
@@ -54,6 +56,10 @@ def _errors():
 @click.option("--forecast-standardise", is_flag=True,
               help="slots: the forecast's MSE in units of each slot dimension's spread over the training "
                    "samples, so where a slot is weighs as much as what it holds.")
+@click.option("--forecast-decoded", type=click.FloatRange(min=0.0), metavar="WEIGHT",
+              help="slots: also score the forecast by the frozen SAVi decoder's masks (cross-entropy "
+                   "against the true next slots' masks on vehicle pixels, what FG-ARI looks at), with this "
+                   "weight [default: 0, off].")
 @click.option("--augment-shift", type=click.FloatRange(min=0.0), metavar="METRES",
               help="attributes: move the ego of half the training samples up to this far sideways, so the "
                    "model learns to steer back onto its path [default: 0, off].")
@@ -79,10 +85,10 @@ def _errors():
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train_cmd(dataset: Path, representation: str, preset: str, context: int, horizon: int,
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
-              block_members: str | None, init: Path | None, epochs: int | None, batch_size: int | None,
+              block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
-              augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
+              forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
@@ -112,6 +118,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         raise UserError("--no-forecast and --forecast-weight contradict each other")
     if forecast_standardise and representation != "slots":
         raise UserError(f"--forecast-standardise is for slots (a {representation} model's forecast has its own loss)")
+    if forecast_decoded and representation != "slots":
+        raise UserError(f"--forecast-decoded is for slots (a {representation} model has no SAVi decoder)")
     if forecast_residual and representation != "slots":
         raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
     if (augment_shift or augment_turn) and representation != "attributes":
@@ -127,10 +135,11 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
         representation=representation, context=context, forecast=horizon,
         forecast_weight=0.0 if no_forecast else forecast_weight, gru_weight=0.0 if no_gru else None,
         lm_weight=0.0 if no_lm else None, block_attention=not no_block_attention, block_members=members,
-        init=str(init) if init else None, epochs=epochs, batch_size=batch_size, effective_batch=effective_batch,
+        init=str(init) if init else None, warmup_epochs=warmup_epochs, epochs=epochs, batch_size=batch_size,
+        effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
-        forecast_standardise=forecast_standardise or None,
+        forecast_standardise=forecast_standardise or None, forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, workers=workers,
         seed=seed)

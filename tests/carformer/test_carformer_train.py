@@ -97,6 +97,21 @@ def test_context_and_gpt2_init_through_the_cli(ds, tmp_path, capsys):
     assert policy.predict(b).shape == (3, 4, 2)  # earlier steps' waypoint tokens decoded greedily
 
 
+def test_init_from_a_carformer_checkpoint_fine_tunes_every_weight(ds, capsys):
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "base"]) == 0
+    base = ds / "carformer" / "base" / "best.pt"
+    assert main(["train", str(ds), "--representation", "attributes", "--epochs", "1", "--quiet", "--lr", "1e-9",
+                 "--init", str(base), "--name", "tuned"]) == 0
+    assert "initialised every weight from CarFormer checkpoint" in capsys.readouterr().out
+    a = torch.load(base, weights_only=True)["state_dict"]
+    b = torch.load(ds / "carformer" / "tuned" / "best.pt", weights_only=True)["state_dict"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)  # lr 1e-9: still the base model
+    # a checkpoint of another model is refused in one line
+    assert main(["train", str(ds), "--representation", "slots", "--epochs", "1", "--quiet", "--init", str(base),
+                 "--name", "wrong"]) == 2
+    assert "attributes checkpoint" in capsys.readouterr().err
+
+
 def test_resume_continues_where_it_stopped(ds, monkeypatch, capsys):
     import bevkit.carformer.train as tr
 
@@ -133,6 +148,8 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     assert "--forecast-residual is for slots" in capsys.readouterr().err
     assert main(run + ["--representation", "attributes", "--forecast-standardise"]) == 2
     assert "--forecast-standardise is for slots" in capsys.readouterr().err
+    assert main(run + ["--representation", "attributes", "--forecast-decoded", "1"]) == 2
+    assert "--forecast-decoded is for slots" in capsys.readouterr().err
     assert main(run + ["--representation", "slots", "--augment-shift", "1"]) == 2
     assert "are for attributes" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "nothing")]) == 2
