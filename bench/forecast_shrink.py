@@ -1,0 +1,58 @@
+"""Does a slots forecast's MSE say how well it decodes? Moves every slot part of the way from
+frame t (Input-Copy) to CarFormer's forecast and prints, for each share of the way, the FG-ARI
+of the decoded slots against frame t + f and their MSE against SAVi's slots of t + f, on the same
+test samples as `bevkit eval forecast`.
+
+    python bench/forecast_shrink.py data/cpu-big --checkpoint data/cpu-big/carformer/slots-col32-f1-e3/best.pt
+
+Where the MSE falls and the FG-ARI falls with it, the two disagree: the forecast is the
+conditional mean of the next slot, which decodes to blurred masks (bevkit.carformer.decoded).
+"""
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit.carformer.infer import load_policy
+from bevkit.data.carformer import CarFormerDataset
+from bevkit.eval.forecast import _truth, savi_for
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
+from bevkit.raster.store import BEVStore
+
+
+@torch.inference_mode()
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0])
+    args = ap.parse_args()
+    policy = load_policy(args.checkpoint)
+    sc = policy.sample_config
+    savi = savi_for(args.dataset, sc.slots_name)
+    ds = CarFormerDataset(args.dataset, "test", sc, tokenizers=policy.tokenizers)
+    store = BEVStore(args.dataset, sc.bev_name)
+    pick = np.unique(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).round().astype(int))
+    scores = {s: [] for s in args.shares}
+    errors = {s: [] for s in args.shares}
+    for i in range(0, len(pick), 32):
+        idx = pick[i:i + 32]
+        b = ds.__getitems__(idx)
+        now, future = b["scene"][:, -1].float(), b["scene_future"][:, -1].float()  # (B, K, D)
+        pred = policy.model(policy._inputs(b), heads=("forecast",))["forecast"][:, -1].float()
+        gt = _truth(store, ds, ds.index[idx] + sc.forecast, savi.config.resolution)
+        for s in args.shares:
+            z = now + s * (pred - now)
+            scores[s].append(fg_ari_batch(gt, masks_to_ids(savi.decode(z)[2])))
+            errors[s].append(((z - future) ** 2).mean(dim=(1, 2)).numpy())
+    print(f"{len(pick)} test samples, t+{sc.forecast}, {args.checkpoint}")
+    print("share of the way to the forecast   FG-ARI          MSE to SAVi's t+f slots")
+    for s in args.shares:
+        f = summarise(np.concatenate(scores[s]))
+        print(f"{s:>32.2f}   {f['mean']:.3f} ± {f['std']:.3f}   {np.concatenate(errors[s]).mean():.4f}")
+
+
+if __name__ == "__main__":
+    main()
