@@ -5,7 +5,8 @@ test samples as `bevkit eval forecast`.
 
     python bench/forecast_shrink.py data/cpu-big --checkpoint data/cpu-big/carformer/slots-col32-f1-e3/best.pt
 
-Where the MSE falls and the FG-ARI falls with it, the two disagree: the forecast is the
+The first share is the baseline of the last column (0: Input-Copy). Where the MSE falls and
+the FG-ARI falls with it, the two disagree: the forecast is the
 conditional mean of the next slot, which decodes to blurred masks (bevkit.carformer.decoded).
 """
 import argparse
@@ -48,10 +49,14 @@ def main() -> None:
             scores[s].append(fg_ari_batch(gt, masks_to_ids(savi.decode(z)[2])))
             errors[s].append(((z - future) ** 2).mean(dim=(1, 2)).numpy())
     print(f"{len(pick)} test samples, t+{sc.forecast}, {args.checkpoint}")
-    print("share of the way to the forecast   FG-ARI          MSE to SAVi's t+f slots")
+    print("share of the way to the forecast   FG-ARI          MSE to SAVi's t+f slots   FG-ARI - copy's (paired, ± s.e.)")
+    copy = np.concatenate(scores[args.shares[0]])
     for s in args.shares:
-        f = summarise(np.concatenate(scores[s]))
-        print(f"{s:>32.2f}   {f['mean']:.3f} ± {f['std']:.3f}   {np.concatenate(errors[s]).mean():.4f}")
+        a = np.concatenate(scores[s])
+        f, d = summarise(a), a - copy
+        d = d[~np.isnan(d)]  # frames without vehicles at t + f have no FG-ARI
+        print(f"{s:>32.2f}   {f['mean']:.3f} ± {f['std']:.3f}   {np.concatenate(errors[s]).mean():.4f}"
+              f"                    {d.mean():+.3f} ± {d.std(ddof=1) / np.sqrt(len(d)):.3f}")
 
 
 if __name__ == "__main__":
