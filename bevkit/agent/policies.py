@@ -147,5 +147,4 @@ def register_policy(name: str, factory: Callable[..., DrivingPolicy], needs_chec
 
 
 __all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "ExpertPolicy", "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
-           "POLICIES",
-           "make_policy", "register_policy"]
+           "POLICIES", "make_policy", "register_policy"]

@@ -13,8 +13,9 @@ import torch
 from torch import Tensor
 
 from bevkit import __version__
-from bevkit.carformer.model import CarFormer, CarFormerConfig
+from bevkit.carformer.model import CarFormer, CarFormerConfig, load_gpt2, read_state_dict
 from bevkit.stores.checkpoint import save_model_checkpoint
+from bevkit.stores.schema import SchemaError
 
 SCENE_FLOAT = ("scene", "scene_future")
 
@@ -64,3 +65,34 @@ def to_device(batch: dict[str, Tensor], device: torch.device, vqvae=None) -> dic
                 v = v.float()
         out[k] = v
     return out
+
+
+def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path) -> None:
+    """Refuse to resume a checkpoint of another representation, model or tokenizer set."""
+    theirs = ck["config"].get("representation")
+    if theirs != mcfg.representation:
+        raise ValueError(f"{path} is a {theirs} checkpoint, this run trains {mcfg.representation}; "
+                         f"use another --name or --force")
+    if ck.get("tokenizers", {}).get("fitted_on") != tokenizers["fitted_on"]:
+        raise SchemaError(f"{path} was trained with another tokenizer set (refitted since?); use --force to start over")
+    if CarFormerConfig.from_dict(ck["config"]) != mcfg:
+        raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
+
+
+def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: Path, log) -> None:
+    """Start from a CarFormer checkpoint of the same model and tokenizers (fine-tuning: every
+    weight), or from a GPT-2 / distilgpt2 state dict (the backbone only)."""
+    ck = None
+    if path.suffix != ".safetensors":
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # not a torch file: read_state_dict below says what it is
+            ck = None
+    if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
+        check_compatible(ck, mcfg, tokenizers, path)
+        model.load_state_dict(ck["state_dict"])
+        log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
+        return
+    report = load_gpt2(model, read_state_dict(path))
+    log(f"initialised {len(report['loaded'])} backbone tensors from {path} "
+        f"(not from it: {', '.join(report['skipped']) or 'none'})")

@@ -16,6 +16,8 @@ pixel at t+f" is a well-posed target.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from torch import Tensor, nn
 
@@ -54,3 +56,12 @@ class DecodedForecastLoss(nn.Module):
         logp = self._logits(pred)[0].log_softmax(dim=-3)
         ce = -(p * logp).sum(dim=-3)  # (..., H, W)
         return (ce * fg).sum() / fg.sum().clamp(min=1.0)
+
+
+def decoded_loss(root: Path, cfg, device: torch.device) -> DecodedForecastLoss | None:
+    """The frozen SAVi decoder's loss on the forecast, where asked for (slots), else None."""
+    if cfg.weights().forecast_decoded <= 0 or cfg.forecast_weight <= 0:
+        return None
+    from bevkit.eval.forecast import savi_for
+
+    return DecodedForecastLoss(savi_for(root, cfg.slots_name)).to(device)

@@ -20,8 +20,10 @@ import numpy as np
 import torch
 
 from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
-from bevkit.carformer.checkpoint import code_version, load_checkpoint, save_checkpoint, to_device
-from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, compute_loss, load_gpt2, read_state_dict
+from bevkit.carformer.checkpoint import (check_compatible, code_version, init_model, load_checkpoint, save_checkpoint,
+                                        to_device)
+from bevkit.carformer.decoded import decoded_loss
+from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, compute_loss
 from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 from bevkit.progress import progress_bar
@@ -446,47 +448,6 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {"bev_params": recorded_raster_config(root, cfg.bev_name).params()}
     except (SchemaError, ImportError, FileNotFoundError):
         return {}
-
-
-def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path) -> None:
-    """Refuse to resume a checkpoint of another representation, model or tokenizer set."""
-    theirs = ck["config"].get("representation")
-    if theirs != mcfg.representation:
-        raise ValueError(f"{path} is a {theirs} checkpoint, this run trains {mcfg.representation}; "
-                         f"use another --name or --force")
-    if ck.get("tokenizers", {}).get("fitted_on") != tokenizers["fitted_on"]:
-        raise SchemaError(f"{path} was trained with another tokenizer set (refitted since?); use --force to start over")
-    if CarFormerConfig.from_dict(ck["config"]) != mcfg:
-        raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
-
-
-def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: Path, log) -> None:
-    """Start from a CarFormer checkpoint of the same model and tokenizers (fine-tuning: every
-    weight), or from a GPT-2 / distilgpt2 state dict (the backbone only)."""
-    ck = None
-    if path.suffix != ".safetensors":
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:  # not a torch file: read_state_dict below says what it is
-            ck = None
-    if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
-        check_compatible(ck, mcfg, tokenizers, path)
-        model.load_state_dict(ck["state_dict"])
-        log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
-        return
-    report = load_gpt2(model, read_state_dict(path))
-    log(f"initialised {len(report['loaded'])} backbone tensors from {path} "
-        f"(not from it: {', '.join(report['skipped']) or 'none'})")
-
-
-def decoded_loss(root: Path, cfg: TrainConfig, device: torch.device):
-    """The frozen SAVi decoder's loss on the forecast, where asked for (slots), else None."""
-    if cfg.weights().forecast_decoded <= 0 or cfg.forecast_weight <= 0:
-        return None
-    from bevkit.carformer.decoded import DecodedForecastLoss
-    from bevkit.eval.forecast import savi_for
-
-    return DecodedForecastLoss(savi_for(root, cfg.slots_name)).to(device)
 
 
 def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) -> torch.Tensor:
