@@ -6,8 +6,8 @@ test samples as `bevkit eval forecast`.
     python bench/forecast_shrink.py data/cpu-big --checkpoint data/cpu-big/carformer/slots-col32-f1-e3/best.pt
 
 The first share is the baseline of the last column (0: Input-Copy). Where the MSE falls and
-the FG-ARI falls with it, the two disagree: the forecast is the
-conditional mean of the next slot, which decodes to blurred masks (bevkit.carformer.decoded).
+the FG-ARI falls with it, the two disagree: the forecast is the conditional mean of the next
+slot, which decodes to blurred masks (bevkit.carformer.decoded).
 """
 import argparse
 from pathlib import Path
@@ -16,10 +16,8 @@ import numpy as np
 import torch
 
 from bevkit.carformer.infer import load_policy
-from bevkit.data.carformer import CarFormerDataset
-from bevkit.eval.forecast import _truth, savi_for
+from bevkit.eval.forecast import ForecastSamples
 from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
-from bevkit.raster.store import BEVStore
 
 
 @torch.inference_mode()
@@ -30,25 +28,15 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0])
     args = ap.parse_args()
-    policy = load_policy(args.checkpoint)
-    sc = policy.sample_config
-    savi = savi_for(args.dataset, sc.slots_name)
-    ds = CarFormerDataset(args.dataset, "test", sc, tokenizers=policy.tokenizers)
-    store = BEVStore(args.dataset, sc.bev_name)
-    pick = np.unique(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).round().astype(int))
+    fs = ForecastSamples(args.dataset, load_policy(args.checkpoint), samples=args.samples, checkpoint=args.checkpoint)
     scores = {s: [] for s in args.shares}
     errors = {s: [] for s in args.shares}
-    for i in range(0, len(pick), 32):
-        idx = pick[i:i + 32]
-        b = ds.__getitems__(idx)
-        now, future = b["scene"][:, -1].float(), b["scene_future"][:, -1].float()  # (B, K, D)
-        pred = policy.model(policy._inputs(b), heads=("forecast",))["forecast"][:, -1].float()
-        gt = _truth(store, ds, ds.index[idx] + sc.forecast, savi.config.resolution)
+    for fb in fs.batches():
         for s in args.shares:
-            z = now + s * (pred - now)
-            scores[s].append(fg_ari_batch(gt, masks_to_ids(savi.decode(z)[2])))
-            errors[s].append(((z - future) ** 2).mean(dim=(1, 2)).numpy())
-    print(f"{len(pick)} test samples, t+{sc.forecast}, {args.checkpoint}")
+            z = fb.now + s * (fb.forecast - fb.now)
+            scores[s].append(fg_ari_batch(fb.truth, masks_to_ids(fs.savi.decode(z)[2])))
+            errors[s].append(((z - fb.future) ** 2).mean(dim=(1, 2)).numpy())
+    print(f"{len(fs.pick)} {fs.split} samples, t+{fs.sc.forecast}, {args.checkpoint}")
     print("share of the way to the forecast   FG-ARI          MSE to SAVi's t+f slots   FG-ARI - copy's (paired, ± s.e.)")
     copy = np.concatenate(scores[args.shares[0]])
     for s in args.shares:

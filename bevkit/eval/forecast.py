@@ -8,6 +8,8 @@ on the true frame t + f (the upper bound: it sees the frame being predicted).
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,60 @@ def _truth(store, ds, rows: np.ndarray, resolution: int) -> np.ndarray:
     return out
 
 
+@dataclass
+class ForecastBatch:
+    rows: np.ndarray  # (B,) global dataset rows of frame t
+    batch: dict  # the CarFormer samples
+    now: torch.Tensor  # (B, K, D) the slots of frame t (Input-Copy)
+    forecast: torch.Tensor  # (B, K, D) CarFormer's slots for t + f
+    future: torch.Tensor  # (B, K, D) SAVi's slots of frame t + f
+    truth: np.ndarray  # (B, h, w) instance ids of frame t + f at the SAVi resolution
+
+
+class ForecastSamples:
+    """`samples` evenly spread samples of `split` (val when a tiny dataset has no test routes),
+    the frozen SAVi and the instance masks: what `bevkit eval forecast` and the forecasting
+    benches score, batch by batch."""
+
+    def __init__(self, root: Path, policy, savi: Path | None = None, split: str = "test", samples: int = 256,
+                 checkpoint: Path | str = "the checkpoint"):
+        from bevkit.data.carformer import CarFormerDataset
+        from bevkit.raster.store import BEVStore
+
+        self.root, self.policy = Path(root), policy
+        sc = self.sc = policy.sample_config
+        if sc.representation != "slots" or sc.forecast < 1:
+            raise SchemaError(f"{checkpoint}: forecasting is evaluated on slots models trained with a forecast horizon "
+                              f"(this one: {sc.representation}, forecast {sc.forecast})")
+        self.savi = savi_for(self.root, sc.slots_name, savi)
+        try:
+            ds = CarFormerDataset(self.root, split, sc, tokenizers=policy.tokenizers)
+            if len(ds) == 0:
+                raise SchemaError("empty")
+        except SchemaError:
+            if split != "test":
+                raise
+            split = "val"
+            ds = CarFormerDataset(self.root, split, sc, tokenizers=policy.tokenizers)
+        self.ds, self.split = ds, split
+        self.store = BEVStore(self.root, sc.bev_name)
+        self.pick = np.unique(np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(int))
+
+    def truth(self, rows: np.ndarray) -> np.ndarray:
+        """Instance ids (B, h, w) of global dataset rows at the SAVi resolution."""
+        return _truth(self.store, self.ds, rows, self.savi.config.resolution)
+
+    @torch.inference_mode()
+    def batches(self, batch: int = 32) -> Iterator[ForecastBatch]:
+        for i in range(0, len(self.pick), batch):
+            idx = self.pick[i:i + batch]
+            b = self.ds.__getitems__(idx)
+            pred = self.policy.model(self.policy._inputs(b), heads=("forecast",))["forecast"][:, -1].float().cpu()
+            rows = self.ds.index[idx]
+            yield ForecastBatch(rows=rows, batch=b, now=b["scene"][:, -1].float(), forecast=pred,
+                                future=b["scene_future"][:, -1].float(), truth=self.truth(rows + self.sc.forecast))
+
+
 @torch.inference_mode()
 def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, split: str = "test",
                       samples: int = 256, batch: int = 32, keep_overlays: int = 0, policy=None) -> dict:
@@ -51,49 +107,26 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     samples of `split` (val when a tiny dataset has no test routes). `policy`: the checkpoint
     already loaded (`load_policy`), if the caller has it."""
     from bevkit.carformer.infer import load_policy
-    from bevkit.data.carformer import CarFormerDataset
     from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
-    from bevkit.raster.store import BEVStore
 
-    root = Path(root)
     policy = policy or load_policy(checkpoint)
-    sc = policy.sample_config
-    if sc.representation != "slots" or sc.forecast < 1:
-        raise SchemaError(f"{checkpoint}: forecasting is evaluated on slots models trained with a forecast horizon "
-                          f"(this one: {sc.representation}, forecast {sc.forecast})")
-    model = savi_for(root, sc.slots_name, savi)
-    try:
-        ds = CarFormerDataset(root, split, sc, tokenizers=policy.tokenizers)
-        if len(ds) == 0:
-            raise SchemaError("empty")
-    except SchemaError:
-        if split != "test":
-            raise
-        split = "val"
-        ds = CarFormerDataset(root, split, sc, tokenizers=policy.tokenizers)
-    store = BEVStore(root, sc.bev_name)
-    pick = np.unique(np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(int))
+    fs = ForecastSamples(root, policy, savi, split, samples, checkpoint)
     scores = {r: {"fg_ari": [], "miou": []} for r in ROWS}
     overlays = []
-    for i in range(0, len(pick), batch):
-        idx = pick[i:i + batch]
-        b = ds.__getitems__(idx)
-        pred = policy.model(policy._inputs(b), heads=("forecast",))["forecast"][:, -1].float().cpu()  # (B, K, D)
-        slots = {"CarFormer": pred, "Input-Copy": b["scene"][:, -1].float(),
-                 "SAVi (true frame)": b["scene_future"][:, -1].float()}
-        gt = _truth(store, ds, ds.index[idx] + sc.forecast, model.config.resolution)
+    for fb in fs.batches(batch):
+        slots = {"CarFormer": fb.forecast, "Input-Copy": fb.now, "SAVi (true frame)": fb.future}
         recons = {}
         for row, z in slots.items():
-            recon, _, masks = model.decode(z)
+            recon, _, masks = fs.savi.decode(z)
             ids = masks_to_ids(masks)  # (B, h, w)
-            scores[row]["fg_ari"].append(fg_ari_batch(gt, ids))
-            scores[row]["miou"].append(miou_batch(gt, ids))
+            scores[row]["fg_ari"].append(fg_ari_batch(fb.truth, ids))
+            scores[row]["miou"].append(miou_batch(fb.truth, ids))
             recons[row] = recon.sum(dim=1).numpy() > 0.3  # (B, h, w) where something was drawn
-        for j in range(min(len(idx), keep_overlays - len(overlays))):
-            overlays.append(np.stack([gt[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], axis=-1))
+        for j in range(min(len(fb.rows), keep_overlays - len(overlays))):
+            overlays.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], axis=-1))
     table = {r: {m: summarise(np.concatenate(v)) for m, v in s.items()} for r, s in scores.items()}
-    return {"checkpoint": str(checkpoint), "split": split, "horizon": sc.forecast, "samples": int(len(pick)),
-            "resolution": model.config.resolution, "rows": table, "overlays": overlays}
+    return {"checkpoint": str(checkpoint), "split": fs.split, "horizon": fs.sc.forecast, "samples": int(len(fs.pick)),
+            "resolution": fs.savi.config.resolution, "rows": table, "overlays": overlays}
 
 
 def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path:
