@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from bevkit import __version__
-from bevkit.carformer.model import CarFormer, CarFormerConfig, load_gpt2, read_state_dict
+from bevkit.carformer.model import CarFormer, CarFormerConfig, load_gpt2, read_state_dict, state_dict_of
 from bevkit.stores.checkpoint import save_model_checkpoint
 from bevkit.stores.schema import SchemaError
 
@@ -82,17 +82,16 @@ def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Pa
 def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: Path, log) -> None:
     """Start from a CarFormer checkpoint of the same model and tokenizers (fine-tuning: every
     weight), or from a GPT-2 / distilgpt2 state dict (the backbone only)."""
-    ck = None
-    if path.suffix != ".safetensors":
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:  # not a torch file: read_state_dict below says what it is
-            ck = None
-    if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
-        check_compatible(ck, mcfg, tokenizers, path)
-        model.load_state_dict(ck["state_dict"])
-        log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
-        return
-    report = load_gpt2(model, read_state_dict(path))
+    if path.suffix == ".safetensors" or not path.exists():
+        state = read_state_dict(path)  # says what is wrong with a missing file
+    else:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
+            check_compatible(ck, mcfg, tokenizers, path)
+            model.load_state_dict(ck["state_dict"])
+            log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
+            return
+        state = state_dict_of(ck, path)
+    report = load_gpt2(model, state)
     log(f"initialised {len(report['loaded'])} backbone tensors from {path} "
         f"(not from it: {', '.join(report['skipped']) or 'none'})")

@@ -385,12 +385,16 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             raise ValueError(f"{path}: reading .safetensors needs the safetensors package; "
                              f"convert it to .bin or install safetensors") from None
         return load_file(str(path))
-    sd = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
-        sd = sd["state_dict"]
-    if not isinstance(sd, dict):
+    return state_dict_of(torch.load(path, map_location="cpu", weights_only=True), path)
+
+
+def state_dict_of(obj, path: str | Path) -> dict[str, Tensor]:
+    """The state dict in what torch.load read from `path` (bare, or under "state_dict")."""
+    if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict):
         raise ValueError(f"{path}: not a state dict")
-    return sd
+    return obj
 
 
 def load_gpt2(model: CarFormer, state: dict[str, Tensor]) -> dict:
