@@ -220,9 +220,7 @@ class SumoBackend(Backend):
         world] after every `every`, 2 `every`, ... `count` x `every` steps if SUMO's expert
         drove it from the current state; fewer rows where the ego arrives first. The state is
         saved and played forward in a second SUMO process (`bevkit.backends.sumo.fork`: loading
-        it back here corrupted the episode), so the episode goes on untouched. Background
-        vehicles that yield to the external ego drive freely there: SUMO's own ego needs no
-        yielding, and one held inside a junction would block the expert."""
+        it back here corrupted the episode), so the episode goes on untouched."""
         if self._expert:
             raise RuntimeError("expert_waypoints needs an externally driven ego")
         path = str(Path(self._tmp.name) / "fork.xml")
@@ -236,7 +234,7 @@ class SumoBackend(Backend):
             vehicle.setSpeedMode(EGO, SUMO_DEFAULT_SPEED_MODE)
             vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
 
-        return self._fork.look_ahead(path, EGO, count, every, self._yielding.capped, expert, EGO_VTYPE["length"])
+        return self._fork.look_ahead(path, EGO, count, every, expert, EGO_VTYPE["length"])
 
     def _randomise_lights(self, seed: int) -> None:
         """Per-episode phase offsets, so lights are not all in step across the town."""

@@ -56,17 +56,16 @@ class ExpertFork:
             traci.start([sumo_binary(), *self.args], label=self.label, stdout=subprocess.DEVNULL, doSwitch=False)
         self.conn = traci.getConnection(self.label)
 
-    def look_ahead(self, state_file: str, ego: str, steps: int, every: int, release: set[str],
-                   ego_setup, ego_length: float) -> np.ndarray:
+    def look_ahead(self, state_file: str, ego: str, steps: int, every: int, ego_setup,
+                   ego_length: float) -> np.ndarray:
         """Load `state_file`, let SUMO's expert drive `ego` (`ego_setup(vehicle_domain)` hands
-        it over), lift the speed caps of `release`, and step `steps` x `every` times: the
-        ego's box centres [m, world] after every `every` steps, fewer rows where it arrives."""
+        it over), and step `steps` x `every` times: the ego's box centres [m, world] after
+        every `every` steps, fewer rows where it arrives. TraCI speed caps are not part of a
+        state file, so the background vehicles that yield to the external ego in the episode
+        drive on their own here, as they should behind SUMO's own ego."""
         c = self.conn
         c.load([*self.args, "--load-state", state_file])
         ego_setup(c.vehicle)
-        present = set(c.vehicle.getIDList())
-        for vid in release & present:
-            c.vehicle.setSpeed(vid, -1.0)
         out = []
         for k in range(steps * every):
             c.simulationStep()

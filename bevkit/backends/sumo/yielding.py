@@ -81,11 +81,6 @@ class EgoYielding:
             libsumo.vehicle.setSpeed(vid, safe)
         self._yielding = set(hazards)
 
-    @property
-    def capped(self) -> set[str]:
-        """The background vehicles whose speed is capped for the ego right now."""
-        return set(self._yielding)
-
     def _yield_speed(self, vid: str, ego_box: np.ndarray, ego_speed: float, width: float,
                      speed: float) -> float | None:
         """The speed cap for background vehicle `vid` if its path runs into the ego's box
