@@ -2,16 +2,17 @@
 
 `SumoBackend.expert_waypoints` (DAgger's oracle, the `expert-waypoints` policy) asks what
 SUMO's expert would do from the current state. Saving the state and loading it back into the
-episode's own simulation after the look-ahead corrupted it (SUMO 1.28, seen on
-`sumo-smoke`, smoke-a, run 0): a vehicle on an internal junction lane stood frozen from the
-first reload on (its position unchanged for minutes, its speed stuck at 1.44 m/s), the
-expert in the later forks waited behind it, and the episode timed out; driven without
-forks, the same vehicle crossed. Repeated `loadState` calls into one process do not reset
-it fully either: three loads of one state, each followed by the same 20 steps, put a
-vehicle at three different places. So the fork runs in a separate `sumo` process over TraCI
-and restarts its simulation from the saved state for every look-ahead (`load` with
-`--load-state`: the same vehicle then lands where the episode itself puts it, to the
-micrometre, every time). Whatever happens in the fork does not reach the episode.
+episode's own simulation after the look-ahead corrupted it (SUMO 1.28; `python
+bench/fork_reload.py` measures all of this): with a fork every 5 steps the traffic drifts from
+the same episode without forks (after 240 steps 8 vehicles are in one run only and one is 222
+m away), and in a debugging run on `sumo-smoke` a truck inside a junction froze from the first
+reload on, the expert of the later forks waited behind it and the episode timed out. Repeated
+`loadState` calls into one process do not reset it fully either: one state loaded three times,
+each followed by the same 20 steps, puts a vehicle at three places. So the fork runs in a
+separate `sumo` process over TraCI and restarts its simulation from the saved state for every
+look-ahead (`load` with `--load-state`: the same place every time), at 129 ms per 20-step
+look-ahead against 77 ms for the in-process reload. Whatever happens in the fork does not
+reach the episode.
 
 One fork process per backend (per episode process), started on first use and closed with
 the backend.
