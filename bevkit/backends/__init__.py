@@ -17,6 +17,11 @@ BACKENDS: dict[str, str] = {
 # datasets from before this table up to date.
 #   sumo 2: lane-true route polylines and an expert that changes lane only where its route needs it
 BEHAVIOUR: dict[str, int] = {"sumo": 2, "highway": 1}
+# How the backend simulates an externally driven ego (closed-loop evaluation, DAgger's
+# rounds), as a version: bump it when that changes, so that drive results made before are
+# seen as stale; the expert's episodes, and so collected datasets, are not touched.
+#   sumo 2: SUMO keeps the ego on its planned lanes (bevkit.backends.sumo.routes)
+CLOSED_LOOP: dict[str, int] = {"sumo": 2, "highway": 1}
 
 
 def make_backend(name: str, **options) -> Backend:

@@ -165,6 +165,7 @@ class DriveResult:
     command: str = ""
     wall_time: float = 0.0
     backend_behaviour: int = 1  # bevkit.backends.BEHAVIOUR of the benchmark's backend
+    closed_loop: int = 1  # bevkit.backends.CLOSED_LOOP of the benchmark's backend
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -219,7 +220,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
              log=print) -> DriveResult:
     """Run the benchmark and return the result (written by `write_results`)."""
     from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
-    from bevkit.backends import BEHAVIOUR, make_backend
+    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend
     from bevkit.executor import make_executor
     from bevkit.progress import progress_bar
     from bevkit.stores.manifest import Manifest
@@ -270,4 +271,4 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     return DriveResult(variant=variant, config=asdict(cfg), benchmark=bench.to_dict(), routes=specs,
                        episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
                        command=command, wall_time=time.perf_counter() - t0,
-                       backend_behaviour=BEHAVIOUR[bench.backend])
+                       backend_behaviour=BEHAVIOUR[bench.backend], closed_loop=CLOSED_LOOP[bench.backend])

@@ -57,16 +57,17 @@ def _checkpoint_sha(d) -> str | None:
 
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d`, by the backend as it drives
-    now (`bevkit.backends.BEHAVIOUR`) and, for a checkpoint, with the file whose hash is `sha`:
+    now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`) and, for a checkpoint, with the file whose hash is `sha`:
     a checkpoint retrained at the same path is not that result."""
-    from bevkit.backends import BEHAVIOUR
+    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.benchmarks import get_benchmark
     from bevkit.stores.io import read_json
     if not path.exists():
         return None
     old = read_json(path)
-    behaviour = BEHAVIOUR[get_benchmark(d.benchmark).backend]
-    same = old.get("config") == asdict(d) and old.get("backend_behaviour", 1) == behaviour
+    backend = get_benchmark(d.benchmark).backend
+    same = (old.get("config") == asdict(d) and old.get("backend_behaviour", 1) == BEHAVIOUR[backend]
+            and old.get("closed_loop", 1) == CLOSED_LOOP[backend])
     return old if same and old.get("checkpoint_sha") == sha else None
 
 

@@ -295,7 +295,8 @@ def test_sumo_route_lanes_need_the_fewest_lane_changes():
     """The route polyline follows `route_connections`: fewer lane changes than taking each
     edge's rightmost connection, and never more (the expert only changes lane where the
     polyline does, so every change in it is one the expert must make)."""
-    from bevkit.backends.sumo.backend import _net, route_connections
+    from bevkit.backends.sumo.backend import _net
+    from bevkit.backends.sumo.routes import route_connections
 
     def changes(conns) -> int:
         return sum(abs(p.getToLane().getIndex() - c.getFromLane().getIndex()) for p, c in zip(conns, conns[1:]))

@@ -97,7 +97,7 @@ def backend():
 
 
 def test_car_stops_behind_ego_straddling_two_lanes(backend):
-    from bevkit.backends.sumo.backend import route_connections, route_lane_index
+    from bevkit.backends.sumo.routes import route_connections, route_lane_index
 
     b = backend
     spec = b.plan_route("grid", "r0", 300.0, seed=1)
@@ -148,3 +148,38 @@ def test_car_stops_behind_ego_on_its_lane(backend):
     assert got["sumo_saw"] and not got["contact"]
     assert got["speed"] < 0.1 and got["distance"] < 15.0, got
     assert scorer.result().counts()["collision_vehicle"] == 0
+
+
+def test_sumo_keeps_the_external_ego_on_its_planned_lanes():
+    """Driven along its route (constant velocity through the agent's controller, no traffic),
+    the external ego stays on the plan in SUMO's eyes wherever it is on the route polyline:
+    SUMO's route for it is the rest of the plan. Without the lane hint (bevkit.backends.sumo.
+    routes) and the re-routing back onto the plan, SUMO kept a re-planned route after mapping
+    the ego onto another direction's lane: 166 of 1,321 such steps on this route."""
+    from bevkit.agent.loop import AgentDriver
+    from bevkit.agent.policies import ConstantVelocityPolicy
+    from bevkit.episode import run_episode
+    from bevkit.eval.benchmarks import get_benchmark
+
+    bench = get_benchmark("sumo-longest6")
+    spec_of = next(r for r in bench.routes if r.route_id == "longest-grid1")
+    b = make_backend("sumo", **{**bench.backend_options(), "density": 0.0})
+    spec = spec_of.plan(b)
+    plan = list(spec.edges)
+    seen = {"on the polyline": 0, "off the plan": 0}
+
+    class Watch(AgentDriver):
+        def control(self, state):
+            e = state.ego
+            front = (e.x + 0.5 * e.length * math.cos(e.yaw), e.y + 0.5 * e.length * math.sin(e.yaw))
+            if np.min(np.hypot(*(self.route.points - front).T)) <= 0.75:  # [m] where SUMO places it
+                seen["on the polyline"] += 1
+                rest = list(libsumo.vehicle.getRoute("ego"))[libsumo.vehicle.getRouteIndex("ego"):]
+                seen["off the plan"] += not any(rest == plan[i:] for i in range(len(plan)))
+            return super().control(state)
+
+    ep = run_episode(b, spec, seed=bench.traffic_seed(spec.route_id, 0),
+                     driver=Watch(ConstantVelocityPolicy(), "watch", spec.town))
+    assert ep.result.termination == "completed"
+    assert seen["on the polyline"] > 1000
+    assert seen["off the plan"] <= 0.01 * seen["on the polyline"], seen

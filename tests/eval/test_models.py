@@ -71,7 +71,7 @@ def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
 def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(tmp_path):
     from dataclasses import asdict
 
-    from bevkit.backends import BEHAVIOUR
+    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.drive import DriveConfig
     from bevkit.eval.stage import _checkpoint_sha, stored_result
     from bevkit.stores.io import atomic_write_json
@@ -81,13 +81,17 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     d = DriveConfig(policy="carformer", checkpoint=str(ck), benchmark="sumo-smoke", runs=1)
     path = tmp_path / "drive.json"
     assert stored_result(path, d, _checkpoint_sha(d)) is None
-    now = BEHAVIOUR["sumo"]
+    now, loop = BEHAVIOUR["sumo"], CLOSED_LOOP["sumo"]
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
-                             "backend_behaviour": now})
+                             "backend_behaviour": now, "closed_loop": loop})
     assert stored_result(path, d, _checkpoint_sha(d)) is not None
+    # driven before a change to how the backend simulates an external ego
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+                             "backend_behaviour": now, "closed_loop": loop - 1})
+    assert stored_result(path, d, _checkpoint_sha(d)) is None
     # driven by the backend as it drove before a change to its expert or routes
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
-                             "backend_behaviour": now - 1})
+                             "backend_behaviour": now - 1, "closed_loop": loop})
     assert stored_result(path, d, _checkpoint_sha(d)) is None
     ck.write_bytes(b"weights v2")  # retrained at the same path
     assert stored_result(path, d, _checkpoint_sha(d)) is None

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observation, RouteSpec,
-                                  SimulationError, resample_polyline)
+                                  SimulationError)
 from bevkit.backends.sumo.towns import TOWN_KINDS, build_town, parse_town
 from bevkit.backends.sumo.fork import ExpertFork
+from bevkit.backends.sumo.routes import RouteGeometry, RouteLanes, route_geometry
 from bevkit.backends.sumo.traffic import EGO_VTYPE, VCLASS_TO_CLASS, TrafficConfig, TripSampler, write_traffic
 from bevkit.backends.sumo.yielding import EgoYielding
 from bevkit.control import Control, KinematicBicycle, VehicleConfig
@@ -102,62 +103,23 @@ class SumoBackend(Backend):
         route = self._dense_route(town, ids)
         return RouteSpec(route_id=route_id, town=town, edges=ids, length=round(route.length, 3))
 
-    def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
-        return self._route_geometry(town, edge_ids)[0]
-
-    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> tuple[Route, list[tuple], int]:
-        """The route polyline along the lanes the connections use, through the junctions,
-        the signalised stop lines it crosses: (arc length, tls, link, line across the
-        whole approach, its midpoint x, y), and the lane index it starts on."""
-        net = _net(self._net_path(town))
-        edges = [net.getEdge(i) for i in edge_ids]
-        pts, left, right, junction = [], [], [], []
-        lights: list[tuple] = []
-        length = 0.0
-
-        def add(shape, l_ext, r_ext, in_j):
-            nonlocal length
-            dense = resample_polyline(np.asarray(shape), 1.0)
-            if pts:
-                length += float(np.linalg.norm(dense[0] - pts[-1][-1]))
-            length += float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
-            pts.append(dense)
-            left.append(np.full(len(dense), l_ext))
-            right.append(np.full(len(dense), r_ext))
-            junction.append(np.full(len(dense), in_j))
-
-        conns = route_connections(edges)
-        for k, edge in enumerate(edges):
-            lanes = edge.getLanes()
-            conn = conns[k] if k < len(conns) else None
-            idx = route_lane_index(conns, k)
-            widths = [lane.getWidth() for lane in lanes]
-            r_ext = sum(widths[:idx]) + widths[idx] / 2
-            l_ext = sum(widths[idx + 1:]) + widths[idx] / 2
-            add(lanes[idx].getShape(), l_ext, r_ext, False)
-            if conn and conn.getTLSID():
-                line = _approach_line(edge, f"{conn.getTLSID()}:{conn.getTLLinkIndex()}")
-                lights.append((length, conn.getTLSID(), conn.getTLLinkIndex(), line,
-                               (line.x1 + line.x2) / 2, (line.y1 + line.y2) / 2))
-            if conn and conn.getViaLaneID():
-                via = net.getLane(conn.getViaLaneID())
-                add(via.getShape(), via.getWidth() / 2, via.getWidth() / 2, True)
-        points = np.concatenate(pts)
-        route = Route(points, np.concatenate(left), np.concatenate(right), np.concatenate(junction))
+    def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> RouteGeometry:
         # End before the edge end: SUMO removes the ego when its front reaches it, and the
         # metrics must see the ego's centre pass the last route point first.
-        end = route.length - (EGO_VTYPE["length"] / 2 + 1.5)
-        keep = route.s <= end
-        route = Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
-        return route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0)
+        return route_geometry(_net(self._net_path(town)), edge_ids, end_margin=EGO_VTYPE["length"] / 2 + 1.5)
+
+    def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
+        return self._route_geometry(town, edge_ids).route
 
     # ---- episodes ---------------------------------------------------------------------
     def start(self, route: RouteSpec, seed: int, expert: bool = True) -> Route:
         self.close()
         net_path = self._net_path(route.town)
         net = _net(net_path)
-        dense, self._route_lights, start_lane = self._route_geometry(route.town, route.edges)
-        self._route = dense
+        geometry = self._route_geometry(route.town, route.edges)
+        dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
+        self._route_lanes = RouteLanes(geometry)
+        self._plan = list(route.edges)
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
         self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
@@ -255,10 +217,17 @@ class SumoBackend(Backend):
         return self._state
 
     def _keep_destination(self) -> None:
-        """An external ego placed (moveToXY) on an edge off its route gets that edge as its
-        whole route, and SUMO would remove it on "arriving" at the edge's end: route it on to
-        the planned destination instead (the metrics judge the deviation, not SUMO)."""
+        """Keep SUMO's route for the external ego on the plan: from a plan edge, the rest of the
+        plan. An ego placed (moveToXY) on an edge off the plan gets that edge as its whole
+        route, and SUMO would remove it on "arriving" at the edge's end: route it on to the
+        planned destination instead (the metrics judge the deviation, not SUMO)."""
         try:
+            road = libsumo.vehicle.getRoadID(EGO)
+            if road in self._plan:  # back on the plan (after a deviation): its rest again
+                rest = self._plan[self._plan.index(road):]
+                if list(libsumo.vehicle.getRoute(EGO)[libsumo.vehicle.getRouteIndex(EGO):]) != rest:
+                    libsumo.vehicle.setRoute(EGO, rest)
+                return
             edges = libsumo.vehicle.getRoute(EGO)
             if edges and edges[-1] != self._destination:
                 libsumo.vehicle.changeTarget(EGO, self._destination)
@@ -300,7 +269,9 @@ class SumoBackend(Backend):
         ego = self._state.ego
         x, y, yaw, speed = self.vehicle_model.step(ego.x, ego.y, ego.yaw, ego.speed, control, self.dt)
         fx, fy = x + 0.5 * ego.length * math.cos(yaw), y + 0.5 * ego.length * math.sin(yaw)
-        libsumo.vehicle.moveToXY(EGO, "", -1, fx, fy, angle=90.0 - math.degrees(yaw), keepRoute=2)
+        # the route's own lane as the placement hint (see bevkit.backends.sumo.routes)
+        edge, lane = self._route_lanes.hint(fx, fy)
+        libsumo.vehicle.moveToXY(EGO, edge, lane, fx, fy, angle=90.0 - math.degrees(yaw), keepRoute=2)
         libsumo.vehicle.setSpeed(EGO, speed)
         return x, y, yaw, speed
 
@@ -414,67 +385,6 @@ def _trim_lane_change_states(path: str) -> None:
     trimmed, n = _LC_STATE.subn(r'lcStateBase="\1"', text)
     if n:
         Path(path).write_text(trimmed)
-
-
-def route_connections(edges: list) -> list:
-    """The connection the route leaves each edge by (one fewer than the edges), chosen so the
-    route changes lane as seldom as possible, and then keeps as far right as it can.
-
-    The SUMO expert changes lanes only where its route needs it (see `EXPERT_LANE_CHANGE_MODE`),
-    so with these connections it drives along the polyline the policies are given: lane
-    changes for speed, which no route input could explain, would teach a policy that a lane
-    beside the route is as good as the route's own.
-    """
-    options = []
-    for a, b in zip(edges, edges[1:]):
-        found = a.getOutgoing().get(b, [])
-        if not found:
-            raise SimulationError(f"route edges {a.getID()} -> {b.getID()} are not connected")
-        options.append(found)
-    if not options:
-        return []
-    # best[k][j]: (lane changes, lanes right of the rightmost) of the cheapest way to leave
-    # edge k by options[k][j]; back[k][j]: the previous edge's connection on that way
-    best = [[(0, c.getFromLane().getIndex() + c.getToLane().getIndex()) for c in options[0]]]
-    back: list[list[int]] = [[]]
-    for k in range(1, len(options)):
-        row, links = [], []
-        for c in options[k]:
-            cost = [(best[k - 1][i][0] + abs(p.getToLane().getIndex() - c.getFromLane().getIndex()),
-                     best[k - 1][i][1] + c.getFromLane().getIndex() + c.getToLane().getIndex(), i)
-                    for i, p in enumerate(options[k - 1])]
-            changes, right, i = min(cost)
-            row.append((changes, right))
-            links.append(i)
-        best.append(row)
-        back.append(links)
-    j = min(range(len(best[-1])), key=lambda i: best[-1][i])
-    chosen = [j]
-    for k in range(len(options) - 1, 0, -1):
-        j = back[k][j]
-        chosen.append(j)
-    return [options[k][j] for k, j in enumerate(reversed(chosen))]
-
-
-def route_lane_index(conns: list, k: int) -> int:
-    """The lane of route edge k the polyline runs along: the one its connection leaves from;
-    on the last edge, the one the route enters it by."""
-    if k < len(conns):
-        return conns[k].getFromLane().getIndex()
-    return conns[-1].getToLane().getIndex() if conns else 0
-
-
-def _approach_line(edge, line_id: str) -> StopLine:
-    """A stop line across all lanes of `edge` at its end."""
-    lanes = edge.getLanes()
-    ends = []
-    for lane in (lanes[0], lanes[-1]):
-        shape = np.asarray(lane.getShape())
-        d = (shape[-1] - shape[-2]) / max(np.linalg.norm(shape[-1] - shape[-2]), 1e-9)
-        n = np.array([-d[1], d[0]]) * lane.getWidth() / 2  # to the lane's left
-        ends.append((shape[-1] - n) if lane is lanes[0] else (shape[-1] + n))
-    (x1, y1), (x2, y2) = ends
-    return StopLine(line_id, float(x1), float(y1), float(x2), float(y2), state="g")
 
 
 @lru_cache(maxsize=8)

@@ -1,0 +1,164 @@
+"""The planned route through a SUMO network: its polyline along the lanes it uses, the
+signalised stop lines it crosses, and which lane each polyline point lies on.
+
+The lanes matter for an externally driven ego: SUMO's `moveToXY` maps the ego to the lane
+that scores best on distance (5 points per lane width at a 0.1 s step), heading (0.35) and a
+placement hint (1 point for the lane named); inside a junction, where the internal lanes of
+every direction overlap, or where an edge meets the junction, it otherwise picks a lane of
+another direction, and SUMO then re-plans the ego's route from there. Over the six
+`sumo-longest6` routes driven along the polyline without traffic, SUMO's route for the ego was
+not the rest of the plan in 193 of the 13,939 steps with the ego on the polyline (166 on
+longest-grid1), and 9 with the hint and the re-routing onto the plan (`python
+bench/ego_lanes.py`). A vehicle on the wrong lane is
+seen by the wrong vehicles. `RouteLanes` names the route's own lane as the hint wherever the
+ego is on the polyline, which breaks those near-ties without overriding a clear lane change.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from bevkit.backends.base import SimulationError, resample_polyline
+from bevkit.records import Route, StopLine
+
+HINT_DISTANCE = 1.5  # [m] farther than this from the polyline the ego gets no lane hint
+SEARCH_BACK, SEARCH_AHEAD = 10, 40  # [points, about 1 m apart] searched around the last match
+
+
+class RouteGeometry(NamedTuple):
+    route: Route
+    # signalised stop lines on the route: (arc length [m], tls, link, line across the whole
+    # approach, its midpoint x, y [m])
+    lights: list[tuple]
+    start_lane: int  # the lane index the route starts on
+    lanes: list[tuple[str, int]]  # per route point: (SUMO edge id, lane index) it lies on
+
+
+def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGeometry:
+    """The route along `edge_ids` of sumolib network `net`, through the junctions by the
+    lanes `route_connections` picks, ending `end_margin` [m] before the last edge's end."""
+    edges = [net.getEdge(i) for i in edge_ids]
+    pts, left, right, junction, lanes = [], [], [], [], []
+    lights: list[tuple] = []
+    length = 0.0
+
+    def add(lane, l_ext, r_ext, in_j):
+        nonlocal length
+        dense = resample_polyline(np.asarray(lane.getShape()), 1.0)
+        if pts:
+            length += float(np.linalg.norm(dense[0] - pts[-1][-1]))
+        length += float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
+        pts.append(dense)
+        left.append(np.full(len(dense), l_ext))
+        right.append(np.full(len(dense), r_ext))
+        junction.append(np.full(len(dense), in_j))
+        lanes.extend([(lane.getEdge().getID(), lane.getIndex())] * len(dense))
+
+    conns = route_connections(edges)
+    for k, edge in enumerate(edges):
+        edge_lanes = edge.getLanes()
+        conn = conns[k] if k < len(conns) else None
+        idx = route_lane_index(conns, k)
+        widths = [lane.getWidth() for lane in edge_lanes]
+        r_ext = sum(widths[:idx]) + widths[idx] / 2
+        l_ext = sum(widths[idx + 1:]) + widths[idx] / 2
+        add(edge_lanes[idx], l_ext, r_ext, False)
+        if conn and conn.getTLSID():
+            line = approach_line(edge, f"{conn.getTLSID()}:{conn.getTLLinkIndex()}")
+            lights.append((length, conn.getTLSID(), conn.getTLLinkIndex(), line,
+                           (line.x1 + line.x2) / 2, (line.y1 + line.y2) / 2))
+        if conn and conn.getViaLaneID():
+            via = net.getLane(conn.getViaLaneID())
+            add(via, via.getWidth() / 2, via.getWidth() / 2, True)
+    route = Route(np.concatenate(pts), np.concatenate(left), np.concatenate(right), np.concatenate(junction))
+    keep = route.s <= route.length - end_margin
+    route = Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
+    return RouteGeometry(route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0),
+                         [lane for lane, k in zip(lanes, keep) if k])
+
+
+class RouteLanes:
+    """Which route lane a point (the ego's front bumper, where SUMO places a vehicle) lies on,
+    tracked along the route as the ego drives: `hint(x, y)` -> (edge id, lane index) for
+    `moveToXY`, or ("", -1) (no hint) when the point is off the polyline."""
+
+    def __init__(self, geometry: RouteGeometry):
+        self.points = geometry.route.points  # (N, 2) [m]
+        self.lanes = geometry.lanes
+        self.at = 0  # the index matched last
+
+    def hint(self, x: float, y: float) -> tuple[str, int]:
+        lo, hi = max(self.at - SEARCH_BACK, 0), min(self.at + SEARCH_AHEAD, len(self.points))
+        d2 = np.sum((self.points[lo:hi] - (x, y)) ** 2, axis=1)
+        k = int(np.argmin(d2))
+        if d2[k] > HINT_DISTANCE ** 2:  # lost (off the route, or far along it): search it all
+            d2 = np.sum((self.points - (x, y)) ** 2, axis=1)
+            lo, k = 0, int(np.argmin(d2))
+            if d2[k] > HINT_DISTANCE ** 2:
+                return "", -1
+        self.at = lo + k
+        return self.lanes[self.at]
+
+
+def route_connections(edges: list) -> list:
+    """The connection the route leaves each edge by (one fewer than the edges), chosen so the
+    route changes lane as seldom as possible, and then keeps as far right as it can.
+
+    The SUMO expert changes lanes only where its route needs it (see `EXPERT_LANE_CHANGE_MODE`),
+    so with these connections it drives along the polyline the policies are given: lane
+    changes for speed, which no route input could explain, would teach a policy that a lane
+    beside the route is as good as the route's own.
+    """
+    options = []
+    for a, b in zip(edges, edges[1:]):
+        found = a.getOutgoing().get(b, [])
+        if not found:
+            raise SimulationError(f"route edges {a.getID()} -> {b.getID()} are not connected")
+        options.append(found)
+    if not options:
+        return []
+    # best[k][j]: (lane changes, lanes right of the rightmost) of the cheapest way to leave
+    # edge k by options[k][j]; back[k][j]: the previous edge's connection on that way
+    best = [[(0, c.getFromLane().getIndex() + c.getToLane().getIndex()) for c in options[0]]]
+    back: list[list[int]] = [[]]
+    for k in range(1, len(options)):
+        row, links = [], []
+        for c in options[k]:
+            cost = [(best[k - 1][i][0] + abs(p.getToLane().getIndex() - c.getFromLane().getIndex()),
+                     best[k - 1][i][1] + c.getFromLane().getIndex() + c.getToLane().getIndex(), i)
+                    for i, p in enumerate(options[k - 1])]
+            changes, right, i = min(cost)
+            row.append((changes, right))
+            links.append(i)
+        best.append(row)
+        back.append(links)
+    j = min(range(len(best[-1])), key=lambda i: best[-1][i])
+    chosen = [j]
+    for k in range(len(options) - 1, 0, -1):
+        j = back[k][j]
+        chosen.append(j)
+    return [options[k][j] for k, j in enumerate(reversed(chosen))]
+
+
+def route_lane_index(conns: list, k: int) -> int:
+    """The lane of route edge k the polyline runs along: the one its connection leaves from;
+    on the last edge, the one the route enters it by."""
+    if k < len(conns):
+        return conns[k].getFromLane().getIndex()
+    return conns[-1].getToLane().getIndex() if conns else 0
+
+
+def approach_line(edge, line_id: str) -> StopLine:
+    """A stop line across all lanes of `edge` at its end."""
+    lanes = edge.getLanes()
+    ends = []
+    for lane in (lanes[0], lanes[-1]):
+        shape = np.asarray(lane.getShape())
+        d = (shape[-1] - shape[-2]) / max(np.linalg.norm(shape[-1] - shape[-2]), 1e-9)
+        n = np.array([-d[1], d[0]]) * lane.getWidth() / 2  # to the lane's left
+        ends.append((shape[-1] - n) if lane is lanes[0] else (shape[-1] + n))
+    (x1, y1), (x2, y2) = ends
+    return StopLine(line_id, float(x1), float(y1), float(x2), float(y2), state="g")
+
+
