@@ -73,6 +73,10 @@ class DaggerConfig:
         d = asdict(self)
         d.pop("checkpoint")
         d.update(checkpoint_hash=checkpoint_hash, collect=collect)
+        # the learner drives externally, so a change to how that is simulated makes a new round
+        # (the expert's fork is SUMO's: bevkit.backends.sumo.fork)
+        from bevkit.backends import CLOSED_LOOP
+        d["closed_loop"] = CLOSED_LOOP["sumo"]
         return d
 
 

@@ -1,0 +1,45 @@
+"""The route's lanes as placement hints for the external ego (bevkit.backends.sumo.routes)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sumolib")
+
+from bevkit.backends.sumo.routes import HINT_DISTANCE, RouteGeometry, RouteLanes  # noqa: E402
+from bevkit.records import Route  # noqa: E402
+
+
+def _geometry() -> RouteGeometry:
+    """A route east along edge a (30 points), through junction lane :j_0_0, then north along
+    b, and back west just beside the start (c): a point there is near two parts of the route."""
+    east = np.stack([np.arange(30.0), np.zeros(30)], axis=-1)
+    north = np.stack([np.full(20, 30.0), np.arange(1.0, 21.0)], axis=-1)
+    west = np.stack([np.arange(29.0, -1.0, -1.0), np.full(30, 2.0)], axis=-1)  # 2 m left of the start
+    pts = np.concatenate([east, north[:20], west])
+    lanes = [("a", 1)] * 28 + [(":j_0", 0)] * 2 + [("b", 0)] * 20 + [("c", 0)] * 30
+    return RouteGeometry(Route(pts, 1.6, 1.6, False), [], 1, lanes)
+
+
+def test_the_hint_is_the_lane_of_the_nearest_route_point():
+    lanes = RouteLanes(_geometry())
+    assert lanes.hint(5.0, 0.3) == ("a", 1)
+    assert lanes.hint(29.0, 0.2) == (":j_0", 0)
+    assert lanes.hint(30.2, 10.0) == ("b", 0)
+
+
+def test_no_hint_off_the_route():
+    lanes = RouteLanes(_geometry())
+    assert lanes.hint(15.0, -(HINT_DISTANCE + 0.5)) == ("", -1)
+    assert lanes.hint(15.0, 0.0) == ("a", 1)  # and found again once back
+
+
+def test_the_hint_follows_the_ego_along_the_route_where_the_route_passes_twice():
+    """Near the start, the route's first and last edges lie 2 m apart: the hint is the part
+    the ego is driving, tracked from where it was last."""
+    g = _geometry()
+    lanes = RouteLanes(g)
+    assert lanes.hint(3.0, 1.1) == ("a", 1)  # though c's line is nearer (0.9 m against 1.1 m)
+    for p in g.route.points[:75]:  # drive on to c
+        lanes.hint(*p)
+    assert lanes.hint(3.0, 0.9) == ("c", 0)  # though a's line is nearer
