@@ -8,7 +8,7 @@ every direction overlap, or where an edge meets the junction, it otherwise picks
 another direction, and SUMO then re-plans the ego's route from there. Over the six
 `sumo-longest6` routes driven along the polyline without traffic, SUMO's route for the ego was
 not the rest of the plan in 193 of the 13,939 steps with the ego on the polyline (166 on
-longest-grid1), and 9 with the hint and the re-routing onto the plan (`python
+longest-grid1), and in 5 of 13,957 with the hint and the re-routing onto the plan (`python
 bench/ego_lanes.py`). A vehicle on the wrong lane is
 seen by the wrong vehicles. `RouteLanes` names the route's own lane as the hint wherever the
 ego is on the polyline, which breaks those near-ties without overriding a clear lane change.
@@ -22,7 +22,8 @@ import numpy as np
 from bevkit.backends.base import SimulationError, resample_polyline
 from bevkit.records import Route, StopLine
 
-HINT_DISTANCE = 1.5  # [m] farther than this from the polyline the ego gets no lane hint
+HINT_DISTANCE = 5.0  # [m] farther than this from the polyline the ego gets no lane hint (a hint only
+# breaks near-ties, so one given to an ego a lane beside the route does not pull it back)
 SEARCH_BACK, SEARCH_AHEAD = 10, 40  # [points, about 1 m apart] searched around the last match
 
 
