@@ -72,7 +72,7 @@ def main() -> None:
     bench = get_benchmark("sumo-longest6")
     opts = {**bench.backend_options(), "density": args.density}
     total = {False: [0, 0, 0], True: [0, 0, 0]}
-    print(f"| route | steps | on the polyline | off the plan, now | off the plan, old way | centre to polyline p50 / p99 / max [m] |")
+    print("| route | steps | on the polyline | off the plan, now | off the plan, old way | centre to polyline p50 / p99 / max [m] |")
     print("|---|---|---|---|---|---|")
     for route in bench.routes:
         now = drive(make_backend("sumo", **opts), bench, route, old=False)

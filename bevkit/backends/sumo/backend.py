@@ -115,7 +115,6 @@ class SumoBackend(Backend):
     def start(self, route: RouteSpec, seed: int, expert: bool = True) -> Route:
         self.close()
         net_path = self._net_path(route.town)
-        net = _net(net_path)
         geometry = self._route_geometry(route.town, route.edges)
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
         self._route_lanes = RouteLanes(geometry)
