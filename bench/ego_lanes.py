@@ -18,28 +18,35 @@ import numpy as np
 
 from bevkit.agent.loop import AgentDriver
 from bevkit.agent.policies import ConstantVelocityPolicy
-from bevkit.backends import make_backend
-from bevkit.backends.sumo import routes
 from bevkit.backends.sumo.backend import EGO, SumoBackend, libsumo
 from bevkit.episode import run_episode
 from bevkit.eval.benchmarks import get_benchmark
 
 
+class _NoHint:
+    def hint(self, x: float, y: float) -> tuple[str, int]:
+        return "", -1
+
+
 class OldWay(SumoBackend):
     """The mapping before the fix: no placement hint, re-routed only to the destination."""
+
+    def start(self, *args, **kwargs):
+        route = super().start(*args, **kwargs)
+        self._route_lanes = _NoHint()
+        return route
 
     def _keep_destination(self) -> None:
         try:
             edges = libsumo.vehicle.getRoute(EGO)
-            if edges and edges[-1] != self._destination:
-                libsumo.vehicle.changeTarget(EGO, self._destination)
+            if edges and edges[-1] != self._plan[-1]:
+                libsumo.vehicle.changeTarget(EGO, self._plan[-1])
         except libsumo.TraCIException:
             pass
 
 
-def drive(backend, bench, route, old: bool) -> dict:
+def drive(backend: SumoBackend, bench, route) -> dict:
     spec = route.plan(backend)
-    plan = list(spec.edges)
     out = {"steps": 0, "on polyline": 0, "off plan": 0, "dist": []}
 
     class Watch(AgentDriver):
@@ -50,18 +57,11 @@ def drive(backend, bench, route, old: bool) -> dict:
             out["dist"].append(float(np.min(np.hypot(*(self.route.points - (e.x, e.y)).T))))
             if np.min(np.hypot(*(self.route.points - front).T)) <= 0.75:
                 out["on polyline"] += 1
-                rest = list(libsumo.vehicle.getRoute(EGO))[libsumo.vehicle.getRouteIndex(EGO):]
-                out["off plan"] += not any(rest == plan[i:] for i in range(len(plan)))
+                out["off plan"] += not backend.ego_route_follows_plan()
             return super().control(state)
 
-    hint = routes.RouteLanes.hint
-    if old:
-        routes.RouteLanes.hint = lambda self, x, y: ("", -1)
-    try:
-        run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0),
-                    driver=Watch(ConstantVelocityPolicy(), "ego-lanes", spec.town))
-    finally:
-        routes.RouteLanes.hint = hint
+    run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0),
+                driver=Watch(ConstantVelocityPolicy(), "ego-lanes", spec.town))
     return out
 
 
@@ -75,8 +75,8 @@ def main() -> None:
     print("| route | steps | on the polyline | off the plan, now | off the plan, old way | centre to polyline p50 / p99 / max [m] |")
     print("|---|---|---|---|---|---|")
     for route in bench.routes:
-        now = drive(make_backend("sumo", **opts), bench, route, old=False)
-        was = drive(OldWay(**opts), bench, route, old=True)
+        now = drive(SumoBackend(**opts), bench, route)
+        was = drive(OldWay(**opts), bench, route)
         for key, r in ((False, now), (True, was)):
             total[key] = [a + b for a, b in zip(total[key], (r["steps"], r["on polyline"], r["off plan"]))]
         p = np.percentile(now["dist"], [50, 99, 100])

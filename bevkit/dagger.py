@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.agent.loop import AgentDriver
+from bevkit.backends import CLOSED_LOOP
 from bevkit.collect import CollectConfig, attempt_seed, write_episode
 from bevkit.episode import N_WAYPOINTS
 from bevkit.records import to_ego_frame
@@ -75,7 +76,6 @@ class DaggerConfig:
         d.update(checkpoint_hash=checkpoint_hash, collect=collect)
         # the learner drives externally, so a change to how that is simulated makes a new round
         # (the expert's fork is SUMO's: bevkit.backends.sumo.fork)
-        from bevkit.backends import CLOSED_LOOP
         d["closed_loop"] = CLOSED_LOOP["sumo"]
         return d
 

@@ -57,8 +57,8 @@ def _checkpoint_sha(d) -> str | None:
 
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d`, by the backend as it drives
-    now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`) and, for a checkpoint, with the file whose hash is `sha`:
-    a checkpoint retrained at the same path is not that result."""
+    now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`) and, for a checkpoint, with the file
+    whose hash is `sha`: a checkpoint retrained at the same path is not that result."""
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.benchmarks import get_benchmark
     from bevkit.stores.io import read_json

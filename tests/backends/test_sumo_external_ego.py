@@ -165,7 +165,6 @@ def test_sumo_keeps_the_external_ego_on_its_planned_lanes():
     spec_of = next(r for r in bench.routes if r.route_id == "longest-grid1")
     b = make_backend("sumo", **{**bench.backend_options(), "density": 0.0})
     spec = spec_of.plan(b)
-    plan = list(spec.edges)
     seen = {"on the polyline": 0, "off the plan": 0}
 
     class Watch(AgentDriver):
@@ -174,8 +173,7 @@ def test_sumo_keeps_the_external_ego_on_its_planned_lanes():
             front = (e.x + 0.5 * e.length * math.cos(e.yaw), e.y + 0.5 * e.length * math.sin(e.yaw))
             if np.min(np.hypot(*(self.route.points - front).T)) <= 0.75:  # [m] where SUMO places it
                 seen["on the polyline"] += 1
-                rest = list(libsumo.vehicle.getRoute("ego"))[libsumo.vehicle.getRouteIndex("ego"):]
-                seen["off the plan"] += not any(rest == plan[i:] for i in range(len(plan)))
+                seen["off the plan"] += not b.ego_route_follows_plan()
             return super().control(state)
 
     ep = run_episode(b, spec, seed=bench.traffic_seed(spec.route_id, 0),

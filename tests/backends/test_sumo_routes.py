@@ -2,12 +2,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-pytest.importorskip("sumolib")
-
-from bevkit.backends.sumo.routes import HINT_DISTANCE, RouteGeometry, RouteLanes  # noqa: E402
-from bevkit.records import Route  # noqa: E402
+from bevkit.backends.sumo.routes import HINT_DISTANCE, RouteGeometry, RouteLanes
+from bevkit.records import Route
 
 
 def _geometry() -> RouteGeometry:

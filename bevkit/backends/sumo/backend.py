@@ -119,6 +119,7 @@ class SumoBackend(Backend):
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
         self._route_lanes = RouteLanes(geometry)
         self._plan = list(route.edges)
+        self._plan_index = {e: i for i, e in enumerate(self._plan)}
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
         self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
@@ -153,7 +154,6 @@ class SumoBackend(Backend):
         else:
             raise SimulationError("the ego could not be inserted within 60 s")
         self._expert = expert
-        self._destination = route.edges[-1]
         self._hand_ego(expert)
         self._step0 = self._n_steps  # the ego's clock starts here
         self._static: dict[str, tuple[int, float, float]] = {}
@@ -221,17 +221,26 @@ class SumoBackend(Backend):
         route, and SUMO would remove it on "arriving" at the edge's end: route it on to the
         planned destination instead (the metrics judge the deviation, not SUMO)."""
         try:
-            road = libsumo.vehicle.getRoadID(EGO)
-            if road in self._plan:  # back on the plan (after a deviation): its rest again
-                rest = self._plan[self._plan.index(road):]
-                if list(libsumo.vehicle.getRoute(EGO)[libsumo.vehicle.getRouteIndex(EGO):]) != rest:
-                    libsumo.vehicle.setRoute(EGO, rest)
+            i = self._plan_index.get(libsumo.vehicle.getRoadID(EGO))
+            if i is not None:  # on the plan (again, after a deviation): its rest
+                if self._sumo_route_ahead() != self._plan[i:]:
+                    libsumo.vehicle.setRoute(EGO, self._plan[i:])
                 return
             edges = libsumo.vehicle.getRoute(EGO)
-            if edges and edges[-1] != self._destination:
-                libsumo.vehicle.changeTarget(EGO, self._destination)
+            if edges and edges[-1] != self._plan[-1]:
+                libsumo.vehicle.changeTarget(EGO, self._plan[-1])
         except libsumo.TraCIException:
             pass  # no path from where it is (or the ego is gone): SUMO's own handling applies
+
+    def _sumo_route_ahead(self) -> list[str]:
+        """The edges of SUMO's route for the ego from the one it is on."""
+        return list(libsumo.vehicle.getRoute(EGO)[libsumo.vehicle.getRouteIndex(EGO):])
+
+    def ego_route_follows_plan(self) -> bool:
+        """Is SUMO's route for the ego the rest of the planned route? Background traffic and
+        the expert's fork go by SUMO's route (a diagnostic, see bevkit.backends.sumo.routes)."""
+        ahead = self._sumo_route_ahead()
+        return bool(ahead) and ahead == self._plan[len(self._plan) - len(ahead):]
 
     def _advance(self) -> None:
         libsumo.simulationStep()

@@ -22,8 +22,9 @@ import numpy as np
 from bevkit.backends.base import SimulationError, resample_polyline
 from bevkit.records import Route, StopLine
 
-HINT_DISTANCE = 5.0  # [m] farther than this from the polyline the ego gets no lane hint (a hint only
-# breaks near-ties, so one given to an ego a lane beside the route does not pull it back)
+# [m] farther than this from the polyline the ego gets no lane hint; a hint only breaks
+# near-ties, so one given to an ego a lane beside the route does not pull it back
+HINT_DISTANCE = 5.0
 SEARCH_BACK, SEARCH_AHEAD = 10, 40  # [points, about 1 m apart] searched around the last match
 
 
@@ -73,10 +74,9 @@ def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGe
             via = net.getLane(conn.getViaLaneID())
             add(via, via.getWidth() / 2, via.getWidth() / 2, True)
     route = Route(np.concatenate(pts), np.concatenate(left), np.concatenate(right), np.concatenate(junction))
-    keep = route.s <= route.length - end_margin
-    route = Route(route.points[keep], route.left[keep], route.right[keep], route.in_junction[keep])
-    return RouteGeometry(route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0),
-                         [lane for lane, k in zip(lanes, keep) if k])
+    n = int(np.count_nonzero(route.s <= route.length - end_margin))  # s grows: a prefix is kept
+    route = Route(route.points[:n], route.left[:n], route.right[:n], route.in_junction[:n])
+    return RouteGeometry(route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0), lanes[:n])
 
 
 class RouteLanes:
