@@ -31,7 +31,7 @@ class AskingDriver(WatchingDriver):
     def frame(self, state, obs, progress) -> None:
         super().frame(state, obs, progress)
         e = state.ego
-        self.asked[round(state.time, 3)] = float(desired_speed(to_ego_frame(self._world_wp, e.x, e.y, e.yaw)))
+        self.asked[round(state.time, 3)] = float(desired_speed(to_ego_frame(self._world_path[1:], e.x, e.y, e.yaw)))
 
 
 def main() -> None:

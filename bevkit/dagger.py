@@ -97,7 +97,7 @@ class DaggerDriver(AgentDriver):
         self.labels.append(to_ego_frame(world, e.x, e.y, e.yaw) if len(world) else world)
         super().frame(state, obs, progress)
         if len(world) >= 2 and self.rng.random() < self.beta:
-            self._world_wp = world
+            self.follow(world, e)
             self.expert_steps += 1
 
     def stats(self) -> dict:

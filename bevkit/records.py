@@ -57,6 +57,17 @@ class SimState:
     stop_lines: list[StopLine] = field(default_factory=list)  # those on the ego's way
 
 
+MIN_SEGMENT = 1e-6  # [m] shorter route segments are duplicate points
+
+
+def distinct_points(points: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points of a polyline (N, 2) to keep so that no segment has zero length,
+    dropping the first of each duplicate pair (the end of one lane shape where the next one
+    starts, so the flags kept are those of the lane that starts there)."""
+    seg = np.linalg.norm(np.diff(np.asarray(points, dtype=np.float64), axis=0), axis=1)
+    return np.concatenate([seg > MIN_SEGMENT, [True]])
+
+
 @dataclass
 class Route:
     """The desired route as a dense polyline with the lateral extent of its lanes.
@@ -80,6 +91,16 @@ class Route:
         self.right = np.broadcast_to(np.asarray(self.right, dtype=np.float64), (n,)).copy()
         self.in_junction = np.broadcast_to(np.asarray(self.in_junction, dtype=bool), (n,)).copy()
         seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        # Consecutive lane shapes share their end and start point. A zero-length segment has no
+        # direction: a projection walking the polyline stalls on it (the scorer's progress froze
+        # there for metres at every junction).
+        keep = distinct_points(self.points)
+        if not keep.all():
+            self.points, self.left, self.right = self.points[keep], self.left[keep], self.right[keep]
+            self.in_junction = self.in_junction[keep]
+            if len(self.points) < 2:
+                raise ValueError("route needs at least 2 distinct points")
+            seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
 
     @property

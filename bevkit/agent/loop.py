@@ -7,6 +7,12 @@ current frame and fed with the current speed to the PlanT `WaypointController`, 
 control the backend applies through its vehicle model. So the steering keeps tracking the
 same path while the car moves between two predictions, instead of replaying a stale angle.
 
+The controller reads its waypoints as 0.5 s apart with the first 0.5 s from now. A step
+taken tau [s] after a prediction gets the predicted path (the ego's place then, and the
+waypoints) sampled at tau + 0.5, tau + 1.0, ..., not the stale points: those would put the
+aim point ever closer to the car (at 3 m/s, 1 m ahead by the end of the interval), where a
+small lateral offset is a large angle and the turn PID over-steers, then under-steers.
+
 Creeping (CarFormer's agent, DESIGN.md): after 12.5 s standing (speed < 0.1 m/s) with no red
 light and a free 2 m x 8 m box ahead, drive crawl waypoints (4 m/s) for 0.5 s.
 """
@@ -37,6 +43,15 @@ def blocked_ahead(state: SimState) -> bool:
     return bool(len(state.actors)) and bool(overlapping_indices(box_ahead(state.ego), state.actors))
 
 
+def path_ahead(path: np.ndarray, since: float, waypoint_dt: float) -> np.ndarray:
+    """The predicted path (W + 1, 2) [m] (the ego when predicted, then W waypoints waypoint_dt
+    apart) sampled at since + waypoint_dt * (1 .. W) [s]: W waypoints starting one waypoint_dt
+    from now. Held at the last waypoint past the path's end."""
+    times = waypoint_dt * np.arange(len(path))  # [s]
+    at = since + waypoint_dt * np.arange(1, len(path))
+    return np.stack([np.interp(at, times, path[:, 0]), np.interp(at, times, path[:, 1])], axis=-1)
+
+
 class AgentDriver:
     """One per episode; see the module docstring. Counts what it did for the report."""
 
@@ -55,7 +70,8 @@ class AgentDriver:
         self.backend, self.route, self.dt = backend, route, backend.dt
         self.controller = WaypointController(self.config)
         self.creeper = Creeper(self.config) if self.creep else None
-        self._world_wp: np.ndarray | None = None  # (W, 2) world [m] of the latest prediction
+        self._world_path: np.ndarray | None = None  # (W + 1, 2) world [m]: the ego, then the waypoints
+        self._since = 0.0  # [s] since the latest prediction
         self._light = False  # the latest frame's light hazard (red / yellow ahead)
         self._crawling = False
         self.policy.reset(EpisodeInfo(episode=self.episode, town=self.town, route=route,
@@ -71,17 +87,23 @@ class AgentDriver:
         if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) < 2 or not np.all(np.isfinite(wp)):
             raise ValueError(f"policy {self.policy.name} returned waypoints of shape {wp.shape} (or non-finite)")
         e = state.ego
-        self._world_wp = to_world_frame(wp, e.x, e.y, e.yaw)
+        self.follow(to_world_frame(wp, e.x, e.y, e.yaw), e)
         self._light = bool(obs.light_hazard)
         self.policy_steps += 1
+
+    def follow(self, world_wp: np.ndarray, ego: EgoState) -> None:
+        """Drive towards these world waypoints (W, 2) [m], predicted now from the ego's place."""
+        self._world_path = np.concatenate([[[ego.x, ego.y]], world_wp])
+        self._since = 0.0
 
     def control(self, state: SimState) -> Control | None:
         if self.expert:
             return None
         e = state.ego
-        if self._world_wp is None:  # no frame seen yet
+        if self._world_path is None:  # no frame seen yet
             return Control(0.0, 0.0, 1.0)
-        wp = to_ego_frame(self._world_wp, e.x, e.y, e.yaw)
+        wp = to_ego_frame(path_ahead(self._world_path, self._since, self.config.waypoint_dt), e.x, e.y, e.yaw)
+        self._since += self.dt
         if self.creeper is not None:
             # the box check only matters while the creeper is counting or crawling: skip it at speed
             counting = e.speed < self.config.stand_speed or self.creeper.crawl_left > 0

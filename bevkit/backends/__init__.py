@@ -16,12 +16,15 @@ BACKENDS: dict[str, str] = {
 # made before are seen as stale. Version 1 adds nothing to the stages' parameters, which keeps
 # datasets from before this table up to date.
 #   sumo 2: lane-true route polylines and an expert that changes lane only where its route needs it
-BEHAVIOUR: dict[str, int] = {"sumo": 2, "highway": 1}
+#   sumo 3: no duplicate route points where lanes meet (the recorded progress stalled on them)
+BEHAVIOUR: dict[str, int] = {"sumo": 3, "highway": 1}
 # How the backend simulates an externally driven ego (closed-loop evaluation, DAgger's
 # rounds), as a version: bump it when that changes, so that drive results made before are
 # seen as stale; the expert's episodes, and so collected datasets, are not touched.
 #   sumo 2: SUMO keeps the ego on its planned lanes (bevkit.backends.sumo.routes)
-CLOSED_LOOP: dict[str, int] = {"sumo": 2, "highway": 1}
+#   sumo 3, highway 2: between policy steps the controller gets the predicted path sampled
+#   from now on (bevkit.agent.loop.path_ahead), not the stale waypoints
+CLOSED_LOOP: dict[str, int] = {"sumo": 3, "highway": 2}
 
 
 def make_backend(name: str, **options) -> Backend:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bevkit.agent.loop import AgentDriver, blocked_ahead, box_ahead
+from bevkit.agent.loop import AgentDriver, blocked_ahead, box_ahead, path_ahead
 from bevkit.agent.policies import (POLICIES, AgentFrame, ConstantVelocityPolicy, DrivingPolicy, ExpertPolicy,
                                    make_policy, register_policy)
 from bevkit.backends.base import Observation
@@ -122,10 +122,32 @@ def test_waypoints_stay_anchored_in_the_world_between_policy_steps():
     d = _driver(Ahead())
     d.frame(_state(), Observation([], False), 0.0)
     d.control(_state())
-    world = d._world_wp.copy()
+    world = d._world_path.copy()
     d.control(_state(x=1.0, speed=4.0))  # the ego moved on: the same points, seen from where it is now
-    assert np.allclose(d._world_wp, world)
-    assert np.allclose(to_ego_frame(world, 1.0, 0.0, 0.0)[0], [1.0, 1.0])
+    assert np.allclose(d._world_path, world)
+    assert np.allclose(to_ego_frame(world[1:], 1.0, 0.0, 0.0)[0], [1.0, 1.0])
+
+
+def test_between_policy_steps_the_controller_gets_the_path_from_now_on():
+    path = np.array([[0.0, 0.0], [2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]])  # ego, then 4 waypoints
+    assert np.allclose(path_ahead(path, 0.0, 0.5), path[1:])
+    # 0.25 s on, each waypoint is half-way to the next; past the end the last one is held
+    assert np.allclose(path_ahead(path, 0.25, 0.5), [[3.0, 1.5], [5.0, 2.5], [7.0, 3.5], [8.0, 4.0]])
+
+    class Fixed(DrivingPolicy):
+        name = "fixed"
+
+        def act(self, frame):
+            return path[1:]
+
+    # each control step advances the sampling by the simulation step; a prediction restarts it
+    d = _driver(Fixed())
+    d.frame(_state(), Observation([], False), 0.0)
+    for _ in range(3):
+        d.control(_state())
+    assert d._since == pytest.approx(3 * d.dt)
+    d.frame(_state(), Observation([], False), 0.0)
+    assert d._since == 0.0
 
 
 def test_the_expert_gets_no_control_and_bad_waypoints_are_refused():

@@ -361,6 +361,22 @@ def test_progress_does_not_jump_on_route_passing_near_itself():
     assert r.route_completion == pytest.approx(100.0 * 40.0 / route.length, abs=0.5)
 
 
+def test_progress_follows_the_ego_where_two_lane_shapes_meet():
+    # two lane shapes joined as backends join them: the second starts on the first's last
+    # point, and turns left there (a junction's internal lane)
+    first = np.column_stack([np.arange(0.0, 21.0), np.zeros(21)])
+    a = np.linspace(0.0, math.pi / 2, 16)
+    second = np.column_stack([20.0 + 10.0 * np.sin(a), 10.0 - 10.0 * np.cos(a)])
+    route = Route(np.vstack([first, second]), HALF_LANES, HALF_LANES, np.r_[np.zeros(21), np.ones(16)] > 0)
+    assert np.all(np.diff(route.s) > 0)  # the shared point is kept once
+    assert route.in_junction[20]  # with the flags of the lane that starts there
+    scorer = DrivingScorer(route)
+    for k, s in enumerate(np.arange(0.0, 30.0, 0.5)):
+        x, y = route.point_at(s)
+        scorer.update(make_state(k * DT, float(x), float(y)))
+        assert scorer.progress == pytest.approx(s, abs=0.05)
+
+
 def test_progress_is_monotonic():
     scorer = DrivingScorer(straight_route())
     for k, x in enumerate([0, 10, 20, 30, 25, 15, 10]):  # 10 m steps stay inside the window

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from bevkit.backends.base import SimulationError, resample_polyline
-from bevkit.records import Route, StopLine
+from bevkit.records import Route, StopLine, distinct_points
 
 # [m] farther than this from the polyline the ego gets no lane hint; a hint only breaks
 # near-ties, so one given to an ego a lane beside the route does not pull it back
@@ -73,7 +73,10 @@ def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGe
         if conn and conn.getViaLaneID():
             via = net.getLane(conn.getViaLaneID())
             add(via, via.getWidth() / 2, via.getWidth() / 2, True)
-    route = Route(np.concatenate(pts), np.concatenate(left), np.concatenate(right), np.concatenate(junction))
+    points = np.concatenate(pts)
+    keep = distinct_points(points)  # what Route would drop, dropped here too to keep `lanes` aligned
+    lanes = [lane for lane, k in zip(lanes, keep) if k]
+    route = Route(points[keep], np.concatenate(left)[keep], np.concatenate(right)[keep], np.concatenate(junction)[keep])
     n = int(np.count_nonzero(route.s <= route.length - end_margin))  # s grows: a prefix is kept
     route = Route(route.points[:n], route.left[:n], route.right[:n], route.in_junction[:n])
     return RouteGeometry(route, [x for x in lights if x[0] <= route.length], route_lane_index(conns, 0), lanes[:n])
