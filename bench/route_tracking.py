@@ -1,6 +1,6 @@
 """How closely the agent's controller and vehicle model follow the route polyline.
 
-    python bench/route_tracking.py [--speed 3 --speed 5 --speed 10] [--max-steer 0.7 --max-steer 1.0]
+    python bench/route_tracking.py [--speed 3 --speed 5 --speed 10] [--max-steer 0.7 --max-steer 1.22]
 
 The constant-velocity policy (waypoints along the route at a fixed speed, from the ego's place
 on it) drives each `sumo-longest6` route without traffic through the agent's controller
@@ -41,7 +41,7 @@ def drive(bench, route, speed: float, max_steer: float) -> tuple[list[float], st
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--speed", type=float, action="append", help="[m/s] (repeat) [default: 3, 5, 10]")
-    ap.add_argument("--max-steer", type=float, action="append", help="[rad] (repeat) [default: 0.7]")
+    ap.add_argument("--max-steer", type=float, action="append", help="[rad] (repeat) [default: bevkit.control.VehicleConfig().max_steer, 1.22]")
     args = ap.parse_args()
     bench = get_benchmark("sumo-longest6")
     print("| speed [m/s] | max steer [rad] | centre to polyline p50 / p99 / max [m] | not completed |")

@@ -210,7 +210,10 @@ class Creeper:
 @dataclass(frozen=True)
 class VehicleConfig:
     wheelbase: float = 2.9  # [m]
-    max_steer: float = 0.7  # [rad] road-wheel angle at steer = 1
+    # [rad] road-wheel angle at steer = 1: CARLA's default wheel (70 deg), which PlanT's turn PID
+    # gains were tuned on; at 0.7 rad the same gains steer a fraction of what a turn needs
+    # (python bench/route_tracking.py --max-steer 0.7 --max-steer 1.22)
+    max_steer: float = math.radians(70.0)
     max_accel: float = 3.0  # [m/s^2] at throttle 1
     max_decel: float = 8.0  # [m/s^2] at brake 1
     drag: float = 0.05  # [1/s] deceleration proportional to speed

@@ -68,13 +68,17 @@ def _to_ego_many(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.stack([dx * c + dy * s, -dx * s + dy * c], axis=-1)
 
 
+RECORDED_MAX_STEER = 0.7  # [rad] road-wheel angle that steer 1 stands for in recorded frames
+
+
 class Recorder:
     """Keeps the raw per-frame state cheaply during the episode (this runs inside the
     simulation loop) and builds the tables, vectorised, when the episode ends."""
 
     def __init__(self, route: Route, dt: float, vehicle: VehicleConfig | None = None):
         self.route, self.dt = route, dt
-        self.vehicle = vehicle or VehicleConfig()
+        # the steer column's scale is part of the data format, not the closed-loop vehicle's
+        self.vehicle = vehicle or VehicleConfig(max_steer=RECORDED_MAX_STEER)
         # per frame: time, x, y, yaw, speed, length, width, progress, hazard, prev speed, prev yaw
         self._rows: list[tuple] = []
         self._actors: list[tuple[int, list[str], np.ndarray, np.ndarray]] = []

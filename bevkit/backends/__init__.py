@@ -23,7 +23,8 @@ BEHAVIOUR: dict[str, int] = {"sumo": 3, "highway": 1}
 # seen as stale; the expert's episodes, and so collected datasets, are not touched.
 #   sumo 2: SUMO keeps the ego on its planned lanes (bevkit.backends.sumo.routes)
 #   sumo 3, highway 2: between policy steps the controller gets the predicted path sampled
-#   from now on (bevkit.agent.loop.path_ahead), not the stale waypoints
+#   from now on (bevkit.agent.loop.path_ahead), not the stale waypoints, and the kinematic
+#   bicycle's wheels reach 70 deg at steer 1 (bevkit.control.VehicleConfig), not 0.7 rad
 CLOSED_LOOP: dict[str, int] = {"sumo": 3, "highway": 2}
 
 
