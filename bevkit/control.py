@@ -211,8 +211,8 @@ class Creeper:
 class VehicleConfig:
     wheelbase: float = 2.9  # [m]
     # [rad] road-wheel angle at steer = 1: CARLA's default wheel (70 deg), which PlanT's turn PID
-    # gains were tuned on; at 0.7 rad the same gains steer a fraction of what a turn needs
-    # (python bench/route_tracking.py --max-steer 0.7 --max-steer 1.22)
+    # gains were tuned on; at 0.7 rad the same gains strayed twice as far in turns (p99 1.35
+    # against 0.66 m at 3 m/s: python bench/route_tracking.py --max-steer 0.7 --max-steer 1.22)
     max_steer: float = math.radians(70.0)
     max_accel: float = 3.0  # [m/s^2] at throttle 1
     max_decel: float = 8.0  # [m/s^2] at brake 1
