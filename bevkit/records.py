@@ -90,7 +90,6 @@ class Route:
         self.left = np.broadcast_to(np.asarray(self.left, dtype=np.float64), (n,)).copy()
         self.right = np.broadcast_to(np.asarray(self.right, dtype=np.float64), (n,)).copy()
         self.in_junction = np.broadcast_to(np.asarray(self.in_junction, dtype=bool), (n,)).copy()
-        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         # Consecutive lane shapes share their end and start point. A zero-length segment has no
         # direction: a projection walking the polyline stalls on it (the scorer's progress froze
         # there for metres at every junction).
@@ -100,7 +99,7 @@ class Route:
             self.in_junction = self.in_junction[keep]
             if len(self.points) < 2:
                 raise ValueError("route needs at least 2 distinct points")
-            seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
 
     @property
