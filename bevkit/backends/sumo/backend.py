@@ -306,8 +306,14 @@ class SumoBackend(Backend):
                 continue
             st = static.get(vid)
             if st is None:  # class and size never change: ask SUMO once per vehicle
-                st = static[vid] = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
-                                    libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+                try:
+                    st = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                          libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+                except libsumo.TraCIException:
+                    # in the context results yet unknown to SUMO (seen once, on longest-random2,
+                    # which ended that episode as an error): not in the simulation, so no actor
+                    continue
+                static[vid] = st
             (px, py), a = r[_POS], math.radians(90.0 - r[_ANG])
             half = 0.5 * st[1]
             ids.append(vid)
