@@ -9,9 +9,13 @@
 
 The round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does) and each run
 its own (`train:RUN-NAME`); the stage's entry `dagger` records all their settings, so a
-pipeline knows before any work whether they are done. Slots and BEV runs would need the
-round's episodes rasterised and their slots extracted first: not done here yet (the CLI does
-it: `bevkit rasterize`, `bevkit slots extract`, `bevkit train --dagger`)."""
+pipeline knows before any work whether they are done.
+
+Slots runs need the round's scenes: its episodes are rasterised into the BEV store as the
+[rasterize] stage did the expert's (the parameters the store recorded) and encoded by the
+[slots] stage's frozen SAVi into its store, before training. Those two stages' entries are
+left alone (their counts stay the expert data's); a stage redone upstream redoes this one.
+BEV runs (a VQ-VAE over the frames) are not retrained here."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
@@ -20,6 +24,7 @@ from pathlib import Path
 from bevkit.carformer.stage import TrainStageConfig
 
 RECORD = "dagger"
+RETRAINED = ("attributes", "slots")
 
 
 @dataclass(frozen=True)
@@ -39,9 +44,9 @@ class DaggerStageConfig:
         DaggerConfig(checkpoint=self.policy, name=self.name, beta=self.beta, seeds=self.seeds, seed=self.seed)
         object.__setattr__(self, "representations", tuple(self.representations))
         for rep in self.representations:
-            if rep != "attributes":
-                raise ValueError(f"{rep!r} runs need the round rasterised and its slots "
-                                 "extracted first; only attributes are retrained here so far")
+            if rep not in RETRAINED:
+                raise ValueError(f"{rep!r} runs are not retrained by a round "
+                                 f"(use {' or '.join(RETRAINED)})")
         if not self.policy:
             raise ValueError("name the [train] run that drives the round (e.g. attributes-cpu-reference)")
 
@@ -94,6 +99,10 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     lines = [f"round {cfg.name}: " + line for line in summary.lines()]
     if summary.errors:
         return lines, list(summary.errors)
+    scene_lines, errors = round_scenes(root, cfg, workers, progress)
+    lines += scene_lines
+    if errors:
+        return lines, errors  # the stage stays "running": the next run resumes
     counts = {"round": {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
                         "expert_share": summary.expert_share}}
     for name, c in cfg.runs():
@@ -102,6 +111,31 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
         lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
+    return lines, []
+
+
+def round_scenes(root: Path, cfg: DaggerStageConfig, workers: int = 1,
+                 progress: bool = True) -> tuple[list[str], list[str]]:
+    """The round's episodes rasterised and their slots extracted, for each slots store the
+    retrained runs read; -> (summary lines, per-episode errors)."""
+    from bevkit.agent.raster import recorded_raster_config
+    from bevkit.dagger import dagger_episodes
+    from bevkit.rasterize import rasterize_episodes
+    from bevkit.slots.extract import extract_episodes
+    from bevkit.slots.train import run_dir
+
+    stores = sorted({(c.bev_name, c.slots_name) for _, c in cfg.runs() if c.representation == "slots"})
+    if not stores:
+        return [], []
+    episodes = dagger_episodes(root, cfg.name)
+    lines = []
+    for bev, slots in stores:
+        r = rasterize_episodes(root, recorded_raster_config(root, bev), episodes, bev, workers, progress)
+        if r.errors:
+            return lines, r.errors
+        x = extract_episodes(root, run_dir(root, slots) / "checkpoint.pt", slots, bev, episodes, progress=progress)
+        lines.append(f"round {cfg.name} in {bev}/ and slots/{slots}/: {r.episodes} episodes "
+                     f"({r.skipped} rasterised before), {x.frames} frames encoded")
     return lines, []
 
 

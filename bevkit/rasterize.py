@@ -11,7 +11,7 @@ import cv2
 
 from bevkit.raster.bev import MapRaster
 from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed, map_from_tables
-from bevkit.raster.store import write_episode
+from bevkit.raster.store import open_episode, write_episode
 from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import TMP_PREFIX, read_json, read_parquet
@@ -81,6 +81,25 @@ class RasterSummary:
                 f"{per / 1024:.1f} KiB/frame on disk, wall time {self.wall_time:.1f} s"]
 
 
+def rasterize_episodes(root: Path, cfg: RasterConfig, episodes: list[str], output: str = "bev", workers: int = 1,
+                       progress: bool = True) -> RasterSummary:
+    """Rasterise those of `episodes` that DATASET/OUTPUT lacks; touches no manifest entry (the
+    caller's stage records the work: `rasterize`, or a DAgger round's own episodes)."""
+    root = Path(root)
+    towns = {e: read_json(layout.episode_dir(root, e) / "episode.json")["route"]["town"] for e in episodes}
+    tasks = [RasterTask(str(root), output, cfg, e, towns[e]) for e in episodes]
+    todo = [t for t in tasks if not bev_path(root, output, t.episode).exists()]
+    summary = RasterSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
+    summary.errors = run_tasks(rasterize_episode, todo, len(tasks), workers, "rasterize", "episode", progress,
+                               name=lambda t: t.episode)
+    for e in episodes:
+        p = bev_path(root, output, e)
+        if p.exists():
+            summary.frames += int(open_episode(p).attrs["frames"])
+            summary.bytes += sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    return summary
+
+
 def rasterize(root: Path, cfg: RasterConfig, output: str = "bev", workers: int = 1, force: bool = False,
               progress: bool = True) -> RasterSummary:
     root = Path(root)
@@ -93,18 +112,7 @@ def rasterize(root: Path, cfg: RasterConfig, output: str = "bev", workers: int =
     manifest = prepare_stage(root, name, params, force, lambda: shutil.rmtree(root / output, ignore_errors=True),
                              inputs={"collect": collect["params_hash"]})
     episodes = layout.kept_episodes(root)
-    towns = {e: read_json(layout.episode_dir(root, e) / "episode.json")["route"]["town"] for e in episodes}
-    tasks = [RasterTask(str(root), output, cfg, e, towns[e]) for e in episodes]
-    todo = [t for t in tasks if not bev_path(root, output, t.episode).exists()]
-    summary = RasterSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
-    summary.errors = run_tasks(rasterize_episode, todo, len(tasks), workers, "rasterize", "episode", progress,
-                               name=lambda t: t.episode)
-    for e in episodes:
-        p = bev_path(root, output, e)
-        if p.exists():
-            from bevkit.raster.store import open_episode
-            summary.frames += int(open_episode(p).attrs["frames"])
-            summary.bytes += sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    summary = rasterize_episodes(root, cfg, episodes, output, workers, progress)
     summary.wall_time = time.perf_counter() - t0
     done = not summary.errors and all(bev_path(root, output, e).exists() for e in episodes)
     manifest.complete(name, counts=dict(episodes=summary.episodes, frames=summary.frames,
@@ -113,4 +121,4 @@ def rasterize(root: Path, cfg: RasterConfig, output: str = "bev", workers: int =
     return summary
 
 
-__all__ = ["RasterConfig", "rasterize", "stage_name", "bev_path", "TMP_PREFIX"]
+__all__ = ["RasterConfig", "rasterize", "rasterize_episodes", "stage_name", "bev_path", "TMP_PREFIX"]

@@ -116,8 +116,8 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
     (COLLECT + REST.format(seed=0) + '[dagger]\npolicy = "attributes-quickstart"\n', [], "[dagger] needs [train]"),
     (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[dagger]\npolicy = "slots-x"\n', [],
      "[dagger] policy: 'slots-x' is not a run of [train] (attributes-quickstart)"),
-    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["slots"]\n',
-     [], "[dagger] representations: 'slots' runs need the round rasterised"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["bev"]\n',
+     [], "[dagger] representations: 'bev' runs are not retrained by a round (use attributes or slots)"),
     (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
     (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
     (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
@@ -198,21 +198,34 @@ def test_only_a_stage_named_in_force_is_requested():
 
 
 def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tmp_path, monkeypatch, capsys):
-    """[dagger]: the [train] run drives a round, the attributes run is retrained on it under
-    its own name, [eval] picks that run up; a second run of the pipeline skips it all."""
+    """[dagger]: the [train] run drives a round, the attributes and slots runs are retrained on
+    it under their own names (the round rasterised and encoded for the slots run, the expert
+    stages' entries untouched), [eval] picks them up; a second run of the pipeline skips it all."""
     shutil.copytree(small_dataset[0], tmp_path / "ds")
     monkeypatch.chdir(tmp_path)
-    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[train.config]\n'
-            'preset = "quickstart"\nepochs = 1\n[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\n')
+    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[train.config]\n'
+            'preset = "quickstart"\nepochs = 1\n[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\n'
+            'representations = ["attributes", "slots"]\n')
     toml = write(tmp_path, text)
+    assert main(["run", str(toml), "--quiet", "--to", "train"]) == 0
+    capsys.readouterr()
+    before = manifest(tmp_path / "ds")
     assert main(["run", str(toml), "--quiet"]) == 0
     out = capsys.readouterr().out
     assert statuses(out)["dagger"] == "done" and "mixed driver DS" in out
     m = manifest(tmp_path / "ds")
     assert m["dagger"]["status"] == m["dagger:d1"]["status"] == "complete"
-    assert m["train:attributes-quickstart-d1"]["params"]["dagger"] == ["d1"]
-    assert (tmp_path / "ds" / "carformer" / "attributes-quickstart-d1" / "best.pt").exists()
+    for run in ("attributes-quickstart-d1", "slots-quickstart-d1"):
+        assert m[f"train:{run}"]["params"]["dagger"] == ["d1"]
+        assert (tmp_path / "ds" / "carformer" / run / "best.pt").exists()
+    from bevkit.dagger import dagger_episodes
+    episodes = dagger_episodes(tmp_path / "ds", "d1")
+    assert episodes and all((tmp_path / "ds" / "bev" / f"{e}.zarr").is_dir() and
+                            (tmp_path / "ds" / "slots" / "default" / f"{e}.zarr").is_dir() for e in episodes)
+    for entry in ("rasterize:bev", "slots:default", "slots-extract:default"):
+        assert m[entry] == before[entry]
     assert main(["run", str(toml), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["dagger"] == "skipped"
     p = pipeline.load_pipeline(write(tmp_path, text + '[eval]\nbenchmark = "sumo-smoke"\n', "e.toml"))
-    assert p.stage("eval").config.checkpoints == ("attributes-quickstart", "attributes-quickstart-d1")
+    assert set(p.stage("eval").config.checkpoints) == {"attributes-quickstart", "slots-quickstart",
+                                                         "attributes-quickstart-d1", "slots-quickstart-d1"}

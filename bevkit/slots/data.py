@@ -28,10 +28,17 @@ class FrameBank:
     the instance ids beside them and the episode boundaries."""
 
     def __init__(self, root, split: str | None, resolution: int, bev_name: str = "bev", with_instances: bool = False,
-                 max_episodes: int | None = None):
+                 max_episodes: int | None = None, episodes: list[str] | None = None):
+        """`episodes` picks these of the store's episodes instead of a split."""
         store = BEVStore(root, bev_name)
         self.split = split
-        self.episodes = split_episodes(root, split, store)[:max_episodes]
+        if episodes is not None:
+            missing = sorted(set(episodes) - set(store.episodes))
+            if missing:
+                raise SchemaError(f"{store.dir}: {len(missing)} episode(s) not rasterised (e.g. {missing[0]})")
+            self.episodes = list(episodes)[:max_episodes]
+        else:
+            self.episodes = split_episodes(root, split, store)[:max_episodes]
         if not self.episodes:
             raise SchemaError(f"no rasterised episodes in the {split} split of {root}")
         g = store.group(self.episodes[0])

@@ -59,21 +59,25 @@ def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, ba
     return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_dim), np.float32)
 
 
-def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,
-            bf16: bool = False, force: bool = False, progress: bool = True) -> ExtractSummary:
+def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev",
+                     episodes: list[str] | None = None, batch: int = 64, bf16: bool = False,
+                     progress: bool = True) -> ExtractSummary:
+    """Encode those of `episodes` (None: every rasterised one) that DATASET/slots/NAME lacks;
+    touches no manifest entry (the caller's stage records the work: `slots extract`, or a
+    DAgger round's own episodes). SchemaError if the store holds another checkpoint's slots."""
     from bevkit.slots.model import checkpoint_hash, load_checkpoint
+    from bevkit.slots.store import SlotStore
 
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
     digest = checkpoint_hash(checkpoint)
-    params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
     out = slots_dir(root, name)
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True),
-                             inputs={"checkpoint": digest})
+    if out.exists() and SlotStore(root, name).checkpoints() - {digest}:
+        raise SchemaError(f"{out} holds slots of another SAVi checkpoint; re-extract it with --force")
     model, _ = load_checkpoint(checkpoint, map_location="cuda" if torch.cuda.is_available() else "cpu")
     model.eval()
-    bank = FrameBank(root, None, model.config.resolution, bev_name)
+    bank = FrameBank(root, None, model.config.resolution, bev_name, episodes=episodes)
     summary = ExtractSummary(episodes=len(bank.episodes))
     bar = progress_bar(total=len(bank.episodes), desc="slots extract", unit="episode", enabled=progress)
     try:
@@ -92,6 +96,22 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
             bar.update(1)
     finally:
         bar.close()
+    return summary
+
+
+def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,
+            bf16: bool = False, force: bool = False, progress: bool = True) -> ExtractSummary:
+    from bevkit.slots.model import checkpoint_hash
+
+    root, checkpoint = Path(root), Path(checkpoint)
+    if not checkpoint.exists():
+        raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
+    digest = checkpoint_hash(checkpoint)
+    params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
+    out = slots_dir(root, name)
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True),
+                             inputs={"checkpoint": digest})
+    summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress)
     manifest.complete(stage_name(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
                                                 "frames_per_second": summary.frames / summary.seconds
                                                 if summary.seconds else None})
