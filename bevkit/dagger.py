@@ -217,6 +217,9 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
     def clear() -> None:
         for e in dagger_episodes(root, cfg.name):
             shutil.rmtree(layout.episode_dir(root, e))
+            # and what was made from it: its BEV (any store) and slots (any store)
+            for made in [*root.glob(f"*/{e}.zarr"), *root.glob(f"slots/*/{e}.zarr")]:
+                shutil.rmtree(made)
 
     manifest = prepare_stage(root, stage, params, force, clear, inputs={"collect": collect["params_hash"]})
     stage_hash = manifest.stage(stage)["params_hash"]

@@ -85,17 +85,27 @@ def params(cfg: DaggerStageConfig) -> dict:
             "runs": {name: c.params() for name, c in cfg.runs()}}
 
 
-def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False,
-        progress: bool = True) -> tuple[list[str], list[str]]:
-    """The round, then its runs; -> (summary lines, the round's per-episode errors)."""
-    from bevkit.carformer.train import train
+def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,
+        changed: tuple[str, ...] | None = None) -> tuple[list[str], list[str]]:
+    """The round, then its runs; -> (summary lines, the round's per-episode errors).
+
+    changed: with force, the parameters that changed (a pipeline's redo for them): the round
+    and each run are then kept where their own records still match (a run added to
+    `representations` leaves the round as it was). None: force redoes everything."""
+    from bevkit.carformer.stage import train_or_keep
     from bevkit.dagger import dagger
     from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest
+    from bevkit.stores.manifest import Manifest, StageConflict
 
     root = Path(root)
+    keep = force and changed is not None
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # parts clear their own on force
-    summary = dagger(root, cfg.round(root), workers=workers, force=force, progress=progress)
+    try:
+        summary = dagger(root, cfg.round(root), workers=workers, force=force and not keep, progress=progress)
+    except StageConflict:
+        if not keep:
+            raise
+        summary = dagger(root, cfg.round(root), workers=workers, force=True, progress=progress)
     lines = [f"round {cfg.name}: " + line for line in summary.lines()]
     if summary.errors:
         return lines, list(summary.errors)
@@ -106,7 +116,7 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     counts = {"round": {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
                         "expert_share": summary.expert_share}}
     for name, c in cfg.runs():
-        r = train(root, c, name=name, force=force, progress=progress, log=lambda *_: None)
+        r = train_or_keep(root, c, name, force, keep, progress, log=lambda *_: None)
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
         lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")

@@ -198,32 +198,37 @@ def test_only_a_stage_named_in_force_is_requested():
 
 
 def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tmp_path, monkeypatch, capsys):
-    """[dagger]: the [train] run drives a round, the attributes and slots runs are retrained on
-    it under their own names (the round rasterised and encoded for the slots run, the expert
-    stages' entries untouched), [eval] picks them up; a second run of the pipeline skips it all."""
+    """[dagger]: the [train] run drives a round, the attributes run is retrained on it under
+    its own name; a slots run added later reuses the round (rasterised and encoded for it,
+    the expert stages' entries untouched) and keeps the attributes run; [eval] picks them up;
+    a run of the pipeline with nothing changed skips it all."""
     shutil.copytree(small_dataset[0], tmp_path / "ds")
     monkeypatch.chdir(tmp_path)
     text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[train.config]\n'
-            'preset = "quickstart"\nepochs = 1\n[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\n'
-            'representations = ["attributes", "slots"]\n')
-    toml = write(tmp_path, text)
-    assert main(["run", str(toml), "--quiet", "--to", "train"]) == 0
-    capsys.readouterr()
-    before = manifest(tmp_path / "ds")
-    assert main(["run", str(toml), "--quiet"]) == 0
+            'preset = "quickstart"\nepochs = 1\n[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\n')
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     out = capsys.readouterr().out
     assert statuses(out)["dagger"] == "done" and "mixed driver DS" in out
+    before = manifest(tmp_path / "ds")
+    assert before["dagger"]["status"] == before["dagger:d1"]["status"] == "complete"
+    assert before["train:attributes-quickstart-d1"]["params"]["dagger"] == ["d1"]
+    assert "train:slots-quickstart-d1" not in before
+
+    text += 'representations = ["attributes", "slots"]\n'
+    toml = write(tmp_path, text)
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["dagger"] == "done"
     m = manifest(tmp_path / "ds")
-    assert m["dagger"]["status"] == m["dagger:d1"]["status"] == "complete"
-    for run in ("attributes-quickstart-d1", "slots-quickstart-d1"):
-        assert m[f"train:{run}"]["params"]["dagger"] == ["d1"]
-        assert (tmp_path / "ds" / "carformer" / run / "best.pt").exists()
+    for entry in ("rasterize:bev", "slots:default", "slots-extract:default"):
+        assert m[entry] == before[entry], entry
+    for kept in ("dagger:d1", "train:attributes-quickstart-d1"):  # reloaded, not driven or trained again
+        assert m[kept]["started"] == before[kept]["started"] and m[kept]["counts"] == before[kept]["counts"], kept
+    assert m["train:slots-quickstart-d1"]["params"]["dagger"] == ["d1"]
+    assert (tmp_path / "ds" / "carformer" / "slots-quickstart-d1" / "best.pt").exists()
     from bevkit.dagger import dagger_episodes
     episodes = dagger_episodes(tmp_path / "ds", "d1")
     assert episodes and all((tmp_path / "ds" / "bev" / f"{e}.zarr").is_dir() and
                             (tmp_path / "ds" / "slots" / "default" / f"{e}.zarr").is_dir() for e in episodes)
-    for entry in ("rasterize:bev", "slots:default", "slots-extract:default"):
-        assert m[entry] == before[entry]
     assert main(["run", str(toml), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["dagger"] == "skipped"
     p = pipeline.load_pipeline(write(tmp_path, text + '[eval]\nbenchmark = "sumo-smoke"\n', "e.toml"))

@@ -55,21 +55,15 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
     changed: with force, the runs whose parameters changed (a pipeline's redo for changed
     parameters). Any other run is kept if its own record still matches (its tokenizers and
     model included), and redone otherwise. None: force redoes every run."""
-    from bevkit.carformer.train import train
     from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest, StageConflict
+    from bevkit.stores.manifest import Manifest
 
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
     lines, counts = [], {}
     for name, c in cfg.runs():
-        if force and changed is not None and name not in changed:
-            try:  # unchanged: a finished run only reloads its best checkpoint
-                r = train(root, c, name=name, force=False, progress=progress, log=log)
-            except StageConflict:  # its own parameters moved after all (say, refitted tokenizers)
-                r = train(root, c, name=name, force=True, progress=progress, log=log)
-        else:
-            r = train(root, c, name=name, force=force, progress=progress, log=log)
+        keep = force and changed is not None and name not in changed
+        r = train_or_keep(root, c, name, force, keep, progress, log)
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],
                         "best_epoch": r["best_epoch"]}
@@ -79,6 +73,20 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
                      f"constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
     return lines, counts
+
+
+def train_or_keep(root: Path, c, name: str, force: bool, keep: bool, progress: bool = True, log=print) -> dict:
+    """train(), except that with `keep` a finished run whose own record still matches only
+    reloads its best checkpoint (a pipeline's redo for parameters of other runs)."""
+    from bevkit.carformer.train import train
+    from bevkit.stores.manifest import StageConflict
+
+    if keep:
+        try:
+            return train(root, c, name=name, force=False, progress=progress, log=log)
+        except StageConflict:  # its own parameters moved after all (say, refitted tokenizers)
+            pass
+    return train(root, c, name=name, force=force or keep, progress=progress, log=log)
 
 
 def figures(entry: dict) -> str:
