@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
+HISTORIES = ("all", "scene")
 # token types (the token-type embedding's rows)
 TT_TPX, TT_TPY, TT_LIGHT, TT_SPEED, TT_OBJ, TT_ROUTE, TT_WPX, TT_WPY = range(8)
 ROUTE_DIM = 6
@@ -64,6 +65,12 @@ class CarFormerConfig:
     # far as slot k at t + f is slot k at t moved: within a SAVi clip the predictor keeps it so,
     # across the store's independent 2-frame windows only partly (bench/slot_identity.py).
     forecast_residual: bool = False
+    # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
+    # multi-step context), or "scene": only their scene tokens, which then see nothing but
+    # scene tokens themselves. With "all", a driving model learns to copy its past speed and
+    # actions (the copycat problem): on data/cpu-ref context 2 halved the val waypoint error
+    # and drove into everything (reports/cpu-reference.md, session 13).
+    history: str = "all"
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -81,6 +88,8 @@ class CarFormerConfig:
             raise ValueError(f"unknown block members {bad}: use some of {', '.join(BLOCK_MEMBERS)}")
         if not 0 <= self.dropout < 1:
             raise ValueError("dropout must be in [0, 1)")
+        if self.history not in HISTORIES:
+            raise ValueError(f"unknown history {self.history!r}: use one of {', '.join(HISTORIES)}")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
@@ -118,7 +127,9 @@ class CarFormerConfig:
 
 def attention_mask(cfg: CarFormerConfig) -> Tensor:
     """(L, L) bool, True where query i may attend to key j: causal, plus (with block attention)
-    every pair of the same step's block members both ways."""
+    every pair of the same step's block members both ways; with history "scene", keys of
+    earlier steps only where they are scene tokens, and scene tokens only attend to scene
+    tokens (so nothing of an earlier step's speed, light, route or actions reaches them)."""
     L, S = cfg.seq_len, cfg.step_len
     allowed = torch.ones(L, L, dtype=torch.bool).tril()
     if cfg.block_attention and cfg.block_members:
@@ -130,6 +141,12 @@ def attention_mask(cfg: CarFormerConfig) -> Tensor:
         member = inside.repeat(cfg.context)  # (L,)
         step = torch.arange(L) // S
         allowed |= member[:, None] & member[None, :] & (step[:, None] == step[None, :])
+    if cfg.history == "scene":
+        at = torch.arange(L) % S
+        scene = (at >= cfg.obj_start) & (at < cfg.route_start)  # (L,)
+        step = torch.arange(L) // S
+        allowed &= ~((step[None, :] < step[:, None]) & ~scene[None, :])
+        allowed &= ~(scene[:, None] & ~scene[None, :])
     return allowed
 
 

@@ -39,6 +39,7 @@ class TrainConfig:
     preset: str = "quickstart"
     representation: str = "slots"
     context: int = 1
+    history: str = "all"  # what a step sees of earlier ones: all their tokens or their scene (CarFormerConfig)
     forecast: int = 4  # f: forecast the scene at t + f
     forecast_weight: float = 40.0  # alpha; 0 switches forecasting off
     gru_weight: float = 1.0
@@ -119,7 +120,7 @@ class TrainConfig:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
                         n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
-                        block_members=self.block_members, forecast_residual=self.residual)
+                        block_members=self.block_members, forecast_residual=self.residual, history=self.history)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -177,7 +178,7 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
-    "dagger": ("slots", "attributes", "bev")}
+    "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev")}
 
 
 # sizes only: the switches (representation, context, ablations) stay the caller's
@@ -255,7 +256,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
-        forecast_residual=cfg.residual)
+        forecast_residual=cfg.residual, history=cfg.history)
 
 
 def _autocast(device: torch.device, bf16: bool):

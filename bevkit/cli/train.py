@@ -24,6 +24,9 @@ def _errors():
               "(learns on a ~10k-frame dataset in ~30 min on 2 CPU cores) or paper (distilgpt2 size, "
               "the paper's hyper-parameters, for a GPU).")
 @click.option("--context", type=click.IntRange(1, 4), default=1, show_default=True, help="Time steps per sample.")
+@click.option("--history", type=click.Choice(["all", "scene"]), default="all", show_default=True,
+              help="With --context > 1, what a step sees of the earlier ones: all their tokens, or only "
+              "their scene (no past speed or actions to copy).")
 @click.option("--forecast", "horizon", type=click.IntRange(min=1), default=4, show_default=True,
               help="Forecast the scene at t + f (steps of 0.5 s).")
 @click.option("--forecast-weight", type=click.FloatRange(min=0), help="alpha of the forecasting loss [default: 40].")
@@ -83,7 +86,7 @@ def _errors():
 @click.option("--name", help="Run name: DATASET/carformer/NAME [default: REPRESENTATION-PRESET].")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def train_cmd(dataset: Path, representation: str, preset: str, context: int, horizon: int,
+def train_cmd(dataset: Path, representation: str, preset: str, context: int, history: str, horizon: int,
               forecast_weight: float | None, no_forecast: bool, no_gru: bool, no_lm: bool, no_block_attention: bool,
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
@@ -132,7 +135,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, hor
     if block_members is not None:
         members = tuple(m.strip() for m in block_members.split(",") if m.strip())
     overrides = dict(
-        representation=representation, context=context, forecast=horizon,
+        representation=representation, context=context, history=history, forecast=horizon,
         forecast_weight=0.0 if no_forecast else forecast_weight, gru_weight=0.0 if no_gru else None,
         lm_weight=0.0 if no_lm else None, block_attention=not no_block_attention, block_members=members,
         init=str(init) if init else None, warmup_epochs=warmup_epochs, epochs=epochs, batch_size=batch_size,

@@ -276,3 +276,36 @@ def test_pose_augmentation_is_an_attributes_only_training_switch():
     assert TrainConfig(keep_standing=0.25).params()["keep_standing"] == 0.25
     with pytest.raises(ValueError):
         TrainConfig(keep_standing=0.0)
+
+
+@pytest.mark.parametrize("history", ["all", "scene"])
+def test_a_scene_history_hides_the_earlier_steps_speed_and_actions_but_not_their_scene(history):
+    """history "scene": the last step's outputs do not move when an earlier step's speed,
+    light, target, route or waypoint tokens change, and do when its scene changes."""
+    torch.manual_seed(0)
+    cfg = tiny(context=3, history=history)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+
+    def last_step(bb):
+        out = model(bb)
+        return torch.cat([out["waypoints"][:, -1].flatten(1), out["lm_x"][:, -1].flatten(1),
+                          out["forecast"][:, -1].flatten(1)], 1)
+
+    base = last_step(b)
+    for key in ("speed", "light", "target_point", "waypoint_tokens", "route"):
+        other = {**b, key: b[key].clone()}
+        if key == "route":
+            other[key][:, :-1] += 1.0
+        else:
+            other[key][:, :-1] = (other[key][:, :-1] + 1) % (2 if key == "light" else 4)  # within every bin count
+        moved = not torch.allclose(last_step(other), base, atol=1e-6)
+        assert moved == (history == "all"), key
+    other = {**b, "scene": b["scene"].clone()}
+    other["scene"][:, 0] += 1.0
+    assert not torch.allclose(last_step(other), base, atol=1e-6)
+
+
+def test_an_unknown_history_is_refused():
+    with pytest.raises(ValueError, match="unknown history"):
+        tiny(history="some")
