@@ -1,5 +1,6 @@
 """Where waypoint error comes from: constant velocity per split (standing vs moving frames),
-and, with --checkpoint, how much of the expert's braking and starting a CarFormer predicts.
+and, with --checkpoint, how much of the expert's braking and starting a CarFormer predicts,
+and how far it would move where the expert stands.
 
     python bench/waypoint_errors.py data/cpu-ref
     python bench/waypoint_errors.py data/cpu-ref --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
@@ -48,6 +49,10 @@ def main() -> None:
     for name, m in cases.items():
         print(f"{name}: n={m.sum()}, speed {v[m].mean():.2f}, expert desired {want[m].mean():.2f}, "
               f"model desired {got[m].mean():.2f} m/s")
+    stays = (v < STANDING) & (np.linalg.norm(truth[:, -1], axis=-1) < STANDING_TRAVEL)
+    print(f"expert stands and stays (speed < {STANDING}, last waypoint within {STANDING_TRAVEL} m): n={stays.sum()}, "
+          f"model's last waypoint {np.linalg.norm(pred[stays][:, -1], axis=-1).mean():.2f} m ahead "
+          f"(expert {np.linalg.norm(truth[stays][:, -1], axis=-1).mean():.2f} m)")
 
 
 if __name__ == "__main__":
