@@ -122,6 +122,12 @@ def test_rounds_join_training_only_when_named(round_one, capsys):
     assert set(with_round) - set(plain) and all("-d1-" in e for e in set(with_round) - set(plain))
     cfg = SampleConfig(representation="attributes")
     assert len(CarFormerDataset(root, "train", cfg, dagger=("d1",))) > len(CarFormerDataset(root, "train", cfg))
+    # dagger_standing thins only the round's samples in which the learner stands
+    full = CarFormerDataset(root, "train", cfg, dagger=("d1",))
+    thin = CarFormerDataset(root, "train", cfg, dagger=("d1",), dagger_standing=0.0)
+    episode = np.searchsorted(full.offsets, full.index, side="right") - 1
+    learner_standing = full.learner_driven[episode] & (full.speed_value[full.index] < 0.1)
+    assert learner_standing.any() and len(thin) == len(full) - learner_standing.sum()
     assert main(["train", str(root), "--representation", "attributes", "--epochs", "1", "--quiet",
                  "--batch-size", "16", "--dagger", "d1", "--name", "att-d1"]) == 0
     params = json.loads((root / "manifest.json").read_text())["stages"]["train:att-d1"]["params"]

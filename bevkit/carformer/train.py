@@ -91,6 +91,8 @@ class TrainConfig:
     # DAgger rounds (bevkit.dagger) whose learner-driven, expert-labelled episodes join the
     # training split
     dagger: tuple[str, ...] = ()
+    # share kept of the rounds' samples in which the learner stands (CarFormerDataset)
+    dagger_standing: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -116,6 +118,8 @@ class TrainConfig:
         PoseShift(shift=self.augment_shift, turn=self.augment_turn)  # validates them
         if not 0.0 < self.keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
+        if not 0.0 <= self.dagger_standing <= 1.0:
+            raise ValueError(f"dagger_standing must be within [0, 1], got {self.dagger_standing}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
@@ -178,7 +182,8 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
-    "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev")}
+    "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
+    "dagger_standing": ("slots", "attributes", "bev")}
 
 
 # sizes only: the switches (representation, context, ablations) stay the caller's
@@ -302,7 +307,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     sample = cfg.sample_config()
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
-                                seed=cfg.seed, dagger=cfg.dagger)
+                                seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "

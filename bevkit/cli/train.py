@@ -74,6 +74,9 @@ def _errors():
 @click.option("--keep-standing", type=click.FloatRange(min=0.0, max=1.0, min_open=True), metavar="SHARE",
               help="Keep this share of the training samples in which the ego stands and stays standing "
                    "(most of a drive is waiting; the few start-offs teach when to go) [default: 1, all].")
+@click.option("--dagger-standing", type=click.FloatRange(0.0, 1.0), metavar="SHARE",
+              help="Keep this share of the DAgger rounds' samples in which the learner stands (their labels "
+                   "mostly say 'move up': bench/dagger_labels.py) [default: 1, all].")
 @click.option("--dagger", "dagger", multiple=True, metavar="ROUND",
               help="Add the learner-driven, expert-labelled episodes of this DAgger round (`bevkit dagger`) "
                    "to the training split; repeatable.")
@@ -92,7 +95,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
-              keep_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
+              keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -128,6 +131,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
     if (augment_shift or augment_turn) and representation != "attributes":
         raise UserError(f"--augment-shift / --augment-turn are for attributes (a {representation} model's scene "
                         f"comes from a rendered image, which they do not move)")
+    if dagger_standing is not None and not dagger:
+        raise UserError("--dagger-standing thins the samples of DAgger rounds: name one with --dagger")
     if threads:
         import torch
         torch.set_num_threads(threads)
@@ -144,7 +149,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         forecast_standardise=forecast_standardise or None, forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
-        object_radius=object_radius, dagger=dagger or None, workers=workers,
+        object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)

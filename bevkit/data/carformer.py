@@ -100,7 +100,8 @@ def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerS
 class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
                  tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None,
-                 keep_standing: float = 1.0, seed: int = 0, dagger: Sequence[str] = ()):
+                 keep_standing: float = 1.0, seed: int = 0, dagger: Sequence[str] = (),
+                 dagger_standing: float = 1.0):
         """Training options:
         - `augment` moves the ego of some samples off the expert's path (bevkit.data.augment),
           only where every input is an ego-frame vector (attributes);
@@ -108,10 +109,15 @@ class CarFormerDataset:
           and goes on standing for all W waypoints: most of a recorded drive is waiting at
           lights and in queues, and those samples all say the same (stay), while the few in
           which the expert starts off are what teaches a model when to go;
-        - `dagger` adds the episodes of these DAgger rounds (bevkit.dagger) to the split."""
+        - `dagger` adds the episodes of these DAgger rounds (bevkit.dagger) to the split;
+        - `dagger_standing` keeps this share of the rounds' samples in which the learner
+          stands: a learner that stops short of where the expert would stand gets nearly all
+          of them labelled "move up" (bench/dagger_labels.py)."""
         if not 0.0 < keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {keep_standing}")
-        self.keep_standing, self.seed = keep_standing, seed
+        if not 0.0 <= dagger_standing <= 1.0:
+            raise ValueError(f"dagger_standing must be within [0, 1], got {dagger_standing}")
+        self.keep_standing, self.seed, self.dagger_standing = keep_standing, seed, dagger_standing
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
         if augment is not None and config.representation != "attributes":
@@ -128,6 +134,8 @@ class CarFormerDataset:
             raise SchemaError(f"{split_path(self.root)} belongs to another dataset; rerun `bevkit fit-tokenizers --force`")
         routes = episode_routes(self.root, dagger)
         self.episodes = [e for e, r in routes.items() if assignment["routes"].get(r) == split]
+        expert = episode_routes(self.root) if dagger else routes
+        self.learner_driven = np.array([e not in expert for e in self.episodes], dtype=bool)
         self._load()
 
     # ---- loading: everything vectorised, once ------------------------------------------
@@ -165,6 +173,11 @@ class CarFormerDataset:
             waiting = (self.speed_value[self.index] < STANDING) & \
                 (np.linalg.norm(self.waypoints[self.index, -1], axis=-1) < STANDING_TRAVEL)
             drop = waiting & (np.random.default_rng([self.seed, 7919]).random(len(self.index)) >= self.keep_standing)
+            self.index = self.index[~drop]
+        if self.dagger_standing < 1.0 and self.learner_driven.any():
+            episode = np.searchsorted(self.offsets, self.index, side="right") - 1
+            standing = self.learner_driven[episode] & (self.speed_value[self.index] < STANDING)
+            drop = standing & (np.random.default_rng([self.seed, 104729]).random(len(self.index)) >= self.dagger_standing)
             self.index = self.index[~drop]
 
     def _load_scene(self) -> tuple[np.ndarray, np.ndarray | None]:
