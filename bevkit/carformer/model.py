@@ -69,7 +69,7 @@ class CarFormerConfig:
     # multi-step context), or "scene": only their scene tokens, which then see nothing but
     # scene tokens themselves. With "all", a driving model learns to copy its past speed and
     # actions (the copycat problem): on data/cpu-ref context 2 halved the val waypoint error
-    # and drove into everything (reports/cpu-reference.md, session 13).
+    # and collided 19.5 times per km (reports/cpu-reference.md, session 13).
     history: str = "all"
 
     def __post_init__(self) -> None:
@@ -90,6 +90,8 @@ class CarFormerConfig:
             raise ValueError("dropout must be in [0, 1)")
         if self.history not in HISTORIES:
             raise ValueError(f"unknown history {self.history!r}: use one of {', '.join(HISTORIES)}")
+        if self.history != "all" and self.context == 1:
+            raise ValueError(f"history {self.history!r} needs context > 1 (one step has no earlier steps)")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")

@@ -122,8 +122,8 @@ class TrainConfig:
             raise ValueError(f"dagger_standing must be within [0, 1], got {self.dagger_standing}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
-        CarFormerConfig(representation=self.representation, n_layer=self.n_layer, n_head=self.n_head,
-                        n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
+        CarFormerConfig(representation=self.representation, context=self.context, n_layer=self.n_layer,
+                        n_head=self.n_head, n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
                         block_members=self.block_members, forecast_residual=self.residual, history=self.history)
 
     @classmethod

@@ -306,6 +306,8 @@ def test_a_scene_history_hides_the_earlier_steps_speed_and_actions_but_not_their
     assert not torch.allclose(last_step(other), base, atol=1e-6)
 
 
-def test_an_unknown_history_is_refused():
+def test_an_unknown_history_or_one_without_earlier_steps_is_refused():
     with pytest.raises(ValueError, match="unknown history"):
         tiny(history="some")
+    with pytest.raises(ValueError, match="needs context > 1"):
+        tiny(history="scene", context=1)
