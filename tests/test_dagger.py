@@ -33,6 +33,34 @@ def test_the_expert_fork_leaves_the_simulation_as_it_was():
     assert st.actor_ids and after.actor_ids  # the context subscription came back after the load
 
 
+def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it():
+    # An ego swerving left is mapped by SUMO onto the lane of the other direction (the fork's
+    # expert then turned back); an ego pushed off the network was never inserted in the fork
+    # (the expert stood still, and the `expert-waypoints` policy with it, to the timeout).
+    import libsumo
+
+    from bevkit.backends.sumo.backend import EGO, SumoBackend
+    from bevkit.control import Control
+
+    b = SumoBackend(density=10)
+    spec = b.plan_route("grid", "fork", 300.0, seed=1)
+    b.start(spec, 0, expert=False)
+    try:
+        for _ in range(30):
+            st = b.step(Control(0.0, 0.6, 0.0))
+        heading = np.array([np.cos(st.ego.yaw), np.sin(st.ego.yaw)])
+        planned = libsumo.vehicle.getRoadID(EGO)
+        for k in range(40):  # swerve left until SUMO puts the ego on another edge
+            st = b.step(Control(0.15 if k < 14 else -0.15, 0.2, 0.0))
+            if libsumo.vehicle.getRoadID(EGO) != planned:
+                break
+        assert libsumo.vehicle.getRoadID(EGO) not in spec.edges
+        ahead = (b.expert_waypoints(4, 5) - (st.ego.x, st.ego.y)) @ heading  # [m] along the plan
+        assert len(ahead) == 4 and np.all(np.diff(ahead) > 0) and ahead[-1] > 5.0
+    finally:
+        b.close()
+
+
 def _traffic_after(steps: int, fork_every: int | None) -> dict:
     """Background vehicle positions after `steps` steps of a braking-then-driving ego, with
     the expert's fork asked every `fork_every` steps (None: never)."""

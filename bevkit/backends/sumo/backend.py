@@ -37,6 +37,7 @@ _GO = {"r": 0, "y": 1, "g": 2}
 # others' gaps (2 << 8) and the sublane default (1 << 10) is kept. SUMO's default is 1621.
 EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
 SUMO_DEFAULT_SPEED_MODE = 31  # every safety check on (an external ego has 0: none)
+RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts the ego back on them
 
 
 @lru_cache(maxsize=8)
@@ -190,12 +191,52 @@ class SumoBackend(Backend):
         if self._fork is None:
             self._fork = ExpertFork(self._sumo_args)
 
-        def expert(vehicle) -> None:
-            vehicle.setSpeed(EGO, -1.0)
-            vehicle.setSpeedMode(EGO, SUMO_DEFAULT_SPEED_MODE)
-            vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
+        return self._fork.look_ahead(path, EGO, count, every, self._expert_in_fork, EGO_VTYPE["length"])
 
-        return self._fork.look_ahead(path, EGO, count, every, expert, EGO_VTYPE["length"])
+    def _expert_in_fork(self, conn) -> int:
+        """Hand the fork's ego to SUMO's expert, from the plan: an ego that SUMO mapped off it
+        (onto the lane of the other direction, which scores better once the ego's centre is
+        about 2 m to the left of its own; off the network, where the loaded ego is not inserted) is
+        put back on the nearest point of its planned lanes, so the expert answers how it would
+        drive on from the route instead of turning back or standing. -> simulation steps taken."""
+        v = conn.vehicle
+        here = EGO in v.getIDList()
+        if here and v.getLaneID(EGO):
+            ahead = list(v.getRoute(EGO)[v.getRouteIndex(EGO):])
+            if ahead and ahead == self._plan[len(self._plan) - len(ahead):]:
+                self._expert_mode(v)
+                return 0
+        ego = self._state.ego
+        fx, fy = ego.x + 0.5 * ego.length * math.cos(ego.yaw), ego.y + 0.5 * ego.length * math.sin(ego.yaw)
+        k = self._route_lanes.nearest_on_edges(fx, fy, self._plan_index, RECOVER_DISTANCE)
+        if k is None:  # far from the plan: SUMO's own routing from where it is
+            if here:
+                self._expert_mode(v)
+            return 0
+        edge, lane = self._route_lanes.lanes[k]
+        i = self._plan_index[edge]
+        pts = self._route_lanes.points
+        d = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
+        # (an ego loaded off the network is known but waits to be inserted: moveToXY inserts it)
+        v.moveToXY(EGO, edge, lane, float(pts[k, 0]), float(pts[k, 1]),
+                   angle=90.0 - math.degrees(math.atan2(d[1], d[0])), keepRoute=2)
+        v.setSpeed(EGO, ego.speed)  # SUMO would take the jump onto the lane for the speed
+        conn.simulationStep()
+        try:
+            if v.getRoadID(EGO) == edge:
+                v.setRoute(EGO, self._plan[i:])
+            else:
+                v.changeTarget(EGO, self._plan[-1])
+        except self._fork.error:
+            pass  # SUMO's own routing from where it is
+        self._expert_mode(v)
+        return 1
+
+    @staticmethod
+    def _expert_mode(vehicle) -> None:
+        vehicle.setSpeed(EGO, -1.0)
+        vehicle.setSpeedMode(EGO, SUMO_DEFAULT_SPEED_MODE)
+        vehicle.setLaneChangeMode(EGO, EXPERT_LANE_CHANGE_MODE)
 
     def _randomise_lights(self, seed: int) -> None:
         """Per-episode phase offsets, so lights are not all in step across the town."""

@@ -56,19 +56,22 @@ class ExpertFork:
         with contextlib.redirect_stdout(io.StringIO()):
             traci.start([sumo_binary(), *self.args], label=self.label, stdout=subprocess.DEVNULL, doSwitch=False)
         self.conn = traci.getConnection(self.label)
+        # what the socket client raises (not libsumo's TraCIException, which `traci` names here)
+        self.error = traci.connection.TraCIException
 
     def look_ahead(self, state_file: str, ego: str, steps: int, every: int, ego_setup,
                    ego_length: float) -> np.ndarray:
-        """Load `state_file`, let SUMO's expert drive `ego` (`ego_setup(vehicle_domain)` hands
-        it over), and step `steps` x `every` times: the ego's box centres [m, world] after
-        every `every` steps, fewer rows where it arrives. TraCI speed caps are not part of a
-        state file, so the background vehicles that yield to the external ego in the episode
-        drive on their own here, as they should behind SUMO's own ego."""
+        """Load `state_file`, let SUMO's expert drive `ego` (`ego_setup(connection)` hands it
+        over, and answers how many simulation steps it took itself), and step on to `steps` x
+        `every` steps: the ego's box centres [m, world] after every `every` steps, fewer rows
+        where it arrives. TraCI speed caps are not part of a state file, so the background
+        vehicles that yield to the external ego in the episode drive on their own here, as they
+        should behind SUMO's own ego."""
         c = self.conn
         c.load([*self.args, "--load-state", state_file])
-        ego_setup(c.vehicle)
+        taken = int(ego_setup(c) or 0)
         out = []
-        for k in range(steps * every):
+        for k in range(taken, steps * every):
             c.simulationStep()
             if (k + 1) % every:
                 continue

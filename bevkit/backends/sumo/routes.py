@@ -105,6 +105,18 @@ class RouteLanes:
         return self.lanes[self.at]
 
 
+    def nearest_on_edges(self, x: float, y: float, edges: dict[str, int], max_distance: float) -> int | None:
+        """The index of the route point nearest (x, y) that lies on one of `edges` (not inside a
+        junction), or None if none is within `max_distance` [m]."""
+        on = np.array([lane[0] in edges for lane in self.lanes])
+        if not on.any():
+            return None
+        idx = np.flatnonzero(on)
+        d2 = np.sum((self.points[idx] - (x, y)) ** 2, axis=1)
+        k = int(np.argmin(d2))
+        return int(idx[k]) if d2[k] <= max_distance ** 2 else None
+
+
 def route_connections(edges: list) -> list:
     """The connection the route leaves each edge by (one fewer than the edges), chosen so the
     route changes lane as seldom as possible, and then keeps as far right as it can.
