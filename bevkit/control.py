@@ -47,6 +47,9 @@ class PIDController:
         self._errors.clear()
 
 
+LATERAL = ("pid", "pursuit")  # ControllerConfig.lateral
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Constants of the PlanT / CarFormer agent's controller and creeping logic."""
@@ -72,6 +75,19 @@ class ControllerConfig:
     creep_after: float = 12.5  # [s] of standing before a forced crawl
     creep_speed: float = 4.0  # [m/s] speed implied by the crawl waypoints
     creep_duration: float = 0.5  # [s] how long a forced crawl lasts
+    # How the aim point becomes a steer: "pid" is PlanT's turn PID on the aim angle, whose gains
+    # were tuned on CARLA's vehicle physics; "pursuit" is pure pursuit, the steer whose circle
+    # through the centre of a kinematic bicycle passes the aim point, which follows a curving
+    # path without the PID's lag (python bench/route_tracking.py --lateral pid --lateral pursuit).
+    lateral: str = "pid"
+    # the vehicle pure pursuit steers (bevkit.control.VehicleConfig's defaults)
+    wheelbase: float = 2.9  # [m]
+    max_steer: float = math.radians(70.0)  # [rad] road-wheel angle at steer 1
+    # pure pursuit aims this far along the waypoint path: lookahead_time x speed, at least
+    # lookahead_min; PlanT's aim (the midpoint of wp0 and wp1) is 0.75 s ahead, which cuts a
+    # junction turn by metres at 10 m/s
+    lookahead_time: float = 0.3  # [s]
+    lookahead_min: float = 2.0  # [m]
 
     def __post_init__(self) -> None:
         for name in ("speed_kp", "speed_ki", "speed_kd", "turn_kp", "turn_ki", "turn_kd",
@@ -90,6 +106,10 @@ class ControllerConfig:
             raise ValueError(f"max_throttle must be in (0, 1], got {self.max_throttle}")
         if not 0.0 <= self.brake_steer_damping <= 1.0:
             raise ValueError(f"brake_steer_damping must be in [0, 1], got {self.brake_steer_damping}")
+        if self.lateral not in LATERAL:
+            raise ValueError(f"lateral must be one of {', '.join(LATERAL)}, got {self.lateral!r}")
+        if self.wheelbase <= 0 or not 0.0 < self.max_steer < math.pi / 2:
+            raise ValueError(f"need wheelbase > 0 and max_steer in (0, pi/2), got {self.wheelbase}, {self.max_steer}")
 
 
 @dataclass
@@ -147,10 +167,14 @@ class WaypointController:
         # Heading error towards the midpoint of wp0 and wp1, in units of 90 degrees.
         # y is left here, so a positive angle (target on the left) gives positive steer.
         aim = 0.5 * (wp[0] + wp[1])
-        angle = math.degrees(math.atan2(aim[1], aim[0])) / 90.0
-        if speed < c.steer_min_speed:
-            angle = 0.0
-        steer = float(np.clip(self.turn_pid.step(angle), -1.0, 1.0))
+        if c.lateral == "pursuit":
+            aim = along_path(wp, max(c.lookahead_time * speed, c.lookahead_min))
+            steer = 0.0 if speed < c.steer_min_speed else pursuit_steer(aim, c.wheelbase, c.max_steer)
+        else:
+            angle = math.degrees(math.atan2(aim[1], aim[0])) / 90.0
+            if speed < c.steer_min_speed:
+                angle = 0.0
+            steer = float(np.clip(self.turn_pid.step(angle), -1.0, 1.0))
         if brake:
             steer *= c.brake_steer_damping
 
@@ -159,6 +183,37 @@ class WaypointController:
     def reset(self) -> None:
         self.speed_pid.reset()
         self.turn_pid.reset()
+
+
+def along_path(waypoints: np.ndarray, distance: float) -> np.ndarray:
+    """The point `distance` [m] along the path from the ego (the origin) through `waypoints`
+    (W, 2) [m, ego frame]; past the end, the line through the last two points extended."""
+    path = np.concatenate([np.zeros((1, 2)), waypoints])
+    seg = np.diff(path, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    keep = length > 1e-6
+    if not keep.any():
+        return np.asarray(waypoints[-1], dtype=np.float64)
+    seg, length = seg[keep], length[keep]
+    start = np.concatenate([[0.0], np.cumsum(length)[:-1]])
+    k = min(int(np.searchsorted(start, distance, side="right")) - 1, len(seg) - 1)
+    origin = path[:-1][keep][k]
+    return origin + seg[k] / length[k] * (distance - start[k])
+
+
+def pursuit_steer(aim: np.ndarray, wheelbase: float, max_steer: float) -> float:
+    """Pure pursuit for `KinematicBicycle` (reference point halfway between the axles): the
+    steer in [-1, 1] whose path from the ego's centre curves through `aim` (ego frame [m]).
+    The centre moves at the slip angle b off the heading (tan b = tan(delta) / 2) on a circle
+    of curvature 2 sin(b) / wheelbase; the circle leaving in that direction through a point at
+    distance d and angle a has curvature 2 sin(a - b) / d. Equal: tan b = L sin a / (d + L cos a)."""
+    d = math.hypot(aim[0], aim[1])
+    if d < 1e-3:
+        return 0.0
+    a = math.atan2(aim[1], aim[0])
+    beta = math.atan2(wheelbase * math.sin(a), d + wheelbase * math.cos(a))
+    delta = math.atan(2.0 * math.tan(beta)) if abs(beta) < math.pi / 2 - 1e-6 else math.copysign(math.pi / 2, beta)
+    return float(np.clip(delta / max_steer, -1.0, 1.0))
 
 
 def crawl_waypoints(creep_speed: float, waypoint_dt: float = 0.5, n: int = 4) -> np.ndarray:

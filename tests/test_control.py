@@ -11,7 +11,9 @@ from bevkit.control import (
     PIDController,
     VehicleConfig,
     WaypointController,
+    along_path,
     crawl_waypoints,
+    pursuit_steer,
     waypoints_from_trajectory,
 )
 
@@ -58,6 +60,9 @@ def test_config_defaults_and_validation():
         ControllerConfig(brake_ratio=0.9)
     with pytest.raises(ValueError):
         ControllerConfig(waypoint_dt=0.0)
+    assert c.lateral == "pid"
+    with pytest.raises(ValueError, match="lateral"):
+        ControllerConfig(lateral="stanley")
     with pytest.raises(ValueError):
         VehicleConfig(wheelbase=-1.0)
     with pytest.raises(ValueError):
@@ -114,6 +119,45 @@ def test_controller_damps_steer_when_braking():
         math.degrees(math.atan2(aim[1], aim[0])) / 90.0)
     assert undamped > 0.0
     assert c.steer == pytest.approx(0.5 * undamped)
+
+
+def test_along_path_walks_the_waypoint_polyline_from_the_ego():
+    wp = np.array([[2.0, 0.0], [2.0, 2.0], [2.0, 4.0]])  # [m]: ahead, then a left corner
+    assert along_path(wp, 1.0) == pytest.approx([1.0, 0.0])
+    assert along_path(wp, 3.0) == pytest.approx([2.0, 1.0])
+    assert along_path(wp, 7.0) == pytest.approx([2.0, 5.0])  # past the end: the last line, extended
+    assert along_path(np.zeros((4, 2)), 3.0) == pytest.approx([0.0, 0.0])  # standing waypoints
+
+
+@pytest.mark.parametrize("radius, angle", [(8.0, 0.6), (25.0, 0.3), (-12.0, 0.5)])
+def test_pursuit_steer_drives_the_bicycle_through_its_aim_point(radius, angle):
+    # An aim point on the circle tangent to the heading: the bicycle, held at the pursuit steer,
+    # passes through it (the centre of KinematicBicycle, not the rear axle, is what curves).
+    aim = np.array([abs(radius) * math.sin(angle), radius * (1 - math.cos(angle))])
+    cfg = VehicleConfig()
+    steer = pursuit_steer(aim, cfg.wheelbase, cfg.max_steer)
+    assert np.sign(steer) == np.sign(radius)
+    car, x, y, yaw = KinematicBicycle(cfg), 0.0, 0.0, 0.0
+    dist = []
+    for _ in range(4000):
+        x, y, yaw, _v = car.step(x, y, yaw, 5.0, Control(steer, 0.0, 0.0), 0.001)
+        dist.append(math.hypot(x - aim[0], y - aim[1]))
+    assert min(dist) < 0.05
+
+
+def test_controller_pursuit_follows_a_tight_circle():
+    r, v = 10.0, 6.0  # [m], [m/s]
+    centre = np.array([0.0, r])
+    ahead = v * 0.5 * np.arange(1, 5) / r  # [rad]
+    ctl, car = WaypointController(ControllerConfig(lateral="pursuit")), KinematicBicycle()
+    x = y = yaw = speed = 0.0
+    radial = []
+    for k in range(400):
+        phi = math.atan2(y - centre[1], x - centre[0]) + ahead
+        wp = waypoints_from_trajectory(centre + r * np.stack([np.cos(phi), np.sin(phi)], axis=-1), x, y, yaw)
+        x, y, yaw, speed = car.step(x, y, yaw, speed, ctl.control(wp, speed), DT)
+        radial.append(math.hypot(x - centre[0], y - centre[1]) - r)
+    assert np.all(np.abs(radial[100:]) < 0.6) and abs(speed - v) < 1.0
 
 
 # --- closed loop -----------------------------------------------------------------------

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from bevkit.cli import UserError, cli
+from bevkit.control import LATERAL
 
 
 def _errors():
@@ -34,6 +35,9 @@ def eval_group() -> None:
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel episodes (processes).")
 @click.option("--no-creep", is_flag=True, help="Turn off creeping (the forced crawl after 12.5 s standing).")
 @click.option("--video", is_flag=True, help="Write an MP4 of every rollout into DATASET/results/videos/.")
+@click.option("--lateral", type=click.Choice(LATERAL), default="pid", show_default=True,
+              help="How the controller steers to its aim point: PlanT's turn PID, or pure pursuit (a shorter "
+                   "aim point that follows junction turns more closely, see bench/route_tracking.py).")
 @click.option("--savi", type=click.Path(path_type=Path),
               help="SAVi checkpoint for slot policies (default: the one the slots store was extracted with).")
 @click.option("--mode", type=click.Choice(["gru", "lm"]), default="gru", show_default=True,
@@ -46,8 +50,8 @@ def eval_group() -> None:
 @click.option("--name", help="Variant name in the results (default: from policy, checkpoint and creeping).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: str, runs: int, workers: int,
-              no_creep: bool, video: bool, savi: Path | None, mode: str, min_speed: float, device: str,
-              threads: int, name: str | None, quiet: bool) -> None:
+              no_creep: bool, video: bool, lateral: str, savi: Path | None, mode: str, min_speed: float,
+              device: str, threads: int, name: str | None, quiet: bool) -> None:
     """Drive POLICY over a benchmark's routes in closed loop and score it with the expert's
     metrics (DS = RC x IS, CARLA leaderboard rules). Writes DATASET/results/drive-BENCHMARK-VARIANT
     .json / .md, and refreshes DATASET/results/drive-BENCHMARK.md / .png with every variant so far."""
@@ -61,7 +65,8 @@ def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: st
     # the canonical command line that reproduces these numbers (printed into the report)
     args = [str(dataset), "--policy", policy] + (["--checkpoint", str(checkpoint)] if checkpoint else []) + \
         ["--benchmark", benchmark, "--runs", str(runs), "--workers", str(workers)] + \
-        (["--no-creep"] if no_creep else []) + (["--savi", str(savi)] if savi else []) + \
+        (["--no-creep"] if no_creep else []) + (["--lateral", lateral] if lateral != "pid" else []) + \
+        (["--savi", str(savi)] if savi else []) + \
         (["--mode", mode] if mode != "gru" else []) + \
         (["--min-speed", f"{min_speed:g}"] if policy == "constant-velocity" and min_speed != 5.0 else []) + \
         (["--threads", str(threads)] if threads != 1 else []) + (["--name", name] if name else [])
@@ -70,7 +75,7 @@ def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: st
         cfg = DriveConfig(policy=policy, checkpoint=str(checkpoint) if checkpoint else None,
                           savi=str(savi) if savi else None, benchmark=benchmark, runs=runs, creep=not no_creep,
                           video=video, device=device, mode=mode, min_speed=min_speed, name=name,
-                          threads=threads)
+                          threads=threads, lateral=lateral)
         result = evaluate(dataset, cfg, workers=workers, progress=not quiet, command=command,
                           log=lambda m: click.echo(m, err=True))
     except _errors() as e:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.backends import worker_backend
+from bevkit.control import ControllerConfig
 from bevkit.eval.benchmarks import get_benchmark, seen_towns
 from bevkit.metrics.driving import PENALTY
 
@@ -32,6 +33,7 @@ class DriveConfig:
     benchmark: str = "sumo-smoke"
     runs: int = 3
     creep: bool = True
+    lateral: str = "pid"  # bevkit.control.ControllerConfig.lateral
     video: bool = False
     device: str = "cpu"
     mode: str = "gru"  # carformer: GRU head or greedy LM decoding
@@ -46,6 +48,7 @@ class DriveConfig:
             raise ValueError(f"runs and threads must be >= 1, got {self.runs}, {self.threads}")
         if self.mode not in ("gru", "lm"):
             raise ValueError(f"unknown mode {self.mode!r}: use gru or lm")
+        ControllerConfig(lateral=self.lateral)  # validates it
 
     def variant(self) -> str:
         if self.name:
@@ -56,7 +59,9 @@ class DriveConfig:
             base += f"-{p.parent.name}" if p.parent.name else f"-{p.stem}"
             if self.mode != "gru":
                 base += f"-{self.mode}"
-        return base + ("" if self.creep or self.policy == "expert" else "-nocreep")
+        if self.policy == "expert":
+            return base
+        return base + ("" if self.creep else "-nocreep") + ("" if self.lateral == "pid" else f"-{self.lateral}")
 
     def policy_options(self, root: Path) -> dict:
         if self.policy == "carformer":
@@ -114,7 +119,8 @@ def drive_task(task: DriveTask) -> dict:
         policy = worker_policy(task.config, Path(task.root))
         if task.threads and "torch" in sys.modules:  # only a model policy has imported torch
             sys.modules["torch"].set_num_threads(task.threads)
-        driver = AgentDriver(policy, f"{spec.route_id}-run{task.run}", spec.town, creep=task.config.creep)
+        driver = AgentDriver(policy, f"{spec.route_id}-run{task.run}", spec.town, creep=task.config.creep,
+                             controller=ControllerConfig(lateral=task.config.lateral))
         ep = run_episode(backend, spec, task.seed, fps=bench.fps, driver=driver)
     except Exception as e:  # one failed episode must not end the evaluation
         row.update(status="error", error=f"{type(e).__name__}: {e}"[:500], traceback=traceback.format_exc()[-2000:],

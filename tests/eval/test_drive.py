@@ -75,6 +75,15 @@ def test_expert_and_constant_velocity_drive_sumo_smoke_and_are_scored(dataset):
     assert "DS" in paths["markdown"].read_text() and paths["plot"].stat().st_size > 1000
 
 
+def test_the_lateral_controller_is_part_of_the_variant_and_validated():
+    from bevkit.eval.drive import DriveConfig
+
+    assert DriveConfig(policy="expert-waypoints").variant() == "expert-waypoints"
+    assert DriveConfig(policy="expert-waypoints", lateral="pursuit").variant() == "expert-waypoints-pursuit"
+    with pytest.raises(ValueError, match="lateral"):
+        DriveConfig(policy="constant-velocity", lateral="stanley")
+
+
 def test_the_expert_waypoints_through_the_controller_complete_the_route(dataset):
     # smoke-a, run 0: with the fork reloaded into the episode a vehicle froze inside the
     # junction ahead and this episode timed out at RC 37
