@@ -61,6 +61,36 @@ def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it(
         b.close()
 
 
+def test_the_expert_fork_drives_on_from_the_lane_centre():
+    # SUMO's expert keeps the lateral offset it starts with: an ego beside its lane centre got
+    # waypoints beside it for good, and the `expert-waypoints` policy drifted off its lane.
+    import libsumo
+
+    from bevkit.backends.sumo.backend import EGO, SumoBackend
+    from bevkit.control import Control
+
+    b = SumoBackend(density=10)
+    spec = b.plan_route("grid", "fork", 300.0, seed=1)
+    b.start(spec, 0, expert=False)
+    try:
+        for _ in range(30):
+            st = b.step(Control(0.0, 0.6, 0.0))
+        for k in range(16):  # a small swerve left, then straight on
+            st = b.step(Control(0.08 if k < 8 else -0.08, 0.3, 0.0))
+        assert libsumo.vehicle.getRoadID(EGO) in spec.edges and libsumo.vehicle.getLateralLanePosition(EGO) > 0.3
+        line = np.asarray(libsumo.lane.getShape(libsumo.vehicle.getLaneID(EGO)))  # a straight grid lane
+        a, d = line[0], (line[-1] - line[0]) / np.linalg.norm(line[-1] - line[0])
+
+        def off_centre(p):  # [m] from the lane's centre line
+            r = np.asarray(p) - a
+            return abs(d[0] * r[1] - d[1] * r[0])
+        assert off_centre((st.ego.x, st.ego.y)) > 0.3
+        wp = b.expert_waypoints(4, 5)
+        assert len(wp) == 4 and max(off_centre(p) for p in wp) < 0.1
+    finally:
+        b.close()
+
+
 def _traffic_after(steps: int, fork_every: int | None) -> dict:
     """Background vehicle positions after `steps` steps of a braking-then-driving ego, with
     the expert's fork asked every `fork_every` steps (None: never)."""

@@ -38,6 +38,7 @@ _GO = {"r": 0, "y": 1, "g": 2}
 EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
 SUMO_DEFAULT_SPEED_MODE = 31  # every safety check on (an external ego has 0: none)
 RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts the ego back on them
+CENTRED = 0.05  # [m] off its lane's centre line, the fork's ego is not centred first
 
 
 @lru_cache(maxsize=8)
@@ -194,19 +195,29 @@ class SumoBackend(Backend):
         return self._fork.look_ahead(path, EGO, count, every, self._expert_in_fork, EGO_VTYPE["length"])
 
     def _expert_in_fork(self, conn) -> int:
-        """Hand the fork's ego to SUMO's expert, from the plan: an ego that SUMO mapped off it
-        (onto the lane of the other direction, which scores better once the ego's centre is
-        about 2 m to the left of its own; off the network, where the loaded ego is not inserted) is
-        put back on the nearest point of its planned lanes, so the expert answers how it would
-        drive on from the route instead of turning back or standing. -> simulation steps taken."""
+        """Hand the fork's ego to SUMO's expert, from the centre of a planned lane: where it
+        drives on from is what the expert's waypoints (DAgger's labels) answer. -> the
+        simulation steps this took.
+
+        - SUMO's expert keeps the lateral offset it starts with (there is no sublane model), so
+          an ego a metre beside its lane centre got waypoints a metre beside it for good, and
+          each tracking error added to the next: the ego is centred on its lane first.
+        - An ego that SUMO mapped off the plan (onto the lane of the other direction, which
+          scores better once its centre is about 2 m to the left of its own; off the network,
+          where the loaded ego is not inserted) turned back or stood still: it is put on the
+          nearest point of its planned lanes instead."""
         v = conn.vehicle
+        ego = self._state.ego
         here = EGO in v.getIDList()
         if here and v.getLaneID(EGO):
             ahead = list(v.getRoute(EGO)[v.getRouteIndex(EGO):])
             if ahead and ahead == self._plan[len(self._plan) - len(ahead):]:
-                self._expert_mode(v)
-                return 0
-        ego = self._state.ego
+                if abs(v.getLateralLanePosition(EGO)) <= CENTRED:
+                    self._expert_mode(v)
+                    return 0
+                road, lane = v.getRoadID(EGO), v.getLaneIndex(EGO)
+                x, y = conn.simulation.convert2D(road, v.getLanePosition(EGO), lane)  # front, on the centre line
+                return self._place_in_fork(conn, road, lane, x, y, ego.yaw)
         fx, fy = ego.x + 0.5 * ego.length * math.cos(ego.yaw), ego.y + 0.5 * ego.length * math.sin(ego.yaw)
         k = self._route_lanes.nearest_on_edges(fx, fy, self._plan_index, RECOVER_DISTANCE)
         if k is None:  # far from the plan: SUMO's own routing from where it is
@@ -214,21 +225,19 @@ class SumoBackend(Backend):
                 self._expert_mode(v)
             return 0
         edge, lane = self._route_lanes.lanes[k]
-        i = self._plan_index[edge]
         pts = self._route_lanes.points
         d = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
         # (an ego loaded off the network is known but waits to be inserted: moveToXY inserts it)
-        v.moveToXY(EGO, edge, lane, float(pts[k, 0]), float(pts[k, 1]),
-                   angle=90.0 - math.degrees(math.atan2(d[1], d[0])), keepRoute=2)
-        v.setSpeed(EGO, ego.speed)  # SUMO would take the jump onto the lane for the speed
+        return self._place_in_fork(conn, edge, lane, float(pts[k, 0]), float(pts[k, 1]), math.atan2(d[1], d[0]))
+
+    def _place_in_fork(self, conn, edge: str, lane: int, x: float, y: float, yaw: float) -> int:
+        """Put the fork's ego's front bumper at (x, y) [m] on `lane` of `edge`, at its speed,
+        for one simulation step; then its route on along the plan and the expert driving."""
+        v = conn.vehicle
+        v.moveToXY(EGO, edge, lane, x, y, angle=90.0 - math.degrees(yaw), keepRoute=2)
+        v.setSpeed(EGO, self._state.ego.speed)  # SUMO would take the jump for the speed
         conn.simulationStep()
-        try:
-            if v.getRoadID(EGO) == edge:
-                v.setRoute(EGO, self._plan[i:])
-            else:
-                v.changeTarget(EGO, self._plan[-1])
-        except self._fork.error:
-            pass  # SUMO's own routing from where it is
+        self._keep_destination(v, self._fork.error)
         self._expert_mode(v)
         return 1
 
@@ -256,21 +265,23 @@ class SumoBackend(Backend):
         self._state = self._read_state()
         return self._state
 
-    def _keep_destination(self) -> None:
+    def _keep_destination(self, vehicle=libsumo.vehicle, error=libsumo.TraCIException) -> None:
         """Keep SUMO's route for the external ego on the plan: from a plan edge, the rest of the
         plan. An ego placed (moveToXY) on an edge off the plan gets that edge as its whole
         route, and SUMO would remove it on "arriving" at the edge's end: route it on to the
-        planned destination instead (the metrics judge the deviation, not SUMO)."""
+        planned destination instead (the metrics judge the deviation, not SUMO). `vehicle`:
+        the episode's (libsumo) or the expert's fork's vehicle domain, and what it raises."""
         try:
-            i = self._plan_index.get(libsumo.vehicle.getRoadID(EGO))
+            i = self._plan_index.get(vehicle.getRoadID(EGO))
             if i is not None:  # on the plan (again, after a deviation): its rest
-                if self._sumo_route_ahead() != self._plan[i:]:
-                    libsumo.vehicle.setRoute(EGO, self._plan[i:])
+                ahead = list(vehicle.getRoute(EGO)[vehicle.getRouteIndex(EGO):])
+                if ahead != self._plan[i:]:
+                    vehicle.setRoute(EGO, self._plan[i:])
                 return
-            edges = libsumo.vehicle.getRoute(EGO)
+            edges = vehicle.getRoute(EGO)
             if edges and edges[-1] != self._plan[-1]:
-                libsumo.vehicle.changeTarget(EGO, self._plan[-1])
-        except libsumo.TraCIException:
+                vehicle.changeTarget(EGO, self._plan[-1])
+        except error:
             pass  # no path from where it is (or the ego is gone): SUMO's own handling applies
 
     def _sumo_route_ahead(self) -> list[str]:
