@@ -1,6 +1,8 @@
 """Why a policy's episode on one `sumo-longest6` route ended as it did: where it stood, where
-it left the route, what it hit. Meant for `expert-waypoints` (the ceiling the controller
-leaves), whose timeouts and route exits are otherwise unexplained.
+it left the route, what it hit. Written for `expert-waypoints` (the ceiling the controller
+leaves): on session 13's code it showed the expert's fork turning back where SUMO had mapped
+the ego onto the other direction's lane, and standing still where the ego was off the network
+(session 14's report).
 
     python bench/expert_waypoints_trace.py longest-grid1 [--policy expert-waypoints] [--run 0]
 
@@ -9,7 +11,8 @@ the result and its infractions (each with the ego's distance to the route polyli
 stand of 5 s or more (speed < 0.1 m/s), with what the policy asked for (desired speed of its
 waypoints, how many waypoints the expert's fork returned), the nearest vehicle ahead in the
 ego's lane corridor, and the light hazard; the largest distances from the polyline; and for a
-route deviation, the last 20 s before it.
+route deviation, the last 20 s before it; and the 10 s before the first look-ahead where the
+expert stood still (SUMO's lane and route of the ego, and what the fork's ego did).
 """
 import argparse
 
