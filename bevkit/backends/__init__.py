@@ -25,8 +25,9 @@ BEHAVIOUR: dict[str, int] = {"sumo": 3, "highway": 1}
 #   sumo 3, highway 2: between policy steps the controller gets the predicted path sampled
 #   from now on (bevkit.agent.loop.path_ahead), not the stale waypoints, and the kinematic
 #   bicycle's wheels reach 70 deg at steer 1 (bevkit.control.VehicleConfig), not 0.7 rad
-#   sumo 4: the expert's fork (DAgger's labels, `expert-waypoints`) drives on from the plan
-#   where SUMO mapped the ego off it (SumoBackend._expert_in_fork), instead of turning back
+#   sumo 4: the expert's fork (DAgger's labels, `expert-waypoints`) drives on from the centre
+#   of the ego's lane, and from the plan where SUMO mapped the ego off it
+#   (SumoBackend._expert_in_fork), instead of keeping the ego's lateral offset, turning back
 #   or standing still
 CLOSED_LOOP: dict[str, int] = {"sumo": 4, "highway": 2}
 

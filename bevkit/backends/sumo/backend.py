@@ -216,7 +216,11 @@ class SumoBackend(Backend):
                     self._expert_mode(v)
                     return 0
                 road, lane = v.getRoadID(EGO), v.getLaneIndex(EGO)
-                x, y = conn.simulation.convert2D(road, v.getLanePosition(EGO), lane)  # front, on the centre line
+                try:
+                    x, y = conn.simulation.convert2D(road, v.getLanePosition(EGO), lane)  # front, on the centre line
+                except self._fork.error:
+                    self._expert_mode(v)
+                    return 0
                 return self._place_in_fork(conn, road, lane, x, y, ego.yaw)
         fx, fy = ego.x + 0.5 * ego.length * math.cos(ego.yaw), ego.y + 0.5 * ego.length * math.sin(ego.yaw)
         k = self._route_lanes.nearest_on_edges(fx, fy, self._plan_index, RECOVER_DISTANCE)

@@ -104,7 +104,6 @@ class RouteLanes:
         self.at = lo + k
         return self.lanes[self.at]
 
-
     def nearest_on_edges(self, x: float, y: float, edges: dict[str, int], max_distance: float) -> int | None:
         """The index of the route point nearest (x, y) that lies on one of `edges` (not inside a
         junction), or None if none is within `max_distance` [m]."""
