@@ -1,5 +1,6 @@
 """DAgger rounds on the tiny dataset: SUMO's expert fork, the relabelled episodes, and that
 they join training only when asked."""
+import contextlib
 import json
 import shutil
 
@@ -33,13 +34,10 @@ def test_the_expert_fork_leaves_the_simulation_as_it_was():
     assert st.actor_ids and after.actor_ids  # the context subscription came back after the load
 
 
-def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it():
-    # An ego swerving left is mapped by SUMO onto the lane of the other direction (the fork's
-    # expert then turned back); an ego pushed off the network was never inserted in the fork
-    # (the expert stood still, and the `expert-waypoints` policy with it, to the timeout).
-    import libsumo
-
-    from bevkit.backends.sumo.backend import EGO, SumoBackend
+@contextlib.contextmanager
+def _ego_under_way():
+    """A SUMO backend whose external ego has driven 3 s along a grid route: (backend, route spec, state)."""
+    from bevkit.backends.sumo.backend import SumoBackend
     from bevkit.control import Control
 
     b = SumoBackend(density=10)
@@ -48,6 +46,21 @@ def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it(
     try:
         for _ in range(30):
             st = b.step(Control(0.0, 0.6, 0.0))
+        yield b, spec, st
+    finally:
+        b.close()
+
+
+def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it():
+    # An ego swerving left is mapped by SUMO onto the lane of the other direction (the fork's
+    # expert then turned back); an ego pushed off the network was never inserted in the fork
+    # (the expert stood still, and the `expert-waypoints` policy with it, to the timeout).
+    import libsumo
+
+    from bevkit.backends.sumo.backend import EGO
+    from bevkit.control import Control
+
+    with _ego_under_way() as (b, spec, st):
         heading = np.array([np.cos(st.ego.yaw), np.sin(st.ego.yaw)])
         planned = libsumo.vehicle.getRoadID(EGO)
         for k in range(40):  # swerve left until SUMO puts the ego on another edge
@@ -57,8 +70,6 @@ def test_the_expert_fork_drives_on_along_the_plan_when_sumo_maps_the_ego_off_it(
         assert libsumo.vehicle.getRoadID(EGO) not in spec.edges
         ahead = (b.expert_waypoints(4, 5) - (st.ego.x, st.ego.y)) @ heading  # [m] along the plan
         assert len(ahead) == 4 and np.all(np.diff(ahead) > 0) and ahead[-1] > 5.0
-    finally:
-        b.close()
 
 
 def test_the_expert_fork_drives_on_from_the_lane_centre():
@@ -66,15 +77,10 @@ def test_the_expert_fork_drives_on_from_the_lane_centre():
     # waypoints beside it for good, and the `expert-waypoints` policy drifted off its lane.
     import libsumo
 
-    from bevkit.backends.sumo.backend import EGO, SumoBackend
+    from bevkit.backends.sumo.backend import EGO
     from bevkit.control import Control
 
-    b = SumoBackend(density=10)
-    spec = b.plan_route("grid", "fork", 300.0, seed=1)
-    b.start(spec, 0, expert=False)
-    try:
-        for _ in range(30):
-            st = b.step(Control(0.0, 0.6, 0.0))
+    with _ego_under_way() as (b, spec, st):
         for k in range(16):  # a small swerve left, then straight on
             st = b.step(Control(0.08 if k < 8 else -0.08, 0.3, 0.0))
         assert libsumo.vehicle.getRoadID(EGO) in spec.edges and libsumo.vehicle.getLateralLanePosition(EGO) > 0.3
@@ -87,8 +93,6 @@ def test_the_expert_fork_drives_on_from_the_lane_centre():
         assert off_centre((st.ego.x, st.ego.y)) > 0.3
         wp = b.expert_waypoints(4, 5)
         assert len(wp) == 4 and max(off_centre(p) for p in wp) < 0.1
-    finally:
-        b.close()
 
 
 def _traffic_after(steps: int, fork_every: int | None) -> dict:
