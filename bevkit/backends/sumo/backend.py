@@ -202,37 +202,39 @@ class SumoBackend(Backend):
         - SUMO's expert keeps the lateral offset it starts with (there is no sublane model), so
           an ego a metre beside its lane centre got waypoints a metre beside it for good, and
           each tracking error added to the next: the ego is centred on its lane first.
-        - An ego that SUMO mapped off the plan (onto the lane of the other direction, which
-          scores better once its centre is about 2 m to the left of its own; off the network,
+        - An ego that SUMO mapped off the plan (onto the lane of the other direction, as
+          `tests/test_dagger.py` has it do 1.7 m to the left of its own; off the network,
           where the loaded ego is not inserted) turned back or stood still: it is put on the
           nearest point of its planned lanes instead."""
         v = conn.vehicle
-        ego = self._state.ego
-        here = EGO in v.getIDList()
-        if here and v.getLaneID(EGO):
-            ahead = list(v.getRoute(EGO)[v.getRouteIndex(EGO):])
-            if ahead and ahead == self._plan[len(self._plan) - len(ahead):]:
-                if abs(v.getLateralLanePosition(EGO)) <= CENTRED:
-                    self._expert_mode(v)
-                    return 0
-                road, lane = v.getRoadID(EGO), v.getLaneIndex(EGO)
-                try:
-                    x, y = conn.simulation.convert2D(road, v.getLanePosition(EGO), lane)  # front, on the centre line
-                except self._fork.error:
-                    self._expert_mode(v)
-                    return 0
-                return self._place_in_fork(conn, road, lane, x, y, ego.yaw)
+        start = self._fork_start(conn)
+        if start is not None:
+            return self._place_in_fork(conn, *start)
+        if EGO in v.getIDList():
+            self._expert_mode(v)
+        return 0
+
+    def _fork_start(self, conn) -> tuple[str, int, float, float, float] | None:
+        """Where the fork's ego should start from, (edge, lane index, front bumper x, y [m],
+        yaw [rad]), or None to leave it where the loaded state has it."""
+        v, ego = conn.vehicle, self._state.ego
+        if EGO in v.getIDList() and v.getLaneID(EGO) and self.ego_route_follows_plan(v):
+            if abs(v.getLateralLanePosition(EGO)) <= CENTRED:
+                return None
+            road, lane = v.getRoadID(EGO), v.getLaneIndex(EGO)
+            try:
+                x, y = conn.simulation.convert2D(road, v.getLanePosition(EGO), lane)  # on the centre line
+            except self._fork.error:
+                return None
+            return road, lane, x, y, ego.yaw
         fx, fy = ego.x + 0.5 * ego.length * math.cos(ego.yaw), ego.y + 0.5 * ego.length * math.sin(ego.yaw)
-        k = self._route_lanes.nearest_on_edges(fx, fy, self._plan_index, RECOVER_DISTANCE)
+        k = self._route_lanes.nearest_off_junction(fx, fy, RECOVER_DISTANCE)
         if k is None:  # far from the plan: SUMO's own routing from where it is
-            if here:
-                self._expert_mode(v)
-            return 0
-        edge, lane = self._route_lanes.lanes[k]
+            return None
         pts = self._route_lanes.points
         d = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
         # (an ego loaded off the network is known but waits to be inserted: moveToXY inserts it)
-        return self._place_in_fork(conn, edge, lane, float(pts[k, 0]), float(pts[k, 1]), math.atan2(d[1], d[0]))
+        return (*self._route_lanes.lanes[k], float(pts[k, 0]), float(pts[k, 1]), math.atan2(d[1], d[0]))
 
     def _place_in_fork(self, conn, edge: str, lane: int, x: float, y: float, yaw: float) -> int:
         """Put the fork's ego's front bumper at (x, y) [m] on `lane` of `edge`, at its speed,
@@ -278,8 +280,7 @@ class SumoBackend(Backend):
         try:
             i = self._plan_index.get(vehicle.getRoadID(EGO))
             if i is not None:  # on the plan (again, after a deviation): its rest
-                ahead = list(vehicle.getRoute(EGO)[vehicle.getRouteIndex(EGO):])
-                if ahead != self._plan[i:]:
+                if self._sumo_route_ahead(vehicle) != self._plan[i:]:
                     vehicle.setRoute(EGO, self._plan[i:])
                 return
             edges = vehicle.getRoute(EGO)
@@ -288,14 +289,16 @@ class SumoBackend(Backend):
         except error:
             pass  # no path from where it is (or the ego is gone): SUMO's own handling applies
 
-    def _sumo_route_ahead(self) -> list[str]:
-        """The edges of SUMO's route for the ego from the one it is on."""
-        return list(libsumo.vehicle.getRoute(EGO)[libsumo.vehicle.getRouteIndex(EGO):])
+    @staticmethod
+    def _sumo_route_ahead(vehicle=libsumo.vehicle) -> list[str]:
+        """The edges of SUMO's route for the ego from the one it is on (`vehicle`: the episode's
+        or the expert's fork's vehicle domain)."""
+        return list(vehicle.getRoute(EGO)[vehicle.getRouteIndex(EGO):])
 
-    def ego_route_follows_plan(self) -> bool:
+    def ego_route_follows_plan(self, vehicle=libsumo.vehicle) -> bool:
         """Is SUMO's route for the ego the rest of the planned route? Background traffic and
         the expert's fork go by SUMO's route (a diagnostic, see bevkit.backends.sumo.routes)."""
-        ahead = self._sumo_route_ahead()
+        ahead = self._sumo_route_ahead(vehicle)
         return bool(ahead) and ahead == self._plan[len(self._plan) - len(ahead):]
 
     def _advance(self) -> None:

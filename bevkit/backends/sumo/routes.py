@@ -90,6 +90,7 @@ class RouteLanes:
     def __init__(self, geometry: RouteGeometry):
         self.points = geometry.route.points  # (N, 2) [m]
         self.lanes = geometry.lanes
+        self.off_junction = np.flatnonzero([not edge.startswith(":") for edge, _ in self.lanes])  # route point indices
         self.at = 0  # the index matched last
 
     def hint(self, x: float, y: float) -> tuple[str, int]:
@@ -104,16 +105,13 @@ class RouteLanes:
         self.at = lo + k
         return self.lanes[self.at]
 
-    def nearest_on_edges(self, x: float, y: float, edges: dict[str, int], max_distance: float) -> int | None:
-        """The index of the route point nearest (x, y) that lies on one of `edges` (not inside a
-        junction), or None if none is within `max_distance` [m]."""
-        on = np.array([lane[0] in edges for lane in self.lanes])
-        if not on.any():
+    def nearest_off_junction(self, x: float, y: float, max_distance: float) -> int | None:
+        """The index of the route point nearest (x, y) on one of the route's own edges (not on a
+        lane inside a junction), or None if none is within `max_distance` [m]."""
+        d2 = np.sum((self.points[self.off_junction] - (x, y)) ** 2, axis=1)
+        if not len(d2) or d2.min() > max_distance ** 2:
             return None
-        idx = np.flatnonzero(on)
-        d2 = np.sum((self.points[idx] - (x, y)) ** 2, axis=1)
-        k = int(np.argmin(d2))
-        return int(idx[k]) if d2[k] <= max_distance ** 2 else None
+        return int(self.off_junction[np.argmin(d2)])
 
 
 def route_connections(edges: list) -> list:
