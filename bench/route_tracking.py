@@ -24,8 +24,8 @@ from bevkit.eval.benchmarks import get_benchmark
 
 
 def drive(bench, route, speed: float, max_steer: float, lateral: str) -> tuple[list[float], str]:
-    backend = make_backend("sumo", **{**bench.backend_options(), "density": 0.0,
-                                      "vehicle": VehicleConfig(max_steer=max_steer)})
+    vehicle = VehicleConfig(max_steer=max_steer)
+    backend = make_backend("sumo", **{**bench.backend_options(), "density": 0.0, "vehicle": vehicle})
     spec = route.plan(backend)
     dist: list[float] = []
 
@@ -37,7 +37,7 @@ def drive(bench, route, speed: float, max_steer: float, lateral: str) -> tuple[l
 
     ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0),
                      driver=Watch(ConstantVelocityPolicy(min_speed=speed), "tracking", spec.town,
-                                 controller=ControllerConfig(lateral=lateral, max_steer=max_steer)))
+                                 controller=ControllerConfig(lateral=lateral, vehicle=vehicle)))
     return dist, ep.result.termination
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,6 +45,28 @@ class PIDController:
 
     def reset(self) -> None:
         self._errors.clear()
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    wheelbase: float = 2.9  # [m]
+    # [rad] road-wheel angle at steer = 1: CARLA's default wheel (70 deg), which PlanT's turn PID
+    # gains were tuned on; at 0.7 rad the same gains strayed twice as far in turns (p99 1.35
+    # against 0.66 m at 3 m/s: python bench/route_tracking.py --max-steer 0.7 --max-steer 1.22)
+    max_steer: float = math.radians(70.0)
+    max_accel: float = 3.0  # [m/s^2] at throttle 1
+    max_decel: float = 8.0  # [m/s^2] at brake 1
+    drag: float = 0.05  # [1/s] deceleration proportional to speed
+    max_speed: float = 30.0  # [m/s]
+
+    def __post_init__(self) -> None:
+        for name in ("wheelbase", "max_accel", "max_decel", "max_speed"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.max_steer < math.pi / 2:
+            raise ValueError(f"max_steer must be in (0, pi/2) [rad], got {self.max_steer}")
+        if self.drag < 0:
+            raise ValueError(f"drag must be >= 0, got {self.drag}")
 
 
 LATERAL = ("pid", "pursuit")  # ControllerConfig.lateral
@@ -80,9 +102,7 @@ class ControllerConfig:
     # through the centre of a kinematic bicycle passes the aim point, which follows a curving
     # path without the PID's lag (python bench/route_tracking.py --lateral pid --lateral pursuit).
     lateral: str = "pid"
-    # the vehicle pure pursuit steers (bevkit.control.VehicleConfig's defaults)
-    wheelbase: float = 2.9  # [m]
-    max_steer: float = math.radians(70.0)  # [rad] road-wheel angle at steer 1
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)  # the vehicle pure pursuit steers
     # pure pursuit aims this far along the waypoint path: lookahead_time x speed, at least
     # lookahead_min; PlanT's aim (the midpoint of wp0 and wp1) is 0.75 s ahead, which cuts a
     # junction turn by metres at 10 m/s
@@ -108,8 +128,6 @@ class ControllerConfig:
             raise ValueError(f"brake_steer_damping must be in [0, 1], got {self.brake_steer_damping}")
         if self.lateral not in LATERAL:
             raise ValueError(f"lateral must be one of {', '.join(LATERAL)}, got {self.lateral!r}")
-        if self.wheelbase <= 0 or not 0.0 < self.max_steer < math.pi / 2:
-            raise ValueError(f"need wheelbase > 0 and max_steer in (0, pi/2), got {self.wheelbase}, {self.max_steer}")
 
 
 @dataclass
@@ -164,13 +182,12 @@ class WaypointController:
         if brake:
             throttle = 0.0
 
-        # Heading error towards the midpoint of wp0 and wp1, in units of 90 degrees.
-        # y is left here, so a positive angle (target on the left) gives positive steer.
-        aim = 0.5 * (wp[0] + wp[1])
+        # y is left here, so a target on the left (positive angle) gives positive steer.
         if c.lateral == "pursuit":
             aim = along_path(wp, max(c.lookahead_time * speed, c.lookahead_min))
-            steer = 0.0 if speed < c.steer_min_speed else pursuit_steer(aim, c.wheelbase, c.max_steer)
-        else:
+            steer = 0.0 if speed < c.steer_min_speed else pursuit_steer(aim, c.vehicle.wheelbase, c.vehicle.max_steer)
+        else:  # PlanT: heading error towards the midpoint of wp0 and wp1, in units of 90 degrees
+            aim = 0.5 * (wp[0] + wp[1])
             angle = math.degrees(math.atan2(aim[1], aim[0])) / 90.0
             if speed < c.steer_min_speed:
                 angle = 0.0
@@ -260,28 +277,6 @@ class Creeper:
     def reset(self) -> None:
         self.standing_time = 0.0
         self.crawl_left = 0.0
-
-
-@dataclass(frozen=True)
-class VehicleConfig:
-    wheelbase: float = 2.9  # [m]
-    # [rad] road-wheel angle at steer = 1: CARLA's default wheel (70 deg), which PlanT's turn PID
-    # gains were tuned on; at 0.7 rad the same gains strayed twice as far in turns (p99 1.35
-    # against 0.66 m at 3 m/s: python bench/route_tracking.py --max-steer 0.7 --max-steer 1.22)
-    max_steer: float = math.radians(70.0)
-    max_accel: float = 3.0  # [m/s^2] at throttle 1
-    max_decel: float = 8.0  # [m/s^2] at brake 1
-    drag: float = 0.05  # [1/s] deceleration proportional to speed
-    max_speed: float = 30.0  # [m/s]
-
-    def __post_init__(self) -> None:
-        for name in ("wheelbase", "max_accel", "max_decel", "max_speed"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 < self.max_steer < math.pi / 2:
-            raise ValueError(f"max_steer must be in (0, pi/2) [rad], got {self.max_steer}")
-        if self.drag < 0:
-            raise ValueError(f"drag must be >= 0, got {self.drag}")
 
 
 class KinematicBicycle:
