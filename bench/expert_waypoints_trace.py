@@ -23,6 +23,7 @@ from bevkit.agent.loop import AgentDriver
 from bevkit.agent.policies import make_policy
 from bevkit.backends import make_backend
 from bevkit.backends.sumo import fork
+from bevkit.backends.sumo.backend import EGO
 from bevkit.control import desired_speed
 from bevkit.episode import run_episode
 from bevkit.eval.benchmarks import get_benchmark
@@ -37,7 +38,7 @@ FORK_LOG: list[dict] = []  # per look-ahead: what the fork's ego did
 
 
 def _look_ahead_logged(self, state_file, ego, steps, every, ego_setup, ego_length):
-    """ExpertFork.look_ahead, noting the fork's ego lane, route and speed before and after."""
+    """ExpertFork.look_ahead, noting the fork's ego's lane, route and speed at its end."""
     out = _look_ahead(self, state_file, ego, steps, every, ego_setup, ego_length)
     c, note = self.conn, {"rows": len(out)}
     if ego in c.vehicle.getIDList():
@@ -74,10 +75,9 @@ class TracingDriver(AgentDriver):
         wp = to_ego_frame(self._world_path[1:], e.x, e.y, e.yaw)
         distinct = len(np.unique(np.round(self._world_path[1:], 3), axis=0))
         self.asks.append((state.time, float(desired_speed(wp)), distinct, bool(obs.light_hazard)))
-        ego = "ego"
-        self.sumo.append((state.time, libsumo.vehicle.getLaneID(ego), round(libsumo.vehicle.getLanePosition(ego), 1),
-                          libsumo.vehicle.getRoute(ego)[libsumo.vehicle.getRouteIndex(ego):][:3],
-                          FORK_LOG[-1] if FORK_LOG else {}))
+        v = libsumo.vehicle
+        self.sumo.append((state.time, v.getLaneID(EGO), round(v.getLanePosition(EGO), 1),
+                          v.getRoute(EGO)[v.getRouteIndex(EGO):][:3], FORK_LOG[-1] if FORK_LOG else {}))
 
     def control(self, state):
         if state.time > self.until:

@@ -202,8 +202,8 @@ class SumoBackend(Backend):
         - SUMO's expert keeps the lateral offset it starts with (there is no sublane model), so
           an ego a metre beside its lane centre got waypoints a metre beside it for good, and
           each tracking error added to the next: the ego is centred on its lane first.
-        - An ego that SUMO mapped off the plan (onto the lane of the other direction, as
-          `tests/test_dagger.py` has it do 1.7 m to the left of its own; off the network,
+        - An ego that SUMO mapped off the plan (onto the lane of the other direction after a
+          swerve to the left, as in `tests/test_dagger.py`; off the network,
           where the loaded ego is not inserted) turned back or stood still: it is put on the
           nearest point of its planned lanes instead."""
         v = conn.vehicle
