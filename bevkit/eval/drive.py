@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.backends import worker_backend
-from bevkit.control import ControllerConfig
+from bevkit.control import LATERAL, ControllerConfig
 from bevkit.eval.benchmarks import get_benchmark, seen_towns
 from bevkit.metrics.driving import PENALTY
 
@@ -48,7 +48,8 @@ class DriveConfig:
             raise ValueError(f"runs and threads must be >= 1, got {self.runs}, {self.threads}")
         if self.mode not in ("gru", "lm"):
             raise ValueError(f"unknown mode {self.mode!r}: use gru or lm")
-        ControllerConfig(lateral=self.lateral)  # validates it
+        if self.lateral not in LATERAL:
+            raise ValueError(f"unknown lateral {self.lateral!r}: use one of {', '.join(LATERAL)}")
 
     def variant(self) -> str:
         if self.name:
