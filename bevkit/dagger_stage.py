@@ -1,17 +1,22 @@
-"""The dagger stage as a pipeline runs it: one DAgger round driven by a [train] run, then the
-[train] runs of the named representations trained again with the round's episodes.
+"""The dagger stage as a pipeline runs it: DAgger rounds driven by a [train] run, each followed
+by the [train] runs of the named representations trained again with the rounds so far.
 
     [dagger]
-    policy = "attributes-cpu-reference"   # the [train] run that drives
-    name = "d1"
+    policy = "attributes-cpu-reference"   # the [train] run that drives the first round
+    name = "d"                            # rounds d1, d2, ...
+    rounds = 2
     beta = 0.25
-    representations = ["attributes"]      # retrained as attributes-cpu-reference-d1
+    representations = ["attributes"]      # retrained as attributes-cpu-reference-d1, then -d2
 
-The round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does) and each run
+Round k > 1 is driven by the policy's run retrained after round k - 1 (so the policy's
+representation must be retrained), in traffic seed `seed + k - 1`; the run retrained after
+round k learns from rounds 1..k, as `bevkit train --dagger d1 --dagger d2` does.
+
+Each round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does) and each run
 its own (`train:RUN-NAME`); the stage's entry `dagger` records all their settings, so a
 pipeline knows before any work whether they are done.
 
-Slots runs need the round's scenes: its episodes are rasterised into the BEV store as the
+Slots runs need the rounds' scenes: a round's episodes are rasterised into the BEV store as the
 [rasterize] stage did the expert's (the parameters the store recorded) and encoded by the
 [slots] stage's frozen SAVi into its store, before training. Those two stages' entries are
 left alone (their counts stay the expert data's); a stage redone upstream redoes this one.
@@ -30,7 +35,8 @@ RETRAINED = ("attributes", "slots")
 @dataclass(frozen=True)
 class DaggerStageConfig:
     policy: str = ""  # the [train] run (DATASET/carformer/NAME) that drives the round
-    name: str = "d1"
+    name: str = "d"  # round k is NAME + k: episodes ROUTE-NAMEk-sSS, runs RUN-NAMEk
+    rounds: int = 1
     beta: float = 0.25
     seeds: int = 1
     seed: int = 0
@@ -41,7 +47,9 @@ class DaggerStageConfig:
     def __post_init__(self) -> None:
         from bevkit.dagger import DaggerConfig
 
-        DaggerConfig(checkpoint=self.policy, name=self.name, beta=self.beta, seeds=self.seeds, seed=self.seed)
+        if self.rounds < 1:
+            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+        DaggerConfig(checkpoint=self.policy, name=self.round_name(1), beta=self.beta, seeds=self.seeds, seed=self.seed)
         object.__setattr__(self, "representations", tuple(self.representations))
         for rep in self.representations:
             if rep not in RETRAINED:
@@ -50,17 +58,28 @@ class DaggerStageConfig:
         if not self.policy:
             raise ValueError("name the [train] run that drives the round (e.g. attributes-cpu-reference)")
 
-    def round(self, root: Path):
-        from bevkit.dagger import DaggerConfig
-        return DaggerConfig(checkpoint=str(Path(root) / "carformer" / self.policy / "best.pt"), name=self.name,
-                            beta=self.beta, seeds=self.seeds, seed=self.seed, creep=self.creep)
+    def round_name(self, k: int) -> str:
+        return f"{self.name}{k}"
 
-    def runs(self) -> list[tuple[str, object]]:
-        """(run name, TrainConfig): the [train] runs of `representations` with the round added."""
+    def round(self, root: Path, k: int = 1):
+        """Round k's DaggerConfig (k from 1): the policy drives the first, the policy's run
+        retrained after round k - 1 each later one."""
+        from bevkit.dagger import DaggerConfig
+        driver = self.policy if k == 1 else f"{self.policy}-{self.round_name(k - 1)}"
+        return DaggerConfig(checkpoint=str(Path(root) / "carformer" / driver / "best.pt"), name=self.round_name(k),
+                            beta=self.beta, seeds=self.seeds, seed=self.seed + k - 1, creep=self.creep)
+
+    def runs(self, k: int | None = None) -> list[tuple[str, object]]:
+        """(run name, TrainConfig): the [train] runs of `representations` with rounds 1..k
+        added, for round k (every round's when k is None)."""
         if self.train is None:
             raise ValueError("the dagger stage needs a [train] stage before it")
-        return [(f"{name}-{self.name}", replace(c, dagger=(*c.dagger, self.name)))
-                for name, c in self.train.runs() if c.representation in self.representations]
+        out = []
+        for j in ([k] if k is not None else range(1, self.rounds + 1)):
+            names = tuple(self.round_name(i) for i in range(1, j + 1))
+            out += [(f"{name}-{self.round_name(j)}", replace(c, dagger=(*c.dagger, *names)))
+                    for name, c in self.train.runs() if c.representation in self.representations]
+        return out
 
 
 def link(dagger: DaggerStageConfig, train: TrainStageConfig) -> DaggerStageConfig:
@@ -70,6 +89,9 @@ def link(dagger: DaggerStageConfig, train: TrainStageConfig) -> DaggerStageConfi
         raise ValueError(f"policy: {cfg.policy!r} is not a run of [train] ({', '.join(names)})")
     if not cfg.runs():
         raise ValueError(f"representations: [train] has no run of {list(cfg.representations)}")
+    if cfg.rounds > 1 and dict(train.runs())[cfg.policy].representation not in cfg.representations:
+        raise ValueError(f"rounds: round 2 is driven by {cfg.policy} retrained after round 1, so "
+                         f"representations must name its representation")
     return cfg
 
 
@@ -87,11 +109,11 @@ def params(cfg: DaggerStageConfig) -> dict:
 
 def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,
         changed: tuple[str, ...] | None = None) -> tuple[list[str], list[str]]:
-    """The round, then its runs; -> (summary lines, the round's per-episode errors).
+    """Each round, then its runs; -> (summary lines, a round's per-episode errors).
 
-    changed: with force, the parameters that changed (a pipeline's redo for them): the round
+    changed: with force, the parameters that changed (a pipeline's redo for them): the rounds
     and each run are then kept where their own records still match (a run added to
-    `representations` leaves the round as it was). None: force redoes everything."""
+    `representations` leaves the rounds as they were). None: force redoes everything."""
     from bevkit.carformer.stage import train_or_keep
     from bevkit.dagger import dagger
     from bevkit.stages import prepare_stage
@@ -100,33 +122,37 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     root = Path(root)
     keep = force and changed is not None
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # parts clear their own on force
-    try:
-        summary = dagger(root, cfg.round(root), workers=workers, force=force and not keep, progress=progress)
-    except StageConflict:
-        if not keep:
-            raise
-        summary = dagger(root, cfg.round(root), workers=workers, force=True, progress=progress)
-    lines = [f"round {cfg.name}: " + line for line in summary.lines()]
-    if summary.errors:
-        return lines, list(summary.errors)
-    scene_lines, errors = round_scenes(root, cfg, workers, progress)
-    lines += scene_lines
-    if errors:
-        return lines, errors  # the stage stays "running": the next run resumes
-    counts = {"round": {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
-                        "expert_share": summary.expert_share}}
-    for name, c in cfg.runs():
-        r = train_or_keep(root, c, name, force, keep, progress, log=lambda *_: None)
-        l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
-        counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
-        lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")
+    lines: list[str] = []
+    counts: dict = {"rounds": {}, "runs": {}}
+    for k in range(1, cfg.rounds + 1):
+        round_cfg = cfg.round(root, k)
+        try:
+            summary = dagger(root, round_cfg, workers=workers, force=force and not keep, progress=progress)
+        except StageConflict:
+            if not keep:
+                raise
+            summary = dagger(root, round_cfg, workers=workers, force=True, progress=progress)
+        lines += [f"round {round_cfg.name}: " + line for line in summary.lines()]
+        if summary.errors:
+            return lines, list(summary.errors)
+        scene_lines, errors = round_scenes(root, cfg, k, workers, progress)
+        lines += scene_lines
+        if errors:
+            return lines, errors  # the stage stays "running": the next run resumes
+        counts["rounds"][round_cfg.name] = {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
+                                            "expert_share": summary.expert_share}
+        for name, c in cfg.runs(k):
+            r = train_or_keep(root, c, name, force, keep, progress, log=lambda *_: None)
+            l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
+            counts["runs"][name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
+            lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
     return lines, []
 
 
-def round_scenes(root: Path, cfg: DaggerStageConfig, workers: int = 1,
+def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 1,
                  progress: bool = True) -> tuple[list[str], list[str]]:
-    """The round's episodes rasterised and their slots extracted, for each slots store the
+    """Round k's episodes rasterised and their slots extracted, for each slots store the
     retrained runs read; -> (summary lines, per-episode errors)."""
     from bevkit.agent.raster import recorded_raster_config
     from bevkit.dagger import dagger_episodes
@@ -134,29 +160,30 @@ def round_scenes(root: Path, cfg: DaggerStageConfig, workers: int = 1,
     from bevkit.slots.extract import extract_episodes
     from bevkit.slots.train import run_dir
 
-    stores = sorted({(c.bev_name, c.slots_name) for _, c in cfg.runs() if c.representation == "slots"})
+    stores = sorted({(c.bev_name, c.slots_name) for _, c in cfg.runs(k) if c.representation == "slots"})
     if not stores:
         return [], []
-    episodes = dagger_episodes(root, cfg.name)
+    name = cfg.round_name(k)
+    episodes = dagger_episodes(root, name)
     lines = []
     for bev, slots in stores:
         r = rasterize_episodes(root, recorded_raster_config(root, bev), episodes, bev, workers, progress)
         if r.errors:
             return lines, r.errors
         x = extract_episodes(root, run_dir(root, slots) / "checkpoint.pt", slots, bev, episodes, progress=progress)
-        lines.append(f"round {cfg.name} in {bev}/ and slots/{slots}/: {r.episodes} episodes "
+        lines.append(f"round {name} in {bev}/ and slots/{slots}/: {r.episodes} episodes "
                      f"({r.skipped} rasterised before), {x.frames} frames encoded")
     return lines, []
 
 
 def figures(entry: dict) -> str:
     c = entry.get("counts") or {}
-    r = c.get("round", {})
     parts = []
-    if isinstance(r.get("mixed_mean_ds"), (int, float)):
-        parts.append(f"round of {r.get('episodes')} episodes, mixed driver DS {r['mixed_mean_ds']:.1f}")
-    for name, v in c.items():
-        if name != "round" and isinstance(v.get("val_waypoint_l1"), (int, float)) and v.get("constant_velocity_l1"):
+    for name, r in (c.get("rounds") or {}).items():
+        if isinstance(r.get("mixed_mean_ds"), (int, float)):
+            parts.append(f"round {name} of {r.get('episodes')} episodes, mixed driver DS {r['mixed_mean_ds']:.1f}")
+    for name, v in (c.get("runs") or {}).items():
+        if isinstance(v.get("val_waypoint_l1"), (int, float)) and v.get("constant_velocity_l1"):
             pct = 100 * (1 - v["val_waypoint_l1"] / v["constant_velocity_l1"])
             parts.append(f"{name} L1 {v['val_waypoint_l1']:.2f} m ({abs(pct):.0f}% "
                          f"{'below' if pct >= 0 else 'above'} CV)")

@@ -9,6 +9,7 @@ import pytest
 
 from bevkit import pipeline
 from bevkit.cli import main
+from bevkit.stores.checkpoint import file_hash
 
 COLLECT = """
 [collect]
@@ -118,6 +119,10 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[dagger] policy: 'slots-x' is not a run of [train] (attributes-quickstart)"),
     (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["bev"]\n',
      [], "[dagger] representations: 'bev' runs are not retrained by a round (use attributes or slots)"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrounds = 0\n', [],
+     "[dagger] rounds: must be >= 1, got 0"),
+    (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[dagger]\npolicy = "slots-quickstart"\nrounds = 2\n', [],
+     "[dagger] rounds: round 2 is driven by slots-quickstart retrained after round 1"),
     (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
     (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
     (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
@@ -234,3 +239,18 @@ def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tm
     p = pipeline.load_pipeline(write(tmp_path, text + '[eval]\nbenchmark = "sumo-smoke"\n', "e.toml"))
     assert set(p.stage("eval").config.checkpoints) == {"attributes-quickstart", "slots-quickstart",
                                                          "attributes-quickstart-d1", "slots-quickstart-d1"}
+
+    # a second round: driven by the policy retrained after d1, in the next traffic seed; its
+    # runs learn from both rounds; d1 and the runs trained on it alone are kept
+    text += "rounds = 2\n"
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["dagger"] == "done"
+    after = manifest(tmp_path / "ds")
+    for kept in ("dagger:d1", "train:attributes-quickstart-d1", "train:slots-quickstart-d1"):
+        assert after[kept]["started"] == m[kept]["started"], kept
+    d2 = after["dagger:d2"]["params"]
+    assert d2["seed"] == 1 and d2["checkpoint_hash"] == file_hash(
+        tmp_path / "ds" / "carformer" / "attributes-quickstart-d1" / "best.pt")
+    for run in ("attributes-quickstart-d2", "slots-quickstart-d2"):
+        assert after[f"train:{run}"]["params"]["dagger"] == ["d1", "d2"], run
+    assert set(after["dagger"]["counts"]["rounds"]) == {"d1", "d2"}
