@@ -1,9 +1,12 @@
-"""The last 4 s before each vehicle collision of one route: ego speed, the speed the policy
-asked for (the controller's desired speed from its waypoints) and where the other vehicle was.
+"""The last 4 s before each vehicle collision (or red light run) of one route: ego speed, the
+speed the policy asked for (the controller's desired speed from its waypoints) and where the
+other vehicle was (for a red light: the light hazard flag the policy saw, and the ego's
+distance along its heading to the middle of the stop line it crossed, with the line's state).
 
     python bench/collision_timeline.py data/cpu-ref data/cpu-ref/carformer/attributes-aug/best.pt longest-random1
+    python bench/collision_timeline.py DATASET CHECKPOINT ROUTE red_light
 
-Run 0's traffic seed of `sumo-longest6`; the first 4 collisions.
+Run 0's traffic seed of `sumo-longest6`; the first 4 of them.
 """
 import sys
 from pathlib import Path
@@ -28,14 +31,21 @@ class AskingDriver(WatchingDriver):
         super().begin(backend, route)
         self.asked: dict[float, float] = {}
 
+        self.lights: dict[float, tuple] = {}  # sim time -> (hazard flag, {stop line: (ahead [m], state)})
+
     def frame(self, state, obs, progress) -> None:
         super().frame(state, obs, progress)
         e = state.ego
-        self.asked[round(state.time, 3)] = float(desired_speed(to_ego_frame(self._world_path[1:], e.x, e.y, e.yaw)))
+        t = round(state.time, 3)
+        self.asked[t] = float(desired_speed(to_ego_frame(self._world_path[1:], e.x, e.y, e.yaw)))
+        mids = np.array([[(s.x1 + s.x2) / 2, (s.y1 + s.y2) / 2] for s in obs.stop_lines]).reshape(-1, 2)
+        ahead = to_ego_frame(mids, e.x, e.y, e.yaw)[:, 0] - e.length / 2 if len(mids) else []
+        self.lights[t] = (obs.light_hazard, {s.id: (float(a), s.state) for s, a in zip(obs.stop_lines, ahead)})
 
 
 def main() -> None:
     root, checkpoint, route_id = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
+    kind = sys.argv[4] if len(sys.argv) > 4 else "collision_vehicle"
     bench = get_benchmark("sumo-longest6")
     backend = make_backend(bench.backend, **bench.backend_options())
     policy = make_policy("carformer", dataset=root, checkpoint=checkpoint)
@@ -43,8 +53,9 @@ def main() -> None:
     d = AskingDriver(policy, f"{spec.route_id}-run0", spec.town)
     ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0), fps=bench.fps, driver=d)
     times, asked_at = np.array(sorted(d.steps)), np.array(sorted(d.asked))
-    for inf in [i for i in ep.result.infractions if i.kind == "collision_vehicle"][:4]:
-        print(f"collision at t = {inf.time:.1f} s with {inf.actor_id}")
+    frames_at = np.array(sorted(d.lights))
+    for inf in [i for i in ep.result.infractions if i.kind == kind][:4]:
+        print(f"{kind} at t = {inf.time:.1f} s, {inf.actor_id}")
         for dt in np.arange(-4.0, 0.01, 0.5):
             t = times[np.abs(times - (inf.time + dt)).argmin()]
             _offset, v, rel = d.steps[t]
@@ -52,6 +63,11 @@ def main() -> None:
             before = asked_at[asked_at <= t + 1e-6]
             asked = d.asked[before.max()] if len(before) else float("nan")
             where = f"other at x {o[0]:6.2f} y {o[1]:5.2f} m, {o[3]:5.2f} m/s" if o else "other not in range"
+            if kind == "red_light":
+                seen = frames_at[frames_at <= t + 1e-6]
+                hazard, lines = d.lights[seen.max()] if len(seen) else (None, {})
+                line = lines.get(inf.actor_id)
+                where = f"hazard {hazard!s:5}  " + (f"line {line[0]:6.2f} m ahead, {line[1]}" if line else "line not seen")
             print(f"  t {dt:+.1f} s  ego {v:5.2f} m/s  asked {asked:5.2f} m/s  {where}")
 
 

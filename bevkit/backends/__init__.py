@@ -17,7 +17,9 @@ BACKENDS: dict[str, str] = {
 # datasets from before this table up to date.
 #   sumo 2: lane-true route polylines and an expert that changes lane only where its route needs it
 #   sumo 3: no duplicate route points where lanes meet (the recorded progress stalled on them)
-BEHAVIOUR: dict[str, int] = {"sumo": 3, "highway": 1}
+#   sumo 4: the light hazard holds until the ego's centre crosses the stop line, not its front
+#   bumper (bevkit.backends.sumo.backend.first_light_ahead)
+BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
 # How the backend simulates an externally driven ego (closed-loop evaluation, DAgger's
 # rounds), as a version: bump it when that changes, so that drive results made before are
 # seen as stale; the expert's episodes, and so collected datasets, are not touched.

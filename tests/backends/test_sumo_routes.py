@@ -40,3 +40,21 @@ def test_the_hint_follows_the_ego_along_the_route_where_the_route_passes_twice()
     for p in g.route.points[:75]:  # drive on to c
         lanes.hint(*p)
     assert lanes.hint(3.0, 0.9) == ("c", 0)  # though a's line is nearer
+
+
+def test_the_light_hazard_holds_until_the_centre_crosses_the_stop_line():
+    """A learner that stops with its bumper past the line still sees the light; the next light
+    takes over only once the centre is past (the scorer's red light), and only within range."""
+    from bevkit.backends.sumo.backend import first_light_ahead
+    from bevkit.records import EgoState
+
+    lights = [(10.0, 0.0), (60.0, 0.0)]  # stop line middles along +x, in route order [m]
+
+    def ego(x: float) -> EgoState:
+        return EgoState(x=x, y=0.0, yaw=0.0, speed=0.0, length=4.6, width=1.8)
+
+    assert first_light_ahead(ego(0.0), lights, 30.0) == 0
+    assert first_light_ahead(ego(8.0), lights, 30.0) == 0  # bumper 0.3 m past the line, centre 2 m before
+    assert first_light_ahead(ego(10.5), lights, 30.0) is None  # past it; the next is 47 m from the bumper
+    assert first_light_ahead(ego(30.0), lights, 30.0) == 1
+    assert first_light_ahead(ego(0.0), [(10.0, 0.0)], 5.0) is None  # out of range

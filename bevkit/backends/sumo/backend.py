@@ -425,16 +425,12 @@ class SumoBackend(Backend):
                 if seen is None or _GO[state] > _GO[seen.state]:  # a lane shows its most permissive link
                     by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
         lines = list(by_lane.values())
-        # The light hazard: the first route light still ahead of the front bumper, if close
-        # and red or yellow.
         hazard = False
-        c, sn = math.cos(ego.yaw), math.sin(ego.yaw)
-        for _s, tls, link, _line, mx, my in self._route_lights:
-            ahead = (mx - ego.x) * c + (my - ego.y) * sn - ego.length / 2  # [m] along the heading
-            if ahead >= 0 and math.hypot(mx - ego.x, my - ego.y) < self.light_distance + ego.length:
-                state_str = states.get(tls) or libsumo.trafficlight.getRedYellowGreenState(tls)
-                hazard = ahead <= self.light_distance and _STATE.get(state_str[link], "g") in ("r", "y")
-                break
+        i = first_light_ahead(ego, [(mx, my) for *_, mx, my in self._route_lights], self.light_distance)
+        if i is not None:
+            _s, tls, link, *_ = self._route_lights[i]
+            state_str = states.get(tls) or libsumo.trafficlight.getRedYellowGreenState(tls)
+            hazard = _STATE.get(state_str[link], "g") in ("r", "y")
         return Observation(stop_lines=lines, light_hazard=hazard)
 
     def close(self) -> None:
@@ -444,6 +440,22 @@ class SumoBackend(Backend):
         if self._running:
             libsumo.close()
             self._running = False
+
+
+def first_light_ahead(ego, lights: list[tuple[float, float]], distance: float) -> int | None:
+    """The light hazard's light: index of the first route light (stop line middles, in route
+    order) whose line the ego's centre has not crossed yet, if it is within `distance` [m] of
+    the front bumper; None if there is none.
+
+    The centre, not the bumper, decides which light is the next: the scorer's red light is
+    the centre crossing the line, and a learner that stops with its bumper just past the line
+    would otherwise see the light vanish and drive through the red (sumo behaviour 4)."""
+    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+    for i, (mx, my) in enumerate(lights):
+        along = (mx - ego.x) * c + (my - ego.y) * s  # [m] from the centre, along the heading
+        if along >= 0 and math.hypot(mx - ego.x, my - ego.y) < distance + ego.length:
+            return i if along - ego.length / 2 <= distance else None
+    return None
 
 
 _LC_STATE = re.compile(r'lcStateBase="([^" ]+)(?: [^"]*)"')
