@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+LATER_KEYS = ("scene_standardise",)  # config keys added after checkpoints were recorded
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 # token types (the token-type embedding's rows)
@@ -71,6 +72,12 @@ class CarFormerConfig:
     # actions (the copycat problem): on data/cpu-ref context 2 halved the val waypoint error
     # and collided 19.5 times per km (reports/cpu-reference.md, session 13).
     history: str = "all"
+    # slots only: each slot dimension is standardised (the training samples' mean and spread,
+    # buffers the checkpoint carries) before the scene MLP. Raw, where a slot is (4 numbers in
+    # grid units, 1 m = 0.026) is a whisper beside its 64 latent numbers: the gap to the
+    # vehicle ahead changes a slot's input by hundredths. Attribute vectors are standardised
+    # by the dataset already.
+    scene_standardise: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -92,6 +99,8 @@ class CarFormerConfig:
             raise ValueError(f"unknown history {self.history!r}: use one of {', '.join(HISTORIES)}")
         if self.history != "all" and self.context == 1:
             raise ValueError(f"history {self.history!r} needs context > 1 (one step has no earlier steps)")
+        if self.scene_standardise and self.representation != "slots":
+            raise ValueError("scene_standardise is for slots (attribute vectors are standardised by the dataset)")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
@@ -117,7 +126,9 @@ class CarFormerConfig:
         return self.route_start + 2
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        from bevkit.stores.manifest import omit_at_default
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return omit_at_default(d, self, LATER_KEYS)  # runs recorded before such a key stay current
 
     @classmethod
     def from_dict(cls, d: dict) -> "CarFormerConfig":
@@ -248,6 +259,9 @@ class CarFormer(nn.Module):
         self.type_emb = nn.Embedding(8, H)
         if cfg.representation != "bev":
             self.obj_mlp = _mlp(cfg.scene_dim, H)
+        if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
+            self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
+            self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
         if cfg.representation == "attributes":
             self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
         self.route_mlp = _mlp(ROUTE_DIM, H)
@@ -277,6 +291,11 @@ class CarFormer(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, mean=0.0, std=0.02)
 
+    def set_scene_statistics(self, mean: Tensor, std: Tensor) -> None:
+        """(D,) each slot dimension's mean and spread over the training samples (scene_standardise)."""
+        self.scene_mean.copy_(mean)
+        self.scene_std.copy_(std.clamp_min(1e-3))
+
     def num_parameters(self, trainable_only: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
@@ -300,6 +319,8 @@ class CarFormer(nn.Module):
         if cfg.representation == "bev":
             obj = wte(scene.long() + self.off_code)  # (B, T, K, H)
         else:
+            if cfg.scene_standardise:
+                scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             obj = self.obj_mlp(scene.to(wte.weight.dtype))  # (B, T, K, H)
             if cfg.representation == "attributes" and "scene_mask" in batch:
                 obj = torch.where(batch["scene_mask"][..., None], obj, self.empty_object.to(obj.dtype))

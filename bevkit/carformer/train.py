@@ -80,6 +80,8 @@ class TrainConfig:
     # slots: weight of the forecast's loss in mask space (bevkit.carformer.decoded), next to
     # its MSE; 0: off. Other representations ignore it.
     forecast_decoded: float = 0.0
+    # slots: standardise each slot dimension before the model sees it (CarFormerConfig)
+    scene_standardise: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -180,6 +182,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
+    "scene_standardise": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -261,7 +264,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         waypoint_bins=tuple(tk["waypoints"].bins), n_layer=cfg.n_layer, n_head=cfg.n_head, n_embd=cfg.n_embd,
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
-        forecast_residual=cfg.residual, history=cfg.history)
+        forecast_residual=cfg.residual, history=cfg.history,
+        scene_standardise=cfg.scene_standardise and cfg.representation == "slots")
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -334,6 +338,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     torch.manual_seed(cfg.seed)
     model = CarFormer(mcfg).to(device)
+    if mcfg.scene_standardise:
+        model.set_scene_statistics(*(t.to(device) for t in scene_statistics(train_ds)))
     if cfg.init:
         init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2]  # no decay on biases, norms, gains
@@ -456,10 +462,23 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {}
 
 
+def _sample_rows(ds: CarFormerDataset, max_rows: int) -> np.ndarray:
+    """At most max_rows of ds's sample rows, evenly spread."""
+    return ds.index[np.linspace(0, len(ds.index) - 1, min(max_rows, len(ds.index))).astype(np.int64)]
+
+
+def scene_statistics(ds: CarFormerDataset, max_rows: int = 20000) -> tuple[torch.Tensor, torch.Tensor]:
+    """(D,) mean and (D,) spread of each slot dimension over ds's samples (all K slots)."""
+    scene = ds.scene[_sample_rows(ds, max_rows)].astype(np.float64)  # (n, K, D)
+    flat = scene.reshape(-1, scene.shape[-1])
+    return (torch.from_numpy(flat.mean(axis=0).astype(np.float32)),
+            torch.from_numpy(np.maximum(flat.std(axis=0), 1e-3).astype(np.float32)))
+
+
 def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) -> torch.Tensor:
     """(D,) the spread of each slot dimension's forecast target over ds's samples: of the slot
     at t + f, or of its change from t with `residual`; at least 1e-3."""
-    rows = ds.index[np.linspace(0, len(ds.index) - 1, min(max_rows, len(ds.index))).astype(np.int64)]
+    rows = _sample_rows(ds, max_rows)
     target = ds.scene[rows + ds.cfg.forecast].astype(np.float64)  # (n, K, D)
     if residual:
         target = target - ds.scene[rows].astype(np.float64)

@@ -59,6 +59,9 @@ def _errors():
 @click.option("--forecast-standardise", is_flag=True,
               help="slots: the forecast's MSE in units of each slot dimension's spread over the training "
                    "samples, so where a slot is weighs as much as what it holds.")
+@click.option("--scene-standardise", is_flag=True,
+              help="slots: standardise each slot dimension (the training samples' mean and spread) before "
+                   "the model sees it, so where a slot is counts as much as what it holds.")
 @click.option("--forecast-decoded", type=click.FloatRange(min=0.0), metavar="WEIGHT",
               help="slots: also score the forecast by the frozen SAVi decoder's masks (cross-entropy "
                    "against the true next slots' masks on vehicle pixels, what FG-ARI looks at), with this "
@@ -94,6 +97,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
+              scene_standardise: bool,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -124,6 +128,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError("--no-forecast and --forecast-weight contradict each other")
     if forecast_standardise and representation != "slots":
         raise UserError(f"--forecast-standardise is for slots (a {representation} model's forecast has its own loss)")
+    if scene_standardise and representation != "slots":
+        raise UserError(f"--scene-standardise is for slots (a {representation} model's vectors are standardised "
+                        f"by the dataset)")
     if forecast_decoded and representation != "slots":
         raise UserError(f"--forecast-decoded is for slots (a {representation} model has no SAVi decoder)")
     if forecast_residual and representation != "slots":
@@ -147,7 +154,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
-        forecast_standardise=forecast_standardise or None, forecast_decoded=forecast_decoded,
+        forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
+        forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,
         seed=seed)

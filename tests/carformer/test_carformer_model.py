@@ -311,3 +311,26 @@ def test_an_unknown_history_or_one_without_earlier_steps_is_refused():
         tiny(history="some")
     with pytest.raises(ValueError, match="needs context > 1"):
         tiny(history="scene", context=1)
+
+
+def test_scene_standardise_makes_the_model_blind_to_each_slot_dimensions_scale():
+    """With the statistics moved along with the slots, a rescaled and shifted slot dimension
+    changes nothing; the statistics travel in the state dict; a config without it records
+    what it recorded before the option existed."""
+    torch.manual_seed(0)
+    cfg = tiny(scene_standardise=True)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    scale, shift = torch.rand(cfg.scene_dim) * 50 + 0.01, torch.randn(cfg.scene_dim) * 10
+    model.set_scene_statistics(torch.zeros(cfg.scene_dim), torch.ones(cfg.scene_dim))
+    ref = model(b, heads=("gru",))["waypoints"]
+    moved = CarFormer(cfg).eval()
+    moved.load_state_dict(model.state_dict())
+    moved.set_scene_statistics(shift, scale)
+    out = moved(dict(b, scene=b["scene"] * scale + shift), heads=("gru",))["waypoints"]
+    assert torch.allclose(out, ref, atol=1e-4)
+    assert not torch.allclose(model(dict(b, scene=b["scene"] * scale + shift), heads=("gru",))["waypoints"], ref)
+    assert torch.equal(moved.state_dict()["scene_std"], scale)
+    assert "scene_standardise" not in tiny().to_dict() and tiny().to_dict() == CarFormerConfig.from_dict(tiny().to_dict()).to_dict()
+    with pytest.raises(ValueError, match="scene_standardise is for slots"):
+        tiny("attributes", scene_standardise=True)

@@ -231,3 +231,19 @@ def test_ddp_on_two_cpu_processes_matches_one_process_with_the_same_effective_ba
     gap = max(abs(a - b) for a, b in zip(one, two))
     assert gap < 0.5 * min(abs(a - b) for a, b in zip(one, half))
     assert "2 process(es)" in p.stdout
+
+
+def test_scene_standardise_stores_the_training_slots_statistics_in_the_checkpoint(ds, capsys):
+    from bevkit.carformer.infer import load_policy
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+
+    assert main(["train", str(ds), "--representation", "slots", "--scene-standardise", "--name", "std", *FAST]) == 0
+    policy = load_policy(ds / "carformer" / "std" / "best.pt")
+    assert policy.model.config.scene_standardise
+    train = CarFormerDataset(ds, "train", SampleConfig(representation="slots"))
+    slots = train.scene[train.index].astype(np.float64).reshape(-1, 12)  # (n K, D)
+    assert np.allclose(policy.model.scene_mean.numpy(), slots.mean(0), atol=1e-4)
+    assert np.allclose(policy.model.scene_std.numpy(), slots.std(0), atol=1e-4)
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--scene-standardise", *FAST]) == 2
+    assert "--scene-standardise is for slots" in capsys.readouterr().err
