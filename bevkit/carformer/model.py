@@ -74,9 +74,9 @@ class CarFormerConfig:
     history: str = "all"
     # slots only: each slot dimension is standardised (the training samples' mean and spread,
     # buffers the checkpoint carries) before the scene MLP. Raw, where a slot is (4 numbers in
-    # grid units, 1 m = 0.026) is a whisper beside its 64 latent numbers: the gap to the
-    # vehicle ahead changes a slot's input by hundredths. Attribute vectors are standardised
-    # by the dataset already.
+    # grid units: 1 m = 0.026, spread 0.2) is quiet beside its 64 latent numbers (spread about
+    # 1, up to 10, on data/cpu-ref's col32), though SAVi places the vehicle ahead within 0.2 m
+    # (bench/slot_positions.py). Attribute vectors are standardised by the dataset already.
     scene_standardise: bool = False
 
     def __post_init__(self) -> None:
