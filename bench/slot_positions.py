@@ -43,12 +43,13 @@ def main() -> None:
     store = SlotStore(args.dataset, args.name)
     routes, of = load_split(split_path(args.dataset))["routes"], episode_routes(args.dataset)
     episodes = [e for e in store.episodes if routes.get(of.get(e)) == args.split]
-    errors, lead_errors, lead_dx, lone = [], [], [], []
+    errors, lead_errors, lead_dx, lone, spreads = [], [], [], [], []
     half = bev.size / 2 / bev.pixels_per_metre  # [m]
     front = (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre
     back = bev.ego_from_bottom / bev.pixels_per_metre
     for ep in episodes:
         s = store.read(ep)  # (F, K, D)
+        spreads.append(s.reshape(-1, s.shape[-1]).astype(np.float64))
         pos = slot_positions(s, bev, args.resolution)  # (F, K, 2)
         compact = s[..., -2:].mean(-1) < args.max_spread  # (F, K)
         a = read_parquet(episode_dir(args.dataset, ep) / "actors.parquet", "actors").to_pandas()
@@ -78,6 +79,10 @@ def main() -> None:
           f"within 1 m {out['within_1m']:.1%}, within 2 m {out['within_2m']:.1%}")
     print(f"vehicle ahead in the ego's lane ({out['leads']} frames): median {out['lead_median_m']:.2f} m, "
           f"within 1 m {out['lead_within_1m']:.1%}, slot minus vehicle along x: median {out['lead_dx_median_m']:+.2f} m")
+    sd = np.concatenate(spreads).std(axis=0)  # (D,)
+    print(f"spread of a slot's numbers: latent median {np.median(sd[:-4]):.2f} (range {sd[:-4].min():.2f} to "
+          f"{sd[:-4].max():.2f}); centroid (y, x) {sd[-4]:.3f}, {sd[-3]:.3f} grid units "
+          f"(1 m = {1 / (bev.size / bev.pixels_per_metre):.3f})")
     print(f"object slots with no vehicle within 2 m: {out['object_slots_without_vehicle_2m']:.1%}")
     print(json.dumps(out))
 

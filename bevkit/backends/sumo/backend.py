@@ -119,6 +119,7 @@ class SumoBackend(Backend):
         net_path = self._net_path(route.town)
         geometry = self._route_geometry(route.town, route.edges)
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
+        self._light_points = [(mx, my) for *_, mx, my in self._route_lights]  # stop line middles [m]
         self._route_lanes = RouteLanes(geometry)
         self._plan = list(route.edges)
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
@@ -426,7 +427,7 @@ class SumoBackend(Backend):
                     by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
         lines = list(by_lane.values())
         hazard = False
-        i = first_light_ahead(ego, [(mx, my) for *_, mx, my in self._route_lights], self.light_distance)
+        i = first_light_ahead(ego, self._light_points, self.light_distance)
         if i is not None:
             _s, tls, link, *_ = self._route_lights[i]
             state_str = states.get(tls) or libsumo.trafficlight.getRedYellowGreenState(tls)
