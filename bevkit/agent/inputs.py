@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
-from bevkit.data.carformer import SampleConfig, frame_inputs, normalise_attributes
+from bevkit.data.carformer import SampleConfig, frame_inputs, normalise_attributes, slot_motion
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
@@ -55,9 +55,11 @@ class InputBuilder:
     def __init__(self, tokenizers: TokenizerSet, cfg: SampleConfig):
         self.tokenizers, self.cfg = tokenizers, cfg
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.context)
+        self._last_scene: np.ndarray | None = None  # slot_motion: the frame before's slots
 
     def reset(self) -> None:
         self._history.clear()
+        self._last_scene = None
 
     def __len__(self) -> int:
         return len(self._history)
@@ -72,6 +74,10 @@ class InputBuilder:
         cols = {k: np.asarray(frames[k]) for k in FRAME_COLUMNS}
         item = {k: v[0] for k, v in frame_inputs(cols, self.tokenizers, self.cfg.normalise).items()}
         item["scene"] = np.asarray(scene)
+        if self.cfg.slot_motion:  # the episode's first frame moved nowhere, as in the dataset
+            before = item["scene"] if self._last_scene is None else self._last_scene
+            item["scene_motion"] = slot_motion(item["scene"], before)
+            self._last_scene = item["scene"]
         if scene_mask is not None:
             item["scene_mask"] = np.asarray(scene_mask, dtype=bool)
         self._history.append(item)

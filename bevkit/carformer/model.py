@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-LATER_KEYS = ("scene_standardise",)  # config keys added after checkpoints were recorded
+LATER_KEYS = ("scene_standardise", "slot_motion")  # config keys added after checkpoints were recorded
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 # token types (the token-type embedding's rows)
@@ -78,6 +78,10 @@ class CarFormerConfig:
     # 1, up to 10, on data/cpu-ref's col32), though SAVi places the vehicle ahead within 0.2 m
     # (bench/slot_positions.py). Attribute vectors are standardised by the dataset already.
     scene_standardise: bool = False
+    # slots only: each slot's token also gets the batch's scene_motion (B, T, K, 2), the change
+    # of its centroid since the frame before (bevkit.data.carformer.slot_motion): how fast the
+    # vehicle ahead closes in, which a position-free SAVi's slot of one frame does not hold.
+    slot_motion: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -101,6 +105,8 @@ class CarFormerConfig:
             raise ValueError(f"history {self.history!r} needs context > 1 (one step has no earlier steps)")
         if self.scene_standardise and self.representation != "slots":
             raise ValueError("scene_standardise is for slots (attribute vectors are standardised by the dataset)")
+        if self.slot_motion and self.representation != "slots":
+            raise ValueError("slot_motion is for slots (attribute vectors hold each vehicle's speed)")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
@@ -258,7 +264,7 @@ class CarFormer(nn.Module):
             h=nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)]), ln_f=nn.LayerNorm(H, eps=1e-5)))
         self.type_emb = nn.Embedding(8, H)
         if cfg.representation != "bev":
-            self.obj_mlp = _mlp(cfg.scene_dim, H)
+            self.obj_mlp = _mlp(cfg.scene_dim + 2 * cfg.slot_motion, H)
         if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
@@ -321,7 +327,12 @@ class CarFormer(nn.Module):
         else:
             if cfg.scene_standardise:
                 scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
-            obj = self.obj_mlp(scene.to(wte.weight.dtype))  # (B, T, K, H)
+            scene = scene.to(wte.weight.dtype)
+            if cfg.slot_motion:
+                if "scene_motion" not in batch:
+                    raise ValueError("this model reads each slot's motion: the batch needs scene_motion (B, T, K, 2)")
+                scene = torch.cat([scene, batch["scene_motion"].to(scene.dtype)], dim=-1)  # (B, T, K, D + 2)
+            obj = self.obj_mlp(scene)  # (B, T, K, H)
             if cfg.representation == "attributes" and "scene_mask" in batch:
                 obj = torch.where(batch["scene_mask"][..., None], obj, self.empty_object.to(obj.dtype))
         route = self.route_mlp(batch["route"].to(wte.weight.dtype))  # (B, T, 2, H)

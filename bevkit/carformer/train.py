@@ -82,6 +82,9 @@ class TrainConfig:
     forecast_decoded: float = 0.0
     # slots: standardise each slot dimension before the model sees it (CarFormerConfig)
     scene_standardise: bool = False
+    # slots: each slot's token also gets how far its centroid moved since the frame before
+    # (CarFormerConfig.slot_motion); needs a SAVi whose slots carry their place (slot_position)
+    slot_motion: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -157,7 +160,8 @@ class TrainConfig:
     def sample_config(self) -> SampleConfig:
         return SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
                             max_objects=self.max_objects, object_radius=self.object_radius,
-                            slots_name=self.slots_name, bev_name=self.bev_name)
+                            slots_name=self.slots_name, bev_name=self.bev_name,
+                            slot_motion=self.slot_motion and self.representation == "slots")
 
     def params(self) -> dict:
         """What decides the result (the manifest compares these): the slots store only for slots,
@@ -182,7 +186,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
-    "scene_standardise": ("slots",),
+    "scene_standardise": ("slots",), "slot_motion": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -265,7 +269,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
         forecast_residual=cfg.residual, history=cfg.history,
-        scene_standardise=cfg.scene_standardise and cfg.representation == "slots")
+        scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
+        slot_motion=cfg.slot_motion and cfg.representation == "slots")
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -310,6 +315,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
+    if sample.slot_motion:
+        check_slot_positions(root, cfg.slots_name)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
@@ -460,6 +467,15 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {"bev_params": recorded_raster_config(root, cfg.bev_name).params()}
     except (SchemaError, ImportError, FileNotFoundError):
         return {}
+
+
+def check_slot_positions(root: Path, slots_name: str) -> None:
+    """slot_motion reads each slot's centroid: the store's SAVi must end its slots with it."""
+    from bevkit.eval.forecast import savi_for
+
+    if not savi_for(root, slots_name).config.slot_position:
+        raise SchemaError(f"slot_motion needs slots that carry their place: the SAVi of slots/{slots_name} was "
+                          f"trained without slot_position (use a preset such as cpu-colour)")
 
 
 def _sample_rows(ds: CarFormerDataset, max_rows: int) -> np.ndarray:

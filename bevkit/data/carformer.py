@@ -10,6 +10,7 @@ A sample is the context window ending at frame t (T = `context` steps, 0.5 s apa
     route            (T, 2, 6) float the two PlanT route vectors (normalised)
     scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
     scene_mask       attributes only: (T, M) bool, True where an object is present
+    scene_motion     slots with slot_motion: (T, K, 2) float32, each slot's centroid change since the frame before
     scene_future     the scene at t + f for every context step (when forecast > 0)
     waypoints        (T, W, 2) float  [m], ego frame, 0.5 s apart
     waypoint_tokens  (T, 2W) long     x1, y1, x2, y2, ... bins
@@ -41,6 +42,9 @@ REPRESENTATIONS = ("slots", "attributes", "bev")
 W = 4
 STANDING = 0.1  # [m/s] the ego stands below this speed
 STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is nearer than this
+# slot_motion's unit: a centroid change of 0.1 of SAVi's grid per frame reads 1.0. On the
+# cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
+MOTION_GAIN = 10.0
 
 
 @dataclass(frozen=True)
@@ -53,10 +57,13 @@ class SampleConfig:
     slots_name: str = "default"  # DATASET/slots/NAME
     bev_name: str = "bev"  # DATASET/NAME
     normalise: bool = True
+    slot_motion: bool = False  # slots: add scene_motion (slots whose last 4 numbers are their place)
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
+        if self.slot_motion and self.representation != "slots":
+            raise ValueError(f"slot_motion is for slots, not {self.representation}")
         if not 1 <= self.context <= 4:
             raise ValueError(f"context must be 1..4, got {self.context}")
         if self.forecast < 0 or self.max_objects < 1 or self.object_radius <= 0:
@@ -75,6 +82,21 @@ def frame_inputs(c: dict[str, np.ndarray], tokenizers: TokenizerSet, normalise: 
             "light": tokenizers["light"].encode(np.asarray(c["light_hazard"]).astype(np.float64)),
             "target_point_xy": target_xy, "target_point": tokenizers["target_point"].encode(target_xy),
             "route": route}
+
+
+def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """Slots (..., K, D) of a frame and (..., K, D) of the frame before -> (..., K, 2) float32:
+    how far each slot's attention centroid (y, x: the slot's numbers -4 and -3) moved, times
+    MOTION_GAIN. The dataset and the closed-loop agent both call this.
+
+    A slot of a position-free SAVi (such as the cpu-colour preset's) holds what it looks like
+    and where it is at t, nothing of where it was: the vehicle ahead standing and the one
+    driving away at the same gap give the same slot (bench/slot_probe.py). With slots bound
+    to a colour, slot k is the same vehicle in both frames, so the change is its motion in the
+    ego frame."""
+    now = np.asarray(slots, np.float32)[..., -4:-2]
+    before = np.asarray(previous, np.float32)[..., -4:-2]
+    return ((now - before) * MOTION_GAIN).astype(np.float32)
 
 
 def route_vectors(c: dict[str, np.ndarray]) -> np.ndarray:
@@ -124,6 +146,7 @@ class CarFormerDataset:
             raise ValueError(f"pose augmentation needs the attributes representation, not {config.representation}")
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
+        self.scene_motion: np.ndarray | None = None  # slots with slot_motion: (N, K, 2)
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
         if self.tokenizers.fitted_on.get("dataset") != dataset:
@@ -208,6 +231,9 @@ class CarFormerDataset:
             for e, a, length in zip(self.episodes, arrays, self.lengths):
                 if len(a) != length:
                     raise SchemaError(f"{store.dir}/{e}: {len(a)} slot frames for {length} frames")
+            if cfg.slot_motion:  # an episode's first frame has none before it: it moved nowhere
+                self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
+                    if arrays else np.zeros((n, 1, 2), np.float32)
             return (np.concatenate(arrays) if arrays else np.zeros((n, 1, 1), np.float16)), None
         from bevkit.raster.store import BEVStore
         store = BEVStore(self.root, cfg.bev_name)
@@ -268,6 +294,8 @@ class CarFormerDataset:
         }
         if self.scene_mask is not None:
             out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
+        if self.scene_motion is not None:
+            out["scene_motion"] = torch.from_numpy(self.scene_motion[rows])
         if self.augment is not None:
             out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
         if self.cfg.forecast:

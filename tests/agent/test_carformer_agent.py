@@ -83,3 +83,11 @@ def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_pa
 
     from bevkit.agent.carformer import CarFormerPolicy
     assert CarFormerPolicy(pipeline_dataset, checkpoint=right_bev).representation == "slots"  # the same params pass
+
+
+def test_slot_motion_refuses_slots_that_do_not_carry_their_place(pipeline_dataset):
+    from bevkit.carformer.train import check_slot_positions
+    from bevkit.stores.schema import SchemaError
+
+    with pytest.raises(SchemaError, match="without slot_position"):  # this SAVi's slots are latents only
+        check_slot_positions(pipeline_dataset, "default")

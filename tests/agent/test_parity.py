@@ -56,15 +56,17 @@ def replay(root, episode):
     return route, read_json(d / "episode.json")["route"]["town"], out
 
 
-@pytest.mark.parametrize("representation", ["slots", "attributes", "bev"])
+@pytest.mark.parametrize("representation", ["slots", "slots+motion", "attributes", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
-    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    from bevkit.data.carformer import MOTION_GAIN, CarFormerDataset, SampleConfig
     from bevkit.raster.store import BEVStore
 
     root = pipeline_dataset
-    cfg = SampleConfig(representation=representation, context=context)
+    motion = representation == "slots+motion"  # each slot's centroid change (numbers -4, -3 here: any)
+    representation = representation.split("+")[0]
+    cfg = SampleConfig(representation=representation, context=context, slot_motion=motion)
     checked = 0
     for split in ("train", "val"):
         ds = CarFormerDataset(root, split, cfg)
@@ -82,11 +84,14 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
             for i in np.flatnonzero(np.isin(ds.index, ends)):
                 want = ds.__getitems__([i])
                 got = fake.batches[int(ds.index[i] - ds.offsets[e])]
-                for k in INPUT_KEYS + (("scene_mask",) if representation == "attributes" else ()):
+                extra = ("scene_mask",) if representation == "attributes" else ("scene_motion",) if motion else ()
+                for k in INPUT_KEYS + extra:
                     assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
-                    if k == "scene" and representation == "slots":
+                    if k in ("scene", "scene_motion") and representation == "slots":
                         # one frame at a time vs extraction's batches: float rounding, then fp16
-                        assert torch.allclose(got[k].float(), want[k].float(), atol=2e-3), k
+                        # (the motion: the difference of two such slots, times MOTION_GAIN)
+                        tol = 2e-3 * (2 * MOTION_GAIN if k == "scene_motion" else 1)
+                        assert torch.allclose(got[k].float(), want[k].float(), atol=tol), k
                     else:
                         assert torch.equal(got[k], want[k]), (k, episode, i)
                 if context > 1:  # earlier steps: the agent's own (here: the expert's) waypoints

@@ -334,3 +334,24 @@ def test_scene_standardise_makes_the_model_blind_to_each_slot_dimensions_scale()
     assert "scene_standardise" not in tiny().to_dict() and tiny().to_dict() == CarFormerConfig.from_dict(tiny().to_dict()).to_dict()
     with pytest.raises(ValueError, match="scene_standardise is for slots"):
         tiny("attributes", scene_standardise=True)
+
+
+def test_slot_motion_gives_each_slot_token_its_centroids_change():
+    """A slot_motion model reads scene_motion beside the slots (and refuses a batch without
+    it); a model without it ignores it; a config without it records what it recorded before."""
+    torch.manual_seed(0)
+    cfg = tiny(slot_motion=True)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    b["scene_motion"] = torch.zeros(*b["scene"].shape[:3], 2)
+    ref = model(b, heads=("gru",))["waypoints"]
+    moved = model(dict(b, scene_motion=torch.randn(*b["scene"].shape[:3], 2)), heads=("gru",))["waypoints"]
+    assert not torch.allclose(moved, ref)
+    with pytest.raises(ValueError, match="needs scene_motion"):
+        model({k: v for k, v in b.items() if k != "scene_motion"}, heads=("gru",))
+    plain = CarFormer(tiny()).eval()
+    assert torch.equal(plain(b, heads=("gru",))["waypoints"],
+                       plain(dict(b, scene_motion=torch.randn(*b["scene"].shape[:3], 2)), heads=("gru",))["waypoints"])
+    assert "slot_motion" not in tiny().to_dict() and CarFormerConfig.from_dict(cfg.to_dict()).slot_motion
+    with pytest.raises(ValueError, match="slot_motion is for slots"):
+        tiny("attributes", slot_motion=True)

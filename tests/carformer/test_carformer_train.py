@@ -247,3 +247,28 @@ def test_scene_standardise_stores_the_training_slots_statistics_in_the_checkpoin
     capsys.readouterr()
     assert main(["train", str(ds), "--representation", "attributes", "--scene-standardise", *FAST]) == 2
     assert "--scene-standardise is for slots" in capsys.readouterr().err
+
+
+def test_slot_motion_is_each_slots_centroid_change_since_the_frame_before(ds, capsys):
+    """scene_motion is the change of the slot's last 4 numbers' first two (its centroid) since
+    the episode's frame before, times MOTION_GAIN, and nothing at an episode's first frame;
+    training asks for a SAVi whose slots carry their place, and refuses it for attributes."""
+    from bevkit.data.carformer import MOTION_GAIN, CarFormerDataset, SampleConfig
+
+    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", context=2, slot_motion=True))
+    b = d.__getitems__(np.arange(len(d)))
+    rows = d.index[:, None] - np.array([1, 0])[None]  # (N, T)
+    starts = np.isin(rows, d.offsets[:-1])
+    before = d.scene[np.where(starts, rows, rows - 1)].astype(np.float32)
+    want = (d.scene[rows].astype(np.float32)[..., -4:-2] - before[..., -4:-2]) * MOTION_GAIN
+    assert b["scene_motion"].shape == b["scene"].shape[:3] + (2,)
+    assert np.allclose(b["scene_motion"].numpy(), want, atol=1e-6)
+    assert starts.any() and np.all(b["scene_motion"].numpy()[starts] == 0)
+    assert "scene_motion" not in CarFormerDataset(ds, "train", SampleConfig(representation="slots")).__getitems__([0])
+    with pytest.raises(ValueError, match="slot_motion is for slots"):
+        SampleConfig(representation="attributes", slot_motion=True)
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--slot-motion", *FAST]) == 2
+    assert "--slot-motion is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--slot-motion", *FAST]) == 2  # no SAVi made them
+    assert "SAVi" in capsys.readouterr().err
