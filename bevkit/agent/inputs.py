@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
-from bevkit.data.carformer import SampleConfig, frame_inputs, normalise_attributes, slot_motion
+from bevkit.data.carformer import SampleConfig, frame_inputs, nearest_first, normalise_attributes, slot_motion
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
@@ -78,6 +78,9 @@ class InputBuilder:
             before = item["scene"] if self._last_scene is None else self._last_scene
             item["scene_motion"] = slot_motion(item["scene"], before)
             self._last_scene = item["scene"]
+        if self.cfg.slot_ego is not None:  # after the motion, which pairs slots in SAVi's order
+            order = nearest_first(item["scene"], self.cfg.slot_ego)
+            item.update({k: item[k][order] for k in ("scene", "scene_motion") if k in item})
         if scene_mask is not None:
             item["scene_mask"] = np.asarray(scene_mask, dtype=bool)
         self._history.append(item)

@@ -85,6 +85,8 @@ class TrainConfig:
     # slots: each slot's token also gets how far its centroid moved since the frame before
     # (CarFormerConfig.slot_motion); needs a SAVi whose slots carry their place (slot_position)
     slot_motion: bool = False
+    # slots: each step's slots nearest the ego first, as PlanT's objects (SampleConfig.slot_ego)
+    nearest_first: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -186,7 +188,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
-    "scene_standardise": ("slots",), "slot_motion": ("slots",),
+    "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -315,8 +317,10 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
-    if sample.slot_motion:
+    if sample.slot_motion or (cfg.nearest_first and cfg.representation == "slots"):
         check_slot_positions(root, cfg.slots_name)
+    if cfg.nearest_first and cfg.representation == "slots":
+        sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
@@ -469,12 +473,29 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {}
 
 
+def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
+    """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry: SAVi's
+    cell i is BEV pixel step // 2 + step * i, and its grid runs from 0 to 1 over the cells."""
+    from bevkit.agent.raster import recorded_raster_config
+    from bevkit.slots.store import SlotStore
+
+    store = SlotStore(root, slots_name)
+    if not store.episodes:
+        raise SchemaError(f"{store.dir}: the slots store holds no episodes")
+    attrs = store.group(store.episodes[0]).attrs
+    bev, res = recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
+    step = bev.size // res
+    col, row = bev.centre  # [px]
+    return (row - step // 2) / (step * (res - 1)), (col - step // 2) / (step * (res - 1))
+
+
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """slot_motion reads each slot's centroid: the store's SAVi must end its slots with it."""
+    """slot_motion and nearest_first read each slot's centroid: the store's SAVi must end its
+    slots with it."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion needs slots that carry their place: the SAVi of slots/{slots_name} was "
+        raise SchemaError(f"slot_motion and nearest_first need slots that carry their place: the SAVi of slots/{slots_name} was "
                           f"trained without slot_position (use a preset such as cpu-colour)")
 
 

@@ -66,6 +66,9 @@ def _errors():
               help="slots: give each slot's token how far its centroid moved since the frame before, so "
                    "the model can tell a standing queue from traffic moving off (needs a SAVi whose slots "
                    "carry their place, such as the cpu-colour preset's).")
+@click.option("--nearest-first", is_flag=True,
+              help="slots: each step's slots nearest the ego first (by their centroid), as PlanT's objects, "
+                   "instead of SAVi's order (needs slots that carry their place).")
 @click.option("--forecast-decoded", type=click.FloatRange(min=0.0), metavar="WEIGHT",
               help="slots: also score the forecast by the frozen SAVi decoder's masks (cross-entropy "
                    "against the true next slots' masks on vehicle pixels, what FG-ARI looks at), with this "
@@ -101,7 +104,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
-              scene_standardise: bool, slot_motion: bool,
+              scene_standardise: bool, slot_motion: bool, nearest_first: bool,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -135,6 +138,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
     if scene_standardise and representation != "slots":
         raise UserError(f"--scene-standardise is for slots (a {representation} model's vectors are standardised "
                         f"by the dataset)")
+    if nearest_first and representation != "slots":
+        raise UserError(f"--nearest-first is for slots (a {representation} model's objects come nearest first)")
     if slot_motion and representation != "slots":
         raise UserError(f"--slot-motion is for slots (a {representation} model's vectors hold each vehicle's speed)")
     if forecast_decoded and representation != "slots":
@@ -161,7 +166,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
-        slot_motion=slot_motion or None,
+        slot_motion=slot_motion or None, nearest_first=nearest_first or None,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,

@@ -11,6 +11,7 @@ A sample is the context window ending at frame t (T = `context` steps, 0.5 s apa
     scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
     scene_mask       attributes only: (T, M) bool, True where an object is present
     scene_motion     slots with slot_motion: (T, K, 2) float32, each slot's centroid change since the frame before
+With slot_ego set, the K slots of each step (and of its future scene) come nearest the ego first.
     scene_future     the scene at t + f for every context step (when forecast > 0)
     waypoints        (T, W, 2) float  [m], ego frame, 0.5 s apart
     waypoint_tokens  (T, 2W) long     x1, y1, x2, y2, ... bins
@@ -45,6 +46,7 @@ STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is 
 # slot_motion's unit: a centroid change of 0.1 of SAVi's grid per frame reads 1.0. On the
 # cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
 MOTION_GAIN = 10.0
+COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this holds no single vehicle
 
 
 @dataclass(frozen=True)
@@ -58,8 +60,15 @@ class SampleConfig:
     bev_name: str = "bev"  # DATASET/NAME
     normalise: bool = True
     slot_motion: bool = False  # slots: add scene_motion (slots whose last 4 numbers are their place)
+    # slots: the ego's (y, x) on SAVi's grid; set, each step's slots come nearest it first
+    # (nearest_first). The training run sets it from the BEV geometry; the checkpoint carries it.
+    slot_ego: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.slot_ego is not None:
+            object.__setattr__(self, "slot_ego", tuple(float(v) for v in self.slot_ego))
+            if len(self.slot_ego) != 2 or self.representation != "slots":
+                raise ValueError("slot_ego is the ego's (y, x) on SAVi's grid, for slots")
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
         if self.slot_motion and self.representation != "slots":
@@ -99,6 +108,18 @@ def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
     return ((now - before) * MOTION_GAIN).astype(np.float32)
 
 
+def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
+    """Slots (..., K, D) whose last 4 numbers are their place -> (..., K) int, an order: the
+    object slots (mean spread below COMPACT_SPREAD) by their centroid's distance from `ego`
+    (y, x) on SAVi's grid, then the others as they were. Slots bound to colours come in colour
+    order, which says nothing; PlanT's objects come nearest first, so the first token is the
+    vehicle most likely to matter. The dataset and the closed-loop agent both call this."""
+    s = np.asarray(slots, np.float32)
+    d = np.hypot(s[..., -4] - ego[0], s[..., -3] - ego[1])
+    d = np.where(s[..., -2:].mean(-1) < COMPACT_SPREAD, d, np.inf)
+    return np.argsort(d, axis=-1, kind="stable")
+
+
 def route_vectors(c: dict[str, np.ndarray]) -> np.ndarray:
     """The two PlanT route vectors of each frame, (N, 2, 6) float32, as recorded."""
     return np.column_stack([c[k] for k in ROUTE_COLUMNS]).astype(np.float32).reshape(-1, 2, 6)
@@ -117,6 +138,11 @@ def normalise_attributes(v: np.ndarray, mask: np.ndarray, tokenizers: TokenizerS
     if normalise and st:
         return np.where(mask[..., None], (v - np.float32(st["mean"])) / np.float32(st["std"]), 0).astype(np.float32)
     return v
+
+
+def _ordered(x: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """x (..., K, D) with its K axis taken in `order` (..., K)."""
+    return np.take_along_axis(x, order[..., None], axis=-2)
 
 
 class CarFormerDataset:
@@ -147,6 +173,7 @@ class CarFormerDataset:
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
         self.scene_motion: np.ndarray | None = None  # slots with slot_motion: (N, K, 2)
+        self.slot_order: np.ndarray | None = None  # slots with slot_ego: (N, K) nearest_first of each frame
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
         if self.tokenizers.fitted_on.get("dataset") != dataset:
@@ -234,6 +261,9 @@ class CarFormerDataset:
             if cfg.slot_motion:  # an episode's first frame has none before it: it moved nowhere
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
+            if cfg.slot_ego is not None:
+                self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
+                    if arrays else np.zeros((n, 1), np.int64)
             return (np.concatenate(arrays) if arrays else np.zeros((n, 1, 1), np.float16)), None
         from bevkit.raster.store import BEVStore
         store = BEVStore(self.root, cfg.bev_name)
@@ -267,8 +297,12 @@ class CarFormerDataset:
                 codes[s:s + batch_size] = vqvae.encode_codes(bev).flatten(1).cpu().numpy()
         self.scene, self.bev_encoded = codes, True
 
-    def _scene(self, rows: np.ndarray):
+    def _scene(self, rows: np.ndarray, order: np.ndarray | None = None):
+        """The scene of `rows`; slots in the order of the frames `order` (slot_ego): a future
+        scene keeps the order of its sample's step, so slot k stays slot k."""
         import torch
+        if self.slot_order is not None:
+            return torch.from_numpy(_ordered(self.scene[rows], self.slot_order[rows if order is None else order]))
         if self.bev_encoded:
             return torch.from_numpy(self.scene[rows].astype(np.int64))
         if self.cfg.representation == "bev":
@@ -295,11 +329,13 @@ class CarFormerDataset:
         if self.scene_mask is not None:
             out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
         if self.scene_motion is not None:
-            out["scene_motion"] = torch.from_numpy(self.scene_motion[rows])
+            motion = self.scene_motion[rows]
+            out["scene_motion"] = torch.from_numpy(motion if self.slot_order is None else
+                                                   _ordered(motion, self.slot_order[rows]))
         if self.augment is not None:
             out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
         if self.cfg.forecast:
-            out["scene_future"] = self._scene(rows + self.cfg.forecast)
+            out["scene_future"] = self._scene(rows + self.cfg.forecast, rows)
             if self.scene_mask is not None:
                 out["scene_future_mask"] = torch.from_numpy(self.scene_mask[rows + self.cfg.forecast])
         return out

@@ -91,3 +91,10 @@ def test_slot_motion_refuses_slots_that_do_not_carry_their_place(pipeline_datase
 
     with pytest.raises(SchemaError, match="without slot_position"):  # this SAVi's slots are latents only
         check_slot_positions(pipeline_dataset, "default")
+
+
+def test_the_ego_sits_on_the_slot_grid_where_the_bev_draws_it(pipeline_dataset):
+    from bevkit.carformer.train import ego_on_slot_grid
+
+    y, x = ego_on_slot_grid(pipeline_dataset, "default")  # 192 px BEV, ego 40 px from its bottom
+    assert x == pytest.approx(0.5, abs=0.01) and y == pytest.approx(1 - 40 / 192, abs=0.01)

@@ -56,7 +56,7 @@ def replay(root, episode):
     return route, read_json(d / "episode.json")["route"]["town"], out
 
 
-@pytest.mark.parametrize("representation", ["slots", "slots+motion", "attributes", "bev"])
+@pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "attributes", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
@@ -64,9 +64,11 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
     from bevkit.raster.store import BEVStore
 
     root = pipeline_dataset
-    motion = representation == "slots+motion"  # each slot's centroid change (numbers -4, -3 here: any)
+    # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
+    motion, nearest = "+motion" in representation, "+nearest" in representation
     representation = representation.split("+")[0]
-    cfg = SampleConfig(representation=representation, context=context, slot_motion=motion)
+    cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
+                       slot_ego=(0.2, -0.1) if nearest else None)
     checked = 0
     for split in ("train", "val"):
         ds = CarFormerDataset(root, split, cfg)

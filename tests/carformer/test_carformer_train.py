@@ -272,3 +272,31 @@ def test_slot_motion_is_each_slots_centroid_change_since_the_frame_before(ds, ca
     assert "--slot-motion is for slots" in capsys.readouterr().err
     assert main(["train", str(ds), "--representation", "slots", "--slot-motion", *FAST]) == 2  # no SAVi made them
     assert "SAVi" in capsys.readouterr().err
+
+
+def test_nearest_first_orders_each_steps_slots_and_keeps_that_order_for_its_future(ds, capsys):
+    """With slot_ego, a sample's slots are its frame's object slots (mean spread below 0.1)
+    nearest the ego first, then the rest; its future scene and motion are taken in the same
+    order, so slot k of the forecast target is slot k of the input."""
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+
+    ego = (0.8, 0.5)
+    plain = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_motion=True))
+    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_motion=True, slot_ego=ego))
+    idx = np.arange(len(d))
+    a, b = plain.__getitems__(idx), d.__getitems__(idx)
+    s, raw = b["scene"][:, 0].float().numpy(), a["scene"][:, 0].float().numpy()  # (N, K, D)
+    compact = s[..., -2:].mean(-1) < 0.1
+    dist = np.where(compact, np.hypot(s[..., -4] - ego[0], s[..., -3] - ego[1]), 1e9)
+    assert compact.any() and (~compact).any()
+    assert np.all(np.diff(dist, axis=-1) >= 0)  # nearest first, the others after them
+    assert np.array_equal(np.sort(s, axis=1), np.sort(raw, axis=1))  # the same slots, reordered
+    # the order of t, found from the raw slots, carries the future scene and the motion along
+    order = np.array([[np.flatnonzero((raw[n] == s[n, k]).all(-1))[0] for k in range(s.shape[1])]
+                      for n in range(len(s))])
+    for key in ("scene_future", "scene_motion"):
+        want = np.take_along_axis(a[key][:, 0].float().numpy(), order[..., None], axis=1)
+        assert np.array_equal(b[key][:, 0].float().numpy(), want), key
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--nearest-first", *FAST]) == 2
+    assert "--nearest-first is for slots" in capsys.readouterr().err
