@@ -31,18 +31,28 @@ def slot_positions(slots: np.ndarray, bev: BEVConfig, resolution: int) -> np.nda
     return np.stack([(cy - row) / bev.pixels_per_metre, (cx - col) / bev.pixels_per_metre], -1)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def slot_bench_args(description: str, split_help: str = "the split read") -> argparse.Namespace:
+    """The options the slot benches share."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("dataset")
     ap.add_argument("--name", default="default", help="slots store")
-    ap.add_argument("--split", default="val")
+    ap.add_argument("--split", default="val", help=split_help)
     ap.add_argument("--resolution", type=int, default=32, help="SAVi's input size [px]")
     ap.add_argument("--max-spread", type=float, default=0.1, help="object slots: mean spread below this [grid units]")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def split_episodes(dataset: str, store: SlotStore, split: str) -> list[str]:
+    """The store's episodes whose route is in `split`."""
+    routes, of = load_split(split_path(dataset))["routes"], episode_routes(dataset)
+    return [e for e in store.episodes if routes.get(of.get(e)) == split]
+
+
+def main() -> None:
+    args = slot_bench_args(__doc__.splitlines()[0])
     bev = BEVConfig()
     store = SlotStore(args.dataset, args.name)
-    routes, of = load_split(split_path(args.dataset))["routes"], episode_routes(args.dataset)
-    episodes = [e for e in store.episodes if routes.get(of.get(e)) == args.split]
+    episodes = split_episodes(args.dataset, store, args.split)
     errors, lead_errors, lead_dx, lone, spreads = [], [], [], [], []
     half = bev.size / 2 / bev.pixels_per_metre  # [m]
     front = (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre

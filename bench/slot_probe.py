@@ -15,7 +15,6 @@ same MLP on the slot's place alone (its last 4 numbers: centroid and spread), an
 with the change of its centroid since the frame before (the same slot index in the stored
 slots of t - 1, a separate clip).
 """
-import argparse
 import json
 
 import numpy as np
@@ -23,14 +22,12 @@ from sklearn.linear_model import Ridge
 from sklearn.neural_network import MLPRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
-from slot_positions import slot_positions
+from slot_positions import slot_bench_args, slot_positions, split_episodes
 
-from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.store import SlotStore
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
-from bevkit.tokenize.split import load_split
 
 LANE = 1.6  # [m] half a lane: a vehicle this near the ego's axis is in its lane
 
@@ -66,17 +63,10 @@ def lead_samples(dataset: str, store: SlotStore, episodes: list[str], bev: BEVCo
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset")
-    ap.add_argument("--name", default="default", help="slots store")
-    ap.add_argument("--split", default="val", help="the split scored (the probes fit on train)")
-    ap.add_argument("--resolution", type=int, default=32, help="SAVi's input size [px]")
-    ap.add_argument("--max-spread", type=float, default=0.1, help="object slots: mean spread below this [grid units]")
-    args = ap.parse_args()
+    args = slot_bench_args(__doc__.splitlines()[0], "the split scored (the probes fit on train)")
     bev = BEVConfig()
     store = SlotStore(args.dataset, args.name)
-    routes, of = load_split(split_path(args.dataset))["routes"], episode_routes(args.dataset)
-    split = {n: [e for e in store.episodes if routes.get(of.get(e)) == n] for n in ("train", args.split)}
+    split = {n: split_episodes(args.dataset, store, n) for n in ("train", args.split)}
     xtr, ytr = lead_samples(args.dataset, store, split["train"], bev, args.resolution, args.max_spread)
     xte, yte = lead_samples(args.dataset, store, split[args.split], bev, args.resolution, args.max_spread)
     print(f"lead vehicles: {len(xtr)} train frames, {len(xte)} {args.split} frames; "

@@ -15,6 +15,20 @@ import torch
 from bevkit.carformer.baselines import constant_velocity
 from bevkit.control import desired_speed
 from bevkit.data.carformer import STANDING, STANDING_TRAVEL, CarFormerDataset, SampleConfig
+from bevkit.stores.io import read_parquet
+from bevkit.stores.layout import episode_dir
+
+
+def lead_gaps(ds: CarFormerDataset) -> np.ndarray:
+    """(N,) for each sample of ds: the distance [m] ahead of the nearest vehicle within half a
+    lane (1.6 m) of the ego's axis, centre to centre; inf where there is none."""
+    gaps = np.full(int(ds.offsets[-1]), np.inf)
+    for e, ep in enumerate(ds.episodes):
+        a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
+        a = a[(a.ego_x > 0) & (a.ego_y.abs() < 1.6)]
+        lead = a.groupby("frame").ego_x.min()
+        gaps[ds.offsets[e] + lead.index.to_numpy()] = lead.to_numpy()
+    return gaps[ds.index]
 
 
 def main() -> None:
@@ -46,9 +60,13 @@ def main() -> None:
     cases = {"expert brakes (desired < 0.8 x speed, speed > 2)": (want < 0.8 * v) & (v > 2),
              "expert starts (speed < 0.5, desired > speed + 1)": (want > v + 1) & (v < 0.5),
              "steady (|desired - speed| < 0.3, speed > 2)": (np.abs(want - v) < 0.3) & (v > 2)}
+    gap = lead_gaps(ds)
     for name, m in cases.items():
         print(f"{name}: n={m.sum()}, speed {v[m].mean():.2f}, expert desired {want[m].mean():.2f}, "
               f"model desired {got[m].mean():.2f} m/s")
+        g = gap[m]
+        print(f"    vehicle ahead in the ego's lane: within 30 m (what the BEV shows ahead) {(g <= 30).mean():.0%}, "
+              f"30 to 50 m {((g > 30) & (g <= 50)).mean():.0%}, none within 50 m {(g > 50).mean():.0%}")
     stays = (v < STANDING) & (np.linalg.norm(truth[:, -1], axis=-1) < STANDING_TRAVEL)
     print(f"expert stands and stays (speed < {STANDING}, last waypoint within {STANDING_TRAVEL} m): n={stays.sum()}, "
           f"model's last waypoint {np.linalg.norm(pred[stays][:, -1], axis=-1).mean():.2f} m ahead "
