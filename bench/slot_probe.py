@@ -35,8 +35,7 @@ LANE = 1.6  # [m] half a lane: a vehicle this near the ego's axis is in its lane
 def lead_samples(dataset: str, store: SlotStore, episodes: list[str], bev: BEVConfig, resolution: int,
                  max_spread: float) -> tuple[np.ndarray, np.ndarray]:
     """-> slots (N, D + 2) of the lead vehicle's nearest object slot with its centroid's change
-    since the frame before, targets (N, 3): lead speed,
-    closing speed [m/s], gap (centre to centre) [m]."""
+    since the frame before, targets (N, 2): lead speed and closing speed [m/s]."""
     half = bev.size / 2 / bev.pixels_per_metre  # [m]
     front = (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre
     xs, ys = [], []
@@ -58,7 +57,7 @@ def lead_samples(dataset: str, store: SlotStore, episodes: list[str], bev: BEVCo
             # the same slot one frame earlier: with slots bound by colour, slot j then is mostly
             # the same vehicle, so the change of its centroid is the lead's motion in the ego frame
             xs.append(np.concatenate([s[f, j], s[f, j, -4:-2] - s[max(f - 1, 0), j, -4:-2]]))
-            ys.append((lead.speed, ego_speed[f] - along, lead.ego_x))
+            ys.append((lead.speed, ego_speed[f] - along))
     return np.asarray(xs, np.float64), np.asarray(ys, np.float64)
 
 
@@ -73,8 +72,8 @@ def main() -> None:
           f"{args.split}: lead standing (< 0.5 m/s) in {(yte[:, 0] < 0.5).mean():.1%}")
 
     def mlp():
-        return make_pipeline(StandardScaler(), MLPRegressor(hidden_layer_sizes=(128, 128), max_iter=300, early_stopping=True,
-                                                            random_state=0))
+        return make_pipeline(StandardScaler(), MLPRegressor(hidden_layer_sizes=(128, 128), max_iter=300,
+                                                            early_stopping=True, random_state=0))
 
     probes = {"train mean": None, "ridge, whole slot": lambda: make_pipeline(StandardScaler(), Ridge(1.0)),
               "MLP, whole slot": mlp, "MLP, place only": mlp, "MLP, place and its change since t - 1": mlp}

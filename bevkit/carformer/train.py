@@ -272,7 +272,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
         forecast_residual=cfg.residual, history=cfg.history,
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
-        slot_motion=cfg.slot_motion and cfg.representation == "slots")
+        slot_motion=ds.cfg.slot_motion)
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -317,10 +317,10 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
-    if sample.slot_motion or (cfg.nearest_first and cfg.representation == "slots"):
-        check_slot_positions(root, cfg.slots_name)
-    if cfg.nearest_first and cfg.representation == "slots":
+    if cfg.nearest_first and sample.representation == "slots":
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
+    if sample.slot_motion or sample.slot_ego is not None:
+        check_slot_positions(root, cfg.slots_name)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
