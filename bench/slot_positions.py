@@ -14,6 +14,7 @@ import json
 
 import numpy as np
 
+from bevkit.data.carformer import COMPACT_SPREAD
 from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.store import SlotStore
@@ -38,7 +39,8 @@ def slot_bench_args(description: str, split_help: str = "the split read") -> arg
     ap.add_argument("--name", default="default", help="slots store")
     ap.add_argument("--split", default="val", help=split_help)
     ap.add_argument("--resolution", type=int, default=32, help="SAVi's input size [px]")
-    ap.add_argument("--max-spread", type=float, default=0.1, help="object slots: mean spread below this [grid units]")
+    ap.add_argument("--max-spread", type=float, default=COMPACT_SPREAD,
+                    help="object slots: mean spread below this [grid units]")
     return ap.parse_args()
 
 
