@@ -29,9 +29,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-LATER_KEYS = ("scene_standardise", "slot_motion")  # config keys added after checkpoints were recorded
+LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features")  # config keys added after checkpoints were recorded
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
+SLOT_FEATURES = ("all", "place")
+PLACE_GAIN = 10.0  # slot_features "place": 1 m of the cpu-colour SAVi's grid (0.026) reads 0.26
 # token types (the token-type embedding's rows)
 TT_TPX, TT_TPY, TT_LIGHT, TT_SPEED, TT_OBJ, TT_ROUTE, TT_WPX, TT_WPY = range(8)
 ROUTE_DIM = 6
@@ -82,6 +84,11 @@ class CarFormerConfig:
     # of its centroid since the frame before (bevkit.data.carformer.slot_motion): how fast the
     # vehicle ahead closes in, which a position-free SAVi's slot of one frame does not hold.
     slot_motion: bool = False
+    # slots only: what of each slot its token sees. "all": the slot vector; "place": only its
+    # last 4 numbers (attention centroid and spread) times PLACE_GAIN, not the 64 latent ones.
+    # A probe tells the vehicle ahead's speed better from the place than from the whole slot
+    # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
+    slot_features: str = "all"
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -107,9 +114,20 @@ class CarFormerConfig:
             raise ValueError("scene_standardise is for slots (attribute vectors are standardised by the dataset)")
         if self.slot_motion and self.representation != "slots":
             raise ValueError("slot_motion is for slots (attribute vectors hold each vehicle's speed)")
+        if self.slot_features not in SLOT_FEATURES:
+            raise ValueError(f"unknown slot_features {self.slot_features!r}: use one of {', '.join(SLOT_FEATURES)}")
+        if self.slot_features != "all" and self.representation != "slots":
+            raise ValueError("slot_features is for slots")
+        if self.slot_features == "place" and self.scene_standardise:
+            raise ValueError("slot_features 'place' scales the place itself: it excludes scene_standardise")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
+
+    @property
+    def obj_dim(self) -> int:
+        """Numbers per scene token that the object MLP reads."""
+        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion
 
     @property
     def step_len(self) -> int:  # S
@@ -264,7 +282,7 @@ class CarFormer(nn.Module):
             h=nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)]), ln_f=nn.LayerNorm(H, eps=1e-5)))
         self.type_emb = nn.Embedding(8, H)
         if cfg.representation != "bev":
-            self.obj_mlp = _mlp(cfg.scene_dim + 2 * cfg.slot_motion, H)
+            self.obj_mlp = _mlp(cfg.obj_dim, H)
         if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
@@ -328,6 +346,8 @@ class CarFormer(nn.Module):
             if cfg.scene_standardise:
                 scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             scene = scene.to(wte.weight.dtype)
+            if cfg.slot_features == "place":
+                scene = scene[..., -4:] * PLACE_GAIN  # (B, T, K, 4)
             if cfg.slot_motion:
                 if "scene_motion" not in batch:
                     raise ValueError("this model reads each slot's motion: the batch needs scene_motion (B, T, K, 2)")

@@ -87,6 +87,8 @@ class TrainConfig:
     slot_motion: bool = False
     # slots: each step's slots nearest the ego first, as PlanT's objects (SampleConfig.slot_ego)
     nearest_first: bool = False
+    # slots: what of each slot the model sees, "all" or only its "place" (CarFormerConfig)
+    slot_features: str = "all"
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -131,7 +133,9 @@ class TrainConfig:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, context=self.context, n_layer=self.n_layer,
                         n_head=self.n_head, n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
-                        block_members=self.block_members, forecast_residual=self.residual, history=self.history)
+                        block_members=self.block_members, forecast_residual=self.residual, history=self.history,
+                        scene_standardise=self.scene_standardise and self.representation == "slots",
+                        slot_features=self.slot_features if self.representation == "slots" else "all")
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -189,6 +193,7 @@ class TrainConfig:
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
+    "slot_features": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -272,7 +277,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
         forecast_residual=cfg.residual, history=cfg.history,
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
-        slot_motion=ds.cfg.slot_motion)
+        slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all")
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -319,7 +324,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     sample = cfg.sample_config()
     if cfg.nearest_first and sample.representation == "slots":
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
-    if sample.slot_motion or sample.slot_ego is not None:
+    if sample.slot_motion or sample.slot_ego is not None or (cfg.slot_features == "place" and sample.representation == "slots"):
         check_slot_positions(root, cfg.slots_name)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
@@ -490,12 +495,12 @@ def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """slot_motion and nearest_first read each slot's centroid: the store's SAVi must end its
-    slots with it."""
+    """slot_motion, nearest_first and slot_features "place" read each slot's centroid: the
+    store's SAVi must end its slots with it."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion and nearest_first need slots that carry their place: the SAVi of slots/{slots_name} was "
+        raise SchemaError(f"slot_motion, nearest_first and slot_features 'place' need slots that carry their place: the SAVi of slots/{slots_name} was "
                           f"trained without slot_position (use a preset such as cpu-colour)")
 
 

@@ -69,6 +69,9 @@ def _errors():
 @click.option("--nearest-first", is_flag=True,
               help="slots: each step's slots nearest the ego first (by their centroid), as PlanT's objects, "
                    "instead of SAVi's order (needs slots that carry their place).")
+@click.option("--slot-features", type=click.Choice(["all", "place"]),
+              help="slots: what of each slot the model reads: the whole slot (all), or only where it is, its "
+                   "attention centroid and spread (place), without the latent numbers [default: all].")
 @click.option("--forecast-decoded", type=click.FloatRange(min=0.0), metavar="WEIGHT",
               help="slots: also score the forecast by the frozen SAVi decoder's masks (cross-entropy "
                    "against the true next slots' masks on vehicle pixels, what FG-ARI looks at), with this "
@@ -104,7 +107,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
-              scene_standardise: bool, slot_motion: bool, nearest_first: bool,
+              scene_standardise: bool, slot_motion: bool, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -142,6 +145,10 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError(f"--nearest-first is for slots (a {representation} model's objects come nearest first)")
     if slot_motion and representation != "slots":
         raise UserError(f"--slot-motion is for slots (a {representation} model's vectors hold each vehicle's speed)")
+    if slot_features and representation != "slots":
+        raise UserError(f"--slot-features is for slots (a {representation} model has no slots)")
+    if slot_features == "place" and scene_standardise:
+        raise UserError("--slot-features place scales the place itself: drop --scene-standardise")
     if forecast_decoded and representation != "slots":
         raise UserError(f"--forecast-decoded is for slots (a {representation} model has no SAVi decoder)")
     if forecast_residual and representation != "slots":
@@ -166,7 +173,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
-        slot_motion=slot_motion or None, nearest_first=nearest_first or None,
+        slot_motion=slot_motion or None, nearest_first=nearest_first or None, slot_features=slot_features,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,

@@ -355,3 +355,25 @@ def test_slot_motion_gives_each_slot_token_its_centroids_change():
     assert "slot_motion" not in tiny().to_dict() and CarFormerConfig.from_dict(cfg.to_dict()).slot_motion
     with pytest.raises(ValueError, match="slot_motion is for slots"):
         tiny("attributes", slot_motion=True)
+
+
+def test_slot_features_place_reads_only_where_each_slot_is():
+    """A "place" model's waypoints move with a slot's last 4 numbers (its centroid and spread)
+    and not with its latent numbers; the config records the choice only when it is made."""
+    torch.manual_seed(0)
+    cfg = tiny(slot_features="place")
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    ref = model(b, heads=("gru",))["waypoints"]
+    latent, place = b["scene"].clone(), b["scene"].clone()
+    latent[..., :-4] += torch.randn_like(latent[..., :-4])
+    place[..., -4:] += 0.05
+    assert torch.equal(model(dict(b, scene=latent), heads=("gru",))["waypoints"], ref)
+    assert not torch.allclose(model(dict(b, scene=place), heads=("gru",))["waypoints"], ref)
+    assert model.obj_mlp[0].in_features == 4
+    assert "slot_features" not in tiny().to_dict()
+    assert CarFormerConfig.from_dict(cfg.to_dict()).slot_features == "place"
+    with pytest.raises(ValueError, match="unknown slot_features"):
+        tiny(slot_features="latent")
+    with pytest.raises(ValueError, match="slot_features is for slots"):
+        tiny("attributes", slot_features="place")

@@ -300,3 +300,25 @@ def test_nearest_first_orders_each_steps_slots_and_keeps_that_order_for_its_futu
     capsys.readouterr()
     assert main(["train", str(ds), "--representation", "attributes", "--nearest-first", *FAST]) == 2
     assert "--nearest-first is for slots" in capsys.readouterr().err
+
+
+def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
+    """A run left at "all" records what it recorded before the option; "place" changes a slots
+    run's parameters, not an attribute run's; the CLI refuses it where it cannot act."""
+    from bevkit.carformer.train import TrainConfig
+
+    plain = TrainConfig.from_preset("quickstart", representation="slots")
+    place = TrainConfig.from_preset("quickstart", representation="slots", slot_features="place")
+    assert "slot_features" not in plain.params() and place.params()["slot_features"] == "place"
+    attrs = TrainConfig.from_preset("quickstart", representation="attributes", slot_features="place")
+    assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
+    with pytest.raises(ValueError, match="unknown slot_features"):
+        TrainConfig.from_preset("quickstart", representation="slots", slot_features="latent")
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--slot-features", "place", *FAST]) == 2
+    assert "--slot-features is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--slot-features", "place",
+                 "--scene-standardise", *FAST]) == 2
+    assert "drop --scene-standardise" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--slot-features", "place", *FAST]) == 2
+    assert "SAVi" in capsys.readouterr().err
