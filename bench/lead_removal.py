@@ -1,0 +1,111 @@
+"""Does a CarFormer slow down for the vehicle ahead? Its asked speed on the val samples with a
+vehicle ahead in the ego's lane within 30 m, as the sample is and with that vehicle taken out
+of its input.
+
+    python bench/lead_removal.py data/cpu-ref --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
+    python bench/lead_removal.py data/cpu-ref --checkpoint data/cpu-ref/carformer/slots-cpu-reference/best.pt
+
+Taking it out: attributes mask its object vector (the model's empty object stands in); slots
+replace the object slot nearest it (within 2 m, bench/slot_positions.py) with the frame's
+widest slot, one that holds no single vehicle, and give it that slot's motion. A model that
+reads the vehicle ahead asks for more speed without it; one that ignores it asks the same.
+Speeds are what the agent's controller reads from waypoints (`bevkit.control.desired_speed`).
+"""
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from bevkit.carformer.infer import load_policy
+from bevkit.control import desired_speed
+from bevkit.data.carformer import COMPACT_SPREAD, CarFormerDataset
+from bevkit.raster.bev import BEVConfig
+from bevkit.stores.io import read_parquet
+from bevkit.stores.layout import episode_dir
+from slot_positions import slot_positions
+
+HALF_LANE = 1.6  # [m] a vehicle this near the ego's axis is in its lane
+RANGE = 30.0  # [m] what the BEV shows ahead
+MATCH = 2.0  # [m] the lead's object (slot centroid or attribute position) lies this near it
+
+
+def leads(ds: CarFormerDataset) -> np.ndarray:
+    """(N, 2) for each sample of ds: the ego-frame (x, y) [m] of the nearest vehicle ahead in
+    the ego's lane within RANGE; nan where there is none."""
+    out = np.full((int(ds.offsets[-1]), 2), np.nan)
+    for e, ep in enumerate(ds.episodes):
+        a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
+        a = a[(a.ego_x > 0) & (a.ego_x <= RANGE) & (a.ego_y.abs() < HALF_LANE)]
+        first = a.sort_values("ego_x").groupby("frame").head(1)
+        out[ds.offsets[e] + first.frame.to_numpy()] = first[["ego_x", "ego_y"]].to_numpy()
+    return out[ds.index]
+
+
+def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolution: int) -> np.ndarray:
+    """Takes each sample's lead out of `batch` (in place, last context step); -> (B,) bool: found."""
+    found = np.zeros(len(lead), bool)
+    if policy.representation == "attributes":
+        st = policy.tokenizers.normalisation["attributes"]
+        mean, std = np.float32(st["mean"][:2]), np.float32(st["std"][:2])
+        xy = batch["scene"][:, -1, :, :2].numpy() * std + mean  # (B, M, 2) [m]
+        d = np.linalg.norm(xy - lead[:, None], axis=-1)
+        d = np.where(batch["scene_mask"][:, -1].numpy(), d, np.inf)
+        j = d.argmin(1)
+        found = d[np.arange(len(d)), j] < MATCH
+        batch["scene_mask"][np.flatnonzero(found), -1, j[found]] = False
+        return found
+    s = batch["scene"][:, -1].float().numpy()  # (B, K, D)
+    spread = s[..., -2:].mean(-1)
+    d = np.linalg.norm(slot_positions(s, bev, resolution) - lead[:, None], axis=-1)
+    d = np.where(spread < COMPACT_SPREAD, d, np.inf)
+    for b in range(len(lead)):
+        j, wide = d[b].argmin(), spread[b].argmax()
+        if d[b, j] < MATCH and spread[b, wide] >= COMPACT_SPREAD:
+            found[b] = True
+            batch["scene"][b, -1, j] = batch["scene"][b, -1, wide]
+            if "scene_motion" in batch:
+                batch["scene_motion"][b, -1, j] = batch["scene_motion"][b, -1, wide]
+    return found
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--checkpoint", required=True, help="a CarFormer best.pt (attributes or slots)")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--resolution", type=int, default=32, help="slots: SAVi's input size [px]")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    policy = load_policy(args.checkpoint)
+    if policy.representation not in ("attributes", "slots"):
+        raise SystemExit(f"{args.checkpoint}: a {policy.representation} model has no objects to take out")
+    ds = CarFormerDataset(args.dataset, args.split, policy.sample_config, tokenizers=policy.tokenizers)
+    lead = leads(ds)
+    rows = np.flatnonzero(~np.isnan(lead[:, 0]))
+    v = ds.speed_value[ds.index[rows]]
+    want = desired_speed(ds.waypoints[ds.index[rows]])
+    asked, without, found = [], [], []
+    for s in range(0, len(rows), 256):
+        b = ds.__getitems__(rows[s:s + 256])
+        asked.append(desired_speed(policy.predict(b)))
+        found.append(remove_lead(b, lead[rows[s:s + 256]], policy, BEVConfig(), args.resolution))
+        without.append(desired_speed(policy.predict(b)))
+    asked, without, found = map(np.concatenate, (asked, without, found))
+    gap = lead[rows, 0]
+    print(f"{args.checkpoint} ({policy.representation}), {args.split}: {len(rows)} samples with a vehicle ahead "
+          f"within {RANGE:.0f} m, its object found in {found.mean():.0%}")
+    out = {"samples": int(found.sum())}
+    for name, m in {"all": found, "lead within 10 m": found & (gap <= 10), "10 to 20 m": found & (gap > 10) & (gap <= 20),
+                    "20 to 30 m": found & (gap > 20), "expert brakes": found & (want < 0.8 * v) & (v > 2)}.items():
+        rise = without[m] - asked[m]
+        print(f"  {name:17s} n={m.sum():5d}: speed {v[m].mean():.2f}, expert asks {want[m].mean():.2f}, model asks "
+              f"{asked[m].mean():.2f}, without the vehicle {without[m].mean():.2f} m/s (rise {rise.mean():+.2f}; "
+              f"> 1 m/s in {(rise > 1).mean():.0%})")
+        out[name] = {"n": int(m.sum()), "asked": float(asked[m].mean()), "without": float(without[m].mean()),
+                     "rise_over_1": float((rise > 1).mean())}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
