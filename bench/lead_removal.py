@@ -21,9 +21,9 @@ from bevkit.carformer.infer import load_policy
 from bevkit.control import desired_speed
 from bevkit.data.carformer import COMPACT_SPREAD, CarFormerDataset
 from bevkit.raster.bev import BEVConfig
+from bevkit.slots.grid import slot_ego_positions
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
-from slot_positions import slot_positions
 
 HALF_LANE = 1.6  # [m] a vehicle this near the ego's axis is in its lane
 RANGE = 30.0  # [m] what the BEV shows ahead
@@ -57,7 +57,7 @@ def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolutio
         return found
     s = batch["scene"][:, -1].float().numpy()  # (B, K, D)
     spread = s[..., -2:].mean(-1)
-    d = np.linalg.norm(slot_positions(s, bev, resolution) - lead[:, None], axis=-1)
+    d = np.linalg.norm(slot_ego_positions(s, bev, resolution) - lead[:, None], axis=-1)
     d = np.where(spread < COMPACT_SPREAD, d, np.inf)
     for b in range(len(lead)):
         j, wide = d[b].argmin(), spread[b].argmax()

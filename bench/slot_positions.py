@@ -17,19 +17,11 @@ import numpy as np
 from bevkit.data.carformer import COMPACT_SPREAD
 from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.bev import BEVConfig
+from bevkit.slots.grid import slot_ego_positions
 from bevkit.slots.store import SlotStore
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
 from bevkit.tokenize.split import load_split
-
-
-def slot_positions(slots: np.ndarray, bev: BEVConfig, resolution: int) -> np.ndarray:
-    """(F, K, D) slots -> (F, K, 2) ego-frame (x forward, y left) [m] of their centroids."""
-    step = bev.size // resolution  # SAVi's cell i is BEV pixel step // 2 + step * i (bevkit.slots.data)
-    gy, gx = slots[..., -4], slots[..., -3]
-    row, col = (step // 2 + gy * (resolution - 1) * step, step // 2 + gx * (resolution - 1) * step)
-    cx, cy = bev.centre
-    return np.stack([(cy - row) / bev.pixels_per_metre, (cx - col) / bev.pixels_per_metre], -1)
 
 
 def slot_bench_args(description: str, split_help: str = "the split read") -> argparse.Namespace:
@@ -62,7 +54,7 @@ def main() -> None:
     for ep in episodes:
         s = store.read(ep)  # (F, K, D)
         spreads.append(s.reshape(-1, s.shape[-1]).astype(np.float64))
-        pos = slot_positions(s, bev, args.resolution)  # (F, K, 2)
+        pos = slot_ego_positions(s, bev, args.resolution)  # (F, K, 2)
         compact = s[..., -2:].mean(-1) < args.max_spread  # (F, K)
         a = read_parquet(episode_dir(args.dataset, ep) / "actors.parquet", "actors").to_pandas()
         a = a[(a.ego_x > -back + 1) & (a.ego_x < front - 1) & (a.ego_y.abs() < half - 1)]

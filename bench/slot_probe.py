@@ -22,9 +22,10 @@ from sklearn.linear_model import Ridge
 from sklearn.neural_network import MLPRegressor
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
-from slot_positions import slot_bench_args, slot_positions, split_episodes
+from slot_positions import slot_bench_args, split_episodes
 
 from bevkit.raster.bev import BEVConfig
+from bevkit.slots.grid import slot_ego_positions
 from bevkit.slots.store import SlotStore
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
@@ -41,7 +42,7 @@ def lead_samples(dataset: str, store: SlotStore, episodes: list[str], bev: BEVCo
     xs, ys = [], []
     for ep in episodes:
         s = store.read(ep)  # (F, K, D)
-        pos = slot_positions(s, bev, resolution)  # (F, K, 2)
+        pos = slot_ego_positions(s, bev, resolution)  # (F, K, 2)
         compact = s[..., -2:].mean(-1) < max_spread  # (F, K)
         d = episode_dir(dataset, ep)
         ego_speed = read_parquet(d / "frames.parquet", "frames").column("ego_speed").to_numpy()

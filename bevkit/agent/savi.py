@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevkit.slots.grid import downsample
 from bevkit.stores.manifest import Manifest
 from bevkit.stores.schema import SchemaError
 
@@ -47,8 +48,7 @@ class LiveSlotEncoder:
         """SAVi image (H, W) uint8 palette indices -> slots (K, D) float16 (the store's dtype)."""
         from bevkit.slots.extract import encode_windows
 
-        s = self.stride
-        img = np.ascontiguousarray(savi[s // 2::s, s // 2::s])  # nearest-neighbour, as FrameBank
+        img = np.ascontiguousarray(downsample(savi, self.stride))
         if self._prev is None:  # the episode's first frame pairs with itself, as in extraction
             self._bank.images, prev, cur = img[None], np.array([0]), np.array([0])
         else:

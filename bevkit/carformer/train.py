@@ -479,19 +479,16 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
 
 
 def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
-    """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry: SAVi's
-    cell i is BEV pixel step // 2 + step * i, and its grid runs from 0 to 1 over the cells."""
+    """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry."""
     from bevkit.agent.raster import recorded_raster_config
+    from bevkit.slots.grid import ego_on_grid
     from bevkit.slots.store import SlotStore
 
     store = SlotStore(root, slots_name)
     if not store.episodes:
         raise SchemaError(f"{store.dir}: the slots store holds no episodes")
     attrs = store.group(store.episodes[0]).attrs
-    bev, res = recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
-    step = bev.size // res
-    col, row = bev.centre  # [px]
-    return (row - step // 2) / (step * (res - 1)), (col - step // 2) / (step * (res - 1))
+    return ego_on_grid(recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"]))
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:

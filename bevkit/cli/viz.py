@@ -64,6 +64,7 @@ def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bo
 def _reconstructions(bev_store, episode: str, idx, checkpoint: Path, out: Path) -> None:
     import numpy as np
 
+    from bevkit.slots.grid import downsample
     from bevkit.slots.model import load_checkpoint
     from bevkit.viz import grid_png, reconstruction_tiles
 
@@ -77,9 +78,9 @@ def _reconstructions(bev_store, episode: str, idx, checkpoint: Path, out: Path) 
     s = size // model.config.resolution
     if size % model.config.resolution:
         raise UserError(f"the model's {model.config.resolution} px does not divide the BEV size {size}")
-    prev = bev_store.read(episode, np.maximum(idx - 1, 0), ("savi",))["savi"][:, s // 2::s, s // 2::s]
+    prev = downsample(bev_store.read(episode, np.maximum(idx - 1, 0), ("savi",))["savi"], s)
     cur = bev_store.read(episode, idx, ("savi", "instances"))
-    tiles = reconstruction_tiles(model, prev, cur["savi"][:, s // 2::s, s // 2::s],
-                                 cur["instances"][:, s // 2::s, s // 2::s], bev_store.palette)
+    tiles = reconstruction_tiles(model, prev, downsample(cur["savi"], s), downsample(cur["instances"], s),
+                                 bev_store.palette)
     png = grid_png(tiles, out / f"{episode}.savi.png", columns=2, labels=[f"frame {i}" for i in idx])
     click.echo(f"wrote {png} (input | reconstruction | slot masks | true instances)")

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevkit.slots.grid import downsample
 from bevkit.stores.schema import SchemaError
 
 ROWS = ("CarFormer", "Input-Copy", "SAVi (true frame)")
@@ -42,7 +43,7 @@ def _truth(store, ds, rows: np.ndarray, resolution: int) -> np.ndarray:
         sel = np.flatnonzero(ep == e)
         ins = store.read(ds.episodes[e], rows[sel] - ds.offsets[e], ("instances",))["instances"]
         s = ins.shape[-1] // resolution
-        out[sel] = ins[:, s // 2::s, s // 2::s]
+        out[sel] = downsample(ins, s)
     return out
 
 

@@ -7,6 +7,7 @@ import torch
 
 from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.store import BEVStore
+from bevkit.slots.grid import downsample
 from bevkit.stores.schema import SchemaError
 from bevkit.tokenize.split import SPLITS, load_split
 
@@ -49,9 +50,8 @@ class FrameBank:
         s = self.stride
         arrays = ("savi", "instances") if with_instances else ("savi",)
         data = [store.read(e, arrays=arrays) for e in self.episodes]
-        # nearest-neighbour downsampling keeps palette indices and ids exact
-        self.images = np.concatenate([d["savi"][:, s // 2::s, s // 2::s] for d in data])
-        self.instances = (np.concatenate([d["instances"][:, s // 2::s, s // 2::s] for d in data])
+        self.images = np.concatenate([downsample(d["savi"], s) for d in data])
+        self.instances = (np.concatenate([downsample(d["instances"], s) for d in data])
                           if with_instances else None)
         lengths = np.array([len(d["savi"]) for d in data])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])

@@ -1,0 +1,43 @@
+"""SAVi's input grid inside the BEV. SAVi sees every `stride`-th BEV pixel, starting half a
+stride in (nearest neighbour keeps palette indices and instance ids exact), and a slot's
+centroid (its numbers -4, -3 with `slot_position`) is in grid units: 0 to 1 over those cells.
+Training, extraction, the closed-loop agent and the benches all map through here."""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from bevkit.raster.bev import BEVConfig
+
+
+def downsample(image: np.ndarray, stride: int) -> np.ndarray:
+    """(..., H, W) BEV-sized image -> (..., H / stride, W / stride): the pixels SAVi sees."""
+    return image[..., stride // 2::stride, stride // 2::stride]
+
+
+def grid_to_pixel(g: np.ndarray | float, stride: int, resolution: int) -> np.ndarray | float:
+    """Grid units -> BEV pixels [px] (along one axis)."""
+    return stride // 2 + g * (resolution - 1) * stride
+
+
+def pixel_to_grid(p: np.ndarray | float, stride: int, resolution: int) -> np.ndarray | float:
+    """BEV pixels [px] -> grid units (along one axis)."""
+    return (p - stride // 2) / (stride * (resolution - 1))
+
+
+def ego_on_grid(bev: BEVConfig, resolution: int) -> tuple[float, float]:
+    """The ego's (y, x) on the grid."""
+    stride = bev.size // resolution
+    col, row = bev.centre  # [px]
+    return float(pixel_to_grid(row, stride, resolution)), float(pixel_to_grid(col, stride, resolution))
+
+
+def slot_ego_positions(slots: np.ndarray, bev: BEVConfig, resolution: int) -> np.ndarray:
+    """(..., K, D) slots -> (..., K, 2) ego-frame (x forward, y left) [m] of their centroids."""
+    stride = bev.size // resolution
+    row = grid_to_pixel(slots[..., -4], stride, resolution)
+    col = grid_to_pixel(slots[..., -3], stride, resolution)
+    cx, cy = bev.centre  # [px]
+    return np.stack([(cy - row) / bev.pixels_per_metre, (cx - col) / bev.pixels_per_metre], -1)
