@@ -20,7 +20,8 @@ import pyarrow as pa
 
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
-from bevkit.data.carformer import SampleConfig, frame_inputs, nearest_first, normalise_attributes, slot_motion
+from bevkit.data.carformer import (POSE_COLUMNS, SampleConfig, frame_inputs, nearest_first, normalise_attributes,
+                                   slot_motion, slot_velocity)
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
@@ -55,11 +56,12 @@ class InputBuilder:
     def __init__(self, tokenizers: TokenizerSet, cfg: SampleConfig):
         self.tokenizers, self.cfg = tokenizers, cfg
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.context)
-        self._last_scene: np.ndarray | None = None  # slot_motion: the frame before's slots
+        self._last_scene: np.ndarray | None = None  # slot_motion, slot_velocity: the frame before's slots
+        self._last_pose: np.ndarray | None = None  # slot_velocity: ... and the ego's pose then
 
     def reset(self) -> None:
         self._history.clear()
-        self._last_scene = None
+        self._last_scene = self._last_pose = None
 
     def __len__(self) -> int:
         return len(self._history)
@@ -74,13 +76,20 @@ class InputBuilder:
         cols = {k: np.asarray(frames[k]) for k in FRAME_COLUMNS}
         item = {k: v[0] for k, v in frame_inputs(cols, self.tokenizers, self.cfg.normalise).items()}
         item["scene"] = np.asarray(scene)
-        if self.cfg.slot_motion:  # the episode's first frame moved nowhere, as in the dataset
-            before = item["scene"] if self._last_scene is None else self._last_scene
+        # the episode's first frame pairs with itself, as in the dataset: it moved nowhere
+        before = item["scene"] if self._last_scene is None else self._last_scene
+        if self.cfg.slot_motion:
             item["scene_motion"] = slot_motion(item["scene"], before)
-            self._last_scene = item["scene"]
+        if self.cfg.slot_grid is not None:
+            pose = np.array([np.asarray(frames[k])[0] for k in POSE_COLUMNS], np.float64)
+            item["scene_velocity"] = slot_velocity(item["scene"], before, pose,
+                                                   pose if self._last_pose is None else self._last_pose,
+                                                   self.cfg.slot_grid)
+            self._last_pose = pose
+        self._last_scene = item["scene"]
         if self.cfg.slot_ego is not None:  # after the motion, which pairs slots in SAVi's order
             order = nearest_first(item["scene"], self.cfg.slot_ego)
-            item.update({k: item[k][order] for k in ("scene", "scene_motion") if k in item})
+            item.update({k: item[k][order] for k in ("scene", "scene_motion", "scene_velocity") if k in item})
         if scene_mask is not None:
             item["scene_mask"] = np.asarray(scene_mask, dtype=bool)
         self._history.append(item)

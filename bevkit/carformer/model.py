@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features")  # config keys added after checkpoints were recorded
+LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity")  # config keys added after checkpoints were recorded
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -89,6 +89,10 @@ class CarFormerConfig:
     # A probe tells the vehicle ahead's speed better from the place than from the whole slot
     # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
     slot_features: str = "all"
+    # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 2), its
+    # velocity over the ground (bevkit.data.carformer.slot_velocity): what an attribute
+    # vector's speed says, on which the attribute model leans most (bench/lead_removal.py).
+    slot_velocity: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -114,6 +118,8 @@ class CarFormerConfig:
             raise ValueError("scene_standardise is for slots (attribute vectors are standardised by the dataset)")
         if self.slot_motion and self.representation != "slots":
             raise ValueError("slot_motion is for slots (attribute vectors hold each vehicle's speed)")
+        if self.slot_velocity and self.representation != "slots":
+            raise ValueError("slot_velocity is for slots (attribute vectors hold each vehicle's speed)")
         if self.slot_features not in SLOT_FEATURES:
             raise ValueError(f"unknown slot_features {self.slot_features!r}: use one of {', '.join(SLOT_FEATURES)}")
         if self.slot_features != "all" and self.representation != "slots":
@@ -127,7 +133,7 @@ class CarFormerConfig:
     @property
     def obj_dim(self) -> int:
         """Numbers per scene token that the object MLP reads."""
-        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion
+        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion + 2 * self.slot_velocity
 
     @property
     def step_len(self) -> int:  # S
@@ -352,6 +358,10 @@ class CarFormer(nn.Module):
                 if "scene_motion" not in batch:
                     raise ValueError("this model reads each slot's motion: the batch needs scene_motion (B, T, K, 2)")
                 scene = torch.cat([scene, batch["scene_motion"].to(scene.dtype)], dim=-1)  # (B, T, K, D + 2)
+            if cfg.slot_velocity:
+                if "scene_velocity" not in batch:
+                    raise ValueError("this model reads each slot's velocity: the batch needs scene_velocity (B, T, K, 2)")
+                scene = torch.cat([scene, batch["scene_velocity"].to(scene.dtype)], dim=-1)  # (B, T, K, obj_dim)
             obj = self.obj_mlp(scene)  # (B, T, K, H)
             if cfg.representation == "attributes" and "scene_mask" in batch:
                 obj = torch.where(batch["scene_mask"][..., None], obj, self.empty_object.to(obj.dtype))

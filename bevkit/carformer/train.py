@@ -89,6 +89,9 @@ class TrainConfig:
     nearest_first: bool = False
     # slots: what of each slot the model sees, "all" or only its "place" (CarFormerConfig)
     slot_features: str = "all"
+    # slots: each slot's token also gets its velocity over the ground (CarFormerConfig.slot_velocity,
+    # SampleConfig.slot_grid); needs slots that carry their place
+    slot_velocity: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -193,7 +196,7 @@ class TrainConfig:
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
-    "slot_features": ("slots",),
+    "slot_features": ("slots",), "slot_velocity": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -277,7 +280,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
         forecast_residual=cfg.residual, history=cfg.history,
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
-        slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all")
+        slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
+        slot_velocity=ds.cfg.slot_grid is not None)
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -322,10 +326,13 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
+    if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
+                                             cfg.slot_features == "place"):
+        check_slot_positions(root, cfg.slots_name)
     if cfg.nearest_first and sample.representation == "slots":
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
-    if sample.slot_motion or sample.slot_ego is not None or (cfg.slot_features == "place" and sample.representation == "slots"):
-        check_slot_positions(root, cfg.slots_name)
+    if cfg.slot_velocity and sample.representation == "slots":
+        sample = replace(sample, slot_grid=slot_grid(root, cfg.slots_name))
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
@@ -478,26 +485,38 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {}
 
 
-def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
-    """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry."""
+def _slot_geometry(root: Path, slots_name: str):
+    """(BEV config, SAVi resolution) of slots/NAME, from its BEV store."""
     from bevkit.agent.raster import recorded_raster_config
-    from bevkit.slots.grid import ego_on_grid
     from bevkit.slots.store import SlotStore
 
     store = SlotStore(root, slots_name)
     if not store.episodes:
         raise SchemaError(f"{store.dir}: the slots store holds no episodes")
     attrs = store.group(store.episodes[0]).attrs
-    return ego_on_grid(recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"]))
+    return recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
+
+
+def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
+    """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry."""
+    from bevkit.slots.grid import ego_on_grid
+    return ego_on_grid(*_slot_geometry(root, slots_name))
+
+
+def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
+    """SampleConfig.slot_grid of slots/NAME: the ego's (y, x) on SAVi's grid and its metres per unit."""
+    from bevkit.slots.grid import ego_on_grid, metres_per_unit
+    bev, res = _slot_geometry(root, slots_name)
+    return (*ego_on_grid(bev, res), metres_per_unit(bev, res))
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """slot_motion, nearest_first and slot_features "place" read each slot's centroid: the
-    store's SAVi must end its slots with it."""
+    """slot_motion, nearest_first, slot_velocity and slot_features "place" read each slot's
+    centroid: the store's SAVi must end its slots with it."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion, nearest_first and slot_features 'place' need slots that carry their place: the SAVi of slots/{slots_name} was "
+        raise SchemaError(f"slot_motion, nearest_first, slot_velocity and slot_features 'place' need slots that carry their place: the SAVi of slots/{slots_name} was "
                           f"trained without slot_position (use a preset such as cpu-colour)")
 
 

@@ -11,6 +11,7 @@ A sample is the context window ending at frame t (T = `context` steps, 0.5 s apa
     scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
     scene_mask       attributes only: (T, M) bool, True where an object is present
     scene_motion     slots with slot_motion: (T, K, 2) float32, each slot's centroid change since the frame before
+    scene_velocity   slots with slot_grid: (T, K, 2) float32, each slot's velocity over the ground (slot_velocity)
 With slot_ego set, the K slots of each step (and of its future scene) come nearest the ego first.
     scene_future     the scene at t + f for every context step (when forecast > 0)
     waypoints        (T, W, 2) float  [m], ego frame, 0.5 s apart
@@ -47,6 +48,8 @@ STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is 
 # cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
 MOTION_GAIN = 10.0
 COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this holds no single vehicle
+VELOCITY_SCALE = 0.25  # slot_velocity's unit: 4 m/s reads 1.0 (attribute speeds spread about 3.6 m/s)
+POSE_COLUMNS = ["time", "ego_x", "ego_y", "ego_yaw"]  # [s], [m], [m], [rad] world frame
 
 
 @dataclass(frozen=True)
@@ -63,12 +66,19 @@ class SampleConfig:
     # slots: the ego's (y, x) on SAVi's grid; set, each step's slots come nearest it first
     # (nearest_first). The training run sets it from the BEV geometry; the checkpoint carries it.
     slot_ego: tuple[float, float] | None = None
+    # slots: (ego y, ego x, metres per grid unit) of SAVi's grid; set, the samples carry
+    # scene_velocity (slot_velocity). Set by the training run from the BEV geometry.
+    slot_grid: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.slot_ego is not None:
             object.__setattr__(self, "slot_ego", tuple(float(v) for v in self.slot_ego))
             if len(self.slot_ego) != 2 or self.representation != "slots":
                 raise ValueError("slot_ego is the ego's (y, x) on SAVi's grid, for slots")
+        if self.slot_grid is not None:
+            object.__setattr__(self, "slot_grid", tuple(float(v) for v in self.slot_grid))
+            if len(self.slot_grid) != 3 or self.slot_grid[2] <= 0 or self.representation != "slots":
+                raise ValueError("slot_grid is (ego y, ego x, metres per unit) of SAVi's grid, for slots")
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
         if self.slot_motion and self.representation != "slots":
@@ -106,6 +116,32 @@ def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
     now = np.asarray(slots, np.float32)[..., -4:-2]
     before = np.asarray(previous, np.float32)[..., -4:-2]
     return ((now - before) * MOTION_GAIN).astype(np.float32)
+
+
+def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, previous_pose: np.ndarray,
+                  grid: tuple[float, float, float]) -> np.ndarray:
+    """Slots (..., K, D) of a frame and of the frame before, the ego's poses then (..., 4:
+    POSE_COLUMNS) and SAVi's grid (SampleConfig.slot_grid) -> (..., K, 2) float32: each slot
+    centroid's velocity over the ground [m/s] in the ego frame at t (x forward, y left), times
+    VELOCITY_SCALE; 0 where no time passed (an episode's first frame).
+
+    slot_motion's centroid change is relative to the ego: a standing queue comes at the ego
+    with its own speed, so the model would have to subtract the ego's speed token from every
+    slot. Here the ego's own move between the frames is taken out, so a standing vehicle reads
+    0 whether the ego drives or not, as an attribute vector's speed does."""
+    ego_y, ego_x, m = grid
+    s_now, s_before = np.asarray(slots, np.float64), np.asarray(previous, np.float64)
+    now_x, now_y = (ego_y - s_now[..., -4]) * m, (ego_x - s_now[..., -3]) * m  # (..., K) ego frame at t [m]
+    bx, by = (ego_y - s_before[..., -4]) * m, (ego_x - s_before[..., -3]) * m  # ... at t - 1
+    p, q = np.asarray(pose, np.float64)[..., None, :], np.asarray(previous_pose, np.float64)[..., None, :]
+    c, s = np.cos(q[..., 3]), np.sin(q[..., 3])
+    wx, wy = q[..., 1] + bx * c - by * s, q[..., 2] + bx * s + by * c  # where it was, world frame
+    c, s = np.cos(p[..., 3]), np.sin(p[..., 3])
+    dx, dy = wx - p[..., 1], wy - p[..., 2]
+    was_x, was_y = dx * c + dy * s, -dx * s + dy * c  # ... in the ego frame at t
+    dt = (p[..., 0] - q[..., 0])[..., 0]  # (...,) [s]
+    rate = np.where(dt > 0, VELOCITY_SCALE / np.where(dt > 0, dt, 1.0), 0.0)[..., None, None]
+    return (np.stack([now_x - was_x, now_y - was_y], -1) * rate).astype(np.float32)
 
 
 def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
@@ -173,6 +209,7 @@ class CarFormerDataset:
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
         self.scene_motion: np.ndarray | None = None  # slots with slot_motion: (N, K, 2)
+        self.scene_velocity: np.ndarray | None = None  # slots with slot_grid: (N, K, 2)
         self.slot_order: np.ndarray | None = None  # slots with slot_ego: (N, K) nearest_first of each frame
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
@@ -193,6 +230,8 @@ class CarFormerDataset:
         cfg = self.cfg
         cols = ["ego_speed", "light_hazard", "target_x", "target_y", "waypoints_valid"] + ROUTE_COLUMNS + \
             [f"wp{k}_{a}" for k in range(1, W + 1) for a in ("x", "y")]
+        if cfg.slot_grid is not None:
+            cols += POSE_COLUMNS
         tables, lengths = [], []
         for e in self.episodes:
             t = read_parquet(layout.episode_dir(self.root, e) / "frames.parquet", "frames", columns=cols)
@@ -211,6 +250,8 @@ class CarFormerDataset:
         self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
                                   axis=1).astype(np.float32)  # (N, W, 2)
         self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
+        if cfg.slot_grid is not None:
+            self._poses = np.column_stack([c[k] for k in POSE_COLUMNS]).astype(np.float64)  # (N, 4)
         self.scene, self.scene_mask = self._load_scene()
         # valid sample ends: a full context before, the future scene and all W waypoints after
         valid = []
@@ -261,6 +302,11 @@ class CarFormerDataset:
             if cfg.slot_motion:  # an episode's first frame has none before it: it moved nowhere
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
+            if cfg.slot_grid is not None:  # an episode's first frame pairs with itself: no time passed
+                poses = np.split(self._poses, self.offsets[1:-1])
+                self.scene_velocity = np.concatenate([
+                    slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]), cfg.slot_grid)
+                    for a, p in zip(arrays, poses)]) if arrays else np.zeros((n, 1, 2), np.float32)
             if cfg.slot_ego is not None:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
                     if arrays else np.zeros((n, 1), np.int64)
@@ -328,10 +374,10 @@ class CarFormerDataset:
         }
         if self.scene_mask is not None:
             out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
-        if self.scene_motion is not None:
-            motion = self.scene_motion[rows]
-            out["scene_motion"] = torch.from_numpy(motion if self.slot_order is None else
-                                                   _ordered(motion, self.slot_order[rows]))
+        for key in ("scene_motion", "scene_velocity"):
+            if getattr(self, key) is not None:
+                x = getattr(self, key)[rows]
+                out[key] = torch.from_numpy(x if self.slot_order is None else _ordered(x, self.slot_order[rows]))
         if self.augment is not None:
             out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
         if self.cfg.forecast:

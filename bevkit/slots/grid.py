@@ -34,6 +34,11 @@ def ego_on_grid(bev: BEVConfig, resolution: int) -> tuple[float, float]:
     return float(pixel_to_grid(row, stride, resolution)), float(pixel_to_grid(col, stride, resolution))
 
 
+def metres_per_unit(bev: BEVConfig, resolution: int) -> float:
+    """[m] one grid unit (the span from the first cell's centre to the last's)."""
+    return (bev.size // resolution) * (resolution - 1) / bev.pixels_per_metre
+
+
 def slot_ego_positions(slots: np.ndarray, bev: BEVConfig, resolution: int) -> np.ndarray:
     """(..., K, D) slots -> (..., K, 2) ego-frame (x forward, y left) [m] of their centroids."""
     stride = bev.size // resolution

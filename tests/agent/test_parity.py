@@ -56,19 +56,21 @@ def replay(root, episode):
     return route, read_json(d / "episode.json")["route"]["town"], out
 
 
-@pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "attributes", "bev"])
+@pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "slots+velocity+nearest",
+                                            "attributes", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
-    from bevkit.data.carformer import MOTION_GAIN, CarFormerDataset, SampleConfig
+    from bevkit.data.carformer import MOTION_GAIN, VELOCITY_SCALE, CarFormerDataset, SampleConfig
     from bevkit.raster.store import BEVStore
 
     root = pipeline_dataset
     # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
-    motion, nearest = "+motion" in representation, "+nearest" in representation
+    motion, nearest, velocity = ("+" + w in representation for w in ("motion", "nearest", "velocity"))
     representation = representation.split("+")[0]
+    grid = (0.2, -0.1, 37.0)  # the ego's grid (y, x) and metres per grid unit
     cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
-                       slot_ego=(0.2, -0.1) if nearest else None)
+                       slot_ego=grid[:2] if nearest else None, slot_grid=grid if velocity else None)
     checked = 0
     for split in ("train", "val"):
         ds = CarFormerDataset(root, split, cfg)
@@ -86,13 +88,16 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
             for i in np.flatnonzero(np.isin(ds.index, ends)):
                 want = ds.__getitems__([i])
                 got = fake.batches[int(ds.index[i] - ds.offsets[e])]
-                extra = ("scene_mask",) if representation == "attributes" else ("scene_motion",) if motion else ()
+                extra = ("scene_mask",) if representation == "attributes" else \
+                    ("scene_motion",) * motion + ("scene_velocity",) * velocity
                 for k in INPUT_KEYS + extra:
                     assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
-                    if k in ("scene", "scene_motion") and representation == "slots":
+                    if k in ("scene", "scene_motion", "scene_velocity") and representation == "slots":
                         # one frame at a time vs extraction's batches: float rounding, then fp16
-                        # (the motion: the difference of two such slots, times MOTION_GAIN)
-                        tol = 2e-3 * (2 * MOTION_GAIN if k == "scene_motion" else 1)
+                        # (the motion: the difference of two such slots, times MOTION_GAIN; the
+                        # velocity: in metres over the 0.5 s between frames, times VELOCITY_SCALE)
+                        tol = 2e-3 * {"scene": 1, "scene_motion": 2 * MOTION_GAIN,
+                                      "scene_velocity": 2 * grid[2] * VELOCITY_SCALE / 0.5}[k]
                         assert torch.allclose(got[k].float(), want[k].float(), atol=tol), k
                     else:
                         assert torch.equal(got[k], want[k]), (k, episode, i)

@@ -377,3 +377,22 @@ def test_slot_features_place_reads_only_where_each_slot_is():
         tiny(slot_features="latent")
     with pytest.raises(ValueError, match="slot_features is for slots"):
         tiny("attributes", slot_features="place")
+
+
+def test_slot_velocity_gives_each_slot_token_its_velocity():
+    """A slot_velocity model reads scene_velocity beside the slots and refuses a batch without it."""
+    torch.manual_seed(0)
+    cfg = tiny(slot_velocity=True, slot_motion=True)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    b["scene_motion"] = torch.zeros(*b["scene"].shape[:3], 2)
+    b["scene_velocity"] = torch.zeros(*b["scene"].shape[:3], 2)
+    ref = model(b, heads=("gru",))["waypoints"]
+    fast = dict(b, scene_velocity=torch.randn(*b["scene"].shape[:3], 2))
+    assert not torch.allclose(model(fast, heads=("gru",))["waypoints"], ref)
+    assert model.obj_mlp[0].in_features == cfg.scene_dim + 4
+    with pytest.raises(ValueError, match="needs scene_velocity"):
+        model({k: v for k, v in b.items() if k != "scene_velocity"}, heads=("gru",))
+    assert "slot_velocity" not in tiny().to_dict()
+    with pytest.raises(ValueError, match="slot_velocity is for slots"):
+        tiny("attributes", slot_velocity=True)

@@ -322,3 +322,28 @@ def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_sl
     assert "drop --scene-standardise" in capsys.readouterr().err
     assert main(["train", str(ds), "--representation", "slots", "--slot-features", "place", *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err
+
+
+def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_poses(ds, capsys):
+    """scene_velocity is slot_velocity of the episode's frame and the one before with the ego's
+    recorded poses, 0 at an episode's first frame; the CLI refuses it where it cannot act."""
+    from bevkit.data.carformer import POSE_COLUMNS, CarFormerDataset, SampleConfig, slot_velocity
+
+    grid = (0.8, 0.5, 37.0)
+    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_grid=grid))
+    b = d.__getitems__(np.arange(len(d)))
+    t = d.index
+    start = np.isin(t, d.offsets[:-1])
+    frames = pq.read_table(ds / "episodes" / d.episodes[0] / "frames.parquet", columns=POSE_COLUMNS)
+    poses = np.column_stack([np.asarray(frames[k]) for k in POSE_COLUMNS])
+    assert len(d.episodes) == 1 and len(poses) == len(d.scene)
+    prev = np.where(start, t, t - 1)
+    want = slot_velocity(d.scene[t], d.scene[prev], poses[t], poses[prev], grid)
+    assert b["scene_velocity"].shape == b["scene"].shape[:3] + (2,)
+    assert np.allclose(b["scene_velocity"][:, 0].numpy(), want, atol=1e-5)
+    assert np.abs(want).max() > 0
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--slot-velocity", *FAST]) == 2
+    assert "--slot-velocity is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--slot-velocity", *FAST]) == 2  # no SAVi made them
+    assert "SAVi" in capsys.readouterr().err

@@ -1,0 +1,47 @@
+import numpy as np
+import pytest
+
+from bevkit.data.carformer import VELOCITY_SCALE, SampleConfig, slot_velocity
+
+GRID = (0.8, 0.5, 40.0)  # the ego at grid (y 0.8, x 0.5); one grid unit is 40 m
+
+
+def slots_at(points):
+    """Ego-frame (x forward, y left) [m] points -> slots (K, 6) whose last 4 numbers place them."""
+    ego_y, ego_x, m = GRID
+    s = np.zeros((len(points), 6))
+    for k, (x, y) in enumerate(points):
+        s[k, -4:] = ego_y - x / m, ego_x - y / m, 0.05, 0.05
+    return s
+
+
+def pose(t, x, y, yaw):
+    return np.array([t, x, y, yaw])
+
+
+def test_a_standing_vehicle_reads_zero_while_the_ego_drives_and_one_keeping_pace_reads_the_egos_speed():
+    # the ego drives 5 m north-east in 0.5 s: a standing car 20 m ahead comes 5 m nearer
+    yaw = np.pi / 4
+    before, now = pose(1.0, 0.0, 0.0, yaw), pose(1.5, 5 * np.cos(yaw), 5 * np.sin(yaw), yaw)
+    v = slot_velocity(slots_at([(15, 0), (20, 3)]), slots_at([(20, 0), (20, 3)]), now, before, GRID)
+    assert np.allclose(v[0], 0, atol=1e-6)
+    assert np.allclose(v[1] / VELOCITY_SCALE, [10, 0], atol=1e-6)  # it kept its gap: 10 m/s forward
+
+
+def test_the_egos_turn_is_taken_out_and_a_frame_paired_with_itself_reads_zero():
+    # the ego turns 0.3 rad left on the spot: a standing car 10 m ahead now lies to its right
+    before, now = pose(0.0, 2.0, 1.0, 0.1), pose(0.5, 2.0, 1.0, 0.4)
+    there = [(10 * np.cos(-0.3), 10 * np.sin(-0.3))]
+    assert np.allclose(slot_velocity(slots_at(there), slots_at([(10, 0)]), now, before, GRID), 0, atol=1e-6)
+    s = slots_at([(10, 0)])
+    assert np.all(slot_velocity(s, s, now, now, GRID) == 0)
+    # batched: frames (N, K, D) with poses (N, 4)
+    many = slot_velocity(np.stack([s, s]), np.stack([s, s]), np.stack([now, now]), np.stack([before, now]), GRID)
+    assert many.shape == (2, 1, 2) and np.all(many[1] == 0)
+
+
+def test_slot_grid_is_checked():
+    with pytest.raises(ValueError, match="slot_grid"):
+        SampleConfig(representation="slots", slot_grid=(0.8, 0.5))
+    with pytest.raises(ValueError, match="slot_grid"):
+        SampleConfig(representation="attributes", slot_grid=GRID)
