@@ -89,8 +89,8 @@ class CarFormerConfig:
     # A probe tells the vehicle ahead's speed better from the place than from the whole slot
     # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
     slot_features: str = "all"
-    # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 2), its
-    # velocity over the ground (bevkit.data.carformer.slot_velocity): what an attribute
+    # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 3), its
+    # velocity over the ground and whether it is known (bevkit.data.carformer.slot_velocity): what an attribute
     # vector's speed says, on which the attribute model leans most (bench/lead_removal.py).
     slot_velocity: bool = False
 
@@ -133,7 +133,7 @@ class CarFormerConfig:
     @property
     def obj_dim(self) -> int:
         """Numbers per scene token that the object MLP reads."""
-        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion + 2 * self.slot_velocity
+        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion + 3 * self.slot_velocity
 
     @property
     def step_len(self) -> int:  # S
@@ -360,7 +360,7 @@ class CarFormer(nn.Module):
                 scene = torch.cat([scene, batch["scene_motion"].to(scene.dtype)], dim=-1)  # (B, T, K, D + 2)
             if cfg.slot_velocity:
                 if "scene_velocity" not in batch:
-                    raise ValueError("this model reads each slot's velocity: the batch needs scene_velocity (B, T, K, 2)")
+                    raise ValueError("this model reads each slot's velocity: the batch needs scene_velocity (B, T, K, 3)")
                 scene = torch.cat([scene, batch["scene_velocity"].to(scene.dtype)], dim=-1)  # (B, T, K, obj_dim)
             obj = self.obj_mlp(scene)  # (B, T, K, H)
             if cfg.representation == "attributes" and "scene_mask" in batch:

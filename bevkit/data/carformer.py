@@ -11,7 +11,7 @@ A sample is the context window ending at frame t (T = `context` steps, 0.5 s apa
     scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
     scene_mask       attributes only: (T, M) bool, True where an object is present
     scene_motion     slots with slot_motion: (T, K, 2) float32, each slot's centroid change since the frame before
-    scene_velocity   slots with slot_grid: (T, K, 2) float32, each slot's velocity over the ground (slot_velocity)
+    scene_velocity   slots with slot_grid: (T, K, 3) float32, each slot's velocity over the ground and whether it is known
 With slot_ego set, the K slots of each step (and of its future scene) come nearest the ego first.
     scene_future     the scene at t + f for every context step (when forecast > 0)
     waypoints        (T, W, 2) float  [m], ego frame, 0.5 s apart
@@ -49,6 +49,9 @@ STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is 
 MOTION_GAIN = 10.0
 COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this holds no single vehicle
 VELOCITY_SCALE = 0.25  # slot_velocity's unit: 4 m/s reads 1.0 (attribute speeds spread about 3.6 m/s)
+# [m/s] faster reads as not known: the slot's colour went to another vehicle (more vehicles
+# than palette colours) or it entered the view; town traffic drives at most 13.9 m/s
+MAX_SLOT_SPEED = 20.0
 POSE_COLUMNS = ["time", "ego_x", "ego_y", "ego_yaw"]  # [s], [m], [m], [rad] world frame
 
 
@@ -121,9 +124,11 @@ def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
 def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, previous_pose: np.ndarray,
                   grid: tuple[float, float, float]) -> np.ndarray:
     """Slots (..., K, D) of a frame and of the frame before, the ego's poses then (..., 4:
-    POSE_COLUMNS) and SAVi's grid (SampleConfig.slot_grid) -> (..., K, 2) float32: each slot
+    POSE_COLUMNS) and SAVi's grid (SampleConfig.slot_grid) -> (..., K, 3) float32: each slot
     centroid's velocity over the ground [m/s] in the ego frame at t (x forward, y left), times
-    VELOCITY_SCALE; 0 where no time passed (an episode's first frame).
+    VELOCITY_SCALE, and 1 where it is known. Not known (0, 0, 0): no time passed (an episode's
+    first frame), the slot held no single vehicle in either frame (mean spread from
+    COMPACT_SPREAD up), or it moved faster than MAX_SLOT_SPEED.
 
     slot_motion's centroid change is relative to the ego: a standing queue comes at the ego
     with its own speed, so the model would have to subtract the ego's speed token from every
@@ -139,9 +144,11 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     c, s = np.cos(p[..., 3]), np.sin(p[..., 3])
     dx, dy = wx - p[..., 1], wy - p[..., 2]
     was_x, was_y = dx * c + dy * s, -dx * s + dy * c  # ... in the ego frame at t
-    dt = (p[..., 0] - q[..., 0])[..., 0]  # (...,) [s]
-    rate = np.where(dt > 0, VELOCITY_SCALE / np.where(dt > 0, dt, 1.0), 0.0)[..., None, None]
-    return (np.stack([now_x - was_x, now_y - was_y], -1) * rate).astype(np.float32)
+    dt = (p[..., 0] - q[..., 0])  # (..., 1) [s]
+    v = np.stack([now_x - was_x, now_y - was_y], -1) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
+    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & \
+        (s_now[..., -2:].mean(-1) < COMPACT_SPREAD) & (s_before[..., -2:].mean(-1) < COMPACT_SPREAD)
+    return np.concatenate([np.where(known[..., None], v * VELOCITY_SCALE, 0.0), known[..., None]], -1).astype(np.float32)
 
 
 def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
@@ -209,7 +216,7 @@ class CarFormerDataset:
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
         self.scene_motion: np.ndarray | None = None  # slots with slot_motion: (N, K, 2)
-        self.scene_velocity: np.ndarray | None = None  # slots with slot_grid: (N, K, 2)
+        self.scene_velocity: np.ndarray | None = None  # slots with slot_grid: (N, K, 3)
         self.slot_order: np.ndarray | None = None  # slots with slot_ego: (N, K) nearest_first of each frame
         dataset = collect_hash(self.root)
         self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
@@ -306,7 +313,7 @@ class CarFormerDataset:
                 poses = np.split(self._poses, self.offsets[1:-1])
                 self.scene_velocity = np.concatenate([
                     slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]), cfg.slot_grid)
-                    for a, p in zip(arrays, poses)]) if arrays else np.zeros((n, 1, 2), np.float32)
+                    for a, p in zip(arrays, poses)]) if arrays else np.zeros((n, 1, 3), np.float32)
             if cfg.slot_ego is not None:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
                     if arrays else np.zeros((n, 1), np.int64)

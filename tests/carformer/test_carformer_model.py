@@ -386,11 +386,11 @@ def test_slot_velocity_gives_each_slot_token_its_velocity():
     model = CarFormer(cfg).eval()
     b = batch(cfg)
     b["scene_motion"] = torch.zeros(*b["scene"].shape[:3], 2)
-    b["scene_velocity"] = torch.zeros(*b["scene"].shape[:3], 2)
+    b["scene_velocity"] = torch.zeros(*b["scene"].shape[:3], 3)
     ref = model(b, heads=("gru",))["waypoints"]
-    fast = dict(b, scene_velocity=torch.randn(*b["scene"].shape[:3], 2))
+    fast = dict(b, scene_velocity=torch.randn(*b["scene"].shape[:3], 3))
     assert not torch.allclose(model(fast, heads=("gru",))["waypoints"], ref)
-    assert model.obj_mlp[0].in_features == cfg.scene_dim + 4
+    assert model.obj_mlp[0].in_features == cfg.scene_dim + 2 + 3
     with pytest.raises(ValueError, match="needs scene_velocity"):
         model({k: v for k, v in b.items() if k != "scene_velocity"}, heads=("gru",))
     assert "slot_velocity" not in tiny().to_dict()

@@ -339,7 +339,7 @@ def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_
     assert len(d.episodes) == 1 and len(poses) == len(d.scene)
     prev = np.where(start, t, t - 1)
     want = slot_velocity(d.scene[t], d.scene[prev], poses[t], poses[prev], grid)
-    assert b["scene_velocity"].shape == b["scene"].shape[:3] + (2,)
+    assert b["scene_velocity"].shape == b["scene"].shape[:3] + (3,)
     assert np.allclose(b["scene_velocity"][:, 0].numpy(), want, atol=1e-5)
     assert np.abs(want).max() > 0
     capsys.readouterr()

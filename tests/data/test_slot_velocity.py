@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from bevkit.data.carformer import VELOCITY_SCALE, SampleConfig, slot_velocity
+from bevkit.data.carformer import MAX_SLOT_SPEED, VELOCITY_SCALE, SampleConfig, slot_velocity
 
 GRID = (0.8, 0.5, 40.0)  # the ego at grid (y 0.8, x 0.5); one grid unit is 40 m
 
@@ -24,20 +24,30 @@ def test_a_standing_vehicle_reads_zero_while_the_ego_drives_and_one_keeping_pace
     yaw = np.pi / 4
     before, now = pose(1.0, 0.0, 0.0, yaw), pose(1.5, 5 * np.cos(yaw), 5 * np.sin(yaw), yaw)
     v = slot_velocity(slots_at([(15, 0), (20, 3)]), slots_at([(20, 0), (20, 3)]), now, before, GRID)
-    assert np.allclose(v[0], 0, atol=1e-6)
-    assert np.allclose(v[1] / VELOCITY_SCALE, [10, 0], atol=1e-6)  # it kept its gap: 10 m/s forward
+    assert np.allclose(v[0], [0, 0, 1], atol=1e-6)
+    assert np.allclose(v[1, :2] / VELOCITY_SCALE, [10, 0], atol=1e-6) and v[1, 2] == 1  # it kept its gap
 
 
 def test_the_egos_turn_is_taken_out_and_a_frame_paired_with_itself_reads_zero():
     # the ego turns 0.3 rad left on the spot: a standing car 10 m ahead now lies to its right
     before, now = pose(0.0, 2.0, 1.0, 0.1), pose(0.5, 2.0, 1.0, 0.4)
     there = [(10 * np.cos(-0.3), 10 * np.sin(-0.3))]
-    assert np.allclose(slot_velocity(slots_at(there), slots_at([(10, 0)]), now, before, GRID), 0, atol=1e-6)
+    assert np.allclose(slot_velocity(slots_at(there), slots_at([(10, 0)]), now, before, GRID), [0, 0, 1], atol=1e-6)
     s = slots_at([(10, 0)])
-    assert np.all(slot_velocity(s, s, now, now, GRID) == 0)
+    assert np.all(slot_velocity(s, s, now, now, GRID) == 0)  # no time passed: not known
     # batched: frames (N, K, D) with poses (N, 4)
     many = slot_velocity(np.stack([s, s]), np.stack([s, s]), np.stack([now, now]), np.stack([before, now]), GRID)
-    assert many.shape == (2, 1, 2) and np.all(many[1] == 0)
+    assert many.shape == (2, 1, 3) and np.all(many[1] == 0) and many[0, 0, 2] == 1
+
+
+def test_a_slot_that_jumps_or_holds_no_single_vehicle_has_no_known_velocity():
+    before, now = pose(0.0, 0.0, 0.0, 0.0), pose(0.5, 0.0, 0.0, 0.0)
+    jump = 0.5 * MAX_SLOT_SPEED + 1  # [m] in 0.5 s: its colour went to another vehicle
+    assert np.all(slot_velocity(slots_at([(jump, 0)]), slots_at([(0, 0)]), now, before, GRID) == 0)
+    wide = slots_at([(10, 0)])
+    wide[0, -2:] = 0.3  # attends over much of the view: background
+    for a, b in ((wide, slots_at([(10, 0)])), (slots_at([(10, 0)]), wide)):
+        assert np.all(slot_velocity(a, b, now, before, GRID) == 0)
 
 
 def test_slot_grid_is_checked():
