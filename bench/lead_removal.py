@@ -7,7 +7,7 @@ of its input.
 
 Taking it out: attributes mask its object vector (the model's empty object stands in); slots
 replace the object slot nearest it (within 2 m, bench/slot_positions.py) with the frame's
-widest slot, one that holds no single vehicle, and give it that slot's motion. A model that
+widest slot, one that holds no single vehicle, and give it that slot's motion and velocity. A model that
 reads the vehicle ahead asks for more speed without it; one that ignores it asks the same.
 Speeds are what the agent's controller reads from waypoints (`bevkit.control.desired_speed`).
 """
@@ -63,9 +63,9 @@ def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolutio
         j, wide = d[b].argmin(), spread[b].argmax()
         if d[b, j] < MATCH and spread[b, wide] >= COMPACT_SPREAD:
             found[b] = True
-            batch["scene"][b, -1, j] = batch["scene"][b, -1, wide]
-            if "scene_motion" in batch:
-                batch["scene_motion"][b, -1, j] = batch["scene_motion"][b, -1, wide]
+            for key in ("scene", "scene_motion", "scene_velocity"):
+                if key in batch:
+                    batch[key][b, -1, j] = batch[key][b, -1, wide]
     return found
 
 
