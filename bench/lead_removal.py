@@ -9,6 +9,10 @@ Taking it out: attributes mask its object vector (the model's empty object stand
 replace the object slot nearest it (within 2 m, bench/slot_positions.py) with the frame's
 widest slot, one that holds no single vehicle, and give it that slot's motion and velocity. A model that
 reads the vehicle ahead asks for more speed without it; one that ignores it asks the same.
+Then, on the same samples, how far the asked speed moves (mean absolute change) when each
+sample gets another sample's scene, when the scene is zeroed, and when one input channel is
+set to its mean (attributes: each of x, y, yaw, speed, width, length; slots: the motion and
+velocity channels it reads).
 Speeds are what the agent's controller reads from waypoints (`bevkit.control.desired_speed`).
 """
 import argparse
@@ -19,6 +23,7 @@ import torch
 
 from bevkit.carformer.infer import load_policy
 from bevkit.control import desired_speed
+from bevkit.data.attributes import ATTRIBUTE_FIELDS
 from bevkit.data.carformer import COMPACT_SPREAD, CarFormerDataset
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.grid import slot_ego_positions
@@ -104,6 +109,23 @@ def main() -> None:
               f"> 1 m/s in {(rise > 1).mean():.0%})")
         out[name] = {"n": int(m.sum()), "asked": float(asked[m].mean()), "without": float(without[m].mean()),
                      "rise_over_1": float((rise > 1).mean())}
+    b = ds.__getitems__(rows)
+    asked = desired_speed(policy.predict(b))
+    keys = [k for k in ("scene", "scene_mask", "scene_motion", "scene_velocity") if k in b]
+    perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(0))
+    changed = {"another sample's scene": {k: b[k][perm] for k in keys},
+               "scene zeroed": {k: torch.zeros_like(b[k]) for k in keys}}
+    if policy.representation == "attributes":
+        for i, name in enumerate(ATTRIBUTE_FIELDS):  # normalised: 0 is the training mean
+            changed[f"{name} at its mean"] = {"scene": b["scene"].clone().index_fill_(-1, torch.tensor([i]), 0.0)}
+    for key in ("scene_motion", "scene_velocity"):
+        if key in b:
+            changed[f"{key} zeroed"] = {key: torch.zeros_like(b[key])}
+    out["changes"] = {}
+    for name, repl in changed.items():
+        moved = np.abs(desired_speed(policy.predict({**b, **repl})) - asked).mean()
+        print(f"  {name:24s}: asked speed moves {moved:.2f} m/s")
+        out["changes"][name] = float(moved)
     print(json.dumps(out))
 
 

@@ -1,0 +1,68 @@
+"""How well a slot's velocity over the ground (`bevkit.data.carformer.slot_velocity`, what
+`bevkit train --slot-velocity` feeds) tells each vehicle's true velocity.
+
+    python bench/slot_velocity.py data/cpu-ref --name col32 --split val
+
+Each vehicle in the BEV's view is paired with the nearest object slot (within 1 m, as in
+bench/slot_positions.py); its true velocity is the recorded speed along its heading, in the
+ego frame. Prints how often the slot's velocity is known and how far it is from the truth.
+"""
+import json
+
+import numpy as np
+from slot_positions import slot_bench_args
+
+from bevkit.carformer.train import slot_grid
+from bevkit.data.carformer import COMPACT_SPREAD, VELOCITY_SCALE, CarFormerDataset, SampleConfig
+from bevkit.raster.bev import BEVConfig
+from bevkit.slots.grid import slot_ego_positions
+from bevkit.stores.io import read_parquet
+from bevkit.stores.layout import episode_dir
+
+MATCH = 1.0  # [m]
+
+
+def main() -> None:
+    args = slot_bench_args(__doc__.splitlines()[0])
+    bev = BEVConfig()
+    cfg = SampleConfig(representation="slots", slots_name=args.name, forecast=0,
+                       slot_grid=slot_grid(args.dataset, args.name))
+    ds = CarFormerDataset(args.dataset, args.split, cfg)
+    half, front, back = bev.size / 2 / bev.pixels_per_metre, (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre, \
+        bev.ego_from_bottom / bev.pixels_per_metre
+    truth, est, known, ego_moving = [], [], [], []
+    for e, ep in enumerate(ds.episodes):
+        a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
+        a = a[(a.ego_x > -back + 1) & (a.ego_x < front - 1) & (a.ego_y.abs() < half - 1) & (a.frame > 0)]
+        for f, g in a.groupby("frame"):
+            r = ds.offsets[e] + f
+            s = ds.scene[r].astype(np.float32)  # (K, D)
+            d = np.linalg.norm(slot_ego_positions(s, bev, args.resolution)[None] - g[["ego_x", "ego_y"]].to_numpy()[:, None],
+                               axis=-1)  # (n, K)
+            d[:, s[:, -2:].mean(-1) >= COMPACT_SPREAD] = np.inf
+            j = d.argmin(1)
+            ok = d[np.arange(len(j)), j] < MATCH
+            v = ds.scene_velocity[r, j[ok]]  # (m, 3)
+            yaw, speed = g.ego_yaw.to_numpy()[ok], g.speed.to_numpy()[ok]
+            truth.append(np.column_stack([speed * np.cos(yaw), speed * np.sin(yaw)]))
+            est.append(v[:, :2] / VELOCITY_SCALE)
+            known.append(v[:, 2] > 0)
+            ego_moving.append(np.full(ok.sum(), ds.speed_value[r] > 1.0))
+    truth, est, known, ego_moving = map(np.concatenate, (truth, est, known, ego_moving))
+    err, speed = np.linalg.norm(est - truth, axis=-1), np.linalg.norm(truth, axis=-1)
+    print(f"{args.split} split: {len(err)} vehicle-frames paired with an object slot; its velocity known in {known.mean():.0%}")
+    out = {"vehicle_frames": len(err), "known": float(known.mean())}
+    kinds = {"all": np.ones_like(known), "standing (< 0.5 m/s)": speed < 0.5,
+             "moving 0.5 to 5 m/s": (speed >= 0.5) & (speed < 5), "moving >= 5 m/s": speed >= 5,
+             "the ego moving (> 1 m/s)": ego_moving}
+    for name, kind in kinds.items():
+        m = kind & known
+        print(f"  {name:25s} n={kind.sum():5d}, known in {m.sum() / kind.sum():.0%}: error median "
+              f"{np.median(err[m]):.2f} m/s, p90 {np.percentile(err[m], 90):.2f}")
+        out[name] = {"n": int(kind.sum()), "known": float(m.sum() / kind.sum()), "median": float(np.median(err[m])),
+                     "p90": float(np.percentile(err[m], 90))}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
