@@ -7,7 +7,8 @@ of its input.
 
 Taking it out: attributes mask its object vector (the model's empty object stands in); slots
 replace the object slot nearest it (within 2 m, bench/slot_positions.py) with the frame's
-widest slot, one that holds no single vehicle, and give it that slot's motion and velocity. A model that
+widest slot, one that holds no single vehicle, and give it that slot's motion and velocity
+(frames whose slots all hold a vehicle have none to put there: those samples are left out). A model that
 reads the vehicle ahead asks for more speed without it; one that ignores it asks the same.
 Then, on the same samples, how far the asked speed moves (mean absolute change) when each
 sample gets another sample's scene, when the scene is zeroed, and when one input channel is
@@ -99,7 +100,7 @@ def main() -> None:
     asked, without, found = map(np.concatenate, (asked, without, found))
     gap = lead[rows, 0]
     print(f"{args.checkpoint} ({policy.representation}), {args.split}: {len(rows)} samples with a vehicle ahead "
-          f"within {RANGE:.0f} m, its object found in {found.mean():.0%}")
+          f"within {RANGE:.0f} m, taken out of {found.mean():.0%} (found, and a slot of no vehicle to put there)")
     out = {"samples": int(found.sum())}
     for name, m in {"all": found, "lead within 10 m": found & (gap <= 10), "10 to 20 m": found & (gap > 10) & (gap <= 20),
                     "20 to 30 m": found & (gap > 20), "expert brakes": found & (want < 0.8 * v) & (v > 2)}.items():
