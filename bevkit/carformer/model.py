@@ -29,7 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity")  # config keys added after checkpoints were recorded
+# config keys added after checkpoints were recorded
+LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -90,8 +91,9 @@ class CarFormerConfig:
     # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
     slot_features: str = "all"
     # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 3), its
-    # velocity over the ground and whether it is known (bevkit.data.carformer.slot_velocity): what an attribute
-    # vector's speed says, on which the attribute model leans most (bench/lead_removal.py).
+    # velocity over the ground and whether it is known (bevkit.data.carformer.slot_velocity):
+    # what an attribute vector's speed says, on which the attribute model leans most
+    # (bench/lead_removal.py).
     slot_velocity: bool = False
 
     def __post_init__(self) -> None:
