@@ -47,7 +47,8 @@ def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int 
         ds = CarFormerDataset(root, split, policy.sample_config, tokenizers=policy.tokenizers)
     n = min(frames, len(ds))
     samples = [ds.__getitems__([i]) for i in range(n)]
-    row = {"representation": policy.representation, "context": policy.sample_config.context,
+    row = {"run": Path(checkpoint).parent.name, "representation": policy.representation,
+           "context": policy.sample_config.context,
            "carformer_parameters": policy.model.num_parameters(), "frames": n, "split": split,
            "threads": torch.get_num_threads()}
     row["carformer_ms"] = _median_ms(lambda b: policy.predict(b), samples)
@@ -82,7 +83,9 @@ def markdown(rows: list[dict], command: str = "") -> str:
     lines += ["| model | params (M) | rasterise [ms] | SAVi [ms] | CarFormer [ms] | total [ms] | FPS |",
               "|---|---|---|---|---|---|---|"]
     for r in rows:
-        name = r["representation"] + (f" ({r['slots']} slots, SAVi {r['savi_resolution']} px)" if "slots" in r else "")
+        # several runs of one representation get a row each: name them (rows recorded before lack it)
+        name = (f"{r['run']}: " if "run" in r else "") + r["representation"] + \
+            (f" ({r['slots']} slots, SAVi {r['savi_resolution']} px)" if "slots" in r else "")
         params = r["carformer_parameters"] + r.get("savi_parameters", 0)
         f = lambda k: f"{r[k]:.1f}" if k in r else "-"  # noqa: E731
         lines.append(f"| {name} | {params / 1e6:.2f} ({r['carformer_parameters'] / 1e6:.2f}) | {f('rasterise_ms')} | "

@@ -59,7 +59,7 @@ def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
     root, ckpt = trained
     assert main(["eval", "timing", str(root), "--checkpoint", str(ckpt), "--frames", "5", "--threads", "1"]) == 0
     out = capsys.readouterr().out
-    assert "| model | params (M)" in out and "slots (3 slots, SAVi 32 px)" in out
+    assert "| model | params (M)" in out and f"| {ckpt.parent.name}: slots (3 slots, SAVi 32 px)" in out
     row = json.loads((root / "results" / "timing.json").read_text())["rows"][0]
     for k in ("rasterise_ms", "savi_ms", "carformer_ms"):
         assert row[k] > 0
