@@ -114,14 +114,15 @@ class Route:
 
 
 def to_ego_frame(xy: np.ndarray, ego_x: float, ego_y: float, ego_yaw: float) -> np.ndarray:
-    """World points (..., 2) -> ego frame (x forward, y left)."""
+    """World points (..., 2) -> ego frame (x forward, y left). The pose may be arrays that
+    broadcast against the points' leading axes (one pose per row of points)."""
     c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-    d = np.asarray(xy, dtype=np.float64) - (ego_x, ego_y)
+    d = np.asarray(xy, dtype=np.float64) - np.stack([np.asarray(ego_x), np.asarray(ego_y)], axis=-1)
     return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
 
 
 def to_world_frame(xy: np.ndarray, ego_x: float, ego_y: float, ego_yaw: float) -> np.ndarray:
-    """Ego-frame points (..., 2) -> world frame."""
+    """Ego-frame points (..., 2) -> world frame (the pose broadcasts as in to_ego_frame)."""
     c, s = np.cos(ego_yaw), np.sin(ego_yaw)
     p = np.asarray(xy, dtype=np.float64)
     return np.stack([ego_x + p[..., 0] * c - p[..., 1] * s, ego_y + p[..., 0] * s + p[..., 1] * c], axis=-1)

@@ -34,6 +34,8 @@ import pyarrow as pa
 from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
+from bevkit.records import to_ego_frame, to_world_frame
+from bevkit.slots.grid import centroids_in_metres
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -134,20 +136,15 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     with its own speed, so the model would have to subtract the ego's speed token from every
     slot. Here the ego's own move between the frames is taken out, so a standing vehicle reads
     0 whether the ego drives or not, as an attribute vector's speed does."""
-    ego_y, ego_x, m = grid
-    s_now, s_before = np.asarray(slots, np.float64), np.asarray(previous, np.float64)
-    now_x, now_y = (ego_y - s_now[..., -4]) * m, (ego_x - s_now[..., -3]) * m  # (..., K) ego frame at t [m]
-    bx, by = (ego_y - s_before[..., -4]) * m, (ego_x - s_before[..., -3]) * m  # ... at t - 1
+    now = centroids_in_metres(slots, grid)  # (..., K, 2) ego frame at t [m]
     p, q = np.asarray(pose, np.float64)[..., None, :], np.asarray(previous_pose, np.float64)[..., None, :]
-    c, s = np.cos(q[..., 3]), np.sin(q[..., 3])
-    wx, wy = q[..., 1] + bx * c - by * s, q[..., 2] + bx * s + by * c  # where it was, world frame
-    c, s = np.cos(p[..., 3]), np.sin(p[..., 3])
-    dx, dy = wx - p[..., 1], wy - p[..., 2]
-    was_x, was_y = dx * c + dy * s, -dx * s + dy * c  # ... in the ego frame at t
-    dt = (p[..., 0] - q[..., 0])  # (..., 1) [s]
-    v = np.stack([now_x - was_x, now_y - was_y], -1) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
-    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & \
-        (s_now[..., -2:].mean(-1) < COMPACT_SPREAD) & (s_before[..., -2:].mean(-1) < COMPACT_SPREAD)
+    # where it was at t - 1, through the world, in the ego frame at t
+    was = to_ego_frame(to_world_frame(centroids_in_metres(previous, grid), q[..., 1], q[..., 2], q[..., 3]),
+                       p[..., 1], p[..., 2], p[..., 3])
+    dt = p[..., 0] - q[..., 0]  # (..., 1) [s]
+    v = (now - was) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
+    compact = [np.asarray(a, np.float64)[..., -2:].mean(-1) < COMPACT_SPREAD for a in (slots, previous)]
+    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & compact[0] & compact[1]
     return np.concatenate([np.where(known[..., None], v * VELOCITY_SCALE, 0.0), known[..., None]], -1).astype(np.float32)
 
 
@@ -257,9 +254,9 @@ class CarFormerDataset:
         self.waypoints = np.stack([np.column_stack([c[f"wp{k}_x"], c[f"wp{k}_y"]]) for k in range(1, W + 1)],
                                   axis=1).astype(np.float32)  # (N, W, 2)
         self.waypoint_tokens = tk["waypoints"].encode(self.waypoints).reshape(len(f), 2 * W)
-        if cfg.slot_grid is not None:
-            self._poses = np.column_stack([c[k] for k in POSE_COLUMNS]).astype(np.float64)  # (N, 4)
-        self.scene, self.scene_mask = self._load_scene()
+        poses = np.column_stack([c[k] for k in POSE_COLUMNS]).astype(np.float64) \
+            if cfg.slot_grid is not None else None  # (N, 4)
+        self.scene, self.scene_mask = self._load_scene(poses)
         # valid sample ends: a full context before, the future scene and all W waypoints after
         valid = []
         for e, (off, n) in enumerate(zip(self.offsets[:-1], self.lengths)):
@@ -278,7 +275,8 @@ class CarFormerDataset:
             drop = standing & (np.random.default_rng([self.seed, 104729]).random(len(self.index)) >= self.dagger_standing)
             self.index = self.index[~drop]
 
-    def _load_scene(self) -> tuple[np.ndarray, np.ndarray | None]:
+    def _load_scene(self, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The split's scenes (and attribute masks); `poses` (N, 4): the ego's, for slot_velocity."""
         cfg = self.cfg
         n = int(self.offsets[-1])
         if cfg.representation == "attributes":
@@ -310,10 +308,9 @@ class CarFormerDataset:
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
             if cfg.slot_grid is not None:  # an episode's first frame pairs with itself: no time passed
-                poses = np.split(self._poses, self.offsets[1:-1])
                 self.scene_velocity = np.concatenate([
                     slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]), cfg.slot_grid)
-                    for a, p in zip(arrays, poses)]) if arrays else np.zeros((n, 1, 3), np.float32)
+                    for a, p in zip(arrays, np.split(poses, self.offsets[1:-1]))]) if arrays else np.zeros((n, 1, 3), np.float32)
             if cfg.slot_ego is not None:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
                     if arrays else np.zeros((n, 1), np.int64)

@@ -39,10 +39,14 @@ def metres_per_unit(bev: BEVConfig, resolution: int) -> float:
     return (bev.size // resolution) * (resolution - 1) / bev.pixels_per_metre
 
 
+def centroids_in_metres(slots: np.ndarray, grid: tuple[float, float, float]) -> np.ndarray:
+    """(..., K, D) slots -> (..., K, 2) ego-frame (x forward, y left) [m] of their centroids,
+    for `grid` = (ego y, ego x, metres per unit): grid y grows backwards, grid x to the right."""
+    ego_y, ego_x, m = grid
+    s = np.asarray(slots, np.float64)
+    return np.stack([(ego_y - s[..., -4]) * m, (ego_x - s[..., -3]) * m], -1)
+
+
 def slot_ego_positions(slots: np.ndarray, bev: BEVConfig, resolution: int) -> np.ndarray:
     """(..., K, D) slots -> (..., K, 2) ego-frame (x forward, y left) [m] of their centroids."""
-    stride = bev.size // resolution
-    row = grid_to_pixel(slots[..., -4], stride, resolution)
-    col = grid_to_pixel(slots[..., -3], stride, resolution)
-    cx, cy = bev.centre  # [px]
-    return np.stack([(cy - row) / bev.pixels_per_metre, (cx - col) / bev.pixels_per_metre], -1)
+    return centroids_in_metres(slots, (*ego_on_grid(bev, resolution), metres_per_unit(bev, resolution)))
