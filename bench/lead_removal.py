@@ -21,6 +21,7 @@ import json
 
 import numpy as np
 import torch
+from waypoint_errors import leads
 
 from bevkit.carformer.infer import load_policy
 from bevkit.control import desired_speed
@@ -28,24 +29,9 @@ from bevkit.data.attributes import ATTRIBUTE_FIELDS
 from bevkit.data.carformer import COMPACT_SPREAD, CarFormerDataset
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.grid import slot_ego_positions
-from bevkit.stores.io import read_parquet
-from bevkit.stores.layout import episode_dir
 
-HALF_LANE = 1.6  # [m] a vehicle this near the ego's axis is in its lane
 RANGE = 30.0  # [m] what the BEV shows ahead
 MATCH = 2.0  # [m] the lead's object (slot centroid or attribute position) lies this near it
-
-
-def leads(ds: CarFormerDataset) -> np.ndarray:
-    """(N, 2) for each sample of ds: the ego-frame (x, y) [m] of the nearest vehicle ahead in
-    the ego's lane within RANGE; nan where there is none."""
-    out = np.full((int(ds.offsets[-1]), 2), np.nan)
-    for e, ep in enumerate(ds.episodes):
-        a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
-        a = a[(a.ego_x > 0) & (a.ego_x <= RANGE) & (a.ego_y.abs() < HALF_LANE)]
-        first = a.sort_values("ego_x").groupby("frame").head(1)
-        out[ds.offsets[e] + first.frame.to_numpy()] = first[["ego_x", "ego_y"]].to_numpy()
-    return out[ds.index]
 
 
 def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolution: int) -> np.ndarray:
@@ -87,17 +73,15 @@ def main() -> None:
     if policy.representation not in ("attributes", "slots"):
         raise SystemExit(f"{args.checkpoint}: a {policy.representation} model has no objects to take out")
     ds = CarFormerDataset(args.dataset, args.split, policy.sample_config, tokenizers=policy.tokenizers)
-    lead = leads(ds)
+    lead = leads(ds, RANGE)
     rows = np.flatnonzero(~np.isnan(lead[:, 0]))
     v = ds.speed_value[ds.index[rows]]
     want = desired_speed(ds.waypoints[ds.index[rows]])
-    asked, without, found = [], [], []
-    for s in range(0, len(rows), 256):
-        b = ds.__getitems__(rows[s:s + 256])
-        asked.append(desired_speed(policy.predict(b)))
-        found.append(remove_lead(b, lead[rows[s:s + 256]], policy, BEVConfig(), args.resolution))
-        without.append(desired_speed(policy.predict(b)))
-    asked, without, found = map(np.concatenate, (asked, without, found))
+    b = ds.__getitems__(rows)
+    asked = desired_speed(policy.predict(b))
+    taken_out = {k: v.clone() for k, v in b.items()}
+    found = remove_lead(taken_out, lead[rows], policy, BEVConfig(), args.resolution)
+    without = desired_speed(policy.predict(taken_out))
     gap = lead[rows, 0]
     print(f"{args.checkpoint} ({policy.representation}), {args.split}: {len(rows)} samples with a vehicle ahead "
           f"within {RANGE:.0f} m, taken out of {found.mean():.0%} (found, and a slot of no vehicle to put there)")
@@ -110,8 +94,6 @@ def main() -> None:
               f"> 1 m/s in {(rise > 1).mean():.0%})")
         out[name] = {"n": int(m.sum()), "asked": float(asked[m].mean()), "without": float(without[m].mean()),
                      "rise_over_1": float((rise > 1).mean())}
-    b = ds.__getitems__(rows)
-    asked = desired_speed(policy.predict(b))
     keys = [k for k in ("scene", "scene_mask", "scene_motion", "scene_velocity") if k in b]
     perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(0))
     changed = {"another sample's scene": {k: b[k][perm] for k in keys},

@@ -19,16 +19,26 @@ from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
 
 
-def lead_gaps(ds: CarFormerDataset) -> np.ndarray:
-    """(N,) for each sample of ds: the distance [m] ahead of the nearest vehicle within half a
-    lane (1.6 m) of the ego's axis, centre to centre; inf where there is none."""
-    gaps = np.full(int(ds.offsets[-1]), np.inf)
+HALF_LANE = 1.6  # [m] a vehicle this near the ego's axis is in its lane
+
+
+def leads(ds: CarFormerDataset, max_range: float = np.inf) -> np.ndarray:
+    """(N, 2) for each sample of ds: the ego-frame (x, y) [m] of the nearest vehicle ahead in
+    the ego's lane (its centre within HALF_LANE of the ego's axis) within max_range; nan where
+    there is none."""
+    out = np.full((int(ds.offsets[-1]), 2), np.nan)
     for e, ep in enumerate(ds.episodes):
         a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
-        a = a[(a.ego_x > 0) & (a.ego_y.abs() < 1.6)]
-        lead = a.groupby("frame").ego_x.min()
-        gaps[ds.offsets[e] + lead.index.to_numpy()] = lead.to_numpy()
-    return gaps[ds.index]
+        a = a[(a.ego_x > 0) & (a.ego_x <= max_range) & (a.ego_y.abs() < HALF_LANE)]
+        first = a.sort_values("ego_x").groupby("frame").head(1)
+        out[ds.offsets[e] + first.frame.to_numpy()] = first[["ego_x", "ego_y"]].to_numpy()
+    return out[ds.index]
+
+
+def lead_gaps(ds: CarFormerDataset) -> np.ndarray:
+    """(N,) for each sample of ds: the distance [m] ahead of its lead (leads), centre to
+    centre; inf where there is none."""
+    return np.nan_to_num(leads(ds)[:, 0], nan=np.inf)
 
 
 def main() -> None:
