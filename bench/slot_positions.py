@@ -48,9 +48,7 @@ def main() -> None:
     store = SlotStore(args.dataset, args.name)
     episodes = split_episodes(args.dataset, store, args.split)
     errors, lead_errors, lead_dx, lone, spreads = [], [], [], [], []
-    half = bev.size / 2 / bev.pixels_per_metre  # [m]
-    front = (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre
-    back = bev.ego_from_bottom / bev.pixels_per_metre
+    front, back, half = bev.view  # [m]
     for ep in episodes:
         s = store.read(ep)  # (F, K, D)
         spreads.append(s.reshape(-1, s.shape[-1]).astype(np.float64))

@@ -37,8 +37,7 @@ def lead_samples(dataset: str, store: SlotStore, episodes: list[str], bev: BEVCo
                  max_spread: float) -> tuple[np.ndarray, np.ndarray]:
     """-> slots (N, D + 2) of the lead vehicle's nearest object slot with its centroid's change
     since the frame before, targets (N, 2): lead speed and closing speed [m/s]."""
-    half = bev.size / 2 / bev.pixels_per_metre  # [m]
-    front = (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre
+    front, _, half = bev.view  # [m]
     xs, ys = [], []
     for ep in episodes:
         s = store.read(ep)  # (F, K, D)

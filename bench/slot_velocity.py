@@ -28,8 +28,7 @@ def main() -> None:
     cfg = SampleConfig(representation="slots", slots_name=args.name, forecast=0,
                        slot_grid=slot_grid(args.dataset, args.name))
     ds = CarFormerDataset(args.dataset, args.split, cfg)
-    half, front, back = bev.size / 2 / bev.pixels_per_metre, (bev.size - bev.ego_from_bottom) / bev.pixels_per_metre, \
-        bev.ego_from_bottom / bev.pixels_per_metre
+    front, back, half = bev.view  # [m]
     truth, est, known, ego_moving = [], [], [], []
     for e, ep in enumerate(ds.episodes):
         a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()

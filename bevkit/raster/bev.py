@@ -41,6 +41,12 @@ class BEVConfig:
         return self.size / 2.0, float(self.size - self.ego_from_bottom)
 
     @property
+    def view(self) -> tuple[float, float, float]:
+        """[m] how far the BEV shows ahead of the ego's centre, behind it and to either side."""
+        k = self.pixels_per_metre
+        return (self.size - self.ego_from_bottom) / k, self.ego_from_bottom / k, self.size / 2 / k
+
+    @property
     def reach(self) -> float:
         """[m] distance from the ego to the farthest BEV corner: what must be drawn."""
         cx, cy = self.centre

@@ -136,3 +136,8 @@ def test_a_town_wider_than_opencv_can_remap_still_renders():
     assert cols.min() == pytest.approx(CX - 10, abs=1) and cols.max() == pytest.approx(CX + 10, abs=1)
     far = render_bev(CFG, big, frame(ego=(20000.0, 500.0, 0.0)))  # off the map entirely
     assert far[ROAD].sum() == 0
+
+
+def test_the_view_is_what_the_default_bev_shows_around_the_ego():
+    from bevkit.raster.bev import BEVConfig
+    assert BEVConfig().view == pytest.approx((30.4, 8.0, 19.2))  # [m] ahead, behind, to either side
