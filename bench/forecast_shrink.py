@@ -17,7 +17,7 @@ import torch
 
 from bevkit.carformer.infer import load_policy
 from bevkit.eval.forecast import ForecastSamples
-from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, paired_difference, summarise
 
 
 @torch.inference_mode()
@@ -41,10 +41,10 @@ def main() -> None:
     copy = np.concatenate(scores[args.shares[0]])
     for s in args.shares:
         a = np.concatenate(scores[s])
-        f, d = summarise(a), a - copy
-        d = d[~np.isnan(d)]  # frames without vehicles at t + f have no FG-ARI
+        f, d = summarise(a), paired_difference(a, copy)  # frames without vehicles at t + f have no FG-ARI
+        se = d["se"] if d["se"] == d["se"] else 0.0  # the baseline against itself
         print(f"{s:>32.2f}   {f['mean']:.3f} ± {f['std']:.3f}   {np.concatenate(errors[s]).mean():.4f}"
-              f"                    {d.mean():+.3f} ± {d.std(ddof=1) / np.sqrt(len(d)):.3f}")
+              f"                    {d['mean']:+.3f} ± {se:.3f}")
 
 
 if __name__ == "__main__":

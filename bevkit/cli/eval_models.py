@@ -50,6 +50,9 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
     f = result["horizon"]
     for row, m in result["rows"].items():
         click.echo(f"{row:18s} FG-ARI t+{f} {m['fg_ari']['mean']:.3f}  mIoU t+{f} {m['miou']['mean']:.3f}")
+    d = result["vs_input_copy"]
+    click.echo(f"CarFormer - Input-Copy, paired (± s.e.): FG-ARI {d['fg_ari']['mean']:+.3f} ± {d['fg_ari']['se']:.3f}, "
+               f"mIoU {d['miou']['mean']:+.3f} ± {d['miou']['se']:.3f} over {d['fg_ari']['n']} samples")
     if pics:
         click.echo(f"overlay: {overlay_png(pics, out / f'{stem}.png')}")
     click.echo(f"results: {out / (stem + '.json')}, {out / (stem + '.md')}")

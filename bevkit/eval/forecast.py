@@ -108,7 +108,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     samples of `split` (val when a tiny dataset has no test routes). `policy`: the checkpoint
     already loaded (`load_policy`), if the caller has it."""
     from bevkit.carformer.infer import load_policy
-    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, paired_difference, summarise
 
     policy = policy or load_policy(checkpoint)
     fs = ForecastSamples(root, policy, savi, split, samples, checkpoint)
@@ -126,8 +126,11 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
         for j in range(min(len(fb.rows), keep_overlays - len(overlays))):
             overlays.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], axis=-1))
     table = {r: {m: summarise(np.concatenate(v)) for m, v in s.items()} for r, s in scores.items()}
+    # above Input-Copy or not: per sample, since both rows' spread over the samples is ~0.3
+    paired = {m: paired_difference(np.concatenate(scores["CarFormer"][m]), np.concatenate(scores["Input-Copy"][m]))
+              for m in ("fg_ari", "miou")}
     return {"checkpoint": str(checkpoint), "split": fs.split, "horizon": fs.sc.forecast, "samples": int(len(fs.pick)),
-            "resolution": fs.savi.config.resolution, "rows": table, "overlays": overlays}
+            "resolution": fs.savi.config.resolution, "rows": table, "vs_input_copy": paired, "overlays": overlays}
 
 
 def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path:
@@ -149,6 +152,10 @@ def markdown(result: dict, command: str = "") -> str:
     lines += [f"| | FG-ARI t+{f} | mIoU t+{f} |", "|---|---|---|"]
     for row, m in result["rows"].items():
         lines.append(f"| {row} | {m['fg_ari']['mean']:.3f} | {m['miou']['mean']:.3f} |")
+    if "vs_input_copy" in result:
+        lines += ["", "CarFormer − Input-Copy, paired over the same samples (± standard error): " + ", ".join(
+            f"{name} {result['vs_input_copy'][m]['mean']:+.3f} ± {result['vs_input_copy'][m]['se']:.3f}"
+            for m, name in (("fg_ari", "FG-ARI"), ("miou", "mIoU")))]
     lines += ["", "Paper (CARLA, SAVi-30-light): t+1 0.795 / 0.702 (Input-Copy 0.641 / 0.561), "
               "t+4 0.540 / 0.454 (0.412 / 0.375); SAVi 0.924 / 0.874."]
     return "\n".join(lines) + "\n"

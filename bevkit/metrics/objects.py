@@ -182,6 +182,17 @@ def summarise(values: Any) -> dict[str, float | int]:
     return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
 
 
+def paired_difference(a: Any, b: Any) -> dict[str, float | int]:
+    """``{"mean", "se", "n"}`` of ``a - b`` over the samples where both are scored (not NaN):
+    two rows on the same samples compared sample by sample, with the standard error of the mean
+    difference (ddof=1), which is far smaller than either row's spread over the samples."""
+    d = _as_numpy(a).astype(np.float64).reshape(-1) - _as_numpy(b).astype(np.float64).reshape(-1)
+    d = d[~np.isnan(d)]
+    if d.size < 2:
+        return {"mean": float(d.mean()) if d.size else float("nan"), "se": float("nan"), "n": int(d.size)}
+    return {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(d.size)), "n": int(d.size)}
+
+
 def masks_to_ids(masks: Any, channel: bool | None = None) -> np.ndarray:
     """Per-pixel slot ids from soft slot masks: ``argmax`` over the slot axis, plus 1.
 

@@ -6,7 +6,7 @@ import pytest
 from sklearn.metrics import adjusted_rand_score
 
 from bevkit.metrics.objects import (fg_ari, fg_ari_batch, masks_to_ids, miou, miou_batch,
-                                    summarise)
+                                    paired_difference, summarise)
 
 
 # -- independent references ------------------------------------------------------------
@@ -227,6 +227,20 @@ def test_batch_helpers_and_summarise():
     assert summarise([])["n"] == 0
     with pytest.raises(ValueError):
         fg_ari_batch(gt[0], pred[0])
+
+
+def test_paired_difference_compares_sample_by_sample_and_skips_unscored_samples():
+    rng = np.random.default_rng(6)
+    b = rng.uniform(0, 1, 200)  # a wide spread over the samples
+    a = b + 0.01 + rng.normal(0, 0.001, 200)  # every sample a little higher
+    a[5], b[7] = float("nan"), float("nan")
+    d = paired_difference(a, b)
+    keep = ~np.isnan(a) & ~np.isnan(b)
+    assert d["n"] == 198 and d["mean"] == pytest.approx((a[keep] - b[keep]).mean())
+    assert d["se"] == pytest.approx((a[keep] - b[keep]).std(ddof=1) / np.sqrt(198))
+    assert d["se"] < 0.001 < summarise(b)["std"] / np.sqrt(198)  # pairing removes the samples' spread
+    one = paired_difference([1.0, float("nan")], [0.5, 0.2])
+    assert one["n"] == 1 and one["mean"] == 0.5 and math.isnan(one["se"])
 
 
 # -- masks_to_ids ----------------------------------------------------------------------
