@@ -222,8 +222,10 @@ def _train():
 
 
 def _train_keys() -> dict[str, Key]:
+    from bevkit.carformer.stage import ForecastTune
     from bevkit.carformer.train import TrainConfig
-    return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]")}
+    return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]"),
+            "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune))}
 
 
 def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
@@ -270,7 +272,8 @@ def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
 
 def link(stages: list) -> None:
     """Cross-stage defaults: [dagger] retrains runs of [train]; [eval] drives every run the
-    [train] and [dagger] stages make unless it names its own. ValueError on a mismatch."""
+    [train] and [dagger] stages make, and forecasts with [train]'s forecasting fine-tunes,
+    unless it names its own. ValueError on a mismatch."""
     by_name = {s.name: s for s in stages}
     if "dagger" in by_name:
         if "train" not in by_name:
@@ -283,7 +286,9 @@ def link(stages: list) -> None:
         runs = tuple(name for name, _ in by_name["train"].config.runs())
         if "dagger" in by_name:
             runs += tuple(name for name, _ in by_name["dagger"].config.runs())
-        by_name["eval"].config = dataclasses.replace(by_name["eval"].config, checkpoints=runs)
+        tunes = tuple(name for name, _, _ in by_name["train"].config.tune_runs())
+        by_name["eval"].config = dataclasses.replace(by_name["eval"].config, checkpoints=runs,
+                                                     forecast_checkpoints=tunes)
 
 
 STAGES: dict[str, StageSpec] = {

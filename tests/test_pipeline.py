@@ -123,6 +123,10 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[dagger] rounds: must be >= 1, got 0"),
     (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[dagger]\npolicy = "slots-quickstart"\nrounds = 2\n', [],
      "[dagger] rounds: round 2 is driven by slots-quickstart retrained after round 1"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\nhorizn = 1\n', [],
+     "[train] forecast_tune.horizn: unknown key"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\ndecoded = 0\n', [],
+     "[train] forecast_tune.decoded: must be > 0"),
     (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
     (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
     (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
@@ -254,3 +258,47 @@ def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tm
     for run in ("attributes-quickstart-d2", "slots-quickstart-d2"):
         assert after[f"train:{run}"]["params"]["dagger"] == ["d1", "d2"], run
     assert set(after["dagger"]["counts"]["rounds"]) == {"d1", "d2"}
+
+
+def test_a_forecast_tune_fine_tunes_each_slots_run_and_follows_it_when_it_is_retrained(small_dataset, tmp_path,
+                                                                                       monkeypatch, capsys):
+    """[train.forecast_tune]: RUN-f1 starts from the slots run's best checkpoint (its hash
+    recorded), forecasts t+1 with the decoded loss, is forecast by [eval] but not driven; a
+    retrained slots run redoes it, a touched tune redoes it alone."""
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["slots", "attributes"]\n'
+            '[train.config]\npreset = "quickstart"\nepochs = 1\n[train.forecast_tune]\nepochs = 1\ndecoded = 1.0\n')
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["train"] == "done"
+    runs = tmp_path / "ds" / "carformer"
+    assert sorted(d.name for d in runs.iterdir()) == ["attributes-quickstart", "slots-quickstart",
+                                                      "slots-quickstart-f1"]
+    m = manifest(tmp_path / "ds")
+    tune = m["train:slots-quickstart-f1"]["params"]
+    assert tune["forecast"] == 1 and tune["forecast_decoded"] == 1.0 and tune["epochs"] == 1
+    assert tune["init_sha"] == file_hash(runs / "slots-quickstart" / "best.pt")
+    assert set(m["train"]["counts"]) == {"attributes-quickstart", "slots-quickstart", "slots-quickstart-f1"}
+    p = pipeline.load_pipeline(write(tmp_path, text + '[eval]\nbenchmark = "sumo-smoke"\n', "e.toml"))
+    assert p.stage("eval").config.checkpoints == ("slots-quickstart", "attributes-quickstart")
+    assert p.stage("eval").config.forecast_checkpoints == ("slots-quickstart-f1",)
+
+    def started() -> dict:
+        return {k: v["started"] for k, v in manifest(tmp_path / "ds").items() if k.startswith("train:")}
+
+    before = started()
+    assert main(["run", str(write(tmp_path, text.replace("decoded = 1.0", "decoded = 2.0"))), "--quiet"]) == 0
+    after = started()
+    assert after["train:slots-quickstart"] == before["train:slots-quickstart"]  # the tune alone is redone
+    assert after["train:slots-quickstart-f1"] != before["train:slots-quickstart-f1"]
+    capsys.readouterr()
+
+    text = text.replace("decoded = 1.0", "decoded = 2.0").replace("epochs = 1\n[train.forecast_tune]",
+                                                                  "epochs = 2\n[train.forecast_tune]")
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    again = started()
+    assert again["train:slots-quickstart-f1"] != after["train:slots-quickstart-f1"]  # its start was retrained
+    assert manifest(tmp_path / "ds")["train:slots-quickstart-f1"]["params"]["init_sha"] == \
+        file_hash(runs / "slots-quickstart" / "best.pt")
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["train"] == "skipped"

@@ -2,7 +2,12 @@
 
 Each run keeps its own manifest entry (`train:REPRESENTATION-PRESET`, as `bevkit train`
 writes it); the stage's entry `train` records the settings of all of them, so a pipeline can
-tell before any work whether the checkpoints it would make are already there."""
+tell before any work whether the checkpoints it would make are already there.
+
+`[train.forecast_tune]` adds, per slots run, a forecasting model as the paper's forecasting
+table has one: the run fine-tuned to forecast t + horizon with the decoded mask loss
+(`bevkit.carformer.decoded`), named RUN-fHORIZON. The eval stage forecasts with it and does not
+drive it (the driving model forecasts t + 4, as the paper's does)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -12,9 +17,35 @@ from bevkit.carformer.train import TrainConfig
 
 
 @dataclass(frozen=True)
+class ForecastTune:
+    """The fine-tune of a slots run into a forecasting model (`bevkit train --init RUN/best.pt
+    --forecast H --forecast-decoded W ...`). The MSE-trained forecast decodes to blurred masks
+    that lose to Input-Copy at t + 1; scoring it in mask space from the trained run closes that
+    (reports/cpu-reference.md, sessions 10 and 18)."""
+    horizon: int = 1  # forecast t + horizon [steps of 0.5 s]
+    decoded: float = 10.0  # weight of the decoded mask loss
+    forecast_weight: float = 1.0  # weight of the forecast's MSE beside it
+    epochs: int = 5
+    lr: float = 2e-4
+    warmup_epochs: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.epochs < 1:
+            raise ValueError("horizon and epochs must be >= 1")
+        if self.decoded <= 0:
+            raise ValueError(f"decoded must be > 0 (the point of the fine-tune), got {self.decoded}")
+
+    def config(self, base: TrainConfig, init: str) -> TrainConfig:
+        return replace(base, forecast=self.horizon, forecast_decoded=self.decoded,
+                       forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
+                       warmup_epochs=self.warmup_epochs, init=init)
+
+
+@dataclass(frozen=True)
 class TrainStageConfig:
     config: TrainConfig = field(default_factory=TrainConfig)
     representations: tuple[str, ...] = ()  # empty: config.representation alone
+    forecast_tune: ForecastTune | None = None  # per slots run, a forecasting model fine-tuned from it
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "representations", tuple(self.representations) or (self.config.representation,))
@@ -32,12 +63,32 @@ class TrainStageConfig:
             out.append((default_name(cfg), cfg))
         return out
 
+    def tune_runs(self, root: Path | None = None) -> list[tuple[str, TrainConfig, str]]:
+        """(run name, config, base run name) of the forecasting fine-tunes. Their `init` is the
+        base run's best.pt under `root` (the dataset, resolved), or relative to it without one
+        (what the stage records, so the records do not depend on how the dataset is named)."""
+        if self.forecast_tune is None:
+            return []
+        out = []
+        for name, cfg in self.runs():
+            if cfg.representation == "slots":
+                init = Path("carformer") / name / "best.pt"
+                init = Path(root).resolve() / init if root is not None else init
+                out.append((f"{name}-f{self.forecast_tune.horizon}", self.forecast_tune.config(cfg, str(init)), name))
+        return out
+
 
 def build(values: dict) -> TrainStageConfig:
     """From a pipeline table: `config` is applied over its preset's sizes, as `bevkit train --preset` does."""
     values = dict(values)
     config = dict(values.pop("config", {}))
     preset = config.pop("preset", "quickstart")
+    if "forecast_tune" in values:
+        from bevkit.pipeline_config import ConfigError, build_dataclass
+        try:
+            values["forecast_tune"] = build_dataclass(ForecastTune, values["forecast_tune"])
+        except ConfigError as e:
+            raise ConfigError(str(e), f"forecast_tune.{e.key}" if e.key else "forecast_tune") from None
     return TrainStageConfig(config=TrainConfig.from_preset(preset, **config), **values)
 
 
@@ -45,7 +96,7 @@ RECORD = "train"
 
 
 def params(cfg: TrainStageConfig) -> dict:
-    return {name: c.params() for name, c in cfg.runs()}
+    return {name: c.params() for name, c in cfg.runs()} | {name: c.params() for name, c, _ in cfg.tune_runs()}
 
 
 def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool = True, log=print,
@@ -61,8 +112,12 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
     lines, counts = [], {}
-    for name, c in cfg.runs():
-        keep = force and changed is not None and name not in changed
+    tunes = {name for name, _, _ in cfg.tune_runs()}
+    for name, c in cfg.runs() + [(name, c) for name, c, _ in cfg.tune_runs(root)]:
+        redo = force and (changed is None or name in changed)
+        # a fine-tune records its starting checkpoint's hash: tried as it stands, it is redone
+        # when the run it starts from was retrained since (this call or an interrupted one)
+        keep = not redo and (force or name in tunes)
         r = train_or_keep(root, c, name, force, keep, progress, log)
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],

@@ -28,6 +28,7 @@ from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
+from bevkit.stores.checkpoint import file_hash
 from bevkit.stores.manifest import omit_at_default
 from bevkit.stores.schema import SchemaError
 
@@ -352,7 +353,9 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     mcfg = model_config(cfg, train_ds, vqvae)
     tokenizers = train_ds.tokenizers.to_json()
     params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],
-              **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {})}
+              **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {}),
+              # a run started from a checkpoint is another run when that checkpoint changes
+              **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
     if main_proc:
         manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
         out.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,8 @@ class EvalStageConfig:
     runs: int = 3
     baselines: tuple[str, ...] = ("expert", "constant-velocity")
     checkpoints: tuple[str, ...] = ()  # CarFormer runs (DATASET/carformer/NAME); empty: every run of [train]
+    # runs that are only forecast, not driven; empty with `checkpoints`: [train]'s forecast_tune runs
+    forecast_checkpoints: tuple[str, ...] = ()
     creep: bool = True
     forecast: bool = True  # `eval forecast` for the slots models
     timing: bool = True  # `eval timing` over the CarFormer models
@@ -31,6 +33,7 @@ class EvalStageConfig:
         get_benchmark(self.benchmark)  # unknown names fail here, before any work
         object.__setattr__(self, "baselines", tuple(self.baselines))
         object.__setattr__(self, "checkpoints", tuple(self.checkpoints))
+        object.__setattr__(self, "forecast_checkpoints", tuple(self.forecast_checkpoints))
         for b in self.baselines:
             if b not in POLICIES or b in NEEDS_CHECKPOINT:
                 raise ValueError(f"baselines: {b!r} is not a checkpoint-free policy "
@@ -40,7 +43,11 @@ class EvalStageConfig:
 
 
 def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
-    return {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs}
+    d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
+         "forecast_checkpoints": list(cfg.forecast_checkpoints)}
+    if not cfg.forecast_checkpoints:  # added later: records made before stay current
+        d.pop("forecast_checkpoints")
+    return d
 
 
 def _drive_command(root: Path, cfg, workers: int) -> str:
@@ -115,7 +122,7 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         from bevkit.carformer.infer import load_policy
         from bevkit.eval.forecast import evaluate_forecast, markdown
         counts["forecast"] = {}
-        for ck in checkpoints:
+        for ck in checkpoints + [root / "carformer" / n / "best.pt" for n in cfg.forecast_checkpoints]:
             policy = load_policy(ck)
             if policy.representation != "slots" or policy.sample_config.forecast < 1:
                 continue
@@ -124,9 +131,12 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
             stem = out / f"forecast-{ck.parent.name}-t{r['horizon']}"
             atomic_write_json(stem.with_suffix(".json"), r)
             atomic_write_bytes(stem.with_suffix(".md"), markdown(r).encode())
-            counts["forecast"][ck.parent.name] = {row: m["fg_ari"]["mean"] for row, m in r["rows"].items()}
+            d = r["vs_input_copy"]["fg_ari"]
+            counts["forecast"][ck.parent.name] = {row: m["fg_ari"]["mean"] for row, m in r["rows"].items()} | \
+                {"horizon": r["horizon"], "vs_input_copy": d["mean"], "vs_input_copy_se": d["se"]}
             lines.append(f"{ck.parent.name} forecast t+{r['horizon']} FG-ARI: " + ", ".join(
-                f"{row} {m['fg_ari']['mean']:.3f}" for row, m in r["rows"].items()))
+                f"{row} {m['fg_ari']['mean']:.3f}" for row, m in r["rows"].items()) +
+                f" (CarFormer - Input-Copy, paired: {d['mean']:+.3f} ± {d['se']:.3f})")
     if cfg.timing and checkpoints:
         from bevkit.eval.timing import markdown as timing_md, measure
         rows = [measure(root, ck) for ck in checkpoints]
@@ -139,5 +149,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
 
 
 def figures(entry: dict) -> str:
-    d = (entry.get("counts") or {}).get("drive", {})
-    return ", ".join(f"{v} DS {c['DS']:.1f}" for v, c in d.items()) or "-"
+    counts = entry.get("counts") or {}
+    parts = [f"{v} DS {c['DS']:.1f}" for v, c in counts.get("drive", {}).items()]
+    parts += [f"{name} t+{c['horizon']} FG-ARI {c['CarFormer']:.3f} (Input-Copy {c['Input-Copy']:.3f})"
+              for name, c in counts.get("forecast", {}).items() if "horizon" in c]
+    return ", ".join(parts) or "-"

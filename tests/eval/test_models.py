@@ -32,9 +32,13 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
         assert 0.0 <= m <= 1.0
         assert -1.0 <= row["fg_ari"]["mean"] <= 1.0 or np.isnan(row["fg_ari"]["mean"])
     assert len(r["overlays"]) == 2 and r["overlays"][0].shape == (32, 32, 3)
+    for m in ("fg_ari", "miou"):  # above Input-Copy or not, sample by sample
+        d = r["vs_input_copy"][m]
+        assert d["n"] == r["rows"]["CarFormer"][m]["n"] == r["rows"]["Input-Copy"][m]["n"]
+        assert d["mean"] == pytest.approx(r["rows"]["CarFormer"][m]["mean"] - r["rows"]["Input-Copy"][m]["mean"])
     assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--samples", "8", "--overlays", "2"]) == 0
     out = capsys.readouterr().out
-    assert "Input-Copy" in out and "SAVi (true frame)" in out
+    assert "Input-Copy" in out and "SAVi (true frame)" in out and "CarFormer - Input-Copy, paired" in out
     saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(r["rows"])) and "bevkit eval forecast" in saved["command"]
     assert (root / "results" / "forecast-slots-quickstart-t4.png").exists()
@@ -121,3 +125,19 @@ def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tm
     assert len(calls) == 1 and again[0] == first[0].replace(" runs)", " runs, stored result)")
     run(root, cfg, [], force=True, redrive=True, progress=False)  # --force eval
     assert len(calls) == 2
+
+
+def test_the_eval_stage_forecasts_its_forecast_only_runs_without_driving_them(trained, tmp_path, monkeypatch):
+    from bevkit.eval import drive
+    from bevkit.eval.stage import EvalStageConfig, run
+
+    root = tmp_path / "ds"
+    shutil.copytree(trained[0], root)
+    monkeypatch.setattr(drive, "evaluate", lambda *a, **kw: pytest.fail("a forecast-only run was driven"))
+    cfg = EvalStageConfig(benchmark="sumo-smoke", runs=1, baselines=(), timing=False, forecast_samples=8,
+                          forecast_checkpoints=("slots-quickstart",))
+    lines, counts = run(root, cfg, [], progress=False)
+    assert counts["drive"] == {} and set(counts["forecast"]) == {"slots-quickstart"}
+    saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
+    assert set(saved["vs_input_copy"]) == {"fg_ari", "miou"}
+    assert lines == [line for line in lines if "forecast t+4" in line] and len(lines) == 1
