@@ -11,6 +11,7 @@ import json
 
 import numpy as np
 from slot_positions import slot_bench_args
+from waypoint_errors import HALF_LANE
 
 from bevkit.carformer.train import slot_grid
 from bevkit.data.carformer import COMPACT_SPREAD, VELOCITY_SCALE, CarFormerDataset, SampleConfig
@@ -20,6 +21,7 @@ from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
 
 MATCH = 1.0  # [m]
+LEAD_RANGE = 30.0  # [m] the vehicle ahead in the ego's lane, as bench/lead_removal.py finds it
 
 
 def main() -> None:
@@ -29,7 +31,7 @@ def main() -> None:
                        slot_grid=slot_grid(args.dataset, args.name))
     ds = CarFormerDataset(args.dataset, args.split, cfg)
     front, back, half = bev.view  # [m]
-    truth, est, known, ego_moving = [], [], [], []
+    truth, est, known, ego_moving, lead = [], [], [], [], []
     for e, ep in enumerate(ds.episodes):
         a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
         a = a[(a.ego_x > -back + 1) & (a.ego_x < front - 1) & (a.ego_y.abs() < half - 1) & (a.frame > 0)]
@@ -47,13 +49,17 @@ def main() -> None:
             est.append(v[:, :2] / VELOCITY_SCALE)
             known.append(v[:, 2] > 0)
             ego_moving.append(np.full(ok.sum(), ds.speed_value[r] > 1.0))
-    truth, est, known, ego_moving = map(np.concatenate, (truth, est, known, ego_moving))
+            ahead = ((g.ego_x > 0) & (g.ego_x <= LEAD_RANGE) & (g.ego_y.abs() < HALF_LANE)).to_numpy()
+            first = ahead & (g.ego_x.to_numpy() == g.ego_x[ahead].min()) if ahead.any() else ahead
+            lead.append(first[ok])
+    truth, est, known, ego_moving, lead = map(np.concatenate, (truth, est, known, ego_moving, lead))
     err, speed = np.linalg.norm(est - truth, axis=-1), np.linalg.norm(truth, axis=-1)
     print(f"{args.split} split: {len(err)} vehicle-frames paired with an object slot; its velocity known in {known.mean():.0%}")
     out = {"vehicle_frames": len(err), "known": float(known.mean())}
     kinds = {"all": np.ones_like(known), "standing (< 0.5 m/s)": speed < 0.5,
              "moving 0.5 to 5 m/s": (speed >= 0.5) & (speed < 5), "moving >= 5 m/s": speed >= 5,
-             "the ego moving (> 1 m/s)": ego_moving}
+             "the ego moving (> 1 m/s)": ego_moving, f"the vehicle ahead (<= {LEAD_RANGE:.0f} m)": lead,
+             "... moving >= 5 m/s": lead & (speed >= 5)}
     for name, kind in kinds.items():
         m = kind & known
         print(f"  {name:25s} n={kind.sum():5d}, known in {m.sum() / kind.sum():.0%}: error median "
