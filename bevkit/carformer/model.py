@@ -29,8 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bevkit.slots.grid import COMPACT_SPREAD
+
 # config keys added after checkpoints were recorded
-LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity")
+LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -95,6 +97,11 @@ class CarFormerConfig:
     # what an attribute vector's speed says, on which the attribute model leans most
     # (bench/lead_removal.py).
     slot_velocity: bool = False
+    # slots only: a slot holding no single vehicle (mean spread >= COMPACT_SPREAD) reads as the
+    # learned empty object, as an absent attribute object does. Such slots are 42% of col32's on
+    # data/cpu-ref, and their centroids gather about 13 m ahead in the ego's lane: unblanked, each
+    # looks like a wide vehicle just ahead, beside the real one.
+    blank_empty_slots: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -126,6 +133,8 @@ class CarFormerConfig:
             raise ValueError(f"unknown slot_features {self.slot_features!r}: use one of {', '.join(SLOT_FEATURES)}")
         if self.slot_features != "all" and self.representation != "slots":
             raise ValueError("slot_features is for slots")
+        if self.blank_empty_slots and self.representation != "slots":
+            raise ValueError("blank_empty_slots is for slots (attribute vectors mark absent objects themselves)")
         if self.slot_features == "place" and self.scene_standardise:
             raise ValueError("slot_features 'place' scales the place itself: it excludes scene_standardise")
         if self.forecast_residual and self.representation != "slots":
@@ -294,7 +303,7 @@ class CarFormer(nn.Module):
         if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
-        if cfg.representation == "attributes":
+        if cfg.representation == "attributes" or cfg.blank_empty_slots:
             self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
         self.route_mlp = _mlp(ROUTE_DIM, H)
         if cfg.continuous_speed:
@@ -351,6 +360,8 @@ class CarFormer(nn.Module):
         if cfg.representation == "bev":
             obj = wte(scene.long() + self.off_code)  # (B, T, K, H)
         else:
+            # (B, T, K): slots of no single vehicle, from the raw spread (the last 2 numbers)
+            empty = scene[..., -2:].float().mean(-1) >= COMPACT_SPREAD if cfg.blank_empty_slots else None
             if cfg.scene_standardise:
                 scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             scene = scene.to(wte.weight.dtype)
@@ -367,6 +378,8 @@ class CarFormer(nn.Module):
             obj = self.obj_mlp(scene)  # (B, T, K, H)
             if cfg.representation == "attributes" and "scene_mask" in batch:
                 obj = torch.where(batch["scene_mask"][..., None], obj, self.empty_object.to(obj.dtype))
+            if empty is not None:
+                obj = torch.where(empty[..., None], self.empty_object.to(obj.dtype), obj)
         route = self.route_mlp(batch["route"].to(wte.weight.dtype))  # (B, T, 2, H)
         q = batch.get("waypoint_tokens")
         if q is None:

@@ -93,6 +93,8 @@ class TrainConfig:
     # slots: each slot's token also gets its velocity over the ground (CarFormerConfig.slot_velocity,
     # SampleConfig.slot_grid); needs slots that carry their place
     slot_velocity: bool = False
+    # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
+    blank_empty_slots: bool = False
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -139,7 +141,8 @@ class TrainConfig:
                         n_head=self.n_head, n_embd=self.n_embd, n_inner=self.n_inner, dropout=self.dropout,
                         block_members=self.block_members, forecast_residual=self.residual, history=self.history,
                         scene_standardise=self.scene_standardise and self.representation == "slots",
-                        slot_features=self.slot_features if self.representation == "slots" else "all")
+                        slot_features=self.slot_features if self.representation == "slots" else "all",
+                        blank_empty_slots=self.blank_empty_slots and self.representation == "slots")
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -197,7 +200,7 @@ class TrainConfig:
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
-    "slot_features": ("slots",), "slot_velocity": ("slots",),
+    "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -282,7 +285,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         forecast_residual=cfg.residual, history=cfg.history,
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
-        slot_velocity=ds.cfg.slot_grid is not None)
+        slot_velocity=ds.cfg.slot_grid is not None,
+        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots")
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -328,7 +332,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     sample = cfg.sample_config()
     if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
-                                             cfg.slot_features == "place"):
+                                             cfg.slot_features == "place" or cfg.blank_empty_slots):
         check_slot_positions(root, cfg.slots_name)
     if cfg.nearest_first and sample.representation == "slots":
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
@@ -514,12 +518,12 @@ def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """slot_motion, nearest_first, slot_velocity and slot_features "place" read each slot's
-    centroid: the store's SAVi must end its slots with it."""
+    """slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features "place" read
+    each slot's centroid or spread: the store's SAVi must end its slots with them."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion, nearest_first, slot_velocity and slot_features 'place' need slots that "
+        raise SchemaError(f"slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features 'place' need slots that "
                           f"carry their place: the SAVi of slots/{slots_name} was trained without slot_position "
                           f"(use a preset such as cpu-colour)")
 

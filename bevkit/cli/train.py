@@ -70,6 +70,9 @@ def _errors():
               help="slots: give each slot's token its velocity over the ground [m/s] (its centroid's change "
                    "with the ego's own move taken out), so a standing queue reads 0 while the ego drives, as "
                    "an attribute vector's speed does (needs slots that carry their place).")
+@click.option("--blank-empty-slots", is_flag=True,
+              help="slots: a slot that holds no single vehicle (its attention spread wide) reads as the "
+                   "learned empty object, as an absent attribute object does (needs slots that carry their place).")
 @click.option("--nearest-first", is_flag=True,
               help="slots: each step's slots nearest the ego first (by their centroid), as PlanT's objects, "
                    "instead of SAVi's order (needs slots that carry their place).")
@@ -111,8 +114,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
-              scene_standardise: bool, slot_motion: bool, slot_velocity: bool, nearest_first: bool,
-              slot_features: str | None,
+              scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
+              nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -152,6 +155,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError(f"--slot-motion is for slots (a {representation} model's vectors hold each vehicle's speed)")
     if slot_velocity and representation != "slots":
         raise UserError(f"--slot-velocity is for slots (a {representation} model's vectors hold each vehicle's speed)")
+    if blank_empty_slots and representation != "slots":
+        raise UserError(f"--blank-empty-slots is for slots (a {representation} model marks absent objects itself)")
     if slot_features and representation != "slots":
         raise UserError(f"--slot-features is for slots (a {representation} model has no slots)")
     if slot_features == "place" and scene_standardise:
@@ -181,7 +186,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
         slot_motion=slot_motion or None, slot_velocity=slot_velocity or None, nearest_first=nearest_first or None,
-        slot_features=slot_features,
+        slot_features=slot_features, blank_empty_slots=blank_empty_slots or None,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,

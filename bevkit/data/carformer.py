@@ -35,7 +35,7 @@ from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.records import to_ego_frame, to_world_frame
-from bevkit.slots.grid import centroids_in_metres
+from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres  # noqa: F401 (benches import it from here)
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -49,7 +49,6 @@ STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is 
 # slot_motion's unit: a centroid change of 0.1 of SAVi's grid per frame reads 1.0. On the
 # cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
 MOTION_GAIN = 10.0
-COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this holds no single vehicle
 VELOCITY_SCALE = 0.25  # slot_velocity's unit: 4 m/s reads 1.0 (attribute speeds spread about 3.6 m/s)
 # [m/s] faster reads as not known: the slot's colour went to another vehicle (more vehicles
 # than palette colours) or it entered the view; town traffic drives at most 13.9 m/s

@@ -11,6 +11,8 @@ import numpy as np
 if TYPE_CHECKING:
     from bevkit.raster.bev import BEVConfig
 
+COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this (mean of its 2 spreads) holds no single vehicle
+
 
 def downsample(image: np.ndarray, stride: int) -> np.ndarray:
     """(..., H, W) BEV-sized image -> (..., H / stride, W / stride): the pixels SAVi sees."""

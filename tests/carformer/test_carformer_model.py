@@ -379,6 +379,31 @@ def test_slot_features_place_reads_only_where_each_slot_is():
         tiny("attributes", slot_features="place")
 
 
+def test_blank_empty_slots_reads_a_wide_slot_as_the_empty_object_whatever_it_holds():
+    """With blank_empty_slots a slot whose spread is wide (no single vehicle) gives the same
+    waypoints whatever its other numbers; a compact slot still moves them."""
+    torch.manual_seed(0)
+    cfg = tiny(blank_empty_slots=True)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    scene = b["scene"].clone()
+    scene[..., -2:] = 0.03  # every slot compact
+    scene[:, :, 0, -2:] = 0.3  # slot 0 wide
+    b = dict(b, scene=scene)
+    ref = model(b, heads=("gru",))["waypoints"]
+    moved_empty, moved_object = scene.clone(), scene.clone()
+    moved_empty[:, :, 0, :-2] += torch.randn_like(moved_empty[:, :, 0, :-2])
+    moved_object[:, :, 1, :-2] += torch.randn_like(moved_object[:, :, 1, :-2])
+    assert torch.equal(model(dict(b, scene=moved_empty), heads=("gru",))["waypoints"], ref)
+    assert not torch.allclose(model(dict(b, scene=moved_object), heads=("gru",))["waypoints"], ref)
+    plain = CarFormer(tiny()).eval()  # without it, the wide slot counts like any other
+    plain_ref = plain(b, heads=("gru",))["waypoints"]
+    assert not torch.allclose(plain(dict(b, scene=moved_empty), heads=("gru",))["waypoints"], plain_ref)
+    assert "blank_empty_slots" not in tiny().to_dict()
+    with pytest.raises(ValueError, match="blank_empty_slots is for slots"):
+        tiny("attributes", blank_empty_slots=True)
+
+
 def test_slot_velocity_gives_each_slot_token_its_velocity():
     """A slot_velocity model reads scene_velocity beside the slots and refuses a batch without it."""
     torch.manual_seed(0)
