@@ -32,7 +32,8 @@ from torch import Tensor, nn
 from bevkit.slots.grid import COMPACT_SPREAD
 
 # config keys added after checkpoints were recorded
-LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots")
+LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
+              "speed_dropout")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -102,6 +103,10 @@ class CarFormerConfig:
     # data/cpu-ref, and their centroids gather about 13 m ahead in the ego's lane: unblanked, each
     # looks like a wide vehicle just ahead, beside the real one.
     blank_empty_slots: bool = False
+    # share of the training steps whose speed token is a learned "speed unknown" token instead
+    # (ChauffeurNet's past-motion dropout). A policy that reads its own speed learns to ask for
+    # about the speed it has, and in closed loop drives on into the queue ahead.
+    speed_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -133,6 +138,8 @@ class CarFormerConfig:
             raise ValueError(f"unknown slot_features {self.slot_features!r}: use one of {', '.join(SLOT_FEATURES)}")
         if self.slot_features != "all" and self.representation != "slots":
             raise ValueError("slot_features is for slots")
+        if not 0.0 <= self.speed_dropout < 1.0:
+            raise ValueError(f"speed_dropout must be within [0, 1), got {self.speed_dropout}")
         if self.blank_empty_slots and self.representation != "slots":
             raise ValueError("blank_empty_slots is for slots (attribute vectors mark absent objects themselves)")
         if self.slot_features == "place" and self.scene_standardise:
@@ -308,6 +315,8 @@ class CarFormer(nn.Module):
         self.route_mlp = _mlp(ROUTE_DIM, H)
         if cfg.continuous_speed:
             self.speed_mlp = _mlp(1, H)
+        if cfg.speed_dropout > 0:
+            self.unknown_speed = nn.Parameter(torch.zeros(H))
         self.gru = GRUHead(H, cfg.gru_hidden, cfg.waypoints)
         self.lm_head = nn.Linear(H, cfg.waypoint_bins[0] + cfg.waypoint_bins[1], bias=False)
         # slots / attributes: regress the vector; bev: logits over the codebook
@@ -388,6 +397,10 @@ class CarFormer(nn.Module):
         if cfg.continuous_speed:
             speed = self.speed_mlp(batch["speed_value"].to(tokens.dtype)[..., None] * INPUT_SCALE)  # (B, T, H)
             tokens = torch.cat([tokens[:, :, :3], (tokens[:, :, 3] + speed)[:, :, None]], dim=2)
+        if self.training and cfg.speed_dropout > 0:
+            drop = torch.rand(B, T, device=tokens.device) < cfg.speed_dropout  # (B, T)
+            speed = torch.where(drop[..., None], self.unknown_speed.to(tokens.dtype), tokens[:, :, 3])  # (B, T, H)
+            tokens = torch.cat([tokens[:, :, :3], speed[:, :, None]], dim=2)
         x = torch.cat([tokens, obj, route, wte(q + self.wp_offsets)], dim=2)  # (B, T, S, H)
         x = x.reshape(B, T * cfg.step_len, -1)  # (B, L, H)
         return x + self.transformer.wpe(self.positions) + self.type_emb(self.token_type)

@@ -95,6 +95,8 @@ class TrainConfig:
     slot_velocity: bool = False
     # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
     blank_empty_slots: bool = False
+    # share of the training steps that do not see the ego's speed (CarFormerConfig.speed_dropout)
+    speed_dropout: float = 0.0
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
     # the ego moved up to this far sideways [m] and turned up to this much [deg]; 0 and 0: off.
     # Other representations ignore it, as they do slots_name.
@@ -133,6 +135,8 @@ class TrainConfig:
         PoseShift(shift=self.augment_shift, turn=self.augment_turn)  # validates them
         if not 0.0 < self.keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
+        if not 0.0 <= self.speed_dropout < 1.0:
+            raise ValueError(f"speed_dropout must be within [0, 1), got {self.speed_dropout}")
         if not 0.0 <= self.dagger_standing <= 1.0:
             raise ValueError(f"dagger_standing must be within [0, 1], got {self.dagger_standing}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
@@ -142,7 +146,8 @@ class TrainConfig:
                         block_members=self.block_members, forecast_residual=self.residual, history=self.history,
                         scene_standardise=self.scene_standardise and self.representation == "slots",
                         slot_features=self.slot_features if self.representation == "slots" else "all",
-                        blank_empty_slots=self.blank_empty_slots and self.representation == "slots")
+                        blank_empty_slots=self.blank_empty_slots and self.representation == "slots",
+                        speed_dropout=self.speed_dropout)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -201,6 +206,7 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
+    "speed_dropout": ("slots", "attributes", "bev"),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
@@ -286,7 +292,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
         slot_velocity=ds.cfg.slot_grid is not None,
-        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots")
+        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots", speed_dropout=cfg.speed_dropout)
 
 
 def _autocast(device: torch.device, bf16: bool):

@@ -73,6 +73,9 @@ def _errors():
 @click.option("--blank-empty-slots", is_flag=True,
               help="slots: a slot that holds no single vehicle (its attention spread wide) reads as the "
                    "learned empty object, as an absent attribute object does (needs slots that carry their place).")
+@click.option("--speed-dropout", type=click.FloatRange(0.0, 1.0, max_open=True), default=None, metavar="SHARE",
+              help="Hide the ego's speed from this share of the training steps (a learned 'speed unknown' token), "
+                   "so the model cannot just ask for the speed it has [default: 0].")
 @click.option("--nearest-first", is_flag=True,
               help="slots: each step's slots nearest the ego first (by their centroid), as PlanT's objects, "
                    "instead of SAVi's order (needs slots that carry their place).")
@@ -115,7 +118,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
-              nearest_first: bool, slot_features: str | None,
+              speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
@@ -186,7 +189,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
         slot_motion=slot_motion or None, slot_velocity=slot_velocity or None, nearest_first=nearest_first or None,
-        slot_features=slot_features, blank_empty_slots=blank_empty_slots or None,
+        slot_features=slot_features, blank_empty_slots=blank_empty_slots or None, speed_dropout=speed_dropout,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,

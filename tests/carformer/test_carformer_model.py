@@ -404,6 +404,30 @@ def test_blank_empty_slots_reads_a_wide_slot_as_the_empty_object_whatever_it_hol
         tiny("attributes", blank_empty_slots=True)
 
 
+def test_speed_dropout_hides_the_speed_in_training_only():
+    """In training a share of the steps reads the learned 'speed unknown' token, whatever the
+    speed; in eval the speed always counts."""
+    torch.manual_seed(0)
+    cfg = tiny(speed_dropout=0.5)
+    model = CarFormer(cfg)
+    b = batch(cfg)
+    other = dict(b, speed=(b["speed"] + 1) % cfg.speed_bins)
+    x = model.embed(b)
+    torch.manual_seed(1)
+    model.train()
+    seen, moved = model.embed(b), None
+    torch.manual_seed(1)
+    moved = model.embed(other)  # the same steps dropped
+    speed_pos = 3  # g_x g_y l v: the fourth token of each step
+    per_step = (seen - moved).reshape(*b["speed"].shape, cfg.step_len, -1)[:, :, speed_pos].abs().sum(-1)  # (B, T)
+    assert (per_step == 0).any() and (per_step > 0).any()  # some steps hid the speed, others did not
+    model.eval()
+    assert not torch.equal(model.embed(b), model.embed(other)) and x.shape == seen.shape
+    assert "speed_dropout" not in tiny().to_dict()
+    with pytest.raises(ValueError, match="speed_dropout"):
+        tiny(speed_dropout=1.0)
+
+
 def test_slot_velocity_gives_each_slot_token_its_velocity():
     """A slot_velocity model reads scene_velocity beside the slots and refuses a batch without it."""
     torch.manual_seed(0)

@@ -362,3 +362,15 @@ def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_
     assert "--slot-velocity is for slots" in capsys.readouterr().err
     assert main(["train", str(ds), "--representation", "slots", "--slot-velocity", *FAST]) == 2  # no SAVi made them
     assert "SAVi" in capsys.readouterr().err
+
+
+def test_speed_dropout_is_recorded_only_when_set_and_reaches_the_model(ds):
+    from bevkit.carformer.train import TrainConfig, model_config
+    from bevkit.data.carformer import CarFormerDataset
+
+    plain = TrainConfig.from_preset("quickstart", representation="attributes")
+    drop = TrainConfig.from_preset("quickstart", representation="attributes", speed_dropout=0.3)
+    assert "speed_dropout" not in plain.params() and drop.params()["speed_dropout"] == 0.3
+    assert model_config(drop, CarFormerDataset(ds, "train", drop.sample_config())).speed_dropout == 0.3
+    with pytest.raises(ValueError, match="speed_dropout"):
+        TrainConfig.from_preset("quickstart", speed_dropout=1.0)
