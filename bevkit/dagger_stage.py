@@ -108,12 +108,16 @@ def params(cfg: DaggerStageConfig) -> dict:
 
 
 def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,
-        changed: tuple[str, ...] | None = None) -> tuple[list[str], list[str]]:
+        changed: tuple[str, ...] | None = None, requested: bool = True) -> tuple[list[str], list[str]]:
     """Each round, then its runs; -> (summary lines, a round's per-episode errors).
 
     changed: with force, the parameters that changed (a pipeline's redo for them): the rounds
     and each run are then kept where their own records still match (a run added to
-    `representations` leaves the rounds as they were). None: force redoes everything."""
+    `representations` leaves the rounds as they were). None: force redoes everything, except
+    that a redo nobody asked for (`requested` False: an earlier stage was redone) keeps each
+    round whose record still matches, as the eval stage keeps its drives. A round records the
+    hash of the checkpoint that drove it, so a retrained policy drives it again; the runs are
+    retrained, since what changed upstream may be an input their records do not hold."""
     from bevkit.carformer.stage import train_or_keep
     from bevkit.dagger import dagger
     from bevkit.stages import prepare_stage
@@ -121,15 +125,16 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
 
     root = Path(root)
     keep = force and changed is not None
+    keep_rounds = keep or (force and not requested)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # parts clear their own on force
     lines: list[str] = []
     counts: dict = {"rounds": {}, "runs": {}}
     for k in range(1, cfg.rounds + 1):
         round_cfg = cfg.round(root, k)
         try:
-            summary = dagger(root, round_cfg, workers=workers, force=force and not keep, progress=progress)
+            summary = dagger(root, round_cfg, workers=workers, force=force and not keep_rounds, progress=progress)
         except StageConflict:
-            if not keep:
+            if not keep_rounds:
                 raise
             summary = dagger(root, round_cfg, workers=workers, force=True, progress=progress)
         lines += [f"round {round_cfg.name}: " + line for line in summary.lines()]

@@ -247,7 +247,7 @@ def _dagger_keys() -> dict[str, Key]:
 
 def _dagger_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
     return StageRun(*_dagger().run(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress,
-                                   changed=ctx.changed))
+                                   changed=ctx.changed, requested=ctx.requested))
 
 
 # eval -------------------------------------------------------------------------------------
