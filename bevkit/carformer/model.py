@@ -99,9 +99,9 @@ class CarFormerConfig:
     # (bench/lead_removal.py).
     slot_velocity: bool = False
     # slots only: a slot holding no single vehicle (mean spread >= COMPACT_SPREAD) reads as the
-    # learned empty object, as an absent attribute object does. Such slots are 42% of col32's on
-    # data/cpu-ref, and their centroids gather about 13 m ahead in the ego's lane: unblanked, each
-    # looks like a wide vehicle just ahead, beside the real one.
+    # learned empty object, as an absent attribute object does. Such slots are 39% of col32's on
+    # data/cpu-ref, and their centroids gather about 11 m ahead in the ego's lane
+    # (bench/slot_colours.py): unblanked, each looks like a wide vehicle just ahead.
     blank_empty_slots: bool = False
     # share of the training steps whose speed token is a learned "speed unknown" token instead
     # (ChauffeurNet's past-motion dropout). A policy that reads its own speed learns to ask for
