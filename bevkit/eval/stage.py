@@ -142,8 +142,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         rows = [measure(root, ck) for ck in checkpoints]
         atomic_write_json(out / "timing.json", {"rows": rows})
         atomic_write_bytes(out / "timing.md", timing_md(rows).encode())
-        counts["timing_ms"] = {r["representation"]: r["total_ms"] for r in rows}
-        lines.append("per-step latency: " + ", ".join(f"{r['representation']} {r['total_ms']:.1f} ms" for r in rows))
+        counts["timing_ms"] = {r["run"]: r["total_ms"] for r in rows}  # two runs may share a representation
+        lines.append("per-step latency: " + ", ".join(f"{r['run']} {r['total_ms']:.1f} ms" for r in rows))
     Manifest.load(root).complete(RECORD, counts=counts)
     return lines, counts
 
