@@ -529,8 +529,9 @@ def check_slot_positions(root: Path, slots_name: str) -> None:
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features 'place' need slots that "
-                          f"carry their place: the SAVi of slots/{slots_name} was trained without slot_position "
+        raise SchemaError(f"slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features 'place' "
+                          f"need slots that carry their place: the SAVi of slots/{slots_name} was trained without "
+                          f"slot_position "
                           f"(use a preset such as cpu-colour)")
 
 

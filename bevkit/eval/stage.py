@@ -123,6 +123,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         from bevkit.eval.forecast import evaluate_forecast, markdown
         counts["forecast"] = {}
         for ck in checkpoints + [root / "carformer" / n / "best.pt" for n in cfg.forecast_checkpoints]:
+            if not ck.exists():
+                raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
             policy = load_policy(ck)
             if policy.representation != "slots" or policy.sample_config.forecast < 1:
                 continue
