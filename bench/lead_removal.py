@@ -26,9 +26,9 @@ from waypoint_errors import leads
 from bevkit.carformer.infer import load_policy
 from bevkit.control import desired_speed
 from bevkit.data.attributes import ATTRIBUTE_FIELDS
-from bevkit.data.carformer import COMPACT_SPREAD, CarFormerDataset
+from bevkit.data.carformer import CarFormerDataset
 from bevkit.raster.bev import BEVConfig
-from bevkit.slots.grid import slot_ego_positions
+from bevkit.slots.grid import holds_vehicle, slot_ego_positions
 
 RANGE = 30.0  # [m] what the BEV shows ahead
 MATCH = 2.0  # [m] the lead's object (slot centroid or attribute position) lies this near it
@@ -48,12 +48,12 @@ def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolutio
         batch["scene_mask"][np.flatnonzero(found), -1, j[found]] = False
         return found
     s = batch["scene"][:, -1].float().numpy()  # (B, K, D)
-    spread = s[..., -2:].mean(-1)
+    spread, vehicle = s[..., -2:].mean(-1), holds_vehicle(s)
     d = np.linalg.norm(slot_ego_positions(s, bev, resolution) - lead[:, None], axis=-1)
-    d = np.where(spread < COMPACT_SPREAD, d, np.inf)
+    d = np.where(vehicle, d, np.inf)
     for b in range(len(lead)):
         j, wide = d[b].argmin(), spread[b].argmax()
-        if d[b, j] < MATCH and spread[b, wide] >= COMPACT_SPREAD:
+        if d[b, j] < MATCH and not vehicle[b, wide]:
             found[b] = True
             for key in ("scene", "scene_motion", "scene_velocity"):
                 if key in batch:

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bevkit.data.carformer import COMPACT_SPREAD
 from bevkit.raster.bev import BEVConfig
 from bevkit.raster.store import BEVStore
-from bevkit.slots.grid import downsample, ego_on_grid, metres_per_unit
+from bevkit.slots.grid import COMPACT_SPREAD, downsample, ego_on_grid, holds_vehicle, metres_per_unit
 from bevkit.slots.model import MAX_SPREAD, MIN_SPREAD
 from bevkit.slots.store import SlotStore
 
@@ -54,27 +53,28 @@ def main() -> None:
     attrs = store.group(store.episodes[0]).attrs
     res = attrs["resolution"]
     bev = BEVStore(args.dataset, attrs.get("bev", "bev"))
-    errors, wide = [], []
+    errors, wide, total = [], [], 0
     for ep in store.episodes:
         savi = bev.read(ep, slice(None), ("savi",))["savi"]  # (F, H, W)
         colours = colour_places(savi, savi.shape[-1] // res, len(bev.palette))  # (F, C, 4)
-        slots = store.read(ep).astype(np.float64)[..., -4:]  # (F, K, 4)
-        gap = np.linalg.norm(colours[:, :, None, :2] - slots[:, None, :, :2], axis=-1)  # (F, C, K)
-        gap = np.where((slots[..., 2:].mean(-1) < COMPACT_SPREAD)[:, None, :], gap, np.inf)
+        slots = store.read(ep)  # (F, K, D)
+        place, vehicle = slots[..., -4:-2].astype(np.float64), holds_vehicle(slots)  # (F, K, 2), (F, K)
+        gap = np.linalg.norm(colours[:, :, None, :2] - place[:, None], axis=-1)  # (F, C, K)
+        gap = np.where(vehicle[:, None, :], gap, np.inf)
         errors.append(gap.min(-1)[colours[..., 2:].mean(-1) < MAX_SPREAD])  # each present colour's nearest
-        wide.append(slots.reshape(-1, 4)[slots.reshape(-1, 4)[:, 2:].mean(-1) >= COMPACT_SPREAD])
-    e = np.concatenate(errors) * metres_per_unit(BEVConfig(), res)
+        wide.append(place[~vehicle])
+        total += vehicle.size
+    m = metres_per_unit(BEVConfig(), res)  # [m] per grid unit
+    e = np.concatenate(errors) * m
     seen = e[np.isfinite(e)]
     print(f"{len(store.episodes)} episodes of slots/{args.name}, {len(e)} vehicle-frames (colours present): the "
           f"nearest object slot is {np.median(seen):.2f} m from the colour's centroid (median), "
           f"{np.quantile(seen, 0.9):.2f} m (p90), {np.quantile(seen, 0.99):.2f} m (p99); no object slot for {np.isinf(e).mean():.1%}")
     w = np.concatenate(wide)
-    total = sum(store.group(ep).attrs["frames"] for ep in store.episodes) * store.group(store.episodes[0]).attrs["num_slots"]
     ego_y, ego_x = ego_on_grid(BEVConfig(), res)
     print(f"slots of no single vehicle (mean spread >= {COMPACT_SPREAD}): {len(w) / total:.0%} of all; their centroid "
           f"median (y, x) = ({np.median(w[:, 0]):.2f}, {np.median(w[:, 1]):.2f}) on the grid, the ego at "
-          f"({ego_y:.2f}, {ego_x:.2f}): {(ego_y - np.median(w[:, 0])) * metres_per_unit(BEVConfig(), res):.1f} m ahead")
-
+          f"({ego_y:.2f}, {ego_x:.2f}): {(ego_y - np.median(w[:, 0])) * m:.1f} m ahead")
 
 if __name__ == "__main__":
     main()

@@ -11,12 +11,12 @@ import json
 
 import numpy as np
 from slot_positions import slot_bench_args
-from waypoint_errors import HALF_LANE
+from waypoint_errors import frame_leads
 
 from bevkit.carformer.train import slot_grid
-from bevkit.data.carformer import COMPACT_SPREAD, VELOCITY_SCALE, CarFormerDataset, SampleConfig
+from bevkit.data.carformer import VELOCITY_SCALE, CarFormerDataset, SampleConfig
 from bevkit.raster.bev import BEVConfig
-from bevkit.slots.grid import slot_ego_positions
+from bevkit.slots.grid import holds_vehicle, slot_ego_positions
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
 
@@ -32,6 +32,7 @@ def main() -> None:
     ds = CarFormerDataset(args.dataset, args.split, cfg)
     front, back, half = bev.view  # [m]
     truth, est, known, ego_moving, lead = [], [], [], [], []
+    lead_xy = frame_leads(ds, LEAD_RANGE)  # (F, 2)
     for e, ep in enumerate(ds.episodes):
         a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
         a = a[(a.ego_x > -back + 1) & (a.ego_x < front - 1) & (a.ego_y.abs() < half - 1) & (a.frame > 0)]
@@ -40,7 +41,7 @@ def main() -> None:
             s = ds.scene[r].astype(np.float32)  # (K, D)
             d = np.linalg.norm(slot_ego_positions(s, bev, args.resolution)[None] - g[["ego_x", "ego_y"]].to_numpy()[:, None],
                                axis=-1)  # (n, K)
-            d[:, s[:, -2:].mean(-1) >= COMPACT_SPREAD] = np.inf
+            d[:, ~holds_vehicle(s)] = np.inf
             j = d.argmin(1)
             ok = d[np.arange(len(j)), j] < MATCH
             v = ds.scene_velocity[r, j[ok]]  # (m, 3)
@@ -49,9 +50,7 @@ def main() -> None:
             est.append(v[:, :2] / VELOCITY_SCALE)
             known.append(v[:, 2] > 0)
             ego_moving.append(np.full(ok.sum(), ds.speed_value[r] > 1.0))
-            ahead = ((g.ego_x > 0) & (g.ego_x <= LEAD_RANGE) & (g.ego_y.abs() < HALF_LANE)).to_numpy()
-            first = ahead & (g.ego_x.to_numpy() == g.ego_x[ahead].min()) if ahead.any() else ahead
-            lead.append(first[ok])
+            lead.append((g[["ego_x", "ego_y"]].to_numpy() == lead_xy[r]).all(1)[ok])  # the same table's numbers
     truth, est, known, ego_moving, lead = map(np.concatenate, (truth, est, known, ego_moving, lead))
     err, speed = np.linalg.norm(est - truth, axis=-1), np.linalg.norm(truth, axis=-1)
     print(f"{args.split} split: {len(err)} vehicle-frames paired with an object slot; its velocity known in {known.mean():.0%}")

@@ -22,17 +22,22 @@ from bevkit.stores.layout import episode_dir
 HALF_LANE = 1.6  # [m] a vehicle this near the ego's axis is in its lane
 
 
-def leads(ds: CarFormerDataset, max_range: float = np.inf) -> np.ndarray:
-    """(N, 2) for each sample of ds: the ego-frame (x, y) [m] of the nearest vehicle ahead in
-    the ego's lane (its centre within HALF_LANE of the ego's axis) within max_range; nan where
-    there is none."""
+def frame_leads(ds: CarFormerDataset, max_range: float = np.inf) -> np.ndarray:
+    """(F, 2) for each frame of ds's episodes: the ego-frame (x, y) [m] of the nearest vehicle
+    ahead in the ego's lane (its centre within HALF_LANE of the ego's axis) within max_range,
+    as the episode's actors table records it; nan where there is none."""
     out = np.full((int(ds.offsets[-1]), 2), np.nan)
     for e, ep in enumerate(ds.episodes):
         a = read_parquet(episode_dir(ds.root, ep) / "actors.parquet", "actors").to_pandas()
         a = a[(a.ego_x > 0) & (a.ego_x <= max_range) & (a.ego_y.abs() < HALF_LANE)]
         first = a.sort_values("ego_x").groupby("frame").head(1)
         out[ds.offsets[e] + first.frame.to_numpy()] = first[["ego_x", "ego_y"]].to_numpy()
-    return out[ds.index]
+    return out
+
+
+def leads(ds: CarFormerDataset, max_range: float = np.inf) -> np.ndarray:
+    """(N, 2) frame_leads for each sample of ds."""
+    return frame_leads(ds, max_range)[ds.index]
 
 
 def lead_gaps(ds: CarFormerDataset) -> np.ndarray:

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.slots.grid import COMPACT_SPREAD
+from bevkit.slots.grid import holds_vehicle
 
 # config keys added after checkpoints were recorded
 LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
@@ -369,8 +369,7 @@ class CarFormer(nn.Module):
         if cfg.representation == "bev":
             obj = wte(scene.long() + self.off_code)  # (B, T, K, H)
         else:
-            # (B, T, K): slots of no single vehicle, from the raw spread (the last 2 numbers)
-            empty = scene[..., -2:].float().mean(-1) >= COMPACT_SPREAD if cfg.blank_empty_slots else None
+            empty = ~holds_vehicle(scene) if cfg.blank_empty_slots else None  # (B, T, K), from the raw spread
             if cfg.scene_standardise:
                 scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             scene = scene.to(wte.weight.dtype)

@@ -35,7 +35,7 @@ from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.records import to_ego_frame, to_world_frame
-from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres  # noqa: F401 (benches import it from here)
+from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres, holds_vehicle  # noqa: F401 (COMPACT_SPREAD: benches)
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -142,8 +142,7 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
                        p[..., 1], p[..., 2], p[..., 3])
     dt = p[..., 0] - q[..., 0]  # (..., 1) [s]
     v = (now - was) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
-    compact = [np.asarray(a, np.float64)[..., -2:].mean(-1) < COMPACT_SPREAD for a in (slots, previous)]
-    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & compact[0] & compact[1]
+    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & holds_vehicle(slots) & holds_vehicle(previous)
     return np.concatenate([np.where(known[..., None], v * VELOCITY_SCALE, 0.0), known[..., None]], -1).astype(np.float32)
 
 
@@ -155,7 +154,7 @@ def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
     vehicle most likely to matter. The dataset and the closed-loop agent both call this."""
     s = np.asarray(slots, np.float32)
     d = np.hypot(s[..., -4] - ego[0], s[..., -3] - ego[1])
-    d = np.where(s[..., -2:].mean(-1) < COMPACT_SPREAD, d, np.inf)
+    d = np.where(holds_vehicle(s), d, np.inf)
     return np.argsort(d, axis=-1, kind="stable")
 
 

@@ -14,6 +14,14 @@ if TYPE_CHECKING:
 COMPACT_SPREAD = 0.1  # [grid units] a slot attending wider than this (mean of its 2 spreads) holds no single vehicle
 
 
+def holds_vehicle(slots):
+    """(..., K, D) slots whose last 2 numbers are their spread, numpy or torch -> (..., K) bool:
+    the slots that hold a single vehicle (mean spread below COMPACT_SPREAD)."""
+    spread = slots[..., -2:]
+    spread = spread.float() if hasattr(spread, "float") else np.asarray(spread, np.float64)
+    return spread.mean(-1) < COMPACT_SPREAD
+
+
 def downsample(image: np.ndarray, stride: int) -> np.ndarray:
     """(..., H, W) BEV-sized image -> (..., H / stride, W / stride): the pixels SAVi sees."""
     return image[..., stride // 2::stride, stride // 2::stride]
