@@ -112,8 +112,8 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
     lines, counts = [], {}
-    tunes = {name for name, _, _ in cfg.tune_runs()}
-    for name, c in cfg.runs() + [(name, c) for name, c, _ in cfg.tune_runs(root)]:
+    tunes = {name: c for name, c, _ in cfg.tune_runs(root)}
+    for name, c in cfg.runs() + list(tunes.items()):
         redo = force and (changed is None or name in changed)
         # a fine-tune records its starting checkpoint's hash: tried as it stands, it is redone
         # when the run it starts from was retrained since (this call or an interrupted one)

@@ -43,11 +43,10 @@ class EvalStageConfig:
 
 
 def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
+    from bevkit.stores.manifest import omit_at_default
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
          "forecast_checkpoints": list(cfg.forecast_checkpoints)}
-    if not cfg.forecast_checkpoints:  # added later: records made before stay current
-        d.pop("forecast_checkpoints")
-    return d
+    return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
 
 
 def _drive_command(root: Path, cfg, workers: int) -> str:
@@ -94,13 +93,14 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg, runs), force, lambda: None)
     out = results_dir(root)
-    drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
-    for name in runs:
-        ck = root / "carformer" / name / "best.pt"
+    checkpoints = [root / "carformer" / n / "best.pt" for n in runs]
+    forecast_only = [root / "carformer" / n / "best.pt" for n in cfg.forecast_checkpoints]
+    for ck in checkpoints + forecast_only:  # before any work
         if not ck.exists():
             raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
-        drives.append(DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
-                                  creep=cfg.creep))
+    drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
+    drives += [DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
+                           creep=cfg.creep) for ck in checkpoints]
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
@@ -117,14 +117,11 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
             {"DS_std": s["DS"]["std"], "runs": s["runs"]}
         lines.append(f"{d.variant()}: DS {s['DS']['mean']:.1f} ± {s['DS']['std']:.1f}, RC {s['RC']['mean']:.1f}, "
                      f"IS {s['IS']['mean']:.3f} ({s['runs']} runs{', stored result' if stored else ''})")
-    checkpoints = [root / "carformer" / n / "best.pt" for n in runs]
     if cfg.forecast:
         from bevkit.carformer.infer import load_policy
         from bevkit.eval.forecast import evaluate_forecast, markdown
         counts["forecast"] = {}
-        for ck in checkpoints + [root / "carformer" / n / "best.pt" for n in cfg.forecast_checkpoints]:
-            if not ck.exists():
-                raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
+        for ck in checkpoints + forecast_only:
             policy = load_policy(ck)
             if policy.representation != "slots" or policy.sample_config.forecast < 1:
                 continue
