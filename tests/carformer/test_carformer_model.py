@@ -409,20 +409,19 @@ def test_speed_dropout_hides_the_speed_in_training_only():
     speed; in eval the speed always counts."""
     torch.manual_seed(0)
     cfg = tiny(speed_dropout=0.5)
-    model = CarFormer(cfg)
+    model = CarFormer(cfg).train()
     b = batch(cfg)
     other = dict(b, speed=(b["speed"] + 1) % cfg.speed_bins)
-    x = model.embed(b)
     torch.manual_seed(1)
-    model.train()
-    seen, moved = model.embed(b), None
+    seen = model.embed(b)
     torch.manual_seed(1)
     moved = model.embed(other)  # the same steps dropped
     speed_pos = 3  # g_x g_y l v: the fourth token of each step
     per_step = (seen - moved).reshape(*b["speed"].shape, cfg.step_len, -1)[:, :, speed_pos].abs().sum(-1)  # (B, T)
     assert (per_step == 0).any() and (per_step > 0).any()  # some steps hid the speed, others did not
     model.eval()
-    assert not torch.equal(model.embed(b), model.embed(other)) and x.shape == seen.shape
+    shown = model.embed(b)
+    assert not torch.equal(shown, model.embed(other)) and shown.shape == seen.shape
     assert "speed_dropout" not in tiny().to_dict()
     with pytest.raises(ValueError, match="speed_dropout"):
         tiny(speed_dropout=1.0)
