@@ -37,7 +37,7 @@ def check_policy_matches_dataset(root: Path, policy) -> None:
     if theirs.normalisation != ours.normalisation:
         raise SchemaError(f"the checkpoint's input normalisation differs from {tokenizers_path(root)}")
     cfg = policy.sample_config
-    if cfg.representation in ("slots", "bev"):
+    if cfg.representation in ("slots", "bev") or cfg.object_slots is not None:
         raster = recorded_raster_config(root, cfg.bev_name)  # raises when the store is missing
         recorded = getattr(policy, "checkpoint", {}).get("bev_params")  # present in newer checkpoints
         if recorded is not None and recorded != raster.params():
@@ -76,9 +76,12 @@ class CarFormerPolicy(DrivingPolicy):
         self.representation = self.cfg.representation
         self.inputs = InputBuilder(policy.tokenizers, self.cfg)
         self._rasters: dict[str, LiveRasterizer] = {}
+        # attributes read off slots (SampleConfig.object_slots) see the scene through SAVi too
+        self.slots_name = self.cfg.object_slots or self.cfg.slots_name
+        sees_slots = self.representation == "slots" or self.cfg.object_slots is not None
         self.raster_config = recorded_raster_config(self.root, self.cfg.bev_name) \
-            if self.representation in ("slots", "bev") else None
-        self.slots = self._slot_encoder(savi, device) if self.representation == "slots" else None
+            if self.representation == "bev" or sees_slots else None
+        self.slots = self._slot_encoder(savi, device) if sees_slots else None
         self._raster: LiveRasterizer | None = None
         self._episode: EpisodeInfo | None = None
         self.last_raster: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # for videos / debugging
@@ -89,14 +92,15 @@ class CarFormerPolicy(DrivingPolicy):
         from bevkit.slots.model import load_checkpoint
 
         if savi is None:
-            path, bf16 = find_savi_checkpoint(self.root, self.cfg.slots_name)
+            path, bf16 = find_savi_checkpoint(self.root, self.slots_name)
         else:
-            check_savi_checkpoint(self.root, Path(savi), self.cfg.slots_name)
-            path, bf16 = Path(savi), extraction_bf16(self.root, self.cfg.slots_name)
+            check_savi_checkpoint(self.root, Path(savi), self.slots_name)
+            path, bf16 = Path(savi), extraction_bf16(self.root, self.slots_name)
         model, _ = load_checkpoint(path, map_location=device)
         mcfg = getattr(self.policy, "config", None)
-        if mcfg is not None and (getattr(mcfg, "num_objects", model.config.num_slots) != model.config.num_slots
-                                 or getattr(mcfg, "scene_dim", model.config.slot_dim) != model.config.slot_dim):
+        if mcfg is not None and self.representation == "slots" and (
+                getattr(mcfg, "num_objects", model.config.num_slots) != model.config.num_slots
+                or getattr(mcfg, "scene_dim", model.config.slot_dim) != model.config.slot_dim):
             raise SchemaError(f"the checkpoint expects {mcfg.num_objects} slots of size {mcfg.scene_dim}, "
                               f"SAVi {path} gives {model.config.num_slots} of size {model.config.slot_dim}")
         palette = BEVStore(self.root, self.cfg.bev_name).palette
@@ -116,7 +120,7 @@ class CarFormerPolicy(DrivingPolicy):
 
     def act(self, frame: AgentFrame) -> np.ndarray:
         frames, actors, _lights = live_frame_tables(frame.route, frame.sim_dt, frame.state, frame.obs, frame.progress)
-        if self.representation == "attributes":
+        if self.representation == "attributes" and self.slots is None:
             scene, mask = attribute_scene(actors, self.cfg, self.policy.tokenizers)
             self.inputs.push(frames, scene, mask)
         else:

@@ -21,7 +21,7 @@ import pyarrow as pa
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
 from bevkit.data.carformer import (POSE_COLUMNS, SampleConfig, frame_inputs, nearest_first, normalise_attributes,
-                                   slot_motion, slot_velocity)
+                                   slot_motion, slot_object_vectors, slot_velocity)
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
@@ -41,6 +41,15 @@ def live_frame_tables(route: Route, dt: float, state: SimState, obs: Observation
 def attribute_scene(actors: pa.Table, cfg: SampleConfig, tokenizers: TokenizerSet) -> tuple[np.ndarray, np.ndarray]:
     """One frame's actors table -> PlanT object vectors (M, 6) float32 and mask (M,) bool."""
     v, count = object_vectors(actors, 1, cfg.max_objects, cfg.object_radius)
+    mask = np.arange(cfg.max_objects)[None, :] < count[:, None]
+    return normalise_attributes(v, mask, tokenizers, cfg.normalise)[0], mask[0]
+
+
+def slot_scene(slots: np.ndarray, velocity: np.ndarray, cfg: SampleConfig,
+               tokenizers: TokenizerSet) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's slots (K, D) and their slot_velocity (K, 3) -> PlanT object vectors (M, 6)
+    float32 read off them (SampleConfig.object_slots) and mask (M,) bool."""
+    v, count = slot_object_vectors(slots[None], velocity[None], cfg.slot_grid, cfg.max_objects, cfg.object_radius)
     mask = np.arange(cfg.max_objects)[None, :] < count[:, None]
     return normalise_attributes(v, mask, tokenizers, cfg.normalise)[0], mask[0]
 
@@ -68,11 +77,12 @@ class InputBuilder:
 
     def push(self, frames: pa.Table, scene: np.ndarray, scene_mask: np.ndarray | None = None) -> None:
         """frames: a one-row frames table (as recorded); scene: slots (K, D) float16,
-        attributes (M, 6) float32 with scene_mask (M,), or BEV (8, H, W) uint8."""
+        attributes (M, 6) float32 with scene_mask (M,), or BEV (8, H, W) uint8; attributes read
+        off slots (SampleConfig.object_slots): the slots (K, D), without a mask."""
         if frames.num_rows != 1:
             raise ValueError(f"push takes one frame, got {frames.num_rows}")
-        if (scene_mask is None) != (self.cfg.representation != "attributes"):
-            raise ValueError("scene_mask is given exactly for the attributes representation")
+        if (scene_mask is None) != (self.cfg.representation != "attributes" or self.cfg.object_slots is not None):
+            raise ValueError("scene_mask is given exactly for the attributes representation (not read off slots)")
         cols = {k: np.asarray(frames[k]) for k in FRAME_COLUMNS}
         item = {k: v[0] for k, v in frame_inputs(cols, self.tokenizers, self.cfg.normalise).items()}
         item["scene"] = np.asarray(scene)
@@ -87,6 +97,8 @@ class InputBuilder:
                                                    self.cfg.slot_grid)
             self._last_pose = pose
         self._last_scene = item["scene"]
+        if self.cfg.object_slots is not None:
+            item["scene"], scene_mask = slot_scene(item["scene"], item.pop("scene_velocity"), self.cfg, self.tokenizers)
         if self.cfg.slot_ego is not None:  # after the motion, which pairs slots in SAVi's order
             order = nearest_first(item["scene"], self.cfg.slot_ego)
             item.update({k: item[k][order] for k in ("scene", "scene_motion", "scene_velocity") if k in item})

@@ -93,6 +93,9 @@ class TrainConfig:
     # slots: each slot's token also gets its velocity over the ground (CarFormerConfig.slot_velocity,
     # SampleConfig.slot_grid); needs slots that carry their place
     slot_velocity: bool = False
+    # attributes: the object vectors read off this slots store's object slots instead of the
+    # simulator's actors (SampleConfig.object_slots); needs slots that carry their place
+    object_slots: str | None = None
     # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
     blank_empty_slots: bool = False
     # share of the training steps that do not see the ego's speed (CarFormerConfig.speed_dropout)
@@ -181,6 +184,11 @@ class TrainConfig:
                             slots_name=self.slots_name, bev_name=self.bev_name,
                             slot_motion=self.slot_motion and self.representation == "slots")
 
+    @property
+    def object_slots_here(self) -> str | None:
+        """object_slots where it applies (attributes)."""
+        return self.object_slots if self.representation == "attributes" else None
+
     def params(self) -> dict:
         """What decides the result (the manifest compares these): the slots store only for slots,
         the BEV store and VQ-VAE only for bev, so retraining SAVi leaves attribute runs current."""
@@ -207,7 +215,7 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
     "speed_dropout": ("slots", "attributes", "bev"),
-    "augment_shift": ("attributes",), "augment_turn": ("attributes",),
+    "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
     "dagger_standing": ("slots", "attributes", "bev")}
@@ -291,7 +299,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         forecast_residual=cfg.residual, history=cfg.history,
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
-        slot_velocity=ds.cfg.slot_grid is not None,
+        slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
         blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots", speed_dropout=cfg.speed_dropout)
 
 
@@ -344,6 +352,9 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
     if cfg.slot_velocity and sample.representation == "slots":
         sample = replace(sample, slot_grid=slot_grid(root, cfg.slots_name))
+    if cfg.object_slots_here:
+        check_slot_positions(root, cfg.object_slots)
+        sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots), object_slots=cfg.object_slots)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)

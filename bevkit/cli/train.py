@@ -94,6 +94,10 @@ def _errors():
 @click.option("--object-radius", type=click.FloatRange(min=0.0, min_open=True), metavar="METRES",
               help="attributes: vehicles within this distance are the model's objects [default: 30, PlanT's; "
                    "the data records 50].")
+@click.option("--object-slots", metavar="SLOTS_NAME",
+              help="attributes: read each object vector off the object slots of this slots store (centroid, "
+                   "velocity over the ground, spread) instead of the simulator's actors: the attributes model's "
+                   "path, fed what SAVi sees (needs slots that carry their place).")
 @click.option("--keep-standing", type=click.FloatRange(min=0.0, max=1.0, min_open=True), metavar="SHARE",
               help="Keep this share of the training samples in which the ego stands and stays standing "
                    "(most of a drive is waiting; the few start-offs teach when to go) [default: 1, all].")
@@ -118,6 +122,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
+              object_slots: str | None,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
@@ -171,6 +176,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
     if (augment_shift or augment_turn) and representation != "attributes":
         raise UserError(f"--augment-shift / --augment-turn are for attributes (a {representation} model's scene "
                         f"comes from a rendered image, which they do not move)")
+    if object_slots and representation != "attributes":
+        raise UserError(f"--object-slots is for attributes (a {representation} model reads its own scene)")
     if dagger_standing is not None and not dagger:
         raise UserError("--dagger-standing thins the samples of DAgger rounds: name one with --dagger")
     if threads:
@@ -192,7 +199,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         slot_features=slot_features, blank_empty_slots=blank_empty_slots or None, speed_dropout=speed_dropout,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
-        object_radius=object_radius, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,
+        object_radius=object_radius, object_slots=object_slots, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)

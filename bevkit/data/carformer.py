@@ -73,6 +73,9 @@ class SampleConfig:
     # slots: (ego y, ego x, metres per grid unit) of SAVi's grid; set, the samples carry
     # scene_velocity (slot_velocity). Set by the training run from the BEV geometry.
     slot_grid: tuple[float, float, float] | None = None
+    # attributes: read the object vectors off this slots store's object slots
+    # (slot_object_vectors) instead of the simulator's actors; needs slot_grid
+    object_slots: str | None = None
 
     def __post_init__(self) -> None:
         if self.slot_ego is not None:
@@ -81,8 +84,11 @@ class SampleConfig:
                 raise ValueError("slot_ego is the ego's (y, x) on SAVi's grid, for slots")
         if self.slot_grid is not None:
             object.__setattr__(self, "slot_grid", tuple(float(v) for v in self.slot_grid))
-            if len(self.slot_grid) != 3 or self.slot_grid[2] <= 0 or self.representation != "slots":
+            if len(self.slot_grid) != 3 or self.slot_grid[2] <= 0 or \
+                    (self.representation != "slots" and self.object_slots is None):
                 raise ValueError("slot_grid is (ego y, ego x, metres per unit) of SAVi's grid, for slots")
+        if self.object_slots is not None and (self.representation != "attributes" or self.slot_grid is None):
+            raise ValueError("object_slots is for attributes, with the slot_grid of that store")
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
         if self.slot_motion and self.representation != "slots":
@@ -156,6 +162,35 @@ def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
     d = np.hypot(s[..., -4] - ego[0], s[..., -3] - ego[1])
     d = np.where(holds_vehicle(s), d, np.inf)
     return np.argsort(d, axis=-1, kind="stable")
+
+
+def slot_object_vectors(slots: np.ndarray, velocity: np.ndarray, grid: tuple[float, float, float],
+                        max_objects: int = 16, radius: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """Slots (F, K, D) whose last 4 numbers are their place, their slot_velocity (F, K, 3) and
+    SAVi's grid -> PlanT object vectors (F, M, 6) (x, y, yaw, speed, width, length in the ego
+    frame, nearest first, zero padded) and counts (F,), as `object_vectors` gives from the
+    simulator's actors: the object slots (holds_vehicle) within `radius` [m].
+
+    What a slot does not carry is read off what it does: speed is its velocity's norm (0 where
+    not known), yaw its velocity's heading above 1 m/s (0 below: a standing vehicle's heading
+    is not seen), length and width those of a box whose spread along and across is the slot's
+    (a box of side a has spread a / sqrt(12))."""
+    s = np.asarray(slots, np.float64)
+    xy = centroids_in_metres(s, grid)  # (F, K, 2) [m]
+    known = np.asarray(velocity)[..., 2] > 0
+    v = np.asarray(velocity, np.float64)[..., :2] / VELOCITY_SCALE  # (F, K, 2) [m/s]
+    speed = np.where(known, np.linalg.norm(v, axis=-1), 0.0)
+    yaw = np.where(speed > 1.0, np.arctan2(v[..., 1], v[..., 0]), 0.0)
+    size = s[..., -2:] * grid[2] * np.sqrt(12.0)  # (F, K, 2): along grid y (forward), along x [m]
+    vec = np.stack([xy[..., 0], xy[..., 1], yaw, speed, size[..., 1], size[..., 0]], -1)  # (F, K, 6)
+    dist = np.where(holds_vehicle(s), np.linalg.norm(xy, axis=-1), np.inf)
+    dist = np.where(dist <= radius, dist, np.inf)
+    order = np.argsort(dist, axis=-1, kind="stable")[:, :max_objects]  # (F, M')
+    counts = np.isfinite(np.take_along_axis(dist, order, -1)).sum(-1)
+    out = np.zeros((len(s), max_objects, 6), np.float32)
+    out[:, :order.shape[1]] = _ordered(vec, order)
+    out[np.arange(max_objects)[None, :] >= counts[:, None]] = 0.0
+    return out, counts.astype(np.int64)
 
 
 def route_vectors(c: dict[str, np.ndarray]) -> np.ndarray:
@@ -232,7 +267,7 @@ class CarFormerDataset:
         cfg = self.cfg
         cols = ["ego_speed", "light_hazard", "target_x", "target_y", "waypoints_valid"] + ROUTE_COLUMNS + \
             [f"wp{k}_{a}" for k in range(1, W + 1) for a in ("x", "y")]
-        if cfg.slot_grid is not None:
+        if cfg.slot_grid is not None:  # slot_velocity
             cols += POSE_COLUMNS
         tables, lengths = [], []
         for e in self.episodes:
@@ -279,9 +314,17 @@ class CarFormerDataset:
         n = int(self.offsets[-1])
         if cfg.representation == "attributes":
             vecs, masks = [], []
-            for e, length in zip(self.episodes, self.lengths):
-                v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
-                                        int(length), cfg.max_objects, cfg.object_radius)
+            slots = self._read_slots(cfg.object_slots) if cfg.object_slots else None
+            for i, (e, length) in enumerate(zip(self.episodes, self.lengths)):
+                if slots is not None:
+                    p = poses[self.offsets[i]:self.offsets[i + 1]]
+                    a = slots[i]
+                    vel = slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]),
+                                        cfg.slot_grid)
+                    v, cnt = slot_object_vectors(a, vel, cfg.slot_grid, cfg.max_objects, cfg.object_radius)
+                else:
+                    v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
+                                            int(length), cfg.max_objects, cfg.object_radius)
                 vecs.append(v)
                 masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
             v = np.concatenate(vecs) if vecs else np.zeros((0, cfg.max_objects, 6), np.float32)
@@ -290,18 +333,7 @@ class CarFormerDataset:
                 self._objects_raw = v
             return normalise_attributes(v, m, self.tokenizers, cfg.normalise), m
         if cfg.representation == "slots":
-            from bevkit.slots.store import SlotStore
-            store = SlotStore(self.root, cfg.slots_name)
-            missing = [e for e in self.episodes if e not in store.episodes]
-            if missing:
-                raise SchemaError(f"{store.dir} lacks {len(missing)} episodes of the {self.split} split "
-                                  f"(e.g. {missing[0]}); run `bevkit slots extract`")
-            if len(store.checkpoints()) > 1:
-                raise SchemaError(f"{store.dir} mixes slots of several SAVi checkpoints; re-extract it")
-            arrays = [store.read(e) for e in self.episodes]
-            for e, a, length in zip(self.episodes, arrays, self.lengths):
-                if len(a) != length:
-                    raise SchemaError(f"{store.dir}/{e}: {len(a)} slot frames for {length} frames")
+            arrays = self._read_slots(cfg.slots_name)
             if cfg.slot_motion:  # an episode's first frame has none before it: it moved nowhere
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
@@ -325,6 +357,22 @@ class CarFormerDataset:
             g = store.group(self.episodes[0])
             self._bev_hw = (int(g.attrs["height"]), int(g.attrs["width"]))
         return (np.concatenate(packed) if packed else np.zeros((0, 8, 4608), np.uint8)), None
+
+    def _read_slots(self, name: str) -> list[np.ndarray]:
+        """Each episode's slots (F, K, D) from the store slots/NAME, checked against the frames."""
+        from bevkit.slots.store import SlotStore
+        store = SlotStore(self.root, name)
+        missing = [e for e in self.episodes if e not in store.episodes]
+        if missing:
+            raise SchemaError(f"{store.dir} lacks {len(missing)} episodes of the {self.split} split "
+                              f"(e.g. {missing[0]}); run `bevkit slots extract`")
+        if len(store.checkpoints()) > 1:
+            raise SchemaError(f"{store.dir} mixes slots of several SAVi checkpoints; re-extract it")
+        arrays = [store.read(e) for e in self.episodes]
+        for e, a, length in zip(self.episodes, arrays, self.lengths):
+            if len(a) != length:
+                raise SchemaError(f"{store.dir}/{e}: {len(a)} slot frames for {length} frames")
+        return arrays
 
     # ---- access ---------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -57,7 +57,7 @@ def replay(root, episode):
 
 
 @pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "slots+velocity+nearest",
-                                            "attributes", "bev"])
+                                            "attributes", "attributes+slots", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
@@ -66,12 +66,14 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
 
     root = pipeline_dataset
     # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
-    motion, nearest, velocity = ("+" + w in representation for w in ("motion", "nearest", "velocity"))
+    # attributes+slots: object vectors read off the slots (SampleConfig.object_slots)
+    motion, nearest, velocity, off_slots = ("+" + w in representation for w in ("motion", "nearest", "velocity", "slots"))
     representation = representation.split("+")[0]
     grid = (0.2, -0.1, 37.0)  # the ego's grid (y, x) and metres per grid unit
     cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
-                       slot_ego=grid[:2] if nearest else None, slot_grid=grid if velocity else None)
-    checked = 0
+                       slot_ego=grid[:2] if nearest else None, slot_grid=grid if velocity or off_slots else None,
+                       object_slots="default" if off_slots else None)
+    checked = objects = 0
     for split in ("train", "val"):
         ds = CarFormerDataset(root, split, cfg)
         for e, episode in enumerate(ds.episodes):
@@ -92,7 +94,9 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
                     ("scene_motion",) * motion + ("scene_velocity",) * velocity
                 for k in INPUT_KEYS + extra:
                     assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
-                    if k in ("scene", "scene_motion", "scene_velocity") and representation == "slots":
+                    if k == "scene" and off_slots:  # metres off fp16 slots, standardised
+                        assert torch.allclose(got[k], want[k], atol=2e-3 * grid[2] * np.sqrt(12) / 0.5), k
+                    elif k in ("scene", "scene_motion", "scene_velocity") and representation == "slots":
                         # one frame at a time vs extraction's batches: float rounding, then fp16
                         # (the motion: the difference of two such slots, times MOTION_GAIN; the
                         # velocity: in metres over the 0.5 s between frames, times VELOCITY_SCALE)
@@ -104,7 +108,9 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
                 if context > 1:  # earlier steps: the agent's own (here: the expert's) waypoints
                     assert torch.equal(got["waypoint_tokens"][:, :-1], want["waypoint_tokens"][:, :-1])
                 checked += 1
+                objects += int(want["scene_mask"].sum()) if representation == "attributes" else 0
     assert checked > 20
+    assert objects > 0 or representation != "attributes"
 
 
 def test_the_backends_map_geometry_rasterises_like_the_stored_map(pipeline_dataset):

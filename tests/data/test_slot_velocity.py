@@ -55,3 +55,32 @@ def test_slot_grid_is_checked():
         SampleConfig(representation="slots", slot_grid=(0.8, 0.5))
     with pytest.raises(ValueError, match="slot_grid"):
         SampleConfig(representation="attributes", slot_grid=GRID)
+
+
+def test_object_vectors_read_off_slots_come_nearest_first_with_speed_heading_and_box_size():
+    from bevkit.data.carformer import slot_object_vectors
+    # a car 12 m ahead driving 6 m/s to the left-forward, one standing 5 m behind-right, one
+    # holding no single vehicle, one 60 m off (outside the radius)
+    s = slots_at([(12, 0), (-5, -2), (3, 0), (60, 0)])
+    s[2, -2:] = 0.3
+    v = np.zeros((4, 3))
+    v[0] = 6 * np.cos(0.5) * VELOCITY_SCALE, 6 * np.sin(0.5) * VELOCITY_SCALE, 1
+    v[1, 2] = 1
+    vec, count = slot_object_vectors(s[None], v[None], GRID, max_objects=3, radius=50.0)
+    assert vec.shape == (1, 3, 6) and count.tolist() == [2]
+    near, ahead, pad = vec[0]
+    assert np.allclose(near[:4], [-5, -2, 0, 0], atol=1e-4)  # standing: no heading
+    assert np.allclose(ahead[:4], [12, 0, 0.5, 6], atol=1e-4)
+    side = 0.05 * GRID[2] * np.sqrt(12)  # [m] a box whose spread is the slot's
+    assert np.allclose(ahead[4:], [side, side], atol=1e-4) and np.all(pad == 0)
+    slow = v.copy()
+    slow[0, :2] *= 0.1  # 0.6 m/s: too slow to read a heading off
+    assert slot_object_vectors(s[None], slow[None], GRID, 3, 50.0)[0][0, 1, 2] == 0
+
+
+def test_object_slots_is_checked():
+    with pytest.raises(ValueError, match="object_slots"):
+        SampleConfig(representation="slots", slot_grid=GRID, object_slots="col32")
+    with pytest.raises(ValueError, match="object_slots"):
+        SampleConfig(representation="attributes", object_slots="col32")
+    assert SampleConfig(representation="attributes", slot_grid=GRID, object_slots="col32").object_slots == "col32"
