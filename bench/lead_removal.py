@@ -5,9 +5,10 @@ of its input.
     python bench/lead_removal.py data/cpu-ref --checkpoint data/cpu-ref/carformer/attributes-cpu-reference/best.pt
     python bench/lead_removal.py data/cpu-ref --checkpoint data/cpu-ref/carformer/slots-cpu-reference/best.pt
 
-Taking it out: attributes mask its object vector (the model's empty object stands in); slots
-replace the object slot nearest it (within 2 m, bench/slot_positions.py) with the frame's
-widest slot, one that holds no single vehicle, and give it that slot's motion and velocity
+Taking it out: attributes mask every object vector within 2 m of it (the model's empty object
+stands in); slots replace every object slot within 2 m of it (SAVi gives many a vehicle two;
+before session 19 only the nearest was taken out) with the frame's widest slot, one that holds
+no single vehicle, and give them that slot's motion and velocity
 (frames whose slots all hold a vehicle have none to put there: those samples are left out). A model that
 reads the vehicle ahead asks for more speed without it; one that ignores it asks the same.
 Then, on the same samples, how far the asked speed moves (mean absolute change) when each
@@ -35,29 +36,27 @@ MATCH = 2.0  # [m] the lead's object (slot centroid or attribute position) lies 
 
 
 def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolution: int) -> np.ndarray:
-    """Takes each sample's lead out of `batch` (in place, last context step); -> (B,) bool: found."""
-    found = np.zeros(len(lead), bool)
+    """Takes each sample's lead out of `batch` (in place, last context step): every object (or
+    object slot) within MATCH of it, as SAVi often gives one vehicle two slots
+    (bench/object_sources.py). -> (B,) int: how many were taken out (0: not found)."""
     if policy.representation == "attributes":
         st = policy.tokenizers.normalisation["attributes"]
         mean, std = np.float32(st["mean"][:2]), np.float32(st["std"][:2])
         xy = batch["scene"][:, -1, :, :2].numpy() * std + mean  # (B, M, 2) [m]
-        d = np.linalg.norm(xy - lead[:, None], axis=-1)
-        d = np.where(batch["scene_mask"][:, -1].numpy(), d, np.inf)
-        j = d.argmin(1)
-        found = d[np.arange(len(d)), j] < MATCH
-        batch["scene_mask"][np.flatnonzero(found), -1, j[found]] = False
-        return found
+        near = (np.linalg.norm(xy - lead[:, None], axis=-1) < MATCH) & batch["scene_mask"][:, -1].numpy()
+        batch["scene_mask"][:, -1][torch.from_numpy(near)] = False
+        return near.sum(1)
     s = batch["scene"][:, -1].float().numpy()  # (B, K, D)
     spread, vehicle = s[..., -2:].mean(-1), holds_vehicle(s)
-    d = np.linalg.norm(slot_ego_positions(s, bev, resolution) - lead[:, None], axis=-1)
-    d = np.where(vehicle, d, np.inf)
+    near = (np.linalg.norm(slot_ego_positions(s, bev, resolution) - lead[:, None], axis=-1) < MATCH) & vehicle
+    found = np.zeros(len(lead), np.int64)
     for b in range(len(lead)):
-        j, wide = d[b].argmin(), spread[b].argmax()
-        if d[b, j] < MATCH and not vehicle[b, wide]:
-            found[b] = True
+        wide = spread[b].argmax()
+        if near[b].any() and not vehicle[b, wide]:
+            found[b] = near[b].sum()
             for key in ("scene", "scene_motion", "scene_velocity"):
                 if key in batch:
-                    batch[key][b, -1, j] = batch[key][b, -1, wide]
+                    batch[key][b, -1, torch.from_numpy(np.flatnonzero(near[b]))] = batch[key][b, -1, wide].clone()
     return found
 
 
@@ -73,6 +72,12 @@ def main() -> None:
     if policy.representation not in ("attributes", "slots"):
         raise SystemExit(f"{args.checkpoint}: a {policy.representation} model has no objects to take out")
     ds = CarFormerDataset(args.dataset, args.split, policy.sample_config, tokenizers=policy.tokenizers)
+    print(json.dumps(measure(policy, ds, args.resolution, f"{args.checkpoint} ({policy.representation}), {args.split}")))
+
+
+def measure(policy, ds: CarFormerDataset, resolution: int = 32, title: str = "") -> dict:
+    """Prints and returns what taking the lead out of ds's samples, and changing their scene,
+    does to `policy`'s asked speed."""
     lead = leads(ds, RANGE)
     rows = np.flatnonzero(~np.isnan(lead[:, 0]))
     v = ds.speed_value[ds.index[rows]]
@@ -80,11 +85,13 @@ def main() -> None:
     b = ds.__getitems__(rows)
     asked = desired_speed(policy.predict(b))
     taken_out = {k: v.clone() for k, v in b.items()}
-    found = remove_lead(taken_out, lead[rows], policy, BEVConfig(), args.resolution)
+    found = remove_lead(taken_out, lead[rows], policy, BEVConfig(), resolution)
     without = desired_speed(policy.predict(taken_out))
     gap = lead[rows, 0]
-    print(f"{args.checkpoint} ({policy.representation}), {args.split}: {len(rows)} samples with a vehicle ahead "
-          f"within {RANGE:.0f} m, taken out of {found.mean():.0%} (found, and a slot of no vehicle to put there)")
+    print(f"{title}: {len(rows)} samples with a vehicle ahead "
+          f"within {RANGE:.0f} m, taken out of {(found > 0).mean():.0%} (found, and a slot of no vehicle to put there; "
+          f"{found[found > 0].mean():.2f} objects each)")
+    found = found > 0
     out = {"samples": int(found.sum())}
     for name, m in {"all": found, "lead within 10 m": found & (gap <= 10), "10 to 20 m": found & (gap > 10) & (gap <= 20),
                     "20 to 30 m": found & (gap > 20), "expert brakes": found & (want < 0.8 * v) & (v > 2)}.items():
@@ -109,7 +116,7 @@ def main() -> None:
         moved = np.abs(desired_speed(policy.predict({**b, **repl})) - asked).mean()
         print(f"  {name:24s}: asked speed moves {moved:.2f} m/s")
         out["changes"][name] = float(moved)
-    print(json.dumps(out))
+    return out
 
 
 if __name__ == "__main__":

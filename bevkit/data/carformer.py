@@ -53,6 +53,9 @@ VELOCITY_SCALE = 0.25  # slot_velocity's unit: 4 m/s reads 1.0 (attribute speeds
 # [m/s] faster reads as not known: the slot's colour went to another vehicle (more vehicles
 # than palette colours) or it entered the view; town traffic drives at most 13.9 m/s
 MAX_SLOT_SPEED = 20.0
+# [m] object slots nearer each other than this hold one vehicle: their centroids pair within
+# 0.1 m or from 1.5 m up (parked or queued vehicles' centres lie 5 m or more apart)
+DUPLICATE_GAP = 1.0
 POSE_COLUMNS = ["time", "ego_x", "ego_y", "ego_yaw"]  # [s], [m], [m], [rad] world frame
 
 
@@ -164,12 +167,26 @@ def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
     return np.argsort(d, axis=-1, kind="stable")
 
 
+def duplicates(xy: np.ndarray, dist: np.ndarray, gap: float = DUPLICATE_GAP) -> np.ndarray:
+    """Places (..., K, 2) [m] and distances from the ego (..., K) (inf: not an object) ->
+    (..., K) bool: the objects within `gap` of a nearer one. SAVi's slots of colours absent
+    from the frame often settle on a vehicle another slot holds: the vehicle ahead has 1.9
+    object slots on average (bench/lead_removal.py), a frame with one vehicle up to 14."""
+    d = np.linalg.norm(xy[..., :, None, :] - xy[..., None, :, :], axis=-1)  # (..., K, K)
+    k = np.arange(dist.shape[-1])
+    # j before i: nearer, or as near and first in order
+    before = (dist[..., None, :] < dist[..., :, None]) | \
+        ((dist[..., None, :] == dist[..., :, None]) & (k[None, :] < k[:, None]))
+    return np.isfinite(dist) & (before & (d < gap) & np.isfinite(dist[..., None, :])).any(-1)
+
+
 def slot_object_vectors(slots: np.ndarray, velocity: np.ndarray, grid: tuple[float, float, float],
                         max_objects: int = 16, radius: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
     """Slots (F, K, D) whose last 4 numbers are their place, their slot_velocity (F, K, 3) and
     SAVi's grid -> PlanT object vectors (F, M, 6) (x, y, yaw, speed, width, length in the ego
     frame, nearest first, zero padded) and counts (F,), as `object_vectors` gives from the
-    simulator's actors: the object slots (holds_vehicle) within `radius` [m].
+    simulator's actors: the object slots (holds_vehicle) within `radius` [m], one per vehicle
+    (`duplicates`).
 
     What a slot does not carry is read off what it does: speed is its velocity's norm (0 where
     not known), yaw its velocity's heading above 1 m/s (0 below: a standing vehicle's heading
@@ -185,6 +202,7 @@ def slot_object_vectors(slots: np.ndarray, velocity: np.ndarray, grid: tuple[flo
     vec = np.stack([xy[..., 0], xy[..., 1], yaw, speed, size[..., 1], size[..., 0]], -1)  # (F, K, 6)
     dist = np.where(holds_vehicle(s), np.linalg.norm(xy, axis=-1), np.inf)
     dist = np.where(dist <= radius, dist, np.inf)
+    dist = np.where(duplicates(xy, dist), np.inf, dist)
     order = np.argsort(dist, axis=-1, kind="stable")[:, :max_objects]  # (F, M')
     counts = np.isfinite(np.take_along_axis(dist, order, -1)).sum(-1)
     out = np.zeros((len(s), max_objects, 6), np.float32)

@@ -84,3 +84,12 @@ def test_object_slots_is_checked():
     with pytest.raises(ValueError, match="object_slots"):
         SampleConfig(representation="attributes", object_slots="col32")
     assert SampleConfig(representation="attributes", slot_grid=GRID, object_slots="col32").object_slots == "col32"
+
+
+def test_object_slots_on_one_vehicle_give_one_object_vector():
+    from bevkit.data.carformer import DUPLICATE_GAP, slot_object_vectors
+    # a vehicle 8 m ahead held by three slots, a second 5 m behind it
+    s = slots_at([(13, 0), (8, 0), (8 + 0.5 * DUPLICATE_GAP, 0.1), (8, 0)])
+    vec, count = slot_object_vectors(s[None], np.zeros((1, 4, 3)), GRID, max_objects=4, radius=50.0)
+    assert count.tolist() == [2]
+    assert np.allclose(vec[0, :2, 0], [8, 13], atol=1e-4)
