@@ -374,3 +374,31 @@ def test_speed_dropout_is_recorded_only_when_set_and_reaches_the_model(ds):
     assert model_config(drop, CarFormerDataset(ds, "train", drop.sample_config())).speed_dropout == 0.3
     with pytest.raises(ValueError, match="speed_dropout"):
         TrainConfig.from_preset("quickstart", speed_dropout=1.0)
+
+
+def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_for_attribute_runs_only(ds, capsys):
+    """The dataset's objects are slot_object_vectors of the slots store, normalised as the
+    simulator's are; the option changes an attribute run's parameters, not a slots run's; the
+    CLI refuses it where it cannot act."""
+    from bevkit.carformer.train import TrainConfig
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig, normalise_attributes, slot_object_vectors
+
+    grid = (0.8, 0.5, 37.0)
+    d = CarFormerDataset(ds, "train", SampleConfig(representation="attributes", slot_grid=grid, object_slots="default"))
+    sim = CarFormerDataset(ds, "train", SampleConfig(representation="attributes"))
+    slots = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_grid=grid))
+    want, count = slot_object_vectors(slots.scene, slots.scene_velocity, grid)
+    mask = np.arange(16)[None] < count[:, None]
+    assert np.array_equal(d.scene_mask, mask) and mask.any()
+    assert np.allclose(d.scene, normalise_attributes(want, mask, d.tokenizers), atol=1e-6)
+    assert d.scene.shape == sim.scene.shape and not np.allclose(d.scene, sim.scene)
+    plain = TrainConfig.from_preset("quickstart", representation="attributes")
+    read = TrainConfig.from_preset("quickstart", representation="attributes", object_slots="col32")
+    assert "object_slots" not in plain.params() and read.params()["object_slots"] == "col32"
+    on_slots = TrainConfig.from_preset("quickstart", representation="slots", object_slots="col32")
+    assert on_slots.params() == TrainConfig.from_preset("quickstart", representation="slots").params()
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "slots", "--object-slots", "default", *FAST]) == 2
+    assert "--object-slots is for attributes" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "attributes", "--object-slots", "default", *FAST]) == 2
+    assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
