@@ -29,11 +29,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.slots.grid import holds_vehicle
+from bevkit.slots.grid import duplicate_slots, holds_vehicle
 
 # config keys added after checkpoints were recorded
 LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
-              "speed_dropout")
+              "speed_dropout", "blank_duplicate_slots")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -103,6 +103,11 @@ class CarFormerConfig:
     # data/cpu-ref, and their centroids gather about 11 m ahead in the ego's lane
     # (bench/slot_colours.py): unblanked, each looks like a wide vehicle just ahead.
     blank_empty_slots: bool = False
+    # slots only, > 0: an object slot within this many grid units of a nearer one (an earlier
+    # one in the batch's order) reads as the learned empty object (bevkit.slots.grid.
+    # duplicate_slots). Slots of colours absent from the frame settle on vehicles other slots
+    # hold: col32 gives the vehicle ahead 1.9 object slots (bench/slot_objects.py).
+    blank_duplicate_slots: float = 0.0
     # share of the training steps whose speed token is a learned "speed unknown" token instead
     # (ChauffeurNet's past-motion dropout). A policy that reads its own speed learns to ask for
     # about the speed it has, and in closed loop drives on into the queue ahead.
@@ -140,8 +145,11 @@ class CarFormerConfig:
             raise ValueError("slot_features is for slots")
         if not 0.0 <= self.speed_dropout < 1.0:
             raise ValueError(f"speed_dropout must be within [0, 1), got {self.speed_dropout}")
-        if self.blank_empty_slots and self.representation != "slots":
-            raise ValueError("blank_empty_slots is for slots (attribute vectors mark absent objects themselves)")
+        if (self.blank_empty_slots or self.blank_duplicate_slots) and self.representation != "slots":
+            raise ValueError("blank_empty_slots and blank_duplicate_slots are for slots (attribute vectors mark "
+                             "absent objects themselves)")
+        if self.blank_duplicate_slots < 0:
+            raise ValueError(f"blank_duplicate_slots is a gap >= 0, got {self.blank_duplicate_slots}")
         if self.slot_features == "place" and self.scene_standardise:
             raise ValueError("slot_features 'place' scales the place itself: it excludes scene_standardise")
         if self.forecast_residual and self.representation != "slots":
@@ -310,7 +318,7 @@ class CarFormer(nn.Module):
         if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
-        if cfg.representation == "attributes" or cfg.blank_empty_slots:
+        if cfg.representation == "attributes" or cfg.blank_empty_slots or cfg.blank_duplicate_slots:
             self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
         self.route_mlp = _mlp(ROUTE_DIM, H)
         if cfg.continuous_speed:
@@ -369,7 +377,10 @@ class CarFormer(nn.Module):
         if cfg.representation == "bev":
             obj = wte(scene.long() + self.off_code)  # (B, T, K, H)
         else:
-            empty = ~holds_vehicle(scene) if cfg.blank_empty_slots else None  # (B, T, K), from the raw spread
+            empty = ~holds_vehicle(scene) if cfg.blank_empty_slots else None  # (B, T, K), from the raw place
+            if cfg.blank_duplicate_slots:
+                twice = duplicate_slots(scene, cfg.blank_duplicate_slots)  # (B, T, K)
+                empty = twice if empty is None else empty | twice
             if cfg.scene_standardise:
                 scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             scene = scene.to(wte.weight.dtype)

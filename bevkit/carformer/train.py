@@ -25,7 +25,7 @@ from bevkit.carformer.checkpoint import (check_compatible, code_version, init_mo
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, compute_loss
 from bevkit.data.augment import PoseShift
-from bevkit.data.carformer import CarFormerDataset, SampleConfig
+from bevkit.data.carformer import DUPLICATE_GAP, CarFormerDataset, SampleConfig
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
 from bevkit.stores.checkpoint import file_hash
@@ -98,6 +98,9 @@ class TrainConfig:
     object_slots: str | None = None
     # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
     blank_empty_slots: bool = False
+    # slots: an object slot on a vehicle a nearer slot holds (within DUPLICATE_GAP) reads as the
+    # empty object (CarFormerConfig.blank_duplicate_slots)
+    blank_duplicate_slots: bool = False
     # share of the training steps that do not see the ego's speed (CarFormerConfig.speed_dropout)
     speed_dropout: float = 0.0
     # attributes: recovery augmentation (bevkit.data.augment), half the training samples with
@@ -150,7 +153,8 @@ class TrainConfig:
                         scene_standardise=self.scene_standardise and self.representation == "slots",
                         slot_features=self.slot_features if self.representation == "slots" else "all",
                         blank_empty_slots=self.blank_empty_slots and self.representation == "slots",
-                        speed_dropout=self.speed_dropout)
+                        blank_duplicate_slots=1.0 if self.blank_duplicate_slots and self.representation == "slots"
+                        else 0.0, speed_dropout=self.speed_dropout)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -213,7 +217,7 @@ class TrainConfig:
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
-    "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
+    "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",), "blank_duplicate_slots": ("slots",),
     "speed_dropout": ("slots", "attributes", "bev"),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
@@ -300,7 +304,9 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
         slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
-        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots", speed_dropout=cfg.speed_dropout)
+        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots",
+        blank_duplicate_slots=DUPLICATE_GAP / slot_grid(ds.root, cfg.slots_name)[2]
+        if cfg.blank_duplicate_slots and cfg.representation == "slots" else 0.0, speed_dropout=cfg.speed_dropout)
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -346,7 +352,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     sample = cfg.sample_config()
     if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
-                                             cfg.slot_features == "place" or cfg.blank_empty_slots):
+                                             cfg.slot_features == "place" or cfg.blank_empty_slots or
+                                             cfg.blank_duplicate_slots):
         check_slot_positions(root, cfg.slots_name)
     if cfg.nearest_first and sample.representation == "slots":
         sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
@@ -535,15 +542,16 @@ def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features "place" read
-    each slot's centroid or spread: the store's SAVi must end its slots with them."""
+    """The options that read each slot's centroid or spread (slot_motion, nearest_first,
+    slot_velocity, slot_features "place", blank_empty_slots, blank_duplicate_slots, object_slots)
+    need a SAVi that ends its slots with them."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"slot_motion, nearest_first, slot_velocity, blank_empty_slots and slot_features 'place' "
-                          f"need slots that carry their place: the SAVi of slots/{slots_name} was trained without "
-                          f"slot_position "
-                          f"(use a preset such as cpu-colour)")
+        raise SchemaError(f"the slot-place options (slot_motion, nearest_first, slot_velocity, slot_features 'place', "
+                          f"blank_empty_slots, blank_duplicate_slots, object_slots) need slots that carry their "
+                          f"place: the SAVi of slots/{slots_name} was trained without slot_position (use a preset "
+                          f"such as cpu-colour)")
 
 
 def _sample_rows(ds: CarFormerDataset, max_rows: int) -> np.ndarray:

@@ -73,6 +73,10 @@ def _errors():
 @click.option("--blank-empty-slots", is_flag=True,
               help="slots: a slot that holds no single vehicle (its attention spread wide) reads as the "
                    "learned empty object, as an absent attribute object does (needs slots that carry their place).")
+@click.option("--blank-duplicate-slots", is_flag=True,
+              help="slots: an object slot within 1 m of a nearer one (SAVi's slots of colours absent from the "
+                   "frame settle on vehicles other slots hold) reads as the learned empty object, so each "
+                   "vehicle is one token (needs slots that carry their place).")
 @click.option("--speed-dropout", type=click.FloatRange(0.0, 1.0, max_open=True), default=None, metavar="SHARE",
               help="Hide the ego's speed from this share of the training steps (a learned 'speed unknown' token), "
                    "so the model cannot just ask for the speed it has [default: 0].")
@@ -122,7 +126,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
-              object_slots: str | None,
+              blank_duplicate_slots: bool, object_slots: str | None,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
@@ -176,6 +180,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
     if (augment_shift or augment_turn) and representation != "attributes":
         raise UserError(f"--augment-shift / --augment-turn are for attributes (a {representation} model's scene "
                         f"comes from a rendered image, which they do not move)")
+    if blank_duplicate_slots and representation != "slots":
+        raise UserError(f"--blank-duplicate-slots is for slots (a {representation} model has one object per vehicle)")
     if object_slots and representation != "attributes":
         raise UserError(f"--object-slots is for attributes (a {representation} model reads its own scene)")
     if dagger_standing is not None and not dagger:
@@ -197,6 +203,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
         slot_motion=slot_motion or None, slot_velocity=slot_velocity or None, nearest_first=nearest_first or None,
         slot_features=slot_features, blank_empty_slots=blank_empty_slots or None, speed_dropout=speed_dropout,
+        blank_duplicate_slots=blank_duplicate_slots or None,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, object_slots=object_slots, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,

@@ -35,7 +35,7 @@ from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.records import to_ego_frame, to_world_frame
-from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres, holds_vehicle  # noqa: F401 (COMPACT_SPREAD: benches)
+from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres, duplicate_slots, holds_vehicle  # noqa: F401 (COMPACT_SPREAD: benches)
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -167,26 +167,14 @@ def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
     return np.argsort(d, axis=-1, kind="stable")
 
 
-def duplicates(xy: np.ndarray, dist: np.ndarray, gap: float = DUPLICATE_GAP) -> np.ndarray:
-    """Places (..., K, 2) [m] and distances from the ego (..., K) (inf: not an object) ->
-    (..., K) bool: the objects within `gap` of a nearer one. SAVi's slots of colours absent
-    from the frame often settle on a vehicle another slot holds: the vehicle ahead has 1.9
-    object slots on average (bench/lead_removal.py), a frame with one vehicle up to 14."""
-    d = np.linalg.norm(xy[..., :, None, :] - xy[..., None, :, :], axis=-1)  # (..., K, K)
-    k = np.arange(dist.shape[-1])
-    # j before i: nearer, or as near and first in order
-    before = (dist[..., None, :] < dist[..., :, None]) | \
-        ((dist[..., None, :] == dist[..., :, None]) & (k[None, :] < k[:, None]))
-    return np.isfinite(dist) & (before & (d < gap) & np.isfinite(dist[..., None, :])).any(-1)
-
-
 def slot_object_vectors(slots: np.ndarray, velocity: np.ndarray, grid: tuple[float, float, float],
-                        max_objects: int = 16, radius: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+                        max_objects: int = 16, radius: float = 30.0,
+                        gap: float = DUPLICATE_GAP) -> tuple[np.ndarray, np.ndarray]:
     """Slots (F, K, D) whose last 4 numbers are their place, their slot_velocity (F, K, 3) and
     SAVi's grid -> PlanT object vectors (F, M, 6) (x, y, yaw, speed, width, length in the ego
     frame, nearest first, zero padded) and counts (F,), as `object_vectors` gives from the
     simulator's actors: the object slots (holds_vehicle) within `radius` [m], one per vehicle
-    (`duplicates`).
+    (duplicate_slots within `gap` [m]; 0 keeps them all).
 
     What a slot does not carry is read off what it does: speed is its velocity's norm (0 where
     not known), yaw its velocity's heading above 1 m/s (0 below: a standing vehicle's heading
@@ -202,7 +190,7 @@ def slot_object_vectors(slots: np.ndarray, velocity: np.ndarray, grid: tuple[flo
     vec = np.stack([xy[..., 0], xy[..., 1], yaw, speed, size[..., 1], size[..., 0]], -1)  # (F, K, 6)
     dist = np.where(holds_vehicle(s), np.linalg.norm(xy, axis=-1), np.inf)
     dist = np.where(dist <= radius, dist, np.inf)
-    dist = np.where(duplicates(xy, dist), np.inf, dist)
+    dist = np.where(duplicate_slots(s, gap / grid[2], rank=dist), np.inf, dist)  # the nearest kept
     order = np.argsort(dist, axis=-1, kind="stable")[:, :max_objects]  # (F, M')
     counts = np.isfinite(np.take_along_axis(dist, order, -1)).sum(-1)
     out = np.zeros((len(s), max_objects, 6), np.float32)

@@ -22,6 +22,26 @@ def holds_vehicle(slots):
     return spread.mean(-1) < COMPACT_SPREAD
 
 
+def duplicate_slots(slots, gap: float, rank=None):
+    """(..., K, D) slots whose last 4 numbers are their place, numpy or torch, and `gap` [grid
+    units] -> (..., K) bool: the object slots (holds_vehicle) whose centroid lies within `gap`
+    of an object slot before them: of lower `rank` (..., K), or as low and earlier in order
+    (no rank: earlier in order). SAVi's slots of colours absent from a frame often settle on a
+    vehicle another slot holds (bench/slot_objects.py): those read as that vehicle again."""
+    torch_in = hasattr(slots, "float")
+    c = slots[..., -4:-2].float() if torch_in else np.asarray(slots, np.float64)[..., -4:-2]  # (..., K, 2)
+    vehicle = holds_vehicle(slots)  # (..., K)
+    d = (((c[..., :, None, :] - c[..., None, :, :]) ** 2).sum(-1)) ** 0.5  # (..., K, K): slot i to slot j
+    earlier = np.tri(c.shape[-2], k=-1, dtype=bool)  # (K, K): j < i
+    if torch_in:
+        import torch
+        earlier = torch.as_tensor(earlier, device=c.device)
+    if rank is not None:
+        ri, rj = rank[..., :, None], rank[..., None, :]
+        earlier = (rj < ri) | ((rj == ri) & earlier)
+    return vehicle & (earlier & (d < gap) & vehicle[..., None, :]).any(-1)
+
+
 def downsample(image: np.ndarray, stride: int) -> np.ndarray:
     """(..., H, W) BEV-sized image -> (..., H / stride, W / stride): the pixels SAVi sees."""
     return image[..., stride // 2::stride, stride // 2::stride]

@@ -1,5 +1,6 @@
 """CarFormer network: the block mask, no leaks from later tokens, overfitting a batch per
 representation, GPT-2 state dicts."""
+import numpy as np
 import pytest
 import torch
 
@@ -400,8 +401,44 @@ def test_blank_empty_slots_reads_a_wide_slot_as_the_empty_object_whatever_it_hol
     plain_ref = plain(b, heads=("gru",))["waypoints"]
     assert not torch.allclose(plain(dict(b, scene=moved_empty), heads=("gru",))["waypoints"], plain_ref)
     assert "blank_empty_slots" not in tiny().to_dict()
-    with pytest.raises(ValueError, match="blank_empty_slots is for slots"):
+    with pytest.raises(ValueError, match="blank_empty_slots and blank_duplicate_slots are for slots"):
         tiny("attributes", blank_empty_slots=True)
+
+
+def test_blank_duplicate_slots_reads_a_slot_on_an_earlier_slots_vehicle_as_the_empty_object():
+    """With blank_duplicate_slots an object slot within the gap of an earlier one gives the same
+    waypoints whatever its other numbers; the earlier one, and one farther off, still move them."""
+    torch.manual_seed(0)
+    cfg = tiny(blank_duplicate_slots=0.02)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    scene = b["scene"].clone()
+    scene[..., -2:] = 0.03  # every slot compact: one vehicle each
+    scene[..., -4] = torch.arange(5.0) * 0.1  # spread along grid y
+    scene[:, :, 3, -4:-2] = scene[:, :, 1, -4:-2] + 0.01  # slot 3 sits on slot 1's vehicle
+    b = dict(b, scene=scene)
+    ref = model(b, heads=("gru",))["waypoints"]
+    moved = {k: scene.clone() for k in (1, 2, 3)}
+    for k, s in moved.items():
+        s[:, :, k, :-4] += torch.randn_like(s[:, :, k, :-4])
+    assert torch.equal(model(dict(b, scene=moved[3]), heads=("gru",))["waypoints"], ref)
+    for k in (1, 2):
+        assert not torch.allclose(model(dict(b, scene=moved[k]), heads=("gru",))["waypoints"], ref)
+    assert "blank_duplicate_slots" not in tiny().to_dict()
+    assert CarFormerConfig.from_dict(cfg.to_dict()).blank_duplicate_slots == 0.02
+    with pytest.raises(ValueError, match="blank_duplicate_slots are for slots"):
+        tiny("attributes", blank_duplicate_slots=0.02)
+
+
+def test_duplicate_slots_agrees_on_numpy_and_torch_and_keeps_the_lowest_rank():
+    from bevkit.slots.grid import duplicate_slots
+    s = np.zeros((1, 4, 6))
+    s[0, :, -4:] = [[0.5, 0.5, 0.03, 0.03], [0.2, 0.5, 0.03, 0.03], [0.505, 0.5, 0.03, 0.03], [0.5, 0.5, 0.3, 0.3]]
+    # slot 2 on slot 0's vehicle; slot 3 there too but wide: no vehicle, so no duplicate
+    assert duplicate_slots(s, 0.02).tolist() == [[False, False, True, False]]
+    assert duplicate_slots(torch.from_numpy(s).half(), 0.02).tolist() == [[False, False, True, False]]
+    rank = np.array([[3.0, 0.0, 1.0, 2.0]])  # slot 2 before slot 0 now
+    assert duplicate_slots(s, 0.02, rank=rank).tolist() == [[True, False, False, False]]
 
 
 def test_speed_dropout_hides_the_speed_in_training_only():

@@ -339,6 +339,21 @@ def test_blank_empty_slots_is_recorded_for_slots_runs_only_and_needs_placed_slot
     assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
 
 
+def test_blank_duplicate_slots_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
+    from bevkit.carformer.train import TrainConfig
+
+    plain = TrainConfig.from_preset("quickstart", representation="slots")
+    blank = TrainConfig.from_preset("quickstart", representation="slots", blank_duplicate_slots=True)
+    assert "blank_duplicate_slots" not in plain.params() and blank.params()["blank_duplicate_slots"] is True
+    attrs = TrainConfig.from_preset("quickstart", representation="attributes", blank_duplicate_slots=True)
+    assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--blank-duplicate-slots", *FAST]) == 2
+    assert "--blank-duplicate-slots is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--blank-duplicate-slots", *FAST]) == 2
+    assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
+
+
 def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_poses(ds, capsys):
     """scene_velocity is slot_velocity of the episode's frame and the one before with the ego's
     recorded poses, 0 at an episode's first frame; the CLI refuses it where it cannot act."""
