@@ -11,8 +11,9 @@ Variants (the pipeline's attributes recipe otherwise: radius 50 m, augmentation,
   behind, 19.2 m to either side), nearest first;
 - `slots-true-speed`: the vectors read off the slots, with each object's speed and yaw
   those of the simulator's vehicle nearest it (within MATCH); none near: speed and yaw 0.
-The run goes to DATASET/carformer/objects-VARIANT; its checkpoint records `object_slots` but
-not the variant, so only this bench can feed it (not `bevkit eval drive`).
+The run goes to DATASET/carformer/objects-VARIANT (or --name); its checkpoint records
+`object_slots` but not the variant, so only this bench can feed it (not `bevkit eval drive`),
+and a second run of the same variant under the same name finds it trained.
 """
 import argparse
 import json
@@ -91,13 +92,14 @@ def main() -> None:
     ap.add_argument("--variant", choices=VARIANTS, required=True)
     ap.add_argument("--slots-name", default="col32")
     ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--name", help="run name [default: objects-VARIANT]")
     args = ap.parse_args()
     torch.set_num_threads(1)
     patch(args.variant)
     cfg = TrainConfig.from_preset("cpu-reference", representation="attributes", forecast_weight=4.0, keep_standing=0.25,
                                   object_radius=50.0, augment_shift=1.0, augment_turn=5.0, epochs=args.epochs,
                                   object_slots=args.slots_name if args.variant.startswith("slots") else None)
-    name = f"objects-{args.variant}"
+    name = args.name or f"objects-{args.variant}"
     result = train(args.dataset, cfg, name=name, progress=False)
     print(f"{name}: val waypoint L1 {result['val']['waypoint_l1']:.3f} m, "
           f"{result['l1_vs_constant_velocity']:.1%} below constant velocity")
