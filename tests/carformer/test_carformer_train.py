@@ -324,33 +324,20 @@ def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_sl
     assert "SAVi" in capsys.readouterr().err
 
 
-def test_blank_empty_slots_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
+@pytest.mark.parametrize("option", ["blank_empty_slots", "blank_duplicate_slots"])
+def test_slot_blanking_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys, option):
     from bevkit.carformer.train import TrainConfig
 
     plain = TrainConfig.from_preset("quickstart", representation="slots")
-    blank = TrainConfig.from_preset("quickstart", representation="slots", blank_empty_slots=True)
-    assert "blank_empty_slots" not in plain.params() and blank.params()["blank_empty_slots"] is True
-    attrs = TrainConfig.from_preset("quickstart", representation="attributes", blank_empty_slots=True)
+    blank = TrainConfig.from_preset("quickstart", representation="slots", **{option: True})
+    assert option not in plain.params() and blank.params()[option] is True
+    attrs = TrainConfig.from_preset("quickstart", representation="attributes", **{option: True})
     assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
+    flag = "--" + option.replace("_", "-")
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--blank-empty-slots", *FAST]) == 2
-    assert "--blank-empty-slots is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--blank-empty-slots", *FAST]) == 2
-    assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
-
-
-def test_blank_duplicate_slots_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
-    from bevkit.carformer.train import TrainConfig
-
-    plain = TrainConfig.from_preset("quickstart", representation="slots")
-    blank = TrainConfig.from_preset("quickstart", representation="slots", blank_duplicate_slots=True)
-    assert "blank_duplicate_slots" not in plain.params() and blank.params()["blank_duplicate_slots"] is True
-    attrs = TrainConfig.from_preset("quickstart", representation="attributes", blank_duplicate_slots=True)
-    assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
-    capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--blank-duplicate-slots", *FAST]) == 2
-    assert "--blank-duplicate-slots is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--blank-duplicate-slots", *FAST]) == 2
+    assert main(["train", str(ds), "--representation", "attributes", flag, *FAST]) == 2
+    assert f"{flag} is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", flag, *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
 
 
