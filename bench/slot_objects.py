@@ -6,7 +6,7 @@ slot_object_vectors`), with every object slot kept and with one per vehicle (DUP
 
 A vehicle counts as found when an object lies within MATCH of its centre; an object as on a
 vehicle when one lies within MATCH of it. Speeds: the found vehicles', against the nearest
-object's.
+object's (0 where its slot's velocity is not known: it reads as standing).
 """
 import argparse
 from dataclasses import replace
@@ -41,7 +41,7 @@ def main() -> None:
           f"({ahead:.1f} m ahead, {behind:.1f} m behind, {side:.1f} m to each side)")
     for label, gap in (("every object slot", 0.0), (f"one per vehicle (gap {DUPLICATE_GAP} m)", DUPLICATE_GAP)):
         vec, count = slot_object_vectors(raw, vel, grid, max_objects=raw.shape[1], radius=50.0, gap=gap)
-        per_vehicle, on_vehicle, speed_err = [], [], []
+        per_vehicle, on_vehicle, speed_err, true_speed, read = [], [], [], [], []
         for f in range(len(raw)):
             t, o = truth[f][shown[f]], vec[f, :count[f]]
             if not len(t):
@@ -52,11 +52,16 @@ def main() -> None:
                 on_vehicle += list(d.min(0) < MATCH)
                 found = d.min(1) < MATCH
                 speed_err += list(np.abs(t[found, 3] - o[d.argmin(1)[found], 3]))
+                true_speed += list(t[found, 3])
+                read += list(o[d.argmin(1)[found], 3])
         n = np.bincount(np.minimum(per_vehicle, 4), minlength=5) / len(per_vehicle)
-        e = np.array(speed_err)
+        e, v, r = np.array(speed_err), np.array(true_speed), np.array(read)
+        off, still = e > 3.0, r == 0  # a slot whose velocity is not known reads 0
         print(f"  {label}: {count.mean():.2f} objects per frame; a vehicle has 0 / 1 / 2 / 3 / 4+ objects on it in "
               f"{' / '.join(f'{x:.0%}' for x in n)}; {np.mean(on_vehicle):.0%} of objects lie on a vehicle; "
-              f"speed error median {np.median(e):.2f} m/s, p90 {np.percentile(e, 90):.2f}")
+              f"speed error median {np.median(e):.2f} m/s, p90 {np.percentile(e, 90):.2f}; off by > 3 m/s: "
+              f"{off.mean():.1%} of the vehicles found, {still[off].mean():.0%} of those read standing; moving "
+              f"(> 1 m/s) and read standing: {(still & (v > 1)).mean():.1%}")
     vec, count = slot_object_vectors(raw, vel, grid, raw.shape[1], 50.0, gap=0.0)
     pairs = np.concatenate([np.linalg.norm(o[:c, None, :2] - o[None, :c, :2], axis=-1)[np.triu_indices(c, 1)]
                             for o, c in zip(vec, count)])
