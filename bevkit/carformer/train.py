@@ -217,7 +217,8 @@ class TrainConfig:
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
-    "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",), "blank_duplicate_slots": ("slots",),
+    "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
+    "blank_duplicate_slots": ("slots",),
     "speed_dropout": ("slots", "attributes", "bev"),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),

@@ -206,7 +206,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         blank_duplicate_slots=blank_duplicate_slots or None,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
-        object_radius=object_radius, object_slots=object_slots, dagger=dagger or None, dagger_standing=dagger_standing, workers=workers,
+        object_radius=object_radius, object_slots=object_slots, dagger=dagger or None, dagger_standing=dagger_standing,
+        workers=workers,
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)

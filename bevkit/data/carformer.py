@@ -35,7 +35,8 @@ from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.records import to_ego_frame, to_world_frame
-from bevkit.slots.grid import COMPACT_SPREAD, centroids_in_metres, duplicate_slots, holds_vehicle  # noqa: F401 (COMPACT_SPREAD: benches)
+from bevkit.slots.grid import (COMPACT_SPREAD, centroids_in_metres, duplicate_slots,  # noqa: F401 (COMPACT_SPREAD: benches)
+                               holds_vehicle)
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -153,6 +154,13 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     v = (now - was) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
     known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & holds_vehicle(slots) & holds_vehicle(previous)
     return np.concatenate([np.where(known[..., None], v * VELOCITY_SCALE, 0.0), known[..., None]], -1).astype(np.float32)
+
+
+def episode_slot_velocity(slots: np.ndarray, poses: np.ndarray, grid: tuple[float, float, float]) -> np.ndarray:
+    """slot_velocity of each frame of an episode (slots (F, K, D), poses (F, 4)) -> (F, K, 3);
+    its first frame pairs with itself: no time passed, nothing known."""
+    return slot_velocity(slots, np.concatenate([slots[:1], slots[:-1]]), poses,
+                         np.concatenate([poses[:1], poses[:-1]]), grid)
 
 
 def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
@@ -273,7 +281,7 @@ class CarFormerDataset:
         cfg = self.cfg
         cols = ["ego_speed", "light_hazard", "target_x", "target_y", "waypoints_valid"] + ROUTE_COLUMNS + \
             [f"wp{k}_{a}" for k in range(1, W + 1) for a in ("x", "y")]
-        if cfg.slot_grid is not None:  # slot_velocity
+        if cfg.slot_grid is not None:  # slot_velocity, of slots or of object_slots
             cols += POSE_COLUMNS
         tables, lengths = [], []
         for e in self.episodes:
@@ -323,11 +331,8 @@ class CarFormerDataset:
             slots = self._read_slots(cfg.object_slots) if cfg.object_slots else None
             for i, (e, length) in enumerate(zip(self.episodes, self.lengths)):
                 if slots is not None:
-                    p = poses[self.offsets[i]:self.offsets[i + 1]]
-                    a = slots[i]
-                    vel = slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]),
-                                        cfg.slot_grid)
-                    v, cnt = slot_object_vectors(a, vel, cfg.slot_grid, cfg.max_objects, cfg.object_radius)
+                    vel = episode_slot_velocity(slots[i], poses[self.offsets[i]:self.offsets[i + 1]], cfg.slot_grid)
+                    v, cnt = slot_object_vectors(slots[i], vel, cfg.slot_grid, cfg.max_objects, cfg.object_radius)
                 else:
                     v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
                                             int(length), cfg.max_objects, cfg.object_radius)
@@ -344,9 +349,9 @@ class CarFormerDataset:
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
             if cfg.slot_grid is not None:  # an episode's first frame pairs with itself: no time passed
-                self.scene_velocity = np.concatenate([
-                    slot_velocity(a, np.concatenate([a[:1], a[:-1]]), p, np.concatenate([p[:1], p[:-1]]), cfg.slot_grid)
-                    for a, p in zip(arrays, np.split(poses, self.offsets[1:-1]))]) if arrays else np.zeros((n, 1, 3), np.float32)
+                self.scene_velocity = np.concatenate([episode_slot_velocity(a, p, cfg.slot_grid) for a, p in
+                                                      zip(arrays, np.split(poses, self.offsets[1:-1]))]) \
+                    if arrays else np.zeros((n, 1, 3), np.float32)
             if cfg.slot_ego is not None:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
                     if arrays else np.zeros((n, 1), np.int64)

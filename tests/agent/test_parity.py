@@ -67,7 +67,8 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
     root = pipeline_dataset
     # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
     # attributes+slots: object vectors read off the slots (SampleConfig.object_slots)
-    motion, nearest, velocity, off_slots = ("+" + w in representation for w in ("motion", "nearest", "velocity", "slots"))
+    motion, nearest, velocity, off_slots = ("+" + w in representation
+                                            for w in ("motion", "nearest", "velocity", "slots"))
     representation = representation.split("+")[0]
     grid = (0.2, -0.1, 37.0)  # the ego's grid (y, x) and metres per grid unit
     cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
