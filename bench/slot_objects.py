@@ -16,6 +16,7 @@ import numpy as np
 from bevkit.agent.raster import recorded_raster_config
 from bevkit.carformer.train import slot_grid
 from bevkit.data.carformer import DUPLICATE_GAP, CarFormerDataset, SampleConfig, slot_object_vectors
+from bevkit.slots.grid import centroids_in_metres, holds_vehicle
 
 MATCH = 2.0  # [m]
 
@@ -62,6 +63,19 @@ def main() -> None:
               f"speed error median {np.median(e):.2f} m/s, p90 {np.percentile(e, 90):.2f}; off by > 3 m/s: "
               f"{off.mean():.1%} of the vehicles found, {still[off].mean():.0%} of those read standing; moving "
               f"(> 1 m/s) and read standing: {(still & (v > 1)).mean():.1%}")
+    # why a moving vehicle's slot has no known velocity (slot_velocity): the episode's first
+    # frame, the slot held no single vehicle a frame before, or it moved faster than MAX_SLOT_SPEED
+    xy, vehicle, known = centroids_in_metres(raw, grid), holds_vehicle(raw), vel[..., 2] > 0
+    first = np.isin(np.arange(len(raw)), slots.offsets[:-1])
+    reasons = np.zeros(3, np.int64)
+    for f in range(len(raw)):
+        for t in truth[f][shown[f] & (truth[f][:, 3] > 1.0)]:
+            d = np.where(vehicle[f], np.linalg.norm(xy[f] - t[:2], axis=-1), np.inf)
+            j = d.argmin()
+            if d[j] < MATCH and not known[f, j]:
+                reasons[0 if first[f] else 1 if not vehicle[f - 1, j] else 2] += 1
+    print(f"  moving vehicles whose nearest object slot has no known velocity: {reasons.sum()}; the episode's first "
+          f"frame {reasons[0]}, the slot held no single vehicle a frame before {reasons[1]}, it jumped {reasons[2]}")
     vec, count = slot_object_vectors(raw, vel, grid, raw.shape[1], 50.0, gap=0.0)
     pairs = np.concatenate([np.linalg.norm(o[:c, None, :2] - o[None, :c, :2], axis=-1)[np.triu_indices(c, 1)]
                             for o, c in zip(vec, count)])
