@@ -38,7 +38,7 @@ MATCH = 2.0  # [m] the lead's object (slot centroid or attribute position) lies 
 def remove_lead(batch: dict, lead: np.ndarray, policy, bev: BEVConfig, resolution: int) -> np.ndarray:
     """Takes each sample's lead out of `batch` (in place, last context step): every object (or
     object slot) within MATCH of it, as SAVi often gives one vehicle two slots
-    (bench/object_sources.py). -> (B,) int: how many were taken out (0: not found)."""
+    (bench/slot_objects.py). -> (B,) int: how many were taken out (0: not found)."""
     if policy.representation == "attributes":
         st = policy.tokenizers.normalisation["attributes"]
         mean, std = np.float32(st["mean"][:2]), np.float32(st["std"][:2])

@@ -40,8 +40,10 @@ def main() -> None:
     vel = slots.scene_velocity
     print(f"{args.split}: {len(raw)} frames, {shown.sum(1).mean():.2f} vehicles in the BEV's view per frame "
           f"({ahead:.1f} m ahead, {behind:.1f} m behind, {side:.1f} m to each side)")
+    every = None  # (vectors, counts) of every object slot, for the pairs below
     for label, gap in (("every object slot", 0.0), (f"one per vehicle (gap {DUPLICATE_GAP} m)", DUPLICATE_GAP)):
         vec, count = slot_object_vectors(raw, vel, grid, max_objects=raw.shape[1], radius=50.0, gap=gap)
+        every = every or (vec, count)
         per_vehicle, on_vehicle, speed_err, true_speed, read = [], [], [], [], []
         for f in range(len(raw)):
             t, o = truth[f][shown[f]], vec[f, :count[f]]
@@ -76,9 +78,8 @@ def main() -> None:
                 reasons[0 if first[f] else 1 if not vehicle[f - 1, j] else 2] += 1
     print(f"  moving vehicles whose nearest object slot has no known velocity: {reasons.sum()}; the episode's first "
           f"frame {reasons[0]}, the slot held no single vehicle a frame before {reasons[1]}, it jumped {reasons[2]}")
-    vec, count = slot_object_vectors(raw, vel, grid, raw.shape[1], 50.0, gap=0.0)
     pairs = np.concatenate([np.linalg.norm(o[:c, None, :2] - o[None, :c, :2], axis=-1)[np.triu_indices(c, 1)]
-                            for o, c in zip(vec, count)])
+                            for o, c in zip(*every)])
     edges = [0, 0.1, 0.5, 1.0, 1.5, 2, 3, 5, np.inf]
     hist = np.histogram(pairs, bins=edges)[0] / len(pairs)
     print("  distance between two object slots of a frame [m]: " +

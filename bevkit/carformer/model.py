@@ -106,7 +106,8 @@ class CarFormerConfig:
     # slots only, > 0: an object slot within this many grid units of a nearer one (an earlier
     # one in the batch's order) reads as the learned empty object (bevkit.slots.grid.
     # duplicate_slots). Slots of colours absent from the frame settle on vehicles other slots
-    # hold: col32 gives the vehicle ahead 1.9 object slots (bench/slot_objects.py).
+    # hold: col32 gives the vehicle ahead 1.9 object slots (bench/lead_removal.py), 43% of the
+    # vehicles in view two (bench/slot_objects.py).
     blank_duplicate_slots: float = 0.0
     # share of the training steps whose speed token is a learned "speed unknown" token instead
     # (ChauffeurNet's past-motion dropout). A policy that reads its own speed learns to ask for

@@ -153,8 +153,7 @@ class TrainConfig:
                         scene_standardise=self.scene_standardise and self.representation == "slots",
                         slot_features=self.slot_features if self.representation == "slots" else "all",
                         blank_empty_slots=self.blank_empty_slots and self.representation == "slots",
-                        blank_duplicate_slots=1.0 if self.blank_duplicate_slots and self.representation == "slots"
-                        else 0.0, speed_dropout=self.speed_dropout)
+                        speed_dropout=self.speed_dropout)
 
     @classmethod
     def from_preset(cls, preset: str, **overrides) -> "TrainConfig":
@@ -289,7 +288,7 @@ def load_frozen_vqvae(path: str | Path, device: torch.device):
     return vq.eval()
 
 
-def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarFormerConfig:
+def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_gap: float = 0.0) -> CarFormerConfig:
     tk = ds.tokenizers
     if cfg.representation == "bev":
         num_objects, scene_dim = vqvae.config.grid ** 2, vqvae.config.codebook_size
@@ -306,8 +305,7 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None) -> CarForme
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
         slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
         blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots",
-        blank_duplicate_slots=DUPLICATE_GAP / slot_grid(ds.root, cfg.slots_name)[2]
-        if cfg.blank_duplicate_slots and cfg.representation == "slots" else 0.0, speed_dropout=cfg.speed_dropout)
+        blank_duplicate_slots=duplicate_gap, speed_dropout=cfg.speed_dropout)
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -352,14 +350,18 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     accum = cfg.effective_batch // (cfg.batch_size * world)
 
     sample = cfg.sample_config()
+    duplicate_gap = 0.0  # [grid units] CarFormerConfig.blank_duplicate_slots
     if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
                                              cfg.slot_features == "place" or cfg.blank_empty_slots or
                                              cfg.blank_duplicate_slots):
         check_slot_positions(root, cfg.slots_name)
-    if cfg.nearest_first and sample.representation == "slots":
-        sample = replace(sample, slot_ego=ego_on_slot_grid(root, cfg.slots_name))
-    if cfg.slot_velocity and sample.representation == "slots":
-        sample = replace(sample, slot_grid=slot_grid(root, cfg.slots_name))
+        grid = slot_grid(root, cfg.slots_name)  # (ego y, ego x, metres per unit)
+        if cfg.nearest_first:
+            sample = replace(sample, slot_ego=grid[:2])
+        if cfg.slot_velocity:
+            sample = replace(sample, slot_grid=grid)
+        if cfg.blank_duplicate_slots:
+            duplicate_gap = DUPLICATE_GAP / grid[2]
     if cfg.object_slots_here:
         check_slot_positions(root, cfg.object_slots)
         sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots), object_slots=cfg.object_slots)
@@ -379,7 +381,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
         cfg = replace(cfg, vqvae=str(vqvae_path.resolve()))
         train_ds.encode_bev(vqvae)
         val_ds.encode_bev(vqvae)
-    mcfg = model_config(cfg, train_ds, vqvae)
+    mcfg = model_config(cfg, train_ds, vqvae, duplicate_gap)
     tokenizers = train_ds.tokenizers.to_json()
     params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],
               **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {}),
