@@ -2,7 +2,7 @@
 the BEV shows against the object vectors read off the slots (`bevkit.data.carformer.
 slot_object_vectors`), with every object slot kept and with one per vehicle (DUPLICATE_GAP).
 
-    python bench/slot_objects.py data/cpu-ref --name col32
+    python bench/slot_objects.py data/cpu-ref --name col32 [--velocity-match]
 
 A vehicle counts as found when an object lies within MATCH of its centre; an object as on a
 vehicle when one lies within MATCH of it. Speeds: the found vehicles', against the nearest
@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("dataset")
     ap.add_argument("--name", default="col32", help="slots store")
     ap.add_argument("--split", default="val")
+    ap.add_argument("--velocity-match", action="store_true",
+                    help="slot velocities with SampleConfig.velocity_match (unknown ones from the nearest slot before)")
     args = ap.parse_args()
     sim = CarFormerDataset(args.dataset, args.split, SampleConfig(representation="attributes", object_radius=50.0))
     st = sim.tokenizers.normalisation["attributes"]
@@ -34,7 +36,8 @@ def main() -> None:
     shown = sim.scene_mask & (truth[..., 0] <= ahead) & (truth[..., 0] >= -behind) & (np.abs(truth[..., 1]) <= side)
     grid = slot_grid(args.dataset, args.name)
     slots = CarFormerDataset(args.dataset, args.split, replace(SampleConfig(representation="slots", forecast=0),
-                                                                  slots_name=args.name, slot_grid=grid),
+                                                                  slots_name=args.name, slot_grid=grid,
+                                                                  velocity_match=args.velocity_match),
                              tokenizers=sim.tokenizers)
     raw = slots.scene.astype(np.float64)  # (F, K, D), frames of the same episodes in the same order
     vel = slots.scene_velocity

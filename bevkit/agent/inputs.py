@@ -94,7 +94,7 @@ class InputBuilder:
             pose = np.array([np.asarray(frames[k])[0] for k in POSE_COLUMNS], np.float64)
             item["scene_velocity"] = slot_velocity(item["scene"], before, pose,
                                                    pose if self._last_pose is None else self._last_pose,
-                                                   self.cfg.slot_grid)
+                                                   self.cfg.slot_grid, self.cfg.velocity_match)
             self._last_pose = pose
         self._last_scene = item["scene"]
         if self.cfg.object_slots is not None:

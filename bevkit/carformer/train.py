@@ -96,6 +96,9 @@ class TrainConfig:
     # attributes: the object vectors read off this slots store's object slots instead of the
     # simulator's actors (SampleConfig.object_slots); needs slots that carry their place
     object_slots: str | None = None
+    # slot velocities (slot_velocity, object_slots): one not known takes the nearest object slot
+    # of the frame before's (SampleConfig.velocity_match); no effect where none are read
+    slot_velocity_match: bool = False
     # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
     blank_empty_slots: bool = False
     # slots: an object slot on a vehicle a nearer slot holds (within DUPLICATE_GAP) reads as the
@@ -220,6 +223,7 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "blank_duplicate_slots": ("slots",),
     "speed_dropout": ("slots", "attributes", "bev"),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
+    "slot_velocity_match": ("slots", "attributes"),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
     "dagger_standing": ("slots", "attributes", "bev")}
@@ -365,6 +369,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if cfg.object_slots_here:
         check_slot_positions(root, cfg.object_slots)
         sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots), object_slots=cfg.object_slots)
+    if cfg.slot_velocity_match and sample.slot_grid is not None:
+        sample = replace(sample, velocity_match=True)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)

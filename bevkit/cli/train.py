@@ -102,6 +102,10 @@ def _errors():
               help="attributes: read each object vector off the object slots of this slots store (centroid, "
                    "velocity over the ground, spread) instead of the simulator's actors: the attributes model's "
                    "path, fed what SAVi sees (needs slots that carry their place).")
+@click.option("--slot-velocity-match", is_flag=True,
+              help="With --slot-velocity or --object-slots: a slot whose own velocity is not known (its colour "
+                   "just settled on the vehicle, or jumped) takes the one from the nearest object slot of the "
+                   "frame before, of any colour.")
 @click.option("--keep-standing", type=click.FloatRange(min=0.0, max=1.0, min_open=True), metavar="SHARE",
               help="Keep this share of the training samples in which the ego stands and stays standing "
                    "(most of a drive is waiting; the few start-offs teach when to go) [default: 1, all].")
@@ -126,7 +130,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_standardise: bool,
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
-              blank_duplicate_slots: bool, object_slots: str | None,
+              blank_duplicate_slots: bool, object_slots: str | None, slot_velocity_match: bool,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
@@ -184,6 +188,10 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError(f"--blank-duplicate-slots is for slots (a {representation} model has one object per vehicle)")
     if object_slots and representation != "attributes":
         raise UserError(f"--object-slots is for attributes (a {representation} model reads its own scene)")
+    if slot_velocity_match and not ((slot_velocity and representation == "slots") or
+                                    (object_slots and representation == "attributes")):
+        raise UserError("--slot-velocity-match acts on slot velocities: give --slot-velocity (slots) or "
+                        "--object-slots (attributes)")
     if dagger_standing is not None and not dagger:
         raise UserError("--dagger-standing thins the samples of DAgger rounds: name one with --dagger")
     if threads:
@@ -206,7 +214,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         blank_duplicate_slots=blank_duplicate_slots or None,
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
-        object_radius=object_radius, object_slots=object_slots, dagger=dagger or None, dagger_standing=dagger_standing,
+        object_radius=object_radius, object_slots=object_slots, slot_velocity_match=slot_velocity_match or None,
+        dagger=dagger or None, dagger_standing=dagger_standing,
         workers=workers,
         seed=seed)
     try:

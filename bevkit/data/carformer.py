@@ -80,6 +80,9 @@ class SampleConfig:
     # attributes: read the object vectors off this slots store's object slots
     # (slot_object_vectors) instead of the simulator's actors; needs slot_grid
     object_slots: str | None = None
+    # with slot_grid: a slot whose own velocity is not known takes the one from the object
+    # slot of the frame before that lies nearest over the ground (slot_velocity's `match`)
+    velocity_match: bool = False
 
     def __post_init__(self) -> None:
         if self.slot_ego is not None:
@@ -91,6 +94,8 @@ class SampleConfig:
             if len(self.slot_grid) != 3 or self.slot_grid[2] <= 0 or \
                     (self.representation != "slots" and self.object_slots is None):
                 raise ValueError("slot_grid is (ego y, ego x, metres per unit) of SAVi's grid, for slots")
+        if self.velocity_match and self.slot_grid is None:
+            raise ValueError("velocity_match needs slot_grid (a slots model's slot velocity or object_slots)")
         if self.object_slots is not None and (self.representation != "attributes" or self.slot_grid is None):
             raise ValueError("object_slots is for attributes, with the slot_grid of that store")
         if self.representation not in REPRESENTATIONS:
@@ -133,7 +138,7 @@ def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
 
 
 def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, previous_pose: np.ndarray,
-                  grid: tuple[float, float, float]) -> np.ndarray:
+                  grid: tuple[float, float, float], match: bool = False) -> np.ndarray:
     """Slots (..., K, D) of a frame and of the frame before, the ego's poses then (..., 4:
     POSE_COLUMNS) and SAVi's grid (SampleConfig.slot_grid) -> (..., K, 3) float32: each slot
     centroid's velocity over the ground [m/s] in the ego frame at t (x forward, y left), times
@@ -144,7 +149,13 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     slot_motion's centroid change is relative to the ego: a standing queue comes at the ego
     with its own speed, so the model would have to subtract the ego's speed token from every
     slot. Here the ego's own move between the frames is taken out, so a standing vehicle reads
-    0 whether the ego drives or not, as an attribute vector's speed does."""
+    0 whether the ego drives or not, as an attribute vector's speed does.
+
+    `match`: an object slot at t whose own velocity is not known is paired instead with the
+    object slot of the frame before, of any colour, that lies nearest it over the ground (known
+    if that gives at most MAX_SLOT_SPEED). A colour absent from the BEV lets its slot settle on
+    a vehicle another slot holds: bench/slot_objects.py found 71% of the moving vehicles whose
+    velocity was not known in that case (the slot held no single vehicle a frame before)."""
     now = centroids_in_metres(slots, grid)  # (..., K, 2) ego frame at t [m]
     p, q = np.asarray(pose, np.float64)[..., None, :], np.asarray(previous_pose, np.float64)[..., None, :]
     # where it was at t - 1, through the world, in the ego frame at t
@@ -152,15 +163,24 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
                        p[..., 1], p[..., 2], p[..., 3])
     dt = p[..., 0] - q[..., 0]  # (..., 1) [s]
     v = (now - was) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
-    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & holds_vehicle(slots) & holds_vehicle(previous)
+    vehicle_now, vehicle_was = holds_vehicle(slots), holds_vehicle(previous)
+    known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & vehicle_now & vehicle_was
+    if match:
+        d = np.linalg.norm(now[..., :, None, :] - was[..., None, :, :], axis=-1)  # (..., K, K): now i to was j [m]
+        j = np.where(vehicle_was[..., None, :], d, np.inf).argmin(-1)[..., None]  # (..., K, 1)
+        paired = (now - np.take_along_axis(was, j, -2)) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2)
+        fill = ~known & (dt > 0) & vehicle_now & np.take_along_axis(vehicle_was, j[..., 0], -1) & \
+            (np.linalg.norm(paired, axis=-1) <= MAX_SLOT_SPEED)
+        v, known = np.where(fill[..., None], paired, v), known | fill
     return np.concatenate([np.where(known[..., None], v * VELOCITY_SCALE, 0.0), known[..., None]], -1).astype(np.float32)
 
 
-def episode_slot_velocity(slots: np.ndarray, poses: np.ndarray, grid: tuple[float, float, float]) -> np.ndarray:
+def episode_slot_velocity(slots: np.ndarray, poses: np.ndarray, grid: tuple[float, float, float],
+                          match: bool = False) -> np.ndarray:
     """slot_velocity of each frame of an episode (slots (F, K, D), poses (F, 4)) -> (F, K, 3);
     its first frame pairs with itself: no time passed, nothing known."""
     return slot_velocity(slots, np.concatenate([slots[:1], slots[:-1]]), poses,
-                         np.concatenate([poses[:1], poses[:-1]]), grid)
+                         np.concatenate([poses[:1], poses[:-1]]), grid, match)
 
 
 def nearest_first(slots: np.ndarray, ego: tuple[float, float]) -> np.ndarray:
@@ -331,7 +351,8 @@ class CarFormerDataset:
             slots = self._read_slots(cfg.object_slots) if cfg.object_slots else None
             for i, (e, length) in enumerate(zip(self.episodes, self.lengths)):
                 if slots is not None:
-                    vel = episode_slot_velocity(slots[i], poses[self.offsets[i]:self.offsets[i + 1]], cfg.slot_grid)
+                    vel = episode_slot_velocity(slots[i], poses[self.offsets[i]:self.offsets[i + 1]], cfg.slot_grid,
+                                                cfg.velocity_match)
                     v, cnt = slot_object_vectors(slots[i], vel, cfg.slot_grid, cfg.max_objects, cfg.object_radius)
                 else:
                     v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
@@ -349,8 +370,9 @@ class CarFormerDataset:
                 self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
                     if arrays else np.zeros((n, 1, 2), np.float32)
             if cfg.slot_grid is not None:  # an episode's first frame pairs with itself: no time passed
-                self.scene_velocity = np.concatenate([episode_slot_velocity(a, p, cfg.slot_grid) for a, p in
-                                                      zip(arrays, np.split(poses, self.offsets[1:-1]))]) \
+                self.scene_velocity = np.concatenate([
+                    episode_slot_velocity(a, p, cfg.slot_grid, cfg.velocity_match)
+                    for a, p in zip(arrays, np.split(poses, self.offsets[1:-1]))]) \
                     if arrays else np.zeros((n, 1, 3), np.float32)
             if cfg.slot_ego is not None:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \

@@ -57,7 +57,8 @@ def replay(root, episode):
 
 
 @pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "slots+velocity+nearest",
-                                            "attributes", "attributes+slots", "bev"])
+                                            "slots+velocity+match", "attributes", "attributes+slots",
+                                            "attributes+slots+match", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
@@ -66,14 +67,15 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
 
     root = pipeline_dataset
     # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
-    # attributes+slots: object vectors read off the slots (SampleConfig.object_slots)
-    motion, nearest, velocity, off_slots = ("+" + w in representation
-                                            for w in ("motion", "nearest", "velocity", "slots"))
+    # attributes+slots: object vectors read off the slots (SampleConfig.object_slots); +match:
+    # unknown slot velocities from the nearest object slot before (SampleConfig.velocity_match)
+    motion, nearest, velocity, off_slots, match = ("+" + w in representation
+                                                   for w in ("motion", "nearest", "velocity", "slots", "match"))
     representation = representation.split("+")[0]
     grid = (0.2, -0.1, 37.0)  # the ego's grid (y, x) and metres per grid unit
     cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
                        slot_ego=grid[:2] if nearest else None, slot_grid=grid if velocity or off_slots else None,
-                       object_slots="default" if off_slots else None)
+                       object_slots="default" if off_slots else None, velocity_match=match)
     checked = objects = 0
     for split in ("train", "val"):
         ds = CarFormerDataset(root, split, cfg)

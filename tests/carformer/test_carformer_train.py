@@ -404,3 +404,28 @@ def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_
     assert "--object-slots is for attributes" in capsys.readouterr().err
     assert main(["train", str(ds), "--representation", "attributes", "--object-slots", "default", *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
+
+
+def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where_it_acts(ds, capsys):
+    """With velocity_match the dataset's slot velocities are episode_slot_velocity's with
+    `match`: every velocity known before stays, and more are known; the option enters the
+    parameters of slots and attribute runs only, and the CLI refuses it without a slot velocity."""
+    from bevkit.carformer.train import TrainConfig
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+
+    grid = (0.8, 0.5, 37.0)
+    plain = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_grid=grid)).scene_velocity
+    match = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_grid=grid,
+                                                       velocity_match=True)).scene_velocity
+    known = plain[..., 2] > 0
+    assert np.array_equal(match[known], plain[known])
+    assert (match[..., 2] > 0).sum() > known.sum()
+    for rep in ("slots", "attributes"):
+        assert TrainConfig.from_preset("quickstart", representation=rep, slot_velocity_match=True) \
+            .params()["slot_velocity_match"] is True
+        assert "slot_velocity_match" not in TrainConfig.from_preset("quickstart", representation=rep).params()
+    assert TrainConfig.from_preset("quickstart", representation="bev", slot_velocity_match=True).params() == \
+        TrainConfig.from_preset("quickstart", representation="bev").params()
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "attributes", "--slot-velocity-match", *FAST]) == 2
+    assert "--slot-velocity-match acts on slot velocities" in capsys.readouterr().err

@@ -50,11 +50,31 @@ def test_a_slot_that_jumps_or_holds_no_single_vehicle_has_no_known_velocity():
         assert np.all(slot_velocity(a, b, now, before, GRID) == 0)
 
 
+def test_a_slot_without_a_known_velocity_can_take_the_nearest_object_slot_before():
+    before, now = pose(0.0, 0.0, 0.0, 0.0), pose(0.5, 4.0, 0.0, 0.0)  # the ego drove 8 m/s
+    # slot 0 held nothing a frame before (it has just settled on the car 10 m ahead, driving 6
+    # m/s, that slot 1 held 4 m further back, before it jumped away); slot 2 keeps a standing car;
+    # slot 3 settled on a car far from any before
+    wide = slots_at([(0, 0)])[0]
+    wide[-2:] = 0.3
+    was = np.stack([wide, slots_at([(11, 0)])[0], slots_at([(20, -3)])[0], wide])
+    now_slots = slots_at([(10, 0), (-30, 5), (16, -3), (9, 15)])
+    plain = slot_velocity(now_slots, was, now, before, GRID)
+    assert plain[0, 2] == 0 and plain[3, 2] == 0 and np.allclose(plain[2], [0, 0, 1], atol=1e-6)
+    v = slot_velocity(now_slots, was, now, before, GRID, match=True)
+    assert np.allclose(v[0, :2] / VELOCITY_SCALE, [6, 0], atol=1e-6) and v[0, 2] == 1
+    assert np.allclose(v[2], plain[2]) and np.array_equal(v[1], plain[1])  # known ones keep their own
+    assert np.all(v[3] == 0)  # nearest before is 15 m off in 0.5 s: faster than MAX_SLOT_SPEED
+    assert np.all(slot_velocity(now_slots, was, before, before, GRID, match=True) == 0)  # no time passed
+
+
 def test_slot_grid_is_checked():
     with pytest.raises(ValueError, match="slot_grid"):
         SampleConfig(representation="slots", slot_grid=(0.8, 0.5))
     with pytest.raises(ValueError, match="slot_grid"):
         SampleConfig(representation="attributes", slot_grid=GRID)
+    with pytest.raises(ValueError, match="velocity_match"):
+        SampleConfig(representation="slots", velocity_match=True)
 
 
 def test_object_vectors_read_off_slots_come_nearest_first_with_speed_heading_and_box_size():
