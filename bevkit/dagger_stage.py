@@ -155,17 +155,25 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     return lines, []
 
 
+def scene_stores(cfg: DaggerStageConfig, k: int = 1) -> list[tuple[str, str]]:
+    """(BEV store, slots store) pairs that round k's retrained runs read: slots runs' own, and
+    the object slots of attribute runs read off them."""
+    return sorted({(c.bev_name, c.slots_name if c.representation == "slots" else c.object_slots_here)
+                   for _, c in cfg.runs(k) if c.representation == "slots" or c.object_slots_here})
+
+
 def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 1,
                  progress: bool = True) -> tuple[list[str], list[str]]:
     """Round k's episodes rasterised and their slots extracted, for each slots store the
-    retrained runs read; -> (summary lines, per-episode errors)."""
+    retrained runs read (slots runs, and attribute runs read off object slots); -> (summary
+    lines, per-episode errors)."""
     from bevkit.agent.raster import recorded_raster_config
     from bevkit.dagger import dagger_episodes
     from bevkit.rasterize import rasterize_episodes
     from bevkit.slots.extract import extract_episodes
     from bevkit.slots.train import run_dir
 
-    stores = sorted({(c.bev_name, c.slots_name) for _, c in cfg.runs(k) if c.representation == "slots"})
+    stores = scene_stores(cfg, k)
     if not stores:
         return [], []
     name = cfg.round_name(k)

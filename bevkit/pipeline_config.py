@@ -24,14 +24,15 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Key:
-    """One allowed key of a stage table. `type`: bool, int, float, str, "list[str]", or a
-    dataclass (a nested table whose keys are `keys`)."""
+    """One allowed key of a stage table. `type`: bool, int, float, str, "list[str]", a
+    dataclass (a nested table whose keys are `keys`), or "tables" (a table of named tables,
+    each with keys `keys`)."""
     type: Any
     keys: dict[str, "Key"] | None = None
 
 
 _TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
-               "list[str]": "a list of strings"}
+               "list[str]": "a list of strings", "tables": "a table of tables"}
 
 
 def _type_word(t: Any) -> str:
@@ -89,6 +90,10 @@ def coerce(table: dict, keys: dict[str, Key], where: str) -> dict:
         elif t == "list[str]":
             ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
             value = tuple(value) if ok else value
+        elif t == "tables":
+            ok = isinstance(value, dict) and all(isinstance(v, dict) for v in value.values())
+            if ok:
+                value = {n: coerce(v, key.keys or {}, f"{path}.{n}.") for n, v in value.items()}
         else:
             ok = isinstance(value, dict)
             if ok:

@@ -225,7 +225,8 @@ def _train_keys() -> dict[str, Key]:
     from bevkit.carformer.stage import ForecastTune
     from bevkit.carformer.train import TrainConfig
     return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]"),
-            "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune))}
+            "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune)),
+            "variants": Key("tables", dataclass_keys(TrainConfig))}
 
 
 def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:

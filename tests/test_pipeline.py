@@ -127,6 +127,14 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[train] forecast_tune.horizn: unknown key"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\ndecoded = 0\n', [],
      "[train] forecast_tune.decoded: must be > 0"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nepochs = 1\n', [],
+     "[train] variants.x: name its representation"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.slots-quickstart]\nrepresentation = "slots"\n', [],
+     "[train] variants: 'slots-quickstart' is the name of another run"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nepochz = 1\n', [],
+     "[train] variants.x.epochz: unknown key"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nrepresentation = "lidar"\n', [],
+     "[train] variants.x: unknown representation 'lidar'"),
     (COLLECT, ["--from", "tokenize"], "--from tokenize: not in this pipeline"),
     (COLLECT + REST.format(seed=0), ["--from", "rasterize"], "stage collect in ds is missing"),
     (COLLECT + REST.format(seed=0), ["--to", "collect", "--force", "tokenize"], "--force tokenize: outside"),
@@ -315,3 +323,42 @@ def test_a_forecast_tune_fine_tunes_each_slots_run_and_follows_it_when_it_is_ret
         file_hash(runs / "slots-quickstart" / "best.pt")
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["train"] == "skipped"
+
+
+def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_eval_drives(small_dataset, tmp_path,
+                                                                                          monkeypatch, capsys):
+    """[train.variants.NAME]: a run named NAME with its keys over [train.config]; touching it
+    redoes it alone; [dagger] retrains it when its representation is named, and its round's
+    scenes are made for the object slots it reads; [eval] drives it."""
+    from bevkit.dagger_stage import scene_stores
+
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[train.config]\n'
+            'preset = "quickstart"\nepochs = 1\nkeep_standing = 0.5\n[train.variants.attributes-fw1]\n'
+            'representation = "attributes"\nforecast_weight = 1.0\n')
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["train"] == "done"
+    m = manifest(tmp_path / "ds")
+    plain, variant = m["train:attributes-quickstart"]["params"], m["train:attributes-fw1"]["params"]
+    assert variant["forecast_weight"] == 1.0 != plain["forecast_weight"]
+    assert variant["keep_standing"] == plain["keep_standing"] == 0.5  # [train.config] under it
+    assert set(m["train"]["counts"]) == {"attributes-quickstart", "attributes-fw1"}
+
+    text = text.replace("forecast_weight = 1.0", "forecast_weight = 2.0")
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    after = manifest(tmp_path / "ds")
+    assert after["train:attributes-quickstart"]["started"] == m["train:attributes-quickstart"]["started"]
+    assert after["train:attributes-fw1"]["started"] != m["train:attributes-fw1"]["started"]
+    assert after["train:attributes-fw1"]["params"]["forecast_weight"] == 2.0
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out)["train"] == "skipped"
+
+    text += ('object_slots = "default"\n[dagger]\npolicy = "attributes-quickstart"\n'
+             '[eval]\nbenchmark = "sumo-smoke"\n')
+    p = pipeline.load_pipeline(write(tmp_path, text, "d.toml"))
+    dagger = p.stage("dagger").config
+    assert [n for n, _ in dagger.runs()] == ["attributes-quickstart-d1", "attributes-fw1-d1"]
+    assert scene_stores(dagger) == [("bev", "default")]  # the variant reads object slots
+    assert p.stage("eval").config.checkpoints == ("attributes-quickstart", "attributes-fw1",
+                                                  "attributes-quickstart-d1", "attributes-fw1-d1")

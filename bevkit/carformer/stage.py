@@ -1,4 +1,9 @@
-"""The train stage as a pipeline runs it: one CarFormer per representation, same settings.
+"""The train stage as a pipeline runs it: one CarFormer per representation, same settings,
+and named variants, each its own settings over them:
+
+    [train.variants.attributes-from-slots]   # run DATASET/carformer/attributes-from-slots
+    representation = "attributes"
+    object_slots = "col32"                    # any key of [train.config], over it
 
 Each run keeps its own manifest entry (`train:REPRESENTATION-PRESET`, as `bevkit train`
 writes it); the stage's entry `train` records the settings of all of them, so a pipeline can
@@ -46,22 +51,33 @@ class TrainStageConfig:
     config: TrainConfig = field(default_factory=TrainConfig)
     representations: tuple[str, ...] = ()  # empty: config.representation alone
     forecast_tune: ForecastTune | None = None  # per slots run, a forecasting model fine-tuned from it
+    # (run name, config): runs beside the representations' with settings of their own
+    variants: tuple[tuple[str, TrainConfig], ...] = ()
 
     def __post_init__(self) -> None:
+        from bevkit.carformer.train import default_name
+
         object.__setattr__(self, "representations", tuple(self.representations) or (self.config.representation,))
+        object.__setattr__(self, "variants", tuple((str(n), c) for n, c in self.variants))
         if len(set(self.representations)) != len(self.representations):
             raise ValueError(f"representations: one is named twice in {list(self.representations)}")
         for rep in self.representations:
             replace(self.config, representation=rep)  # validates the name
+        taken = {default_name(replace(self.config, representation=rep)) for rep in self.representations}
+        for name, _ in self.variants:
+            if name in taken or not name or "/" in name:
+                raise ValueError(f"variants: {name!r} is the name of another run (or not a folder name)")
+            taken.add(name)
 
     def runs(self) -> list[tuple[str, TrainConfig]]:
-        """(run name, config) per representation, named as `bevkit train` names them."""
+        """(run name, config) per representation, named as `bevkit train` names them, then the
+        variants."""
         from bevkit.carformer.train import default_name
         out = []
         for rep in self.representations:
             cfg = replace(self.config, representation=rep)
             out.append((default_name(cfg), cfg))
-        return out
+        return out + list(self.variants)
 
     def tune_runs(self, root: Path | None = None) -> list[tuple[str, TrainConfig, str]]:
         """(run name, config, base run name) of the forecasting fine-tunes. Their `init` is the
@@ -80,16 +96,26 @@ class TrainStageConfig:
 
 def build(values: dict) -> TrainStageConfig:
     """From a pipeline table: `config` is applied over its preset's sizes, as `bevkit train --preset` does."""
+    from bevkit.pipeline_config import ConfigError, build_dataclass
+
     values = dict(values)
     config = dict(values.pop("config", {}))
     preset = config.pop("preset", "quickstart")
     if "forecast_tune" in values:
-        from bevkit.pipeline_config import ConfigError, build_dataclass
         try:
             values["forecast_tune"] = build_dataclass(ForecastTune, values["forecast_tune"])
         except ConfigError as e:
             raise ConfigError(str(e), f"forecast_tune.{e.key}" if e.key else "forecast_tune") from None
-    return TrainStageConfig(config=TrainConfig.from_preset(preset, **config), **values)
+    variants = []
+    for name, over in (values.pop("variants", None) or {}).items():
+        over = dict(over)
+        if "representation" not in over and "representation" not in config:
+            raise ConfigError("name its representation (representation = \"attributes\", ...)", f"variants.{name}")
+        try:
+            variants.append((name, TrainConfig.from_preset(over.pop("preset", preset), **{**config, **over})))
+        except ValueError as e:
+            raise ConfigError(str(e), f"variants.{name}") from None
+    return TrainStageConfig(config=TrainConfig.from_preset(preset, **config), variants=tuple(variants), **values)
 
 
 RECORD = "train"
