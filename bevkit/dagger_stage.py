@@ -9,8 +9,10 @@ by the [train] runs of the named representations trained again with the rounds s
     representations = ["attributes"]      # retrained as attributes-cpu-reference-d1, then -d2
 
 Round k > 1 is driven by the policy's run retrained after round k - 1 (so the policy's
-representation must be retrained), in traffic seed `seed + k - 1`; the run retrained after
-round k learns from rounds 1..k, as `bevkit train --dagger d1 --dagger d2` does.
+representation must be retrained), or `later_policy`'s where it is named (a run that should
+learn from its own states, as the slot-read attributes run does from round 2), in traffic seed
+`seed + k - 1`; the run retrained after round k learns from rounds 1..k, as `bevkit train
+--dagger d1 --dagger d2` does.
 
 Each round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does) and each run
 its own (`train:RUN-NAME`); the stage's entry `dagger` records all their settings, so a
@@ -42,6 +44,7 @@ class DaggerStageConfig:
     seed: int = 0
     creep: bool = True
     representations: tuple[str, ...] = ("attributes",)  # the [train] runs retrained with the round
+    later_policy: str = ""  # the [train] run whose retrained runs drive rounds 2, 3, ... (empty: policy)
     train: TrainStageConfig | None = field(default=None, compare=False)  # from [train] (link)
 
     def __post_init__(self) -> None:
@@ -65,7 +68,7 @@ class DaggerStageConfig:
         """Round k's DaggerConfig (k from 1): the policy drives the first, the policy's run
         retrained after round k - 1 each later one."""
         from bevkit.dagger import DaggerConfig
-        driver = self.policy if k == 1 else f"{self.policy}-{self.round_name(k - 1)}"
+        driver = self.policy if k == 1 else f"{self.later_policy or self.policy}-{self.round_name(k - 1)}"
         return DaggerConfig(checkpoint=str(Path(root) / "carformer" / driver / "best.pt"), name=self.round_name(k),
                             beta=self.beta, seeds=self.seeds, seed=self.seed + k - 1, creep=self.creep)
 
@@ -89,8 +92,11 @@ def link(dagger: DaggerStageConfig, train: TrainStageConfig) -> DaggerStageConfi
         raise ValueError(f"policy: {cfg.policy!r} is not a run of [train] ({', '.join(names)})")
     if not cfg.runs():
         raise ValueError(f"representations: [train] has no run of {list(cfg.representations)}")
-    if cfg.rounds > 1 and dict(train.runs())[cfg.policy].representation not in cfg.representations:
-        raise ValueError(f"rounds: round 2 is driven by {cfg.policy} retrained after round 1, so "
+    if cfg.later_policy and cfg.later_policy not in names:
+        raise ValueError(f"later_policy: {cfg.later_policy!r} is not a run of [train] ({', '.join(names)})")
+    later = cfg.later_policy or cfg.policy
+    if cfg.rounds > 1 and dict(train.runs())[later].representation not in cfg.representations:
+        raise ValueError(f"rounds: round 2 is driven by {later} retrained after round 1, so "
                          f"representations must name its representation")
     return cfg
 
@@ -103,6 +109,8 @@ def params(cfg: DaggerStageConfig) -> dict:
 
     d = {k: v for k, v in asdict(cfg).items() if k != "train"}
     d["representations"] = list(cfg.representations)
+    if not cfg.later_policy:  # added later: records made before it stay current
+        d.pop("later_policy")
     return {**d, "train": params_hash(train_stage.params(cfg.train)),
             "runs": {name: c.params() for name, c in cfg.runs()}}
 

@@ -119,6 +119,12 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[dagger] policy: 'slots-x' is not a run of [train] (attributes-quickstart)"),
     (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["bev"]\n',
      [], "[dagger] representations: 'bev' runs are not retrained by a round (use attributes or slots)"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nlater_policy = "x"\n'
+     'representations = ["slots"]\n', [],
+     "[dagger] later_policy: 'x' is not a run of [train]"),
+    (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[dagger]\n'
+     'policy = "slots-quickstart"\nlater_policy = "attributes-quickstart"\nrounds = 2\nrepresentations = ["slots"]\n',
+     [], "[dagger] rounds: round 2 is driven by attributes-quickstart retrained after round 1"),
     (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrounds = 0\n', [],
      "[dagger] rounds: must be >= 1, got 0"),
     (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes", "slots"]\n[dagger]\npolicy = "slots-quickstart"\nrounds = 2\n', [],
@@ -355,10 +361,14 @@ def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_e
     assert statuses(capsys.readouterr().out)["train"] == "skipped"
 
     text += ('object_slots = "default"\n[dagger]\npolicy = "attributes-quickstart"\n'
-             '[eval]\nbenchmark = "sumo-smoke"\n')
+             'later_policy = "attributes-fw1"\nrounds = 2\n[eval]\nbenchmark = "sumo-smoke"\n')
     p = pipeline.load_pipeline(write(tmp_path, text, "d.toml"))
     dagger = p.stage("dagger").config
-    assert [n for n, _ in dagger.runs()] == ["attributes-quickstart-d1", "attributes-fw1-d1"]
+    assert [n for n, _ in dagger.runs(1)] == ["attributes-quickstart-d1", "attributes-fw1-d1"]
+    root = tmp_path / "ds"
+    assert Path(dagger.round(root, 1).checkpoint) == root / "carformer" / "attributes-quickstart" / "best.pt"
+    assert Path(dagger.round(root, 2).checkpoint) == root / "carformer" / "attributes-fw1-d1" / "best.pt"
     assert scene_stores(dagger) == [("bev", "default")]  # the variant reads object slots
     assert p.stage("eval").config.checkpoints == ("attributes-quickstart", "attributes-fw1",
-                                                  "attributes-quickstart-d1", "attributes-fw1-d1")
+                                                  "attributes-quickstart-d1", "attributes-fw1-d1",
+                                                  "attributes-quickstart-d2", "attributes-fw1-d2")
