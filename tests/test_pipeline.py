@@ -351,11 +351,15 @@ def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_e
     assert variant["keep_standing"] == plain["keep_standing"] == 0.5  # [train.config] under it
     assert set(m["train"]["counts"]) == {"attributes-quickstart", "attributes-fw1"}
 
+    runs = tmp_path / "ds" / "carformer"
+    before = {n: file_hash(runs / n / "best.pt") for n in ("attributes-quickstart", "attributes-fw1")}
     text = text.replace("forecast_weight = 1.0", "forecast_weight = 2.0")
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     after = manifest(tmp_path / "ds")
+    # (the runs take under a second: the manifest's stamps would not tell them apart)
     assert after["train:attributes-quickstart"]["started"] == m["train:attributes-quickstart"]["started"]
-    assert after["train:attributes-fw1"]["started"] != m["train:attributes-fw1"]["started"]
+    assert file_hash(runs / "attributes-quickstart" / "best.pt") == before["attributes-quickstart"]
+    assert file_hash(runs / "attributes-fw1" / "best.pt") != before["attributes-fw1"]
     assert after["train:attributes-fw1"]["params"]["forecast_weight"] == 2.0
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["train"] == "skipped"
