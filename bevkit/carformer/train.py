@@ -97,7 +97,7 @@ class TrainConfig:
     # simulator's actors (SampleConfig.object_slots); needs slots that carry their place
     object_slots: str | None = None
     # slot velocities (slot_velocity, object_slots): one not known takes the nearest object slot
-    # of the frame before's (SampleConfig.velocity_match); no effect where none are read
+    # of the frame before's (SampleConfig.velocity_match); not recorded where none are read
     slot_velocity_match: bool = False
     # slots: slots of no single vehicle read as the empty object (CarFormerConfig.blank_empty_slots)
     blank_empty_slots: bool = False
@@ -195,6 +195,13 @@ class TrainConfig:
         """object_slots where it applies (attributes)."""
         return self.object_slots if self.representation == "attributes" else None
 
+    @property
+    def velocity_match_here(self) -> bool:
+        """slot_velocity_match where slot velocities are read (slots with slot_velocity,
+        attributes with object_slots)."""
+        return self.slot_velocity_match and ((self.representation == "slots" and self.slot_velocity) or
+                                             self.object_slots_here is not None)
+
     def params(self) -> dict:
         """What decides the result (the manifest compares these): the slots store only for slots,
         the BEV store and VQ-VAE only for bev, so retraining SAVi leaves attribute runs current."""
@@ -210,6 +217,8 @@ class TrainConfig:
         for key, applies_to in LATER_KEYS.items():  # on another representation, without effect too
             if self.representation not in applies_to:
                 d.pop(key, None)
+        if not self.velocity_match_here:
+            d.pop("slot_velocity_match", None)
         return d
 
 
@@ -223,7 +232,6 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "blank_duplicate_slots": ("slots",),
     "speed_dropout": ("slots", "attributes", "bev"),
     "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
-    "slot_velocity_match": ("slots", "attributes"),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
     "dagger_standing": ("slots", "attributes", "bev")}
@@ -369,7 +377,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if cfg.object_slots_here:
         check_slot_positions(root, cfg.object_slots)
         sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots), object_slots=cfg.object_slots)
-    if cfg.slot_velocity_match and sample.slot_grid is not None:
+    if cfg.velocity_match_here:
         sample = replace(sample, velocity_match=True)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
                                 seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)

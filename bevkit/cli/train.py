@@ -188,10 +188,6 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError(f"--blank-duplicate-slots is for slots (a {representation} model has one object per vehicle)")
     if object_slots and representation != "attributes":
         raise UserError(f"--object-slots is for attributes (a {representation} model reads its own scene)")
-    if slot_velocity_match and not ((slot_velocity and representation == "slots") or
-                                    (object_slots and representation == "attributes")):
-        raise UserError("--slot-velocity-match acts on slot velocities: give --slot-velocity (slots) or "
-                        "--object-slots (attributes)")
     if dagger_standing is not None and not dagger:
         raise UserError("--dagger-standing thins the samples of DAgger rounds: name one with --dagger")
     if threads:
@@ -220,6 +216,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         seed=seed)
     try:
         cfg = TrainConfig.from_preset(preset, **overrides)
+        if slot_velocity_match and not cfg.velocity_match_here:
+            raise UserError("--slot-velocity-match acts on slot velocities: give --slot-velocity (slots) or "
+                            "--object-slots (attributes)")
         if batch_size and not effective_batch and cfg.effective_batch % batch_size:
             cfg = TrainConfig.from_preset(preset, **{**overrides, "effective_batch": batch_size})
         result = train(dataset, cfg, name=name, force=force, progress=not quiet, log=click.echo)

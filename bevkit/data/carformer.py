@@ -162,13 +162,14 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     was = to_ego_frame(to_world_frame(centroids_in_metres(previous, grid), q[..., 1], q[..., 2], q[..., 3]),
                        p[..., 1], p[..., 2], p[..., 3])
     dt = p[..., 0] - q[..., 0]  # (..., 1) [s]
-    v = (now - was) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2) [m/s]
+    step = np.where(dt > 0, dt, 1.0)[..., None]  # (..., 1, 1) [s], 1 where no time passed
+    v = (now - was) / step  # (..., K, 2) [m/s]
     vehicle_now, vehicle_was = holds_vehicle(slots), holds_vehicle(previous)
     known = (dt > 0) & (np.linalg.norm(v, axis=-1) <= MAX_SLOT_SPEED) & vehicle_now & vehicle_was
     if match:
         d = np.linalg.norm(now[..., :, None, :] - was[..., None, :, :], axis=-1)  # (..., K, K): now i to was j [m]
         j = np.where(vehicle_was[..., None, :], d, np.inf).argmin(-1)[..., None]  # (..., K, 1)
-        paired = (now - np.take_along_axis(was, j, -2)) / np.where(dt > 0, dt, 1.0)[..., None]  # (..., K, 2)
+        paired = (now - np.take_along_axis(was, j, -2)) / step  # (..., K, 2) [m/s]
         fill = ~known & (dt > 0) & vehicle_now & np.take_along_axis(vehicle_was, j[..., 0], -1) & \
             (np.linalg.norm(paired, axis=-1) <= MAX_SLOT_SPEED)
         v, known = np.where(fill[..., None], paired, v), known | fill

@@ -420,10 +420,13 @@ def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where
     known = plain[..., 2] > 0
     assert np.array_equal(match[known], plain[known])
     assert (match[..., 2] > 0).sum() > known.sum()
-    for rep in ("slots", "attributes"):
-        assert TrainConfig.from_preset("quickstart", representation=rep, slot_velocity_match=True) \
+    for rep, reads in (("slots", {"slot_velocity": True}), ("attributes", {"object_slots": "col32"})):
+        assert TrainConfig.from_preset("quickstart", representation=rep, slot_velocity_match=True, **reads) \
             .params()["slot_velocity_match"] is True
         assert "slot_velocity_match" not in TrainConfig.from_preset("quickstart", representation=rep).params()
+        # where no slot velocity is read it has no effect, and is not recorded
+        assert "slot_velocity_match" not in TrainConfig.from_preset("quickstart", representation=rep,
+                                                                    slot_velocity_match=True).params()
     assert TrainConfig.from_preset("quickstart", representation="bev", slot_velocity_match=True).params() == \
         TrainConfig.from_preset("quickstart", representation="bev").params()
     capsys.readouterr()
