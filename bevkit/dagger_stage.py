@@ -116,7 +116,8 @@ def params(cfg: DaggerStageConfig) -> dict:
 
 
 def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,
-        changed: tuple[str, ...] | None = None, requested: bool = True) -> tuple[list[str], list[str]]:
+        changed: tuple[str, ...] | None = None, requested: bool = True,
+        train_changed_only: bool = False) -> tuple[list[str], list[str]]:
     """Each round, then its runs; -> (summary lines, a round's per-episode errors).
 
     changed: with force, the parameters that changed (a pipeline's redo for them): the rounds
@@ -125,7 +126,10 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     that a redo nobody asked for (`requested` False: an earlier stage was redone) keeps each
     round whose record still matches, as the eval stage keeps its drives. A round records the
     hash of the checkpoint that drove it, so a retrained policy drives it again; the runs are
-    retrained, since what changed upstream may be an input their records do not hold."""
+    retrained, since what changed upstream may be an input their records do not hold, unless
+    `train_changed_only` (the pipeline redid only [train], for some runs' parameters): then a
+    run is kept where its record still matches, its rounds' hashes included, so a round
+    driven again by a retrained policy retrains the runs that learn from it."""
     from bevkit.carformer.stage import train_or_keep
     from bevkit.dagger import dagger
     from bevkit.stages import prepare_stage
@@ -134,6 +138,7 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     root = Path(root)
     keep = force and changed is not None
     keep_rounds = keep or (force and not requested)
+    keep_runs = keep or (keep_rounds and train_changed_only)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # parts clear their own on force
     lines: list[str] = []
     counts: dict = {"rounds": {}, "runs": {}}
@@ -155,7 +160,7 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
         counts["rounds"][round_cfg.name] = {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
                                             "expert_share": summary.expert_share}
         for name, c in cfg.runs(k):
-            r = train_or_keep(root, c, name, force, keep, progress, log=lambda *_: None)
+            r = train_or_keep(root, c, name, force, keep_runs, progress, log=lambda *_: None)
             l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
             counts["runs"][name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
             lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")

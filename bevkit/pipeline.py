@@ -264,6 +264,7 @@ class Runner:
         KeyboardInterrupt propagates after the partial results are stored in `self.results`."""
         self.results: list[Result] = []
         ran = forced = False
+        ran_before: list[tuple[str, tuple[str, ...] | None]] = []
         for k, name in enumerate(self.chosen, 1):
             st = self.pipe.stage(name)
             record = self.pipe.record(name)
@@ -283,7 +284,9 @@ class Runner:
             try:
                 out = st.spec.run(self.root, st.config, RunContext(workers=workers, force=step.force,
                                                                    progress=progress, changed=step.changed,
-                                                                   requested=step.requested))
+                                                                   requested=step.requested,
+                                                                   ran_before=tuple(ran_before)))
+                ran_before.append((name, step.changed if step.force else None))
             except KeyboardInterrupt:
                 result.seconds = time.perf_counter() - t0
                 raise

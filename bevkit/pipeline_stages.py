@@ -29,6 +29,9 @@ class RunContext:
     progress: bool = True
     changed: tuple[str, ...] | None = None  # with force for changed parameters: the keys that changed
     requested: bool = False  # with force: the user asked for it (--force STAGE), not the stages before
+    # the stages this run of the pipeline ran before this one: (name, the parameters it was
+    # redone for, None where it ran for any other reason)
+    ran_before: tuple[tuple[str, tuple[str, ...] | None], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -248,7 +251,14 @@ def _dagger_keys() -> dict[str, Key]:
 
 def _dagger_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
     return StageRun(*_dagger().run(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress,
-                                   changed=ctx.changed, requested=ctx.requested))
+                                   changed=ctx.changed, requested=ctx.requested,
+                                   train_changed_only=_train_changed_only(ctx)))
+
+
+def _train_changed_only(ctx: RunContext) -> bool:
+    """Only [train] ran before, redone for some runs' parameters: nothing those runs read
+    (episodes, BEV, tokenizers, slots) was made again."""
+    return len(ctx.ran_before) == 1 and ctx.ran_before[0][0] == "train" and ctx.ran_before[0][1] is not None
 
 
 # eval -------------------------------------------------------------------------------------

@@ -273,18 +273,24 @@ def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tm
         assert after[f"train:{run}"]["params"]["dagger"] == ["d1", "d2"], run
     assert set(after["dagger"]["counts"]["rounds"]) == {"d1", "d2"}
 
-    # a [train] change for the slots run only: [dagger] is redone because [train] was, yet round
-    # d1, still driven by the same attributes run, is kept; its runs are retrained, and round d2
-    # stands only if the one that drove it came out the same file
+    # a [train] change for the slots run only: [dagger] is redone because [train] was, yet both
+    # rounds, still driven by the same attributes runs, are kept, and so are the attributes runs
+    # retrained on them (their records match); the slots runs are retrained
     text = text.replace("epochs = 1\n", "epochs = 1\nforecast_residual = true\n", 1)
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["dagger"] == "done"
     last = manifest(tmp_path / "ds")
-    assert last["train:attributes-quickstart"]["started"] == after["train:attributes-quickstart"]["started"]
-    assert last["dagger:d1"]["started"] == after["dagger:d1"]["started"]
-    assert last["train:attributes-quickstart-d1"]["started"] != after["train:attributes-quickstart-d1"]["started"]
-    assert last["dagger:d2"]["params"]["checkpoint_hash"] == file_hash(
-        tmp_path / "ds" / "carformer" / "attributes-quickstart-d1" / "best.pt")
+    for kept in ("train:attributes-quickstart", "dagger:d1", "dagger:d2", "train:attributes-quickstart-d1",
+                 "train:attributes-quickstart-d2"):
+        assert last[kept]["started"] == after[kept]["started"], kept
+    for redone in ("train:slots-quickstart-d1", "train:slots-quickstart-d2"):
+        assert last[redone]["started"] != after[redone]["started"], redone
+        assert last[redone]["params"]["forecast_residual"] is True, redone
+
+    # [train] redone as a whole (--force train): every run the rounds retrained is trained again
+    assert main(["run", str(write(tmp_path, text)), "--quiet", "--force", "train"]) == 0
+    forced = manifest(tmp_path / "ds")
+    assert forced["train:attributes-quickstart-d1"]["started"] != last["train:attributes-quickstart-d1"]["started"]
 
 
 def test_a_forecast_tune_fine_tunes_each_slots_run_and_follows_it_when_it_is_retrained(small_dataset, tmp_path,
