@@ -18,7 +18,7 @@ BACKENDS: dict[str, str] = {
 #   sumo 2: lane-true route polylines and an expert that changes lane only where its route needs it
 #   sumo 3: no duplicate route points where lanes meet (the recorded progress stalled on them)
 #   sumo 4: the light hazard holds until the ego's centre crosses the stop line, not its front
-#   bumper (bevkit.backends.sumo.backend.first_light_ahead)
+#   bumper (now bevkit.backends.sumo.routes.RouteLights)
 BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
 # How the backend simulates an externally driven ego (closed-loop evaluation, DAgger's
 # rounds), as a version: bump it when that changes, so that drive results made before are
@@ -31,7 +31,11 @@ BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
 #   of the ego's lane, and from the plan where SUMO mapped the ego off it
 #   (SumoBackend._expert_in_fork), instead of keeping the ego's lateral offset, turning back
 #   or standing still
-CLOSED_LOOP: dict[str, int] = {"sumo": 4, "highway": 2}
+#   sumo 5: the light hazard's light is the next one along the route (RouteLights), not the
+#   first route light ahead of the ego and near it, which on a route back through a junction
+#   was the other pass's (6 to 11% of four of the six sumo-longest6 routes; on the cpu-ref
+#   training routes 3 of 19,630 points, at a line's end: `python bench/light_hazard.py`)
+CLOSED_LOOP: dict[str, int] = {"sumo": 5, "highway": 2}
 
 
 def make_backend(name: str, **options) -> Backend:

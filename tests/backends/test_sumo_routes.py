@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bevkit.backends.sumo.routes import HINT_DISTANCE, RouteGeometry, RouteLanes
+from bevkit.backends.sumo.routes import HINT_DISTANCE, RouteGeometry, RouteLanes, RouteLights
 from bevkit.records import Route
 
 
@@ -42,19 +42,40 @@ def test_the_hint_follows_the_ego_along_the_route_where_the_route_passes_twice()
     assert lanes.hint(3.0, 0.9) == ("c", 0)  # though a's line is nearer
 
 
+def _lights(g: RouteGeometry, at: list[int]) -> RouteLights:
+    """RouteLights of `g` with a stop line at each of the route points `at`."""
+    lights = [(float(g.route.s[k]), "tls", j, None, *g.route.points[k]) for j, k in enumerate(at)]
+    return RouteLights(g._replace(lights=lights))
+
+
 def test_the_light_hazard_holds_until_the_centre_crosses_the_stop_line():
     """A learner that stops with its bumper past the line still sees the light; the next light
     takes over only once the centre is past (the scorer's red light), and only within range."""
-    from bevkit.backends.sumo.backend import first_light_ahead
-    from bevkit.records import EgoState
+    pts = np.stack([np.arange(100.0), np.zeros(100)], axis=-1)  # east, 1 m apart
+    g = RouteGeometry(Route(pts, 1.6, 1.6, False), [], 0, [("a", 0)] * 100)
+    length = 4.6  # [m]
 
-    lights = [(10.0, 0.0), (60.0, 0.0)]  # stop line middles along +x, in route order [m]
+    def light(x: float, distance: float = 30.0, at: tuple = (10, 60)) -> int | None:
+        lights = _lights(g, list(at))
+        return lights.next(x, 0.2, length, distance)
 
-    def ego(x: float) -> EgoState:
-        return EgoState(x=x, y=0.0, yaw=0.0, speed=0.0, length=4.6, width=1.8)
+    assert light(0.0) == 0
+    assert light(8.0) == 0  # bumper 0.3 m past the line, centre 2 m before
+    assert light(9.9) == 0  # centre 0.1 m before it (between two route points)
+    assert light(10.5) is None  # past it; the next is 47 m from the bumper
+    assert light(30.0) == 1
+    assert light(0.0, 5.0, (10,)) is None  # out of range
+    assert light(70.0) is None  # past the last
 
-    assert first_light_ahead(ego(0.0), lights, 30.0) == 0
-    assert first_light_ahead(ego(8.0), lights, 30.0) == 0  # bumper 0.3 m past the line, centre 2 m before
-    assert first_light_ahead(ego(10.5), lights, 30.0) is None  # past it; the next is 47 m from the bumper
-    assert first_light_ahead(ego(30.0), lights, 30.0) == 1
-    assert first_light_ahead(ego(0.0), [(10.0, 0.0)], 5.0) is None  # out of range
+
+def test_the_light_hazard_follows_the_route_where_it_comes_back_past_a_stop_line():
+    """The route's last edge (c) runs back west 2 m beside its first (a): driving c, a's stop
+    line lies ahead of the ego and near it, but the hazard's light is c's own, the next along
+    the route; on a, c's line is out of range."""
+    g = _geometry()
+    lights = _lights(g, [20, 50 + 19])  # a's line at x = 20; c's at x = 10, y = 2
+    assert lights.next(5.0, 0.0, 4.6, 30.0) == 0
+    assert lights.next(22.0, 0.0, 4.6, 30.0) is None  # past a's line; c's is 62 m on
+    for p in g.route.points[22:55]:  # drive on to c
+        lights.next(*p, 4.6, 30.0)
+    assert lights.next(25.0, 2.0, 4.6, 30.0) == 1  # not a's line, 5 m ahead

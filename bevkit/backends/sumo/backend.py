@@ -16,7 +16,7 @@ from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observatio
                                   SimulationError)
 from bevkit.backends.sumo.towns import TOWN_KINDS, build_town, parse_town
 from bevkit.backends.sumo.fork import ExpertFork
-from bevkit.backends.sumo.routes import RouteGeometry, RouteLanes, route_geometry
+from bevkit.backends.sumo.routes import RouteGeometry, RouteLanes, RouteLights, route_geometry
 from bevkit.backends.sumo.traffic import EGO_VTYPE, VCLASS_TO_CLASS, TrafficConfig, TripSampler, write_traffic
 from bevkit.backends.sumo.yielding import EgoYielding
 from bevkit.control import Control, KinematicBicycle, VehicleConfig
@@ -119,7 +119,7 @@ class SumoBackend(Backend):
         net_path = self._net_path(route.town)
         geometry = self._route_geometry(route.town, route.edges)
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
-        self._light_points = [(mx, my) for *_, mx, my in self._route_lights]  # stop line middles [m]
+        self._lights_ahead = RouteLights(geometry)
         self._route_lanes = RouteLanes(geometry)
         self._plan = list(route.edges)
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
@@ -427,7 +427,7 @@ class SumoBackend(Backend):
                     by_lane[s.id] = StopLine(s.id, s.x1, s.y1, s.x2, s.y2, state)
         lines = list(by_lane.values())
         hazard = False
-        i = first_light_ahead(ego, self._light_points, self.light_distance)
+        i = self._lights_ahead.next(ego.x, ego.y, ego.length, self.light_distance)
         if i is not None:
             _s, tls, link, *_ = self._route_lights[i]
             state_str = states.get(tls) or libsumo.trafficlight.getRedYellowGreenState(tls)
@@ -441,22 +441,6 @@ class SumoBackend(Backend):
         if self._running:
             libsumo.close()
             self._running = False
-
-
-def first_light_ahead(ego, lights: list[tuple[float, float]], distance: float) -> int | None:
-    """The light hazard's light: index of the first route light (stop line middles, in route
-    order) whose line the ego's centre has not crossed yet, if it is within `distance` [m] of
-    the front bumper; None if there is none.
-
-    The centre, not the bumper, decides which light is the next: the scorer's red light is
-    the centre crossing the line, and a learner that stops with its bumper just past the line
-    would otherwise see the light vanish and drive through the red (sumo behaviour 4)."""
-    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
-    for i, (mx, my) in enumerate(lights):
-        along = (mx - ego.x) * c + (my - ego.y) * s  # [m] from the centre, along the heading
-        if along >= 0 and math.hypot(mx - ego.x, my - ego.y) < distance + ego.length:
-            return i if along - ego.length / 2 <= distance else None
-    return None
 
 
 _LC_STATE = re.compile(r'lcStateBase="([^" ]+)(?: [^"]*)"')

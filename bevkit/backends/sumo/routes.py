@@ -114,6 +114,48 @@ class RouteLanes:
         return int(self.off_junction[np.argmin(d2)])
 
 
+class RouteLights:
+    """The light hazard's light: the next signalised stop line along the route, found by how
+    far along the route the ego's centre is, tracked as it drives (`RouteLanes`).
+
+    By the route, not by where the lines lie around the ego: a route that comes back through a
+    junction passes stop lines of the same junction twice, and the line of the other pass can
+    lie ahead of the ego and near it (sumo closed-loop behaviour 5: the hazard showed that
+    line's light, and every learned policy drove through the red of the one it was at).
+
+    The centre, not the bumper, decides which light is the next: the scorer's red light is
+    the centre crossing the line, and a learner that stops with its bumper just past the line
+    would otherwise see the light vanish and drive through the red (sumo behaviour 4)."""
+
+    def __init__(self, geometry: RouteGeometry):
+        self.track = RouteLanes(geometry)
+        self.points, self.s = geometry.route.points, geometry.route.s  # (N, 2), (N,) [m]
+        self.light_s = [light[0] for light in geometry.lights]  # [m] along the route, in order
+
+    def progress(self, x: float, y: float) -> float:
+        """[m] along the route of the ego's centre: its foot on the polyline near the point
+        tracked last."""
+        self.track.hint(x, y)
+        k, best = self.track.at, (np.inf, float(self.s[self.track.at]))
+        for a in (k - 1, k):
+            if 0 <= a < len(self.points) - 1:
+                seg = self.points[a + 1] - self.points[a]
+                t = float(np.clip(np.dot((x, y) - self.points[a], seg) / max(np.dot(seg, seg), 1e-12), 0.0, 1.0))
+                d = float(np.hypot(*(self.points[a] + t * seg - (x, y))))
+                if d < best[0]:
+                    best = (d, float(self.s[a] + t * (self.s[a + 1] - self.s[a])))
+        return best[1]
+
+    def next(self, x: float, y: float, length: float, distance: float) -> int | None:
+        """The index (into the route's lights) of the first stop line beyond the centre at
+        (x, y) [m], if it is within `distance` [m] of the front bumper (`length` [m])."""
+        s = self.progress(x, y)
+        for i, at in enumerate(self.light_s):
+            if at > s:
+                return i if at - s - length / 2 <= distance else None
+        return None
+
+
 def route_connections(edges: list) -> list:
     """The connection the route leaves each edge by (one fewer than the edges), chosen so the
     route changes lane as seldom as possible, and then keeps as far right as it can.
