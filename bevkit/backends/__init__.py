@@ -33,8 +33,9 @@ BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
 #   or standing still
 #   sumo 5: the light hazard's light is the next one along the route (RouteLights), not the
 #   first route light ahead of the ego and near it, which on a route back through a junction
-#   was the other pass's (6 to 11% of four of the six sumo-longest6 routes; on the cpu-ref
-#   training routes 3 of 19,630 points, at a line's end: `python bench/light_hazard.py`)
+#   was the other pass's (on four of the six sumo-longest6 routes, 0.6 to 4.9% of their
+#   points; on none of cpu-ref's routes, where the rules differ only at the ends of a light's
+#   reach, 0.3% of the points: `python bench/light_hazard.py data/cpu-ref`)
 CLOSED_LOOP: dict[str, int] = {"sumo": 5, "highway": 2}
 
 
