@@ -79,3 +79,14 @@ def test_the_light_hazard_follows_the_route_where_it_comes_back_past_a_stop_line
     for p in g.route.points[22:55]:  # drive on to c
         lights.next(*p, 4.6, 30.0)
     assert lights.next(25.0, 2.0, 4.6, 30.0) == 1  # not a's line, 5 m ahead
+    assert lights.scored(20.0, 1.0) == [1]  # the scorer does not score a's line either
+
+
+def test_the_scorer_sees_the_next_stop_line_and_the_one_just_passed():
+    g = _geometry()
+    lights = _lights(g, [20, 50 + 19])
+    assert lights.scored(15.0, 0.0) == [0]
+    assert lights.scored(21.5, 0.0) == [0, 1]  # the step that crossed a's line
+    assert lights.scored(29.0, 0.0) == [0, 1]  # 9 m past it
+    assert lights.scored(30.0, 5.0) == [1]  # 14 m past it
+    assert lights.scored(5.0, 2.0) == [1]  # 5 m past c's line, the last

@@ -396,14 +396,19 @@ class SumoBackend(Backend):
         return out
 
     def _next_stop_lines(self, ego: EgoState) -> list[StopLine]:
-        """The route's signalised stop lines near the ego (those it may be crossing).
+        """The route's signalised stop lines the ego may be crossing: the next along the route
+        and the one it has just passed (`RouteLights.scored`), if near.
 
         Taken from the route, not from SUMO's next-TLS query: that one forgets a light as
         soon as the front bumper passes it (before the centre crosses), and knows nothing
-        once an externally driven ego has been moved off SUMO's idea of its route.
+        once an externally driven ego has been moved off SUMO's idea of its route. Not every
+        route line near the ego: where the route comes back through a junction, a left turn
+        on the second pass can cross the end of the first pass's line, which is not the light
+        of the ego's lane (closed-loop behaviour 5).
         """
         out = []
-        for _s, tls, link, line, mx, my in self._route_lights:
+        for i in self._lights_ahead.scored(ego.x, ego.y):
+            _s, tls, link, line, mx, my = self._route_lights[i]
             if abs(mx - ego.x) < 20.0 and abs(my - ego.y) < 20.0:  # [m] a step never moves that far
                 state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
                 out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, state))

@@ -26,6 +26,7 @@ from bevkit.records import Route, StopLine, distinct_points
 # near-ties, so one given to an ego a lane beside the route does not pull it back
 HINT_DISTANCE = 5.0
 SEARCH_BACK, SEARCH_AHEAD = 10, 40  # [points, about 1 m apart] searched around the last match
+JUST_PASSED = 10.0  # [m] behind the centre a passed stop line is still scored (RouteLights.scored)
 
 
 class RouteGeometry(NamedTuple):
@@ -145,6 +146,14 @@ class RouteLights:
                 if d < best[0]:
                     best = (d, float(self.s[a] + t * (self.s[a + 1] - self.s[a])))
         return best[1]
+
+    def scored(self, x: float, y: float) -> list[int]:
+        """The lights whose line the ego at (x, y) [m] may be crossing, for the scorer: the
+        next along the route, and the one before it if the centre passed it within the last
+        `JUST_PASSED` [m] (a step moves the ego past a line before the scorer sees it)."""
+        s = self.progress(x, y)
+        i = next((i for i, at in enumerate(self.light_s) if at > s), len(self.light_s))
+        return [j for j in (i - 1, i) if 0 <= j < len(self.light_s) and (j == i or s - self.light_s[j] <= JUST_PASSED)]
 
     def next(self, x: float, y: float, length: float, distance: float) -> int | None:
         """The index (into the route's lights) of the first stop line beyond the centre at
