@@ -102,8 +102,10 @@ def link(dagger: DaggerStageConfig, train: TrainStageConfig) -> DaggerStageConfi
 
 
 def params(cfg: DaggerStageConfig) -> dict:
-    """The round's settings, the [train] stage's parameters hash (its runs drive the round) and
-    the retrained runs' parameters."""
+    """The round's settings, the [train] stage's parameters hash (its runs drive the round),
+    the retrained runs' parameters, and the backend's closed-loop version (a round records
+    it: a round driven before a change of how the learner's ego is simulated is stale)."""
+    from bevkit.backends import CLOSED_LOOP
     from bevkit.carformer import stage as train_stage
     from bevkit.stores.manifest import params_hash
 
@@ -112,7 +114,7 @@ def params(cfg: DaggerStageConfig) -> dict:
     if not cfg.later_policy:  # added later: records made before it stay current
         d.pop("later_policy")
     return {**d, "train": params_hash(train_stage.params(cfg.train)),
-            "runs": {name: c.params() for name, c in cfg.runs()}}
+            "runs": {name: c.params() for name, c in cfg.runs()}, "closed_loop": CLOSED_LOOP["sumo"]}
 
 
 def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,

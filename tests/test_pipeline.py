@@ -220,6 +220,25 @@ def test_only_a_stage_named_in_force_is_requested():
     assert step.force and not step.requested
 
 
+def test_a_new_closed_loop_version_makes_the_dagger_and_eval_stages_stale(tmp_path, monkeypatch):
+    """A round and a drive record how the backend simulated the learner's ego; the stages'
+    parameters hold it too, so a pipeline redoes them when it changes."""
+    from bevkit import backends
+
+    text = (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[dagger]\n'
+            'policy = "attributes-quickstart"\n[eval]\nbenchmark = "sumo-smoke"\n')
+    p = pipeline.load_pipeline(write(tmp_path, text))
+    before = {name: p.params_hash(name) for name in ("train", "dagger", "eval")}
+    monkeypatch.setitem(backends.CLOSED_LOOP, "sumo", backends.CLOSED_LOOP["sumo"] + 1)
+    p = pipeline.load_pipeline(write(tmp_path, text))
+    after = {name: p.params_hash(name) for name in ("train", "dagger", "eval")}
+    assert after["train"] == before["train"]
+    assert after["dagger"] != before["dagger"] and after["eval"] != before["eval"]
+    step = pipeline.decide("dagger", {"params": p.params("dagger") | {"closed_loop": 1}, "params_hash": "x",
+                                      "status": "complete"}, p.params("dagger"), "u", False, False, False)
+    assert step.action == "redo" and step.changed == ("closed_loop",)
+
+
 def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tmp_path, monkeypatch, capsys):
     """[dagger]: the [train] run drives a round, the attributes run is retrained on it under
     its own name; a slots run added later reuses the round (rasterised and encoded for it,

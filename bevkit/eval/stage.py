@@ -43,9 +43,15 @@ class EvalStageConfig:
 
 
 def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
+    """The stage's settings and the versions of how its benchmark's backend drives (its drive
+    results record them, `stored_result`): a change there makes the stage stale."""
+    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
+    from bevkit.eval.benchmarks import get_benchmark
     from bevkit.stores.manifest import omit_at_default
+    backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
-         "forecast_checkpoints": list(cfg.forecast_checkpoints)}
+         "forecast_checkpoints": list(cfg.forecast_checkpoints),
+         "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend]}
     return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
 
 
