@@ -24,7 +24,7 @@ import torch
 
 from bevkit.carformer.infer import Policy
 from bevkit.carformer.model import CarFormer, CarFormerConfig
-from bevkit.carformer.train import PRESETS
+from bevkit.carformer.config import PRESETS
 from bevkit.data.carformer import SampleConfig
 from bevkit.tokenize.kmeans import AxisBins, Tokenizer, TokenizerSet
 

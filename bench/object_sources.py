@@ -25,7 +25,8 @@ from lead_removal import measure
 
 from bevkit.agent.raster import recorded_raster_config
 from bevkit.carformer.infer import load_policy
-from bevkit.carformer.train import TrainConfig, train
+from bevkit.carformer.config import TrainConfig
+from bevkit.carformer.train import train
 from bevkit.data.carformer import CarFormerDataset, normalise_attributes
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir

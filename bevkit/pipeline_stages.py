@@ -226,7 +226,7 @@ def _train():
 
 def _train_keys() -> dict[str, Key]:
     from bevkit.carformer.stage import ForecastTune
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
     return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]"),
             "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune)),
             "variants": Key("tables", dataclass_keys(TrainConfig))}

@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 
 from bevkit import __version__
-from bevkit.carformer.model import CarFormer, CarFormerConfig, load_gpt2, read_state_dict, state_dict_of
+from bevkit.carformer.gpt2 import load_gpt2, read_state_dict, state_dict_of
+from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.stores.checkpoint import save_model_checkpoint
 from bevkit.stores.schema import SchemaError
 

@@ -9,7 +9,7 @@ Discrete tokens (target point bins, light flag, speed bin, waypoint bins, VQ-VAE
 looked up in one table (`transformer.wte`) at per-type offsets; continuous vectors (slots,
 attribute vectors, route vectors) go through small MLPs. A token-type embedding and learned
 positions are added. Parameter names of the backbone follow HF GPT-2 so a GPT-2 / distilgpt2
-state dict can initialise it (`load_gpt2`).
+state dict can initialise it (`bevkit.carformer.gpt2.load_gpt2`).
 
 Heads:
   GRU (PlanT's): hidden state of r_2 (the last token of the block, which sees the whole
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -489,72 +488,8 @@ def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeight
     return total, {k: float(v.detach()) for k, v in parts.items()}
 
 
-# ---- GPT-2 initialisation ----------------------------------------------------------------
-_CONV1D = ("attn.c_attn.weight", "attn.c_proj.weight", "mlp.c_fc.weight", "mlp.c_proj.weight")
-
-
-def read_state_dict(path: str | Path) -> dict[str, Tensor]:
-    """A GPT-2-style state dict from a local .bin / .pt / .pth or .safetensors file."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.suffix == ".safetensors":
-        try:
-            from safetensors.torch import load_file
-        except ImportError:
-            raise ValueError(f"{path}: reading .safetensors needs the safetensors package; "
-                             f"convert it to .bin or install safetensors") from None
-        return load_file(str(path))
-    return state_dict_of(torch.load(path, map_location="cpu", weights_only=True), path)
-
-
-def state_dict_of(obj, path: str | Path) -> dict[str, Tensor]:
-    """The state dict in what torch.load read from `path` (bare, or under "state_dict")."""
-    if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
-        obj = obj["state_dict"]
-    if not isinstance(obj, dict):
-        raise ValueError(f"{path}: not a state dict")
-    return obj
-
-
-def load_gpt2(model: CarFormer, state: dict[str, Tensor]) -> dict:
-    """Copy GPT-2 backbone weights (HF naming, Conv1D weights (in, out) transposed) into the
-    model. Token embeddings (another vocabulary) are skipped; positions take the first L rows;
-    a checkpoint with more layers gives its first n_layer. -> {"loaded": [...], "skipped": [...]}"""
-    cfg = model.config
-    sd = {(k[len("transformer."):] if k.startswith("transformer.") else k): v for k, v in state.items()}
-    if "wpe.weight" not in sd or "h.0.ln_1.weight" not in sd:
-        raise ValueError("not a GPT-2 state dict (no wpe.weight / h.0.ln_1.weight)")
-    width = sd["wpe.weight"].shape[1]
-    if width != cfg.n_embd:
-        raise ValueError(f"the GPT-2 checkpoint has hidden size {width}, this model {cfg.n_embd}: "
-                         f"use a preset with n_embd {width} (e.g. paper)")
-    layers = 1 + max(int(k.split(".")[1]) for k in sd if k.startswith("h."))
-    if layers < cfg.n_layer:
-        raise ValueError(f"the GPT-2 checkpoint has {layers} layers, this model needs {cfg.n_layer}")
-    if sd["wpe.weight"].shape[0] < cfg.seq_len:
-        raise ValueError(f"the checkpoint has {sd['wpe.weight'].shape[0]} positions, the sequence is {cfg.seq_len}")
-    ours = model.transformer.state_dict()
-    new, loaded = {}, []
-    for k, v in sd.items():
-        if k not in ours or k == "wte.weight":
-            continue  # attn.bias / masked_bias buffers, lm_head, wte (another vocabulary)
-        if k == "wpe.weight":
-            v = v[:cfg.seq_len]
-        elif k.endswith(_CONV1D):
-            v = v.t()
-        if tuple(v.shape) != tuple(ours[k].shape):
-            raise ValueError(f"{k}: checkpoint shape {tuple(v.shape)}, model {tuple(ours[k].shape)}")
-        new[k] = v.to(ours[k].dtype)
-        loaded.append(k)
-    # the head count is not in a state dict: the config must match the checkpoint's (12 for distilgpt2)
-    model.transformer.load_state_dict(new, strict=False)
-    skipped = sorted(set(ours) - set(new))
-    return {"loaded": sorted(loaded), "skipped": skipped, "layers_in_checkpoint": layers}
-
-
 if __name__ == "__main__":  # parameter counts of the presets' sizes: python -m bevkit.carformer.model
-    from bevkit.carformer.train import PRESETS
+    from bevkit.carformer.config import PRESETS
 
     for size in ("cpu-reference", "paper"):
         p = PRESETS[size]

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from bevkit.carformer.train import TrainConfig
+from bevkit.carformer.config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class TrainStageConfig:
     variants: tuple[tuple[str, TrainConfig], ...] = ()
 
     def __post_init__(self) -> None:
-        from bevkit.carformer.train import default_name
+        from bevkit.carformer.config import default_name
 
         object.__setattr__(self, "representations", tuple(self.representations) or (self.config.representation,))
         object.__setattr__(self, "variants", tuple((str(n), c) for n, c in self.variants))
@@ -72,7 +72,7 @@ class TrainStageConfig:
     def runs(self) -> list[tuple[str, TrainConfig]]:
         """(run name, config) per representation, named as `bevkit train` names them, then the
         variants."""
-        from bevkit.carformer.train import default_name
+        from bevkit.carformer.config import default_name
         out = []
         for rep in self.representations:
             cfg = replace(self.config, representation=rep)

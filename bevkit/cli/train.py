@@ -152,7 +152,8 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
       bevkit train data/ds --representation slots --preset paper --init distilgpt2.bin
       bevkit train data/ds --representation slots --no-block-attention --name slots-noba
     """
-    from bevkit.carformer.train import PRESETS, TrainConfig, run_dir, train
+    from bevkit.carformer.config import PRESETS, TrainConfig, run_dir
+    from bevkit.carformer.train import train
 
     if not (dataset / "manifest.json").exists():
         raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")

@@ -42,7 +42,7 @@ def test_only_vehicle_pixels_and_the_first_samples_count():
 
 
 def test_forecast_decoded_is_a_slots_only_training_switch_recorded_when_on():
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
 
     on = TrainConfig(representation="slots", forecast_decoded=1.0)
     assert on.weights().forecast_decoded == 1.0 and on.params()["forecast_decoded"] == 1.0

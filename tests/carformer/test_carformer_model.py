@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from bevkit.carformer.model import (CarFormer, CarFormerConfig, LossWeights, attention_mask, compute_loss, load_gpt2,
-                                    read_state_dict)
+from bevkit.carformer.gpt2 import load_gpt2, read_state_dict
+from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, attention_mask, compute_loss
 
 
 def tiny(rep="slots", **kw):
@@ -222,7 +222,7 @@ def test_a_residual_forecast_starts_from_the_slots_it_sees():
 
 
 def test_forecast_residual_is_a_slots_only_training_switch():
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
 
     slots = TrainConfig(representation="slots", forecast_residual=True)
     attributes = TrainConfig(representation="attributes", forecast_residual=True)  # one [train.config] for both
@@ -237,7 +237,8 @@ def test_a_standardised_forecast_weighs_each_dimension_by_its_spread():
 
     import numpy as np
 
-    from bevkit.carformer.train import TrainConfig, forecast_scale
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.train import forecast_scale
 
     cfg = tiny("slots")
     b = batch(cfg)
@@ -260,7 +261,7 @@ def test_a_standardised_forecast_weighs_each_dimension_by_its_spread():
 
 
 def test_pose_augmentation_is_an_attributes_only_training_switch():
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
 
     on = TrainConfig(representation="attributes", augment_shift=1.0, augment_turn=5.0, seed=4)
     assert (on.augmentation().shift, on.augmentation().turn, on.augmentation().seed) == (1.0, 5.0, 4)

@@ -305,7 +305,7 @@ def test_nearest_first_orders_each_steps_slots_and_keeps_that_order_for_its_futu
 def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
     """A run left at "all" records what it recorded before the option; "place" changes a slots
     run's parameters, not an attribute run's; the CLI refuses it where it cannot act."""
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
 
     plain = TrainConfig.from_preset("quickstart", representation="slots")
     place = TrainConfig.from_preset("quickstart", representation="slots", slot_features="place")
@@ -326,7 +326,7 @@ def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_sl
 
 @pytest.mark.parametrize("option", ["blank_empty_slots", "blank_duplicate_slots"])
 def test_slot_blanking_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys, option):
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
 
     plain = TrainConfig.from_preset("quickstart", representation="slots")
     blank = TrainConfig.from_preset("quickstart", representation="slots", **{option: True})
@@ -367,7 +367,8 @@ def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_
 
 
 def test_speed_dropout_is_recorded_only_when_set_and_reaches_the_model(ds):
-    from bevkit.carformer.train import TrainConfig, model_config
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.train import model_config
     from bevkit.data.carformer import CarFormerDataset
 
     plain = TrainConfig.from_preset("quickstart", representation="attributes")
@@ -382,7 +383,7 @@ def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_
     """The dataset's objects are slot_object_vectors of the slots store, normalised as the
     simulator's are; the option changes an attribute run's parameters, not a slots run's; the
     CLI refuses it where it cannot act."""
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
     from bevkit.data.carformer import CarFormerDataset, SampleConfig, normalise_attributes, slot_object_vectors
 
     grid = (0.8, 0.5, 37.0)
@@ -410,7 +411,7 @@ def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where
     """With velocity_match the dataset's slot velocities are episode_slot_velocity's with
     `match`: every velocity known before stays, and more are known; the option enters the
     parameters of slots and attribute runs only, and the CLI refuses it without a slot velocity."""
-    from bevkit.carformer.train import TrainConfig
+    from bevkit.carformer.config import TrainConfig
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
 
     grid = (0.8, 0.5, 37.0)
