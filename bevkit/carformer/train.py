@@ -22,8 +22,7 @@ import torch
 from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
 from bevkit.carformer.checkpoint import (check_compatible, code_version, init_model, load_checkpoint, save_checkpoint,
                                         to_device)
-# TrainConfig and its helpers live in config; train re-exports the ones callers imported from here
-from bevkit.carformer.config import PRESETS, TrainConfig, default_name, run_dir, stage_name  # noqa: F401
+from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.model import CarFormer, CarFormerConfig, compute_loss
 from bevkit.data.carformer import DUPLICATE_GAP, CarFormerDataset, SampleConfig
