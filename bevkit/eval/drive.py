@@ -173,6 +173,9 @@ class DriveResult:
     wall_time: float = 0.0
     backend_behaviour: int = 1  # bevkit.backends.BEHAVIOUR of the benchmark's backend
     closed_loop: int = 1  # bevkit.backends.CLOSED_LOOP of the benchmark's backend
+    # file_hash of the checkpoint driven: the eval stage keeps a stored drive (the CLI's too)
+    # only for the same file, not for one retrained at the same path
+    checkpoint_sha: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -223,6 +226,12 @@ def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict
     return summary, per_route, per_km
 
 
+def checkpoint_sha(cfg: DriveConfig) -> str | None:
+    """The hash of the checkpoint a drive loads (None for a checkpoint-free policy)."""
+    from bevkit.stores.checkpoint import file_hash
+    return file_hash(cfg.checkpoint) if cfg.checkpoint else None
+
+
 def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = True, command: str = "",
              log=print) -> DriveResult:
     """Run the benchmark and return the result (written by `write_results`)."""
@@ -244,6 +253,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     # Build the policy once here: a checkpoint that does not fit the dataset fails now, in one
     # line, not in every worker (and with one worker the episodes run on this very policy).
     worker_policy(cfg, root)
+    sha = checkpoint_sha(cfg)  # before the drives: the file they load
     warnings = []
     collect = Manifest.load(root).stage("collect")
     if collect is not None:
@@ -278,4 +288,5 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     return DriveResult(variant=variant, config=asdict(cfg), benchmark=bench.to_dict(), routes=specs,
                        episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
                        command=command, wall_time=time.perf_counter() - t0,
-                       backend_behaviour=BEHAVIOUR[bench.backend], closed_loop=CLOSED_LOOP[bench.backend])
+                       backend_behaviour=BEHAVIOUR[bench.backend], closed_loop=CLOSED_LOOP[bench.backend],
+                       checkpoint_sha=sha)

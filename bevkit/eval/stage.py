@@ -62,11 +62,6 @@ def _drive_command(root: Path, cfg, workers: int) -> str:
     return "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
 
 
-def _checkpoint_sha(d) -> str | None:
-    from bevkit.stores.checkpoint import file_hash
-    return file_hash(d.checkpoint) if d.checkpoint else None
-
-
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d`, by the backend as it drives
     now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`) and, for a checkpoint, with the file
@@ -90,7 +85,7 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     A drive whose stored result matches its config and checkpoint hash is not driven again,
     unless `redrive` (default: `force`)."""
     redrive = force if redrive is None else redrive
-    from bevkit.eval.drive import DriveConfig, evaluate
+    from bevkit.eval.drive import DriveConfig, checkpoint_sha, evaluate
     from bevkit.eval.report import results_dir, write_results
     from bevkit.stages import prepare_stage
     from bevkit.stores.io import atomic_write_bytes, atomic_write_json
@@ -110,13 +105,12 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
-        sha = _checkpoint_sha(d)
+        sha = checkpoint_sha(d)
         result = None if redrive else stored_result(path, d, sha)  # done before an interruption or redo
         stored = result is not None
         if result is None:
             result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
                               log=lambda *_: None).to_dict()
-            result["checkpoint_sha"] = sha
             write_results(root, result)
         s = result["summary"]
         counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \

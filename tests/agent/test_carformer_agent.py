@@ -39,7 +39,9 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
     from dataclasses import replace
 
     from bevkit.eval import benchmarks
-    from bevkit.eval.drive import DriveConfig, evaluate
+    from bevkit.eval.drive import DriveConfig, checkpoint_sha, evaluate
+    from bevkit.eval.stage import stored_result
+    from bevkit.stores.io import atomic_write_json
 
     # one short route: an untrained model mostly stands, so the episode lasts until the timeout
     smoke = benchmarks.get_benchmark("sumo-smoke")
@@ -50,6 +52,13 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
                    progress=False)
     assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
     assert res.variant == f"carformer-{representation}"
+    # the result names the file it drove, so the eval stage keeps a CLI drive of it (and not of a retrained one)
+    stored = tmp_path / representation / "drive.json"
+    atomic_write_json(stored, res.to_dict())
+    cfg = DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny", runs=1)
+    assert stored_result(stored, cfg, checkpoint_sha(cfg)) is not None
+    ckpt.write_bytes(ckpt.read_bytes() + b"retrained")
+    assert stored_result(stored, cfg, checkpoint_sha(cfg)) is None
     for e in res.episodes:
         assert e["policy_steps"] > 5 and 0 <= e["driving_score"] <= 100
 

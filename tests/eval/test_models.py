@@ -76,31 +76,31 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     from dataclasses import asdict
 
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
-    from bevkit.eval.drive import DriveConfig
-    from bevkit.eval.stage import _checkpoint_sha, stored_result
+    from bevkit.eval.drive import DriveConfig, checkpoint_sha
+    from bevkit.eval.stage import stored_result
     from bevkit.stores.io import atomic_write_json
 
     ck = tmp_path / "best.pt"
     ck.write_bytes(b"weights v1")
     d = DriveConfig(policy="carformer", checkpoint=str(ck), benchmark="sumo-smoke", runs=1)
     path = tmp_path / "drive.json"
-    assert stored_result(path, d, _checkpoint_sha(d)) is None
+    assert stored_result(path, d, checkpoint_sha(d)) is None
     now, loop = BEHAVIOUR["sumo"], CLOSED_LOOP["sumo"]
-    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {},
                              "backend_behaviour": now, "closed_loop": loop})
-    assert stored_result(path, d, _checkpoint_sha(d)) is not None
+    assert stored_result(path, d, checkpoint_sha(d)) is not None
     # driven before a change to how the backend simulates an external ego
-    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {},
                              "backend_behaviour": now, "closed_loop": loop - 1})
-    assert stored_result(path, d, _checkpoint_sha(d)) is None
+    assert stored_result(path, d, checkpoint_sha(d)) is None
     # driven by the backend as it drove before a change to its expert or routes
-    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": _checkpoint_sha(d), "summary": {},
+    atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {},
                              "backend_behaviour": now - 1, "closed_loop": loop})
-    assert stored_result(path, d, _checkpoint_sha(d)) is None
+    assert stored_result(path, d, checkpoint_sha(d)) is None
     ck.write_bytes(b"weights v2")  # retrained at the same path
-    assert stored_result(path, d, _checkpoint_sha(d)) is None
+    assert stored_result(path, d, checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash
-    assert stored_result(path, d, _checkpoint_sha(d)) is None
+    assert stored_result(path, d, checkpoint_sha(d)) is None
 
 
 def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tmp_path, monkeypatch):
