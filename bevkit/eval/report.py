@@ -37,6 +37,7 @@ def markdown(result: dict) -> str:
              f"{b['description']}.", "",
              f"Command: `{result['command']}`" if result.get("command") else "", "",
              f"Policy `{cfg['policy']}`" + (f", checkpoint `{cfg['checkpoint']}`" if cfg.get("checkpoint") else "")
+             + (f" (sha256 {result['checkpoint_sha']}…)" if result.get("checkpoint_sha") else "")
              + f", creeping {'on' if cfg['creep'] else 'off'}, {s['runs']} run(s), {s['episodes']} episodes"
              + (f", **{s['errors']} failed to run**" if s["errors"] else "")
              + f"; wall time {result['wall_time']:.0f} s.", ""]

@@ -40,6 +40,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
 
     from bevkit.eval import benchmarks
     from bevkit.eval.drive import DriveConfig, checkpoint_sha, evaluate
+    from bevkit.eval.report import markdown
     from bevkit.eval.stage import stored_result
     from bevkit.stores.io import atomic_write_json
 
@@ -57,6 +58,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
     atomic_write_json(stored, res.to_dict())
     cfg = DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny", runs=1)
     assert stored_result(stored, cfg, checkpoint_sha(cfg)) is not None
+    assert f"sha256 {checkpoint_sha(cfg)}" in markdown(res.to_dict())
     ckpt.write_bytes(ckpt.read_bytes() + b"retrained")
     assert stored_result(stored, cfg, checkpoint_sha(cfg)) is None
     for e in res.episodes:
