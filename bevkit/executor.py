@@ -76,22 +76,38 @@ class LocalExecutor:
                     queue.append(task)
                     restart()
 
-        fill()
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            broken = False
-            for fut in done:
-                task = pending.pop(fut)
-                exc = fut.exception()
-                if isinstance(exc, BrokenProcessPool) and tries.get(id(task), 0) < self.retries:
-                    tries[id(task)] = tries.get(id(task), 0) + 1
-                    queue.append(task)
-                    broken = True
-                    continue
-                yield task, (exc if exc is not None else fut.result())
-            if broken:
-                restart()
+        finished = False
+        try:
             fill()
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                broken = False
+                for fut in done:
+                    task = pending.pop(fut)
+                    exc = fut.exception()
+                    if isinstance(exc, BrokenProcessPool) and tries.get(id(task), 0) < self.retries:
+                        tries[id(task)] = tries.get(id(task), 0) + 1
+                        queue.append(task)
+                        broken = True
+                        continue
+                    yield task, (exc if exc is not None else fut.result())
+                if broken:
+                    restart()
+                fill()
+            finished = True
+        finally:
+            if not finished:  # interrupted (Ctrl-C; SIGTERM through bevkit.cli) or given up by the caller
+                self.terminate()
+
+    def terminate(self) -> None:
+        """Stop the workers now, their tasks unfinished: waiting could take a whole episode, and
+        a worker whose parent is gone would run on, orphaned. A resumed stage redoes the tasks."""
+        if self._pool is None:
+            return
+        for proc in list((getattr(self._pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = None
 
     def shutdown(self) -> None:
         if self._pool is not None:

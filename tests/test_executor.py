@@ -1,4 +1,5 @@
 import os
+from pathlib import Path
 
 import pytest
 
@@ -40,3 +41,60 @@ def test_make_executor_picks_by_worker_count():
     assert isinstance(make_executor(3), LocalExecutor)
     with pytest.raises(ValueError):
         LocalExecutor(0)
+
+
+NAPPER = '''
+import os, sys, time
+from pathlib import Path
+
+def nap(folder):
+    Path(folder, str(os.getpid())).touch()
+    time.sleep(120)
+
+if __name__ == "__main__":
+    from bevkit.cli import interrupt_on_sigterm
+    from bevkit.executor import LocalExecutor
+    interrupt_on_sigterm()
+    ex = LocalExecutor(2)
+    try:
+        for _ in ex.map_unordered(nap, [sys.argv[1]] * 4):
+            pass
+    except KeyboardInterrupt:
+        sys.exit(130)
+    finally:
+        ex.shutdown()
+'''
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has stopped
+    except FileNotFoundError:
+        return False
+
+
+def test_sigterm_stops_the_command_and_its_workers_at_once(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script, pids = tmp_path / "napper.py", tmp_path / "pids"
+    script.write_text(NAPPER)
+    pids.mkdir()
+    import bevkit
+    here = str(Path(bevkit.__file__).parents[1])  # this checkout's bevkit, installed or not
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, str(script), str(pids)], env=env)
+    deadline = time.monotonic() + 60
+    while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    workers = [int(p.name) for p in pids.iterdir()]
+    assert len(workers) == 2, "the workers did not start"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 130  # as an interrupt, not killed mid-write by the signal
+    deadline = time.monotonic() + 10
+    while any(map(_alive, workers)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(map(_alive, workers)), "a worker ran on after its parent stopped"

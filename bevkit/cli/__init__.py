@@ -5,6 +5,7 @@ User mistakes end in one line on stderr and exit code 2, never a traceback.
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -64,7 +65,16 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def interrupt_on_sigterm() -> None:
+    """`kill` (SIGTERM: what `timeout` and job schedulers send) ends a command as Ctrl-C does:
+    its stage record stays resumable and its worker processes stop with it."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def entry() -> None:
+    interrupt_on_sigterm()
     sys.exit(main())
 
 
