@@ -401,3 +401,10 @@ def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_e
     assert p.stage("eval").config.checkpoints == ("attributes-quickstart", "attributes-fw1",
                                                   "attributes-quickstart-d1", "attributes-fw1-d1",
                                                   "attributes-quickstart-d2", "attributes-fw1-d2")
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "pipelines").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_pipeline_validates(path):
+    """A pipeline the README tells users to run is checked as `bevkit run` checks it, before any work."""
+    p = pipeline.load_pipeline(path)
+    assert [s.name for s in p.stages][:2] == ["collect", "rasterize"]
