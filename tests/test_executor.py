@@ -87,14 +87,20 @@ def test_sigterm_stops_the_command_and_its_workers_at_once(tmp_path):
     here = str(Path(bevkit.__file__).parents[1])  # this checkout's bevkit, installed or not
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen([sys.executable, str(script), str(pids)], env=env)
-    deadline = time.monotonic() + 60
-    while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
-        time.sleep(0.1)
-    workers = [int(p.name) for p in pids.iterdir()]
-    assert len(workers) == 2, "the workers did not start"
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=30) == 130  # as an interrupt, not killed mid-write by the signal
-    deadline = time.monotonic() + 10
-    while any(map(_alive, workers)) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(map(_alive, workers)), "a worker ran on after its parent stopped"
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert len(workers) == 2, "the workers did not start"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 130  # as an interrupt, not killed mid-write by the signal
+        deadline = time.monotonic() + 10
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(_alive, workers)), "a worker ran on after its parent stopped"
+    finally:  # a failure leaves no process behind
+        proc.kill()
+        for pid in filter(_alive, workers):
+            os.kill(pid, signal.SIGKILL)
