@@ -76,7 +76,6 @@ class LocalExecutor:
                     queue.append(task)
                     restart()
 
-        finished = False
         try:
             fill()
             while pending:
@@ -94,10 +93,9 @@ class LocalExecutor:
                 if broken:
                     restart()
                 fill()
-            finished = True
-        finally:
-            if not finished:  # interrupted (Ctrl-C; SIGTERM through bevkit.cli) or given up by the caller
-                self.terminate()
+        except BaseException:  # interrupted (Ctrl-C; SIGTERM through bevkit.cli) or closed by the caller
+            self.terminate()
+            raise
 
     def terminate(self) -> None:
         """Stop the workers now, their tasks unfinished: waiting could take a whole episode, and
