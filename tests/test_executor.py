@@ -1,4 +1,8 @@
 import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -75,15 +79,11 @@ def _alive(pid: int) -> bool:
 
 
 def test_sigterm_stops_the_command_and_its_workers_at_once(tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
+    import bevkit
 
     script, pids = tmp_path / "napper.py", tmp_path / "pids"
     script.write_text(NAPPER)
     pids.mkdir()
-    import bevkit
     here = str(Path(bevkit.__file__).parents[1])  # this checkout's bevkit, installed or not
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen([sys.executable, str(script), str(pids)], env=env)
