@@ -155,6 +155,14 @@ def desired_speed(waypoints: np.ndarray, waypoint_dt: float = 0.5) -> np.ndarray
     return np.linalg.norm(wp[..., 1, :] - wp[..., 0, :], axis=-1) / waypoint_dt
 
 
+def brakes(waypoints: np.ndarray, speed: np.ndarray | float, config: ControllerConfig | None = None) -> np.ndarray:
+    """Whether the controller brakes for these waypoints (..., W >= 2, 2) at this speed (...)
+    [m/s]: the desired speed is below `brake_speed` or the car is `brake_ratio` times faster."""
+    c = config or ControllerConfig()
+    desired = desired_speed(waypoints, c.waypoint_dt)
+    return (desired < c.brake_speed) | (np.asarray(speed) > c.brake_ratio * desired)
+
+
 class WaypointController:
     """PlanT-style controller: predicted ego-frame waypoints + speed -> Control."""
 
@@ -173,7 +181,7 @@ class WaypointController:
         c = self.config
 
         desired = float(desired_speed(wp, c.waypoint_dt))  # [m/s]
-        brake = desired < c.brake_speed or speed > c.brake_ratio * desired
+        brake = bool(brakes(wp, speed, c))
 
         # Only positive speed errors drive the PID: slowing down is left to drag and
         # the brake rule above, and the cap keeps the throttle response gentle.

@@ -90,6 +90,16 @@ def test_controller_brakes_on_standing_waypoints():
     assert c.throttle == 0.0
 
 
+def test_brakes_is_the_controllers_rule_for_a_batch():
+    from bevkit.control import brakes
+
+    wps = np.stack([np.zeros((4, 2)), straight(2.0), straight(2.0), straight(5.0)])  # desired 0, 4, 4, 10 m/s
+    speeds = np.array([3.0, 10.0, 4.2, 9.0])
+    assert brakes(wps, speeds).tolist() == [True, True, False, False]
+    assert [WaypointController().control(w, float(v)).brake == 1.0 for w, v in zip(wps, speeds)] == \
+        brakes(wps, speeds).tolist()
+
+
 def test_controller_brakes_when_much_faster_than_desired():
     c = WaypointController().control(straight(2.0), speed=10.0)  # desired 4 m/s
     assert c.brake == 1.0

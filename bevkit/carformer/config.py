@@ -97,6 +97,9 @@ class TrainConfig:
     dagger: tuple[str, ...] = ()
     # share kept of the rounds' samples in which the learner stands (CarFormerDataset)
     dagger_standing: float = 1.0
+    # times each training sample in which the ego moves and its labels brake comes in an
+    # epoch (CarFormerDataset); 1: the data as recorded
+    brake_repeat: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_members", tuple(self.block_members))
@@ -126,6 +129,8 @@ class TrainConfig:
             raise ValueError(f"speed_dropout must be within [0, 1), got {self.speed_dropout}")
         if not 0.0 <= self.dagger_standing <= 1.0:
             raise ValueError(f"dagger_standing must be within [0, 1], got {self.dagger_standing}")
+        if self.brake_repeat < 1:
+            raise ValueError(f"brake_repeat must be >= 1, got {self.brake_repeat}")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0 or self.warmup_epochs < 0:
             raise ValueError("need lr > 0, weight_decay >= 0, grad_clip > 0, warmup_epochs >= 0")
         CarFormerConfig(representation=self.representation, context=self.context, n_layer=self.n_layer,
@@ -212,7 +217,7 @@ LATER_KEYS: dict[str, tuple[str, ...]] = {
     "augment_shift": ("attributes",), "augment_turn": ("attributes",), "object_slots": ("attributes",),
     "keep_standing": ("slots", "attributes", "bev"), "object_radius": ("attributes",),
     "dagger": ("slots", "attributes", "bev"), "history": ("slots", "attributes", "bev"),
-    "dagger_standing": ("slots", "attributes", "bev")}
+    "dagger_standing": ("slots", "attributes", "bev"), "brake_repeat": ("slots", "attributes", "bev")}
 
 
 # sizes only: the switches (representation, context, ablations) stay the caller's

@@ -149,7 +149,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if cfg.velocity_match_here:
         sample = replace(sample, velocity_match=True)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
-                                seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing)
+                                seed=cfg.seed, dagger=cfg.dagger, dagger_standing=cfg.dagger_standing,
+                                brake_repeat=cfg.brake_repeat)
     val_ds = CarFormerDataset(root, "val", sample, tokenizers=train_ds.tokenizers)
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "

@@ -117,6 +117,9 @@ def _errors():
                    "to the training split; repeatable.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0].")
+@click.option("--brake-repeat", type=click.IntRange(min=1), metavar="N",
+              help="Put each training sample in which the ego moves and the expert's waypoints brake N times "
+                   "into an epoch (the controller's brake rule) [default: 1, the data as recorded].")
 @click.option("--threads", type=click.IntRange(min=1),
               help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs, 1 is "
                    "often much faster than one per core (OpenMP threads spin waiting for busy cores).")
@@ -133,7 +136,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               blank_duplicate_slots: bool, object_slots: str | None, slot_velocity_match: bool,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
               forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
-              keep_standing: float | None, dagger_standing: float | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
+              keep_standing: float | None, dagger_standing: float | None, brake_repeat: int | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
@@ -212,7 +215,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         forecast_decoded=forecast_decoded,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, object_slots=object_slots, slot_velocity_match=slot_velocity_match or None,
-        dagger=dagger or None, dagger_standing=dagger_standing,
+        dagger=dagger or None, dagger_standing=dagger_standing, brake_repeat=brake_repeat,
         workers=workers,
         seed=seed)
     try:

@@ -31,6 +31,7 @@ from typing import Sequence
 import numpy as np
 import pyarrow as pa
 
+from bevkit.control import brakes
 from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
@@ -46,6 +47,7 @@ from bevkit.tokenize.split import SPLITS, load_split
 REPRESENTATIONS = ("slots", "attributes", "bev")
 W = 4
 STANDING = 0.1  # [m/s] the ego stands below this speed
+MOVING = 1.0  # [m/s] brake_repeat's samples: the ego drives at least this fast
 STANDING_TRAVEL = 0.5  # [m] ... and goes on standing when its last waypoint is nearer than this
 # slot_motion's unit: a centroid change of 0.1 of SAVi's grid per frame reads 1.0. On the
 # cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
@@ -257,7 +259,7 @@ class CarFormerDataset:
     def __init__(self, root: Path, split: str = "train", config: SampleConfig = SampleConfig(),
                  tokenizers: TokenizerSet | None = None, augment: PoseShift | None = None,
                  keep_standing: float = 1.0, seed: int = 0, dagger: Sequence[str] = (),
-                 dagger_standing: float = 1.0):
+                 dagger_standing: float = 1.0, brake_repeat: int = 1):
         """Training options:
         - `augment` moves the ego of some samples off the expert's path (bevkit.data.augment),
           only where every input is an ego-frame vector (attributes);
@@ -268,7 +270,14 @@ class CarFormerDataset:
         - `dagger` adds the episodes of these DAgger rounds (bevkit.dagger) to the split;
         - `dagger_standing` keeps this share of the rounds' samples in which the learner
           stands: a learner that stops short of where the expert would stand gets nearly all
-          of them labelled "move up" (bench/dagger_labels.py)."""
+          of them labelled "move up" (bench/dagger_labels.py);
+        - `brake_repeat` puts each sample in which the ego moves and its labels brake (the
+          controller's rule, bevkit.control.brakes) this many times into an epoch: a fast
+          approach to a standing queue is a few frames of a drive, and the learned models'
+          collisions are mostly there (reports/cpu-reference.md, Session 24)."""
+        if brake_repeat < 1:
+            raise ValueError(f"brake_repeat must be >= 1, got {brake_repeat}")
+        self.brake_repeat = brake_repeat
         if not 0.0 < keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {keep_standing}")
         if not 0.0 <= dagger_standing <= 1.0:
@@ -342,6 +351,10 @@ class CarFormerDataset:
             standing = self.learner_driven[episode] & (self.speed_value[self.index] < STANDING)
             drop = standing & (np.random.default_rng([self.seed, 104729]).random(len(self.index)) >= self.dagger_standing)
             self.index = self.index[~drop]
+        if self.brake_repeat > 1:
+            i = self.index
+            braking = (self.speed_value[i] >= MOVING) & brakes(self.waypoints[i], self.speed_value[i])
+            self.index = np.concatenate([i, np.repeat(i[braking], self.brake_repeat - 1)])
 
     def _load_scene(self, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """The split's scenes (and attribute masks); `poses` (N, 4): the ego's, for slot_velocity."""

@@ -278,6 +278,10 @@ def test_pose_augmentation_is_an_attributes_only_training_switch():
     assert TrainConfig(keep_standing=0.25).params()["keep_standing"] == 0.25
     with pytest.raises(ValueError):
         TrainConfig(keep_standing=0.0)
+    assert "brake_repeat" not in TrainConfig().params()
+    assert TrainConfig(brake_repeat=3).params()["brake_repeat"] == 3
+    with pytest.raises(ValueError):
+        TrainConfig(brake_repeat=0)
 
 
 @pytest.mark.parametrize("history", ["all", "scene"])

@@ -168,6 +168,23 @@ def test_keep_standing_drops_only_samples_that_stand_and_stay(fitted):
         CarFormerDataset(fitted, "train", cfg, keep_standing=0.0)
 
 
+def test_brake_repeat_repeats_only_the_moving_samples_whose_labels_brake(fitted):
+    from bevkit.control import brakes
+    from bevkit.data.carformer import MOVING, CarFormerDataset, SampleConfig
+
+    cfg = SampleConfig(representation="attributes")
+    once = CarFormerDataset(fitted, "train", cfg)
+    thrice = CarFormerDataset(fitted, "train", cfg, brake_repeat=3)
+    i = once.index
+    braking = (once.speed_value[i] >= MOVING) & brakes(once.waypoints[i], once.speed_value[i])
+    assert 0 < braking.sum() < len(i)  # the tiny dataset slows for lights and queues
+    assert len(thrice) == len(once) + 2 * braking.sum()
+    counts = dict(zip(*np.unique(thrice.index, return_counts=True)))
+    assert {counts[t] for t in i[braking]} == {3} and {counts[t] for t in i[~braking]} == {1}
+    with pytest.raises(ValueError):
+        CarFormerDataset(fitted, "train", cfg, brake_repeat=0)
+
+
 def test_dataset_values_line_up_with_the_frames(fitted):
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
     from bevkit.slots.store import SlotStore
