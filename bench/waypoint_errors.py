@@ -1,5 +1,6 @@
 """Where waypoint error comes from: constant velocity per split (standing vs moving frames),
-and, with --checkpoint, how much of the expert's braking and starting a CarFormer predicts,
+and, with --checkpoint, how much of the expert's braking and starting a CarFormer predicts
+(and how often the controller brakes for its waypoints where it brakes for the expert's),
 and how far it would move where the expert stands.
 
     python bench/waypoint_errors.py data/cpu-ref
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 
 from bevkit.carformer.baselines import constant_velocity
-from bevkit.control import desired_speed
+from bevkit.control import brakes, desired_speed
 from bevkit.data.carformer import STANDING, STANDING_TRAVEL, CarFormerDataset, SampleConfig
 from bevkit.stores.io import read_parquet
 from bevkit.stores.layout import episode_dir
@@ -73,12 +74,15 @@ def main() -> None:
     v, truth = ds.speed_value[t], ds.waypoints[t]
     want, got = desired_speed(truth), desired_speed(pred)
     cases = {"expert brakes (desired < 0.8 x speed, speed > 2)": (want < 0.8 * v) & (v > 2),
+             "... at speed (speed > 8)": (want < 0.8 * v) & (v > 8),
+             "controller brakes for the labels (bevkit.control.brakes, speed >= 1)": brakes(truth, v) & (v >= 1),
              "expert starts (speed < 0.5, desired > speed + 1)": (want > v + 1) & (v < 0.5),
              "steady (|desired - speed| < 0.3, speed > 2)": (np.abs(want - v) < 0.3) & (v > 2)}
+    model_brakes = brakes(pred, v)
     gap = lead_gaps(ds)
     for name, m in cases.items():
         print(f"{name}: n={m.sum()}, speed {v[m].mean():.2f}, expert desired {want[m].mean():.2f}, "
-              f"model desired {got[m].mean():.2f} m/s")
+              f"model desired {got[m].mean():.2f} m/s; the controller brakes for the model's in {model_brakes[m].mean():.0%}")
         g = gap[m]
         print(f"    vehicle ahead in the ego's lane: within 30 m (what the BEV shows ahead) {(g <= 30).mean():.0%}, "
               f"30 to 50 m {((g > 30) & (g <= 50)).mean():.0%}, none within 50 m {(g > 50).mean():.0%}")
