@@ -9,7 +9,8 @@ this prints each run's DS and its std over runs (as `bevkit eval drive` does, dd
 draws runs in which each route's infractions of each kind come at the drive's own rate per km
 (Poisson, pooled over its routes) with each route's own mean completion: the std over as many
 runs that such a policy would show (median, 90% range) and how often it falls below the
-target's 5. Last, the vehicle collision rate at which half of such draws fall below 5.
+target's 5. Last, the same for vehicle collisions alone at a sweep of rates [1/km], with
+full completion on the last result's routes: how rare collisions must be for a std below 5.
 """
 import argparse
 import json
