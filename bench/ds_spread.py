@@ -13,33 +13,23 @@ target's 5. Last, the same for vehicle collisions alone at a sweep of rates [1/k
 full completion on the last result's routes: how rare collisions must be for a std below 5.
 """
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
+from bevkit.eval.drive import run_means
 from bevkit.metrics.driving import PENALTY
+from bevkit.stores.io import read_json
 
 TARGET_STD = 5.0  # [DS points] issue #8: std over 3 runs below 5
 DRAWS = 20_000
 
 
-def runs_ds(result: dict) -> np.ndarray:
-    """(R,) each run's mean DS over its routes."""
-    by_run: dict[int, list[float]] = {}
-    for e in result["episodes"]:
-        by_run.setdefault(int(e["run"]), []).append(float(e["driving_score"]))
-    return np.array([np.mean(v) for _, v in sorted(by_run.items())])
-
-
 def route_table(result: dict) -> tuple[np.ndarray, np.ndarray]:
     """(routes,) lengths [km] and mean completions [%] of the result's routes."""
-    by_route: dict[str, list[dict]] = {}
-    for e in result["episodes"]:
-        by_route.setdefault(e["route_id"], []).append(e)
-    km = np.array([v[0]["route_length"] / 1000.0 for v in by_route.values()])
-    rc = np.array([np.mean([e["route_completion"] for e in v]) for v in by_route.values()])
-    return km, rc
+    rows = result["per_route"]
+    return (np.array([r["length"] / 1000.0 for r in rows]),
+            np.array([r["RC"]["mean"] for r in rows]))
 
 
 def draw_std(km: np.ndarray, rc: np.ndarray, rates: dict[str, float], runs: int,
@@ -68,19 +58,19 @@ def main() -> None:
 
     print(f"| drive | runs' DS | std | vehicle coll. / km | drawn std: median (5-95%) | drawn std < {TARGET_STD:g} |")
     print("|---|---|---|---|---|---|")
-    km = rc = runs = None
     for path in args.results:
-        result = json.loads(path.read_text())
-        ds = runs_ds(result)
+        result = read_json(path)
+        ds = np.array(run_means(result["episodes"], "driving_score"))
         km, rc = route_table(result)
         runs = len(ds)
-        std = draw_std(km, rc, rates_of(result), runs, rng)
+        rates = rates_of(result)
+        std = draw_std(km, rc, rates, runs, rng)
         lo, med, hi = np.percentile(std, [5, 50, 95])
         print(f"| {result['variant']} | {', '.join(f'{v:.1f}' for v in ds)} | {ds.std(ddof=1):.1f} | "
-              f"{rates_of(result)['collision_vehicle']:.2f} | {med:.1f} ({lo:.1f}-{hi:.1f}) | "
+              f"{rates['collision_vehicle']:.2f} | {med:.1f} ({lo:.1f}-{hi:.1f}) | "
               f"{(std < TARGET_STD).mean():.0%} |")
 
-    # the vehicle collision rate (alone, full completion) below which half the draws meet the target
+    # vehicle collisions alone, full completion: how rare they must be for the target's std
     full = np.full_like(rc, 100.0)
     for rate in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0):
         std = draw_std(km, full, {"collision_vehicle": rate}, runs, rng)

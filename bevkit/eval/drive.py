@@ -196,14 +196,18 @@ def _score(row: dict, key: str) -> float:
     return float(row[key])
 
 
-def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict, list[dict], dict]:
-    """-> summary (DS/RC/IS mean +- std over runs), per-route rows, per-km counts."""
-    keys = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_score"}
+def run_means(episodes: list[dict], key: str) -> list[float]:
+    """Each run's mean of an episode score (`driving_score`, ...) over its routes, by run."""
     by_run: dict[int, list[dict]] = {}
     for e in episodes:
         by_run.setdefault(e["run"], []).append(e)
-    summary = {name: _mean_std([np.mean([_score(e, k) for e in by_run[r]]) for r in sorted(by_run)])
-               for name, k in keys.items()}
+    return [float(np.mean([_score(e, key) for e in by_run[r]])) for r in sorted(by_run)]
+
+
+def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict, list[dict], dict]:
+    """-> summary (DS/RC/IS mean +- std over runs), per-route rows, per-km counts."""
+    keys = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_score"}
+    summary = {name: _mean_std(run_means(episodes, k)) for name, k in keys.items()}
     summary["episodes"] = len(episodes)
     summary["errors"] = sum(e["status"] != "ok" for e in episodes)
     summary["runs"] = runs
