@@ -10,7 +10,7 @@ import fcntl
 import hashlib
 import json
 import platform
-import time
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable
 
@@ -118,7 +118,9 @@ class Manifest:
 
 
 def _now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    # to the microsecond: a stage redone within the same second must get another stamp, or the
+    # stages after it (whose up-to-date token chains these stamps) would not see it was redone
+    return datetime.now(timezone.utc).astimezone().isoformat(timespec="microseconds")
 
 
 def _versions() -> dict:

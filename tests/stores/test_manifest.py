@@ -30,3 +30,16 @@ def test_concurrent_processes_lose_no_entry(tmp_path):
     for p in ps:
         p.join()
     assert len(Manifest.load(tmp_path).data["stages"]) == 60
+
+
+def test_a_stage_redone_at_once_gets_other_stamps(tmp_path):
+    # the pipeline tells a redone stage from the old one by its stamps: within one second too
+    m = Manifest.load(tmp_path)
+    m.begin("train:x", {"epochs": 1})
+    m.complete("train:x", {})
+    first = dict(m.stage("train:x"))
+    m.drop("train:x")
+    m.begin("train:x", {"epochs": 1})
+    m.complete("train:x", {})
+    assert m.stage("train:x")["started"] != first["started"]
+    assert m.stage("train:x")["finished"] != first["finished"]
