@@ -6,9 +6,10 @@
 For every collision: how far the ego was from the route polyline (beyond half a lane, 1.6 m,
 it is in another lane), whether the other vehicle was ahead of, beside or behind the ego,
 and the ego's speed. Also the share of the drive spent off the route's lane. The same
-harness as `bevkit eval drive` (run 0's traffic seeds), one process.
+harness as `bevkit eval drive` (the traffic seeds of run `--run`, 0 by default), one process.
 """
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,11 +61,14 @@ def main() -> None:
     ap.add_argument("--checkpoint")
     ap.add_argument("--benchmark", default="sumo-longest6")
     ap.add_argument("--routes", help="comma-separated route ids [default: all]")
+    ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
     args = ap.parse_args()
     bench = get_benchmark(args.benchmark)
     backend = make_backend(bench.backend, **bench.backend_options())
     opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
     policy = make_policy(args.policy, **opts)
+    if "torch" in sys.modules:  # one thread, as each of `bevkit eval drive`'s episode processes: the same floats
+        sys.modules["torch"].set_num_threads(1)
     wanted = set(args.routes.split(",")) if args.routes else None
     rows, steps_off, steps_all = [], 0, 0
     print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "
@@ -72,8 +76,8 @@ def main() -> None:
     for spec in bench.plan(backend):
         if wanted and spec.route_id not in wanted:
             continue
-        driver = WatchingDriver(policy, f"{spec.route_id}-run0", spec.town)
-        ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0), fps=bench.fps, driver=driver)
+        driver = WatchingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
+        ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=driver)
         r = ep.result
         times = np.array(sorted(driver.steps))
         mine = []

@@ -5,9 +5,11 @@ distance along its heading to the middle of the stop line it crossed, with the l
 
     python bench/collision_timeline.py data/cpu-ref data/cpu-ref/carformer/attributes-aug/best.pt longest-random1
     python bench/collision_timeline.py DATASET CHECKPOINT ROUTE red_light
+    python bench/collision_timeline.py DATASET CHECKPOINT ROUTE --run 1 --first 6
 
-Run 0's traffic seed of `sumo-longest6`; the first 4 of them.
+The traffic seed of `sumo-longest6`'s run `--run` (0 by default); the first `--first` (4) of them.
 """
+import argparse
 import sys
 from pathlib import Path
 
@@ -44,17 +46,26 @@ class AskingDriver(WatchingDriver):
 
 
 def main() -> None:
-    root, checkpoint, route_id = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
-    kind = sys.argv[4] if len(sys.argv) > 4 else "collision_vehicle"
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("checkpoint")
+    ap.add_argument("route")
+    ap.add_argument("kind", nargs="?", default="collision_vehicle", choices=["collision_vehicle", "red_light"])
+    ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
+    ap.add_argument("--first", type=int, default=4, help="how many of the route's infractions to show")
+    args = ap.parse_args()
+    root, checkpoint, route_id, kind = args.dataset, args.checkpoint, args.route, args.kind
     bench = get_benchmark("sumo-longest6")
     backend = make_backend(bench.backend, **bench.backend_options())
     policy = make_policy("carformer", dataset=root, checkpoint=checkpoint)
+    if "torch" in sys.modules:  # one thread, as each of `bevkit eval drive`'s episode processes: the same floats
+        sys.modules["torch"].set_num_threads(1)
     spec = next(s for s in bench.plan(backend) if s.route_id == route_id)
-    d = AskingDriver(policy, f"{spec.route_id}-run0", spec.town)
-    ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, 0), fps=bench.fps, driver=d)
+    d = AskingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
+    ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=d)
     times, asked_at = np.array(sorted(d.steps)), np.array(sorted(d.asked))
     frames_at = np.array(sorted(d.lights))
-    for inf in [i for i in ep.result.infractions if i.kind == kind][:4]:
+    for inf in [i for i in ep.result.infractions if i.kind == kind][:args.first]:
         print(f"{kind} at t = {inf.time:.1f} s, {inf.actor_id}")
         for dt in np.arange(-4.0, 0.01, 0.5):
             t = times[np.abs(times - (inf.time + dt)).argmin()]
