@@ -54,28 +54,42 @@ def course(heading: float) -> str:
     return "same way" if heading < 30 else ("oncoming" if heading > 150 else "crossing")
 
 
+def route_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options that pick a benchmark's routes and traffic, shared by the benches that drive them."""
+    ap.add_argument("--benchmark", default="sumo-longest6")
+    ap.add_argument("--routes", help="comma-separated route ids [default: all]")
+    ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
+
+
+def planned_routes(args: argparse.Namespace) -> tuple:
+    """(benchmark, backend, the route specs asked for) from route_arguments' options."""
+    bench = get_benchmark(args.benchmark)
+    backend = make_backend(bench.backend, **bench.backend_options())
+    wanted = set(args.routes.split(",")) if args.routes else None
+    return bench, backend, [s for s in bench.plan(backend) if not wanted or s.route_id in wanted]
+
+
+def one_thread() -> None:
+    """One torch thread, as each of `bevkit eval drive`'s episode processes: the same floats, the same episodes."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--policy", default="carformer")
     ap.add_argument("--checkpoint")
-    ap.add_argument("--benchmark", default="sumo-longest6")
-    ap.add_argument("--routes", help="comma-separated route ids [default: all]")
-    ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
+    route_arguments(ap)
     args = ap.parse_args()
-    bench = get_benchmark(args.benchmark)
-    backend = make_backend(bench.backend, **bench.backend_options())
+    bench, backend, specs = planned_routes(args)
     opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
     policy = make_policy(args.policy, **opts)
-    if "torch" in sys.modules:  # one thread, as each of `bevkit eval drive`'s episode processes: the same floats
-        sys.modules["torch"].set_num_threads(1)
-    wanted = set(args.routes.split(",")) if args.routes else None
+    one_thread()
     rows, steps_off, steps_all = [], 0, 0
     print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "
           f"{'behind':>6}  time off lane")
-    for spec in bench.plan(backend):
-        if wanted and spec.route_id not in wanted:
-            continue
+    for spec in specs:
         driver = WatchingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
         ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=driver)
         r = ep.result

@@ -23,7 +23,7 @@ from bevkit.episode import run_episode
 from bevkit.records import to_ego_frame
 
 sys.path.insert(0, str(Path(__file__).parent))
-from collision_anatomy import WatchingDriver  # noqa: E402
+from collision_anatomy import WatchingDriver, one_thread  # noqa: E402
 
 
 class AskingDriver(WatchingDriver):
@@ -58,8 +58,7 @@ def main() -> None:
     bench = get_benchmark("sumo-longest6")
     backend = make_backend(bench.backend, **bench.backend_options())
     policy = make_policy("carformer", dataset=root, checkpoint=checkpoint)
-    if "torch" in sys.modules:  # one thread, as each of `bevkit eval drive`'s episode processes: the same floats
-        sys.modules["torch"].set_num_threads(1)
+    one_thread()
     spec = next(s for s in bench.plan(backend) if s.route_id == route_id)
     d = AskingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
     ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=d)

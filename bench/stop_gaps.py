@@ -18,10 +18,11 @@ import numpy as np
 
 from bevkit.agent.loop import AgentDriver
 from bevkit.agent.policies import make_policy
-from bevkit.backends import make_backend
-from bevkit.eval.benchmarks import get_benchmark
 from bevkit.episode import run_episode
 from bevkit.records import to_ego_frame, wrap_angle
+
+sys.path.insert(0, str(Path(__file__).parent))
+from collision_anatomy import one_thread, planned_routes, route_arguments  # noqa: E402
 
 STAND = 0.1  # [m/s] below this the ego stands (the creeper's and the metrics' threshold)
 SAME_LANE = 1.6  # [m] ego-frame |y| of a leader's centre: half a lane
@@ -63,22 +64,16 @@ def main() -> None:
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--policy", action="append", help="expert, constant-velocity ... (repeatable)")
     ap.add_argument("--checkpoint", action="append", help="a CarFormer checkpoint (repeatable)")
-    ap.add_argument("--benchmark", default="sumo-longest6")
-    ap.add_argument("--routes", help="comma-separated route ids [default: all]")
-    ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
+    route_arguments(ap)
     args = ap.parse_args()
-    bench = get_benchmark(args.benchmark)
-    backend = make_backend(bench.backend, **bench.backend_options())
+    bench, backend, specs = planned_routes(args)
     drivers = [(name, lambda name=name: make_policy(name)) for name in args.policy or []]
     drivers += [(Path(c).parent.name, lambda c=c: make_policy("carformer", dataset=args.dataset, checkpoint=c))
                 for c in args.checkpoint or []]
-    wanted = set(args.routes.split(",")) if args.routes else None
-    specs = [s for s in bench.plan(backend) if not wanted or s.route_id in wanted]
     print(f"{'policy':<34} {'stops':>5} {'gap median':>10} {'< 0.5 m':>7} {'< 1 m':>6} {'< 2 m':>6}  collisions")
     for name, make in drivers:
         policy = make()
-        if "torch" in sys.modules:  # one thread, as each of `bevkit eval drive`'s episode processes
-            sys.modules["torch"].set_num_threads(1)
+        one_thread()
         gaps, collisions = [], 0
         for spec in specs:
             driver = GapDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
