@@ -5,7 +5,10 @@
 
 For every collision: how far the ego was from the route polyline (beyond half a lane, 1.6 m,
 it is in another lane), whether the other vehicle was ahead of, beside or behind the ego,
-and the ego's speed. Also the share of the drive spent off the route's lane. The same
+the ego's speed, and whether the other came to the ego: it appeared within the last second
+(SUMO's top-up departs vehicles at full speed at an edge's start, right in front of an ego
+that leaves a junction) or changed lanes into it in the last 2 s (`moved_in`). Also the share
+of the drive spent off the route's lane. The same
 harness as `bevkit eval drive` (the traffic seeds of run `--run`, 0 by default), one process.
 """
 import argparse
@@ -22,6 +25,7 @@ from bevkit.episode import run_episode
 from bevkit.records import to_ego_frame, wrap_angle
 
 OFF_LANE = 1.6  # [m] from the polyline: half a lane (3.2 m), so the ego's centre is in another lane
+LANE_JUMP = 1.5  # [m] a lateral step no vehicle drives in one simulation step: a lane change
 
 
 class WatchingDriver(AgentDriver):
@@ -52,6 +56,19 @@ def side(x: float, ego_length: float) -> str:
 def course(heading: float) -> str:
     """same way / crossing / oncoming, by the other vehicle's heading off the ego's [deg]."""
     return "same way" if heading < 30 else ("oncoming" if heading > 150 else "crossing")
+
+
+def moved_in(steps: dict, times: np.ndarray, t: float, actor: str, window: float = 2.0) -> str:
+    """How the other vehicle came to the ego, by its ego-frame track over the last `window` [s]
+    of simulation steps: 'appeared' (not near the ego 1 s before: inserted, SUMO's top-up
+    departs at full speed), 'changed lane' (its lateral place jumped by more than LANE_JUMP in
+    one step: SUMO changes lanes in one step) or '' (neither: it was where it was)."""
+    past = times[(times >= t - window) & (times <= t + 1e-6)]
+    before = times[np.abs(times - (t - 1.0)).argmin()]
+    if actor not in steps[before][2]:
+        return "appeared"
+    ys = [steps[k][2][actor][1] for k in past if actor in steps[k][2]]
+    return "changed lane" if len(ys) > 1 and np.max(np.abs(np.diff(ys))) > LANE_JUMP else ""
 
 
 def route_arguments(ap: argparse.ArgumentParser) -> None:
@@ -88,7 +105,7 @@ def main() -> None:
     one_thread()
     rows, steps_off, steps_all = [], 0, 0
     print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "
-          f"{'behind':>6}  time off lane")
+          f"{'behind':>6} {'appeared':>8} {'lane chg':>8}  time off lane")
     for spec in specs:
         driver = WatchingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
         ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=driver)
@@ -96,16 +113,19 @@ def main() -> None:
         times = np.array(sorted(driver.steps))
         mine = []
         for inf in (i for i in r.infractions if i.kind == "collision_vehicle"):
-            offset, speed, rel = driver.steps[times[np.abs(times - inf.time).argmin()]]
+            at = times[np.abs(times - inf.time).argmin()]
+            offset, speed, rel = driver.steps[at]
             other = rel.get(inf.actor_id)
             mine.append(dict(offset=offset, speed=speed, side=side(other[0], 4.9) if other else "unknown",
-                             course=course(other[2]) if other else "unknown", other_speed=other[3] if other else 0.0))
+                             course=course(other[2]) if other else "unknown", other_speed=other[3] if other else 0.0,
+                             moved_in=moved_in(driver.steps, times, at, inf.actor_id)))
         offsets = np.array([v[0] for v in driver.steps.values()])
         steps_off, steps_all = steps_off + int((offsets > OFF_LANE).sum()), steps_all + len(offsets)
         count = lambda key, value: sum(m[key] == value for m in mine)  # noqa: E731
         print(f"{spec.route_id:<18} {r.driving_score:5.1f} {r.route_completion:5.1f} "
               f"{r.distance_driven / 1000:5.2f} {len(mine):5d} {sum(m['offset'] > OFF_LANE for m in mine):8d} "
-              f"{count('side', 'ahead'):5d} {count('side', 'beside'):6d} {count('side', 'behind'):6d}  "
+              f"{count('side', 'ahead'):5d} {count('side', 'beside'):6d} {count('side', 'behind'):6d} "
+              f"{count('moved_in', 'appeared'):8d} {count('moved_in', 'changed lane'):8d}  "
               f"{100 * (offsets > OFF_LANE).mean():.1f}%")
         rows += mine
     n = max(len(rows), 1)
@@ -114,6 +134,8 @@ def main() -> None:
           f"of the time); other vehicle ahead {100 * sum(m['side'] == 'ahead' for m in rows) / n:.0f}%, "
           f"beside {100 * sum(m['side'] == 'beside' for m in rows) / n:.0f}%, "
           f"behind {100 * sum(m['side'] == 'behind' for m in rows) / n:.0f}%; "
+          f"the other appeared in the last second {100 * sum(m['moved_in'] == 'appeared' for m in rows) / n:.0f}%, "
+          f"changed lanes in the last 2 s {100 * sum(m['moved_in'] == 'changed lane' for m in rows) / n:.0f}%; "
           f"median ego speed {np.median([m['speed'] for m in rows]) if rows else 0:.1f} m/s")
     for c in ("same way", "crossing", "oncoming"):
         mine = [m for m in rows if m["course"] == c]

@@ -5,7 +5,7 @@ distance along its heading to the middle of the stop line it crossed, with the l
 
     python bench/collision_timeline.py data/cpu-ref data/cpu-ref/carformer/attributes-aug/best.pt longest-random1
     python bench/collision_timeline.py DATASET CHECKPOINT ROUTE red_light
-    python bench/collision_timeline.py DATASET CHECKPOINT ROUTE --run 1 --first 6
+    python bench/collision_timeline.py DATASET CHECKPOINT ROUTE --run 1 --first 6 --lanes
 
 The traffic seed of `sumo-longest6`'s run `--run` (0 by default); the first `--first` (4) of them.
 """
@@ -26,13 +26,28 @@ sys.path.insert(0, str(Path(__file__).parent))
 from collision_anatomy import WatchingDriver, one_thread  # noqa: E402
 
 
+def sumo_lane(vehicle: str) -> str:
+    """The lane SUMO has the vehicle on ('-' for a person or one gone)."""
+    import libsumo
+    try:
+        return libsumo.vehicle.getLaneID(vehicle)
+    except libsumo.TraCIException:
+        return "-"
+
+
 class AskingDriver(WatchingDriver):
-    """... and the desired speed of each prediction, by sim time."""
+    """... and the desired speed of each prediction, by sim time; with `lanes`, also the lane
+    SUMO has the ego and each other vehicle on at each step (SUMO's drivers follow and change
+    lanes by these, not by the boxes the scorer sees)."""
+
+    def __init__(self, *args, lanes: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.watch_lanes = lanes
 
     def begin(self, backend, route) -> None:
         super().begin(backend, route)
         self.asked: dict[float, float] = {}
-
+        self.lanes: dict[float, tuple] = {}  # sim time -> (the ego's lane, {actor: its lane})
         self.lights: dict[float, tuple] = {}  # sim time -> (hazard flag, {stop line: (ahead [m], state)})
 
     def frame(self, state, obs, progress) -> None:
@@ -44,6 +59,12 @@ class AskingDriver(WatchingDriver):
         ahead = to_ego_frame(mids, e.x, e.y, e.yaw)[:, 0] - e.length / 2 if len(mids) else []
         self.lights[t] = (obs.light_hazard, {s.id: (float(a), s.state) for s, a in zip(obs.stop_lines, ahead)})
 
+    def control(self, state):
+        if self.watch_lanes:
+            from bevkit.backends.sumo.backend import EGO
+            self.lanes[round(state.time, 3)] = (sumo_lane(EGO), {i: sumo_lane(i) for i in state.actor_ids})
+        return super().control(state)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -53,6 +74,7 @@ def main() -> None:
     ap.add_argument("kind", nargs="?", default="collision_vehicle", choices=["collision_vehicle", "red_light"])
     ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
     ap.add_argument("--first", type=int, default=4, help="how many of the route's infractions to show")
+    ap.add_argument("--lanes", action="store_true", help="also the lanes SUMO has the ego and the other vehicle on")
     args = ap.parse_args()
     root, checkpoint, route_id, kind = args.dataset, args.checkpoint, args.route, args.kind
     bench = get_benchmark("sumo-longest6")
@@ -60,7 +82,7 @@ def main() -> None:
     policy = make_policy("carformer", dataset=root, checkpoint=checkpoint)
     one_thread()
     spec = next(s for s in bench.plan(backend) if s.route_id == route_id)
-    d = AskingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
+    d = AskingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town, lanes=args.lanes)
     ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=d)
     times, asked_at = np.array(sorted(d.steps)), np.array(sorted(d.asked))
     frames_at = np.array(sorted(d.lights))
@@ -78,6 +100,9 @@ def main() -> None:
                 hazard, lines = d.lights[seen.max()] if len(seen) else (None, {})
                 line = lines.get(inf.actor_id)
                 where = f"hazard {hazard!s:5}  " + (f"line {line[0]:6.2f} m ahead, {line[1]}" if line else "line not seen")
+            if args.lanes:
+                ego_lane, lanes = d.lanes[t]
+                where += f"  SUMO lanes: ego {ego_lane}, other {lanes.get(inf.actor_id, '-')}"
             print(f"  t {dt:+.1f} s  ego {v:5.2f} m/s  asked {asked:5.2f} m/s  {where}")
 
 
