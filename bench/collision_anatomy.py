@@ -6,10 +6,9 @@
 For every collision: how far the ego was from the route polyline (beyond half a lane, 1.6 m,
 it is in another lane), whether the other vehicle was ahead of, beside or behind the ego,
 the ego's speed, and whether the other came to the ego: it appeared within the last second
-(SUMO's top-up departs vehicles at full speed at an edge's start, right in front of an ego
-that leaves a junction) or changed lanes into it in the last 2 s (`moved_in`). Also the share
-of the drive spent off the route's lane. The same
-harness as `bevkit eval drive` (the traffic seeds of run `--run`, 0 by default), one process.
+(inserted: SUMO's top-up departed one at full speed at an edge's start, right in front of an
+ego leaving the junction before it) or changed lanes into it in the last 2 s (`moved_in`).
+Also the share of the drive spent off the route's lane. The same harness as `bevkit eval drive` (the traffic seeds of run `--run`, 0 by default), one process.
 """
 import argparse
 import sys
@@ -60,8 +59,7 @@ def course(heading: float) -> str:
 
 def moved_in(steps: dict, times: np.ndarray, t: float, actor: str, window: float = 2.0) -> str:
     """How the other vehicle came to the ego, by its ego-frame track over the last `window` [s]
-    of simulation steps: 'appeared' (not near the ego 1 s before: inserted, SUMO's top-up
-    departs at full speed), 'changed lane' (its lateral place jumped by more than LANE_JUMP in
+    of simulation steps: 'appeared' (not near the ego 1 s before: inserted), 'changed lane' (its lateral place jumped by more than LANE_JUMP in
     one step: SUMO changes lanes in one step) or '' (neither: it was where it was)."""
     past = times[(times >= t - window) & (times <= t + 1e-6)]
     before = times[np.abs(times - (t - 1.0)).argmin()]
