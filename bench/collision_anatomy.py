@@ -8,7 +8,8 @@ it is in another lane), whether the other vehicle was ahead of, beside or behind
 the ego's speed, and whether the other came to the ego: it appeared within the last second
 (inserted: SUMO's top-up departed one at full speed at an edge's start, right in front of an
 ego leaving the junction before it) or changed lanes into it in the last 2 s (`moved_in`).
-Also the share of the drive spent off the route's lane. The same harness as `bevkit eval drive` (the traffic seeds of run `--run`, 0 by default), one process.
+Also the share of the drive spent off the route's lane. The same harness as `bevkit eval
+drive` (the traffic seeds of run `--run`, 0 by default), one process.
 """
 import argparse
 import sys
