@@ -1,5 +1,5 @@
 """How close the ego stops behind the vehicle ahead: the bumper-to-bumper gap [m] each time it
-comes to a stand (speed < 0.1 m/s) with a vehicle ahead in its lane, for each policy on the
+comes to a stand (below the controller's `stand_speed`) with a vehicle ahead in its lane, for each policy on the
 same routes and traffic seeds.
 
     python bench/stop_gaps.py data/cpu-ref --routes longest-random2 --run 1 \
@@ -24,7 +24,6 @@ from bevkit.records import to_ego_frame, wrap_angle
 sys.path.insert(0, str(Path(__file__).parent))
 from collision_anatomy import one_thread, planned_routes, route_arguments  # noqa: E402
 
-STAND = 0.1  # [m/s] below this the ego stands (the creeper's and the metrics' threshold)
 SAME_LANE = 1.6  # [m] ego-frame |y| of a leader's centre: half a lane
 SAME_WAY = np.radians(30)  # [rad] heading off the ego's
 NEAR = 15.0  # [m] a stand with the nearest leader farther than this is not behind anyone
@@ -50,7 +49,7 @@ class GapDriver(AgentDriver):
         self._standing = False
 
     def control(self, state):
-        standing = state.ego.speed < STAND
+        standing = state.ego.speed < self.config.stand_speed  # the creeper's own threshold
         if standing and not self._standing:
             gap = leader_gap(state)
             if gap < NEAR:
