@@ -61,7 +61,10 @@ def course(heading: float) -> str:
 def moved_in(steps: dict, times: np.ndarray, t: float, actor: str, window: float = 2.0) -> str:
     """How the other vehicle came to the ego, by its ego-frame track over the last `window` [s]
     of simulation steps: 'appeared' (not near the ego 1 s before: inserted), 'changed lane' (its lateral place jumped by more than LANE_JUMP in
-    one step: SUMO changes lanes in one step) or '' (neither: it was where it was)."""
+    one step: SUMO changes lanes in one step) or '' (neither: it was where it was). The jump is
+    read in the ego's frame, so an ego that itself jumps a lane (SUMO's expert, or its poses
+    replayed: `replay_expert.py`) reads as the other changing lanes; a policy's ego moves
+    continuously and does not."""
     past = times[(times >= t - window) & (times <= t + 1e-6)]
     before = times[np.abs(times - (t - 1.0)).argmin()]
     if actor not in steps[before][2]:

@@ -1,10 +1,10 @@
 """Do SUMO's drivers see a standing ego that `moveToXY` holds in place? A paired test.
 
-    python bench/standing_ego.py [--routes longest-random1,...] [--run 0] [--at 60,120,180] [--hold 60] [--offset 1.0]
+    python bench/standing_ego.py [--routes longest-random1,...] [--run 0] [--at 60,120,180] [--hold 60] [--offset 1.0] [--creep 0.3]
 
 Each trial drives a route with SUMO's expert until `--at` seconds, goes on to the first step at
 which the ego moves (> 2 m/s) on an edge of two lanes or more, and then stops the ego dead
-there for `--hold` seconds, in two ways, from the same simulation state (the two drives are
+there for `--hold` seconds (or lets it creep on along its lane at `--creep` m/s), in two ways, from the same simulation state (the two drives are
 the same up to that step: same seed, same traffic):
 
 - `sumo`: the ego stays SUMO's own vehicle, told to stand (speed mode 0, speed 0);
@@ -40,16 +40,18 @@ MOVING = 2.0  # [m/s] the ego must move when it is stopped: a stand where SUMO's
 
 
 class Hold(Watch):
-    """Drives by SUMO's expert until the hold begins, then keeps the ego standing (`external`:
-    placed each step by the backend, as a policy's ego; else SUMO's own, told to stand)."""
+    """Drives by SUMO's expert until the hold begins, then keeps the ego standing or creeping
+    along its lane at `creep` [m/s] to a metre before the lane's end (`external`: placed each
+    step by the backend, as a policy's ego; else SUMO's own, told its speed)."""
 
-    def __init__(self, external: bool, at: float, offset: float = 0.0):
+    def __init__(self, external: bool, at: float, offset: float = 0.0, creep: float = 0.0):
         super().__init__(None)
         self.external = external
         self.at = at
         self.offset = offset  # [m] left of the expert's place
+        self.creep = creep  # [m/s]
         self.since: float | None = None  # [s] when the hold began
-        self.pose: tuple | None = None
+        self.held = 0  # simulation steps held so far
 
     def begin(self, backend) -> None:
         self.backend = backend
@@ -57,23 +59,35 @@ class Hold(Watch):
         self._lanes = {}
 
     def step(self, x, y, yaw, speed, control, dt):  # the vehicle model of the held external ego
-        return self.pose
+        self.held += 1
+        s = min(self.s0 + self.creep * self.held * dt, self.s_end)  # [m] front bumper along the lane
+        fx, fy = libsumo.simulation.convert2D(self.road, s, self.lane)
+        bx, by = libsumo.simulation.convert2D(self.road, s - self.length, self.lane)
+        yaw = math.atan2(fy - by, fx - bx)
+        cx, cy = 0.5 * (fx + bx), 0.5 * (fy + by)
+        return (cx - self.offset * math.sin(yaw), cy + self.offset * math.cos(yaw), yaw,
+                self.creep if s < self.s_end else 0.0)
 
     def control(self, state) -> Control | None:
         self.note(state)
         if self.since is None and self._starts_here(state):
             self.since = state.time
-            e = state.ego
-            self.pose = (e.x - self.offset * math.sin(e.yaw), e.y + self.offset * math.cos(e.yaw), e.yaw, 0.0)
+            v = libsumo.vehicle
+            self.road, self.lane, self.s0 = v.getRoadID(EGO), v.getLaneIndex(EGO), v.getLanePosition(EGO)
+            self.length = state.ego.length
+            self.s_end = max(self.s0, libsumo.lane.getLength(v.getLaneID(EGO)) - 1.0)
             if self.external:
                 self.backend.vehicle_model = self
                 self.backend._expert = False
                 self.backend._hand_ego(False)
             else:
-                libsumo.vehicle.setSpeedMode(EGO, 0)
-                libsumo.vehicle.setSpeed(EGO, 0.0)
-        if self.since is not None and self.external:
+                v.setSpeedMode(EGO, 0)
+        if self.since is None:
+            return None
+        if self.external:
             return Control(0.0, 0.0, 1.0)
+        on = libsumo.vehicle.getRoadID(EGO) == self.road and libsumo.vehicle.getLanePosition(EGO) < self.s_end
+        libsumo.vehicle.setSpeed(EGO, self.creep if on else 0.0)
         return None
 
     def _starts_here(self, state) -> bool:
@@ -82,13 +96,14 @@ class Hold(Watch):
                 and not road.startswith(":") and libsumo.edge.getLaneNumber(road) >= 2)
 
 
-def trial(backend, spec, seed: int, external: bool, at: float, hold: float, offset: float = 0.0) -> dict:
+def trial(backend, spec, seed: int, external: bool, at: float, hold: float, offset: float = 0.0,
+          creep: float = 0.0) -> dict:
     """One arm of one trial -> {since, edge, collisions, cut-ins, moved [m]}, or {} where the
     route gave no stand before its end."""
     route = backend.start(spec, seed, expert=True)
     # no blocked or timeout ending: the hold, not the scorer, ends the drive
     scorer = DrivingScorer(route, MetricsConfig(blocked_time=1e6, timeout_base=1e6))
-    driver = Hold(external, at, offset)
+    driver = Hold(external, at, offset, creep)
     driver.begin(backend)
     control, start = None, None
     try:
@@ -119,6 +134,7 @@ def main() -> None:
     ap.add_argument("--at", default="60,150,240", help="comma-separated times [s] to stop after")
     ap.add_argument("--hold", type=float, default=60.0, help="how long the ego stands [s]")
     ap.add_argument("--offset", type=float, help="also an arm standing this far left of the expert's place [m]")
+    ap.add_argument("--creep", type=float, default=0.0, help="the ego creeps on along its lane at this speed [m/s]")
     ap.add_argument("--verbose", action="store_true", help="list each collision and cut-in")
     args = ap.parse_args()
     bench, backend, specs = planned_routes(args)
@@ -128,7 +144,7 @@ def main() -> None:
         seed = bench.traffic_seed(spec.route_id, args.run)
         for at in (float(a) for a in args.at.split(",")):
             for arm in arms:
-                r = trial(backend, spec, seed, arm != "sumo", at, args.hold, args.offset if arm == "offset" else 0.0)
+                r = trial(backend, spec, seed, arm != "sumo", at, args.hold, args.offset if arm == "offset" else 0.0, args.creep)
                 if not r:
                     print(f"{spec.route_id:<18} at {at:5.0f} s {arm:<8} no stand before the route ended")
                     continue
