@@ -35,6 +35,40 @@ def sumo_lane(vehicle: str) -> str:
         return "-"
 
 
+NEAR = 12.0  # [m] centre to centre: the vehicles whose view of the ego is asked
+
+
+def ego_on_lane(vehicle: str) -> str:
+    """Where SUMO has the vehicle on its lane: the lateral offset from the lane's centre [m],
+    its heading off the lane's [deg] and its front bumper's place along the lane [m]."""
+    import libsumo
+    v = libsumo.vehicle
+    try:
+        road, lane, pos = v.getRoadID(vehicle), v.getLaneIndex(vehicle), v.getLanePosition(vehicle)
+        length = libsumo.lane.getLength(v.getLaneID(vehicle))
+        (ax, ay), (bx, by) = (libsumo.simulation.convert2D(road, min(max(p, 0.0), length), lane)
+                              for p in (pos - 0.5, pos + 0.5))
+    except libsumo.TraCIException:
+        return "off the lanes"
+    off = (90.0 - np.degrees(np.arctan2(by - ay, bx - ax))) - v.getAngle(vehicle)  # both SUMO angles [deg]
+    return f"lat {v.getLateralLanePosition(vehicle):+.2f} m, heading off {(off + 180) % 360 - 180:+.1f} deg, at {pos:.1f} m"
+
+
+def sees(vehicle: str, ego: str) -> str:
+    """Whether SUMO's car-following and lane-changing view of `vehicle` holds `ego`: its leader,
+    follower, or a leader or follower on a neighbouring lane, with SUMO's gap [m]."""
+    import libsumo
+    v = libsumo.vehicle
+    try:
+        found = [("leader", v.getLeader(vehicle, 50.0)), ("follower", v.getFollower(vehicle, 50.0))]
+        for mode, name in ((0, "left follower"), (1, "right follower"), (2, "left leader"), (3, "right leader")):
+            found += [(name, n) for n in v.getNeighbors(vehicle, mode)]
+    except libsumo.TraCIException:
+        return "-"
+    hits = [f"{name} {gap:.1f} m" for name, n in found if n and n[0] == ego for gap in (n[1],)]
+    return ", ".join(hits) or "not seen"
+
+
 class AskingDriver(WatchingDriver):
     """... and the desired speed of each prediction, by sim time; with `lanes`, also the lane
     SUMO has the ego and each other vehicle on at each step (SUMO's drivers follow and change
@@ -62,7 +96,11 @@ class AskingDriver(WatchingDriver):
     def control(self, state):
         if self.watch_lanes:
             from bevkit.backends.sumo.backend import EGO
-            self.lanes[round(state.time, 3)] = (sumo_lane(EGO), {i: sumo_lane(i) for i in state.actor_ids})
+            e = state.ego
+            near = [i for i, (x, y) in zip(state.actor_ids, state.actors[:, :2])
+                    if (x - e.x) ** 2 + (y - e.y) ** 2 < NEAR ** 2]
+            self.lanes[round(state.time, 3)] = (sumo_lane(EGO), {i: sumo_lane(i) for i in state.actor_ids},
+                                                ego_on_lane(EGO), {i: sees(i, EGO) for i in near})
         return super().control(state)
 
 
@@ -74,7 +112,8 @@ def main() -> None:
     ap.add_argument("kind", nargs="?", default="collision_vehicle", choices=["collision_vehicle", "red_light"])
     ap.add_argument("--run", type=int, default=0, help="which run's traffic seeds (as `bevkit eval drive`'s runs)")
     ap.add_argument("--first", type=int, default=4, help="how many of the route's infractions to show")
-    ap.add_argument("--lanes", action="store_true", help="also the lanes SUMO has the ego and the other vehicle on")
+    ap.add_argument("--lanes", action="store_true", help="also the lanes SUMO has the ego and the other vehicle on, "
+                    "where on its lane SUMO has the ego, and whether the other's SUMO view holds it")
     args = ap.parse_args()
     root, checkpoint, route_id, kind = args.dataset, args.checkpoint, args.route, args.kind
     bench = get_benchmark("sumo-longest6")
@@ -101,8 +140,9 @@ def main() -> None:
                 line = lines.get(inf.actor_id)
                 where = f"hazard {hazard!s:5}  " + (f"line {line[0]:6.2f} m ahead, {line[1]}" if line else "line not seen")
             if args.lanes:
-                ego_lane, lanes = d.lanes[t]
-                where += f"  SUMO lanes: ego {ego_lane}, other {lanes.get(inf.actor_id, '-')}"
+                ego_lane, lanes, on_lane, seen = d.lanes[t]
+                where += (f"  SUMO lanes: ego {ego_lane} ({on_lane}), other {lanes.get(inf.actor_id, '-')}"
+                          f" (the ego to it: {seen.get(inf.actor_id, 'farther')})")
             print(f"  t {dt:+.1f} s  ego {v:5.2f} m/s  asked {asked:5.2f} m/s  {where}")
 
 
