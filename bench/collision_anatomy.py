@@ -28,13 +28,39 @@ OFF_LANE = 1.6  # [m] from the polyline: half a lane (3.2 m), so the ego's centr
 LANE_JUMP = 1.5  # [m] a lateral step no vehicle drives in one simulation step: a lane change
 
 
+SUMO_DEFAULT_LANE_CHANGE_MODE = 1621
+BESIDE = (1.6, 5.0)  # [m] |lateral| of a vehicle on a neighbouring lane, ego frame
+BESIDE_AHEAD = 9.0  # [m] |longitudinal|, centre to centre: the two overlap or nearly
+
+
 class WatchingDriver(AgentDriver):
-    """The evaluation's driver, noting at each simulation step where the ego and others are."""
+    """The evaluation's driver, noting at each simulation step where the ego and others are.
+    `hold_neighbours`: an experiment, not the closed loop: vehicles driving the same way on a
+    neighbouring lane beside the ego may not change lanes on their own (SUMO lane change mode
+    0) until they are past it."""
+
+    def __init__(self, *args, hold_neighbours: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.hold_neighbours = hold_neighbours
 
     def begin(self, backend, route) -> None:
         super().begin(backend, route)
         # sim time -> (offset [m], speed [m/s], {actor: (ego-frame x, y [m], heading off the ego's [deg], speed)})
         self.steps: dict[float, tuple] = {}
+        self.held: set[str] = set()
+        self.holds = 0  # vehicles held, counted each time one is
+
+    def _hold(self, ids, rows) -> None:
+        import libsumo
+        now = {i for i, (x, y, heading, _v) in zip(ids, rows)
+               if BESIDE[0] < abs(y) < BESIDE[1] and abs(x) < BESIDE_AHEAD and heading < 30}
+        for vid, mode in [(v, 0) for v in now - self.held] + [(v, SUMO_DEFAULT_LANE_CHANGE_MODE) for v in self.held - now]:
+            try:
+                libsumo.vehicle.setLaneChangeMode(vid, mode)
+            except libsumo.TraCIException:
+                pass  # a person, or gone
+        self.holds += len(now - self.held)
+        self.held = now
 
     def control(self, state):
         e = state.ego
@@ -43,6 +69,8 @@ class WatchingDriver(AgentDriver):
         heading = np.degrees(np.abs(wrap_angle(state.actors[:, 2] - e.yaw))) if len(state.actors) else np.zeros(0)
         rows = np.column_stack([rel, heading, state.actors[:, 5]]) if len(state.actors) else np.zeros((0, 4))
         self.steps[round(state.time, 3)] = (offset, e.speed, dict(zip(state.actor_ids, map(tuple, rows))))
+        if self.hold_neighbours:
+            self._hold(state.actor_ids, rows)
         return super().control(state)
 
 
@@ -100,6 +128,8 @@ def main() -> None:
     ap.add_argument("--policy", default="carformer")
     ap.add_argument("--checkpoint")
     route_arguments(ap)
+    ap.add_argument("--hold-neighbours", action="store_true",
+                    help="an experiment: vehicles beside the ego on a neighbouring lane may not change lanes on their own")
     args = ap.parse_args()
     bench, backend, specs = planned_routes(args)
     opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
@@ -109,7 +139,7 @@ def main() -> None:
     print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "
           f"{'behind':>6} {'appeared':>8} {'lane chg':>8}  time off lane")
     for spec in specs:
-        driver = WatchingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town)
+        driver = WatchingDriver(policy, f"{spec.route_id}-run{args.run}", spec.town, hold_neighbours=args.hold_neighbours)
         ep = run_episode(backend, spec, bench.traffic_seed(spec.route_id, args.run), fps=bench.fps, driver=driver)
         r = ep.result
         times = np.array(sorted(driver.steps))

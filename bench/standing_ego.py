@@ -44,8 +44,10 @@ class Hold(Watch):
     along its lane at `creep` [m/s] to a metre before the lane's end (`external`: placed each
     step by the backend, as a policy's ego; else SUMO's own, told its speed)."""
 
-    def __init__(self, external: bool, at: float, offset: float = 0.0, creep: float = 0.0):
+    def __init__(self, external: bool, at: float, offset: float = 0.0, creep: float = 0.0,
+                 place: tuple[str, float] | None = None):
         super().__init__(None)
+        self.place = place  # (lane, front bumper's place along it [m]): stand there, not where the ego is
         self.external = external
         self.at = at
         self.offset = offset  # [m] left of the expert's place
@@ -73,9 +75,13 @@ class Hold(Watch):
         if self.since is None and self._starts_here(state):
             self.since = state.time
             v = libsumo.vehicle
-            self.road, self.lane, self.s0 = v.getRoadID(EGO), v.getLaneIndex(EGO), v.getLanePosition(EGO)
+            if self.place is not None:  # SUMO moves its own ego there; the external one is placed there below
+                v.moveTo(EGO, *self.place)
+                self.road, self.lane, self.s0 = self.place[0].rsplit("_", 1)[0], int(self.place[0].rsplit("_", 1)[1]), self.place[1]
+            else:
+                self.road, self.lane, self.s0 = v.getRoadID(EGO), v.getLaneIndex(EGO), v.getLanePosition(EGO)
             self.length = state.ego.length
-            self.s_end = max(self.s0, libsumo.lane.getLength(v.getLaneID(EGO)) - 1.0)
+            self.s_end = max(self.s0, libsumo.lane.getLength(f"{self.road}_{self.lane}") - 1.0)
             if self.external:
                 self.backend.vehicle_model = self
                 self.backend._expert = False
@@ -92,18 +98,20 @@ class Hold(Watch):
 
     def _starts_here(self, state) -> bool:
         road = libsumo.vehicle.getRoadID(EGO)
+        if self.place is not None:  # as soon as the ego is on the place's edge
+            return state.time >= self.at and road == self.place[0].rsplit("_", 1)[0]
         return (state.time >= self.at and state.ego.speed > MOVING and bool(road)
                 and not road.startswith(":") and libsumo.edge.getLaneNumber(road) >= 2)
 
 
 def trial(backend, spec, seed: int, external: bool, at: float, hold: float, offset: float = 0.0,
-          creep: float = 0.0) -> dict:
+          creep: float = 0.0, place: tuple[str, float] | None = None) -> dict:
     """One arm of one trial -> {since, edge, collisions, cut-ins, moved [m]}, or {} where the
     route gave no stand before its end."""
     route = backend.start(spec, seed, expert=True)
     # no blocked or timeout ending: the hold, not the scorer, ends the drive
     scorer = DrivingScorer(route, MetricsConfig(blocked_time=1e6, timeout_base=1e6))
-    driver = Hold(external, at, offset, creep)
+    driver = Hold(external, at, offset, creep, place)
     driver.begin(backend)
     control, start = None, None
     try:
@@ -135,16 +143,19 @@ def main() -> None:
     ap.add_argument("--hold", type=float, default=60.0, help="how long the ego stands [s]")
     ap.add_argument("--offset", type=float, help="also an arm standing this far left of the expert's place [m]")
     ap.add_argument("--creep", type=float, default=0.0, help="the ego creeps on along its lane at this speed [m/s]")
+    ap.add_argument("--place", help="LANE:POS: stand on this lane with the front bumper POS [m] along it, as soon "
+                    "as the ego is on its edge (SUMO's ego is moved there by moveTo)")
     ap.add_argument("--verbose", action="store_true", help="list each collision and cut-in")
     args = ap.parse_args()
     bench, backend, specs = planned_routes(args)
+    place = (args.place.rsplit(":", 1)[0], float(args.place.rsplit(":", 1)[1])) if args.place else None
     arms = ["sumo", "external"] + (["offset"] if args.offset is not None else [])
     totals = {arm: [0, 0, 0] for arm in arms}
     for spec in specs:
         seed = bench.traffic_seed(spec.route_id, args.run)
         for at in (float(a) for a in args.at.split(",")):
             for arm in arms:
-                r = trial(backend, spec, seed, arm != "sumo", at, args.hold, args.offset if arm == "offset" else 0.0, args.creep)
+                r = trial(backend, spec, seed, arm != "sumo", at, args.hold, args.offset if arm == "offset" else 0.0, args.creep, place)
                 if not r:
                     print(f"{spec.route_id:<18} at {at:5.0f} s {arm:<8} no stand before the route ended")
                     continue
