@@ -1,11 +1,13 @@
 """Do SUMO's drivers see a standing ego that `moveToXY` holds in place? A paired test.
 
-    python bench/standing_ego.py [--routes longest-random1,...] [--run 0] [--at 60,120,180] [--hold 60] [--offset 1.0] [--creep 0.3]
+    python bench/standing_ego.py [--routes longest-random1,...] [--run 0] [--at 60,120,180] [--hold 60]
+    python bench/standing_ego.py ... [--offset 1.0] [--creep 0.3] [--place=-293_0:125]
 
 Each trial drives a route with SUMO's expert until `--at` seconds, goes on to the first step at
-which the ego moves (> 2 m/s) on an edge of two lanes or more, and then stops the ego dead
-there for `--hold` seconds (or lets it creep on along its lane at `--creep` m/s), in two ways, from the same simulation state (the two drives are
-the same up to that step: same seed, same traffic):
+which the ego moves (> 2 m/s) on an edge of two lanes or more (with `--place`: the first step it
+is on that lane's edge, and puts it there), and then stops the ego dead for `--hold` seconds
+(or lets it creep on along its lane at `--creep` m/s), in two ways, from the same simulation
+state (the two drives are the same up to that step: same seed, same traffic):
 
 - `sumo`: the ego stays SUMO's own vehicle, told to stand (speed mode 0, speed 0);
 - `external`: the ego is taken under external control as every learned policy drives it
