@@ -13,6 +13,7 @@ drive` (the traffic seeds of run `--run`, 0 by default), one process.
 """
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -130,10 +131,17 @@ def main() -> None:
     route_arguments(ap)
     ap.add_argument("--hold-neighbours", action="store_true",
                     help="an experiment: vehicles beside the ego on a neighbouring lane may not change lanes on their own")
+    ap.add_argument("--crowded-colours", choices=("random", "nearest"),
+                    help="an experiment: rasterise the live frames with this rule for frames holding more vehicles "
+                         "than colours, whatever the BEV store was written with (RasterConfig.crowded_colours)")
     args = ap.parse_args()
     bench, backend, specs = planned_routes(args)
     opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
     policy = make_policy(args.policy, **opts)
+    if args.crowded_colours:
+        if getattr(policy, "raster_config", None) is None:
+            sys.exit("error: --crowded-colours needs a policy that rasterises (carformer)")
+        policy.raster_config = replace(policy.raster_config, crowded_colours=args.crowded_colours)
     one_thread()
     rows, steps_off, steps_all = [], 0, 0
     print(f"{'route':<18} {'DS':>5} {'RC':>5} {'km':>5} {'coll.':>5} {'off lane':>8} {'ahead':>5} {'beside':>6} "

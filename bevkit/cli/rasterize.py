@@ -17,10 +17,13 @@ from bevkit.cli import UserError, cli
 @click.option("--output", default="bev", show_default=True,
               help="Store name inside DATASET (another name keeps several rasterisations side by side).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random colour choices.")
+@click.option("--crowded-colours", type=click.Choice(["random", "nearest"]), default="random", show_default=True,
+              help="A frame with more vehicles than the 14 colours: nearest gives the 14 nearest the ego their "
+                   "own colours and lets only the farther ones share; random lets the draws fall as they may.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel processes.")
 @click.option("--force", is_flag=True, help="Redo this store, discarding what it holds.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, seed: int, workers: int,
+def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, seed: int, crowded_colours: str, workers: int,
               force: bool, quiet: bool) -> None:
     """Rasterise every collected frame of DATASET into DATASET/OUTPUT/.
 
@@ -36,7 +39,7 @@ def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, se
     if not (dataset / "manifest.json").exists():
         raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
     try:
-        cfg = RasterConfig(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed)
+        cfg = RasterConfig(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed, crowded_colours=crowded_colours)
         summary = run(dataset, cfg, output=output, workers=workers, force=force, progress=not quiet)
     except (ValueError, StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None

@@ -77,10 +77,18 @@ def box_instances(boxes: np.ndarray, m_world: np.ndarray, size: int) -> np.ndarr
 
 class ColourTracker:
     """Gives each component a palette colour (1..14), reusing the colour of the previous
-    frame's component that covers more than half of it; otherwise a random free colour."""
+    frame's component that covers more than half of it; otherwise a random free colour.
 
-    def __init__(self, seed: int):
+    A frame with more components than colours cannot give each its own. Then the 14 nearest
+    `centre` (the ego's pixel) get distinct colours, kept from the frame before where they can,
+    and only the farther ones share: SAVi binds its slots by colour, so two vehicles of one
+    colour read as one object, and the ones that matter most are the nearest. (At the
+    benchmark's density 2.5% of the frames hold more than 14 vehicles; with random sharing the
+    vehicle next to the ego could share the colour of one 30 m away.)"""
+
+    def __init__(self, seed: int, centre: tuple[float, float] | None = None):
         self.rng = np.random.default_rng([seed, 2654435761])
+        self.centre = centre  # (col, row) [px]; None: no ranking, sharing falls where it falls
         self.prev_labels: np.ndarray | None = None
         self.prev_colours = np.zeros(1, np.uint8)  # label -> colour, [0] = background
 
@@ -93,22 +101,39 @@ class ColourTracker:
         fg = labels > 0
         cur = labels[fg].astype(np.int64)
         area = np.bincount(cur, minlength=count + 1)
-        used: set[int] = set()
+        kept = np.zeros(count + 1, np.uint8)  # the colour each component could keep, 0 = none
         if self.prev_labels is not None:
             kp = len(self.prev_colours)
             joint = np.bincount(cur * kp + self.prev_labels[fg].astype(np.int64), minlength=(count + 1) * kp).reshape(count + 1, kp)
             joint[:, 0] = 0  # overlap with the previous background does not count
             best = joint.argmax(axis=1)
-            for c in range(1, count + 1):
-                p = best[c]
-                colour = int(self.prev_colours[p])
-                if p > 0 and joint[c, p] * 2 > area[c] and colour not in used:
-                    colours[c] = colour
-                    used.add(colour)
-        for c in range(1, count + 1):
+            covers = (best > 0) & (joint[np.arange(count + 1), best] * 2 > area)
+            kept = np.where(covers, self.prev_colours[best], 0).astype(np.uint8)
+        order = np.arange(1, count + 1)  # label order: the frames that fit the palette are drawn as always
+        crowded = count > len(PALETTE) and self.centre is not None
+        if crowded:
+            order = self._nearest_first(labels, fg, count, area)
+        distinct = order[:len(PALETTE)] if crowded else order
+        used: set[int] = set()
+        for c in distinct:
+            if kept[c] and int(kept[c]) not in used:
+                colours[c] = kept[c]
+                used.add(int(kept[c]))
+        for c in distinct:
             if colours[c] == 0:
                 free = [k for k in range(1, len(PALETTE) + 1) if k not in used]
                 colours[c] = self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
                 used.add(int(colours[c]))
+        for c in order[len(distinct):]:  # the farthest: keep their colour though it is taken, or draw one
+            colours[c] = kept[c] if kept[c] else self.rng.integers(1, len(PALETTE) + 1)
         self.prev_labels, self.prev_colours = labels, colours
         return colours
+
+    def _nearest_first(self, labels: np.ndarray, fg: np.ndarray, count: int, area: np.ndarray) -> np.ndarray:
+        """Labels 1..count by their centroid's distance from `centre`, nearest first."""
+        rows, cols = np.nonzero(fg)
+        cur = labels[fg].astype(np.int64)
+        n = np.maximum(area, 1)
+        dy = np.bincount(cur, rows, minlength=count + 1) / n - self.centre[1]
+        dx = np.bincount(cur, cols, minlength=count + 1) / n - self.centre[0]
+        return 1 + np.argsort(np.hypot(dx, dy)[1:], kind="stable")

@@ -14,6 +14,9 @@ from bevkit.raster.instances import (ENLARGE_METHODS, MIN_AREA, ColourTracker, b
                                      enlarge_components)
 
 
+CROWDED_COLOURS = ("random", "nearest")
+
+
 @dataclass(frozen=True)
 class RasterConfig:
     bev: BEVConfig = BEVConfig()
@@ -21,22 +24,29 @@ class RasterConfig:
     enlarge_method: str = "components"
     min_area: int = MIN_AREA  # [px]
     seed: int = 0  # colour choices
+    # more vehicles than colours: "nearest" gives the 14 nearest the ego their own colours
+    # (ColourTracker), "random" lets the random draws share them as they fall (before this existed)
+    crowded_colours: str = "random"
 
     def __post_init__(self) -> None:
         if self.enlarge_method not in ENLARGE_METHODS:
             raise ValueError(f"unknown enlarge method {self.enlarge_method!r}: use one of {', '.join(ENLARGE_METHODS)}")
+        if self.crowded_colours not in CROWDED_COLOURS:
+            raise ValueError(f"unknown crowded_colours {self.crowded_colours!r}: use one of {', '.join(CROWDED_COLOURS)}")
         if self.min_area < 1:
             raise ValueError("min_area must be >= 1")
 
     def params(self) -> dict:
         d = asdict(self)
         d["bev"] = self.bev.to_dict()
+        if d["crowded_colours"] == "random":
+            del d["crowded_colours"]  # as stores and checkpoints recorded before the option: they stay valid
         return d
 
     @classmethod
     def from_params(cls, params: dict) -> "RasterConfig":
         """The inverse of `params()` (as a BEV store records it; other keys are ignored)."""
-        keys = {"enlarge", "enlarge_method", "min_area", "seed"}
+        keys = {"enlarge", "enlarge_method", "min_area", "seed", "crowded_colours"}
         return cls(bev=BEVConfig(**params["bev"]), **{k: v for k, v in params.items() if k in keys})
 
 
@@ -92,7 +102,7 @@ class FrameRasterizer:
 
     def __init__(self, cfg: RasterConfig, map_raster: MapRaster, seed: int):
         self.cfg, self.map_raster = cfg, map_raster
-        self.tracker = ColourTracker(seed=seed)
+        self.tracker = ColourTracker(seed=seed, centre=cfg.bev.centre if cfg.crowded_colours == "nearest" else None)
         self._lut = np.zeros(256, np.uint8)
 
     def render(self, obj: FrameObjects, bev: np.ndarray | None = None, savi: np.ndarray | None = None,

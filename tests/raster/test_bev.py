@@ -127,6 +127,47 @@ def test_a_jump_without_overlap_gets_a_fresh_draw():
     assert 1 <= c1 <= 14 and 1 <= c2 <= 14
 
 
+def _row_of_blocks(count: int, shift: int = 0) -> np.ndarray:
+    """`count` 4 x 4 px components in a row along the top, label i at column 10 i (+ shift)."""
+    labels = np.zeros((20, 10 * count + 10), np.uint8)
+    for i in range(1, count + 1):
+        labels[2:6, 10 * i + shift:10 * i + 4 + shift] = i
+    return labels
+
+
+def test_a_crowded_frame_gives_the_vehicles_nearest_the_ego_their_own_colours():
+    centre = (162.0, 4.0)  # (col, row) [px]: at label 16's block, the last in label order
+    for seed in range(5):
+        tracker = ColourTracker(seed=seed, centre=centre)
+        for t in range(3):  # colours kept over time too: the blocks move 1 px a frame
+            colours = tracker.assign(_row_of_blocks(16, shift=t), 16)
+            near = colours[3:]
+            assert len(set(near.tolist())) == 14, (seed, t, colours)  # the 14 nearest: each its own
+            assert set(colours[1:3].tolist()) <= set(near.tolist())  # the two farthest share
+            if t:
+                assert np.array_equal(near, before)
+            before = near
+
+
+def test_without_a_centre_a_crowded_frame_shares_colours_anywhere():
+    shared_near = 0
+    for seed in range(20):
+        colours = ColourTracker(seed=seed).assign(_row_of_blocks(16), 16)
+        shared_near += len(set(colours[3:].tolist())) < 14  # labels 15, 16 draw last, whatever their place
+    assert shared_near > 10  # the old rule: the vehicles nearest the ego may share (why "nearest" exists)
+
+
+def test_crowded_colours_random_is_left_out_of_the_recorded_parameters():
+    from bevkit.raster.render import RasterConfig
+
+    assert "crowded_colours" not in RasterConfig().params()  # stores written before the option stay equal
+    cfg = RasterConfig(enlarge=True, crowded_colours="nearest")
+    assert cfg.params()["crowded_colours"] == "nearest"
+    assert RasterConfig.from_params(cfg.params()) == cfg
+    with pytest.raises(ValueError, match="crowded_colours"):
+        RasterConfig(crowded_colours="nearst")
+
+
 def test_a_town_wider_than_opencv_can_remap_still_renders():
     lane = LaneGeometry("l0", "e0", False, 4.0, np.array([[0.0, 0.0], [8000.0, 0.0]]))  # 40,000 px long
     big = MapRaster(MapGeometry("long", [lane], []), CFG)

@@ -1,0 +1,106 @@
+"""How often does a vehicle of the SAVi image get no object of its own, by how crowded the frame is?
+
+    python bench/slot_binding.py data/cpu-ref --savi data/cpu-ref/savi/col32/checkpoint.pt
+    python bench/slot_binding.py data/dense-diag --savi data/cpu-ref/savi/col32/checkpoint.pt --bev bev-nearest
+
+Offline, on a dataset's BEV store: every `--every`-th frame is encoded by the frozen SAVi
+with the frame before as its context (as extraction and the closed-loop agent do), the
+objects a slot-read model gets are read off its slots (`slot_object_vectors`: object slots,
+one per vehicle), and each vehicle of the SAVi image (an instance id on SAVi's grid) with no
+object within MATCH of its centroid counts as missed. Misses are split by whether the
+vehicle's colour is its own in that frame or shared with another vehicle (frames with more
+vehicles than the 14 colours), and counted for all vehicles and for those within NEAR of the
+ego. The BEV store's SAVi model need not be the dataset's own: a SAVi trained on one dataset
+reads another's frames (same BEV parameters and palette).
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit.agent.raster import recorded_raster_config
+from bevkit.data.carformer import slot_object_vectors
+from bevkit.raster.store import BEVStore
+from bevkit.slots.data import FrameBank
+from bevkit.slots.extract import encode_windows
+from bevkit.slots.grid import centroids_in_metres, ego_on_grid, metres_per_unit
+from bevkit.slots.model import load_checkpoint
+
+MATCH = 2.5  # [m] an object this near a vehicle's centroid is that vehicle's
+NEAR = 15.0  # [m] the vehicles that matter most to the ego
+BUCKETS = ((0, 6), (7, 10), (11, 12), (13, 14), (15, 255))  # vehicles in the frame
+
+
+def instance_centroids(inst: np.ndarray, savi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One frame on SAVi's grid (h, w) -> instance ids (N,), their centroids (N, 2) in grid
+    units (y, x) and their colours (N,) (the commonest palette index under each)."""
+    ids = np.unique(inst)
+    ids = ids[ids > 0]
+    h, w = inst.shape
+    cents, cols = [], []
+    for i in ids:
+        ys, xs = np.nonzero(inst == i)
+        cents.append((ys.mean() / (h - 1), xs.mean() / (w - 1)))
+        cols.append(np.bincount(savi[ys, xs]).argmax())
+    return ids, np.asarray(cents, np.float64).reshape(-1, 2), np.asarray(cols, np.int64)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--savi", type=Path, required=True, help="SAVi checkpoint.pt")
+    ap.add_argument("--bev", default="bev", help="BEV store name inside DATASET")
+    ap.add_argument("--every", type=int, default=4, help="every n-th frame of each episode")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(args.savi)
+    model.eval()
+    res = model.config.resolution
+    bev = recorded_raster_config(args.dataset, args.bev).bev
+    grid = (*ego_on_grid(bev, res), metres_per_unit(bev, res))
+    store = BEVStore(args.dataset, args.bev)
+    bank = FrameBank(args.dataset, None, res, bev_name=args.bev, with_instances=True, episodes=store.episodes)
+    cur = np.concatenate([np.arange(a, b, args.every) for a, b in zip(bank.offsets[:-1], bank.offsets[1:])])
+    starts = set(bank.offsets[:-1].tolist())
+    prev = np.array([c if c in starts else c - 1 for c in cur])
+    with torch.no_grad():
+        slots = encode_windows(model, bank, prev, cur, batch=64)  # (F, K, D)
+    v, counts = slot_object_vectors(slots, np.zeros((*slots.shape[:2], 3), np.float32), grid, 64, 50.0)
+    # per bucket: [vehicles, missed, shared-colour vehicles, of them missed, near, near missed, frames, objects]
+    table = {b: np.zeros(8, np.int64) for b in BUCKETS}
+    for f, idx in enumerate(cur):
+        ids, cents, cols = instance_centroids(bank.instances[idx], bank.images[idx])
+        if not len(ids):
+            continue
+        xy = centroids_in_metres(np.concatenate([cents, np.zeros_like(cents)], -1), grid)  # (N, 2) [m]
+        obj = v[f, :counts[f], :2]
+        d = np.hypot(xy[:, None, 0] - obj[None, :, 0], xy[:, None, 1] - obj[None, :, 1]).min(1) if len(obj) \
+            else np.full(len(ids), np.inf)
+        missed = d > MATCH
+        shared = np.bincount(cols, minlength=256)[cols] > 1
+        near = np.hypot(xy[:, 0], xy[:, 1]) < NEAR
+        row = table[next(b for b in BUCKETS if b[0] <= len(ids) <= b[1])]
+        row += [len(ids), missed.sum(), shared.sum(), (missed & shared).sum(), near.sum(), (missed & near).sum(),
+                1, counts[f]]
+    print(f"{args.dataset} ({args.bev}): {len(cur)} frames (every {args.every}th), SAVi {args.savi}")
+    print(f"{'vehicles in frame':>17} {'frames':>6} {'vehicles':>8} {'objects':>7} {'missed':>7} "
+          f"{'shared colour':>13} {'of them missed':>14} {'near (<15 m)':>12} {'near missed':>11}")
+    total = np.zeros(8, np.int64)
+    for (lo, hi), r in table.items():
+        total += r
+        name = f"{lo}-{hi}" if hi < 255 else f"{lo}+"
+        print(f"{name:>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
+              f"{r[4]:12d} {_pct(r[5], r[4]):>11}")
+    r = total
+    print(f"{'all':>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
+          f"{r[4]:12d} {_pct(r[5], r[4]):>11}")
+
+
+def _pct(a: int, b: int) -> str:
+    return f"{100 * a / b:.1f}%" if b else "-"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
