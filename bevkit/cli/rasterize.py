@@ -19,7 +19,8 @@ from bevkit.cli import UserError, cli
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random colour choices.")
 @click.option("--crowded-colours", type=click.Choice(["random", "nearest"]), default="random", show_default=True,
               help="A frame with more vehicles than the 14 colours: nearest gives the 14 nearest the ego their "
-                   "own colours and lets only the farther ones share; random lets the draws fall as they may.")
+                   "own colours and leaves the farther ones out of the SAVi image; random lets colours be "
+                   "shared wherever the draws fall.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel processes.")
 @click.option("--force", is_flag=True, help="Redo this store, discarding what it holds.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")

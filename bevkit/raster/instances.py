@@ -79,12 +79,14 @@ class ColourTracker:
     """Gives each component a palette colour (1..14), reusing the colour of the previous
     frame's component that covers more than half of it; otherwise a random free colour.
 
-    A frame with more components than colours cannot give each its own. Then the 14 nearest
-    `centre` (the ego's pixel) get distinct colours, kept from the frame before where they can,
-    and only the farther ones share: SAVi binds its slots by colour, so two vehicles of one
-    colour read as one object, and the ones that matter most are the nearest. (At the
-    benchmark's density 2.5% of the frames hold more than 14 vehicles; with random sharing the
-    vehicle next to the ego could share the colour of one 30 m away.)"""
+    A frame with more components than colours cannot give each its own, and SAVi, binding its
+    slots by colour, reads two vehicles of one colour as one slot spread over both: neither is
+    an object then. With `centre` (the ego's pixel) the 14 nearest it get their own colours,
+    kept from the frame before where they can, and the farther ones are left out of the SAVi
+    image (colour 0): its 14 slots hold the 14 vehicles that matter most. Without it the random
+    draws share colours wherever they fall (at the benchmark's density 2.5% of the frames
+    hold more than 14 vehicles).
+    """
 
     def __init__(self, seed: int, centre: tuple[float, float] | None = None):
         self.rng = np.random.default_rng([seed, 2654435761])
@@ -113,7 +115,7 @@ class ColourTracker:
         crowded = count > len(PALETTE) and self.centre is not None
         if crowded:
             order = self._nearest_first(labels, fg, count, area)
-        distinct = order[:len(PALETTE)] if crowded else order
+        distinct = order[:len(PALETTE)] if crowded else order  # the others stay 0: not drawn
         used: set[int] = set()
         for c in distinct:
             if kept[c] and int(kept[c]) not in used:
@@ -124,8 +126,6 @@ class ColourTracker:
                 free = [k for k in range(1, len(PALETTE) + 1) if k not in used]
                 colours[c] = self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
                 used.add(int(colours[c]))
-        for c in order[len(distinct):]:  # the farthest: keep their colour though it is taken, or draw one
-            colours[c] = kept[c] if kept[c] else self.rng.integers(1, len(PALETTE) + 1)
         self.prev_labels, self.prev_colours = labels, colours
         return colours
 

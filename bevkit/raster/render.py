@@ -24,8 +24,9 @@ class RasterConfig:
     enlarge_method: str = "components"
     min_area: int = MIN_AREA  # [px]
     seed: int = 0  # colour choices
-    # more vehicles than colours: "nearest" gives the 14 nearest the ego their own colours
-    # (ColourTracker), "random" lets the random draws share them as they fall (before this existed)
+    # more vehicles than colours: "nearest" gives the 14 nearest the ego their own colours and
+    # leaves the others out of the SAVi image (ColourTracker), "random" lets the random draws
+    # share colours as they fall (as before the option existed)
     crowded_colours: str = "random"
 
     def __post_init__(self) -> None:
@@ -124,6 +125,8 @@ class FrameRasterizer:
         self._lut[:len(colours)] = colours
         cv2.LUT(labels8, self._lut, dst=savi)
         inst[:] = labels8
+        if not colours[1:].all():  # components left uncoloured (crowded_colours "nearest") are not instances either
+            inst[savi == 0] = 0
         return bev, savi, inst
 
 

@@ -135,7 +135,7 @@ def _row_of_blocks(count: int, shift: int = 0) -> np.ndarray:
     return labels
 
 
-def test_a_crowded_frame_gives_the_vehicles_nearest_the_ego_their_own_colours():
+def test_a_crowded_frame_gives_the_vehicles_nearest_the_ego_their_own_colours_and_leaves_out_the_rest():
     centre = (162.0, 4.0)  # (col, row) [px]: at label 16's block, the last in label order
     for seed in range(5):
         tracker = ColourTracker(seed=seed, centre=centre)
@@ -143,7 +143,7 @@ def test_a_crowded_frame_gives_the_vehicles_nearest_the_ego_their_own_colours():
             colours = tracker.assign(_row_of_blocks(16, shift=t), 16)
             near = colours[3:]
             assert len(set(near.tolist())) == 14, (seed, t, colours)  # the 14 nearest: each its own
-            assert set(colours[1:3].tolist()) <= set(near.tolist())  # the two farthest share
+            assert not colours[1:3].any()  # the two farthest are left out
             if t:
                 assert np.array_equal(near, before)
             before = near
