@@ -157,6 +157,23 @@ def test_without_a_centre_a_crowded_frame_shares_colours_anywhere():
     assert shared_near > 10  # the old rule: the vehicles nearest the ego may share (why "nearest" exists)
 
 
+def test_frames_rasterised_with_crowded_colours_nearest_hold_the_14_nearest_vehicles(raster):
+    from bevkit.raster.render import FrameRasterizer, RasterConfig
+
+    # 16 cars ahead of the ego, 4 abreast 3.5 m apart, 4 deep 6 m apart: the farthest two are the
+    # outer ones of the last row (22 m ahead, 5.25 m to either side)
+    boxes = [(4.0 + 6.0 * (i // 4), 3.5 * (i % 4) - 5.25, 0.0, 4.6, 1.9) for i in range(16)]
+    boxes = boxes[1:3] + boxes[:1] + boxes[3:]  # not in distance order: the rule must rank them
+    obj = frame(boxes=boxes)
+    bev, savi, inst = FrameRasterizer(RasterConfig(enlarge=True, crowded_colours="nearest"), raster, 0).render(obj)
+    assert len(np.unique(savi[savi > 0])) == 14 == len(np.unique(inst[inst > 0]))
+    assert np.array_equal(savi > 0, inst > 0)
+    far = [(CY - int(5 * x), CX - int(5 * y)) for x, y, *_ in (boxes[12], boxes[15])]  # (row, col) of the farthest
+    assert all(bev[VEHICLES][r, c] and not savi[r, c] for r, c in far)  # in the BEV, not in SAVi's image
+    _, savi_random, _ = FrameRasterizer(RasterConfig(enlarge=True), raster, 0).render(obj)
+    assert (savi_random > 0).sum() > (savi > 0).sum()  # the old rule draws all 16 (sharing colours)
+
+
 def test_crowded_colours_random_is_left_out_of_the_recorded_parameters():
     from bevkit.raster.render import RasterConfig
 
