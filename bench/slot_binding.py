@@ -10,8 +10,9 @@ one per vehicle), and each vehicle of the SAVi image (an instance id on SAVi's g
 object within MATCH of its centroid counts as missed. Misses are split by whether the
 vehicle's colour is its own in that frame or shared with another vehicle (frames with more
 vehicles than the 14 colours), and counted for all vehicles and for those within NEAR of the
-ego. The BEV store's SAVi model need not be the dataset's own: a SAVi trained on one dataset
-reads another's frames (same BEV parameters and palette).
+ego. A missed vehicle with a slot centred on it that `holds_vehicle` turns down (its
+attention spread too wide: it holds more than the vehicle) counts as *loose*. The BEV store's
+SAVi model need not be the dataset's own: a SAVi trained on one dataset reads another's frames (same BEV parameters and palette).
 """
 import argparse
 import sys
@@ -25,7 +26,7 @@ from bevkit.data.carformer import slot_object_vectors
 from bevkit.raster.store import BEVStore
 from bevkit.slots.data import FrameBank
 from bevkit.slots.extract import encode_windows
-from bevkit.slots.grid import centroids_in_metres, ego_on_grid, metres_per_unit
+from bevkit.slots.grid import centroids_in_metres, ego_on_grid, holds_vehicle, metres_per_unit
 from bevkit.slots.model import load_checkpoint
 
 MATCH = 2.5  # [m] an object this near a vehicle's centroid is that vehicle's
@@ -68,8 +69,11 @@ def main() -> None:
     with torch.no_grad():
         slots = encode_windows(model, bank, prev, cur, batch=64)  # (F, K, D)
     v, counts = slot_object_vectors(slots, np.zeros((*slots.shape[:2], 3), np.float32), grid, 64, 50.0)
-    # per bucket: [vehicles, missed, shared-colour vehicles, of them missed, near, near missed, frames, objects]
-    table = {b: np.zeros(8, np.int64) for b in BUCKETS}
+    every_xy = centroids_in_metres(slots, grid)  # (F, K, 2) [m]
+    loose_slot = ~holds_vehicle(slots)  # (F, K)
+    # per bucket: [vehicles, missed, shared-colour vehicles, of them missed, near, near missed, frames, objects,
+    #              missed with a loose slot on them]
+    table = {b: np.zeros(9, np.int64) for b in BUCKETS}
     for f, idx in enumerate(cur):
         ids, cents, cols = instance_centroids(bank.instances[idx], bank.images[idx])
         if not len(ids):
@@ -79,23 +83,27 @@ def main() -> None:
         d = np.hypot(xy[:, None, 0] - obj[None, :, 0], xy[:, None, 1] - obj[None, :, 1]).min(1) if len(obj) \
             else np.full(len(ids), np.inf)
         missed = d > MATCH
+        lxy = every_xy[f][loose_slot[f]]
+        loose = missed & (np.hypot(xy[:, None, 0] - lxy[None, :, 0], xy[:, None, 1] - lxy[None, :, 1]).min(1) <= MATCH
+                          if len(lxy) else np.zeros(len(ids), bool))
         shared = np.bincount(cols, minlength=256)[cols] > 1
         near = np.hypot(xy[:, 0], xy[:, 1]) < NEAR
         row = table[next(b for b in BUCKETS if b[0] <= len(ids) <= b[1])]
         row += [len(ids), missed.sum(), shared.sum(), (missed & shared).sum(), near.sum(), (missed & near).sum(),
-                1, counts[f]]
+                1, counts[f], loose.sum()]
     print(f"{args.dataset} ({args.bev}): {len(cur)} frames (every {args.every}th), SAVi {args.savi}")
     print(f"{'vehicles in frame':>17} {'frames':>6} {'vehicles':>8} {'objects':>7} {'missed':>7} "
-          f"{'shared colour':>13} {'of them missed':>14} {'near (<15 m)':>12} {'near missed':>11}")
-    total = np.zeros(8, np.int64)
+          f"{'shared colour':>13} {'of them missed':>14} {'near (<15 m)':>12} {'near missed':>11} "
+          f"{'missed, loose slot':>18}")
+    total = np.zeros(9, np.int64)
     for (lo, hi), r in table.items():
         total += r
         name = f"{lo}-{hi}" if hi < 255 else f"{lo}+"
         print(f"{name:>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
-              f"{r[4]:12d} {_pct(r[5], r[4]):>11}")
+              f"{r[4]:12d} {_pct(r[5], r[4]):>11} {_pct(r[8], r[1]):>18}")
     r = total
     print(f"{'all':>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
-          f"{r[4]:12d} {_pct(r[5], r[4]):>11}")
+          f"{r[4]:12d} {_pct(r[5], r[4]):>11} {_pct(r[8], r[1]):>18}")
 
 
 def _pct(a: int, b: int) -> str:
