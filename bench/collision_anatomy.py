@@ -123,6 +123,17 @@ def one_thread() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
+def avoid_colours(avoid: list[int]) -> None:
+    """Make every rasteriser built from now on draw the `avoid` colours only when no other is free."""
+    import bevkit.raster.render as render
+
+    class AvoidingTracker(render.ColourTracker):
+        def draw(self, free: list[int]) -> int:
+            return super().draw([k for k in free if k not in avoid] or free)
+
+    render.ColourTracker = AvoidingTracker
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
@@ -134,7 +145,12 @@ def main() -> None:
     ap.add_argument("--crowded-colours", choices=("random", "nearest"),
                     help="an experiment: rasterise the live frames with this rule for frames holding more vehicles "
                          "than colours, whatever the BEV store was written with (RasterConfig.crowded_colours)")
+    ap.add_argument("--avoid-colours", type=lambda t: [int(k) for k in t.split(",")], default=[],
+                    help="an experiment: palette indices (1..14, comma-separated) the live colouring draws only when "
+                         "no other colour is free (bench/slot_binding.py names the colours a SAVi confuses)")
     args = ap.parse_args()
+    if args.avoid_colours:
+        avoid_colours(args.avoid_colours)
     bench, backend, specs = planned_routes(args)
     opts = {"dataset": args.dataset, "checkpoint": args.checkpoint} if args.checkpoint else {}
     policy = make_policy(args.policy, **opts)

@@ -11,7 +11,9 @@ object within MATCH of its centroid counts as missed. Misses are split by whethe
 vehicle's colour is its own in that frame or shared with another vehicle (frames with more
 vehicles than the 14 colours), and counted for all vehicles and for those within NEAR of the
 ego. A missed vehicle with a slot centred on it that `holds_vehicle` turns down (its
-attention spread too wide: it holds more than the vehicle) counts as *loose*. The BEV store's
+attention spread too wide: it holds more than the vehicle) counts as *loose*. A second table finds the colours SAVi confuses: for each pair of palette
+colours, how often a vehicle of either is missed in the frames holding both, against the
+frames holding one of them only. The BEV store's
 SAVi model need not be the dataset's own: a SAVi trained on one dataset reads another's frames (same BEV parameters and palette).
 """
 import argparse
@@ -23,6 +25,7 @@ import torch
 
 from bevkit.agent.raster import recorded_raster_config
 from bevkit.data.carformer import slot_object_vectors
+from bevkit.raster.instances import PALETTE
 from bevkit.raster.store import BEVStore
 from bevkit.slots.data import FrameBank
 from bevkit.slots.extract import encode_windows
@@ -74,6 +77,9 @@ def main() -> None:
     # per bucket: [vehicles, missed, shared-colour vehicles, of them missed, near, near missed, frames, objects,
     #              missed with a loose slot on them]
     table = {b: np.zeros(9, np.int64) for b in BUCKETS}
+    n_col = len(PALETTE) + 1
+    with_tot, with_mis = np.zeros((n_col, n_col), np.int64), np.zeros((n_col, n_col), np.int64)  # [colour, other there]
+    col_tot, col_mis = np.zeros(n_col, np.int64), np.zeros(n_col, np.int64)
     for f, idx in enumerate(cur):
         ids, cents, cols = instance_centroids(bank.instances[idx], bank.images[idx])
         if not len(ids):
@@ -88,6 +94,11 @@ def main() -> None:
                           if len(lxy) else np.zeros(len(ids), bool))
         shared = np.bincount(cols, minlength=256)[cols] > 1
         near = np.hypot(xy[:, 0], xy[:, 1]) < NEAR
+        there = np.bincount(cols, minlength=n_col)[:n_col] > 0  # (n_col,) colours in the frame
+        np.add.at(col_tot, cols, 1)
+        np.add.at(col_mis, cols, missed)
+        np.add.at(with_tot, cols, there)
+        np.add.at(with_mis, cols, there & missed[:, None])
         row = table[next(b for b in BUCKETS if b[0] <= len(ids) <= b[1])]
         row += [len(ids), missed.sum(), shared.sum(), (missed & shared).sum(), near.sum(), (missed & near).sum(),
                 1, counts[f], loose.sum()]
@@ -104,6 +115,25 @@ def main() -> None:
     r = total
     print(f"{'all':>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
           f"{r[4]:12d} {_pct(r[5], r[4]):>11} {_pct(r[8], r[1]):>18}")
+    print_confused_pairs(with_tot, with_mis, col_tot, col_mis)
+
+
+def print_confused_pairs(with_tot: np.ndarray, with_mis: np.ndarray, col_tot: np.ndarray, col_mis: np.ndarray,
+                         top: int = 5) -> None:
+    """The colour pairs whose vehicles are missed most often when both are in the frame."""
+    pairs = []
+    for a in range(1, len(col_tot)):
+        for b in range(a + 1, len(col_tot)):
+            both_t, both_m = with_tot[a, b] + with_tot[b, a], with_mis[a, b] + with_mis[b, a]
+            one_t = col_tot[a] + col_tot[b] - both_t
+            one_m = col_mis[a] + col_mis[b] - both_m
+            if both_t:
+                pairs.append((both_m / both_t, a, b, both_t, both_m, one_t, one_m))
+    pairs.sort(reverse=True)
+    print(f"colour pairs (palette index) whose vehicles are missed most when both are in the frame:")
+    print(f"{'pair':>7} {'vehicles, both there':>20} {'missed':>7} {'vehicles, one there':>19} {'missed':>7}")
+    for _, a, b, both_t, both_m, one_t, one_m in pairs[:top]:
+        print(f"{a:>3}+{b:<3} {both_t:20d} {_pct(both_m, both_t):>7} {one_t:19d} {_pct(one_m, one_t):>7}")
 
 
 def _pct(a: int, b: int) -> str:

@@ -123,11 +123,14 @@ class ColourTracker:
                 used.add(int(kept[c]))
         for c in distinct:
             if colours[c] == 0:
-                free = [k for k in range(1, len(PALETTE) + 1) if k not in used]
-                colours[c] = self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
+                colours[c] = self.draw([k for k in range(1, len(PALETTE) + 1) if k not in used])
                 used.add(int(colours[c]))
         self.prev_labels, self.prev_colours = labels, colours
         return colours
+
+    def draw(self, free: list[int]) -> int:
+        """A colour for a component that keeps none: a random free one (any when none is free)."""
+        return self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
 
     def _nearest_first(self, labels: np.ndarray, fg: np.ndarray, count: int, area: np.ndarray) -> np.ndarray:
         """Labels 1..count by their centroid's distance from `centre`, nearest first."""
