@@ -13,7 +13,8 @@ vehicles than the 14 colours), and counted for all vehicles and for those within
 ego. A missed vehicle with a slot centred on it that `holds_vehicle` turns down (its
 attention spread too wide: it holds more than the vehicle) counts as *loose*. A second table finds the colours SAVi confuses: for each pair of palette
 colours, how often a vehicle of either is missed in the frames holding both, against the
-frames holding one of them only. The BEV store's
+frames holding one of them only; a third, which slot sits on (within MATCH of) the vehicles of
+each colour. The BEV store's
 SAVi model need not be the dataset's own: a SAVi trained on one dataset reads another's frames (same BEV parameters and palette).
 """
 import argparse
@@ -80,6 +81,7 @@ def main() -> None:
     n_col = len(PALETTE) + 1
     with_tot, with_mis = np.zeros((n_col, n_col), np.int64), np.zeros((n_col, n_col), np.int64)  # [colour, other there]
     col_tot, col_mis = np.zeros(n_col, np.int64), np.zeros(n_col, np.int64)
+    on_slot = np.zeros((n_col, slots.shape[1]), np.int64)  # [colour, slot]: vehicles that slot sits on
     for f, idx in enumerate(cur):
         ids, cents, cols = instance_centroids(bank.instances[idx], bank.images[idx])
         if not len(ids):
@@ -89,6 +91,8 @@ def main() -> None:
         d = np.hypot(xy[:, None, 0] - obj[None, :, 0], xy[:, None, 1] - obj[None, :, 1]).min(1) if len(obj) \
             else np.full(len(ids), np.inf)
         missed = d > MATCH
+        ds = np.hypot(xy[:, None, 0] - every_xy[f][None, :, 0], xy[:, None, 1] - every_xy[f][None, :, 1])  # (N, K)
+        np.add.at(on_slot, (cols[ds.min(1) <= MATCH], ds.argmin(1)[ds.min(1) <= MATCH]), 1)
         lxy = every_xy[f][loose_slot[f]]
         loose = missed & (np.hypot(xy[:, None, 0] - lxy[None, :, 0], xy[:, None, 1] - lxy[None, :, 1]).min(1) <= MATCH
                           if len(lxy) else np.zeros(len(ids), bool))
@@ -116,6 +120,10 @@ def main() -> None:
     print(f"{'all':>17} {r[6]:6d} {r[0]:8d} {r[7]:7d} {_pct(r[1], r[0]):>7} {r[2]:13d} {_pct(r[3], r[2]):>14} "
           f"{r[4]:12d} {_pct(r[5], r[4]):>11} {_pct(r[8], r[1]):>18}")
     print_confused_pairs(with_tot, with_mis, col_tot, col_mis)
+    print("vehicles of each colour (rows) with each slot (columns) sitting on them:")
+    print("colour " + "".join(f"{k:>6}" for k in range(on_slot.shape[1])))
+    for c in range(1, n_col):
+        print(f"{c:>6} " + "".join(f"{n:>6}" for n in on_slot[c]))
 
 
 def print_confused_pairs(with_tot: np.ndarray, with_mis: np.ndarray, col_tot: np.ndarray, col_mis: np.ndarray,
