@@ -14,7 +14,8 @@ ego. A missed vehicle with a slot centred on it that `holds_vehicle` turns down 
 attention spread too wide: it holds more than the vehicle) counts as *loose*. A second table finds the colours SAVi confuses: for each pair of palette
 colours, how often a vehicle of either is missed in the frames holding both, against the
 frames holding one of them only; a third, which slot sits on (within MATCH of) the vehicles of
-each colour. The BEV store's
+each colour; a fourth, the colour pairs whose slot-attention keys (SAVi's encoder on a frame of
+one colour) point the most alike, where slots cannot tell the two apart. The BEV store's
 SAVi model need not be the dataset's own: a SAVi trained on one dataset reads another's frames (same BEV parameters and palette).
 """
 import argparse
@@ -124,6 +125,21 @@ def main() -> None:
     print("colour " + "".join(f"{k:>6}" for k in range(on_slot.shape[1])))
     for c in range(1, n_col):
         print(f"{c:>6} " + "".join(f"{n:>6}" for n in on_slot[c]))
+    print_key_similarity(model)
+
+
+def print_key_similarity(model, top: int = 5) -> None:
+    """The palette colour pairs whose slot-attention keys have the highest cosine similarity."""
+    r = model.config.resolution
+    frames = torch.as_tensor(PALETTE / 255.0, dtype=torch.float32)[:, :, None, None].expand(-1, -1, r, r)  # (14, 3, r, r)
+    with torch.no_grad():
+        sa = model.slot_attention
+        keys = sa.k(sa.norm_inputs(model.encoder(frames).mean(1)))  # (14, D)
+        sim = torch.nn.functional.normalize(keys, dim=-1) @ torch.nn.functional.normalize(keys, dim=-1).T
+    a, b = np.triu_indices(len(PALETTE), 1)
+    order = np.argsort(-sim.numpy()[a, b])[:top]
+    print("colour pairs whose slot-attention keys point the most alike (cosine):",
+          ", ".join(f"{a[i] + 1}+{b[i] + 1} {sim[a[i], b[i]]:.3f}" for i in order))
 
 
 def print_confused_pairs(with_tot: np.ndarray, with_mis: np.ndarray, col_tot: np.ndarray, col_mis: np.ndarray,
