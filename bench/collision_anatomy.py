@@ -23,6 +23,7 @@ from bevkit.agent.policies import make_policy
 from bevkit.backends import make_backend
 from bevkit.eval.benchmarks import get_benchmark
 from bevkit.episode import run_episode
+from bevkit.raster.render import CROWDED_COLOURS
 from bevkit.records import to_ego_frame, wrap_angle
 
 OFF_LANE = 1.6  # [m] from the polyline: half a lane (3.2 m), so the ego's centre is in another lane
@@ -142,7 +143,7 @@ def main() -> None:
     route_arguments(ap)
     ap.add_argument("--hold-neighbours", action="store_true",
                     help="an experiment: vehicles beside the ego on a neighbouring lane may not change lanes on their own")
-    ap.add_argument("--crowded-colours", choices=("random", "nearest"),
+    ap.add_argument("--crowded-colours", choices=CROWDED_COLOURS,
                     help="an experiment: rasterise the live frames with this rule for frames holding more vehicles "
                          "than colours, whatever the BEV store was written with (RasterConfig.crowded_colours)")
     ap.add_argument("--avoid-colours", type=lambda t: [int(k) for k in t.split(",")], default=[],

@@ -154,7 +154,7 @@ def print_confused_pairs(with_tot: np.ndarray, with_mis: np.ndarray, col_tot: np
             if both_t:
                 pairs.append((both_m / both_t, a, b, both_t, both_m, one_t, one_m))
     pairs.sort(reverse=True)
-    print(f"colour pairs (palette index) whose vehicles are missed most when both are in the frame:")
+    print("colour pairs (palette index) whose vehicles are missed most when both are in the frame:")
     print(f"{'pair':>7} {'vehicles, both there':>20} {'missed':>7} {'vehicles, one there':>19} {'missed':>7}")
     for _, a, b, both_t, both_m, one_t, one_m in pairs[:top]:
         print(f"{a:>3}+{b:<3} {both_t:20d} {_pct(both_m, both_t):>7} {one_t:19d} {_pct(one_m, one_t):>7}")

@@ -111,11 +111,9 @@ class ColourTracker:
             best = joint.argmax(axis=1)
             covers = (best > 0) & (joint[np.arange(count + 1), best] * 2 > area)
             kept = np.where(covers, self.prev_colours[best], 0).astype(np.uint8)
-        order = np.arange(1, count + 1)  # label order: the frames that fit the palette are drawn as always
-        crowded = count > len(PALETTE) and self.centre is not None
-        if crowded:
-            order = self._nearest_first(labels, fg, count, area)
-        distinct = order[:len(PALETTE)] if crowded else order  # the others stay 0: not drawn
+        distinct = np.arange(1, count + 1)  # label order: the frames that fit the palette are drawn as always
+        if count > len(PALETTE) and self.centre is not None:
+            distinct = self._nearest_first(np.nonzero(fg), cur, count, area)[:len(PALETTE)]  # the others stay 0
         used: set[int] = set()
         for c in distinct:
             if kept[c] and int(kept[c]) not in used:
@@ -132,10 +130,11 @@ class ColourTracker:
         """A colour for a component that keeps none: a random free one (any when none is free)."""
         return self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
 
-    def _nearest_first(self, labels: np.ndarray, fg: np.ndarray, count: int, area: np.ndarray) -> np.ndarray:
-        """Labels 1..count by their centroid's distance from `centre`, nearest first."""
-        rows, cols = np.nonzero(fg)
-        cur = labels[fg].astype(np.int64)
+    def _nearest_first(self, pixels: tuple[np.ndarray, np.ndarray], cur: np.ndarray, count: int,
+                       area: np.ndarray) -> np.ndarray:
+        """Labels 1..count by their centroid's distance from `centre`, nearest first, from the
+        foreground pixels (rows, cols) and their labels `cur`."""
+        rows, cols = pixels
         n = np.maximum(area, 1)
         dy = np.bincount(cur, rows, minlength=count + 1) / n - self.centre[1]
         dx = np.bincount(cur, cols, minlength=count + 1) / n - self.centre[0]
