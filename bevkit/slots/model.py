@@ -35,7 +35,8 @@ POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, i
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
 MIN_SHARE = 1e-4  # a slot that won nothing still has a finite alpha logit
 LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
-              "encoder_position")  # SAViConfig fields added after runs were recorded
+              "encoder_position", "colour_features", "colour_scale")  # SAViConfig fields added after runs were recorded
+COLOUR_SEED = 0  # the colour features' fixed frequencies are rebuilt from the config with this seed
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,14 @@ class SAViConfig:
     # is then comes from its attention's centroid (slot_position), as in Invariant Slot
     # Attention, whose encoder has no absolute positions either.
     encoder_position: bool = True
+    # Random Fourier features of each pixel's colour (Tancik et al., NeurIPS 2020) beside its RGB:
+    # sin and cos of 2 pi f . rgb for colour_features fixed frequencies f ~ N(0, colour_scale^2 I).
+    # On RGB alone the cpu-colour encoder maps palette colours that lie between two others (teal
+    # between green and blue) to nearly the same slot-attention key, and one slot takes both
+    # colours' vehicles (bench/slot_binding.py); at a scale of a few cycles per unit of RGB any
+    # two palette colours give unrelated features. 0: RGB only.
+    colour_features: int = 0
+    colour_scale: float = 4.0  # [cycles per unit of RGB in [0, 1]]
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -129,6 +138,10 @@ class SAViConfig:
             raise ValueError(f"attention_temperature must be > 0, got {self.attention_temperature}")
         if self.empty_inputs < 0:
             raise ValueError(f"empty_inputs must be >= 0, got {self.empty_inputs}")
+        if self.colour_features < 0:
+            raise ValueError(f"colour_features must be >= 0, got {self.colour_features}")
+        if self.colour_scale <= 0:
+            raise ValueError(f"colour_scale must be > 0, got {self.colour_scale}")
         if not self.encoder_position and not self.slot_position:
             raise ValueError("without encoder_position only slot_position tells the decoder where a slot is: set it")
         if self.slot_share and not self.slot_position:
@@ -187,6 +200,9 @@ PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
                                 enc_strides=(1, 1, 1, 1), empty_inputs=4)
+# cpu-colour whose encoder also reads Fourier features of the colour, so that no two palette
+# colours share a slot (cpu-colour's slots hold 13 of the 14 colours apart: reports/cpu-reference.md)
+PRESETS["cpu-colour-fourier"] = replace(PRESETS["cpu-colour"], colour_features=16)
 
 
 def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:
@@ -294,7 +310,12 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: SAViConfig):
         super().__init__()
-        layers, c_in = [], 3
+        layers, c_in = [], 3 + 2 * cfg.colour_features
+        if cfg.colour_features:
+            freqs = torch.randn(cfg.colour_features, 3, generator=torch.Generator().manual_seed(COLOUR_SEED))
+            self.register_buffer("freqs", freqs * cfg.colour_scale, persistent=False)  # (F, 3), from the config
+        else:
+            self.freqs = None
         for i, (c, s) in enumerate(zip(cfg.enc_channels, cfg.enc_strides)):
             layers.append(nn.Conv2d(c_in, c, cfg.enc_kernel, stride=s, padding=cfg.enc_kernel // 2))
             if i < len(cfg.enc_channels) - 1:  # ReLU between convs; the MLP below follows the last
@@ -305,8 +326,19 @@ class Encoder(nn.Module):
         self.norm = nn.LayerNorm(c_in)
         self.mlp = nn.Sequential(nn.Linear(c_in, cfg.enc_mlp), nn.ReLU(), nn.Linear(cfg.enc_mlp, cfg.enc_mlp))
 
+    def pixel_features(self, x: Tensor) -> Tensor:
+        """Frames (B, 3, H, W) in [0, 1] -> what the first conv reads (B, 3 + 2F, H, W): the RGB
+        in [-1, 1] (zero-centred for the first conv), then the colour features."""
+        rgb = (x - 0.5) * 2.0
+        if self.freqs is None:
+            return rgb
+        # phases of tens of radians: in bf16 (autocast) they would be off by a tenth of a cycle
+        with torch.autocast(x.device.type, enabled=False):
+            phase = 2.0 * math.pi * torch.einsum("fc,bchw->bfhw", self.freqs, x.float())  # (B, F, H, W)
+        return torch.cat([rgb, phase.sin().to(x.dtype), phase.cos().to(x.dtype)], 1)
+
     def forward(self, x: Tensor) -> Tensor:
-        x = (x - 0.5) * 2.0  # [0, 1] -> [-1, 1]: zero-centred inputs for the first conv
+        x = self.pixel_features(x)
         # channels-last runs the convs ~25% faster on CPU (oneDNN) and is what cuDNN prefers too
         x = self.cnn(x.contiguous(memory_format=torch.channels_last))  # (B, C, h, w)
         x = x.permute(0, 2, 3, 1).flatten(1, 2)  # (B, N, C), row-major like the grid

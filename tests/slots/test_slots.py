@@ -211,6 +211,30 @@ def test_without_encoder_position_one_colour_gives_one_input_wherever_it_is():
         replace(TINY, encoder_position=False)
 
 
+def test_colour_features_keep_every_two_palette_colours_apart():
+    """What the encoder's first conv reads of each palette colour, centred over its channels
+    (as the LayerNorm after the convs sees a direction): on RGB alone some colours point the
+    same way (teal and cyan), with the Fourier features no two are alike."""
+    from bevkit.raster.instances import PALETTE
+    frames = torch.from_numpy(PALETTE.astype(np.float32) / 255.0).T[None, :, :, None]  # (1, 3, 14, 1)
+    worst = {}
+    for features in (0, 16):
+        enc = SAVi(replace(TINY, colour_features=features)).encoder
+        v = enc.pixel_features(frames)[0, :, :, 0].T  # (14, 3 + 2F)
+        v = v - v.mean(1, keepdim=True)
+        v = v / v.norm(dim=1, keepdim=True)
+        worst[features] = (v @ v.T - 2 * torch.eye(14)).max().item()  # the most alike pair's cosine
+    assert worst[0] > 0.95 and worst[16] < 0.6, worst
+    assert SAVi(replace(TINY, colour_features=4)).encoder.cnn[0].in_channels == 3 + 2 * 4
+    assert torch.equal(SAVi(replace(TINY, colour_features=4)).encoder.freqs,
+                       SAVi(replace(TINY, colour_features=4)).encoder.freqs)  # rebuilt from the config alone
+    torch.manual_seed(0)
+    assert SAVi(replace(TINY, colour_features=4))(boxes_video(1))["recon"].isfinite().all()
+    for bad in (dict(colour_features=-1), dict(colour_scale=0.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            replace(TINY, **bad)
+
+
 def test_foreground_weight_scales_the_vehicle_pixels_of_the_loss():
     torch.manual_seed(0)
     model = SAVi(TINY)
@@ -231,7 +255,7 @@ def test_options_at_their_default_are_not_recorded_so_older_runs_stay_current():
     assert "fg_weight" not in SlotTrainConfig().params()
     recorded = preset("cpu").to_dict()
     assert not {"attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
-                "encoder_position"} & set(recorded)
+                "encoder_position", "colour_features", "colour_scale"} & set(recorded)
     assert SAViConfig.from_dict(recorded) == preset("cpu")
     assert preset("cpu-fg").to_dict()["attend_foreground"] is True
     assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
