@@ -31,8 +31,7 @@ def slots() -> None:
               help="SAVi configuration: light, base (the paper's), cpu (small, for CPU runs), cpu-fg (cpu, "
                    "with slot attention reading only the cells of non-black patches), cpu-colour (cpu-fg "
                    "comparing the cells by colour alone, with learned initial slots) or cpu-colour-fourier "
-                   "(cpu-colour whose encoder also reads Fourier features of the colour, so no two palette "
-                   "colours share a slot).")
+                   "(an experiment: cpu-colour whose encoder also reads Fourier features of the colour).")
 @click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots (default: the config's).")
 @click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] (default: the config's).")
 @click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)

@@ -98,10 +98,10 @@ class SAViConfig:
     encoder_position: bool = True
     # Random Fourier features of each pixel's colour (Tancik et al., NeurIPS 2020) beside its RGB:
     # sin and cos of 2 pi f . rgb for colour_features fixed frequencies f ~ N(0, colour_scale^2 I).
-    # On RGB alone the cpu-colour encoder maps palette colours that lie between two others (teal
-    # between green and blue) to nearly the same slot-attention key, and one slot takes both
-    # colours' vehicles (bench/slot_binding.py); at a scale of a few cycles per unit of RGB any
-    # two palette colours give unrelated features. 0: RGB only.
+    # At a scale of a few cycles per unit of RGB any two palette colours give unrelated
+    # features, where on RGB teal lies between green and blue. (That is not why cpu-colour's
+    # slots merge teal with one of them: with these features training merges other colours,
+    # bench/slot_binding.py.) 0: RGB only.
     colour_features: int = 0
     colour_scale: float = 4.0  # [cycles per unit of RGB in [0, 1]]
 
@@ -200,8 +200,9 @@ PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
                                 enc_strides=(1, 1, 1, 1), empty_inputs=4)
-# cpu-colour whose encoder also reads Fourier features of the colour, so that no two palette
-# colours share a slot (cpu-colour's slots hold 13 of the 14 colours apart: reports/cpu-reference.md)
+# cpu-colour whose encoder also reads Fourier features of the colour. An experiment: cpu-colour's
+# slots hold 13 of the 14 colours apart, and on this input no two colours look alike, yet its
+# slots merge more colours, with keys trained to cosine 1.000 (reports/cpu-reference.md, Session 29)
 PRESETS["cpu-colour-fourier"] = replace(PRESETS["cpu-colour"], colour_features=16)
 
 
