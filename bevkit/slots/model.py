@@ -198,6 +198,8 @@ PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # each come to stand for one of the 14 colours, and learned position-free inputs give the slots
 # whose colour is not in the frame something to take other than a copy of a vehicle
 # (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
+# Train it with more slots than colours (the cpu-reference pipeline: 18): with 14, training
+# leaves a slot on no colour and two colours on one slot (reports/cpu-reference.md, Session 29).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
                                 enc_strides=(1, 1, 1, 1), empty_inputs=4)
 # cpu-colour whose encoder also reads Fourier features of the colour. An experiment: cpu-colour's
