@@ -134,8 +134,8 @@ def print_key_similarity(model, top: int = 5) -> None:
     frames = torch.as_tensor(PALETTE / 255.0, dtype=torch.float32)[:, :, None, None].expand(-1, -1, r, r)  # (14, 3, r, r)
     with torch.no_grad():
         sa = model.slot_attention
-        keys = sa.k(sa.norm_inputs(model.encoder(frames).mean(1)))  # (14, D)
-        sim = torch.nn.functional.normalize(keys, dim=-1) @ torch.nn.functional.normalize(keys, dim=-1).T
+        keys = torch.nn.functional.normalize(sa.k(sa.norm_inputs(model.encoder(frames).mean(1))), dim=-1)  # (14, D)
+        sim = keys @ keys.T
     a, b = np.triu_indices(len(PALETTE), 1)
     order = np.argsort(-sim.numpy()[a, b])[:top]
     print("colour pairs whose slot-attention keys point the most alike (cosine):",

@@ -194,11 +194,11 @@ PRESETS: dict[str, SAViConfig] = {
 PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # Slots that bind by colour: on these images each vehicle of a frame has its own palette colour,
 # so slot attention compares the cells by colour alone (1 x 1 convs at full resolution, no
-# position embedding; a slot's place is its attention's centroid), 14 learned initial slots can
-# each come to stand for one of the 14 colours, and learned position-free inputs give the slots
-# whose colour is not in the frame something to take other than a copy of a vehicle
+# position embedding; a slot's place is its attention's centroid), learned initial slots can
+# each come to stand for one colour, and learned position-free inputs give the slots whose
+# colour is not in the frame something to take other than a copy of a vehicle
 # (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
-# Train it with more slots than colours (the cpu-reference pipeline: 18): with 14, training
+# Give it more slots than the 14 colours (the cpu-reference pipeline: 18): with 14, training
 # leaves a slot on no colour and two colours on one slot (reports/cpu-reference.md, Session 29).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
                                 enc_strides=(1, 1, 1, 1), empty_inputs=4)
@@ -314,11 +314,11 @@ class Encoder(nn.Module):
     def __init__(self, cfg: SAViConfig):
         super().__init__()
         layers, c_in = [], 3 + 2 * cfg.colour_features
+        freqs = None
         if cfg.colour_features:
             freqs = torch.randn(cfg.colour_features, 3, generator=torch.Generator().manual_seed(COLOUR_SEED))
-            self.register_buffer("freqs", freqs * cfg.colour_scale, persistent=False)  # (F, 3), from the config
-        else:
-            self.freqs = None
+            freqs = freqs * cfg.colour_scale  # (F, 3)
+        self.register_buffer("freqs", freqs, persistent=False)  # rebuilt from the config
         for i, (c, s) in enumerate(zip(cfg.enc_channels, cfg.enc_strides)):
             layers.append(nn.Conv2d(c_in, c, cfg.enc_kernel, stride=s, padding=cfg.enc_kernel // 2))
             if i < len(cfg.enc_channels) - 1:  # ReLU between convs; the MLP below follows the last
