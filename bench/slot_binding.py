@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from bevkit.agent.raster import recorded_raster_config
-from bevkit.data.carformer import slot_object_vectors
+from bevkit.data.slot_features import slot_object_vectors
 from bevkit.raster.instances import PALETTE
 from bevkit.raster.store import BEVStore
 from bevkit.slots.data import FrameBank

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.agent.policies import make_policy
-from bevkit.data.carformer import slot_object_vectors
+from bevkit.data.slot_features import slot_object_vectors
 from bevkit.episode import run_episode
 from bevkit.records import to_ego_frame
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from bevkit.agent.raster import recorded_raster_config
 from bevkit.carformer.train import slot_grid
-from bevkit.data.carformer import DUPLICATE_GAP, CarFormerDataset, SampleConfig, slot_object_vectors
+from bevkit.data.carformer import CarFormerDataset, SampleConfig
+from bevkit.data.slot_features import DUPLICATE_GAP, slot_object_vectors
 from bevkit.slots.grid import centroids_in_metres, holds_vehicle
 
 MATCH = 2.0  # [m]

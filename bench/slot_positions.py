@@ -14,7 +14,7 @@ import json
 
 import numpy as np
 
-from bevkit.data.carformer import COMPACT_SPREAD
+from bevkit.slots.grid import COMPACT_SPREAD
 from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.grid import slot_ego_positions

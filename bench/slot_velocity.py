@@ -1,4 +1,4 @@
-"""How well a slot's velocity over the ground (`bevkit.data.carformer.slot_velocity`, what
+"""How well a slot's velocity over the ground (`bevkit.data.slot_features.slot_velocity`, what
 `bevkit train --slot-velocity` feeds) tells each vehicle's true velocity.
 
     python bench/slot_velocity.py data/cpu-ref --name col32 --split val
@@ -14,7 +14,8 @@ from slot_positions import slot_bench_args
 from waypoint_errors import frame_leads
 
 from bevkit.carformer.train import slot_grid
-from bevkit.data.carformer import VELOCITY_SCALE, CarFormerDataset, SampleConfig
+from bevkit.data.carformer import CarFormerDataset, SampleConfig
+from bevkit.data.slot_features import VELOCITY_SCALE
 from bevkit.raster.bev import BEVConfig
 from bevkit.slots.grid import holds_vehicle, slot_ego_positions
 from bevkit.stores.io import read_parquet

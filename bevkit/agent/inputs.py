@@ -20,8 +20,8 @@ import pyarrow as pa
 
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
-from bevkit.data.carformer import (POSE_COLUMNS, SampleConfig, frame_inputs, nearest_first, normalise_attributes,
-                                   slot_motion, slot_object_vectors, slot_velocity)
+from bevkit.data.carformer import POSE_COLUMNS, SampleConfig, frame_inputs, normalise_attributes
+from bevkit.data.slot_features import nearest_first, slot_motion, slot_object_vectors, slot_velocity
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState

@@ -84,7 +84,7 @@ class CarFormerConfig:
     # (bench/slot_positions.py). Attribute vectors are standardised by the dataset already.
     scene_standardise: bool = False
     # slots only: each slot's token also gets the batch's scene_motion (B, T, K, 2), the change
-    # of its centroid since the frame before (bevkit.data.carformer.slot_motion): how fast the
+    # of its centroid since the frame before (bevkit.data.slot_features.slot_motion): how fast the
     # vehicle ahead closes in, which a position-free SAVi's slot of one frame does not hold.
     slot_motion: bool = False
     # slots only: what of each slot its token sees. "all": the slot vector; "place": only its
@@ -93,7 +93,7 @@ class CarFormerConfig:
     # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
     slot_features: str = "all"
     # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 3), its
-    # velocity over the ground and whether it is known (bevkit.data.carformer.slot_velocity):
+    # velocity over the ground and whether it is known (bevkit.data.slot_features.slot_velocity):
     # what an attribute vector's speed says, on which the attribute model leans most
     # (bench/lead_removal.py).
     slot_velocity: bool = False

@@ -25,7 +25,8 @@ from bevkit.carformer.checkpoint import (check_compatible, code_version, init_mo
 from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.model import CarFormer, CarFormerConfig, compute_loss
-from bevkit.data.carformer import DUPLICATE_GAP, CarFormerDataset, SampleConfig
+from bevkit.data.carformer import CarFormerDataset
+from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
 from bevkit.stores.checkpoint import file_hash
@@ -172,7 +173,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
               # a run started from a checkpoint is another run when that checkpoint changes
               **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
     if main_proc:
-        manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
+        prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
         out.mkdir(parents=True, exist_ok=True)
     if world > 1:
         torch.distributed.barrier()

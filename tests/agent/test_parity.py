@@ -62,7 +62,8 @@ def replay(root, episode):
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
-    from bevkit.data.carformer import MOTION_GAIN, VELOCITY_SCALE, CarFormerDataset, SampleConfig
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    from bevkit.data.slot_features import MOTION_GAIN, VELOCITY_SCALE
     from bevkit.raster.store import BEVStore
 
     root = pipeline_dataset

@@ -253,7 +253,8 @@ def test_slot_motion_is_each_slots_centroid_change_since_the_frame_before(ds, ca
     """scene_motion is the change of the slot's last 4 numbers' first two (its centroid) since
     the episode's frame before, times MOTION_GAIN, and nothing at an episode's first frame;
     training asks for a SAVi whose slots carry their place, and refuses it for attributes."""
-    from bevkit.data.carformer import MOTION_GAIN, CarFormerDataset, SampleConfig
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig
+    from bevkit.data.slot_features import MOTION_GAIN
 
     d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", context=2, slot_motion=True))
     b = d.__getitems__(np.arange(len(d)))
@@ -344,7 +345,8 @@ def test_slot_blanking_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds
 def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_poses(ds, capsys):
     """scene_velocity is slot_velocity of the episode's frame and the one before with the ego's
     recorded poses, 0 at an episode's first frame; the CLI refuses it where it cannot act."""
-    from bevkit.data.carformer import POSE_COLUMNS, CarFormerDataset, SampleConfig, slot_velocity
+    from bevkit.data.carformer import POSE_COLUMNS, CarFormerDataset, SampleConfig
+    from bevkit.data.slot_features import slot_velocity
 
     grid = (0.8, 0.5, 37.0)
     d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_grid=grid))
@@ -384,7 +386,8 @@ def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_
     simulator's are; the option changes an attribute run's parameters, not a slots run's; the
     CLI refuses it where it cannot act."""
     from bevkit.carformer.config import TrainConfig
-    from bevkit.data.carformer import CarFormerDataset, SampleConfig, normalise_attributes, slot_object_vectors
+    from bevkit.data.carformer import CarFormerDataset, SampleConfig, normalise_attributes
+    from bevkit.data.slot_features import slot_object_vectors
 
     grid = (0.8, 0.5, 37.0)
     d = CarFormerDataset(ds, "train", SampleConfig(representation="attributes", slot_grid=grid, object_slots="default"))

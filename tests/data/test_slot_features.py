@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from bevkit.data.carformer import MAX_SLOT_SPEED, VELOCITY_SCALE, SampleConfig, slot_velocity
+from bevkit.data.carformer import SampleConfig
+from bevkit.data.slot_features import MAX_SLOT_SPEED, VELOCITY_SCALE, slot_velocity
 
 GRID = (0.8, 0.5, 40.0)  # the ego at grid (y 0.8, x 0.5); one grid unit is 40 m
 
@@ -78,7 +79,7 @@ def test_slot_grid_is_checked():
 
 
 def test_object_vectors_read_off_slots_come_nearest_first_with_speed_heading_and_box_size():
-    from bevkit.data.carformer import slot_object_vectors
+    from bevkit.data.slot_features import slot_object_vectors
     # a car 12 m ahead driving 6 m/s to the left-forward, one standing 5 m behind-right, one
     # holding no single vehicle, one 60 m off (outside the radius)
     s = slots_at([(12, 0), (-5, -2), (3, 0), (60, 0)])
@@ -107,7 +108,7 @@ def test_object_slots_is_checked():
 
 
 def test_object_slots_on_one_vehicle_give_one_object_vector():
-    from bevkit.data.carformer import DUPLICATE_GAP, slot_object_vectors
+    from bevkit.data.slot_features import DUPLICATE_GAP, slot_object_vectors
     # a vehicle 8 m ahead held by three slots, a second 5 m behind it
     s = slots_at([(13, 0), (8, 0), (8 + 0.5 * DUPLICATE_GAP, 0.1), (8, 0)])
     vec, count = slot_object_vectors(s[None], np.zeros((1, 4, 3)), GRID, max_objects=4, radius=50.0)
