@@ -18,7 +18,7 @@ import pytest
 from bevkit.backends import make_backend
 from bevkit.control import Control
 from bevkit.metrics.driving import DrivingScorer
-from bevkit.records import ACTOR_CLASSES, CLASS_ID, SimState, to_ego_frame
+from bevkit.records import ACTOR_CLASSES, SimState, to_ego_frame
 
 
 # ---- per-backend knowledge ------------------------------------------------------------
@@ -295,14 +295,14 @@ def test_sumo_route_lanes_need_the_fewest_lane_changes():
     """The route polyline follows `route_connections`: fewer lane changes than taking each
     edge's rightmost connection, and never more (the expert only changes lane where the
     polyline does, so every change in it is one the expert must make)."""
-    from bevkit.backends.sumo.backend import _net
+    from bevkit.backends.sumo.network import read_net
     from bevkit.backends.sumo.routes import route_connections
 
     def changes(conns) -> int:
         return sum(abs(p.getToLane().getIndex() - c.getFromLane().getIndex()) for p, c in zip(conns, conns[1:]))
 
     b = make_backend("sumo", step_length=STEP, radius=50.0, density=8.0)
-    net = _net(b._net_path("spider"))
+    net = read_net(b._net_path("spider"))
     ours = rightmost = 0
     for seed in range(6):
         edges = [net.getEdge(e) for e in b.plan_route("spider", "r", 400.0, seed=seed).edges]

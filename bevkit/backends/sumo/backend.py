@@ -7,7 +7,6 @@ import os
 import re
 import tempfile
 from dataclasses import replace
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observatio
                                   SimulationError)
 from bevkit.backends.sumo.towns import TOWN_KINDS, build_town, parse_town
 from bevkit.backends.sumo.fork import ExpertFork
+from bevkit.backends.sumo.network import edges_by_class, lane_km, lines_by_tls, read_net, stop_lines
 from bevkit.backends.sumo.routes import RouteGeometry, RouteLanes, RouteLights, route_geometry
 from bevkit.backends.sumo.traffic import EGO_VTYPE, VCLASS_TO_CLASS, TrafficConfig, TripSampler, write_traffic
 from bevkit.backends.sumo.yielding import EgoYielding
@@ -25,7 +25,6 @@ from bevkit.records import CLASS_ID, EgoState, Route, SimState, StopLine
 os.environ.setdefault("LIBSUMO_AS_TRACI", "quiet")  # silence libsumo's pyarrow banner
 import libsumo  # noqa: E402
 from libsumo import constants as tc  # noqa: E402
-import sumolib  # noqa: E402
 
 EGO = "ego"
 _POS, _ANG, _SPD = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
@@ -41,9 +40,6 @@ RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts th
 CENTRED = 0.05  # [m] off its lane's centre line, the fork's ego is not centred first
 
 
-@lru_cache(maxsize=8)
-def _net(path: str) -> sumolib.net.Net:
-    return sumolib.net.readNet(path, withInternal=True)
 
 
 class SumoBackend(Backend):
@@ -75,15 +71,15 @@ class SumoBackend(Backend):
         return str(build_town(parse_town(town), self.town_dir))
 
     def map_geometry(self, town: str) -> MapGeometry:
-        net = _net(self._net_path(town))
+        net = read_net(self._net_path(town))
         lanes = [LaneGeometry(id=lane.getID(), edge=e.getID(), in_junction=e.getFunction() == "internal",
                               width=lane.getWidth(), shape=np.asarray(lane.getShape(), dtype=np.float64))
                  for e in net.getEdges(withInternal=True) for lane in e.getLanes()]
-        lines = {s.id: s for s in _stop_lines(self._net_path(town)).values()}  # one per incoming lane
+        lines = {s.id: s for s in stop_lines(self._net_path(town)).values()}  # one per incoming lane
         return MapGeometry(town=town, lanes=lanes, stop_lines=list(lines.values()))
 
     def plan_route(self, town: str, route_id: str, length: float, seed: int) -> RouteSpec:
-        net = _net(self._net_path(town))
+        net = read_net(self._net_path(town))
         rng = np.random.default_rng([seed, 15485863])
         edges = sorted((e for e in net.getEdges(withInternal=False) if e.allows("passenger")),
                        key=lambda e: e.getID())
@@ -108,7 +104,7 @@ class SumoBackend(Backend):
     def _route_geometry(self, town: str, edge_ids: tuple[str, ...]) -> RouteGeometry:
         # End before the edge end: SUMO removes the ego when its front reaches it, and the
         # metrics must see the ego's centre pass the last route point first.
-        return route_geometry(_net(self._net_path(town)), edge_ids, end_margin=EGO_VTYPE["length"] / 2 + 1.5)
+        return route_geometry(read_net(self._net_path(town)), edge_ids, end_margin=EGO_VTYPE["length"] / 2 + 1.5)
 
     def _dense_route(self, town: str, edge_ids: tuple[str, ...]) -> Route:
         return self._route_geometry(town, edge_ids).route
@@ -125,8 +121,8 @@ class SumoBackend(Backend):
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
         traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
-        self._sampler = TripSampler(_edges_by_class(net_path), self.traffic, seed)
-        self._target = int(round(self.traffic.density * _lane_km(net_path)))
+        self._sampler = TripSampler(edges_by_class(net_path), self.traffic, seed)
+        self._target = int(round(self.traffic.density * lane_km(net_path)))
         self._top_up_steps = max(int(round(self.traffic.top_up_every / self.dt)), 1)
         self._jam_steps = max(int(round(5.0 / self.dt)), 1)  # check for stuck vehicles every 5 s
         self._n_added, self._n_steps = 0, 0
@@ -161,8 +157,8 @@ class SumoBackend(Backend):
         self._step0 = self._n_steps  # the ego's clock starts here
         self._static: dict[str, tuple[int, float, float]] = {}
         self._yielding = EgoYielding(EGO)  # background traffic braking for an external ego
-        self._stop_lines = _stop_lines(net_path)
-        self._tls_lines, self._tls_reach = _lines_by_tls(self._stop_lines)
+        self._stop_lines = stop_lines(net_path)
+        self._tls_lines, self._tls_reach = lines_by_tls(self._stop_lines)
         self._state = self._read_state()
         return dense
 
@@ -460,48 +456,3 @@ def _trim_lane_change_states(path: str) -> None:
     trimmed, n = _LC_STATE.subn(r'lcStateBase="\1"', text)
     if n:
         Path(path).write_text(trimmed)
-
-
-@lru_cache(maxsize=8)
-def _stop_lines(net_path: str) -> dict[tuple[str, int], StopLine]:
-    """(tls, link index) -> the stop line at the end of the link's incoming lane."""
-    net = _net(net_path)
-    out = {}
-    for tl in net.getTrafficLights():
-        for in_lane, _out_lane, link in tl.getConnections():
-            shape = np.asarray(in_lane.getShape())
-            end, before = shape[-1], shape[-2]
-            d = (end - before) / max(np.linalg.norm(end - before), 1e-9)
-            n = np.array([-d[1], d[0]]) * in_lane.getWidth() / 2
-            out[(tl.getID(), link)] = StopLine(f"{tl.getID()}:{in_lane.getID()}", *(end + n), *(end - n), state="g")
-    return out
-
-
-def _lines_by_tls(lines: dict[tuple[str, int], StopLine]) -> tuple[dict, dict]:
-    """tls -> (centre x, y, [(link, line)]), and tls -> how far its lines reach from that centre
-    [m], so that skipping a junction by its centre never skips one of its lines."""
-    groups: dict[str, list] = {}
-    for (tls, link), line in lines.items():
-        groups.setdefault(tls, []).append((link, line))
-    out, reach = {}, {}
-    for tls, items in groups.items():
-        xy = np.array([[l.x1, l.y1] for _, l in items])
-        cx, cy = xy.mean(axis=0)
-        spread = float(np.max(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy)))
-        out[tls] = (float(cx), float(cy), items)
-        reach[tls] = spread
-    return out, reach
-
-
-@lru_cache(maxsize=8)
-def _edges_by_class(net_path: str) -> dict[str, list[str]]:
-    net = _net(net_path)
-    edges = net.getEdges(withInternal=False)
-    return {cls: sorted(e.getID() for e in edges if e.allows(vclass))
-            for vclass, cls in VCLASS_TO_CLASS.items()}
-
-
-@lru_cache(maxsize=8)
-def _lane_km(net_path: str) -> float:
-    net = _net(net_path)
-    return sum(e.getLength() * e.getLaneNumber() for e in net.getEdges(withInternal=False)) / 1000.0
