@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bevkit.stores.io import atomic_write_json, read_json
+from bevkit.stores.io import atomic_write_bytes, atomic_write_json, atomic_write_png, read_json
 
 METRICS = ("DS", "RC", "IS")
 
@@ -109,9 +109,7 @@ def bar_plot(results: list[dict], path: Path) -> Path:
     cv2.putText(img, f"{results[0]['benchmark']['name']}: mean +- std over runs", (left, 25), font, 0.55, (0, 0, 0), 1,
                 cv2.LINE_AA)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"could not write {path}")
+    atomic_write_png(path, img)
     return path
 
 
@@ -122,7 +120,7 @@ def write_results(root: Path, result: dict) -> dict[str, Path]:
     bench = result["benchmark"]["name"]
     stem = out / f"drive-{bench}-{result['variant']}"
     atomic_write_json(stem.with_suffix(".json"), result)
-    stem.with_suffix(".md").write_text(markdown(result))
+    atomic_write_bytes(stem.with_suffix(".md"), markdown(result).encode())
     everything = []
     for p in sorted(out.glob(f"drive-{bench}-*.json")):
         try:
@@ -133,6 +131,6 @@ def write_results(root: Path, result: dict) -> dict[str, Path]:
         if d.get("benchmark") == result["benchmark"] and "summary" in d:
             everything.append(d)
     table = out / f"drive-{bench}.md"
-    table.write_text(variant_table(everything))
+    atomic_write_bytes(table, variant_table(everything).encode())
     plot = bar_plot(everything, out / f"drive-{bench}.png")
     return {"json": stem.with_suffix(".json"), "markdown": stem.with_suffix(".md"), "table": table, "plot": plot}

@@ -11,12 +11,15 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bevkit.stores.schema import SchemaError, check_table, schema_tag
+
+if TYPE_CHECKING:
+    import numpy as np
 
 TMP_PREFIX = ".tmp-"
 
@@ -33,6 +36,16 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_json(path: Path, obj: object) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n").encode())
+
+
+def atomic_write_png(path: Path, bgr: "np.ndarray") -> None:
+    """An (H, W, 3) uint8 BGR image (OpenCV's order) as a PNG."""
+    import cv2  # only the writers of pictures need it
+
+    ok, png = cv2.imencode(".png", bgr)
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG")
+    atomic_write_bytes(Path(path), png.tobytes())
 
 
 def _jsonable(o: object) -> object:
