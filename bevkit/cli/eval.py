@@ -19,7 +19,7 @@ def _errors():
 
 @cli.group("eval")
 def eval_group() -> None:
-    """Evaluate trained models: closed-loop driving (drive)."""
+    """Evaluate trained models: closed-loop driving (drive), forecast slots (forecast), per-step latency (timing)."""
 
 
 @eval_group.command("drive")
