@@ -133,6 +133,8 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[train] forecast_tune.horizn: unknown key"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\ndecoded = 0\n', [],
      "[train] forecast_tune.decoded: must be > 0"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\nbase = "physics"\n', [],
+     "[train] forecast_tune.base: must be one of copy, kinematic"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nepochs = 1\n', [],
      "[train] variants.x: name its representation"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.slots-quickstart]\nrepresentation = "slots"\n', [],

@@ -7,6 +7,7 @@ config and the code version. Loading uses weights_only=True, so everything else 
 from __future__ import annotations
 
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -68,15 +69,21 @@ def to_device(batch: dict[str, Tensor], device: torch.device, vqvae=None) -> dic
     return out
 
 
-def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path) -> None:
-    """Refuse to resume a checkpoint of another representation, model or tokenizer set."""
+# what a fine-tune may change of the model it starts from: how outputs are used, not the weights
+FINE_TUNE_MAY_CHANGE = ("forecast_shift",)
+
+
+def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path,
+                     may_change: tuple[str, ...] = ()) -> None:
+    """Refuse to resume a checkpoint of another representation, model or tokenizer set (but for
+    the config keys in `may_change`)."""
     theirs = ck["config"].get("representation")
     if theirs != mcfg.representation:
         raise ValueError(f"{path} is a {theirs} checkpoint, this run trains {mcfg.representation}; "
                          f"use another --name or --force")
     if ck.get("tokenizers", {}).get("fitted_on") != tokenizers["fitted_on"]:
         raise SchemaError(f"{path} was trained with another tokenizer set (refitted since?); use --force to start over")
-    if CarFormerConfig.from_dict(ck["config"]) != mcfg:
+    if replace(CarFormerConfig.from_dict(ck["config"]), **{k: getattr(mcfg, k) for k in may_change}) != mcfg:
         raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
 
 
@@ -88,7 +95,7 @@ def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: 
     else:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
-            check_compatible(ck, mcfg, tokenizers, path)
+            check_compatible(ck, mcfg, tokenizers, path, may_change=FINE_TUNE_MAY_CHANGE)
             model.load_state_dict(ck["state_dict"])
             log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
             return

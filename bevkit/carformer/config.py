@@ -11,6 +11,7 @@ from bevkit.data.carformer import SampleConfig
 from bevkit.stores.manifest import omit_at_default
 
 SCHEDULES = ("cosine", "linear")
+FORECAST_BASES = ("copy", "kinematic")  # what a residual slots forecast starts from
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,10 @@ class TrainConfig:
     # slots: forecast the change from t (see CarFormerConfig); like slots_name, other
     # representations ignore it, so one [train.config] can serve slots and attribute runs
     forecast_residual: bool = False
+    # slots, with forecast_residual and slot_velocity: what the forecast's change starts from,
+    # "copy" (each slot as at t) or "kinematic" (each slot moved at its velocity over the ground,
+    # the ego straight on at its speed: CarFormerConfig.forecast_shift)
+    forecast_base: str = "copy"
     # slots: the forecast's MSE in units of each dimension's spread over the training samples
     # (of its change from t, with forecast_residual). Raw, the wide slot vector holds nearly all
     # of the error and the 4 numbers of where the slot is almost none (bench/forecast_parts.py);
@@ -108,6 +113,11 @@ class TrainConfig:
             raise ValueError(f"unknown preset {self.preset!r}: use one of {', '.join(PRESETS)}")
         SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
                      object_radius=self.object_radius)
+        if self.forecast_base not in FORECAST_BASES:
+            raise ValueError(f"forecast_base must be one of {', '.join(FORECAST_BASES)}, got {self.forecast_base!r}")
+        if self.kinematic_forecast and not (self.forecast_residual and self.slot_velocity):
+            raise ValueError("forecast_base 'kinematic' moves each slot by its velocity: it needs forecast_residual "
+                             "and slot_velocity")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown schedule {self.schedule!r}: use one of {', '.join(SCHEDULES)}")
         for name in ("epochs", "batch_size", "effective_batch"):
@@ -151,6 +161,11 @@ class TrainConfig:
         if bad:
             raise ValueError(f"unknown training options {sorted(bad)}")
         return cls(**{**PRESETS[preset], "preset": preset, **{k: v for k, v in overrides.items() if v is not None}})
+
+    @property
+    def kinematic_forecast(self) -> bool:
+        """forecast_base 'kinematic' where it applies (slots)."""
+        return self.forecast_base == "kinematic" and self.representation == "slots"
 
     @property
     def residual(self) -> bool:
@@ -210,6 +225,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
+    "forecast_base": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
     "blank_duplicate_slots": ("slots",),

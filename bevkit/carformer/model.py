@@ -28,11 +28,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bevkit.data.slot_features import VELOCITY_SCALE
 from bevkit.slots.grid import duplicate_slots, holds_vehicle
 
 # config keys added after checkpoints were recorded
 LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
-              "speed_dropout", "blank_duplicate_slots")
+              "speed_dropout", "blank_duplicate_slots", "forecast_shift")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -71,6 +72,14 @@ class CarFormerConfig:
     # far as slot k at t + f is slot k at t moved: within a SAVi clip the predictor keeps it so,
     # across the store's independent 2-frame windows only partly (bench/slot_identity.py).
     forecast_residual: bool = False
+    # slots only, with forecast_residual and slot_velocity, > 0: the change is predicted from
+    # each slot moved as constant velocity says instead of from the slot at t. Its centroid goes
+    # by its velocity over the ground less the ego's speed straight ahead, for the horizon: this
+    # many grid units per m/s (horizon [s] / metres per grid unit); a slot whose velocity is not
+    # known moves by the ego's speed alone. With 18 slots Input-Copy's FG-ARI at t+1 (0.742) beat
+    # the forecast from the slot at t (0.733); so moved, with no change at all, it is 0.759
+    # (reports/cpu-reference.md, session 31).
+    forecast_shift: float = 0.0
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
     # multi-step context), or "scene": only their scene tokens, which then see nothing but
     # scene tokens themselves. With "all", a driving model learns to copy its past speed and
@@ -155,6 +164,9 @@ class CarFormerConfig:
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
+        if self.forecast_shift < 0 or (self.forecast_shift and not (self.forecast_residual and self.slot_velocity)):
+            raise ValueError("forecast_shift is >= 0, and > 0 needs forecast_residual and slot_velocity (it moves each "
+                             "slot by its velocity)")
 
     @property
     def obj_dim(self) -> int:
@@ -422,6 +434,20 @@ class CarFormer(nn.Module):
             x = block(x, self.attn_mask)
         return self.transformer.ln_f(x)
 
+    def forecast_start(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, T, K, D) each slot of the batch's scene with its centroid moved at constant velocity
+        over the horizon (forecast_shift), the ego driving straight at its speed."""
+        s = self.config.forecast_shift  # [grid units per m/s]
+        scene = batch["scene"].float()
+        vel = batch["scene_velocity"].float()  # (B, T, K, 3): x forward, y left [m/s] x VELOCITY_SCALE, known
+        v = torch.where(vel[..., 2:] > 0, vel[..., :2] / VELOCITY_SCALE, torch.zeros_like(vel[..., :2]))
+        ego = batch["speed_value"].float()[..., None]  # (B, T, 1) [m/s]
+        # grid y grows backwards and grid x to the right (bevkit.slots.grid.centroids_in_metres)
+        dy = -(v[..., 0] - ego) * s  # (B, T, K) grid y
+        dx = -v[..., 1] * s  # grid x
+        return torch.cat([scene[..., :-4], scene[..., -4:-3] + dy[..., None], scene[..., -3:-2] + dx[..., None],
+                          scene[..., -2:]], dim=-1)
+
     def forward(self, batch: dict[str, Tensor], heads: tuple[str, ...] = ("gru", "lm", "forecast")) -> dict:
         """-> {"waypoints": (B, T, W, 2) [m], "lm_x"/"lm_y": (B, T, W, bins) logits,
         "forecast": (B, T, K, D) vectors or (B, T, K, C) code logits}, only the heads asked for."""
@@ -441,7 +467,8 @@ class CarFormer(nn.Module):
             out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
         if "forecast" in heads:
             f = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])  # (B, T, K, D)
-            out["forecast"] = batch["scene"].to(f.dtype) + f if cfg.forecast_residual else f
+            start = self.forecast_start(batch).to(f.dtype) if cfg.forecast_shift else batch["scene"].to(f.dtype)
+            out["forecast"] = start + f if cfg.forecast_residual else f
         return out
 
 

@@ -33,8 +33,13 @@ class ForecastTune:
     epochs: int = 5
     lr: float = 2e-4
     warmup_epochs: float = 0.5
+    base: str | None = None  # what the forecast's change starts from (TrainConfig.forecast_base); None: as the run's
 
     def __post_init__(self) -> None:
+        from bevkit.carformer.config import FORECAST_BASES
+
+        if self.base is not None and self.base not in FORECAST_BASES:
+            raise ValueError(f"base must be one of {', '.join(FORECAST_BASES)}, got {self.base!r}")
         if self.horizon < 1 or self.epochs < 1:
             raise ValueError("horizon and epochs must be >= 1")
         if self.decoded <= 0:
@@ -43,7 +48,8 @@ class ForecastTune:
     def config(self, base: TrainConfig, init: str) -> TrainConfig:
         return replace(base, forecast=self.horizon, forecast_decoded=self.decoded,
                        forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
-                       warmup_epochs=self.warmup_epochs, init=init)
+                       warmup_epochs=self.warmup_epochs, init=init,
+                       forecast_base=base.forecast_base if self.base is None else self.base)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from bevkit.carformer.checkpoint import (check_compatible, code_version, init_mo
                                         to_device)
 from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
 from bevkit.carformer.decoded import decoded_loss
-from bevkit.carformer.model import CarFormer, CarFormerConfig, compute_loss
+from bevkit.carformer.model import STEP_SECONDS, CarFormer, CarFormerConfig, compute_loss
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar
@@ -87,7 +87,9 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_g
         slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
         slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
         blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots",
-        blank_duplicate_slots=duplicate_gap, speed_dropout=cfg.speed_dropout)
+        blank_duplicate_slots=duplicate_gap, speed_dropout=cfg.speed_dropout,
+        # [grid units per m/s]: how far a slot goes at 1 m/s over the horizon
+        forecast_shift=STEP_SECONDS * cfg.forecast / ds.cfg.slot_grid[2] if cfg.kinematic_forecast else 0.0)
 
 
 def _autocast(device: torch.device, bf16: bool):

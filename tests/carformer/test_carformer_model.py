@@ -486,3 +486,36 @@ def test_slot_velocity_gives_each_slot_token_its_velocity():
     assert "slot_velocity" not in tiny().to_dict()
     with pytest.raises(ValueError, match="slot_velocity is for slots"):
         tiny("attributes", slot_velocity=True)
+
+
+def test_a_kinematic_forecast_starts_from_each_slot_moved_at_its_velocity():
+    """forecast_shift: with no change predicted, the forecast is each slot moved at constant
+    velocity over the ground, less the ego's own straight move (grid y grows backwards, x to
+    the right); a slot whose velocity is not known moves by the ego's alone."""
+    from bevkit.data.slot_features import VELOCITY_SCALE
+
+    torch.manual_seed(0)
+    shift = 0.5 / 40.0  # 0.5 s on a grid of 40 m per unit
+    cfg = tiny(slot_velocity=True, forecast_residual=True, forecast_shift=shift)
+    model = CarFormer(cfg).eval()
+    b = batch(cfg)
+    B, T, K = b["scene"].shape[:3]
+    vel = torch.zeros(B, T, K, 3)
+    vel[..., 0, :] = torch.tensor([8.0 * VELOCITY_SCALE, 2.0 * VELOCITY_SCALE, 1.0])  # slot 0: 8 m/s ahead, 2 left
+    vel[..., 1, :] = torch.tensor([8.0 * VELOCITY_SCALE, 0.0, 0.0])  # slot 1: not known
+    b.update(scene_velocity=vel, speed_value=torch.full((B, T), 6.0))  # the ego at 6 m/s
+    with torch.no_grad():
+        model.forecast_head[1].weight.zero_()
+        model.forecast_head[1].bias.zero_()
+        f = model(b, heads=("forecast",))["forecast"]
+    s = b["scene"]
+    moved = f - s
+    assert torch.equal(moved[..., :-4], torch.zeros_like(moved[..., :-4]))  # the vector and spread as at t
+    assert torch.equal(moved[..., -2:], torch.zeros_like(moved[..., -2:]))
+    assert torch.allclose(moved[..., 0, -4], torch.tensor(-(8.0 - 6.0) * shift))  # 1 m ahead: grid y down
+    assert torch.allclose(moved[..., 0, -3], torch.tensor(-2.0 * shift))  # 1 m left: grid x down
+    assert torch.allclose(moved[..., 1, -4], torch.tensor(6.0 * shift))  # stands: comes back at the ego's speed
+    assert torch.allclose(moved[..., 1, -3], torch.tensor(0.0))
+    with pytest.raises(ValueError, match="needs forecast_residual and slot_velocity"):
+        tiny(forecast_residual=True, forecast_shift=shift)
+    assert "forecast_shift" not in tiny().to_dict()  # checkpoints recorded before it stay equal

@@ -167,6 +167,14 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     other = {**ck["tokenizers"], "fitted_on": {**ck["tokenizers"]["fitted_on"], "data_hash": "else"}}
     with pytest.raises(ValueError, match="another tokenizer set"):
         check_compatible(ck, CarFormerConfig.from_dict(ck["config"]), other, ds / "x")
+    # a fine-tune may change how the forecast is used (not the weights); resuming may not
+    from dataclasses import replace
+    placed = replace(CarFormerConfig.from_dict(ck["config"]), forecast_residual=True, slot_velocity=True,
+                     representation="slots", forecast_shift=0.01)
+    ck_res = {**ck, "config": replace(placed, forecast_shift=0.0).to_dict()}
+    check_compatible(ck_res, placed, ck["tokenizers"], ds / "x", may_change=("forecast_shift",))
+    with pytest.raises(ValueError, match="another configuration"):
+        check_compatible(ck_res, placed, ck["tokenizers"], ds / "x")
     # tokenizers refitted since: resuming the run is refused
     assert main(["fit-tokenizers", str(ds), "--split", "50/50/0", "--speed-bins", "5", "--waypoint-bins", "8",
                  "--target-bins", "6", "--force"]) == 0
@@ -436,3 +444,23 @@ def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where
     capsys.readouterr()
     assert main(["train", str(ds), "--representation", "attributes", "--slot-velocity-match", *FAST]) == 2
     assert "--slot-velocity-match acts on slot velocities" in capsys.readouterr().err
+
+
+def test_a_forecast_tune_may_start_its_forecast_from_kinematics():
+    from dataclasses import replace
+
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.stage import ForecastTune
+
+    base = TrainConfig(representation="slots", forecast_residual=True, slot_velocity=True)
+    assert ForecastTune().config(base, "x").forecast_base == "copy"
+    kin = ForecastTune(base="kinematic").config(base, "x")
+    assert kin.forecast_base == "kinematic" and kin.params()["forecast_base"] == "kinematic"
+    assert "forecast_base" not in base.params()  # runs recorded before the key stay current
+    assert ForecastTune().config(replace(base, forecast_base="kinematic"), "x").forecast_base == "kinematic"
+    with pytest.raises(ValueError, match="needs forecast_residual and slot_velocity"):
+        ForecastTune(base="kinematic").config(TrainConfig(representation="slots", forecast_residual=True), "x")
+    with pytest.raises(ValueError, match="base must be one of"):
+        ForecastTune(base="physics")
+    attributes = TrainConfig(representation="attributes", forecast_base="kinematic")  # one [train.config] for both
+    assert attributes.params() == TrainConfig(representation="attributes").params()
