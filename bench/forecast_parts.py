@@ -6,10 +6,14 @@ against frame t + f.
     python bench/forecast_parts.py data/cpu-ref --checkpoint data/cpu-ref/carformer/slots-col32-f1-res/best.pt
 
 Rows: `forecast` (the head's slots), `copy` (frame t's), `forecast position` (frame t's vector
-with the forecast centroid and spread), `forecast vector` (the forecast vector at frame t's
+with the forecast centroid and spread), `forecast centroid` and `forecast spread` (the same with
+only that half of the place forecast), `forecast vector` (the forecast vector at frame t's
 position), `forecast owners` (the forecast for the slots that own vehicle pixels at frame t, in
 the argmax of their decoded alphas, frame t's slots for the rest), `forecast others` (the
-reverse), and `true frame` (SAVi on frame t + f). Then, for the owners and for the rest: how far
+reverse), and `true frame` (SAVi on frame t + f); for a model whose forecast starts from each
+slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic start` (that start,
+no change learned) and `kinematic start, forecast spread`. Each row's paired difference to
+`copy` follows its mean (± standard error). Then, for the owners and for the rest: how far
 their centroid moves from t to t + f, how far the forecast's is from t + f's, and the same for
 the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
 of each part's forecast target over the training samples (what `--forecast-standardise` divides
@@ -41,8 +45,10 @@ def main() -> None:
     if not savi.config.slot_position:
         raise SystemExit("this SAVi's slots carry no position")
     d, K = savi.config.slot_size, savi.config.num_slots  # the vector; then centroid and spread
-    rows = ("forecast", "copy", "forecast position", "forecast vector", "forecast owners", "forecast others",
-            "true frame")
+    kinematic = policy.model.config.forecast_shift > 0
+    rows = ("forecast", "copy", "forecast position", "forecast centroid", "forecast spread", "forecast vector",
+            "forecast owners", "forecast others", "true frame") + \
+        (("kinematic start", "kinematic start, forecast spread") if kinematic else ())
     scores = {r: [] for r in rows}
     # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move,
     # forecast vector error)
@@ -62,16 +68,27 @@ def main() -> None:
                                                float((fut[j, k, :d] - pred[j, k, :d]).norm())])
         slots = {"forecast": pred, "copy": copy,
                  "forecast position": torch.cat([copy[..., :d], pred[..., d:]], -1),
+                 "forecast centroid": torch.cat([copy[..., :d], pred[..., d:d + 2], copy[..., d + 2:]], -1),
+                 "forecast spread": torch.cat([copy[..., :d + 2], pred[..., d + 2:]], -1),
                  "forecast vector": torch.cat([pred[..., :d], copy[..., d:]], -1),
                  "forecast owners": torch.where(own[..., None], pred, copy),
                  "forecast others": torch.where(own[..., None], copy, pred),
                  "true frame": fut}
+        if kinematic:
+            start = policy.model.forecast_start(policy._inputs(fb.batch))[:, -1].float().cpu()
+            slots |= {"kinematic start": start,
+                      "kinematic start, forecast spread": torch.cat([start[..., :d + 2], pred[..., d + 2:]], -1)}
         for r, z in slots.items():
             scores[r].append(fg_ari_batch(fb.truth, masks_to_ids(savi.decode(z)[2])))
     print(f"{len(fs.pick)} {fs.split} samples, t+{fs.sc.forecast}, {args.checkpoint}")
+    copied = np.concatenate(scores["copy"])
     for r in rows:
-        s = summarise(np.concatenate(scores[r]))
-        print(f"{r:18s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}")
+        v = np.concatenate(scores[r])
+        s = summarise(v)
+        both = ~np.isnan(v) & ~np.isnan(copied)
+        diff = v[both] - copied[both]
+        print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {diff.mean():+.3f} ± "
+              f"{diff.std() / np.sqrt(max(len(diff), 1)):.3f}")
     train = CarFormerDataset(args.dataset, "train", fs.sc, tokenizers=policy.tokenizers)
     scale = forecast_scale(train, policy.model.config.forecast_residual).numpy()
     print(f"spread of the training targets: vector dimensions {scale[:d].mean():.3f} on average, position "
