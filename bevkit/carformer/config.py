@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from bevkit.carformer.model import CarFormerConfig, LossWeights
+from bevkit.carformer.loss import LossWeights
+from bevkit.carformer.model import CarFormerConfig
 from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import SampleConfig
 from bevkit.stores.manifest import omit_at_default

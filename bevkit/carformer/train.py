@@ -24,7 +24,8 @@ from bevkit.carformer.checkpoint import (check_compatible, code_version, init_mo
                                         to_device)
 from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
 from bevkit.carformer.decoded import decoded_loss
-from bevkit.carformer.model import STEP_SECONDS, CarFormer, CarFormerConfig, compute_loss
+from bevkit.carformer.loss import compute_loss
+from bevkit.carformer.model import STEP_SECONDS, CarFormer, CarFormerConfig
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from bevkit.carformer.gpt2 import load_gpt2, read_state_dict
-from bevkit.carformer.model import CarFormer, CarFormerConfig, LossWeights, attention_mask, compute_loss
+from bevkit.carformer.loss import LossWeights, compute_loss
+from bevkit.carformer.model import CarFormer, CarFormerConfig, attention_mask
 
 
 def tiny(rep="slots", **kw):
