@@ -12,7 +12,8 @@ position), `forecast owners` (the forecast for the slots that own vehicle pixels
 the argmax of their decoded alphas, frame t's slots for the rest), `forecast others` (the
 reverse), and `true frame` (SAVi on frame t + f); for a model whose forecast starts from each
 slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic start` (that start,
-no change learned) and `kinematic start, forecast spread`. Each row's paired difference to
+no change learned) and `kinematic start, forecast spread` and `..., forecast vector and spread` (the centroid
+alone kinematic). Each row's paired difference to
 `copy` follows its mean (± standard error). Then, for the owners and for the rest: how far
 their centroid moves from t to t + f, how far the forecast's is from t + f's, and the same for
 the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
@@ -38,9 +39,10 @@ def main() -> None:
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--checkpoint", type=Path, required=True)
     ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--split", default="test", choices=("train", "val", "test"))
     args = ap.parse_args()
     policy = load_policy(args.checkpoint)
-    fs = ForecastSamples(args.dataset, policy, samples=args.samples, checkpoint=args.checkpoint)
+    fs = ForecastSamples(args.dataset, policy, split=args.split, samples=args.samples, checkpoint=args.checkpoint)
     savi = fs.savi
     if not savi.config.slot_position:
         raise SystemExit("this SAVi's slots carry no position")
@@ -48,7 +50,8 @@ def main() -> None:
     kinematic = policy.model.config.forecast_shift > 0
     rows = ("forecast", "copy", "forecast position", "forecast centroid", "forecast spread", "forecast vector",
             "forecast owners", "forecast others", "true frame") + \
-        (("kinematic start", "kinematic start, forecast spread") if kinematic else ())
+        (("kinematic start", "kinematic start, forecast spread", "kinematic start, forecast vector and spread")
+         if kinematic else ())
     scores = {r: [] for r in rows}
     # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move,
     # forecast vector error)
@@ -77,7 +80,9 @@ def main() -> None:
         if kinematic:
             start = policy.model.forecast_start(policy._inputs(fb.batch))[:, -1].float().cpu()
             slots |= {"kinematic start": start,
-                      "kinematic start, forecast spread": torch.cat([start[..., :d + 2], pred[..., d + 2:]], -1)}
+                      "kinematic start, forecast spread": torch.cat([start[..., :d + 2], pred[..., d + 2:]], -1),
+                      "kinematic start, forecast vector and spread":
+                          torch.cat([pred[..., :d], start[..., d:d + 2], pred[..., d + 2:]], -1)}
         for r, z in slots.items():
             scores[r].append(fg_ari_batch(fb.truth, masks_to_ids(savi.decode(z)[2])))
     print(f"{len(fs.pick)} {fs.split} samples, t+{fs.sc.forecast}, {args.checkpoint}")

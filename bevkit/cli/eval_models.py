@@ -42,7 +42,8 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
         [str(dataset), "--checkpoint", str(checkpoint)] + (["--savi", str(savi)] if savi else []) +
         ["--split", split, "--samples", str(samples)]))
     out = results_dir(dataset)
-    stem = f"forecast-{checkpoint.parent.name}-t{result['horizon']}"
+    # the test split's is the table of record (the eval stage writes it); another split's sits beside it
+    stem = f"forecast-{checkpoint.parent.name}-t{result['horizon']}" + ("" if split == "test" else f"-{split}")
     pics = result.pop("overlays")
     result["command"] = command
     atomic_write_json(out / f"{stem}.json", result)

@@ -42,6 +42,11 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
     saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(r["rows"])) and "bevkit eval forecast" in saved["command"]
     assert (root / "results" / "forecast-slots-quickstart-t4.png").exists()
+    before = (root / "results" / "forecast-slots-quickstart-t4.json").read_bytes()
+    assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--samples", "4", "--overlays", "0",
+                 "--split", "train"]) == 0
+    assert json.loads((root / "results" / "forecast-slots-quickstart-t4-train.json").read_text())["split"] == "train"
+    assert (root / "results" / "forecast-slots-quickstart-t4.json").read_bytes() == before  # not overwritten
 
 
 def test_forecast_refuses_a_mismatched_savi_and_non_slots_models(trained, tmp_path, capsys):
