@@ -28,6 +28,7 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     ap.add_argument("--zero-head", action="store_true")
     ap.add_argument("--threads", type=int, default=None, help="torch threads [default: torch's]")
+    ap.add_argument("--seed", type=int, default=None, help="the fine-tune's seed [default: the run's]")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -44,6 +45,8 @@ def main() -> None:
         over[k] = int(v) if "int" in str(types[k]) else float(v) if "float" in str(types[k]) else v
     st = replace(st, forecast_tune=replace(st.forecast_tune, **over))
     (_, cfg, base), *_ = st.tune_runs(p.dataset)
+    if args.seed is not None:
+        cfg = replace(cfg, seed=args.seed)
     print(f"{args.name}: {st.forecast_tune}, from {base}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         if args.zero_head:
