@@ -1,15 +1,13 @@
 """Pictures of what the stages produced: BEV channels in colour beside the SAVi input."""
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from bevkit.raster.bev import BEVConfig, CHANNELS
-from bevkit.stores.io import TMP_PREFIX, atomic_write_png
+from bevkit.stores.io import atomic_file, atomic_write_png
 
 # Drawn in this order, later over earlier (RGB).
 CHANNEL_COLOURS: dict[str, tuple[int, int, int]] = {
@@ -58,24 +56,18 @@ def episode_video(tiles, path: Path, fps: float = 2.0) -> Path:
     """Frames (iterable of same-size RGB tiles) -> MP4, written under a temporary name and
     renamed into place once whole: an interrupted rollout leaves no truncated video."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{uuid.uuid4().hex[:8]}-{path.name}")  # keeps the .mp4 OpenCV reads
-    writer = None
-    try:
-        for t in tiles:
-            if writer is None:
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (t.shape[1], t.shape[0]))
-                if not writer.isOpened():
-                    raise OSError(f"could not open a video writer for {path}")
-            writer.write(np.ascontiguousarray(t[..., ::-1]))
-        if writer is not None:
-            writer.release()
-            writer = None
-            os.replace(tmp, path)
-    finally:
-        if writer is not None:
-            writer.release()
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path, keep_suffix=True) as tmp:  # OpenCV picks the container by the suffix
+        writer = None
+        try:
+            for t in tiles:
+                if writer is None:
+                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (t.shape[1], t.shape[0]))
+                    if not writer.isOpened():
+                        raise OSError(f"could not open a video writer for {path}")
+                writer.write(np.ascontiguousarray(t[..., ::-1]))
+        finally:
+            if writer is not None:
+                writer.release()
     return path
 
 

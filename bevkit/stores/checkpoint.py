@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 
-from bevkit.stores.io import TMP_PREFIX
+from bevkit.stores.io import atomic_file
 
 
 def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict | None = None) -> None:
@@ -21,18 +20,10 @@ def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict 
     for wrapper in ("module", "_orig_mod"):  # DDP / torch.compile wrap the module
         model = getattr(model, wrapper, model)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(Path(path)) as tmp, open(tmp, "wb") as f:
+        torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def load_model_checkpoint(path: str | Path, from_config, map_location="cpu") -> tuple[torch.nn.Module, dict]:

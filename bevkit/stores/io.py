@@ -11,34 +11,46 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import Iterator
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bevkit.stores.schema import SchemaError, check_table, schema_tag
 
-if TYPE_CHECKING:
-    import numpy as np
-
 TMP_PREFIX = ".tmp-"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+@contextlib.contextmanager
+def atomic_file(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; once the block succeeds, what was written there
+    replaces `path` in one rename. On failure, or where nothing was written, `path` is left as
+    it was. The temporary name ends in random letters, so that globs for `path`'s suffix never
+    see it, unless `keep_suffix` (for writers that choose the format by the suffix)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
-    with open(tmp, "wb") as f:
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}" + (path.suffix if keep_suffix else ""))
+    try:
+        yield tmp
+        if tmp.exists():
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def atomic_write_json(path: Path, obj: object) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n").encode())
 
 
-def atomic_write_png(path: Path, bgr: "np.ndarray") -> None:
+def atomic_write_png(path: Path, bgr: np.ndarray) -> None:
     """An (H, W, 3) uint8 BGR image (OpenCV's order) as a PNG."""
     import cv2  # only the writers of pictures need it
 
@@ -96,10 +108,8 @@ def write_parquet(table: pa.Table, path: Path, schema: str) -> None:
     meta = dict(table.schema.metadata or {})
     meta[b"bevkit.schema"] = schema_tag(schema).encode()
     table = table.replace_schema_metadata(meta)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
 
 
 def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> pa.Table:
