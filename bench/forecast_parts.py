@@ -12,9 +12,9 @@ position), `forecast owners` (the forecast for the slots that own vehicle pixels
 the argmax of their decoded alphas, frame t's slots for the rest), `forecast others` (the
 reverse), and `true frame` (SAVi on frame t + f); for a model whose forecast starts from each
 slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic start` (that start,
-no change learned) and `kinematic start, forecast spread` and `..., forecast vector and spread` (the centroid
-alone kinematic). Each row's paired difference to
-`copy` follows its mean (± standard error). Then, for the owners and for the rest: how far
+no change learned), `kinematic start, forecast spread` and `..., forecast vector and spread`
+(the centroid alone kinematic). Each row's paired difference to `copy` follows its mean (±
+standard error). Then, for the owners and for the rest: how far
 their centroid moves from t to t + f, how far the forecast's is from t + f's, and the same for
 the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
 of each part's forecast target over the training samples (what `--forecast-standardise` divides

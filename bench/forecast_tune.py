@@ -5,13 +5,14 @@ the pipeline's (`DATASET/carformer/NAME`), for `bevkit eval forecast` and `bench
     python bench/forecast_tune.py pipelines/cpu-reference.toml f1-kin-zero base=kinematic --zero-head
 
 KEY=VALUE pairs override the tune's fields (horizon, decoded, forecast_weight, epochs, lr,
-warmup_epochs, base). `--zero-head` starts the forecast head's last layer at zero, so that the
+warmup_epochs, base), each VALUE read as a TOML value (a bare word as a string). `--zero-head` starts the forecast head's last layer at zero, so that the
 forecast starts as its base (Input-Copy, or each slot moved at its velocity) instead of from the
 driving run's t + 4 change. The pipeline's first slots run is the one fine-tuned.
 """
 import argparse
 import dataclasses
 import tempfile
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,6 +20,13 @@ import torch
 
 from bevkit.carformer.train import train
 from bevkit.pipeline import load_pipeline
+
+
+def _value(text: str):
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
 
 
 def main() -> None:
@@ -36,14 +44,14 @@ def main() -> None:
     st = p.stage("train").config
     if st.forecast_tune is None:
         raise SystemExit(f"{args.pipeline} has no [train.forecast_tune]")
-    types = {f.name: f.type for f in dataclasses.fields(st.forecast_tune)}
+    keys = [f.name for f in dataclasses.fields(st.forecast_tune)]
     over = {}
     for kv in args.overrides:
         k, _, v = kv.partition("=")
-        if k not in types:
-            raise SystemExit(f"unknown key {k!r}: one of {', '.join(types)}")
-        over[k] = int(v) if "int" in str(types[k]) else float(v) if "float" in str(types[k]) else v
-    st = replace(st, forecast_tune=replace(st.forecast_tune, **over))
+        if k not in keys:
+            raise SystemExit(f"unknown key {k!r}: one of {', '.join(keys)}")
+        over[k] = _value(v)
+    st = replace(st, forecast_tune=replace(st.forecast_tune, **over))  # validated as a pipeline's are
     (_, cfg, base), *_ = st.tune_runs(p.dataset)
     if args.seed is not None:
         cfg = replace(cfg, seed=args.seed)

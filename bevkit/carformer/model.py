@@ -76,9 +76,9 @@ class CarFormerConfig:
     # each slot moved as constant velocity says instead of from the slot at t. Its centroid goes
     # by its velocity over the ground less the ego's speed straight ahead, for the horizon: this
     # many grid units per m/s (horizon [s] / metres per grid unit); a slot whose velocity is not
-    # known moves by the ego's speed alone. With 18 slots Input-Copy's FG-ARI at t+1 (0.742) beat
-    # the forecast from the slot at t (0.733); so moved, with no change at all, it is 0.759
-    # (reports/cpu-reference.md, session 31).
+    # known moves by the ego's speed alone. On col32-k18 that start, with no change learned,
+    # scores t+1 FG-ARI 0.759 against Input-Copy's 0.742; fine-tuned over three seeds it does no
+    # better than from the slot at t (reports/cpu-reference.md, session 31).
     forecast_shift: float = 0.0
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
     # multi-step context), or "scene": only their scene tokens, which then see nothing but

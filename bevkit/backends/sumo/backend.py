@@ -40,8 +40,6 @@ RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts th
 CENTRED = 0.05  # [m] off its lane's centre line, the fork's ego is not centred first
 
 
-
-
 class SumoBackend(Backend):
     name = "sumo"
 
