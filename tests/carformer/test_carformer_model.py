@@ -511,8 +511,8 @@ def test_a_kinematic_forecast_starts_from_each_slot_moved_at_its_velocity():
         f = model(b, heads=("forecast",))["forecast"]
     s = b["scene"]
     moved = f - s
-    assert torch.equal(moved[..., :-4], torch.zeros_like(moved[..., :-4]))  # the vector and spread as at t
-    assert torch.equal(moved[..., -2:], torch.zeros_like(moved[..., -2:]))
+    assert torch.equal(moved[..., :-4], torch.zeros_like(moved[..., :-4]))  # the vector as at t
+    assert torch.equal(moved[..., -2:], torch.zeros_like(moved[..., -2:]))  # and the spread
     assert torch.allclose(moved[..., 0, -4], torch.tensor(-(8.0 - 6.0) * shift))  # 1 m ahead: grid y down
     assert torch.allclose(moved[..., 0, -3], torch.tensor(-2.0 * shift))  # 1 m left: grid x down
     assert torch.allclose(moved[..., 1, -4], torch.tensor(6.0 * shift))  # stands: comes back at the ego's speed

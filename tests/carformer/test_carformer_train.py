@@ -169,12 +169,12 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
         check_compatible(ck, CarFormerConfig.from_dict(ck["config"]), other, ds / "x")
     # a fine-tune may change how the forecast is used (not the weights); resuming may not
     from dataclasses import replace
-    placed = replace(CarFormerConfig.from_dict(ck["config"]), forecast_residual=True, slot_velocity=True,
-                     representation="slots", forecast_shift=0.01)
-    ck_res = {**ck, "config": replace(placed, forecast_shift=0.0).to_dict()}
-    check_compatible(ck_res, placed, ck["tokenizers"], ds / "x", may_change=("forecast_shift",))
+    kinematic = replace(CarFormerConfig.from_dict(ck["config"]), forecast_residual=True, slot_velocity=True,
+                        representation="slots", forecast_shift=0.01)
+    copying = {**ck, "config": replace(kinematic, forecast_shift=0.0).to_dict()}
+    check_compatible(copying, kinematic, ck["tokenizers"], ds / "x", may_change=("forecast_shift",))
     with pytest.raises(ValueError, match="another configuration"):
-        check_compatible(ck_res, placed, ck["tokenizers"], ds / "x")
+        check_compatible(copying, kinematic, ck["tokenizers"], ds / "x")
     # tokenizers refitted since: resuming the run is refused
     assert main(["fit-tokenizers", str(ds), "--split", "50/50/0", "--speed-bins", "5", "--waypoint-bins", "8",
                  "--target-bins", "6", "--force"]) == 0
