@@ -57,6 +57,9 @@ class TrainConfig:
     # "copy" (each slot as at t) or "kinematic" (each slot moved at its velocity over the ground,
     # the ego straight on at its speed: CarFormerConfig.forecast_shift)
     forecast_base: str = "copy"
+    # slots, with forecast_residual: the forecast moves and sizes each slot, its vector stays as
+    # at t (CarFormerConfig.forecast_place_only); needs slots that carry their place
+    forecast_place_only: bool = False
     # slots: the forecast's MSE in units of each dimension's spread over the training samples
     # (of its change from t, with forecast_residual). Raw, the wide slot vector holds nearly all
     # of the error and the 4 numbers of where the slot is almost none (bench/forecast_parts.py);
@@ -119,6 +122,8 @@ class TrainConfig:
         if self.kinematic_forecast and not (self.forecast_residual and self.slot_velocity):
             raise ValueError("forecast_base 'kinematic' moves each slot by its velocity: it needs forecast_residual "
                              "and slot_velocity")
+        if self.place_only_forecast and not self.forecast_residual:
+            raise ValueError("forecast_place_only keeps each slot's vector from t: it needs forecast_residual")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown schedule {self.schedule!r}: use one of {', '.join(SCHEDULES)}")
         for name in ("epochs", "batch_size", "effective_batch"):
@@ -167,6 +172,11 @@ class TrainConfig:
     def kinematic_forecast(self) -> bool:
         """forecast_base 'kinematic' where it applies (slots)."""
         return self.forecast_base == "kinematic" and self.representation == "slots"
+
+    @property
+    def place_only_forecast(self) -> bool:
+        """forecast_place_only where it applies (slots)."""
+        return self.forecast_place_only and self.representation == "slots"
 
     @property
     def residual(self) -> bool:
@@ -226,7 +236,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
-    "forecast_base": ("slots",),
+    "forecast_base": ("slots",), "forecast_place_only": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
     "blank_duplicate_slots": ("slots",),

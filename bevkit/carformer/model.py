@@ -33,7 +33,7 @@ from bevkit.slots.grid import duplicate_slots, holds_vehicle
 
 # config keys added after checkpoints were recorded
 LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
-              "speed_dropout", "blank_duplicate_slots", "forecast_shift")
+              "speed_dropout", "blank_duplicate_slots", "forecast_shift", "forecast_place_only")
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -80,6 +80,13 @@ class CarFormerConfig:
     # scores t+1 FG-ARI 0.759 against Input-Copy's 0.742; fine-tuned over three seeds it does no
     # better than from the slot at t (reports/cpu-reference.md, session 31).
     forecast_shift: float = 0.0
+    # slots only, with forecast_residual: the forecast changes each slot's place alone (its last
+    # 4 numbers: centroid and spread) and keeps its vector from t. A vehicle looks the same half
+    # a second on; the learned change of the 64-number vector put the vehicles' slots further
+    # from frame t + 1's than the slots at t are (3.6 against 2.6 on col32-k18's val split) and
+    # cost the t+1 FG-ARI that the learned place won (bench/forecast_parts.py;
+    # reports/cpu-reference.md, session 32).
+    forecast_place_only: bool = False
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
     # multi-step context), or "scene": only their scene tokens, which then see nothing but
     # scene tokens themselves. With "all", a driving model learns to copy its past speed and
@@ -167,6 +174,8 @@ class CarFormerConfig:
         if self.forecast_shift < 0 or (self.forecast_shift and not (self.forecast_residual and self.slot_velocity)):
             raise ValueError("forecast_shift is >= 0, and > 0 needs forecast_residual and slot_velocity (it moves each "
                              "slot by its velocity)")
+        if self.forecast_place_only and not self.forecast_residual:
+            raise ValueError("forecast_place_only keeps each slot's vector from t: it needs forecast_residual")
 
     @property
     def obj_dim(self) -> int:
@@ -467,6 +476,8 @@ class CarFormer(nn.Module):
             out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
         if "forecast" in heads:
             f = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])  # (B, T, K, D)
+            if cfg.forecast_place_only:  # no change of the vector: only centroid and spread move
+                f = torch.cat([torch.zeros_like(f[..., :-4]), f[..., -4:]], dim=-1)
             start = self.forecast_start(batch).to(f.dtype) if cfg.forecast_shift else batch["scene"].to(f.dtype)
             out["forecast"] = start + f if cfg.forecast_residual else f
         return out

@@ -34,6 +34,7 @@ class ForecastTune:
     lr: float = 2e-4
     warmup_epochs: float = 0.5
     base: str | None = None  # what the forecast's change starts from (TrainConfig.forecast_base); None: as the run's
+    place_only: bool | None = None  # only each slot's place changes (TrainConfig.forecast_place_only); None: as the run's
 
     def __post_init__(self) -> None:
         from bevkit.carformer.config import FORECAST_BASES
@@ -49,7 +50,8 @@ class ForecastTune:
         return replace(base, forecast=self.horizon, forecast_decoded=self.decoded,
                        forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
                        warmup_epochs=self.warmup_epochs, init=init,
-                       forecast_base=base.forecast_base if self.base is None else self.base)
+                       forecast_base=base.forecast_base if self.base is None else self.base,
+                       forecast_place_only=base.forecast_place_only if self.place_only is None else self.place_only)
 
 
 @dataclass(frozen=True)

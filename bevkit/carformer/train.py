@@ -90,7 +90,8 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_g
         blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots",
         blank_duplicate_slots=duplicate_gap, speed_dropout=cfg.speed_dropout,
         # [grid units per m/s]: how far a slot goes at 1 m/s over the horizon
-        forecast_shift=STEP_SECONDS * cfg.forecast / ds.cfg.slot_grid[2] if cfg.kinematic_forecast else 0.0)
+        forecast_shift=STEP_SECONDS * cfg.forecast / ds.cfg.slot_grid[2] if cfg.kinematic_forecast else 0.0,
+        forecast_place_only=cfg.place_only_forecast)
 
 
 def _autocast(device: torch.device, bf16: bool):
@@ -138,7 +139,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     duplicate_gap = 0.0  # [grid units] CarFormerConfig.blank_duplicate_slots
     if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
                                              cfg.slot_features == "place" or cfg.blank_empty_slots or
-                                             cfg.blank_duplicate_slots):
+                                             cfg.blank_duplicate_slots or cfg.forecast_place_only):
         check_slot_positions(root, cfg.slots_name)
         grid = slot_grid(root, cfg.slots_name)  # (ego y, ego x, metres per unit)
         if cfg.nearest_first:
@@ -334,15 +335,15 @@ def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
     """The options that read each slot's centroid or spread (slot_motion, nearest_first,
-    slot_velocity, slot_features "place", blank_empty_slots, blank_duplicate_slots, object_slots)
-    need a SAVi that ends its slots with them."""
+    slot_velocity, slot_features "place", blank_empty_slots, blank_duplicate_slots,
+    forecast_place_only, object_slots) need a SAVi that ends its slots with them."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
         raise SchemaError(f"the slot-place options (slot_motion, nearest_first, slot_velocity, slot_features 'place', "
-                          f"blank_empty_slots, blank_duplicate_slots, object_slots) need slots that carry their "
-                          f"place: the SAVi of slots/{slots_name} was trained without slot_position (use a preset "
-                          f"such as cpu-colour)")
+                          f"blank_empty_slots, blank_duplicate_slots, forecast_place_only, object_slots) need slots "
+                          f"that carry their place: the SAVi of slots/{slots_name} was trained without slot_position "
+                          f"(use a preset such as cpu-colour)")
 
 
 def _sample_rows(ds: CarFormerDataset, max_rows: int) -> np.ndarray:

@@ -60,6 +60,9 @@ def _errors():
               help="slots, with --forecast-residual and --slot-velocity: the forecast's change starts from each slot "
                    "as at t (copy), or moved at its velocity over the ground while the ego drives straight on at its "
                    "speed (kinematic) [default: copy].")
+@click.option("--forecast-place-only", is_flag=True,
+              help="slots, with --forecast-residual: the forecast moves and resizes each slot (centroid and "
+                   "spread) and keeps its vector as at t.")
 @click.option("--forecast-standardise", is_flag=True,
               help="slots: the forecast's MSE in units of each slot dimension's spread over the training "
                    "samples, so where a slot is weighs as much as what it holds.")
@@ -136,7 +139,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               block_members: str | None, init: Path | None, warmup_epochs: float | None, epochs: int | None, batch_size: int | None,
               effective_batch: int | None, lr: float | None, schedule: str | None, slots_name: str,
               vqvae: Path | None, continuous_speed: bool, forecast_residual: bool, forecast_base: str | None,
-              forecast_standardise: bool,
+              forecast_place_only: bool, forecast_standardise: bool,
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
               blank_duplicate_slots: bool, object_slots: str | None, slot_velocity_match: bool,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
@@ -190,6 +193,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError(f"--forecast-decoded is for slots (a {representation} model has no SAVi decoder)")
     if forecast_residual and representation != "slots":
         raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
+    if forecast_place_only and not (forecast_residual and representation == "slots"):
+        raise UserError("--forecast-place-only keeps each slot's vector from t: it is for slots, with "
+                        "--forecast-residual")
     if (augment_shift or augment_turn) and representation != "attributes":
         raise UserError(f"--augment-shift / --augment-turn are for attributes (a {representation} model's scene "
                         f"comes from a rendered image, which they do not move)")
@@ -213,7 +219,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         effective_batch=effective_batch,
         lr=lr, schedule=schedule, slots_name=slots_name, vqvae=str(vqvae) if vqvae else None, bf16=bf16 or None,
         continuous_speed=continuous_speed or None, forecast_residual=forecast_residual or None,
-        forecast_base=forecast_base,
+        forecast_base=forecast_base, forecast_place_only=forecast_place_only or None,
         forecast_standardise=forecast_standardise or None, scene_standardise=scene_standardise or None,
         slot_motion=slot_motion or None, slot_velocity=slot_velocity or None, nearest_first=nearest_first or None,
         slot_features=slot_features, blank_empty_slots=blank_empty_slots or None, speed_dropout=speed_dropout,

@@ -464,3 +464,21 @@ def test_a_forecast_tune_may_start_its_forecast_from_kinematics():
         ForecastTune(base="physics")
     attributes = TrainConfig(representation="attributes", forecast_base="kinematic")  # one [train.config] for both
     assert attributes.params() == TrainConfig(representation="attributes").params()
+
+
+def test_a_forecast_tune_may_forecast_only_each_slot_place(ds, capsys):
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.stage import ForecastTune
+
+    base = TrainConfig(representation="slots", forecast_residual=True)
+    assert not ForecastTune().config(base, "x").forecast_place_only
+    tuned = ForecastTune(place_only=True).config(base, "x")
+    assert tuned.forecast_place_only and tuned.params()["forecast_place_only"] is True
+    assert "forecast_place_only" not in base.params()  # runs recorded before the key stay current
+    with pytest.raises(ValueError, match="needs forecast_residual"):
+        ForecastTune(place_only=True).config(TrainConfig(representation="slots"), "x")
+    attributes = TrainConfig(representation="attributes", forecast_place_only=True)  # one [train.config] for both
+    assert attributes.params() == TrainConfig(representation="attributes").params()
+    capsys.readouterr()
+    assert main(["train", str(ds), "--representation", "slots", "--forecast-place-only", *FAST]) == 2
+    assert "--forecast-place-only keeps each slot's vector from t" in capsys.readouterr().err
