@@ -130,7 +130,17 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     paired = {m: paired_difference(np.concatenate(scores["CarFormer"][m]), np.concatenate(scores["Input-Copy"][m]))
               for m in ("fg_ari", "miou")}
     return {"checkpoint": str(checkpoint), "split": fs.split, "horizon": fs.sc.forecast, "samples": int(len(fs.pick)),
-            "resolution": fs.savi.config.resolution, "rows": table, "vs_input_copy": paired, "overlays": overlays}
+            "resolution": fs.savi.config.resolution, "forecast": forecast_kind(policy.model.config), "rows": table,
+            "vs_input_copy": paired, "overlays": overlays}
+
+
+def forecast_kind(cfg) -> str:
+    """What a slots model's forecast is, in words, from its CarFormerConfig."""
+    if not cfg.forecast_residual:
+        return "the slots predicted whole"
+    start = "each slot moved at its velocity over the ground" if cfg.forecast_shift else "each slot as at t"
+    change = "of its place (centroid and spread), its vector kept" if cfg.forecast_place_only else ""
+    return f"{start} plus a learned change {change}".rstrip()
 
 
 def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path:
@@ -146,7 +156,10 @@ def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path
 def markdown(result: dict, command: str = "") -> str:
     f = result["horizon"]
     lines = [f"# Forecasting: t+{f}", "", f"{result['samples']} samples of the {result['split']} split, "
-             f"SAVi at {result['resolution']} px; checkpoint `{result['checkpoint']}`.", ""]
+             f"SAVi at {result['resolution']} px; checkpoint `{result['checkpoint']}`."]
+    if "forecast" in result:  # results written before it say nothing of it
+        lines += [f"The forecast: {result['forecast']}."]
+    lines += [""]
     if command:
         lines += ["Reproduce with:", "", f"    {command}", ""]
     lines += [f"| | FG-ARI t+{f} | mIoU t+{f} |", "|---|---|---|"]

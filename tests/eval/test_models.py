@@ -32,6 +32,7 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
         assert 0.0 <= m <= 1.0
         assert -1.0 <= row["fg_ari"]["mean"] <= 1.0 or np.isnan(row["fg_ari"]["mean"])
     assert len(r["overlays"]) == 2 and r["overlays"][0].shape == (32, 32, 3)
+    assert r["forecast"] == "the slots predicted whole"  # the quickstart's run forecasts without a residual
     for m in ("fg_ari", "miou"):  # above Input-Copy or not, sample by sample
         d = r["vs_input_copy"][m]
         assert d["n"] == r["rows"]["CarFormer"][m]["n"] == r["rows"]["Input-Copy"][m]["n"]
@@ -41,12 +42,25 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
     assert "Input-Copy" in out and "SAVi (true frame)" in out and "CarFormer - Input-Copy, paired" in out
     saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(r["rows"])) and "bevkit eval forecast" in saved["command"]
+    md = (root / "results" / "forecast-slots-quickstart-t4.md").read_text()
+    assert "The forecast: the slots predicted whole." in md
     assert (root / "results" / "forecast-slots-quickstart-t4.png").exists()
     before = (root / "results" / "forecast-slots-quickstart-t4.json").read_bytes()
     assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--samples", "4", "--overlays", "0",
                  "--split", "train"]) == 0
     assert json.loads((root / "results" / "forecast-slots-quickstart-t4-train.json").read_text())["split"] == "train"
     assert (root / "results" / "forecast-slots-quickstart-t4.json").read_bytes() == before  # not overwritten
+
+
+def test_the_forecast_report_says_what_the_forecast_starts_from_and_changes():
+    from bevkit.carformer.model import CarFormerConfig
+    from bevkit.eval.forecast import forecast_kind
+
+    assert forecast_kind(CarFormerConfig(forecast_residual=True)) == "each slot as at t plus a learned change"
+    assert forecast_kind(CarFormerConfig(forecast_residual=True, forecast_place_only=True)) == \
+        "each slot as at t plus a learned change of its place (centroid and spread), its vector kept"
+    assert forecast_kind(CarFormerConfig(forecast_residual=True, slot_velocity=True, forecast_shift=0.01)) == \
+        "each slot moved at its velocity over the ground plus a learned change"
 
 
 def test_forecast_refuses_a_mismatched_savi_and_non_slots_models(trained, tmp_path, capsys):
