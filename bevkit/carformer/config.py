@@ -57,8 +57,9 @@ class TrainConfig:
     # "copy" (each slot as at t) or "kinematic" (each slot moved at its velocity over the ground,
     # the ego straight on at its speed: CarFormerConfig.forecast_shift)
     forecast_base: str = "copy"
-    # slots, with forecast_residual: the forecast moves and sizes each slot, its vector stays as
-    # at t (CarFormerConfig.forecast_place_only); needs slots that carry their place
+    # slots, with forecast_residual: the forecast moves and resizes each slot, its vector stays as
+    # at t; the loss still sees the whole change (CarFormerConfig.forecast_place_only); needs
+    # slots that carry their place
     forecast_place_only: bool = False
     # slots: the forecast's MSE in units of each dimension's spread over the training samples
     # (of its change from t, with forecast_residual). Raw, the wide slot vector holds nearly all

@@ -35,7 +35,8 @@ def compute_loss(out: dict[str, Tensor], batch: dict[str, Tensor], w: LossWeight
         parts["lm"] = 0.5 * (F.cross_entropy(out["lm_x"].flatten(0, 2).float(), q[..., 0::2].reshape(-1))
                              + F.cross_entropy(out["lm_y"].flatten(0, 2).float(), q[..., 1::2].reshape(-1)))
     if "forecast" in out:
-        pred, target = out["forecast"].float(), batch["scene_future"]
+        # forecast_place_only: the head's whole change, of which the forecast keeps the place
+        pred, target = out.get("forecast_trained", out["forecast"]).float(), batch["scene_future"]
         if representation == "bev":
             parts["forecast"] = F.cross_entropy(pred.flatten(0, 2), target.reshape(-1).long())
         elif representation == "attributes" and "scene_future_mask" in batch:

@@ -84,7 +84,9 @@ class CarFormerConfig:
     # 4 numbers: centroid and spread) and keeps its vector from t. A vehicle looks the same half
     # a second on; the learned change of the 64-number vector put the vehicles' slots further
     # from frame t + 1's than the slots at t are (3.6 against 2.6 on col32-k18's val split) and
-    # cost the t+1 FG-ARI that the learned place won (bench/forecast_parts.py;
+    # cost the t+1 FG-ARI that the learned place won. The loss still sees the whole change
+    # ("forecast_trained"): trained on the place alone, the head learned a worse place (t+1
+    # FG-ARI +0.004 against +0.036 over Input-Copy on val; bench/forecast_parts.py,
     # reports/cpu-reference.md, session 32).
     forecast_place_only: bool = False
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
@@ -459,7 +461,8 @@ class CarFormer(nn.Module):
 
     def forward(self, batch: dict[str, Tensor], heads: tuple[str, ...] = ("gru", "lm", "forecast")) -> dict:
         """-> {"waypoints": (B, T, W, 2) [m], "lm_x"/"lm_y": (B, T, W, bins) logits,
-        "forecast": (B, T, K, D) vectors or (B, T, K, C) code logits}, only the heads asked for."""
+        "forecast": (B, T, K, D) vectors or (B, T, K, C) code logits}, only the heads asked for;
+        with forecast_place_only also "forecast_trained" (B, T, K, D), the change the loss sees."""
         cfg = self.config
         h = self.backbone(self.embed(batch))
         B = h.shape[0]
@@ -476,10 +479,11 @@ class CarFormer(nn.Module):
             out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
         if "forecast" in heads:
             f = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])  # (B, T, K, D)
-            if cfg.forecast_place_only:  # no change of the vector: only centroid and spread move
-                f = torch.cat([torch.zeros_like(f[..., :-4]), f[..., -4:]], dim=-1)
             start = self.forecast_start(batch).to(f.dtype) if cfg.forecast_shift else batch["scene"].to(f.dtype)
             out["forecast"] = start + f if cfg.forecast_residual else f
+            if cfg.forecast_place_only:  # the loss's; the forecast keeps the vector, moves the place
+                out["forecast_trained"] = out["forecast"]
+                out["forecast"] = torch.cat([start[..., :-4], out["forecast"][..., -4:]], dim=-1)
         return out
 
 

@@ -62,7 +62,7 @@ def _errors():
                    "speed (kinematic) [default: copy].")
 @click.option("--forecast-place-only", is_flag=True,
               help="slots, with --forecast-residual: the forecast moves and resizes each slot (centroid and "
-                   "spread) and keeps its vector as at t.")
+                   "spread) and keeps its vector as at t; the head is still trained on the vector's change.")
 @click.option("--forecast-standardise", is_flag=True,
               help="slots: the forecast's MSE in units of each slot dimension's spread over the training "
                    "samples, so where a slot is weighs as much as what it holds.")

@@ -523,19 +523,24 @@ def test_a_kinematic_forecast_starts_from_each_slot_moved_at_its_velocity():
 
 
 def test_a_place_only_forecast_keeps_each_slot_vector_and_moves_its_place():
-    """forecast_place_only: whatever the head predicts, the forecast's vector is the slot's at t;
-    its centroid and spread change by what the head says, and only those get gradients."""
+    """forecast_place_only: whatever the head predicts, the forecast's vector is the slot's at t
+    and its centroid and spread change as the head says; the loss sees the head's whole change."""
+    from bevkit.carformer.loss import LossWeights, compute_loss
+
     torch.manual_seed(0)
     cfg = tiny(forecast_residual=True, forecast_place_only=True)
     model = CarFormer(cfg)
     b = batch(cfg)
-    f = model(b, heads=("forecast",))["forecast"]
-    s = b["scene"]
+    out = model(b, heads=("forecast",))
+    f, whole, s = out["forecast"], out["forecast_trained"], b["scene"]
     assert torch.equal(f[..., :-4], s[..., :-4])
-    assert not torch.allclose(f[..., -4:], s[..., -4:])  # the place moved
-    f.square().sum().backward()
+    assert torch.equal(f[..., -4:], whole[..., -4:]) and not torch.allclose(f[..., -4:], s[..., -4:])
+    assert not torch.allclose(whole[..., :-4], s[..., :-4])  # the head's change of the vector ...
+    b["scene_future"] = torch.randn_like(s)
+    loss, _ = compute_loss(out, b, LossWeights(gru=0, lm=0, forecast=1.0), "slots")
+    loss.backward()
     grad = model.forecast_head[1].weight.grad  # (D, H): a row per slot dimension
-    assert not grad[:-4].any() and grad[-4:].abs().sum(dim=1).gt(0).all()  # the vector's rows learn nothing
+    assert grad.abs().sum(dim=1).gt(0).all()  # ... is trained too, for every dimension
     with pytest.raises(ValueError, match="needs forecast_residual"):
         tiny(forecast_place_only=True)
     assert "forecast_place_only" not in tiny().to_dict()  # checkpoints recorded before it stay equal
