@@ -9,7 +9,9 @@ KEY=VALUE pairs override the tune's fields (horizon, decoded, forecast_weight, e
 warmup_epochs, base, place_only), each VALUE read as a TOML value (a bare word as a string).
 `--zero-head` starts the forecast head's last layer at zero, so that
 the forecast starts as its base (Input-Copy, or each slot moved at its velocity) instead of from
-the driving run's t + 4 change. The pipeline's first slots run is the one fine-tuned.
+the driving run's t + 4 change. The pipeline's first slots run is the one fine-tuned. With the
+pipeline's own run name and no overrides it is the pipeline's run; `--force` trains it again
+(after a change of the code the manifest's parameters do not see).
 """
 import argparse
 import dataclasses
@@ -39,6 +41,7 @@ def main() -> None:
     ap.add_argument("--zero-head", action="store_true")
     ap.add_argument("--threads", type=int, default=None, help="torch threads [default: torch's]")
     ap.add_argument("--seed", type=int, default=None, help="the fine-tune's seed [default: the run's]")
+    ap.add_argument("--force", action="store_true", help="train from scratch over a run of that name")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -65,7 +68,7 @@ def main() -> None:
                 ck["state_dict"][k] = torch.zeros_like(ck["state_dict"][k])
             torch.save(ck, Path(tmp) / "init.pt")
             cfg = replace(cfg, init=str(Path(tmp) / "init.pt"))
-        train(p.dataset, cfg, name=args.name, progress=False, log=print)
+        train(p.dataset, cfg, name=args.name, force=args.force, progress=False, log=print)
 
 
 if __name__ == "__main__":
