@@ -14,7 +14,8 @@ reverse), and `true frame` (SAVi on frame t + f); for a model whose forecast sta
 slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic start` (that start,
 no change learned), `kinematic start, forecast spread` and `..., forecast vector and spread`
 (the centroid alone kinematic). Each row's paired difference to `copy` follows its mean (±
-standard error). Then, for the owners and for the rest: how far
+standard error), then its mIoU and how much the decoded slots draw (FG-ARI looks only at the
+true vehicles' pixels: a forecast that draws more around them is not charged for it). Then, for the owners and for the rest: how far
 their centroid moves from t to t + f, how far the forecast's is from t + f's, and the same for
 the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
 of each part's forecast target over the training samples (what `--forecast-standardise` divides
@@ -30,7 +31,7 @@ from bevkit.carformer.infer import load_policy
 from bevkit.carformer.train import forecast_scale
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.eval.forecast import ForecastSamples
-from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
 
 
 @torch.inference_mode()
@@ -53,6 +54,8 @@ def main() -> None:
         (("kinematic start", "kinematic start, forecast spread", "kinematic start, forecast vector and spread")
          if kinematic else ())
     scores = {r: [] for r in rows}
+    mious = {r: [] for r in rows}
+    pixels = {r: np.zeros(2) for r in rows}  # drawn, of them outside the true vehicles
     # owns vehicle pixels at t -> rows of (centroid move, forecast centroid error, vector move,
     # forecast vector error)
     moves = {True: [], False: []}
@@ -83,8 +86,14 @@ def main() -> None:
                       "kinematic start, forecast spread": torch.cat([start[..., :d + 2], pred[..., d + 2:]], -1),
                       "kinematic start, forecast vector and spread":
                           torch.cat([pred[..., :d], start[..., d:d + 2], pred[..., d + 2:]], -1)}
+        vehicles = fb.truth > 0  # (B, h, w) the true vehicles at t + f
         for r, z in slots.items():
-            scores[r].append(fg_ari_batch(fb.truth, masks_to_ids(savi.decode(z)[2])))
+            recon, _, masks = savi.decode(z)
+            ids = masks_to_ids(masks)
+            scores[r].append(fg_ari_batch(fb.truth, ids))
+            mious[r].append(miou_batch(fb.truth, ids))
+            drawn = recon.sum(dim=1).numpy() > 0.3  # where the decoded slots draw something
+            pixels[r] += np.array([drawn.sum(), (drawn & ~vehicles).sum()])
     print(f"{len(fs.pick)} {fs.split} samples, t+{fs.sc.forecast}, {args.checkpoint}")
     copied = np.concatenate(scores["copy"])
     for r in rows:
@@ -92,8 +101,10 @@ def main() -> None:
         s = summarise(v)
         both = ~np.isnan(v) & ~np.isnan(copied)
         diff = v[both] - copied[both]
+        drawn, outside = pixels[r]
         print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {diff.mean():+.3f} ± "
-              f"{diff.std() / np.sqrt(max(len(diff), 1)):.3f}")
+              f"{diff.std() / np.sqrt(max(len(diff), 1)):.3f}   mIoU {summarise(np.concatenate(mious[r]))['mean']:.3f}   "
+              f"drawn {drawn / len(fs.pick):.1f} px a sample, {outside / max(drawn, 1):.0%} off the vehicles")
     train = CarFormerDataset(args.dataset, "train", fs.sc, tokenizers=policy.tokenizers)
     scale = forecast_scale(train, policy.model.config.forecast_residual).numpy()
     print(f"spread of the training targets: vector dimensions {scale[:d].mean():.3f} on average, position "
