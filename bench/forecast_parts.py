@@ -15,9 +15,9 @@ slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic star
 no change learned), `kinematic start, forecast spread` and `..., forecast vector and spread`
 (the centroid alone kinematic). Each row's paired difference to `copy` follows its mean (±
 standard error), then its mIoU and how much the decoded slots draw (FG-ARI looks only at the
-true vehicles' pixels: a forecast that draws more around them is not charged for it). Then, for the owners and for the rest: how far
-their centroid moves from t to t + f, how far the forecast's is from t + f's, and the same for
-the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
+true vehicles' pixels: a forecast that draws more around them is not charged for it). Then, for
+the owners and for the rest: how far their centroid moves from t to t + f, how far the
+forecast's is from t + f's, and the same for the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
 of each part's forecast target over the training samples (what `--forecast-standardise` divides
 by). Needs a SAVi with slot positions.
 """

@@ -84,10 +84,10 @@ class CarFormerConfig:
     # 4 numbers: centroid and spread) and keeps its vector from t. A vehicle looks the same half
     # a second on; the learned change of the 64-number vector put the vehicles' slots further
     # from frame t + 1's than the slots at t are (3.6 against 2.6 on col32-k18's val split) and
-    # cost the t+1 FG-ARI that the learned place won. The loss still sees the whole change
-    # ("forecast_trained"): trained on the place alone, the head learned a worse place (t+1
-    # FG-ARI +0.004 against +0.036 over Input-Copy on val; bench/forecast_parts.py,
-    # reports/cpu-reference.md, session 32).
+    # cost the t+1 FG-ARI that the learned place won (mostly by drawing slots wider, which costs
+    # mIoU). The loss still sees the whole change ("forecast_trained"): trained on the place
+    # alone, the head learned a worse place (t+1 FG-ARI +0.004 against +0.036 over Input-Copy on
+    # val; bench/forecast_parts.py, reports/cpu-reference.md, session 32).
     forecast_place_only: bool = False
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
     # multi-step context), or "scene": only their scene tokens, which then see nothing but

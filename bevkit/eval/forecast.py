@@ -11,12 +11,16 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from bevkit.slots.grid import downsample
 from bevkit.stores.schema import SchemaError
+
+if TYPE_CHECKING:
+    from bevkit.carformer.model import CarFormerConfig
 
 ROWS = ("CarFormer", "Input-Copy", "SAVi (true frame)")
 
@@ -134,7 +138,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
             "vs_input_copy": paired, "overlays": overlays}
 
 
-def forecast_kind(cfg) -> str:
+def forecast_kind(cfg: CarFormerConfig) -> str:
     """What a slots model's forecast is, in words, from its CarFormerConfig."""
     if not cfg.forecast_residual:
         return "the slots predicted whole"
