@@ -13,6 +13,7 @@ from bevkit.stores.manifest import omit_at_default
 
 SCHEDULES = ("cosine", "linear")
 FORECAST_BASES = ("copy", "kinematic")  # what a residual slots forecast starts from
+DECODED_PIXELS = ("vehicles", "all")  # the pixels the decoded forecast loss scores
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,9 @@ class TrainConfig:
     # slots: weight of the forecast's loss in mask space (bevkit.carformer.decoded), next to
     # its MSE; 0: off. Other representations ignore it.
     forecast_decoded: float = 0.0
+    # slots: which pixels that loss scores, "vehicles" (those the true slots draw as one) or
+    # "all" (then drawing a slot wider than its vehicle costs; bevkit.carformer.decoded)
+    forecast_decoded_pixels: str = "vehicles"
     # slots: standardise each slot dimension before the model sees it (CarFormerConfig)
     scene_standardise: bool = False
     # slots: each slot's token also gets how far its centroid moved since the frame before
@@ -139,6 +143,9 @@ class TrainConfig:
             raise ValueError("forecasting needs a horizon: forecast >= 1 (or forecast_weight 0)")
         if self.forecast_decoded < 0:
             raise ValueError(f"forecast_decoded must be >= 0, got {self.forecast_decoded}")
+        if self.forecast_decoded_pixels not in DECODED_PIXELS:
+            raise ValueError(f"forecast_decoded_pixels must be one of {', '.join(DECODED_PIXELS)}, "
+                             f"got {self.forecast_decoded_pixels!r}")
         PoseShift(shift=self.augment_shift, turn=self.augment_turn)  # validates them
         if not 0.0 < self.keep_standing <= 1.0:
             raise ValueError(f"keep_standing must be within (0, 1], got {self.keep_standing}")
@@ -237,7 +244,7 @@ class TrainConfig:
 # and attribute runs) records its parameters without it, so runs recorded before stay current.
 LATER_KEYS: dict[str, tuple[str, ...]] = {
     "forecast_residual": ("slots",), "forecast_standardise": ("slots",), "forecast_decoded": ("slots",),
-    "forecast_base": ("slots",), "forecast_place_only": ("slots",),
+    "forecast_base": ("slots",), "forecast_place_only": ("slots",), "forecast_decoded_pixels": ("slots",),
     "scene_standardise": ("slots",), "slot_motion": ("slots",), "nearest_first": ("slots",),
     "slot_features": ("slots",), "slot_velocity": ("slots",), "blank_empty_slots": ("slots",),
     "blank_duplicate_slots": ("slots",),

@@ -10,7 +10,11 @@ pixels from the others (reports/cpu-reference.md, session 10).
 `DecodedForecastLoss` scores the forecast in mask space instead: the frozen decoder turns the
 forecast slots into per-pixel slot logits, the true t+f slots into per-pixel slot
 probabilities, and the loss is their cross-entropy over the pixels the true slots draw as a
-vehicle (FG-ARI, too, looks only at vehicle pixels). Slots keep their identity from frame to
+vehicle (FG-ARI, too, looks only at vehicle pixels), or over every pixel. On vehicle pixels
+alone a forecast that draws each slot wider, over where its vehicle may go, is not charged for
+the background it takes: on col32-k18 it drew 65% more pixels than Input-Copy and lost to it on
+mIoU by 0.040; over every pixel it drew 45% more, for the same FG-ARI and 0.009 of mIoU
+(reports/cpu-reference.md, session 32). Slots keep their identity from frame to
 frame (the store's slot k at t and at t+f come from the same SAVi), so "which slot owns this
 pixel at t+f" is a well-posed target.
 """
@@ -25,7 +29,7 @@ from torch import Tensor, nn
 class DecodedForecastLoss(nn.Module):
     """Cross-entropy of the decoded forecast's slot masks against the decoded true slots'."""
 
-    def __init__(self, savi, foreground: float = 0.1, samples: int | None = 16):
+    def __init__(self, savi, foreground: float | None = 0.1, samples: int | None = 16):
         super().__init__()
         # decoding K slots per sample costs several times CarFormer's own step on a CPU: the
         # first `samples` of each (shuffled) batch are scored, an unbiased estimate (None: all)
@@ -33,7 +37,8 @@ class DecodedForecastLoss(nn.Module):
         self.decoder = savi.decoder.eval()
         for p in self.decoder.parameters():
             p.requires_grad_(False)
-        self.foreground = foreground  # a pixel counts as vehicle where the true reconstruction is brighter
+        # a pixel counts as vehicle where the true reconstruction is brighter; None: every pixel counts
+        self.foreground = foreground
 
     def train(self, mode: bool = True) -> "DecodedForecastLoss":
         return super().train(False)  # frozen: dropout / norms stay in eval mode
@@ -52,7 +57,8 @@ class DecodedForecastLoss(nn.Module):
             logits, rgb = self._logits(target)
             p = logits.softmax(dim=-3)  # (..., K, H, W) over slots
             recon = (p.unsqueeze(-3) * rgb).sum(dim=-4)  # (..., 3, H, W)
-            fg = (recon.amax(dim=-3) > self.foreground).float()  # (..., H, W)
+            bright = recon.amax(dim=-3)  # (..., H, W)
+            fg = torch.ones_like(bright) if self.foreground is None else (bright > self.foreground).float()
         logp = self._logits(pred)[0].log_softmax(dim=-3)
         ce = -(p * logp).sum(dim=-3)  # (..., H, W)
         return (ce * fg).sum() / fg.sum().clamp(min=1.0)
@@ -64,4 +70,5 @@ def decoded_loss(root: Path, cfg, device: torch.device) -> DecodedForecastLoss |
         return None
     from bevkit.eval.forecast import savi_for
 
-    return DecodedForecastLoss(savi_for(root, cfg.slots_name)).to(device)
+    foreground = None if cfg.forecast_decoded_pixels == "all" else 0.1
+    return DecodedForecastLoss(savi_for(root, cfg.slots_name), foreground=foreground).to(device)

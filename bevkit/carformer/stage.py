@@ -35,6 +35,7 @@ class ForecastTune:
     warmup_epochs: float = 0.5
     base: str | None = None  # what the forecast's change starts from (TrainConfig.forecast_base); None: as the run's
     place_only: bool | None = None  # only each slot's place changes (TrainConfig.forecast_place_only); None: as the run's
+    decoded_pixels: str | None = None  # the pixels the decoded loss scores (TrainConfig.forecast_decoded_pixels)
 
     def __post_init__(self) -> None:
         from bevkit.carformer.config import FORECAST_BASES
@@ -51,7 +52,9 @@ class ForecastTune:
                        forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
                        warmup_epochs=self.warmup_epochs, init=init,
                        forecast_base=base.forecast_base if self.base is None else self.base,
-                       forecast_place_only=base.forecast_place_only if self.place_only is None else self.place_only)
+                       forecast_place_only=base.forecast_place_only if self.place_only is None else self.place_only,
+                       forecast_decoded_pixels=base.forecast_decoded_pixels if self.decoded_pixels is None
+                       else self.decoded_pixels)
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,9 @@ def _errors():
               help="slots: also score the forecast by the frozen SAVi decoder's masks (cross-entropy "
                    "against the true next slots' masks on vehicle pixels, what FG-ARI looks at), with this "
                    "weight [default: 0, off].")
+@click.option("--forecast-decoded-pixels", type=click.Choice(["vehicles", "all"]), default=None,
+              help="slots, with --forecast-decoded: score the vehicle pixels only, or every pixel (then a "
+                   "forecast slot drawn wider than its vehicle costs) [default: vehicles].")
 @click.option("--augment-shift", type=click.FloatRange(min=0.0), metavar="METRES",
               help="attributes: move the ego of half the training samples up to this far sideways, so the "
                    "model learns to steer back onto its path [default: 0, off].")
@@ -143,7 +146,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
               scene_standardise: bool, slot_motion: bool, slot_velocity: bool, blank_empty_slots: bool,
               blank_duplicate_slots: bool, object_slots: str | None, slot_velocity_match: bool,
               speed_dropout: float | None, nearest_first: bool, slot_features: str | None,
-              forecast_decoded: float | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
+              forecast_decoded: float | None, forecast_decoded_pixels: str | None, augment_shift: float | None, augment_turn: float | None, object_radius: float | None,
               keep_standing: float | None, dagger_standing: float | None, brake_repeat: int | None, dagger: tuple[str, ...], bf16: bool, workers: int | None,
               threads: int | None, seed: int | None, name: str | None, force: bool, quiet: bool) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
@@ -191,6 +194,9 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         raise UserError("--slot-features place scales the place itself: drop --scene-standardise")
     if forecast_decoded and representation != "slots":
         raise UserError(f"--forecast-decoded is for slots (a {representation} model has no SAVi decoder)")
+    if forecast_decoded_pixels and not (forecast_decoded and representation == "slots"):
+        raise UserError("--forecast-decoded-pixels says which pixels --forecast-decoded scores: it needs "
+                        "--forecast-decoded (slots)")
     if forecast_residual and representation != "slots":
         raise UserError(f"--forecast-residual is for slots (a {representation} model's objects are not kept in order)")
     if forecast_place_only and not (forecast_residual and representation == "slots"):
@@ -224,7 +230,7 @@ def train_cmd(dataset: Path, representation: str, preset: str, context: int, his
         slot_motion=slot_motion or None, slot_velocity=slot_velocity or None, nearest_first=nearest_first or None,
         slot_features=slot_features, blank_empty_slots=blank_empty_slots or None, speed_dropout=speed_dropout,
         blank_duplicate_slots=blank_duplicate_slots or None,
-        forecast_decoded=forecast_decoded,
+        forecast_decoded=forecast_decoded, forecast_decoded_pixels=forecast_decoded_pixels,
         augment_shift=augment_shift, augment_turn=augment_turn, keep_standing=keep_standing,
         object_radius=object_radius, object_slots=object_slots, slot_velocity_match=slot_velocity_match or None,
         dagger=dagger or None, dagger_standing=dagger_standing, brake_repeat=brake_repeat,

@@ -51,3 +51,32 @@ def test_forecast_decoded_is_a_slots_only_training_switch_recorded_when_on():
     assert attributes.weights().forecast_decoded == 0 and "forecast_decoded" not in attributes.params()
     with pytest.raises(ValueError, match="forecast_decoded"):
         TrainConfig(forecast_decoded=-1.0)
+
+
+def test_the_decoded_loss_scores_the_vehicle_pixels_or_every_pixel():
+    """Vehicle pixels only: what a forecast draws where the true slots draw nothing is free;
+    every pixel: it is not."""
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.stage import ForecastTune
+
+    torch.manual_seed(0)
+    savi = SAVi(TINY)
+    target, pred = _slots(), _slots(seed=1)
+    every = DecodedForecastLoss(savi, foreground=None, samples=None)
+    with torch.no_grad():
+        logits, rgb = every._logits(target)
+        p = logits.softmax(dim=-3)
+        bright = (p.unsqueeze(-3) * rgb).sum(dim=-4).amax(dim=-3)
+        threshold = float(bright.median())  # an untrained decoder draws dimly: half the pixels "vehicles"
+        fg = (bright > threshold).float()
+        assert 0 < fg.mean() < 1
+        ce = -(p * every._logits(pred)[0].log_softmax(dim=-3)).sum(dim=-3)
+    vehicles = DecodedForecastLoss(savi, foreground=threshold, samples=None)
+    assert every(pred, target) == pytest.approx(float(ce.mean()), rel=1e-5)
+    assert vehicles(pred, target) == pytest.approx(float((ce * fg).sum() / fg.sum()), rel=1e-5)
+    base = TrainConfig(representation="slots", forecast_residual=True)
+    tuned = ForecastTune(decoded_pixels="all").config(base, "x")
+    assert tuned.forecast_decoded_pixels == "all" and tuned.params()["forecast_decoded_pixels"] == "all"
+    assert "forecast_decoded_pixels" not in ForecastTune().config(base, "x").params()  # older runs stay current
+    with pytest.raises(ValueError, match="forecast_decoded_pixels must be one of"):
+        TrainConfig(forecast_decoded_pixels="road")

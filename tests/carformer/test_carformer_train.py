@@ -482,3 +482,5 @@ def test_a_forecast_tune_may_forecast_only_each_slot_place(ds, capsys):
     capsys.readouterr()
     assert main(["train", str(ds), "--representation", "slots", "--forecast-place-only", *FAST]) == 2
     assert "--forecast-place-only keeps each slot's vector from t" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--forecast-decoded-pixels", "all", *FAST]) == 2
+    assert "it needs --forecast-decoded" in capsys.readouterr().err
