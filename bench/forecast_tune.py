@@ -6,9 +6,9 @@ the pipeline's (`DATASET/carformer/NAME`), for `bevkit eval forecast` and `bench
     python bench/forecast_tune.py pipelines/cpu-reference.toml f1-place-s1 place_only=true --seed 1
 
 KEY=VALUE pairs override the tune's fields (horizon, decoded, forecast_weight, epochs, lr,
-warmup_epochs, base, place_only, decoded_pixels), each VALUE read as a TOML value (a bare word as a string).
-`--zero-head` starts the forecast head's last layer at zero, so that
-the forecast starts as its base (Input-Copy, or each slot moved at its velocity) instead of from
+warmup_epochs, base, place_only, decoded_pixels), each VALUE read as a TOML value (a bare
+word as a string). `--zero-head` starts the forecast head's last layer at zero, so that the
+forecast starts as its base (Input-Copy, or each slot moved at its velocity) instead of from
 the driving run's t + 4 change. The pipeline's first slots run is the one fine-tuned. With the
 pipeline's own run name and no overrides it is the pipeline's run; `--force` trains it again
 (after a change of the code the manifest's parameters do not see).
