@@ -6,6 +6,7 @@ executor (e.g. Ray) only has to implement `map_unordered`.
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator, Protocol, TypeVar
@@ -36,6 +37,26 @@ class InlineExecutor:
         pass
 
 
+class _Portable:
+    """fn, except that an exception the parent could not unpickle comes back as a RuntimeError
+    naming it: the socket TraCI client's TraCIException, say, whose class `traci` names
+    differently under LIBSUMO_AS_TRACI, would otherwise reach the parent as a PicklingError
+    that hides what went wrong."""
+
+    def __init__(self, fn: Callable):
+        self.fn = fn
+
+    def __call__(self, task):
+        try:
+            return self.fn(task)
+        except Exception as e:
+            try:
+                pickle.loads(pickle.dumps(e))
+            except Exception:
+                raise RuntimeError(f"{type(e).__name__}: {e}") from None
+            raise
+
+
 class LocalExecutor:
     """A pool of `workers` processes, started with spawn so no simulator state is inherited.
 
@@ -57,6 +78,7 @@ class LocalExecutor:
 
     def map_unordered(self, fn, tasks):
         self._new_pool()
+        fn = _Portable(fn)
         queue = list(tasks)
         queue.reverse()  # pop() from the end keeps the given order
         tries: dict[int, int] = {}

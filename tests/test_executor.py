@@ -33,6 +33,25 @@ def test_local_executor_survives_a_dying_worker_and_reports_task_errors(tmp_path
     assert all(out[i] == i * i for i in range(8) if i != 5)
 
 
+class Unpicklable(Exception):
+    def __init__(self, message):
+        super().__init__(message)
+        self.callback = lambda: None  # what pickling an exception's state cannot take
+
+
+def raise_unpicklable(x):
+    raise Unpicklable(f"task {x} went wrong")
+
+
+def test_a_worker_exception_that_cannot_be_pickled_comes_back_by_name_and_message():
+    ex = LocalExecutor(2)
+    try:
+        out = dict(ex.map_unordered(raise_unpicklable, [1, 2]))
+    finally:
+        ex.shutdown()
+    assert isinstance(out[1], RuntimeError) and str(out[1]) == "Unpicklable: task 1 went wrong"
+
+
 def test_inline_executor_yields_exceptions_as_results(tmp_path):
     marker = str(tmp_path / "never")
     open(marker, "w").close()

@@ -313,3 +313,33 @@ def test_sumo_route_lanes_need_the_fewest_lane_changes():
         assert changes(conns) <= changes(right)
         ours, rightmost = ours + changes(conns), rightmost + changes(right)
     assert ours < rightmost
+
+
+def test_an_ego_gone_in_its_placing_step_in_the_fork_gives_no_waypoints():
+    """The fork's ego can vanish in the step that places it (it arrives, or SUMO removes it):
+    that look-ahead has no waypoints to give, not a TraCIException for the missing vehicle
+    (it failed a DAgger episode in session 32)."""
+    from types import SimpleNamespace
+
+    from bevkit.backends.sumo.backend import SumoBackend
+
+    class Gone(Exception):
+        pass
+
+    steps = []
+
+    class Vehicle:  # the fork connection's vehicle domain, with the ego gone after a step
+        def getIDList(self):
+            return [] if steps else ["ego"]
+
+        def __getattr__(self, name):
+            def call(*args, **kwargs):
+                if steps:
+                    raise Gone(f"Vehicle 'ego' is not known ({name})")
+            return call
+
+    conn = SimpleNamespace(vehicle=Vehicle(), simulationStep=lambda: steps.append(1))
+    backend = object.__new__(SumoBackend)  # only what placing the fork's ego reads
+    backend._state = SimpleNamespace(ego=SimpleNamespace(speed=5.0))
+    backend._fork = SimpleNamespace(error=Gone)
+    assert backend._place_in_fork(conn, "e0", 0, 10.0, 2.0, 0.0) == 1

@@ -238,6 +238,8 @@ class SumoBackend(Backend):
         v.moveToXY(EGO, edge, lane, x, y, angle=90.0 - math.degrees(yaw), keepRoute=2)
         v.setSpeed(EGO, self._state.ego.speed)  # SUMO would take the jump for the speed
         conn.simulationStep()
+        if EGO not in v.getIDList():  # gone in that step (it arrived, or SUMO removed it): no waypoints
+            return 1
         self._keep_destination(v, self._fork.error)
         self._expert_mode(v)
         return 1
