@@ -48,13 +48,13 @@ class ForecastTune:
             raise ValueError(f"decoded must be > 0 (the point of the fine-tune), got {self.decoded}")
 
     def config(self, base: TrainConfig, init: str) -> TrainConfig:
+        # the optional fields: the run's own value where the tune leaves them out
+        optional = {"forecast_base": self.base, "forecast_place_only": self.place_only,
+                    "forecast_decoded_pixels": self.decoded_pixels}
         return replace(base, forecast=self.horizon, forecast_decoded=self.decoded,
                        forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
                        warmup_epochs=self.warmup_epochs, init=init,
-                       forecast_base=base.forecast_base if self.base is None else self.base,
-                       forecast_place_only=base.forecast_place_only if self.place_only is None else self.place_only,
-                       forecast_decoded_pixels=base.forecast_decoded_pixels if self.decoded_pixels is None
-                       else self.decoded_pixels)
+                       **{k: v for k, v in optional.items() if v is not None})
 
 
 @dataclass(frozen=True)
