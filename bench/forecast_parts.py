@@ -17,9 +17,9 @@ no change learned), `kinematic start, forecast spread` and `..., forecast vector
 standard error), then its mIoU and how much the decoded slots draw (FG-ARI looks only at the
 true vehicles' pixels: a forecast that draws more around them is not charged for it). Then, for
 the owners and for the rest: how far their centroid moves from t to t + f, how far the
-forecast's is from t + f's, and the same for the slot vector (mean over slots, in grid units and in the vector's own units); and the spread
-of each part's forecast target over the training samples (what `--forecast-standardise` divides
-by). Needs a SAVi with slot positions.
+forecast's is from t + f's, and the same for the slot vector (mean over slots, in grid units
+and in the vector's own units); and the spread of each part's forecast target over the
+training samples (what `--forecast-standardise` divides by). Needs a SAVi with slot positions.
 """
 import argparse
 from pathlib import Path
@@ -30,8 +30,8 @@ import torch
 from bevkit.carformer.infer import load_policy
 from bevkit.carformer.train import forecast_scale
 from bevkit.data.carformer import CarFormerDataset
-from bevkit.eval.forecast import ForecastSamples
-from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+from bevkit.eval.forecast import ForecastSamples, drawn
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, paired_difference, summarise
 
 
 @torch.inference_mode()
@@ -92,19 +92,17 @@ def main() -> None:
             ids = masks_to_ids(masks)
             scores[r].append(fg_ari_batch(fb.truth, ids))
             mious[r].append(miou_batch(fb.truth, ids))
-            drawn = recon.sum(dim=1).numpy() > 0.3  # where the decoded slots draw something
-            pixels[r] += np.array([drawn.sum(), (drawn & ~vehicles).sum()])
+            shown = drawn(recon)  # (B, h, w)
+            pixels[r] += np.array([shown.sum(), (shown & ~vehicles).sum()])
     print(f"{len(fs.pick)} {fs.split} samples, t+{fs.sc.forecast}, {args.checkpoint}")
     copied = np.concatenate(scores["copy"])
     for r in rows:
         v = np.concatenate(scores[r])
-        s = summarise(v)
-        both = ~np.isnan(v) & ~np.isnan(copied)
-        diff = v[both] - copied[both]
-        drawn, outside = pixels[r]
-        print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {diff.mean():+.3f} ± "
-              f"{diff.std() / np.sqrt(max(len(diff), 1)):.3f}   mIoU {summarise(np.concatenate(mious[r]))['mean']:.3f}   "
-              f"drawn {drawn / len(fs.pick):.1f} px a sample, {outside / max(drawn, 1):.0%} off the vehicles")
+        s, d = summarise(v), paired_difference(v, copied)
+        shown, outside = pixels[r]
+        print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {d['mean']:+.3f} ± {d['se']:.3f}   "
+              f"mIoU {summarise(np.concatenate(mious[r]))['mean']:.3f}   "
+              f"drawn {shown / len(fs.pick):.1f} px a sample, {outside / max(shown, 1):.0%} off the vehicles")
     train = CarFormerDataset(args.dataset, "train", fs.sc, tokenizers=policy.tokenizers)
     scale = forecast_scale(train, policy.model.config.forecast_residual).numpy()
     print(f"spread of the training targets: vector dimensions {scale[:d].mean():.3f} on average, position "

@@ -23,6 +23,12 @@ if TYPE_CHECKING:
     from bevkit.carformer.model import CarFormerConfig
 
 ROWS = ("CarFormer", "Input-Copy", "SAVi (true frame)")
+DRAWN = 0.3  # a decoded pixel brighter than this (summed over RGB) shows something
+
+
+def drawn(recon: torch.Tensor) -> np.ndarray:
+    """(B, 3, h, w) decoded frames -> (B, h, w) bool, where something was drawn."""
+    return recon.sum(dim=1).numpy() > DRAWN
 
 
 def savi_for(root: Path, slots_name: str, savi: Path | None = None):
@@ -126,7 +132,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
             ids = masks_to_ids(masks)  # (B, h, w)
             scores[row]["fg_ari"].append(fg_ari_batch(fb.truth, ids))
             scores[row]["miou"].append(miou_batch(fb.truth, ids))
-            recons[row] = recon.sum(dim=1).numpy() > 0.3  # (B, h, w) where something was drawn
+            recons[row] = drawn(recon)  # (B, h, w)
         for j in range(min(len(fb.rows), keep_overlays - len(overlays))):
             overlays.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], axis=-1))
     table = {r: {m: summarise(np.concatenate(v)) for m, v in s.items()} for r, s in scores.items()}
