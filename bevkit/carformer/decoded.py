@@ -14,10 +14,9 @@ vehicle (FG-ARI, too, looks only at vehicle pixels), or over every pixel. On veh
 alone a forecast that draws each slot wider, over where its vehicle may go, is not charged for
 the background it takes: on col32-k18 it drew 65% more pixels than Input-Copy and lost to it on
 mIoU by 0.040; over every pixel it drew 45% to 53% more (three seeds), for the same FG-ARI and
-0.009 to 0.012 of mIoU
-(reports/cpu-reference.md, session 32). Slots keep their identity from frame to
-frame (the store's slot k at t and at t+f come from the same SAVi), so "which slot owns this
-pixel at t+f" is a well-posed target.
+0.009 to 0.012 of mIoU (reports/cpu-reference.md, session 32). Slots keep their identity from
+frame to frame (the store's slot k at t and at t+f come from the same SAVi), so "which slot
+owns this pixel at t+f" is a well-posed target.
 """
 from __future__ import annotations
 
