@@ -10,6 +10,7 @@ The plot is drawn with OpenCV, a dependency already (matplotlib is not one).
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import cv2
@@ -75,13 +76,26 @@ def variant_table(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+LABEL_WIDTH, LABEL_LINES = 16, 3  # [characters] that fit under a variant's bars, [lines] per label
+
+
+def label_lines(variant: str) -> list[str]:
+    """A variant's name broken at its hyphens into lines that fit under its bars (names like
+    carformer-slot-attributes-cpu-reference-d2 differ only past the first 18 characters)."""
+    lines = textwrap.wrap(variant, LABEL_WIDTH, break_on_hyphens=True)
+    if len(lines) > LABEL_LINES:  # the end stays: it is where runs of one recipe differ (-d1, -d2)
+        rest = "".join(lines[LABEL_LINES - 1:])
+        lines = lines[:LABEL_LINES - 1] + [".." + rest[-(LABEL_WIDTH - 2):]]
+    return lines
+
+
 def bar_plot(results: list[dict], path: Path) -> Path:
     """Grouped bars: per variant DS, RC (0..100) and IS x 100, whiskers at +- std."""
     colours = {"DS": (200, 90, 40), "RC": (70, 160, 60), "IS": (40, 120, 220)}  # BGR
     n = len(results)
     group = 3 * 34 + 30  # [px] width per variant
     left, top, height = 60, 40, 300
-    w, h = max(left + n * group + 20, 420), top + height + 90
+    w, h = max(left + n * group + 20, 420), top + height + 40 + 16 * LABEL_LINES + 40
     img = np.full((h, w, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
     for v in range(0, 101, 20):  # y axis, 0..100
@@ -101,7 +115,8 @@ def bar_plot(results: list[dict], path: Path) -> Path:
             hi = top + height - int(np.clip(mean + std, 0, 100) / 100 * height)
             cv2.line(img, (x + 14, lo), (x + 14, hi), (0, 0, 0), 1)
             cv2.putText(img, f"{mean:.0f}", (x + 2, y - 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, r["variant"][:18], (x0, top + height + 20), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        for k, line in enumerate(label_lines(r["variant"])):
+            cv2.putText(img, line, (x0, top + height + 20 + 16 * k), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     for j, m in enumerate(METRICS):  # legend
         cv2.rectangle(img, (left + j * 110, h - 35), (left + j * 110 + 14, h - 21), colours[m], -1)
         cv2.putText(img, m + (" x100" if m == "IS" else ""), (left + j * 110 + 20, h - 23), font, 0.45, (0, 0, 0), 1,
