@@ -123,7 +123,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     policy = policy or load_policy(checkpoint)
     fs = ForecastSamples(root, policy, savi, split, samples, checkpoint)
     scores = {r: {"fg_ari": [], "miou": []} for r in ROWS}
-    overlays = []
+    overlays, spare = [], []
     for fb in fs.batches(batch):
         slots = {"CarFormer": fb.forecast, "Input-Copy": fb.now, "SAVi (true frame)": fb.future}
         recons = {}
@@ -133,8 +133,11 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
             scores[row]["fg_ari"].append(fg_ari_batch(fb.truth, ids))
             scores[row]["miou"].append(miou_batch(fb.truth, ids))
             recons[row] = drawn(recon)  # (B, h, w)
-        for j in range(min(len(fb.rows), keep_overlays - len(overlays))):
-            overlays.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], axis=-1))
+        for j in range(len(fb.rows)):  # samples with vehicles first: an empty frame's overlay shows nothing
+            keep = overlays if fb.truth[j].any() else spare
+            if len(keep) < keep_overlays:
+                keep.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], -1))
+    overlays = (overlays + spare)[:keep_overlays]
     table = {r: {m: summarise(np.concatenate(v)) for m, v in s.items()} for r, s in scores.items()}
     # above Input-Copy or not: per sample, since both rows' spread over the samples is ~0.3
     paired = {m: paired_difference(np.concatenate(scores["CarFormer"][m]), np.concatenate(scores["Input-Copy"][m]))

@@ -32,6 +32,8 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
         assert 0.0 <= m <= 1.0
         assert -1.0 <= row["fg_ari"]["mean"] <= 1.0 or np.isnan(row["fg_ari"]["mean"])
     assert len(r["overlays"]) == 2 and r["overlays"][0].shape == (32, 32, 3)
+    has_vehicles = [bool(o[..., 0].any()) for o in r["overlays"]]
+    assert has_vehicles == sorted(has_vehicles, reverse=True)  # frames with vehicles are drawn first
     assert r["forecast"] == "the slots predicted whole"  # the quickstart's run forecasts without a residual
     for m in ("fg_ari", "miou"):  # above Input-Copy or not, sample by sample
         d = r["vs_input_copy"][m]
