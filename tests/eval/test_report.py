@@ -15,7 +15,8 @@ def test_labels_break_at_hyphens_and_keep_what_tells_runs_apart():
     a = label_lines("carformer-slot-attributes-cpu-reference-d2")
     b = label_lines("carformer-attributes-cpu-reference-d2")
     assert a == ["carformer-slot-", "attributes-cpu-", "reference-d2"]
-    assert a != b  # the 18-character cut made these two the same label
+    assert a != b
+    assert label_lines("carformer-slot-attributes-cpu-reference-d1")[-1].endswith("-d1")  # cut at 18 characters, -d1 and -d2 were one label
     assert label_lines("expert") == ["expert"]
     long = label_lines("a-very-long-name-that-goes-on-and-on-and-on-d3")
     assert len(long) == LABEL_LINES and all(len(line) <= LABEL_WIDTH for line in long)
