@@ -80,8 +80,8 @@ LABEL_WIDTH, LABEL_LINES = 16, 3  # [characters] that fit under a variant's bars
 
 
 def label_lines(variant: str) -> list[str]:
-    """A variant's name broken at its hyphens into lines that fit under its bars (names like
-    carformer-slot-attributes-cpu-reference-d2 differ only past the first 18 characters)."""
+    """A variant's name broken at its hyphens into lines that fit under its bars: one line cut to
+    width would drop the end of carformer-slot-attributes-cpu-reference-d2 and its like."""
     lines = textwrap.wrap(variant, LABEL_WIDTH, break_on_hyphens=True)
     if len(lines) > LABEL_LINES:  # the end stays: it is where runs of one recipe differ (-d1, -d2)
         rest = "".join(lines[LABEL_LINES - 1:])
