@@ -26,10 +26,13 @@ import torch
 from torch import Tensor, nn
 
 
+VEHICLE_BRIGHTNESS = 0.1  # a pixel whose true reconstruction is brighter than this shows a vehicle
+
+
 class DecodedForecastLoss(nn.Module):
     """Cross-entropy of the decoded forecast's slot masks against the decoded true slots'."""
 
-    def __init__(self, savi, foreground: float | None = 0.1, samples: int | None = 16):
+    def __init__(self, savi, foreground: float | None = VEHICLE_BRIGHTNESS, samples: int | None = 16):
         super().__init__()
         # decoding K slots per sample costs several times CarFormer's own step on a CPU: the
         # first `samples` of each (shuffled) batch are scored, an unbiased estimate (None: all)
@@ -37,7 +40,7 @@ class DecodedForecastLoss(nn.Module):
         self.decoder = savi.decoder.eval()
         for p in self.decoder.parameters():
             p.requires_grad_(False)
-        # a pixel counts as vehicle where the true reconstruction is brighter; None: every pixel counts
+        # the brightness above which a pixel is scored; None: every pixel is
         self.foreground = foreground
 
     def train(self, mode: bool = True) -> "DecodedForecastLoss":
@@ -70,5 +73,5 @@ def decoded_loss(root: Path, cfg, device: torch.device) -> DecodedForecastLoss |
         return None
     from bevkit.eval.forecast import savi_for
 
-    foreground = None if cfg.forecast_decoded_pixels == "all" else 0.1
+    foreground = None if cfg.forecast_decoded_pixels == "all" else VEHICLE_BRIGHTNESS
     return DecodedForecastLoss(savi_for(root, cfg.slots_name), foreground=foreground).to(device)
