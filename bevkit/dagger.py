@@ -17,7 +17,6 @@ round's episodes to the training split, so runs trained before are unchanged.
 """
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -33,6 +32,7 @@ from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.checkpoint import file_hash
 from bevkit.stores.io import read_json, read_parquet
+from bevkit.stores.names import plain_name, remove_inside
 from bevkit.stores.schema import SchemaError
 
 STAGE = "dagger"
@@ -40,7 +40,7 @@ _SEED_SALT = 0xDA66E  # DAgger traffic seeds differ from the expert's seeds of t
 
 
 def stage_name(name: str) -> str:
-    return f"{STAGE}:{name}"
+    return f"{STAGE}:{plain_name(name, 'DAgger round name')}"
 
 
 def episode_name(route_id: str, name: str, seed_index: int) -> str:
@@ -62,7 +62,8 @@ class DaggerConfig:
             raise ValueError(f"beta must be within 0..1, got {self.beta}")
         if self.seeds < 1:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
-        if not self.name or not self.name.replace("-", "").replace("_", "").isalnum() or self.name[0] == "s":
+        plain_name(self.name, "round name")
+        if not self.name.replace("-", "").replace("_", "").isalnum() or self.name[0] == "s":
             raise ValueError(f"bad round name {self.name!r}: letters, digits, - and _, not starting with 's'")
 
     def drive_config(self):
@@ -216,10 +217,10 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
 
     def clear() -> None:
         for e in dagger_episodes(root, cfg.name):
-            shutil.rmtree(layout.episode_dir(root, e))
+            remove_inside(root, layout.episode_dir(root, e))
             # and what was made from it: its BEV (any store) and slots (any store)
             for made in [*root.glob(f"*/{e}.zarr"), *root.glob(f"slots/*/{e}.zarr")]:
-                shutil.rmtree(made)
+                remove_inside(root, made)
 
     manifest = prepare_stage(root, stage, params, force, clear, inputs={"collect": collect["params_hash"]})
     stage_hash = manifest.stage(stage)["params_hash"]

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_keys
+from bevkit.stores.names import bev_store_name
 
 # The canonical order; stages not in STAGES yet give "not available yet" when a pipeline names them.
 ORDER: tuple[str, ...] = ("collect", "rasterize", "tokenize", "slots", "train", "dagger", "eval")
@@ -117,8 +118,10 @@ def _rasterize_build(values: dict) -> RasterizeStage:
 
     values = dict(values)
     output = values.pop("output", "bev")
-    if not output or "/" in output or output.startswith(".") or output in ("episodes", "index", "maps"):
-        raise ConfigError(f"bad store name {output!r}", "output")
+    try:
+        bev_store_name(output)
+    except ValueError as e:
+        raise ConfigError(str(e), "output") from None
     return RasterizeStage(build_dataclass(RasterConfig, values), output)
 
 

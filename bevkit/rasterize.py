@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,10 +14,11 @@ from bevkit.raster.store import open_episode, write_episode
 from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import TMP_PREFIX, read_json, read_parquet
+from bevkit.stores.names import bev_store_name, plain_name, remove_inside
 
 
 def stage_name(output: str) -> str:
-    return f"rasterize:{output}"
+    return f"rasterize:{plain_name(output, 'BEV store name')}"
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def rasterize_episode(task: RasterTask) -> dict:
 
 
 def bev_path(root: Path, output: str, episode: str) -> Path:
-    return Path(root) / output / f"{episode}.zarr"
+    return Path(root) / plain_name(output, "BEV store name") / f"{episode}.zarr"
 
 
 @dataclass
@@ -105,11 +105,10 @@ def rasterize(root: Path, cfg: RasterConfig, output: str = "bev", workers: int =
     root = Path(root)
     t0 = time.perf_counter()
     collect = collect_entry(root)
-    if not output or "/" in output or output.startswith(".") or output in ("episodes", "index", "maps"):
-        raise ValueError(f"bad output name {output!r}")
+    bev_store_name(output)
     params = {**cfg.params(), "collect": collect["params_hash"]}
     name = stage_name(output)
-    manifest = prepare_stage(root, name, params, force, lambda: shutil.rmtree(root / output, ignore_errors=True),
+    manifest = prepare_stage(root, name, params, force, lambda: remove_inside(root, root / output),
                              inputs={"collect": collect["params_hash"]})
     episodes = layout.kept_episodes(root)
     summary = rasterize_episodes(root, cfg, episodes, output, workers, progress)

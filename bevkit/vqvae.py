@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
+from bevkit.stores.names import plain_name, remove_inside
 
 
 @dataclass(frozen=True)
@@ -238,11 +238,11 @@ EVAL_BATCH = 32
 
 
 def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "vqvae" / name
+    return Path(root) / "vqvae" / plain_name(name, "VQ-VAE run name")
 
 
 def stage_name(name: str) -> str:
-    return f"vqvae-train:{name}"
+    return f"vqvae-train:{plain_name(name, 'VQ-VAE run name')}"
 
 
 class PackedFrames:
@@ -296,7 +296,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     train_params = {"steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed, "bev": bev_name}
     params = {**train_params, "model": cfg.to_dict()}
     frames = PackedFrames(root, "train", bev_name)  # before the manifest: a missing store fails cleanly
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(seed)

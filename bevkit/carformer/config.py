@@ -10,6 +10,7 @@ from bevkit.carformer.model import CarFormerConfig
 from bevkit.data.augment import PoseShift
 from bevkit.data.carformer import SampleConfig
 from bevkit.stores.manifest import omit_at_default
+from bevkit.stores.names import plain_name
 
 SCHEDULES = ("cosine", "linear")
 FORECAST_BASES = ("copy", "kinematic")  # what a residual slots forecast starts from
@@ -120,6 +121,12 @@ class TrainConfig:
         object.__setattr__(self, "dagger", tuple(self.dagger))
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}: use one of {', '.join(PRESETS)}")
+        plain_name(self.slots_name, "slots_name")
+        plain_name(self.bev_name, "bev_name")
+        if self.object_slots is not None:
+            plain_name(self.object_slots, "object_slots")
+        for r in self.dagger:
+            plain_name(r, "dagger round")
         SampleConfig(representation=self.representation, context=self.context, forecast=self.forecast,
                      object_radius=self.object_radius)
         if self.forecast_base not in FORECAST_BASES:
@@ -270,11 +277,11 @@ PRESETS: dict[str, dict] = {
 
 
 def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "carformer" / name
+    return Path(root) / "carformer" / plain_name(name, "run name")
 
 
 def stage_name(name: str) -> str:
-    return f"train:{name}"
+    return f"train:{plain_name(name, 'run name')}"
 
 
 def default_name(cfg: TrainConfig) -> str:

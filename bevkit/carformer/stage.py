@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from bevkit.carformer.config import TrainConfig
+from bevkit.stores.names import plain_name
 
 
 @dataclass(frozen=True)
@@ -76,8 +77,9 @@ class TrainStageConfig:
             replace(self.config, representation=rep)  # validates the name
         taken = {default_name(replace(self.config, representation=rep)) for rep in self.representations}
         for name, _ in self.variants:
-            if name in taken or not name or "/" in name:
-                raise ValueError(f"variants: {name!r} is the name of another run (or not a folder name)")
+            plain_name(name, "variants: run name")
+            if name in taken:
+                raise ValueError(f"variants: {name!r} is the name of another run")
             taken.add(name)
 
     def runs(self) -> list[tuple[str, TrainConfig]]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, replace
@@ -31,6 +30,7 @@ from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar
 from bevkit.stages import prepare_stage
 from bevkit.stores.checkpoint import file_hash
+from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
 
 
@@ -177,7 +177,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
               # a run started from a checkpoint is another run when that checkpoint changes
               **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
     if main_proc:
-        prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
+        prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
         out.mkdir(parents=True, exist_ok=True)
     if world > 1:
         torch.distributed.barrier()

@@ -12,10 +12,24 @@ from pathlib import Path
 import click
 
 from bevkit import __version__
+from bevkit.stores.names import plain_name
 
 
 class UserError(click.ClickException):
     exit_code = 2
+
+
+def plain_name_option(ctx: click.Context, param: click.Parameter, value):
+    """Click callback for an option naming a run, round or store: one plain folder name inside
+    the dataset (`bevkit.stores.names`), refused before any work otherwise."""
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if v is not None:
+            try:
+                plain_name(v, "")
+            except ValueError as e:
+                raise click.BadParameter(str(e).strip(), ctx=ctx, param=param) from None
+    return value
 
 
 def check_output_dir(path: Path) -> None:

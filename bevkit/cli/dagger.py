@@ -5,14 +5,14 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 @cli.command("dagger")
 @click.argument("dataset", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False), required=True,
               help="The CarFormer that drives (a best.pt of `bevkit train`).")
-@click.option("--name", default="d1", show_default=True,
+@click.option("--name", callback=plain_name_option, default="d1", show_default=True,
               help="The round: episodes ROUTE-NAME-sSS; `bevkit train --dagger NAME` trains on them.")
 @click.option("--beta", type=click.FloatRange(0, 1), default=0.25, show_default=True,
               help="Chance per policy step (0.5 s) that the expert's waypoints drive instead of the model's.")

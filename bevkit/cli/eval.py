@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 from bevkit.control import LATERAL
 
 
@@ -47,7 +47,7 @@ def eval_group() -> None:
 @click.option("--device", default="cpu", show_default=True, help="Torch device of the models.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="Torch threads per episode process (batch-1 inference: 1 is usually fastest on CPU).")
-@click.option("--name", help="Variant name in the results (default: from policy, checkpoint and creeping).")
+@click.option("--name", callback=plain_name_option, help="Variant name in the results (default: from policy, checkpoint and creeping).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: str, runs: int, workers: int,
               no_creep: bool, video: bool, lateral: str, savi: Path | None, mode: str, min_speed: float,

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 @cli.command()
@@ -14,7 +14,7 @@ from bevkit.cli import UserError, cli
 @click.option("--enlarge-method", type=click.Choice(["components", "boxes"]), default="components", show_default=True,
               help="components: dilate connected components of the occupancy until they pass 200 px; "
                    "boxes: clamp every box to at least 4.9 m x 2.12 m (privileged).")
-@click.option("--output", default="bev", show_default=True,
+@click.option("--output", callback=plain_name_option, default="bev", show_default=True,
               help="Store name inside DATASET (another name keeps several rasterisations side by side).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random colour choices.")
 @click.option("--crowded-colours", type=click.Choice(["random", "nearest"]), default="random", show_default=True,

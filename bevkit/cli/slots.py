@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 def _errors():
@@ -47,8 +47,8 @@ def slots() -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=250, show_default=True,
               help="Steps between resumable checkpoints and a validation FG-ARI in log.jsonl.")
-@click.option("--name", default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
-@click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True, help="BEV store to train on.")
 @click.option("--threads", type=click.IntRange(min=1),
               help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs use 1: "
                    "OpenMP threads spin waiting for busy cores.")
@@ -81,8 +81,8 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
 @slots.command("extract")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
-@click.option("--name", default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
-@click.option("--bev", "bev_name", default="bev", show_default=True)
+@click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU.")
 @click.option("--force", is_flag=True, help="Re-extract everything.")
@@ -110,7 +110,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--clips", type=click.IntRange(min=1), default=256, show_default=True)
-@click.option("--bev", "bev_name", default="bev", show_default=True)
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True)
 @click.option("--bf16", is_flag=True, help="Run SAVi under bfloat16 autocast on CPU, as `slots extract --bf16` does.")
 @click.option("--out", type=click.Path(path_type=Path), help="Write the result as JSON here.")
 def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev_name: str, bf16: bool,

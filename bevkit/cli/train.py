@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 def _errors():
@@ -48,7 +48,7 @@ def _errors():
               help="Samples per optimizer step; gradients are accumulated over micro-batches and processes.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Peak learning rate (preset's by default).")
 @click.option("--schedule", type=click.Choice(["cosine", "linear"]), help="Decay after warm-up [default: cosine].")
-@click.option("--slots-name", default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
+@click.option("--slots-name", callback=plain_name_option, default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
 @click.option("--vqvae", type=click.Path(path_type=Path),
               help="bev: VQ-VAE checkpoint [default: DATASET/vqvae/default/checkpoint.pt].")
 @click.option("--continuous-speed", is_flag=True,
@@ -108,7 +108,7 @@ def _errors():
 @click.option("--object-radius", type=click.FloatRange(min=0.0, min_open=True), metavar="METRES",
               help="attributes: vehicles within this distance are the model's objects [default: 30, PlanT's; "
                    "the data records 50].")
-@click.option("--object-slots", metavar="SLOTS_NAME",
+@click.option("--object-slots", callback=plain_name_option, metavar="SLOTS_NAME",
               help="attributes: read each object vector off the object slots of this slots store (centroid, "
                    "velocity over the ground, spread) instead of the simulator's actors: the attributes model's "
                    "path, fed what SAVi sees (needs slots that carry their place).")
@@ -122,7 +122,7 @@ def _errors():
 @click.option("--dagger-standing", type=click.FloatRange(0.0, 1.0), metavar="SHARE",
               help="Keep this share of the DAgger rounds' samples in which the learner stands (their labels "
                    "mostly say 'move up': bench/dagger_labels.py) [default: 1, all].")
-@click.option("--dagger", "dagger", multiple=True, metavar="ROUND",
+@click.option("--dagger", "dagger", callback=plain_name_option, multiple=True, metavar="ROUND",
               help="Add the learner-driven, expert-labelled episodes of this DAgger round (`bevkit dagger`) "
                    "to the training split; repeatable.")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
@@ -134,7 +134,7 @@ def _errors():
               help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs, 1 is "
                    "often much faster than one per core (OpenMP threads spin waiting for busy cores).")
 @click.option("--seed", type=int, help="Random seed [default: 0].")
-@click.option("--name", help="Run name: DATASET/carformer/NAME [default: REPRESENTATION-PRESET].")
+@click.option("--name", callback=plain_name_option, help="Run name: DATASET/carformer/NAME [default: REPRESENTATION-PRESET].")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train_cmd(dataset: Path, representation: str, preset: str, context: int, history: str, horizon: int,

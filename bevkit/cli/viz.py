@@ -5,13 +5,13 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 @cli.command()
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--episode", help="Episode id (default: the first).")
-@click.option("--store", default="bev", show_default=True, help="BEV store name inside DATASET.")
+@click.option("--store", callback=plain_name_option, default="bev", show_default=True, help="BEV store name inside DATASET.")
 @click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
               help="Frames in the PNG grid, evenly spread over the episode.")
 @click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli import UserError, cli, plain_name_option
 
 
 def _errors():
@@ -28,8 +28,8 @@ def vqvae() -> None:
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--name", default="default", show_default=True, help="Run name: DATASET/vqvae/NAME.")
-@click.option("--bev", "bev_name", default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Run name: DATASET/vqvae/NAME.")
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True, help="BEV store to train on.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps: int, batch_size: int, lr: float,

@@ -21,6 +21,7 @@ from bevkit.backends import worker_backend
 from bevkit.control import LATERAL, ControllerConfig
 from bevkit.eval.benchmarks import get_benchmark, seen_towns
 from bevkit.metrics.driving import PENALTY
+from bevkit.stores.names import plain_name
 
 FAILURES = ("blocked", "route_deviation", "timeout")
 
@@ -48,6 +49,8 @@ class DriveConfig:
             raise ValueError(f"runs and threads must be >= 1, got {self.runs}, {self.threads}")
         if self.mode not in ("gru", "lm"):
             raise ValueError(f"unknown mode {self.mode!r}: use gru or lm")
+        if self.name is not None:
+            plain_name(self.name, "variant name")
         if self.lateral not in LATERAL:
             raise ValueError(f"unknown lateral {self.lateral!r}: use one of {', '.join(LATERAL)}")
 

@@ -21,6 +21,7 @@ from bevkit.raster.bev import CHANNELS
 from bevkit.raster.instances import PALETTE
 from bevkit.raster.render import EpisodeRaster
 from bevkit.stores.io import TMP_PREFIX, atomic_dir
+from bevkit.stores.names import plain_name
 from bevkit.stores.schema import SchemaError, load_schema, schema_tag
 
 SCHEMA = "bev"
@@ -69,7 +70,7 @@ class BEVStore:
     """Random access by (episode, frame) to a dataset's BEV store."""
 
     def __init__(self, root: Path, name: str = "bev"):
-        self.dir = Path(root) / name
+        self.dir = Path(root) / plain_name(name, "BEV store name")
         if not self.dir.exists():
             raise SchemaError(f"{self.dir}: no BEV store (run `bevkit rasterize {root}` first)")
         self.episodes = sorted(p.name[:-5] for p in self.dir.glob("*.zarr") if not p.name.startswith(TMP_PREFIX))

@@ -6,7 +6,6 @@ independent, so a whole episode is encoded in large batches.
 """
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,11 +17,12 @@ from bevkit.progress import progress_bar
 from bevkit.slots.data import FrameBank
 from bevkit.slots.store import slots_dir, write_slots
 from bevkit.stages import prepare_stage
+from bevkit.stores.names import plain_name, remove_inside
 from bevkit.stores.schema import SchemaError
 
 
 def stage_name(name: str) -> str:
-    return f"slots-extract:{name}"
+    return f"slots-extract:{plain_name(name, 'slots store name')}"
 
 
 @dataclass
@@ -109,7 +109,7 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     digest = checkpoint_hash(checkpoint)
     params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
     out = slots_dir(root, name)
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True),
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
     summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress)
     manifest.complete(stage_name(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,

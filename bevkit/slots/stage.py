@@ -4,11 +4,11 @@ and the pipeline see the same state); the stage's own entry records both halves'
 so a pipeline can tell before any work whether the slots it would make are already there."""
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from bevkit.slots.train import SlotTrainConfig
+from bevkit.stores.names import plain_name, remove_inside
 
 
 @dataclass(frozen=True)
@@ -20,8 +20,8 @@ class SlotsStageConfig:
     extract_bf16: bool = False  # bfloat16 autocast for extraction on CPU
 
     def __post_init__(self) -> None:
-        if not self.name or "/" in self.name or self.name.startswith("."):
-            raise ValueError(f"name must be a plain folder name, got {self.name!r}")
+        plain_name(self.name, "name")
+        plain_name(self.bev, "bev")
         if self.extract_batch < 1:
             raise ValueError(f"extract_batch must be >= 1, got {self.extract_batch}")
 
@@ -47,8 +47,8 @@ def run(root: Path, cfg: SlotsStageConfig, force: bool = False, progress: bool =
     root = Path(root)
 
     def clear() -> None:
-        shutil.rmtree(run_dir(root, cfg.name), ignore_errors=True)
-        shutil.rmtree(slots_dir(root, cfg.name), ignore_errors=True)
+        remove_inside(root, run_dir(root, cfg.name))
+        remove_inside(root, slots_dir(root, cfg.name))
         # and the halves' own entries: a redo interrupted after training would otherwise
         # resume into the old extraction's entry, made with the old checkpoint
         done = Manifest.load(root)

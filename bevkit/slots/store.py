@@ -13,13 +13,14 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from bevkit.stores.io import TMP_PREFIX, atomic_dir
+from bevkit.stores.names import plain_name
 from bevkit.stores.schema import SchemaError, schema_tag
 
 SCHEMA = "slots"
 
 
 def slots_dir(root: Path, name: str = "default") -> Path:
-    return Path(root) / "slots" / name
+    return Path(root) / "slots" / plain_name(name, "slots store name")
 
 
 def write_slots(path: Path, slots: np.ndarray, checkpoint: str, extra: dict | None = None) -> None:

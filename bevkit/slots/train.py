@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from bevkit.slots.data import FrameBank
 from bevkit.stages import prepare_stage
 from bevkit.stores.io import atomic_write_json, read_json
 from bevkit.stores.manifest import Manifest, omit_at_default, params_hash
+from bevkit.stores.names import plain_name, remove_inside
 from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
@@ -72,11 +72,11 @@ class SlotTrainConfig:
 
 
 def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "savi" / name
+    return Path(root) / "savi" / plain_name(name, "SAVi run name")
 
 
 def stage_name(name: str) -> str:
-    return f"slots-train:{name}"
+    return f"slots-train:{plain_name(name, 'SAVi run name')}"
 
 
 def lr_at(step: int, cfg: SlotTrainConfig) -> float:
@@ -124,7 +124,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
             and (out / "eval.json").exists():
         # finished before: rewriting checkpoint.pt would change the hash its slots were extracted with
         return read_json(out / "eval.json")
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: shutil.rmtree(out, ignore_errors=True))
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = _device()
     torch.manual_seed(cfg.seed)
