@@ -93,7 +93,7 @@ def moved_in(steps: dict, times: np.ndarray, t: float, actor: str, window: float
     of simulation steps: 'appeared' (not near the ego 1 s before: inserted), 'changed lane' (its lateral place jumped by more than LANE_JUMP in
     one step: SUMO changes lanes in one step) or '' (neither: it was where it was). The jump is
     read in the ego's frame, so an ego that itself jumps a lane (SUMO's expert, or its poses
-    replayed: `replay_expert.py`) reads as the other changing lanes; a policy's ego moves
+    replayed) reads as the other changing lanes; a policy's ego moves
     continuously and does not."""
     past = times[(times >= t - window) & (times <= t + 1e-6)]
     before = times[np.abs(times - (t - 1.0)).argmin()]
@@ -148,7 +148,7 @@ def main() -> None:
                          "than colours, whatever the BEV store was written with (RasterConfig.crowded_colours)")
     ap.add_argument("--avoid-colours", type=lambda t: [int(k) for k in t.split(",")], default=[],
                     help="an experiment: palette indices (1..14, comma-separated) the live colouring draws only when "
-                         "no other colour is free (bench/slot_binding.py names the colours a SAVi confuses)")
+                         "no other colour is free")
     args = ap.parse_args()
     if args.avoid_colours:
         avoid_colours(args.avoid_colours)

@@ -1,8 +1,7 @@
 """Why a policy's episode on one `sumo-longest6-lite` route ended as it did: where it stood, where
 it left the route, what it hit. Written for `expert-waypoints` (the ceiling the controller
-leaves): on session 13's code it showed the expert's fork turning back where SUMO had mapped
-the ego onto the other direction's lane, and standing still where the ego was off the network
-(session 14's report).
+leaves): it shows, for instance, a fork turning back where SUMO has mapped the ego onto the
+other direction's lane, or an ego standing still off the network.
 
     python bench/expert_waypoints_trace.py longest-grid1 [--policy expert-waypoints] [--run 0]
 

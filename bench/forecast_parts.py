@@ -3,7 +3,7 @@ hold a vehicle or the others? Decodes, on the same test samples as `bevkit eval 
 that take each part either from the forecast or from frame t (Input-Copy) and scores them
 against frame t + f.
 
-    python bench/forecast_parts.py data/cpu-ref --checkpoint data/cpu-ref/carformer/slots-col32-f1-res/best.pt
+    python bench/forecast_parts.py data/cpu-ref --checkpoint data/cpu-ref/carformer/slots-cpu-reference-f1/best.pt --samples 2000
 
 Rows: `forecast` (the head's slots), `copy` (frame t's), `forecast position` (frame t's vector
 with the forecast centroid and spread), `forecast centroid` and `forecast spread` (the same with

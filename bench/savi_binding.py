@@ -2,7 +2,7 @@
 the segmentation of the decoded alphas (what FG-ARI scores) with that of slot attention's
 own assignment, and counts how vehicles fail.
 
-    python bench/savi_binding.py data/cpu-ref --checkpoint data/cpu-ref/savi/p32/checkpoint.pt
+    python bench/savi_binding.py data/cpu-ref --checkpoint data/cpu-ref/savi/col32-k18/checkpoint.pt
 
 On evenly spread 2-frame clips of the test split, both frames:
 - `decoder`: FG-ARI of the argmax over slots of the decoded alphas (as `bevkit slots eval`);

@@ -2,7 +2,7 @@
 the BEV shows against the object vectors read off the slots (`bevkit.data.carformer.
 slot_object_vectors`), with every object slot kept and with one per vehicle (DUPLICATE_GAP).
 
-    python bench/slot_objects.py data/cpu-ref --name col32 [--velocity-match]
+    python bench/slot_objects.py data/cpu-ref --name col32-k18 [--velocity-match]
 
 A vehicle counts as found when an object lies within MATCH of its centre; an object as on a
 vehicle when one lies within MATCH of it. Speeds: the found vehicles', against the nearest

@@ -39,7 +39,7 @@ BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
 #   first route light ahead of the ego and near it, which on a route back through a junction
 #   was the other pass's (on four of the six sumo-longest6 routes, 0.6 to 4.9% of their
 #   points; on none of cpu-ref's routes, where the rules differ only at the ends of a light's
-#   reach, 0.3% of the points: `python bench/light_hazard.py data/cpu-ref`); and the scorer
+#   reach, 0.3% of the points); and the scorer
 #   sees only the next route line and the one just passed (RouteLights.scored), not every
 #   route line near the ego: a left turn on a second pass crossed the end of the first pass's
 #   line and counted a red light (no expert episode of cpu-ref has a red light to lose)

@@ -70,7 +70,7 @@ class CarFormerConfig:
     # slots only: the forecast is the slot now plus a predicted change, so an untrained head
     # starts from Input-Copy instead of having to reproduce the whole slot vector. It helps as
     # far as slot k at t + f is slot k at t moved: within a SAVi clip the predictor keeps it so,
-    # across the store's independent 2-frame windows only partly (bench/slot_identity.py).
+    # across the store's independent 2-frame windows only partly.
     forecast_residual: bool = False
     # slots only, with forecast_residual and slot_velocity, > 0: the change is predicted from
     # each slot moved as constant velocity says instead of from the slot at t. Its centroid goes
@@ -99,7 +99,7 @@ class CarFormerConfig:
     # buffers the checkpoint carries) before the scene MLP. Raw, where a slot is (4 numbers in
     # grid units: 1 m = 0.026, spread 0.2) is quiet beside its 64 latent numbers (spread about
     # 1, up to 10, on data/cpu-ref's col32), though SAVi places the vehicle ahead within 0.2 m
-    # (bench/slot_positions.py). Attribute vectors are standardised by the dataset already.
+    # (so measured). Attribute vectors are standardised by the dataset already.
     scene_standardise: bool = False
     # slots only: each slot's token also gets the batch's scene_motion (B, T, K, 2), the change
     # of its centroid since the frame before (bevkit.data.slot_features.slot_motion): how fast the
@@ -108,22 +108,21 @@ class CarFormerConfig:
     # slots only: what of each slot its token sees. "all": the slot vector; "place": only its
     # last 4 numbers (attention centroid and spread) times PLACE_GAIN, not the 64 latent ones.
     # A probe tells the vehicle ahead's speed better from the place than from the whole slot
-    # (bench/slot_probe.py), and the model brakes for it less than an attribute model does.
+    # (so measured), and the model brakes for it less than an attribute model does.
     slot_features: str = "all"
     # slots only: each slot's token also gets the batch's scene_velocity (B, T, K, 3), its
     # velocity over the ground and whether it is known (bevkit.data.slot_features.slot_velocity):
-    # what an attribute vector's speed says, on which the attribute model leans most
-    # (bench/lead_removal.py).
+    # what an attribute vector's speed says, on which the attribute model leans most.
     slot_velocity: bool = False
     # slots only: a slot holding no single vehicle (mean spread >= COMPACT_SPREAD) reads as the
     # learned empty object, as an absent attribute object does. Such slots are 39% of col32's on
     # data/cpu-ref, and their centroids gather about 11 m ahead in the ego's lane
-    # (bench/slot_colours.py): unblanked, each looks like a wide vehicle just ahead.
+    # (so measured): unblanked, each looks like a wide vehicle just ahead.
     blank_empty_slots: bool = False
     # slots only, > 0: an object slot within this many grid units of a nearer one (an earlier
     # one in the batch's order) reads as the learned empty object (bevkit.slots.grid.
     # duplicate_slots). Slots of colours absent from the frame settle on vehicles other slots
-    # hold: col32 gives the vehicle ahead 1.9 object slots (bench/lead_removal.py), 43% of the
+    # hold: col32 gives the vehicle ahead 1.9 object slots, 43% of the
     # vehicles in view two (bench/slot_objects.py).
     blank_duplicate_slots: float = 0.0
     # share of the training steps whose speed token is a learned "speed unknown" token instead

@@ -32,7 +32,7 @@ def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
 
     A slot of a position-free SAVi (such as the cpu-colour preset's) holds what it looks like
     and where it is at t, nothing of where it was: the vehicle ahead standing and the one
-    driving away at the same gap give the same slot (bench/slot_probe.py). With slots bound
+    driving away at the same gap give the same slot. With slots bound
     to a colour, slot k is the same vehicle in both frames, so the change is its motion in the
     ego frame."""
     now = np.asarray(slots, np.float32)[..., -4:-2]

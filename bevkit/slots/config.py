@@ -78,7 +78,7 @@ class SAViConfig:
     # At a scale of a few cycles per unit of RGB any two palette colours give unrelated
     # features, where on RGB teal lies between green and blue. (That is not why cpu-colour's
     # slots merge teal with one of them: with these features training merges other colours,
-    # bench/slot_binding.py.) 0: RGB only.
+    # as measured offline.) 0: RGB only.
     colour_features: int = 0
     colour_scale: float = 4.0  # [cycles per unit of RGB in [0, 1]]
 
@@ -174,7 +174,7 @@ PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # position embedding; a slot's place is its attention's centroid), learned initial slots can
 # each come to stand for one colour, and learned position-free inputs give the slots whose
 # colour is not in the frame something to take other than a copy of a vehicle
-# (bench/savi_plateau.py `foreground-learned-nopos-pointwise-empty`; reports/slots.md).
+# (reports/slots.md).
 # Give it more slots than the 14 colours (the cpu-reference pipeline: 18): with 14, training
 # leaves a slot on no colour and two colours on one slot (reports/cpu-reference.md, Session 29).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,

@@ -2,8 +2,8 @@
 
 `SumoBackend.expert_waypoints` (DAgger's oracle, the `expert-waypoints` policy) asks what
 SUMO's expert would do from the current state. Saving the state and loading it back into the
-episode's own simulation after the look-ahead corrupted it (SUMO 1.28; `python
-bench/fork_reload.py` measures all of this): with a fork every 5 steps the traffic drifts from
+episode's own simulation after the look-ahead corrupted it (SUMO 1.28):
+with a fork every 5 steps the traffic drifts from
 the same episode without forks (after 240 steps 8 vehicles are in one run only and one is 222
 m away), and in a debugging run on `sumo-smoke` a truck inside a junction froze from the first
 reload on, the expert of the later forks waited behind it and the episode timed out. Repeated
