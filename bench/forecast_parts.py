@@ -19,7 +19,7 @@ true vehicles' pixels: a forecast that draws more around them is not charged for
 the owners and for the rest: how far their centroid moves from t to t + f, how far the
 forecast's is from t + f's, and the same for the slot vector (mean over slots, in grid units
 and in the vector's own units); and the spread of each part's forecast target over the
-training samples (what `--forecast-standardise` divides by). Needs a SAVi with slot positions.
+training samples (what `slots.forecast_standardise` divides by). Needs a SAVi with slot positions.
 """
 import argparse
 from pathlib import Path

@@ -173,7 +173,7 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
 def scene_stores(cfg: DaggerStageConfig, k: int = 1) -> list[tuple[str, str]]:
     """(BEV store, slots store) pairs that round k's retrained runs read: slots runs' own, and
     the object slots of attribute runs read off them."""
-    return sorted({(c.bev_name, c.slots_name if c.representation == "slots" else c.object_slots_here)
+    return sorted({(c.bev.store, c.slots.store if c.representation == "slots" else c.object_slots_here)
                    for _, c in cfg.runs(k) if c.representation == "slots" or c.object_slots_here})
 
 

@@ -3,9 +3,15 @@ and the one-line errors that name the key at fault."""
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import typing
 from dataclasses import dataclass
 from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
 
 
 class PipelineError(ValueError):
@@ -76,7 +82,7 @@ def coerce(table: dict, keys: dict[str, Key], where: str) -> dict:
         key = keys.get(name)
         path = f"{where}{name}"
         if key is None:
-            raise ConfigError(f"unknown key (allowed: {', '.join(keys)})", path)
+            raise ConfigError(f"unknown key ({_closest(str(name), keys, where)})", path)
         t = key.type
         if t is bool:
             ok = isinstance(value, bool)
@@ -102,6 +108,14 @@ def coerce(table: dict, keys: dict[str, Key], where: str) -> dict:
             raise ConfigError(f"expected {_type_word(t)}, got {_value_word(value)}", path)
         out[name] = value
     return out
+
+
+def _closest(name: str, keys: dict[str, Key], where: str) -> str:
+    """The hint for an unknown key: the same key in a nested table (a key that moved into one),
+    else the closest name, else the allowed names."""
+    inner = [f"{table}.{k}" for table, key in keys.items() if key.keys and key.type != "tables" for k in key.keys]
+    close = [k for k in inner if k.endswith("." + name)] or difflib.get_close_matches(name, list(keys) + inner, n=1)
+    return f"did you mean {where}{close[0]}?" if close else f"allowed: {', '.join(keys)}"
 
 
 def build_dataclass(cls: type, values: dict) -> Any:
@@ -132,3 +146,75 @@ def build_dataclass(cls: type, values: dict) -> Any:
                 msg = str(alone)
                 raise ConfigError(msg[len(k) + 1:] if msg.startswith(k + " ") else msg, k) from None
         raise ConfigError(str(e)) from None
+
+
+# ---------------------------------------------------------------------------- command-line overrides
+
+def parse_assignment(text: str) -> tuple[list[str], Any]:
+    """`KEY=VALUE` of `--set`: the dotted key's parts and the value read as TOML (`true`, `4`,
+    `2e-4`, `"x"`, `["a", "b"]`); a value that is not TOML is taken as a bare string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"{text!r}: expected KEY=VALUE (e.g. slots.velocity=true)")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def set_nested(values: dict, parts: list[str], value: Any) -> None:
+    """values[a][b]... = value for the dotted key a.b...; a key set twice keeps the last value."""
+    for part in parts[:-1]:
+        inner = values.setdefault(part, {})
+        if not isinstance(inner, dict):
+            raise ConfigError(f"{'.'.join(parts)}: {part} is not a table")
+        values = inner
+    values[parts[-1]] = value
+
+
+def read_toml(path: Any) -> dict:
+    """A TOML file's tables; ConfigError naming the file when it cannot be read or parsed."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: {e.strerror or e}") from None
+
+
+def key_lines(cls: type, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """(dotted key, type, default, help) for every key of a config dataclass, nested tables
+    after the plain keys; the help is the field's `metadata["help"]`."""
+    hints = typing.get_type_hints(cls)
+    plain, nested = [], []
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if dataclasses.is_dataclass(t):
+            nested += key_lines(t, f"{prefix}{f.name}.")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        shown = "(none)" if default is None else _toml_value(default)
+        plain.append((f"{prefix}{f.name}", _type_name(t), shown, f.metadata.get("help", "")))
+    return plain + nested
+
+
+def _type_name(t: Any) -> str:
+    args = [a for a in typing.get_args(t) if a is not type(None)]
+    if typing.get_origin(t) in (tuple, list):
+        return "list of strings"
+    if args and len(args) < len(typing.get_args(t)):  # optional
+        return _type_name(args[0])
+    return {bool: "bool", int: "int", float: "float", str: "string"}.get(t, str(t))
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)

@@ -133,8 +133,11 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
      "[train] forecast_tune.horizn: unknown key"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\ndecoded = 0\n', [],
      "[train] forecast_tune.decoded: must be > 0"),
-    (COLLECT + REST.format(seed=0) + '[train]\n[train.forecast_tune]\nbase = "physics"\n', [],
-     "[train] forecast_tune.base: must be one of copy, kinematic"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.config.slots]\nvelocty = true\n', [],
+     "[train] config.slots.velocty: unknown key (did you mean config.slots.velocity?)"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nrepresentation = "attributes"\n'
+     '[train.variants.x.attributes]\nvelocity_match = true\n', [],
+     "[train] variants.x: attributes.velocity_match acts on slot velocities"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.x]\nepochs = 1\n', [],
      "[train] variants.x: name its representation"),
     (COLLECT + REST.format(seed=0) + '[train]\n[train.variants.slots-quickstart]\nrepresentation = "slots"\n', [],
@@ -196,7 +199,7 @@ def test_a_changed_train_run_is_redone_alone(small_dataset, tmp_path, monkeypatc
     shutil.copytree(small_dataset[0], tmp_path / "ds")  # adopted: the same [collect] parameters
     monkeypatch.chdir(tmp_path)
     train = ('[train]\nrepresentations = ["slots", "attributes"]\n[train.config]\npreset = "quickstart"\n'
-             'slots_name = "{name}"\nepochs = 1\n')
+             'epochs = 1\n[train.config.slots]\nstore = "{name}"\n')
     first = COLLECT + REST.format(seed=0).replace("[slots]\n", '[slots]\nname = "a"\n') + train.format(name="a")
     assert main(["run", str(write(tmp_path, first)), "--quiet"]) == 0
     capsys.readouterr()
@@ -204,7 +207,7 @@ def test_a_changed_train_run_is_redone_alone(small_dataset, tmp_path, monkeypatc
     before = {d.name: (d / "best.pt").read_bytes() for d in runs.iterdir()}
     assert len(before) == 2
 
-    second = first.replace('name = "a"', 'name = "b"').replace('slots_name = "a"', 'slots_name = "b"')
+    second = first.replace('name = "a"', 'name = "b"').replace('store = "a"', 'store = "b"')
     assert main(["run", str(write(tmp_path, second)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["train"] == "done"
     after = {d.name: (d / "best.pt").read_bytes() for d in runs.iterdir()}
@@ -299,7 +302,7 @@ def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tm
     # a [train] change for the slots run only: [dagger] is redone because [train] was, yet both
     # rounds, still driven by the same attributes runs, are kept, and so are the attributes runs
     # retrained on them (their records match); the slots runs are retrained
-    text = text.replace("epochs = 1\n", "epochs = 1\nforecast_residual = true\n", 1)
+    text = text.replace("epochs = 1\n", "epochs = 1\n[train.config.slots]\nforecast_residual = true\n", 1)
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["dagger"] == "done"
     last = manifest(tmp_path / "ds")
@@ -393,7 +396,7 @@ def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_e
     assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out)["train"] == "skipped"
 
-    text += ('object_slots = "default"\n[dagger]\npolicy = "attributes-quickstart"\n'
+    text += ('[train.variants.attributes-fw1.attributes]\nobject_slots = "default"\n[dagger]\npolicy = "attributes-quickstart"\n'
              'later_policy = "attributes-fw1"\nrounds = 2\n[eval]\nbenchmark = "sumo-smoke"\n')
     p = pipeline.load_pipeline(write(tmp_path, text, "d.toml"))
     dagger = p.stage("dagger").config

@@ -73,5 +73,5 @@ def decoded_loss(root: Path, cfg, device: torch.device) -> DecodedForecastLoss |
         return None
     from bevkit.eval.forecast import savi_for
 
-    foreground = None if cfg.forecast_decoded_pixels == "all" else VEHICLE_BRIGHTNESS
-    return DecodedForecastLoss(savi_for(root, cfg.slots_name), foreground=foreground).to(device)
+    foreground = None if cfg.slots.forecast_decoded_pixels == "all" else VEHICLE_BRIGHTNESS
+    return DecodedForecastLoss(savi_for(root, cfg.slots.store), foreground=foreground).to(device)

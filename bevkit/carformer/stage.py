@@ -27,22 +27,17 @@ class ForecastTune:
     """The fine-tune of a slots run into a forecasting model (`bevkit train --init RUN/best.pt
     --forecast H --forecast-decoded W ...`). The MSE-trained forecast decodes to blurred masks
     that lose to Input-Copy at t + 1; scoring it in mask space from the trained run closes that
-    (reports/cpu-reference.md, sessions 10 and 18)."""
+    (reports/cpu-reference.md)."""
     horizon: int = 1  # forecast t + horizon [steps of 0.5 s]
-    decoded: float = 10.0  # weight of the decoded mask loss
+    decoded: float = 10.0  # weight of the decoded mask loss (TrainConfig.slots.forecast_decoded)
     forecast_weight: float = 1.0  # weight of the forecast's MSE beside it
     epochs: int = 5
     lr: float = 2e-4
     warmup_epochs: float = 0.5
-    base: str | None = None  # what the forecast's change starts from (TrainConfig.forecast_base); None: as the run's
-    place_only: bool | None = None  # only each slot's place changes (TrainConfig.forecast_place_only); None: as the run's
-    decoded_pixels: str | None = None  # the pixels the decoded loss scores (TrainConfig.forecast_decoded_pixels)
+    place_only: bool | None = None  # only each slot's place changes (slots.forecast_place_only); None: as the run's
+    decoded_pixels: str | None = None  # the pixels the decoded loss scores (slots.forecast_decoded_pixels)
 
     def __post_init__(self) -> None:
-        from bevkit.carformer.config import FORECAST_BASES
-
-        if self.base is not None and self.base not in FORECAST_BASES:
-            raise ValueError(f"base must be one of {', '.join(FORECAST_BASES)}, got {self.base!r}")
         if self.horizon < 1 or self.epochs < 1:
             raise ValueError("horizon and epochs must be >= 1")
         if self.decoded <= 0:
@@ -50,12 +45,10 @@ class ForecastTune:
 
     def config(self, base: TrainConfig, init: str) -> TrainConfig:
         # the optional fields: the run's own value where the tune leaves them out
-        optional = {"forecast_base": self.base, "forecast_place_only": self.place_only,
-                    "forecast_decoded_pixels": self.decoded_pixels}
-        return replace(base, forecast=self.horizon, forecast_decoded=self.decoded,
-                       forecast_weight=self.forecast_weight, epochs=self.epochs, lr=self.lr,
-                       warmup_epochs=self.warmup_epochs, init=init,
-                       **{k: v for k, v in optional.items() if v is not None})
+        optional = {"forecast_place_only": self.place_only, "forecast_decoded_pixels": self.decoded_pixels}
+        slots = replace(base.slots, forecast_decoded=self.decoded, **{k: v for k, v in optional.items() if v is not None})
+        return replace(base, forecast=self.horizon, forecast_weight=self.forecast_weight, epochs=self.epochs,
+                       lr=self.lr, warmup_epochs=self.warmup_epochs, init=init, slots=slots)
 
 
 @dataclass(frozen=True)
@@ -125,10 +118,20 @@ def build(values: dict) -> TrainStageConfig:
         if "representation" not in over and "representation" not in config:
             raise ConfigError("name its representation (representation = \"attributes\", ...)", f"variants.{name}")
         try:
-            variants.append((name, TrainConfig.from_preset(over.pop("preset", preset), **{**config, **over})))
+            variants.append((name, TrainConfig.from_values(merged({**config, "preset": preset}, over))))
         except ValueError as e:
             raise ConfigError(str(e), f"variants.{name}") from None
-    return TrainStageConfig(config=TrainConfig.from_preset(preset, **config), variants=tuple(variants), **values)
+    return TrainStageConfig(config=TrainConfig.from_values({**config, "preset": preset}), variants=tuple(variants),
+                            **values)
+
+
+def merged(base: dict, over: dict) -> dict:
+    """`over` applied on `base`, nested tables key by key (a variant's [slots] keeps the
+    [train.config.slots] keys it does not name)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 RECORD = "train"

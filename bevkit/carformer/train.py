@@ -24,7 +24,7 @@ from bevkit.carformer.checkpoint import (check_compatible, code_version, init_mo
 from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.loss import compute_loss
-from bevkit.carformer.model import STEP_SECONDS, CarFormer, CarFormerConfig
+from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar
@@ -84,13 +84,9 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_g
         n_inner=cfg.n_inner, dropout=cfg.dropout, block_attention=cfg.block_attention,
         block_members=cfg.block_members, continuous_speed=cfg.continuous_speed,
         forecast_residual=cfg.residual, history=cfg.history,
-        scene_standardise=cfg.scene_standardise and cfg.representation == "slots",
-        slot_motion=ds.cfg.slot_motion, slot_features=cfg.slot_features if cfg.representation == "slots" else "all",
+        slot_features=cfg.slots.features if cfg.representation == "slots" else "all",
         slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
-        blank_empty_slots=cfg.blank_empty_slots and cfg.representation == "slots",
-        blank_duplicate_slots=duplicate_gap, speed_dropout=cfg.speed_dropout,
-        # [grid units per m/s]: how far a slot goes at 1 m/s over the horizon
-        forecast_shift=STEP_SECONDS * cfg.forecast / ds.cfg.slot_grid[2] if cfg.kinematic_forecast else 0.0,
+        blank_empty_slots=cfg.blank_slots, blank_duplicate_slots=duplicate_gap,
         forecast_place_only=cfg.place_only_forecast)
 
 
@@ -111,9 +107,9 @@ def _loader(ds: CarFormerDataset, cfg: TrainConfig, shuffle: bool, rank: int, wo
     # DistributedSampler with world 1 is a seeded, per-epoch reshuffled permutation: the same
     # order after a resume, and one code path for one or many processes
     sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=shuffle, seed=cfg.seed, drop_last=False)
-    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
-                      collate_fn=ds.collate, persistent_workers=cfg.workers > 0,
-                      multiprocessing_context="fork" if cfg.workers > 0 else None), sampler
+    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.loader_workers,
+                      collate_fn=ds.collate, persistent_workers=cfg.loader_workers > 0,
+                      multiprocessing_context="fork" if cfg.loader_workers > 0 else None), sampler
 
 
 def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = False, progress: bool = True,
@@ -137,20 +133,20 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
 
     sample = cfg.sample_config()
     duplicate_gap = 0.0  # [grid units] CarFormerConfig.blank_duplicate_slots
-    if sample.representation == "slots" and (cfg.slot_motion or cfg.nearest_first or cfg.slot_velocity or
-                                             cfg.slot_features == "place" or cfg.blank_empty_slots or
-                                             cfg.blank_duplicate_slots or cfg.forecast_place_only):
-        check_slot_positions(root, cfg.slots_name)
-        grid = slot_grid(root, cfg.slots_name)  # (ego y, ego x, metres per unit)
-        if cfg.nearest_first:
+    so = cfg.slots
+    if sample.representation == "slots" and (so.nearest_first or so.velocity or so.features == "place" or so.blank
+                                             or so.forecast_place_only):
+        check_slot_positions(root, so.store)
+        grid = slot_grid(root, so.store)  # (ego y, ego x, metres per unit)
+        if so.nearest_first:
             sample = replace(sample, slot_ego=grid[:2])
-        if cfg.slot_velocity:
+        if so.velocity:
             sample = replace(sample, slot_grid=grid)
-        if cfg.blank_duplicate_slots:
+        if so.blank:
             duplicate_gap = DUPLICATE_GAP / grid[2]
     if cfg.object_slots_here:
-        check_slot_positions(root, cfg.object_slots)
-        sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots), object_slots=cfg.object_slots)
+        check_slot_positions(root, cfg.object_slots_here)
+        sample = replace(sample, slot_grid=slot_grid(root, cfg.object_slots_here), object_slots=cfg.object_slots_here)
     if cfg.velocity_match_here:
         sample = replace(sample, velocity_match=True)
     train_ds = CarFormerDataset(root, "train", sample, augment=cfg.augmentation(), keep_standing=cfg.keep_standing,
@@ -160,14 +156,14 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise SchemaError(f"{root}: {len(train_ds)} training and {len(val_ds)} validation samples for context "
                           f"{cfg.context} and forecast {cfg.forecast}; need both > 0")
-    standardise = cfg.forecast_standardise and cfg.representation == "slots"
+    standardise = cfg.slots.forecast_standardise and cfg.representation == "slots"
     fscale = forecast_scale(train_ds, cfg.residual).to(device) if standardise else None  # (D,), once per run
     decoded = decoded_loss(root, cfg, device)
     vqvae = None
     if cfg.representation == "bev":
-        vqvae_path = Path(cfg.vqvae) if cfg.vqvae else default_vqvae(root)
+        vqvae_path = Path(cfg.bev.vqvae) if cfg.bev.vqvae else default_vqvae(root)
         vqvae = load_frozen_vqvae(vqvae_path, device)
-        cfg = replace(cfg, vqvae=str(vqvae_path.resolve()))
+        cfg = replace(cfg, bev=replace(cfg.bev, vqvae=str(vqvae_path.resolve())))
         train_ds.encode_bev(vqvae)
         val_ds.encode_bev(vqvae)
     mcfg = model_config(cfg, train_ds, vqvae, duplicate_gap)
@@ -303,7 +299,7 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {}
     try:
         from bevkit.agent.raster import recorded_raster_config
-        return {"bev_params": recorded_raster_config(root, cfg.bev_name).params()}
+        return {"bev_params": recorded_raster_config(root, cfg.bev.store).params()}
     except (SchemaError, ImportError, FileNotFoundError):
         return {}
 
@@ -334,14 +330,14 @@ def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
 
 
 def check_slot_positions(root: Path, slots_name: str) -> None:
-    """The options that read each slot's centroid or spread (slot_motion, nearest_first,
-    slot_velocity, slot_features "place", blank_empty_slots, blank_duplicate_slots,
-    forecast_place_only, object_slots) need a SAVi that ends its slots with them."""
+    """The options that read each slot's centroid or spread (slots.nearest_first, .velocity,
+    .features "place", .blank, .forecast_place_only; attributes.object_slots) need a SAVi that
+    ends its slots with them."""
     from bevkit.eval.forecast import savi_for
 
     if not savi_for(root, slots_name).config.slot_position:
-        raise SchemaError(f"the slot-place options (slot_motion, nearest_first, slot_velocity, slot_features 'place', "
-                          f"blank_empty_slots, blank_duplicate_slots, forecast_place_only, object_slots) need slots "
+        raise SchemaError(f"the slot-place options (slots.nearest_first, .velocity, .features 'place', .blank, "
+                          f".forecast_place_only; attributes.object_slots) need slots "
                           f"that carry their place: the SAVi of slots/{slots_name} was trained without slot_position "
                           f"(use a preset such as cpu-colour)")
 

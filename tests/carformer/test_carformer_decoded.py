@@ -42,21 +42,21 @@ def test_only_vehicle_pixels_and_the_first_samples_count():
 
 
 def test_forecast_decoded_is_a_slots_only_training_switch_recorded_when_on():
-    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.config import SlotsOptions, TrainConfig
 
-    on = TrainConfig(representation="slots", forecast_decoded=1.0)
+    on = TrainConfig(representation="slots", slots=SlotsOptions(forecast_decoded=1.0))
     assert on.weights().forecast_decoded == 1.0 and on.params()["forecast_decoded"] == 1.0
     assert "forecast_decoded" not in TrainConfig(representation="slots").params()  # older runs stay current
-    attributes = TrainConfig(representation="attributes", forecast_decoded=1.0)
+    attributes = TrainConfig(representation="attributes", slots=SlotsOptions(forecast_decoded=1.0))
     assert attributes.weights().forecast_decoded == 0 and "forecast_decoded" not in attributes.params()
     with pytest.raises(ValueError, match="forecast_decoded"):
-        TrainConfig(forecast_decoded=-1.0)
+        SlotsOptions(forecast_decoded=-1.0)
 
 
 def test_the_decoded_loss_scores_the_vehicle_pixels_or_every_pixel():
     """Vehicle pixels only: what a forecast draws where the true slots draw nothing is free;
     every pixel: it is not."""
-    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.config import SlotsOptions, TrainConfig
     from bevkit.carformer.stage import ForecastTune
 
     torch.manual_seed(0)
@@ -74,9 +74,10 @@ def test_the_decoded_loss_scores_the_vehicle_pixels_or_every_pixel():
     vehicles = DecodedForecastLoss(savi, foreground=threshold, samples=None)
     assert every(pred, target) == pytest.approx(float(ce.mean()), rel=1e-5)
     assert vehicles(pred, target) == pytest.approx(float((ce * fg).sum() / fg.sum()), rel=1e-5)
-    base = TrainConfig(representation="slots", forecast_residual=True)
-    tuned = ForecastTune(decoded_pixels="all").config(base, "x")
-    assert tuned.forecast_decoded_pixels == "all" and tuned.params()["forecast_decoded_pixels"] == "all"
-    assert "forecast_decoded_pixels" not in ForecastTune().config(base, "x").params()  # older runs stay current
+    base = TrainConfig(representation="slots", slots=SlotsOptions(forecast_residual=True))
+    tuned = ForecastTune().config(base, "x")  # every pixel unless told otherwise
+    assert tuned.slots.forecast_decoded_pixels == "all" and tuned.params()["forecast_decoded_pixels"] == "all"
+    # vehicle pixels alone, as runs recorded before the key scored: recorded without it
+    assert "forecast_decoded_pixels" not in ForecastTune(decoded_pixels="vehicles").config(base, "x").params()
     with pytest.raises(ValueError, match="forecast_decoded_pixels must be one of"):
-        TrainConfig(forecast_decoded_pixels="road")
+        SlotsOptions(forecast_decoded_pixels="road")

@@ -223,10 +223,10 @@ def test_a_residual_forecast_starts_from_the_slots_it_sees():
 
 
 def test_forecast_residual_is_a_slots_only_training_switch():
-    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.config import AttributesOptions, SlotsOptions, TrainConfig
 
-    slots = TrainConfig(representation="slots", forecast_residual=True)
-    attributes = TrainConfig(representation="attributes", forecast_residual=True)  # one [train.config] for both
+    slots = TrainConfig(representation="slots", slots=SlotsOptions(forecast_residual=True))
+    attributes = TrainConfig(representation="attributes", slots=SlotsOptions(forecast_residual=True))  # one [train.config]
     assert slots.residual and not attributes.residual
     assert slots.params()["forecast_residual"] is True
     # recorded only where it applies: an attributes run has the same parameters with or without it
@@ -238,7 +238,7 @@ def test_a_standardised_forecast_weighs_each_dimension_by_its_spread():
 
     import numpy as np
 
-    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.config import AttributesOptions, SlotsOptions, TrainConfig
     from bevkit.carformer.train import forecast_scale
 
     cfg = tiny("slots")
@@ -256,24 +256,24 @@ def test_a_standardised_forecast_weighs_each_dimension_by_its_spread():
     change = forecast_scale(ds, residual=True)
     assert change[0] == pytest.approx(1.0, rel=0.1) and change[1] == pytest.approx(0.01, rel=0.1)
     assert forecast_scale(ds, residual=False)[0] > 3 * change[0]  # the slot itself wanders far more
-    assert TrainConfig(representation="slots", forecast_standardise=True).params()["forecast_standardise"] is True
+    assert TrainConfig(representation="slots", slots=SlotsOptions(forecast_standardise=True)).params()["forecast_standardise"] is True
     assert "forecast_standardise" not in TrainConfig(representation="slots").params()  # older runs stay current
-    assert "forecast_standardise" not in TrainConfig(representation="attributes", forecast_standardise=True).params()
+    assert "forecast_standardise" not in TrainConfig(representation="attributes", slots=SlotsOptions(forecast_standardise=True)).params()
 
 
 def test_pose_augmentation_is_an_attributes_only_training_switch():
-    from bevkit.carformer.config import TrainConfig
+    from bevkit.carformer.config import AttributesOptions, SlotsOptions, TrainConfig
 
-    on = TrainConfig(representation="attributes", augment_shift=1.0, augment_turn=5.0, seed=4)
+    on = TrainConfig(representation="attributes", attributes=AttributesOptions(augment_shift=1.0, augment_turn=5.0), seed=4)
     assert (on.augmentation().shift, on.augmentation().turn, on.augmentation().seed) == (1.0, 5.0, 4)
     assert on.params()["augment_shift"] == 1.0
-    slots = TrainConfig(representation="slots", augment_shift=1.0)
+    slots = TrainConfig(representation="slots", attributes=AttributesOptions(augment_shift=1.0))
     assert slots.augmentation() is None and slots.params() == TrainConfig(representation="slots").params()
     assert "augment_shift" not in TrainConfig(representation="attributes").params()  # older runs stay current
     with pytest.raises(ValueError):
-        TrainConfig(representation="attributes", augment_shift=-1.0)
+        TrainConfig(representation="attributes", attributes=AttributesOptions(augment_shift=-1.0))
     assert "object_radius" not in TrainConfig(representation="attributes").params()
-    far = TrainConfig(representation="attributes", object_radius=50.0)
+    far = TrainConfig(representation="attributes", attributes=AttributesOptions(object_radius=50.0))
     assert far.params()["object_radius"] == 50.0 and far.sample_config().object_radius == 50.0
     assert "keep_standing" not in TrainConfig().params()
     assert TrainConfig(keep_standing=0.25).params()["keep_standing"] == 0.25

@@ -15,20 +15,10 @@ from test_carformer_model import gpt2_state_dict
 FAST = ["--epochs", "2", "--quiet", "--batch-size", "16"]
 
 
-@pytest.fixture(scope="module")
-def fitted(small_dataset, tmp_path_factory):
-    """The tiny dataset with random slots (K=5, D=12) and tokenizers, split 50/50/0 by route."""
-    from bevkit.slots.store import slots_dir, write_slots
-    from bevkit.stores import layout
-
-    root = tmp_path_factory.mktemp("cf") / "ds"
-    shutil.copytree(small_dataset[0], root)
-    for e in layout.kept_episodes(root):
-        n = pq.ParquetFile(layout.episode_dir(root, e) / "frames.parquet").metadata.num_rows
-        write_slots(slots_dir(root) / f"{e}.zarr", np.random.default_rng(0).standard_normal((n, 5, 12)), "ckpt")
-    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
-                 "--waypoint-bins", "8", "--target-bins", "6"]) == 0
-    return root
+def config(representation: str, **values):
+    """TrainConfig at the quickstart preset from nested keys, as --set and a pipeline give them."""
+    from bevkit.carformer.config import TrainConfig
+    return TrainConfig.from_values({"representation": representation, **values})
 
 
 @pytest.fixture
@@ -86,7 +76,7 @@ def test_context_and_gpt2_init_through_the_cli(ds, tmp_path, capsys):
     torch.save(sd, tmp_path / "gpt2.bin")
     assert main(["train", str(ds), "--representation", "attributes", "--context", "2", "--init",
                  str(tmp_path / "gpt2.bin"), "--epochs", "1", "--quiet", "--name", "ctx2",
-                 "--no-block-attention", "--lr", "1e-9"]) == 0
+                 "--set", "block_attention=false", "--lr", "1e-9"]) == 0
     assert "initialised" in capsys.readouterr().out
     policy = load_policy(ds / "carformer" / "ctx2" / "best.pt")
     assert not policy.model.config.block_attention and policy.model.config.context == 2
@@ -143,15 +133,12 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     assert main(run + ["--representation", "slots", "--slots-name", "missing"]) == 2
     assert "no slots store" in capsys.readouterr().err
     assert main(run + ["--representation", "bev"]) == 2  # not rasterised, no VQ-VAE
-    assert main(run + ["--block", "objects,wheels"]) == 2
-    assert main(run + ["--representation", "attributes", "--forecast-residual"]) == 2
-    assert "--forecast-residual is for slots" in capsys.readouterr().err
-    assert main(run + ["--representation", "attributes", "--forecast-standardise"]) == 2
-    assert "--forecast-standardise is for slots" in capsys.readouterr().err
-    assert main(run + ["--representation", "attributes", "--forecast-decoded", "1"]) == 2
-    assert "--forecast-decoded is for slots" in capsys.readouterr().err
-    assert main(run + ["--representation", "slots", "--augment-shift", "1"]) == 2
-    assert "are for attributes" in capsys.readouterr().err
+    assert main(run + ["--set", 'block_members=["objects", "wheels"]']) == 2
+    for key in ("slots.forecast_residual=true", "slots.forecast_standardise=true", "slots.forecast_decoded=1"):
+        assert main(run + ["--representation", "attributes", "--set", key]) == 2
+        assert "acts on slots runs; this run's representation is attributes" in capsys.readouterr().err
+    assert main(run + ["--representation", "slots", "--set", "attributes.augment_shift=1"]) == 2
+    assert "acts on attributes runs" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "nothing")]) == 2
     # a run name that holds another representation's checkpoint
     assert main(run + ["--representation", "attributes", "--name", "x"]) == 0
@@ -167,14 +154,6 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
     other = {**ck["tokenizers"], "fitted_on": {**ck["tokenizers"]["fitted_on"], "data_hash": "else"}}
     with pytest.raises(ValueError, match="another tokenizer set"):
         check_compatible(ck, CarFormerConfig.from_dict(ck["config"]), other, ds / "x")
-    # a fine-tune may change how the forecast is used (not the weights); resuming may not
-    from dataclasses import replace
-    kinematic = replace(CarFormerConfig.from_dict(ck["config"]), forecast_residual=True, slot_velocity=True,
-                        representation="slots", forecast_shift=0.01)
-    copying = {**ck, "config": replace(kinematic, forecast_shift=0.0).to_dict()}
-    check_compatible(copying, kinematic, ck["tokenizers"], ds / "x", may_change=("forecast_shift",))
-    with pytest.raises(ValueError, match="another configuration"):
-        check_compatible(copying, kinematic, ck["tokenizers"], ds / "x")
     # tokenizers refitted since: resuming the run is refused
     assert main(["fit-tokenizers", str(ds), "--split", "50/50/0", "--speed-bins", "5", "--waypoint-bins", "8",
                  "--target-bins", "6", "--force"]) == 0
@@ -222,7 +201,7 @@ def test_ddp_on_two_cpu_processes_matches_one_process_with_the_same_effective_ba
     import sys
 
     run = ["train", str(ds), "--representation", "attributes", "--epochs", "2", "--quiet", "--batch-size", "16",
-           "--effective-batch", "32", "--threads", "1"]
+           "--set", "effective_batch=32", "--threads", "1"]
     assert main(run + ["--name", "one"]) == 0
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                 "-m", "bevkit"]
@@ -231,7 +210,7 @@ def test_ddp_on_two_cpu_processes_matches_one_process_with_the_same_effective_ba
     assert p.returncode == 0, p.stderr[-2000:]
     # a one-process run with half the effective batch: what a DDP that did not average over
     # its ranks would resemble
-    assert main(run[:-4] + ["--effective-batch", "16", "--threads", "1", "--name", "half"]) == 0
+    assert main(run[:-4] + ["--set", "effective_batch=16", "--threads", "1", "--name", "half"]) == 0
     one, two, half = ([json.loads(line)["val"]["loss"] for line in (ds / "carformer" / n / "metrics.jsonl").open()]
                       for n in ("one", "two", "half"))
     assert len(one) == len(two) == 2
@@ -241,57 +220,15 @@ def test_ddp_on_two_cpu_processes_matches_one_process_with_the_same_effective_ba
     assert "2 process(es)" in p.stdout
 
 
-def test_scene_standardise_stores_the_training_slots_statistics_in_the_checkpoint(ds, capsys):
-    from bevkit.carformer.infer import load_policy
-    from bevkit.data.carformer import CarFormerDataset, SampleConfig
-
-    assert main(["train", str(ds), "--representation", "slots", "--scene-standardise", "--name", "std", *FAST]) == 0
-    policy = load_policy(ds / "carformer" / "std" / "best.pt")
-    assert policy.model.config.scene_standardise
-    train = CarFormerDataset(ds, "train", SampleConfig(representation="slots"))
-    slots = train.scene[train.index].astype(np.float64).reshape(-1, 12)  # (n K, D)
-    assert np.allclose(policy.model.scene_mean.numpy(), slots.mean(0), atol=1e-4)
-    assert np.allclose(policy.model.scene_std.numpy(), slots.std(0), atol=1e-4)
-    capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--scene-standardise", *FAST]) == 2
-    assert "--scene-standardise is for slots" in capsys.readouterr().err
-
-
-def test_slot_motion_is_each_slots_centroid_change_since_the_frame_before(ds, capsys):
-    """scene_motion is the change of the slot's last 4 numbers' first two (its centroid) since
-    the episode's frame before, times MOTION_GAIN, and nothing at an episode's first frame;
-    training asks for a SAVi whose slots carry their place, and refuses it for attributes."""
-    from bevkit.data.carformer import CarFormerDataset, SampleConfig
-    from bevkit.data.slot_features import MOTION_GAIN
-
-    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", context=2, slot_motion=True))
-    b = d.__getitems__(np.arange(len(d)))
-    rows = d.index[:, None] - np.array([1, 0])[None]  # (N, T)
-    starts = np.isin(rows, d.offsets[:-1])
-    before = d.scene[np.where(starts, rows, rows - 1)].astype(np.float32)
-    want = (d.scene[rows].astype(np.float32)[..., -4:-2] - before[..., -4:-2]) * MOTION_GAIN
-    assert b["scene_motion"].shape == b["scene"].shape[:3] + (2,)
-    assert np.allclose(b["scene_motion"].numpy(), want, atol=1e-6)
-    assert starts.any() and np.all(b["scene_motion"].numpy()[starts] == 0)
-    assert "scene_motion" not in CarFormerDataset(ds, "train", SampleConfig(representation="slots")).__getitems__([0])
-    with pytest.raises(ValueError, match="slot_motion is for slots"):
-        SampleConfig(representation="attributes", slot_motion=True)
-    capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--slot-motion", *FAST]) == 2
-    assert "--slot-motion is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--slot-motion", *FAST]) == 2  # no SAVi made them
-    assert "SAVi" in capsys.readouterr().err
-
-
 def test_nearest_first_orders_each_steps_slots_and_keeps_that_order_for_its_future(ds, capsys):
     """With slot_ego, a sample's slots are its frame's object slots (mean spread below 0.1)
-    nearest the ego first, then the rest; its future scene and motion are taken in the same
+    nearest the ego first, then the rest; its future scene is taken in the same
     order, so slot k of the forecast target is slot k of the input."""
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
 
     ego = (0.8, 0.5)
-    plain = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_motion=True))
-    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_motion=True, slot_ego=ego))
+    plain = CarFormerDataset(ds, "train", SampleConfig(representation="slots"))
+    d = CarFormerDataset(ds, "train", SampleConfig(representation="slots", slot_ego=ego))
     idx = np.arange(len(d))
     a, b = plain.__getitems__(idx), d.__getitems__(idx)
     s, raw = b["scene"][:, 0].float().numpy(), a["scene"][:, 0].float().numpy()  # (N, K, D)
@@ -300,59 +237,46 @@ def test_nearest_first_orders_each_steps_slots_and_keeps_that_order_for_its_futu
     assert compact.any() and (~compact).any()
     assert np.all(np.diff(dist, axis=-1) >= 0)  # nearest first, the others after them
     assert np.array_equal(np.sort(s, axis=1), np.sort(raw, axis=1))  # the same slots, reordered
-    # the order of t, found from the raw slots, carries the future scene and the motion along
+    # the order of t, found from the raw slots, carries the future scene along
     order = np.array([[np.flatnonzero((raw[n] == s[n, k]).all(-1))[0] for k in range(s.shape[1])]
                       for n in range(len(s))])
-    for key in ("scene_future", "scene_motion"):
-        want = np.take_along_axis(a[key][:, 0].float().numpy(), order[..., None], axis=1)
-        assert np.array_equal(b[key][:, 0].float().numpy(), want), key
+    want = np.take_along_axis(a["scene_future"][:, 0].float().numpy(), order[..., None], axis=1)
+    assert np.array_equal(b["scene_future"][:, 0].float().numpy(), want)
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--nearest-first", *FAST]) == 2
-    assert "--nearest-first is for slots" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "attributes", "--set", "slots.nearest_first=true", *FAST]) == 2
+    assert "slots.nearest_first acts on slots runs" in capsys.readouterr().err
 
 
 def test_slot_features_place_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
-    """A run left at "all" records what it recorded before the option; "place" changes a slots
+    """A run left at "all" records what it recorded before the key; "place" changes a slots
     run's parameters, not an attribute run's; the CLI refuses it where it cannot act."""
-    from bevkit.carformer.config import TrainConfig
-
-    plain = TrainConfig.from_preset("quickstart", representation="slots")
-    place = TrainConfig.from_preset("quickstart", representation="slots", slot_features="place")
+    plain, place = config("slots"), config("slots", slots={"features": "place"})
     assert "slot_features" not in plain.params() and place.params()["slot_features"] == "place"
-    attrs = TrainConfig.from_preset("quickstart", representation="attributes", slot_features="place")
-    assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
-    with pytest.raises(ValueError, match="unknown slot_features"):
-        TrainConfig.from_preset("quickstart", representation="slots", slot_features="latent")
+    assert config("attributes", slots={"features": "place"}).params() == config("attributes").params()
+    with pytest.raises(ValueError, match="slots.features must be one of all, place"):
+        config("slots", slots={"features": "latent"})
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--slot-features", "place", *FAST]) == 2
-    assert "--slot-features is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--slot-features", "place",
-                 "--scene-standardise", *FAST]) == 2
-    assert "drop --scene-standardise" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--slot-features", "place", *FAST]) == 2
+    assert main(["train", str(ds), "--representation", "attributes", "--set", 'slots.features="place"', *FAST]) == 2
+    assert "slots.features acts on slots runs" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.features=place", *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("option", ["blank_empty_slots", "blank_duplicate_slots"])
-def test_slot_blanking_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys, option):
-    from bevkit.carformer.config import TrainConfig
-
-    plain = TrainConfig.from_preset("quickstart", representation="slots")
-    blank = TrainConfig.from_preset("quickstart", representation="slots", **{option: True})
-    assert option not in plain.params() and blank.params()[option] is True
-    attrs = TrainConfig.from_preset("quickstart", representation="attributes", **{option: True})
-    assert attrs.params() == TrainConfig.from_preset("quickstart", representation="attributes").params()
-    flag = "--" + option.replace("_", "-")
+def test_slot_blanking_is_recorded_for_slots_runs_only_and_needs_placed_slots(ds, capsys):
+    """slots.blank blanks empty and duplicate slots together (the record keeps both keys)."""
+    plain, blank = config("slots"), config("slots", slots={"blank": True})
+    assert "blank_empty_slots" not in plain.params()
+    assert blank.params()["blank_empty_slots"] is True and blank.params()["blank_duplicate_slots"] is True
+    assert config("attributes", slots={"blank": True}).params() == config("attributes").params()
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", flag, *FAST]) == 2
-    assert f"{flag} is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", flag, *FAST]) == 2
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.blank=true", *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
 
 
 def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_poses(ds, capsys):
     """scene_velocity is slot_velocity of the episode's frame and the one before with the ego's
-    recorded poses, 0 at an episode's first frame; the CLI refuses it where it cannot act."""
+    recorded poses, 0 at an episode's first frame; the CLI refuses it where it cannot act (no
+    SAVi made the tiny dataset's slots)."""
     from bevkit.data.carformer import POSE_COLUMNS, CarFormerDataset, SampleConfig
     from bevkit.data.slot_features import slot_velocity
 
@@ -370,30 +294,16 @@ def test_slot_velocity_is_each_slots_ground_velocity_from_the_stored_frames_and_
     assert np.allclose(b["scene_velocity"][:, 0].numpy(), want, atol=1e-5)
     assert np.abs(want).max() > 0
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--slot-velocity", *FAST]) == 2
-    assert "--slot-velocity is for slots" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--slot-velocity", *FAST]) == 2  # no SAVi made them
+    assert main(["train", str(ds), "--representation", "attributes", "--set", "slots.velocity=true", *FAST]) == 2
+    assert "slots.velocity acts on slots runs" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.velocity=true", *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err
-
-
-def test_speed_dropout_is_recorded_only_when_set_and_reaches_the_model(ds):
-    from bevkit.carformer.config import TrainConfig
-    from bevkit.carformer.train import model_config
-    from bevkit.data.carformer import CarFormerDataset
-
-    plain = TrainConfig.from_preset("quickstart", representation="attributes")
-    drop = TrainConfig.from_preset("quickstart", representation="attributes", speed_dropout=0.3)
-    assert "speed_dropout" not in plain.params() and drop.params()["speed_dropout"] == 0.3
-    assert model_config(drop, CarFormerDataset(ds, "train", drop.sample_config())).speed_dropout == 0.3
-    with pytest.raises(ValueError, match="speed_dropout"):
-        TrainConfig.from_preset("quickstart", speed_dropout=1.0)
 
 
 def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_for_attribute_runs_only(ds, capsys):
     """The dataset's objects are slot_object_vectors of the slots store, normalised as the
     simulator's are; the option changes an attribute run's parameters, not a slots run's; the
     CLI refuses it where it cannot act."""
-    from bevkit.carformer.config import TrainConfig
     from bevkit.data.carformer import CarFormerDataset, SampleConfig, normalise_attributes
     from bevkit.data.slot_features import slot_object_vectors
 
@@ -406,23 +316,22 @@ def test_object_slots_reads_the_attribute_vectors_off_the_slots_and_is_recorded_
     assert np.array_equal(d.scene_mask, mask) and mask.any()
     assert np.allclose(d.scene, normalise_attributes(want, mask, d.tokenizers), atol=1e-6)
     assert d.scene.shape == sim.scene.shape and not np.allclose(d.scene, sim.scene)
-    plain = TrainConfig.from_preset("quickstart", representation="attributes")
-    read = TrainConfig.from_preset("quickstart", representation="attributes", object_slots="col32")
-    assert "object_slots" not in plain.params() and read.params()["object_slots"] == "col32"
-    on_slots = TrainConfig.from_preset("quickstart", representation="slots", object_slots="col32")
-    assert on_slots.params() == TrainConfig.from_preset("quickstart", representation="slots").params()
+    read = config("attributes", attributes={"object_slots": "col32"})
+    assert "object_slots" not in config("attributes").params() and read.params()["object_slots"] == "col32"
+    assert config("slots", attributes={"object_slots": "col32"}).params() == config("slots").params()
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "slots", "--object-slots", "default", *FAST]) == 2
-    assert "--object-slots is for attributes" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "attributes", "--object-slots", "default", *FAST]) == 2
+    assert main(["train", str(ds), "--representation", "slots", "--set", "attributes.object_slots=default",
+                 *FAST]) == 2
+    assert "attributes.object_slots acts on attributes runs" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "attributes", "--set", "attributes.object_slots=default",
+                 *FAST]) == 2
     assert "SAVi" in capsys.readouterr().err  # the tiny dataset's SAVi gives its slots no place
 
 
 def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where_it_acts(ds, capsys):
     """With velocity_match the dataset's slot velocities are episode_slot_velocity's with
-    `match`: every velocity known before stays, and more are known; the option enters the
-    parameters of slots and attribute runs only, and the CLI refuses it without a slot velocity."""
-    from bevkit.carformer.config import TrainConfig
+    `match`: every velocity known before stays, and more are known; the key enters the
+    parameters of slots and attribute runs only, and needs a slot velocity to act on."""
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
 
     grid = (0.8, 0.5, 37.0)
@@ -432,55 +341,35 @@ def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where
     known = plain[..., 2] > 0
     assert np.array_equal(match[known], plain[known])
     assert (match[..., 2] > 0).sum() > known.sum()
-    for rep, reads in (("slots", {"slot_velocity": True}), ("attributes", {"object_slots": "col32"})):
-        assert TrainConfig.from_preset("quickstart", representation=rep, slot_velocity_match=True, **reads) \
-            .params()["slot_velocity_match"] is True
-        assert "slot_velocity_match" not in TrainConfig.from_preset("quickstart", representation=rep).params()
-        # where no slot velocity is read it has no effect, and is not recorded
-        assert "slot_velocity_match" not in TrainConfig.from_preset("quickstart", representation=rep,
-                                                                    slot_velocity_match=True).params()
-    assert TrainConfig.from_preset("quickstart", representation="bev", slot_velocity_match=True).params() == \
-        TrainConfig.from_preset("quickstart", representation="bev").params()
+    for rep, table in (("slots", {"velocity": True}), ("attributes", {"object_slots": "col32"})):
+        assert config(rep, **{rep: {**table, "velocity_match": True}}).params()["slot_velocity_match"] is True
+        assert "slot_velocity_match" not in config(rep, **{rep: table}).params()
+        with pytest.raises(ValueError, match=f"{rep}.velocity_match acts on slot velocities"):
+            config(rep, **{rep: {"velocity_match": True}})
+    matched = {"slots": {"velocity": True, "velocity_match": True}}
+    assert config("bev", **matched).params() == config("bev").params()
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "attributes", "--slot-velocity-match", *FAST]) == 2
-    assert "--slot-velocity-match acts on slot velocities" in capsys.readouterr().err
-
-
-def test_a_forecast_tune_may_start_its_forecast_from_kinematics():
-    from dataclasses import replace
-
-    from bevkit.carformer.config import TrainConfig
-    from bevkit.carformer.stage import ForecastTune
-
-    base = TrainConfig(representation="slots", forecast_residual=True, slot_velocity=True)
-    assert ForecastTune().config(base, "x").forecast_base == "copy"
-    kin = ForecastTune(base="kinematic").config(base, "x")
-    assert kin.forecast_base == "kinematic" and kin.params()["forecast_base"] == "kinematic"
-    assert "forecast_base" not in base.params()  # runs recorded before the key stay current
-    assert ForecastTune().config(replace(base, forecast_base="kinematic"), "x").forecast_base == "kinematic"
-    with pytest.raises(ValueError, match="needs forecast_residual and slot_velocity"):
-        ForecastTune(base="kinematic").config(TrainConfig(representation="slots", forecast_residual=True), "x")
-    with pytest.raises(ValueError, match="base must be one of"):
-        ForecastTune(base="physics")
-    attributes = TrainConfig(representation="attributes", forecast_base="kinematic")  # one [train.config] for both
-    assert attributes.params() == TrainConfig(representation="attributes").params()
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.velocity_match=true", *FAST]) == 2
+    assert "slots.velocity_match acts on slot velocities: it needs slots.velocity" in capsys.readouterr().err
 
 
 def test_a_forecast_tune_may_forecast_only_each_slot_place(ds, capsys):
-    from bevkit.carformer.config import TrainConfig
     from bevkit.carformer.stage import ForecastTune
 
-    base = TrainConfig(representation="slots", forecast_residual=True)
-    assert not ForecastTune().config(base, "x").forecast_place_only
+    base = config("slots", slots={"forecast_residual": True})
+    assert not ForecastTune().config(base, "x").slots.forecast_place_only
     tuned = ForecastTune(place_only=True).config(base, "x")
-    assert tuned.forecast_place_only and tuned.params()["forecast_place_only"] is True
+    assert tuned.slots.forecast_place_only and tuned.params()["forecast_place_only"] is True
+    assert tuned.params()["forecast_decoded_pixels"] == "all"  # the decoded loss scores every pixel
     assert "forecast_place_only" not in base.params()  # runs recorded before the key stay current
-    with pytest.raises(ValueError, match="needs forecast_residual"):
-        ForecastTune(place_only=True).config(TrainConfig(representation="slots"), "x")
-    attributes = TrainConfig(representation="attributes", forecast_place_only=True)  # one [train.config] for both
-    assert attributes.params() == TrainConfig(representation="attributes").params()
+    with pytest.raises(ValueError, match="needs slots.forecast_residual"):
+        ForecastTune(place_only=True).config(config("slots"), "x")
+    # one [train.config] for both: an attribute run ignores the slots table
+    assert config("attributes", slots={"forecast_residual": True, "forecast_place_only": True}).params() == \
+        config("attributes").params()
     capsys.readouterr()
-    assert main(["train", str(ds), "--representation", "slots", "--forecast-place-only", *FAST]) == 2
-    assert "--forecast-place-only keeps each slot's vector from t" in capsys.readouterr().err
-    assert main(["train", str(ds), "--representation", "slots", "--forecast-decoded-pixels", "all", *FAST]) == 2
-    assert "it needs --forecast-decoded" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.forecast_place_only=true", *FAST]) == 2
+    assert "slots.forecast_place_only keeps each slot's vector from t" in capsys.readouterr().err
+    assert main(["train", str(ds), "--representation", "slots", "--set", "slots.forecast_decoded_pixels=some",
+                 *FAST]) == 2
+    assert "slots.forecast_decoded_pixels must be one of vehicles, all" in capsys.readouterr().err

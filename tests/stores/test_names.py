@@ -107,4 +107,4 @@ def test_pipeline_names_are_checked_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="plain folder name"):
         TrainStageConfig(variants=(("a/b", TrainConfig()),))
     with pytest.raises(ValueError, match="plain folder name"):
-        TrainConfig(slots_name="../s")
+        TrainConfig.from_values({"slots": {"store": "../s"}})
