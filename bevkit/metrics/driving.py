@@ -36,8 +36,15 @@ class MetricsConfig:
     max_deviation: float = 30.0  # [m] distance from the route polyline
     timeout_per_metre: float = 0.8  # [s/m]
     timeout_base: float = 5.0  # [s]
-    debounce_distance: float = 3.0  # [m]
-    debounce_time: float = 5.0  # [s]
+    # Collision cool-downs, as the leaderboard's CollisionTest has them: a collision is not
+    # counted if the ego is within debounce_distance of where it was at an earlier counted one
+    # (whichever actor either was) that it has not since left by more than
+    # debounce_forget_distance; nor if it is with the actor of the last counted collision
+    # within debounce_time of that collision (static objects are exempt from that one: in
+    # CARLA the map's layout is one actor, id 0, which the rule leaves out).
+    debounce_distance: float = 3.0  # [m] MIN_AREA_OF_COLLISION
+    debounce_forget_distance: float = 5.0  # [m] MAX_AREA_OF_COLLISION
+    debounce_time: float = 5.0  # [s] MAX_ID_TIME
     progress_window: float = 20.0  # [m] how far ahead of the progress route points may be matched
     progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
     stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
@@ -53,6 +60,8 @@ class MetricsConfig:
             value = getattr(self, f.name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"MetricsConfig.{f.name} must be a positive number, got {value!r}")
+        if self.debounce_forget_distance < self.debounce_distance:
+            raise ValueError("MetricsConfig.debounce_forget_distance must be >= debounce_distance")
 
 
 @dataclass
@@ -121,7 +130,9 @@ class DrivingScorer:
         self._still_since: float | None = None  # [s] start of the current standstill
         self._infractions: list[Infraction] = []
         self._overlapping: set[str] = set()  # actors overlapping the ego at the last step
-        self._last_collision: dict[str, tuple[float, float, float]] = {}  # id -> (t, x, y)
+        self._collision_places: list[tuple[float, float]] = []  # ego (x, y) [m] at counted collisions
+        self._last_collided: str | None = None  # actor of the last counted collision (not static)
+        self._last_collision_time = -math.inf  # [s] of the last counted collision
         self._red_last: dict[str, float] = {}  # stop line id -> time of the last red_light
         self._stop_min_speed: dict[str, float] = {}  # stop sign id -> min speed on approach
         self._stop_cleared: set[str] = set()  # stop signs crossed, until the ego leaves them
@@ -155,6 +166,10 @@ class DrivingScorer:
         step = 0.0 if prev is None else math.hypot(x - prev[0], y - prev[1])  # [m]
         self._distance += step
 
+        if self._collision_places:  # forget the places the ego has left (CollisionTest)
+            forget = self.config.debounce_forget_distance
+            self._collision_places = [p for p in self._collision_places
+                                      if math.hypot(x - p[0], y - p[1]) <= forget]
         if len(state.actors):
             self._check_collisions(state, t, x, y)
         elif self._overlapping:
@@ -280,19 +295,26 @@ class DrivingScorer:
             return
         now: set[str] = set()
         cfg = self.config
+        if self._last_collided is not None and t - self._last_collision_time > cfg.debounce_time:
+            self._last_collided = None
         for i in hits:  # only the overlapping actors; usually none
             actor_id = state.actor_ids[i]
             now.add(actor_id)
             if actor_id in self._overlapping:
                 continue  # the same contact as the last step
-            last = self._last_collision.get(actor_id)
-            if last is not None and (t - last[0] < cfg.debounce_time
-                                     or math.hypot(x - last[1], y - last[2]) < cfg.debounce_distance):
+            # CollisionTest's cool-downs: the last collision's actor, within MAX_ID_TIME of it;
+            # any actor, within MIN_AREA_OF_COLLISION of a remembered collision place.
+            if actor_id == self._last_collided:
                 continue
-            self._last_collision[actor_id] = (t, x, y)
+            if any(math.hypot(x - px, y - py) <= cfg.debounce_distance for px, py in self._collision_places):
+                continue
             cls = int(state.actor_classes[i])
             kind = ("collision_pedestrian" if cls == PEDESTRIAN
                     else "collision_static" if cls == STATIC_CLASS else "collision_vehicle")
+            self._collision_places.append((x, y))
+            self._last_collision_time = t
+            if cls != STATIC_CLASS:
+                self._last_collided = actor_id
             self._add(kind, t, x, y, actor_id)
         self._overlapping = now
 

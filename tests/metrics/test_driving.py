@@ -148,6 +148,67 @@ def test_collision_debounce_by_distance():
     assert scorer.result().counts()["collision_vehicle"] == 2
 
 
+def test_collision_near_an_earlier_one_is_ignored_whichever_actor():
+    """CollisionTest ignores a collision within 3 m of where the ego was at an earlier counted
+    one, whichever actor either is: a pedestrian steps into the waiting ego's front 7 s after
+    it bumped a car, the ego 2 m behind where it bumped it (3.5 m behind: that one counts)."""
+    car = ("car", CLASS_ID["car"], 20.0, 0.0, 0.0, 4.5, 1.8, 0.0)
+
+    def steps(wait_x: float):
+        ped = ("ped", CLASS_ID["pedestrian"], wait_x + 2.0, 0.0, 0.0, 0.5, 0.5, 1.0)  # at the front bumper
+        for k in range(100):
+            t = k * DT
+            x = 16.0 if 1.0 <= t < 1.5 else wait_x  # the ego's front touches the car at 16 m
+            yield make_state(t, x, speed=0.5, actors=[car] + ([ped] if t >= 8.0 else []))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(wait_x=14.0))
+    r = scorer.result()
+    assert [i.actor_id for i in r.infractions] == ["car"]
+    assert r.infraction_score == pytest.approx(PENALTY["collision_vehicle"])
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(wait_x=12.5))
+    assert [i.actor_id for i in scorer.result().infractions] == ["car", "ped"]
+
+
+def test_collision_place_is_forgotten_once_the_ego_is_5_m_away():
+    """CollisionTest forgets a collision's place once the ego is more than 5 m from it: a
+    second bump of the same car at the same place, 7 s later, after backing off 6 m, counts."""
+    car = ("car", CLASS_ID["car"], 20.0, 0.0, 0.0, 4.5, 1.8, 0.0)
+
+    def steps(back: float):
+        for k in range(100):
+            t = k * DT
+            touching = 1.0 <= t < 1.5 or 8.0 <= t < 8.5
+            x = 16.0 if touching else 16.0 - back if 3.0 <= t < 6.0 else 13.5
+            yield make_state(t, x, speed=0.5, actors=[car])
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(back=6.0))
+    assert scorer.result().counts()["collision_vehicle"] == 2
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(back=4.0))  # never more than 5 m away: the place is remembered
+    assert scorer.result().counts()["collision_vehicle"] == 1
+
+
+def test_collision_id_rule_is_for_the_last_collided_actor_only():
+    """CollisionTest remembers only the last collided actor for 5 s: car A, then car B 10 m on,
+    then A again 10 m further, all within 5 s, counts three times."""
+    def steps():
+        for k in range(60):
+            t = k * DT
+            x = 5.0 * t  # 0.5 m per step
+            actors = []
+            for name, t0 in (("A", 1.0), ("B", 3.0), ("A", 5.0)):
+                if t0 <= t < t0 + 0.3:  # the car sits on the ego's front for 0.3 s
+                    actors.append((name, CLASS_ID["car"], x + 4.0, 0.0, 0.0, 4.5, 1.8, 5.0))
+            yield make_state(t, x, speed=5.0, actors=actors)
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    assert [i.actor_id for i in scorer.result().infractions] == ["A", "B", "A"]
+
+
 @pytest.mark.parametrize("cls,kind", [(CLASS_ID["pedestrian"], "collision_pedestrian"),
                                       (CLASS_ID["bicycle"], "collision_vehicle"),
                                       (-1, "collision_static")])
@@ -415,3 +476,9 @@ def test_finish_is_idempotent_and_result_is_json_friendly():
 def test_config_rejects_non_positive(name, value):
     with pytest.raises(ValueError):
         MetricsConfig(**{name: value})
+
+
+def test_config_rejects_a_collision_place_forgotten_before_it_stops_counting():
+    with pytest.raises(ValueError):
+        MetricsConfig(debounce_distance=3.0, debounce_forget_distance=2.0)
+    MetricsConfig(debounce_distance=3.0, debounce_forget_distance=3.0)
