@@ -46,7 +46,6 @@ class MetricsConfig:
     debounce_forget_distance: float = 5.0  # [m] MAX_AREA_OF_COLLISION
     debounce_time: float = 5.0  # [s] MAX_ID_TIME
     progress_window: float = 20.0  # [m] how far ahead of the progress route points may be matched
-    progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
     stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
     stop_sign_distance: float = 5.0  # [m] the stop must happen within this distance of the line
     # The route counts as completed within max(tolerance, (1 - ratio) * length) of its end
@@ -54,6 +53,9 @@ class MetricsConfig:
     # as blocked just short of it.
     completion_tolerance: float = 2.0  # [m]
     completion_ratio: float = 0.99
+    # ... and with the ego this near the route's end (RouteCompletionTest's DISTANCE_THRESHOLD):
+    # the route's points count as passed however far beside them the ego is.
+    completion_distance: float = 10.0  # [m]
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -121,7 +123,7 @@ class DrivingScorer:
         self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
 
         self._termination: str | None = None
-        self._progress = 0.0  # [m] furthest arc length reached
+        self._progress = 0.0  # [m] furthest arc length passed, however far beside the route
         self._start_time: float | None = None
         self._last_time: float | None = None
         self._prev_xy: tuple[float, float] | None = None
@@ -149,7 +151,7 @@ class DrivingScorer:
 
     @property
     def progress(self) -> float:
-        """Furthest arc length along the route reached so far [m]."""
+        """Furthest arc length along the route passed so far [m]."""
         return self._progress
 
     def update(self, state: SimState) -> None:
@@ -182,11 +184,15 @@ class DrivingScorer:
         s_proj, lateral, dist, seg = self._project_windowed(x, y)
         if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
             self._outside += step
-        # `dist`, not |lateral|: a projection clamped to the window's end must not count
-        # as reached while the ego is still far from that point.
-        if dist <= cfg.progress_max_lateral and s_proj > self._progress:
+        # RouteCompletionTest passes a route point once the ego is past it, whatever its
+        # distance from it (up to InRouteTest's deviation): a projection far beside the route
+        # advances progress too, so a parallel detour or a cut corner does not leave the window
+        # behind the ego. A projection clamped to the window's end is such a pass as well: the
+        # ego is beyond that point along the route, and the next step's window reaches further.
+        if s_proj > self._progress:
             self._progress = s_proj
-        if self._progress >= self._complete_at:
+        end_x, end_y = self._pts[-1]
+        if self._progress >= self._complete_at and math.hypot(x - end_x, y - end_y) < cfg.completion_distance:
             self._progress = self.route.length
             self._termination = "completed"
             return

@@ -438,18 +438,80 @@ def test_progress_follows_the_ego_where_two_lane_shapes_meet():
         assert scorer.progress == pytest.approx(s, abs=0.05)
 
 
+def _detour(offset: float, back: bool = True):
+    """Along the route to x = 30, out to `offset` beside it over 4 m, 40 m parallel at that
+    offset, back onto the route over 4 m and (if `back`) on along it to its end."""
+    path = [(float(x), 0.0) for x in range(0, 31)]
+    path += [(30.0 + j, offset * j / 4.0) for j in range(1, 5)]
+    path += [(float(x), offset) for x in range(35, 71)]
+    if back:
+        path += [(70.0 + j, offset * (1.0 - j / 4.0)) for j in range(1, 5)]
+        path += [(float(x), 0.0) for x in range(75, 101)]
+    return [make_state(k * DT, x, y) for k, (x, y) in enumerate(path)]
+
+
+def test_progress_recovers_after_a_detour_beside_the_route():
+    """RouteCompletionTest passes the route's points whatever the ego's distance from them:
+    a 12 m parallel detour of 40 m, then back on the route to its end, completes the route."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0))
+    r = scorer.result()
+    assert r.termination == "completed" and r.route_completion == pytest.approx(100.0)
+
+
+def test_progress_counts_the_route_passed_beside_it():
+    """An episode that ends out on the detour has passed the route up to abeam of the ego."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0, back=False))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(70.0)
+    scorer = DrivingScorer(straight_route())
+    for k in range(30):
+        scorer.update(make_state(k * DT, float(k), 9.0))  # 9 m beside from the start
+    assert scorer.result().route_completion == pytest.approx(29.0)
+
+
+def l_route() -> Route:
+    """East to (50, 0), then north to (50, 100): 150 m with a corner."""
+    east = np.column_stack([np.arange(0.0, 50.0), np.zeros(50)])
+    north = np.column_stack([np.full(101, 50.0), np.arange(0.0, 101.0)])
+    return Route(points=np.vstack([east, north]), left=HALF_LANES, right=HALF_LANES, in_junction=False)
+
+
+def test_progress_follows_a_wide_corner_cut():
+    """Cutting the corner from (30, 0) straight to (50, 50), up to 14 m from the route, then on
+    along it: the route is passed as the ego gets past its points, as RouteCompletionTest has
+    it, and completed."""
+    route = l_route()
+    path = [(float(x), 0.0) for x in range(0, 31)]
+    path += [(30.0 + 0.4 * j, float(j)) for j in range(1, 51)]  # 1 m north, 0.4 m east per step
+    path += [(50.0, float(y)) for y in range(51, 101)]
+    scorer = DrivingScorer(route)
+    drive(scorer, (make_state(k * DT, x, y) for k, (x, y) in enumerate(path)))
+    r = scorer.result()
+    assert r.termination == "completed" and r.route_completion == pytest.approx(100.0)
+
+
+def test_completion_needs_the_ego_within_10_m_of_the_route_end():
+    """RouteCompletionTest's DISTANCE_THRESHOLD: past the route's end 12 m beside it, the
+    route is passed (RC 100) but not completed; 9 m beside, it is."""
+    def beside(offset: float):
+        return (make_state(k * DT, float(k), offset) for k in range(111))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(12.0))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(100.0)
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(9.0))
+    assert scorer.result().termination == "completed"
+
+
 def test_progress_is_monotonic():
     scorer = DrivingScorer(straight_route())
     for k, x in enumerate([0, 10, 20, 30, 25, 15, 10]):  # 10 m steps stay inside the window
         scorer.update(make_state(k * DT, float(x)))
     assert scorer.result().route_completion == pytest.approx(30.0)
-
-
-def test_progress_needs_to_be_near_the_route():
-    scorer = DrivingScorer(straight_route())
-    for k in range(30):
-        scorer.update(make_state(k * DT, float(k), 9.0))  # 9 m beside: beyond 8 m
-    assert scorer.result().route_completion == 0.0
 
 
 # -- API ---------------------------------------------------------------------------------
