@@ -85,7 +85,7 @@ class DrivingResult:
     infractions: list[Infraction] = field(default_factory=list)
     route_length: float = 0.0  # [m]
     distance_driven: float = 0.0  # [m]
-    outside_route_distance: float = 0.0  # [m] driven outside the route lanes
+    outside_route_distance: float = 0.0  # [m] of route passed while outside the route lanes
     duration: float = 0.0  # [s] from the first update to the last
 
     def counts(self) -> dict[str, int]:
@@ -128,7 +128,7 @@ class DrivingScorer:
         self._last_time: float | None = None
         self._prev_xy: tuple[float, float] | None = None
         self._distance = 0.0  # [m]
-        self._outside = 0.0  # [m]
+        self._outside = 0.0  # [m] of route passed while outside the route lanes
         self._still_since: float | None = None  # [s] start of the current standstill
         self._infractions: list[Infraction] = []
         self._overlapping: set[str] = set()  # actors overlapping the ego at the last step
@@ -182,14 +182,15 @@ class DrivingScorer:
 
         cfg = self.config
         s_proj, lateral, dist, seg = self._project_windowed(x, y)
-        if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
-            self._outside += step
         # RouteCompletionTest passes a route point once the ego is past it, whatever its
         # distance from it (up to InRouteTest's deviation): a projection far beside the route
         # advances progress too, so a parallel detour or a cut corner does not leave the window
         # behind the ego. A projection clamped to the window's end is such a pass as well: the
         # ego is beyond that point along the route, and the next step's window reaches further.
         if s_proj > self._progress:
+            # OutsideRouteLanesTest: the route distance passed while outside the route lanes
+            if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
+                self._outside += s_proj - self._progress
             self._progress = s_proj
         end_x, end_y = self._pts[-1]
         if self._progress >= self._complete_at and math.hypot(x - end_x, y - end_y) < cfg.completion_distance:
@@ -228,8 +229,10 @@ class DrivingScorer:
         score = 1.0
         for inf in self._infractions:
             score *= inf.penalty
-        if length > 0:
-            score *= 1.0 - min(1.0, self._outside / length)
+        if self._outside > 0.0:
+            # OutsideRouteLanesTest: a share of the route completed (passed; all of it once
+            # completed), not of the whole route: an unfinished run is not diluted by the rest
+            score *= 1.0 - min(1.0, self._outside / self._progress)
         duration = 0.0 if self._start_time is None else self._last_time - self._start_time
         return DrivingResult(
             route_completion=rc,

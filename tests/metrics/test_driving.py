@@ -379,6 +379,44 @@ def test_outside_route_lanes_half_the_route(offset):
     assert r.infractions == []  # reported as a distance, not as events
 
 
+def test_outside_route_lanes_share_is_of_the_completed_route():
+    """OutsideRouteLanesTest's share is of the route completed: 25 m outside of the 50 m
+    passed before the episode ends halve IS (not 1 - 25/100)."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, (make_state(k * DT, float(k), 5.0 if k <= 25 else 0.0) for k in range(51)))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(50.0)
+    assert r.outside_route_distance == pytest.approx(25.0)
+    assert r.infraction_score == pytest.approx(0.5)
+    assert r.driving_score == pytest.approx(25.0)
+
+
+def test_outside_route_lanes_counts_route_metres_not_metres_driven():
+    """OutsideRouteLanesTest adds up the route passed while outside the lanes: weaving out of
+    the lanes and back at one place along the route adds nothing."""
+    def steps():
+        path = [(float(x), 0.0) for x in range(0, 41)]
+        path += [(40.0, 5.0 * (j % 2)) for j in range(1, 41)]  # 0 -> 5 m -> 0 ... beside x = 40
+        path += [(float(x), 0.0) for x in range(41, 101)]
+        return (make_state(k * DT, x, y) for k, (x, y) in enumerate(path))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    r = scorer.result()
+    assert r.termination == "completed" and r.distance_driven > 250.0
+    assert r.outside_route_distance == 0.0 and r.infraction_score == 1.0
+
+
+def test_outside_route_lanes_on_a_detour_beside_the_route():
+    """The route passed while 12 m beside it is outside its lanes: x = 30 to 73 of 100 m."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0))
+    r = scorer.result()
+    assert r.termination == "completed"
+    assert r.outside_route_distance == pytest.approx(43.0)
+    assert r.infraction_score == pytest.approx(1.0 - 43.0 / 100.0)
+
+
 def test_inside_lane_offset_is_fine_and_junctions_are_lenient():
     scorer = DrivingScorer(straight_route())
     drive(scorer, _half_left(1.5))  # within the 2 m lane extent
