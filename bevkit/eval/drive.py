@@ -176,6 +176,7 @@ class DriveResult:
     wall_time: float = 0.0
     backend_behaviour: int = 1  # bevkit.backends.BEHAVIOUR of the benchmark's backend
     closed_loop: int = 1  # bevkit.backends.CLOSED_LOOP of the benchmark's backend
+    scorer: int = 1  # bevkit.metrics.driving.SCORER_VERSION that scored the episodes
     # file_hash of the checkpoint driven: the eval stage keeps a stored drive (the CLI's too)
     # only for the same file, not for one retrained at the same path
     checkpoint_sha: str | None = None
@@ -245,6 +246,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend
     from bevkit.executor import make_executor
+    from bevkit.metrics.driving import SCORER_VERSION
     from bevkit.progress import progress_bar
     from bevkit.stores.manifest import Manifest
 
@@ -296,4 +298,4 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
                        episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
                        command=command, wall_time=time.perf_counter() - t0,
                        backend_behaviour=BEHAVIOUR[bench.backend], closed_loop=CLOSED_LOOP[bench.backend],
-                       checkpoint_sha=sha)
+                       scorer=SCORER_VERSION, checkpoint_sha=sha)

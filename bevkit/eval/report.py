@@ -142,8 +142,10 @@ def write_results(root: Path, result: dict) -> dict[str, Path]:
             d = read_json(p)
         except (OSError, ValueError):
             continue
-        # the same definition, not only the name: a result from before a benchmark's routes changed is left out
-        if d.get("benchmark") == result["benchmark"] and "summary" in d:
+        # the same definition, not only the name: a result from before a benchmark's routes changed is left out;
+        # so is one scored by an earlier DrivingScorer (bevkit.metrics.driving.SCORER_VERSION), not comparable
+        same_scorer = d.get("scorer", 1) == result.get("scorer", 1)
+        if d.get("benchmark") == result["benchmark"] and "summary" in d and same_scorer:
             everything.append(d)
     table = out / f"drive-{bench}.md"
     atomic_write_bytes(table, variant_table(everything).encode())

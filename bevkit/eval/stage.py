@@ -43,15 +43,17 @@ class EvalStageConfig:
 
 
 def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
-    """The stage's settings and the versions of how its benchmark's backend drives (its drive
-    results record them, `stored_result`): a change there makes the stage stale."""
+    """The stage's settings, the versions of how its benchmark's backend drives and of how its
+    episodes are scored (its drive results record them, `stored_result`): a change there makes
+    the stage stale."""
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.benchmarks import get_benchmark
+    from bevkit.metrics.driving import SCORER_VERSION
     from bevkit.stores.manifest import omit_at_default
     backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
          "forecast_checkpoints": list(cfg.forecast_checkpoints),
-         "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend]}
+         "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend], "scorer": SCORER_VERSION}
     return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
 
 
@@ -64,11 +66,13 @@ def _drive_command(root: Path, cfg, workers: int) -> str:
 
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d` on the benchmark as defined
-    now, by the backend as it drives now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`) and,
-    for a checkpoint, with the file whose hash is `sha`: a checkpoint retrained at the same path
-    is not that result."""
+    now, by the backend as it drives now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`),
+    scored as episodes are scored now (`bevkit.metrics.driving.SCORER_VERSION`) and, for a
+    checkpoint, with the file whose hash is `sha`: a checkpoint retrained at the same path is
+    not that result."""
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.benchmarks import get_benchmark
+    from bevkit.metrics.driving import SCORER_VERSION
     from bevkit.stores.io import read_json
     if not path.exists():
         return None
@@ -77,7 +81,8 @@ def stored_result(path: Path, d, sha: str | None) -> dict | None:
     backend = bench.backend
     # the benchmark's definition too: a name whose routes changed is another benchmark
     same = (old.get("config") == asdict(d) and old.get("benchmark") == bench.to_dict()
-            and old.get("backend_behaviour", 1) == BEHAVIOUR[backend] and old.get("closed_loop", 1) == CLOSED_LOOP[backend])
+            and old.get("backend_behaviour", 1) == BEHAVIOUR[backend]
+            and old.get("closed_loop", 1) == CLOSED_LOOP[backend] and old.get("scorer", 1) == SCORER_VERSION)
     return old if same and old.get("checkpoint_sha") == sha else None
 
 

@@ -100,6 +100,7 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     from bevkit.eval.benchmarks import get_benchmark
     from bevkit.eval.drive import DriveConfig, checkpoint_sha
     from bevkit.eval.stage import stored_result
+    from bevkit.metrics.driving import SCORER_VERSION
     from bevkit.stores.io import atomic_write_json
 
     ck = tmp_path / "best.pt"
@@ -110,21 +111,30 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     now, loop = BEHAVIOUR["sumo"], CLOSED_LOOP["sumo"]
     bench = get_benchmark("sumo-smoke").to_dict()
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {}, "benchmark": bench,
-                             "backend_behaviour": now, "closed_loop": loop})
+                             "backend_behaviour": now, "closed_loop": loop,
+                             "scorer": SCORER_VERSION})
     assert stored_result(path, d, checkpoint_sha(d)) is not None
     # driven on the benchmark's name before its routes changed
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {},
                              "benchmark": {**bench, "routes": bench["routes"][:1]},
-                             "backend_behaviour": now, "closed_loop": loop})
+                             "backend_behaviour": now, "closed_loop": loop,
+                             "scorer": SCORER_VERSION})
     assert stored_result(path, d, checkpoint_sha(d)) is None
     # driven before a change to how the backend simulates an external ego
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {}, "benchmark": bench,
-                             "backend_behaviour": now, "closed_loop": loop - 1})
+                             "backend_behaviour": now, "closed_loop": loop - 1,
+                             "scorer": SCORER_VERSION})
     assert stored_result(path, d, checkpoint_sha(d)) is None
     # driven by the backend as it drove before a change to its expert or routes
     atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {}, "benchmark": bench,
-                             "backend_behaviour": now - 1, "closed_loop": loop})
+                             "backend_behaviour": now - 1, "closed_loop": loop,
+                             "scorer": SCORER_VERSION})
     assert stored_result(path, d, checkpoint_sha(d)) is None
+    # scored by an earlier DrivingScorer (a record without the version was scored by the first)
+    for old in ({"scorer": SCORER_VERSION - 1}, {}):
+        atomic_write_json(path, {"config": asdict(d), "checkpoint_sha": checkpoint_sha(d), "summary": {},
+                                 "benchmark": bench, "backend_behaviour": now, "closed_loop": loop, **old})
+        assert stored_result(path, d, checkpoint_sha(d)) is None
     ck.write_bytes(b"weights v2")  # retrained at the same path
     assert stored_result(path, d, checkpoint_sha(d)) is None
     atomic_write_json(path, {"config": asdict(d), "summary": {}})  # written before results carried the hash
@@ -169,3 +179,15 @@ def test_the_eval_stage_forecasts_its_forecast_only_runs_without_driving_them(tr
     saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
     assert set(saved["vs_input_copy"]) == {"fg_ari", "miou"}
     assert lines == [line for line in lines if "forecast t+4" in line] and len(lines) == 1
+
+
+def test_a_new_scorer_version_makes_the_eval_stage_stale(monkeypatch):
+    """The eval stage's parameters hold the scorer's version, so a pipeline redoes the stage
+    (and its drives, `stored_result`) when episodes are scored differently."""
+    from bevkit.eval.stage import EvalStageConfig, params
+    from bevkit.metrics import driving
+
+    before = params(EvalStageConfig(), [])
+    assert before["scorer"] == driving.SCORER_VERSION
+    monkeypatch.setattr(driving, "SCORER_VERSION", driving.SCORER_VERSION + 1)
+    assert params(EvalStageConfig(), [])["scorer"] == before["scorer"] + 1

@@ -5,10 +5,11 @@ import cv2
 from bevkit.eval.report import LABEL_LINES, LABEL_WIDTH, bar_plot, label_lines
 
 
-def _result(variant: str, ds: float) -> dict:
+def _result(variant: str, ds: float, **extra) -> dict:
     stat = {"mean": ds, "std": 1.0, "n": 3}
     return {"variant": variant, "benchmark": {"name": "toy"},
-            "summary": {"DS": stat, "RC": {"mean": 100.0, "std": 0.0, "n": 3}, "IS": {"mean": ds / 100, "std": 0.01, "n": 3}}}
+            "summary": {"DS": stat, "RC": {"mean": 100.0, "std": 0.0, "n": 3}, "IS": {"mean": ds / 100, "std": 0.01, "n": 3}},
+            **extra}
 
 
 def test_labels_break_at_hyphens_and_keep_what_tells_runs_apart():
@@ -29,3 +30,26 @@ def test_bar_plot_fits_every_variant(tmp_path):
     assert img is not None and img.shape[1] >= 5 * (3 * 34 + 30)
     bottom_rows = img[-(16 * LABEL_LINES + 40):]
     assert (bottom_rows < 128).any()  # labels and legend are drawn inside the image
+
+
+def test_the_variant_table_leaves_out_results_of_an_earlier_scorer(tmp_path):
+    """A drive scored by an earlier DrivingScorer (or by the first, which recorded no version)
+    is not listed beside the current ones: its figures are not comparable."""
+    from bevkit.eval.report import write_results
+    from bevkit.metrics.driving import SCORER_VERSION
+    from bevkit.stores.io import atomic_write_json
+
+    def full(variant: str, ds: float, **extra) -> dict:
+        r = _result(variant, ds, **extra)
+        r["benchmark"]["description"] = "a toy benchmark"
+        r["summary"].update(runs=3, episodes=3, errors=0)
+        return r | {"config": {"policy": "expert", "creep": True}, "per_route": [], "episodes": [], "wall_time": 1.0,
+                    "per_km": {"km_driven": 1.0, "per_km": {}, "counts": {"outside_route_km": 0.0}}}
+
+    out = tmp_path / "results"
+    out.mkdir()
+    atomic_write_json(out / "drive-toy-old.json", full("old", 40.0, scorer=SCORER_VERSION - 1))
+    atomic_write_json(out / "drive-toy-older.json", full("older", 30.0))
+    paths = write_results(tmp_path, full("new", 50.0, scorer=SCORER_VERSION))
+    table = paths["table"].read_text()
+    assert "| new |" in table and "| old |" not in table and "| older |" not in table
