@@ -1,9 +1,21 @@
 """Driving score per route, following the CARLA leaderboard 1.0 rules used by PlanT / CarFormer.
 
 DS = RC x IS: route completion RC [%] times the infraction score IS (a product of per-event
-penalties and the share of the route driven inside the route lanes). `DrivingScorer.update`
-is called every simulation step, so its common path (nothing near, nothing happening) is
-kept to a handful of small numpy calls.
+penalties and the share of the completed route passed inside the route lanes).
+`DrivingScorer.update` is called every simulation step, so its common path (nothing near,
+nothing happening) is kept to a handful of small numpy calls.
+
+Which leaderboard 1.0 rule each part follows (scenario_runner's atomic criteria; the
+leaderboard's statistics manager for how they enter the score):
+  route completion    RouteCompletionTest: route points pass once the ego is past them,
+                      however far beside them; completed from 99 % (MetricsConfig.completion_*)
+                      with the ego within 10 m of the route's end
+  outside route lanes OutsideRouteLanesTest: the route passed while outside the route lanes,
+                      as a share of the route passed (not of the whole route); IS x (1 - share)
+  collisions          CollisionTest: one penalty per counted collision, with its cool-downs
+                      (MetricsConfig.debounce_*)
+  route deviation     InRouteTest's 30 m limit
+  blocked, timeout    ActorSpeedAboveThresholdTest; the route scenario's timeout
 """
 from __future__ import annotations
 
