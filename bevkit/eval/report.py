@@ -41,7 +41,8 @@ def markdown(result: dict) -> str:
              + (f" (sha256 {result['checkpoint_sha']}…)" if result.get("checkpoint_sha") else "")
              + f", creeping {'on' if cfg['creep'] else 'off'}, {s['runs']} run(s), {s['episodes']} episodes"
              + (f", **{s['errors']} failed to run**" if s["errors"] else "")
-             + f"; wall time {result['wall_time']:.0f} s.", ""]
+             + f"; wall time {result['wall_time']:.0f} s; scorer {result.get('scorer', 1)} "
+             "(`bevkit.metrics.driving.SCORER_VERSION`).", ""]
     for w in result.get("warnings", []):
         lines += [f"> warning: {w}", ""]
     lines += ["| | DS | RC | IS |", "|---|---|---|---|",

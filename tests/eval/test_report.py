@@ -53,3 +53,4 @@ def test_the_variant_table_leaves_out_results_of_an_earlier_scorer(tmp_path):
     paths = write_results(tmp_path, full("new", 50.0, scorer=SCORER_VERSION))
     table = paths["table"].read_text()
     assert "| new |" in table and "| old |" not in table and "| older |" not in table
+    assert f"scorer {SCORER_VERSION}" in paths["markdown"].read_text()  # each drive's page names it
