@@ -142,6 +142,7 @@ class DrivingScorer:
         self._complete_at = route.length - max(config.completion_tolerance,
                                                (1.0 - config.completion_ratio) * route.length)  # [m]
         self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
+        self._end = self._pts[-1]  # [m] the route's last point
 
         self._termination: str | None = None
         self._progress = 0.0  # [m] furthest arc length passed, however far beside the route
@@ -213,8 +214,8 @@ class DrivingScorer:
             if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
                 self._outside += s_proj - self._progress
             self._progress = s_proj
-        end_x, end_y = self._pts[-1]
-        if self._progress >= self._complete_at and math.hypot(x - end_x, y - end_y) < cfg.completion_distance:
+        if (self._progress >= self._complete_at
+                and math.hypot(x - self._end[0], y - self._end[1]) < cfg.completion_distance):
             self._progress = self.route.length
             self._termination = "completed"
             return
