@@ -14,7 +14,8 @@ leaderboard's statistics manager for how they enter the score):
                       as a share of the route passed (not of the whole route); IS x (1 - share)
   collisions          CollisionTest: one penalty per counted collision, with its cool-downs
                       (MetricsConfig.debounce_*)
-  route deviation     InRouteTest's 30 m limit
+  route deviation     InRouteTest: 30 m from the route, or more than 30 % of it passed 15 m
+                      or more from it
   blocked, timeout    ActorSpeedAboveThresholdTest; the route scenario's timeout
 """
 from __future__ import annotations
@@ -46,7 +47,8 @@ RED_LIGHT_REPEAT = 10.0  # [s] the same stop line counts at most once per this t
 #   actor again only as the last collision's, within 5 s of it (CollisionTest); progress
 #   passes route points however far beside them the ego is, and completion needs the ego
 #   within 10 m of the route's end (RouteCompletionTest); outside the route lanes is the route
-#   passed while outside them, as a share of the route completed (OutsideRouteLanesTest)
+#   passed while outside them, as a share of the route completed (OutsideRouteLanesTest); a
+#   run also deviates once over 30 % of the route is passed 15 m or more from it (InRouteTest)
 SCORER_VERSION = 2
 
 
@@ -55,6 +57,10 @@ class MetricsConfig:
     blocked_speed: float = 0.1  # [m/s]
     blocked_time: float = 180.0  # [s]
     max_deviation: float = 30.0  # [m] distance from the route polyline
+    # InRouteTest's second limit: the run also deviates once more than this share of the
+    # route's length has been passed at deviation_far or more from it
+    deviation_far: float = 15.0  # [m] half of max_deviation, as InRouteTest's offroad_min
+    deviation_far_share: float = 0.30  # MAX_ROUTE_PERCENTAGE
     timeout_per_metre: float = 0.8  # [s/m]
     timeout_base: float = 5.0  # [s]
     # Collision cool-downs, as the leaderboard's CollisionTest has them: a collision is not
@@ -151,6 +157,7 @@ class DrivingScorer:
         self._prev_xy: tuple[float, float] | None = None
         self._distance = 0.0  # [m]
         self._outside = 0.0  # [m] of route passed while outside the route lanes
+        self._far = 0.0  # [m] of route passed at deviation_far or more from it
         self._still_since: float | None = None  # [s] start of the current standstill
         self._infractions: list[Infraction] = []
         self._overlapping: set[str] = set()  # actors overlapping the ego at the last step
@@ -203,21 +210,14 @@ class DrivingScorer:
         self._prev_xy = (x, y)
 
         cfg = self.config
-        s_proj, lateral, dist, seg = self._project_windowed(x, y)
-        # RouteCompletionTest passes a route point once the ego is past it, whatever its
-        # distance from it (up to InRouteTest's deviation): a projection far beside the route
-        # advances progress too, so a parallel detour or a cut corner does not leave the window
-        # behind the ego. A projection clamped to the window's end is such a pass as well: the
-        # ego is beyond that point along the route, and the next step's window reaches further.
-        if s_proj > self._progress:
-            # OutsideRouteLanesTest: the route distance passed while outside the route lanes
-            if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
-                self._outside += s_proj - self._progress
-            self._progress = s_proj
+        dist = self._advance(x, y)
         if (self._progress >= self._complete_at
                 and math.hypot(x - self._end[0], y - self._end[1]) < cfg.completion_distance):
             self._progress = self.route.length
             self._termination = "completed"
+            return
+        if self._far > cfg.deviation_far_share * self.route.length:
+            self._termination = "route_deviation"
             return
         if dist > cfg.max_deviation:
             # Far from the local window; only a full check can tell it is far from the route.
@@ -269,6 +269,25 @@ class DrivingScorer:
         )
 
     # -- internals ----------------------------------------------------------------------
+
+    def _advance(self, x: float, y: float) -> float:
+        """Pass the route up to the ego's projection; returns its distance from the route [m].
+
+        RouteCompletionTest passes a route point once the ego is past it, whatever its distance
+        from it (up to InRouteTest's deviation): a projection far beside the route advances
+        progress too, so a parallel detour or a cut corner does not leave the window behind the
+        ego. A projection clamped to the window's end is such a pass as well: the ego is beyond
+        that point along the route, and the next step's window reaches further."""
+        s_proj, lateral, dist, seg = self._project_windowed(x, y)
+        passed = s_proj - self._progress  # [m]
+        if passed > 0.0:
+            # OutsideRouteLanesTest: the route distance passed while outside the route lanes
+            if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
+                self._outside += passed
+            if dist >= self.config.deviation_far:  # InRouteTest: passed far beside the route
+                self._far += passed
+            self._progress = s_proj
+        return dist
 
     def _project_windowed(self, x: float, y: float) -> tuple[float, float, float, int]:
         """Project the ego onto the route near the current progress only, so that a route

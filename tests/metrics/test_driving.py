@@ -331,6 +331,22 @@ def test_route_deviation():
     assert r.route_completion == pytest.approx(20.0, abs=0.5)
 
 
+def test_route_deviation_after_30_percent_of_the_route_passed_15_m_beside_it():
+    """InRouteTest also ends the route once more than 30 % of its length has been passed 15 m
+    or more beside it: 16 m beside the route from x = 10 to 60, the run ends at x = 40 (31 m
+    passed so); 14 m beside, the ego comes back and completes the route."""
+    def beside(offset: float):
+        return (make_state(k * DT, float(k), offset if 10 <= k < 60 else 0.0) for k in range(101))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(16.0))
+    r = scorer.result()
+    assert r.termination == "route_deviation" and r.route_completion == pytest.approx(40.0)
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(14.0))
+    assert scorer.result().termination == "completed"
+
+
 def test_no_deviation_when_far_from_window_but_near_route():
     # U-turn route with legs 40 m apart: cutting straight across from the outbound leg
     # towards the return leg is far from the local window but close to the route.
