@@ -41,7 +41,8 @@ def markdown(result: dict) -> str:
              + (f" (sha256 {result['checkpoint_sha']}…)" if result.get("checkpoint_sha") else "")
              + f", creeping {'on' if cfg['creep'] else 'off'}, {s['runs']} run(s), {s['episodes']} episodes"
              + (f", **{s['errors']} failed to run**" if s["errors"] else "")
-             + f"; wall time {result['wall_time']:.0f} s.", ""]
+             + f"; wall time {result['wall_time']:.0f} s; scorer {result.get('scorer', 1)} "
+             "(`bevkit.metrics.driving.SCORER_VERSION`).", ""]
     for w in result.get("warnings", []):
         lines += [f"> warning: {w}", ""]
     lines += ["| | DS | RC | IS |", "|---|---|---|---|",
@@ -142,8 +143,10 @@ def write_results(root: Path, result: dict) -> dict[str, Path]:
             d = read_json(p)
         except (OSError, ValueError):
             continue
-        # the same definition, not only the name: a result from before a benchmark's routes changed is left out
-        if d.get("benchmark") == result["benchmark"] and "summary" in d:
+        # the same definition, not only the name: a result from before a benchmark's routes changed is left out;
+        # so is one scored by an earlier DrivingScorer (bevkit.metrics.driving.SCORER_VERSION), not comparable
+        same_scorer = d.get("scorer", 1) == result.get("scorer", 1)
+        if d.get("benchmark") == result["benchmark"] and "summary" in d and same_scorer:
             everything.append(d)
     table = out / f"drive-{bench}.md"
     atomic_write_bytes(table, variant_table(everything).encode())

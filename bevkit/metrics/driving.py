@@ -1,9 +1,22 @@
 """Driving score per route, following the CARLA leaderboard 1.0 rules used by PlanT / CarFormer.
 
 DS = RC x IS: route completion RC [%] times the infraction score IS (a product of per-event
-penalties and the share of the route driven inside the route lanes). `DrivingScorer.update`
-is called every simulation step, so its common path (nothing near, nothing happening) is
-kept to a handful of small numpy calls.
+penalties and the share of the completed route passed inside the route lanes).
+`DrivingScorer.update` is called every simulation step, so its common path (nothing near,
+nothing happening) is kept to a handful of small numpy calls.
+
+Which leaderboard 1.0 rule each part follows (scenario_runner's atomic criteria; the
+leaderboard's statistics manager for how they enter the score):
+  route completion    RouteCompletionTest: route points pass once the ego is past them,
+                      however far beside them; completed from 99 % (MetricsConfig.completion_*)
+                      with the ego within 10 m of the route's end
+  outside route lanes OutsideRouteLanesTest: the route passed while outside the route lanes,
+                      as a share of the route passed (not of the whole route); IS x (1 - share)
+  collisions          CollisionTest: one penalty per counted collision, with its cool-downs
+                      (MetricsConfig.debounce_*)
+  route deviation     InRouteTest: 30 m from the route, or more than 30 % of it passed 15 m
+                      or more from it
+  blocked, timeout    ActorSpeedAboveThresholdTest; the route scenario's timeout
 """
 from __future__ import annotations
 
@@ -27,6 +40,16 @@ PENALTY: dict[str, float] = {
 STATIC_CLASS = -1  # actor class id a backend uses for static objects / layout
 TERMINATIONS: tuple[str, ...] = ("completed", "blocked", "route_deviation", "timeout", "ended")
 RED_LIGHT_REPEAT = 10.0  # [s] the same stop line counts at most once per this time
+# How episodes are scored, as a version: bump it when a change here scores the same drive
+# differently, so that drive results scored before are seen as stale (bevkit.eval.stage) and
+# left out of a benchmark's variant table (bevkit.eval.report); records without it are 1.
+#   2: a collision within 3 m of an earlier one is ignored whatever the actor, and the same
+#   actor again only as the last collision's, within 5 s of it (CollisionTest); progress
+#   passes route points however far beside them the ego is, and completion needs the ego
+#   within 10 m of the route's end (RouteCompletionTest); outside the route lanes is the route
+#   passed while outside them, as a share of the route completed (OutsideRouteLanesTest); a
+#   run also deviates once over 30 % of the route is passed 15 m or more from it (InRouteTest)
+SCORER_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -34,12 +57,22 @@ class MetricsConfig:
     blocked_speed: float = 0.1  # [m/s]
     blocked_time: float = 180.0  # [s]
     max_deviation: float = 30.0  # [m] distance from the route polyline
+    # InRouteTest's second limit: the run also deviates once more than this share of the
+    # route's length has been passed at deviation_far or more from it
+    deviation_far: float = 15.0  # [m] half of max_deviation, as InRouteTest's offroad_min
+    deviation_far_share: float = 0.30  # MAX_ROUTE_PERCENTAGE
     timeout_per_metre: float = 0.8  # [s/m]
     timeout_base: float = 5.0  # [s]
-    debounce_distance: float = 3.0  # [m]
-    debounce_time: float = 5.0  # [s]
+    # Collision cool-downs, as the leaderboard's CollisionTest has them: a collision is not
+    # counted if the ego is within debounce_distance of where it was at an earlier counted one
+    # (whichever actor either was) that it has not since left by more than
+    # debounce_forget_distance; nor if it is with the actor of the last counted collision
+    # within debounce_time of that collision (static objects are exempt from that one: in
+    # CARLA the map's layout is one actor, id 0, which the rule leaves out).
+    debounce_distance: float = 3.0  # [m] MIN_AREA_OF_COLLISION
+    debounce_forget_distance: float = 5.0  # [m] MAX_AREA_OF_COLLISION
+    debounce_time: float = 5.0  # [s] MAX_ID_TIME
     progress_window: float = 20.0  # [m] how far ahead of the progress route points may be matched
-    progress_max_lateral: float = 8.0  # [m] a farther projection does not advance progress
     stop_sign_speed: float = 0.1  # [m/s] below this counts as having stopped
     stop_sign_distance: float = 5.0  # [m] the stop must happen within this distance of the line
     # The route counts as completed within max(tolerance, (1 - ratio) * length) of its end
@@ -47,12 +80,17 @@ class MetricsConfig:
     # as blocked just short of it.
     completion_tolerance: float = 2.0  # [m]
     completion_ratio: float = 0.99
+    # ... and with the ego this near the route's end (RouteCompletionTest's DISTANCE_THRESHOLD):
+    # the route's points count as passed however far beside them the ego is.
+    completion_distance: float = 10.0  # [m]
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"MetricsConfig.{f.name} must be a positive number, got {value!r}")
+        if self.debounce_forget_distance < self.debounce_distance:
+            raise ValueError("MetricsConfig.debounce_forget_distance must be >= debounce_distance")
 
 
 @dataclass
@@ -74,7 +112,7 @@ class DrivingResult:
     infractions: list[Infraction] = field(default_factory=list)
     route_length: float = 0.0  # [m]
     distance_driven: float = 0.0  # [m]
-    outside_route_distance: float = 0.0  # [m] driven outside the route lanes
+    outside_route_distance: float = 0.0  # [m] of route passed while outside the route lanes
     duration: float = 0.0  # [s] from the first update to the last
 
     def counts(self) -> dict[str, int]:
@@ -110,18 +148,22 @@ class DrivingScorer:
         self._complete_at = route.length - max(config.completion_tolerance,
                                                (1.0 - config.completion_ratio) * route.length)  # [m]
         self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
+        self._end = self._pts[-1]  # [m] the route's last point
 
         self._termination: str | None = None
-        self._progress = 0.0  # [m] furthest arc length reached
+        self._progress = 0.0  # [m] furthest arc length passed, however far beside the route
         self._start_time: float | None = None
         self._last_time: float | None = None
         self._prev_xy: tuple[float, float] | None = None
         self._distance = 0.0  # [m]
-        self._outside = 0.0  # [m]
+        self._outside = 0.0  # [m] of route passed while outside the route lanes
+        self._far = 0.0  # [m] of route passed at deviation_far or more from it
         self._still_since: float | None = None  # [s] start of the current standstill
         self._infractions: list[Infraction] = []
         self._overlapping: set[str] = set()  # actors overlapping the ego at the last step
-        self._last_collision: dict[str, tuple[float, float, float]] = {}  # id -> (t, x, y)
+        self._collision_places: list[tuple[float, float]] = []  # ego (x, y) [m] at counted collisions
+        self._last_collided: str | None = None  # actor of the last counted collision (not static)
+        self._last_collision_time = -math.inf  # [s] of the last counted collision
         self._red_last: dict[str, float] = {}  # stop line id -> time of the last red_light
         self._stop_min_speed: dict[str, float] = {}  # stop sign id -> min speed on approach
         self._stop_cleared: set[str] = set()  # stop signs crossed, until the ego leaves them
@@ -138,7 +180,7 @@ class DrivingScorer:
 
     @property
     def progress(self) -> float:
-        """Furthest arc length along the route reached so far [m]."""
+        """Furthest arc length along the route passed so far [m]."""
         return self._progress
 
     def update(self, state: SimState) -> None:
@@ -155,6 +197,10 @@ class DrivingScorer:
         step = 0.0 if prev is None else math.hypot(x - prev[0], y - prev[1])  # [m]
         self._distance += step
 
+        if self._collision_places:  # forget the places the ego has left (CollisionTest)
+            forget = self.config.debounce_forget_distance
+            self._collision_places = [p for p in self._collision_places
+                                      if math.hypot(x - p[0], y - p[1]) <= forget]
         if len(state.actors):
             self._check_collisions(state, t, x, y)
         elif self._overlapping:
@@ -164,16 +210,14 @@ class DrivingScorer:
         self._prev_xy = (x, y)
 
         cfg = self.config
-        s_proj, lateral, dist, seg = self._project_windowed(x, y)
-        if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
-            self._outside += step
-        # `dist`, not |lateral|: a projection clamped to the window's end must not count
-        # as reached while the ego is still far from that point.
-        if dist <= cfg.progress_max_lateral and s_proj > self._progress:
-            self._progress = s_proj
-        if self._progress >= self._complete_at:
+        dist = self._advance(x, y)
+        if (self._progress >= self._complete_at
+                and math.hypot(x - self._end[0], y - self._end[1]) < cfg.completion_distance):
             self._progress = self.route.length
             self._termination = "completed"
+            return
+        if self._far > cfg.deviation_far_share * self.route.length:
+            self._termination = "route_deviation"
             return
         if dist > cfg.max_deviation:
             # Far from the local window; only a full check can tell it is far from the route.
@@ -207,8 +251,10 @@ class DrivingScorer:
         score = 1.0
         for inf in self._infractions:
             score *= inf.penalty
-        if length > 0:
-            score *= 1.0 - min(1.0, self._outside / length)
+        if self._outside > 0.0:
+            # OutsideRouteLanesTest: a share of the route completed (passed; all of it once
+            # completed), not of the whole route: an unfinished run is not diluted by the rest
+            score *= 1.0 - min(1.0, self._outside / self._progress)
         duration = 0.0 if self._start_time is None else self._last_time - self._start_time
         return DrivingResult(
             route_completion=rc,
@@ -223,6 +269,25 @@ class DrivingScorer:
         )
 
     # -- internals ----------------------------------------------------------------------
+
+    def _advance(self, x: float, y: float) -> float:
+        """Pass the route up to the ego's projection; returns its distance from the route [m].
+
+        RouteCompletionTest passes a route point once the ego is past it, whatever its distance
+        from it (up to InRouteTest's deviation): a projection far beside the route advances
+        progress too, so a parallel detour or a cut corner does not leave the window behind the
+        ego. A projection clamped to the window's end is such a pass as well: the ego is beyond
+        that point along the route, and the next step's window reaches further."""
+        s_proj, lateral, dist, seg = self._project_windowed(x, y)
+        passed = s_proj - self._progress  # [m]
+        if passed > 0.0:
+            # OutsideRouteLanesTest: the route distance passed while outside the route lanes
+            if not self._junction[seg] and (lateral > self._left[seg] or -lateral > self._right[seg]):
+                self._outside += passed
+            if dist >= self.config.deviation_far:  # InRouteTest: passed far beside the route
+                self._far += passed
+            self._progress = s_proj
+        return dist
 
     def _project_windowed(self, x: float, y: float) -> tuple[float, float, float, int]:
         """Project the ego onto the route near the current progress only, so that a route
@@ -280,19 +345,26 @@ class DrivingScorer:
             return
         now: set[str] = set()
         cfg = self.config
+        if self._last_collided is not None and t - self._last_collision_time > cfg.debounce_time:
+            self._last_collided = None
         for i in hits:  # only the overlapping actors; usually none
             actor_id = state.actor_ids[i]
             now.add(actor_id)
             if actor_id in self._overlapping:
                 continue  # the same contact as the last step
-            last = self._last_collision.get(actor_id)
-            if last is not None and (t - last[0] < cfg.debounce_time
-                                     or math.hypot(x - last[1], y - last[2]) < cfg.debounce_distance):
+            # CollisionTest's cool-downs: the last collision's actor, within MAX_ID_TIME of it;
+            # any actor, within MIN_AREA_OF_COLLISION of a remembered collision place.
+            if actor_id == self._last_collided:
                 continue
-            self._last_collision[actor_id] = (t, x, y)
+            if any(math.hypot(x - px, y - py) <= cfg.debounce_distance for px, py in self._collision_places):
+                continue
             cls = int(state.actor_classes[i])
             kind = ("collision_pedestrian" if cls == PEDESTRIAN
                     else "collision_static" if cls == STATIC_CLASS else "collision_vehicle")
+            self._collision_places.append((x, y))
+            self._last_collision_time = t
+            if cls != STATIC_CLASS:
+                self._last_collided = actor_id
             self._add(kind, t, x, y, actor_id)
         self._overlapping = now
 

@@ -148,6 +148,67 @@ def test_collision_debounce_by_distance():
     assert scorer.result().counts()["collision_vehicle"] == 2
 
 
+def test_collision_near_an_earlier_one_is_ignored_whichever_actor():
+    """CollisionTest ignores a collision within 3 m of where the ego was at an earlier counted
+    one, whichever actor either is: a pedestrian steps into the waiting ego's front 7 s after
+    it bumped a car, the ego 2 m behind where it bumped it (3.5 m behind: that one counts)."""
+    car = ("car", CLASS_ID["car"], 20.0, 0.0, 0.0, 4.5, 1.8, 0.0)
+
+    def steps(wait_x: float):
+        ped = ("ped", CLASS_ID["pedestrian"], wait_x + 2.0, 0.0, 0.0, 0.5, 0.5, 1.0)  # at the front bumper
+        for k in range(100):
+            t = k * DT
+            x = 16.0 if 1.0 <= t < 1.5 else wait_x  # the ego's front touches the car at 16 m
+            yield make_state(t, x, speed=0.5, actors=[car] + ([ped] if t >= 8.0 else []))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(wait_x=14.0))
+    r = scorer.result()
+    assert [i.actor_id for i in r.infractions] == ["car"]
+    assert r.infraction_score == pytest.approx(PENALTY["collision_vehicle"])
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(wait_x=12.5))
+    assert [i.actor_id for i in scorer.result().infractions] == ["car", "ped"]
+
+
+def test_collision_place_is_forgotten_once_the_ego_is_5_m_away():
+    """CollisionTest forgets a collision's place once the ego is more than 5 m from it: a
+    second bump of the same car at the same place, 7 s later, after backing off 6 m, counts."""
+    car = ("car", CLASS_ID["car"], 20.0, 0.0, 0.0, 4.5, 1.8, 0.0)
+
+    def steps(back: float):
+        for k in range(100):
+            t = k * DT
+            touching = 1.0 <= t < 1.5 or 8.0 <= t < 8.5
+            x = 16.0 if touching else 16.0 - back if 3.0 <= t < 6.0 else 13.5
+            yield make_state(t, x, speed=0.5, actors=[car])
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(back=6.0))
+    assert scorer.result().counts()["collision_vehicle"] == 2
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps(back=4.0))  # never more than 5 m away: the place is remembered
+    assert scorer.result().counts()["collision_vehicle"] == 1
+
+
+def test_collision_id_rule_is_for_the_last_collided_actor_only():
+    """CollisionTest remembers only the last collided actor for 5 s: car A, then car B 10 m on,
+    then A again 10 m further, all within 5 s, counts three times."""
+    def steps():
+        for k in range(60):
+            t = k * DT
+            x = 5.0 * t  # 0.5 m per step
+            actors = []
+            for name, t0 in (("A", 1.0), ("B", 3.0), ("A", 5.0)):
+                if t0 <= t < t0 + 0.3:  # the car sits on the ego's front for 0.3 s
+                    actors.append((name, CLASS_ID["car"], x + 4.0, 0.0, 0.0, 4.5, 1.8, 5.0))
+            yield make_state(t, x, speed=5.0, actors=actors)
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    assert [i.actor_id for i in scorer.result().infractions] == ["A", "B", "A"]
+
+
 @pytest.mark.parametrize("cls,kind", [(CLASS_ID["pedestrian"], "collision_pedestrian"),
                                       (CLASS_ID["bicycle"], "collision_vehicle"),
                                       (-1, "collision_static")])
@@ -270,6 +331,22 @@ def test_route_deviation():
     assert r.route_completion == pytest.approx(20.0, abs=0.5)
 
 
+def test_route_deviation_after_30_percent_of_the_route_passed_15_m_beside_it():
+    """InRouteTest also ends the route once more than 30 % of its length has been passed 15 m
+    or more beside it: 16 m beside the route from x = 10 to 60, the run ends at x = 40 (31 m
+    passed so); 14 m beside, the ego comes back and completes the route."""
+    def beside(offset: float):
+        return (make_state(k * DT, float(k), offset if 10 <= k < 60 else 0.0) for k in range(101))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(16.0))
+    r = scorer.result()
+    assert r.termination == "route_deviation" and r.route_completion == pytest.approx(40.0)
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(14.0))
+    assert scorer.result().termination == "completed"
+
+
 def test_no_deviation_when_far_from_window_but_near_route():
     # U-turn route with legs 40 m apart: cutting straight across from the outbound leg
     # towards the return leg is far from the local window but close to the route.
@@ -316,6 +393,44 @@ def test_outside_route_lanes_half_the_route(offset):
     assert r.outside_route_distance == pytest.approx(50.0, abs=1.5)
     assert r.infraction_score == pytest.approx(0.5, abs=0.02)
     assert r.infractions == []  # reported as a distance, not as events
+
+
+def test_outside_route_lanes_share_is_of_the_completed_route():
+    """OutsideRouteLanesTest's share is of the route completed: 25 m outside of the 50 m
+    passed before the episode ends halve IS (not 1 - 25/100)."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, (make_state(k * DT, float(k), 5.0 if k <= 25 else 0.0) for k in range(51)))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(50.0)
+    assert r.outside_route_distance == pytest.approx(25.0)
+    assert r.infraction_score == pytest.approx(0.5)
+    assert r.driving_score == pytest.approx(25.0)
+
+
+def test_outside_route_lanes_counts_route_metres_not_metres_driven():
+    """OutsideRouteLanesTest adds up the route passed while outside the lanes: weaving out of
+    the lanes and back at one place along the route adds nothing."""
+    def steps():
+        path = [(float(x), 0.0) for x in range(0, 41)]
+        path += [(40.0, 5.0 * (j % 2)) for j in range(1, 41)]  # 0 -> 5 m -> 0 ... beside x = 40
+        path += [(float(x), 0.0) for x in range(41, 101)]
+        return (make_state(k * DT, x, y) for k, (x, y) in enumerate(path))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, steps())
+    r = scorer.result()
+    assert r.termination == "completed" and r.distance_driven > 250.0
+    assert r.outside_route_distance == 0.0 and r.infraction_score == 1.0
+
+
+def test_outside_route_lanes_on_a_detour_beside_the_route():
+    """The route passed while 12 m beside it is outside its lanes: x = 30 to 73 of 100 m."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0))
+    r = scorer.result()
+    assert r.termination == "completed"
+    assert r.outside_route_distance == pytest.approx(43.0)
+    assert r.infraction_score == pytest.approx(1.0 - 43.0 / 100.0)
 
 
 def test_inside_lane_offset_is_fine_and_junctions_are_lenient():
@@ -377,18 +492,80 @@ def test_progress_follows_the_ego_where_two_lane_shapes_meet():
         assert scorer.progress == pytest.approx(s, abs=0.05)
 
 
+def _detour(offset: float, back: bool = True):
+    """Along the route to x = 30, out to `offset` beside it over 4 m, 40 m parallel at that
+    offset, back onto the route over 4 m and (if `back`) on along it to its end."""
+    path = [(float(x), 0.0) for x in range(0, 31)]
+    path += [(30.0 + j, offset * j / 4.0) for j in range(1, 5)]
+    path += [(float(x), offset) for x in range(35, 71)]
+    if back:
+        path += [(70.0 + j, offset * (1.0 - j / 4.0)) for j in range(1, 5)]
+        path += [(float(x), 0.0) for x in range(75, 101)]
+    return [make_state(k * DT, x, y) for k, (x, y) in enumerate(path)]
+
+
+def test_progress_recovers_after_a_detour_beside_the_route():
+    """RouteCompletionTest passes the route's points whatever the ego's distance from them:
+    a 12 m parallel detour of 40 m, then back on the route to its end, completes the route."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0))
+    r = scorer.result()
+    assert r.termination == "completed" and r.route_completion == pytest.approx(100.0)
+
+
+def test_progress_counts_the_route_passed_beside_it():
+    """An episode that ends out on the detour has passed the route up to abeam of the ego."""
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, _detour(12.0, back=False))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(70.0)
+    scorer = DrivingScorer(straight_route())
+    for k in range(30):
+        scorer.update(make_state(k * DT, float(k), 9.0))  # 9 m beside from the start
+    assert scorer.result().route_completion == pytest.approx(29.0)
+
+
+def l_route() -> Route:
+    """East to (50, 0), then north to (50, 100): 150 m with a corner."""
+    east = np.column_stack([np.arange(0.0, 50.0), np.zeros(50)])
+    north = np.column_stack([np.full(101, 50.0), np.arange(0.0, 101.0)])
+    return Route(points=np.vstack([east, north]), left=HALF_LANES, right=HALF_LANES, in_junction=False)
+
+
+def test_progress_follows_a_wide_corner_cut():
+    """Cutting the corner from (30, 0) straight to (50, 50), up to 14 m from the route, then on
+    along it: the route is passed as the ego gets past its points, as RouteCompletionTest has
+    it, and completed."""
+    route = l_route()
+    path = [(float(x), 0.0) for x in range(0, 31)]
+    path += [(30.0 + 0.4 * j, float(j)) for j in range(1, 51)]  # 1 m north, 0.4 m east per step
+    path += [(50.0, float(y)) for y in range(51, 101)]
+    scorer = DrivingScorer(route)
+    drive(scorer, (make_state(k * DT, x, y) for k, (x, y) in enumerate(path)))
+    r = scorer.result()
+    assert r.termination == "completed" and r.route_completion == pytest.approx(100.0)
+
+
+def test_completion_needs_the_ego_within_10_m_of_the_route_end():
+    """RouteCompletionTest's DISTANCE_THRESHOLD: past the route's end 12 m beside it, the
+    route is passed (RC 100) but not completed; 9 m beside, it is."""
+    def beside(offset: float):
+        return (make_state(k * DT, float(k), offset) for k in range(111))
+
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(12.0))
+    r = scorer.finish()
+    assert r.termination == "ended" and r.route_completion == pytest.approx(100.0)
+    scorer = DrivingScorer(straight_route())
+    drive(scorer, beside(9.0))
+    assert scorer.result().termination == "completed"
+
+
 def test_progress_is_monotonic():
     scorer = DrivingScorer(straight_route())
     for k, x in enumerate([0, 10, 20, 30, 25, 15, 10]):  # 10 m steps stay inside the window
         scorer.update(make_state(k * DT, float(x)))
     assert scorer.result().route_completion == pytest.approx(30.0)
-
-
-def test_progress_needs_to_be_near_the_route():
-    scorer = DrivingScorer(straight_route())
-    for k in range(30):
-        scorer.update(make_state(k * DT, float(k), 9.0))  # 9 m beside: beyond 8 m
-    assert scorer.result().route_completion == 0.0
 
 
 # -- API ---------------------------------------------------------------------------------
@@ -415,3 +592,9 @@ def test_finish_is_idempotent_and_result_is_json_friendly():
 def test_config_rejects_non_positive(name, value):
     with pytest.raises(ValueError):
         MetricsConfig(**{name: value})
+
+
+def test_config_rejects_a_collision_place_forgotten_before_it_stops_counting():
+    with pytest.raises(ValueError):
+        MetricsConfig(debounce_distance=3.0, debounce_forget_distance=2.0)
+    MetricsConfig(debounce_distance=3.0, debounce_forget_distance=3.0)
