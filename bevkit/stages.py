@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from bevkit.executor import make_executor
+from bevkit.failures import task_failure
 from bevkit.progress import progress_bar
 from bevkit.stores.io import remove_stale_tmp
 from bevkit.stores.manifest import Manifest
@@ -39,14 +40,14 @@ def collect_entry(root: Path) -> dict:
 def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,
               progress: bool = True, name: Callable[[object], str] = str) -> list[str]:
     """Run `fn` over `todo` (of `total` items; the rest are already done) with a progress
-    bar; returns one line per task that raised (the others' results are on disk)."""
+    bar; returns one `TaskFailure` line per task that raised (the others' results are on disk)."""
     errors: list[str] = []
     executor = make_executor(min(workers, max(len(todo), 1)))
     bar = progress_bar(total=total, initial=total - len(todo), desc=desc, unit=unit, enabled=progress)
     try:
         for task, res in executor.map_unordered(fn, todo):
             if isinstance(res, BaseException):
-                errors.append(f"{name(task)}: {type(res).__name__}: {res}")
+                errors.append(task_failure(name(task), res))
             bar.update(1)
     finally:
         executor.shutdown()

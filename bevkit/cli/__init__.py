@@ -1,6 +1,9 @@
 """The `bevkit` command: a thin layer over the Python API.
 
-User mistakes end in one line on stderr and exit code 2, never a traceback.
+Every command ends with one of four exit codes (README, "Exit codes"), all set here in `main`:
+0 everything asked for is done; 1 some work failed (the summary names what and why, and the
+stage stays resumable); 2 bad input (one line naming the file or option, nothing written);
+130 interrupted (one line). None of them prints a traceback.
 """
 from __future__ import annotations
 
@@ -12,11 +15,37 @@ from pathlib import Path
 import click
 
 from bevkit import __version__
-from bevkit.stores.names import plain_name
+from bevkit.backends.base import SimulationError
+from bevkit.failures import failure_report
+from bevkit.stores.names import BadName, plain_name
 
 
 class UserError(click.ClickException):
+    """Bad input: a file or option that cannot be used as given. Exit 2."""
     exit_code = 2
+
+
+class StageFailed(click.ClickException):
+    """Some of the work asked for failed; what was done is kept. Exit 1."""
+    exit_code = 1
+
+
+class WorkFailed(Exception):
+    """Some tasks of a stage failed: `lines` name them, grouped by cause. Exit 1."""
+
+    def __init__(self, lines: list[str]):
+        super().__init__(lines[0] if lines else "")
+        self.lines = lines
+
+
+def report(summary, unit: str = "episode") -> None:
+    """The end of every stage command: the summary's lines, then, where tasks failed, the
+    failures grouped by cause on stderr and exit 1 (WorkFailed)."""
+    for line in summary.lines():
+        click.echo(line)
+    errors = list(getattr(summary, "errors", None) or [])
+    if errors:
+        raise WorkFailed(failure_report(errors, unit))
 
 
 def plain_name_option(ctx: click.Context, param: click.Parameter, value):
@@ -71,12 +100,24 @@ def main(argv: list[str] | None = None) -> int:
     except click.ClickException as e:
         click.echo(f"bevkit: error: {e.format_message()}", err=True)
         return e.exit_code
-    except OSError as e:  # disk full, permissions changed mid-run: no traceback either
+    except WorkFailed as e:
+        for line in e.lines:
+            click.echo(line, err=True)
+        return 1
+    except BadName as e:  # a name that reached a stage unchecked is still bad input
         click.echo(f"bevkit: error: {e}", err=True)
+        return 2
+    except (OSError, SimulationError) as e:  # disk full, a simulator that cannot start: no traceback either
+        click.echo(f"bevkit: error: {one_line(e)}", err=True)
         return 1
     except (KeyboardInterrupt, click.exceptions.Abort):
         click.echo("\nbevkit: interrupted; run the same command again to resume", err=True)
         return 130
+
+
+def one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[0] if text else type(e).__name__
 
 
 def interrupt_on_sigterm() -> None:

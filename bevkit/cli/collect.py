@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from bevkit.backends import BACKENDS
-from bevkit.cli import UserError, check_output_dir, cli
+from bevkit.cli import UserError, check_output_dir, cli, report
 from bevkit.collect import CollectConfig
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError
@@ -74,7 +74,4 @@ def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tupl
         summary = run_collect(dataset, cfg, workers=workers, force=force, progress=not quiet)
     except (StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None
-    for line in summary.lines():
-        click.echo(line)
-    for err in summary.errors:
-        click.echo(f"task error: {err}", err=True)
+    report(summary, "episode")

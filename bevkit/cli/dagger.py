@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli import UserError, cli, plain_name_option, report
 
 
 @cli.command("dagger")
@@ -53,7 +53,4 @@ def dagger_cmd(dataset: Path, checkpoint: Path, name: str, beta: float, seeds: i
         summary = dagger(dataset, cfg, workers=workers, force=force, progress=not quiet)
     except _errors() as e:
         raise UserError(str(e)) from None
-    for line in summary.lines():
-        click.echo(line)
-    for err in summary.errors or []:
-        click.echo(f"task error: {err}", err=True)
+    report(summary, "episode")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli import UserError, cli, plain_name_option, report
 
 
 @cli.command()
@@ -44,7 +44,4 @@ def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, se
         summary = run(dataset, cfg, output=output, workers=workers, force=force, progress=not quiet)
     except (ValueError, StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None
-    for line in summary.lines():
-        click.echo(line)
-    for err in summary.errors:
-        click.echo(f"task error: {err}", err=True)
+    report(summary, "episode")

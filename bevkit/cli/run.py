@@ -5,11 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, check_output_dir, cli
-
-
-class StageFailed(click.ClickException):
-    exit_code = 1
+from bevkit.cli import StageFailed, UserError, check_output_dir, cli
+from bevkit.failures import by_cause
 
 
 @cli.command("run")
@@ -64,8 +61,8 @@ def run(pipeline: Path, start: str | None, stop: str | None, force: tuple[str, .
         r = failed[0]
         if r.traceback:
             click.echo(r.traceback.rstrip(), err=True)
-        for err in r.errors:
-            click.echo(f"task error: {err}", err=True)
+        for line in by_cause(r.errors):
+            click.echo(f"  {line}", err=True)
         raise StageFailed(f"stage {r.stage} failed: {r.figures} (work done so far is kept: "
                           f"the same command resumes)")
 

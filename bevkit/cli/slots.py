@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli import UserError, cli, plain_name_option, report
 
 
 def _errors():
@@ -101,8 +101,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
                           force=force, progress=not quiet)
     except _errors() as e:
         raise UserError(str(e)) from None
-    for line in summary.lines():
-        click.echo(line)
+    report(summary, "episode")
 
 
 @slots.command("eval")
