@@ -27,7 +27,6 @@ class RasterTask:
     output: str
     config: RasterConfig
     episode: str
-    town: str
 
 
 _MAPS: dict[tuple[str, str], MapRaster] = {}  # per worker process: (root, town) -> static raster
@@ -53,8 +52,8 @@ def episode_tables(root: Path, episode: str) -> tuple[list, str]:
 def rasterize_episode(task: RasterTask) -> dict:
     cv2.setNumThreads(1)  # one core per worker; the pool provides the parallelism
     root = Path(task.root)
-    tables, _ = episode_tables(root, task.episode)
-    rasterizer = EpisodeRasterizer(task.config, map_raster_for(root, task.town, task.config))
+    tables, town = episode_tables(root, task.episode)
+    rasterizer = EpisodeRasterizer(task.config, map_raster_for(root, town, task.config))
     t0 = time.perf_counter()
     raster = rasterizer.run(*tables, episode_seed=colour_seed(task.config, task.episode))
     seconds = time.perf_counter() - t0
@@ -86,8 +85,8 @@ def rasterize_episodes(root: Path, cfg: RasterConfig, episodes: list[str], outpu
     """Rasterise those of `episodes` that DATASET/OUTPUT lacks; touches no manifest entry (the
     caller's stage records the work: `rasterize`, or a DAgger round's own episodes)."""
     root = Path(root)
-    towns = {e: read_json(layout.episode_dir(root, e) / "episode.json")["route"]["town"] for e in episodes}
-    tasks = [RasterTask(str(root), output, cfg, e, towns[e]) for e in episodes]
+    # an episode's own files are read in its task: a damaged one fails that episode, not the stage
+    tasks = [RasterTask(str(root), output, cfg, e) for e in episodes]
     todo = [t for t in tasks if not bev_path(root, output, t.episode).exists()]
     summary = RasterSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
     summary.errors = run_tasks(rasterize_episode, todo, len(tasks), workers, "rasterize", "episode", progress,

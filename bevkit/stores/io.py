@@ -69,7 +69,10 @@ def _jsonable(o: object) -> object:
 
 
 def read_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text())
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:  # truncated or overwritten: say which file
+        raise SchemaError(f"{path}: not readable JSON ({e})") from None
 
 
 @contextlib.contextmanager
@@ -117,11 +120,17 @@ def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> p
     path = Path(path)
     if not path.exists():
         raise SchemaError(f"{path}: missing (expected a {schema} table)")
-    meta = pq.read_schema(path).metadata or {}
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (pa.ArrowException, OSError) as e:  # truncated or overwritten: say which file
+        raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     tag = meta.get(b"bevkit.schema", b"").decode()
     if tag != schema_tag(schema):
         raise SchemaError(f"{path}: schema {tag or 'untagged'!r}, this bevkit reads {schema_tag(schema)!r}")
-    table = pq.read_table(path, columns=columns)
+    try:
+        table = pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:  # a footer intact over damaged pages
+        raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     if columns is None:
         check_table(table, schema)
     return table

@@ -101,3 +101,35 @@ def test_cli_viz_and_bad_input(rastered, tmp_path, capsys):
     assert main(["rasterize", str(root), "--enlarge-method", "blobs"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "no episode 'nope'" in err
+
+
+def _damage(path) -> bytes:
+    """Cut the file in half, as a full disk or a killed copy leaves it; returns what it held."""
+    good = path.read_bytes()
+    path.write_bytes(good[: len(good) // 2])
+    return good
+
+
+@pytest.mark.parametrize("table", ["frames", "actors", "lanes"])
+def test_a_damaged_table_fails_its_episodes_names_them_and_the_rerun_redoes_them(small_dataset, tmp_path, capsys,
+                                                                                  table):
+    import json
+
+    root = tmp_path / "ds"
+    shutil.copytree(small_dataset[0], root)
+    first, second = layout.kept_episodes(root)
+    damaged = (layout.map_path(root, "grid") if table == "lanes"
+               else layout.episode_dir(root, first) / f"{table}.parquet")
+    good = _damage(damaged)
+    assert main(["rasterize", str(root), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    causes = [line for line in err.splitlines() if line.startswith("  ")]
+    assert len(causes) == 1 and str(damaged) in causes[0] and first in causes[0], err
+    assert (second in causes[0]) == (table == "lanes") and "Traceback" not in err
+    stage = json.loads((root / "manifest.json").read_text())["stages"]["rasterize:bev"]
+    assert stage["status"] == "partial"
+    damaged.write_bytes(good)
+    assert main(["rasterize", str(root), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"({0 if table == 'lanes' else 1} already done)" in out, out
+    assert BEVStore(root).episodes == [first, second]
