@@ -25,21 +25,12 @@ import itertools
 import math
 import os
 import subprocess
-from pathlib import Path
 
 import numpy as np
 
+from bevkit.backends.sumo.tools import sumo_tool
+
 _LABELS = itertools.count()
-
-
-def sumo_binary() -> str:
-    """The `sumo` executable of the installed eclipse-sumo wheel (libsumo needs none)."""
-    import sumo
-
-    path = Path(sumo.SUMO_HOME) / "bin" / "sumo"
-    if not path.exists():
-        raise FileNotFoundError(f"no sumo executable at {path} (the expert's fork needs one)")
-    return str(path)
 
 
 class ExpertFork:
@@ -54,7 +45,7 @@ class ExpertFork:
         self.args = list(sumo_args[1:])
         # traci prints "Retrying" while the server starts up; sumo's own output is not ours either
         with contextlib.redirect_stdout(io.StringIO()):
-            traci.start([sumo_binary(), *self.args], label=self.label, stdout=subprocess.DEVNULL, doSwitch=False)
+            traci.start([sumo_tool("sumo"), *self.args], label=self.label, stdout=subprocess.DEVNULL, doSwitch=False)
         self.conn = traci.getConnection(self.label)
         # what the socket client raises (not libsumo's TraCIException, which `traci` names here)
         self.error = traci.connection.TraCIException

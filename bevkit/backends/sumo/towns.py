@@ -10,11 +10,16 @@ import hashlib
 import os
 import re
 import subprocess
+from xml.parsers import expat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from bevkit.backends.base import SimulationError
+from bevkit.backends.sumo.tools import sumo_tool
+from bevkit.stores.io import atomic_write_bytes
 
 NETGENERATE_VERSION_KEY = "sumo-1.28-noheader"  # part of the cache key: another SUMO may build other nets
 
@@ -89,21 +94,78 @@ def cache_dir() -> Path:
     return Path(os.environ.get("BEVKIT_CACHE", Path.home() / ".cache" / "bevkit")) / "towns"
 
 
+class TownCacheError(SimulationError):
+    """A town's network cannot be built, or is unreadable even when built afresh."""
+
+
+def checksum_path(net: Path) -> Path:
+    return net.with_name(net.name + ".sha256")
+
+
 def build_town(spec: TownSpec, directory: Path | None = None) -> Path:
-    """The town's .net.xml, generated on first use. Safe against concurrent builders."""
+    """The town's .net.xml, generated on first use and checked on every use: a cached net that
+    does not match the checksum written beside it when it was built (a truncated or edited
+    file), or that is not even XML, is built again, once. Safe against concurrent builders."""
     directory = directory or cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{spec.key}.net.xml"
-    if path.exists():
+    if path.exists() and net_problem(path) is None:
         return path
+    _generate(spec, directory, path)
+    problem = net_problem(path)
+    if problem is not None:
+        raise TownCacheError(f"{path}: town {spec.name}'s network is unreadable even when built afresh ({problem})")
+    return path
+
+
+def _generate(spec: TownSpec, directory: Path, path: Path) -> None:
     tmp = directory / f".{spec.key}.{os.getpid()}.net.xml"
-    cmd = ["netgenerate", *spec.options, "--output-file", str(tmp)]
+    cmd = [sumo_tool("netgenerate"), *spec.options, "--output-file", str(tmp)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0 or not tmp.exists():
-        raise RuntimeError(f"netgenerate failed for town {spec.name}: {proc.stderr.strip()[-500:]}")
+        tmp.unlink(missing_ok=True)
+        last = (proc.stderr.strip().splitlines() or ["no message"])[-1][-300:]
+        raise TownCacheError(f"netgenerate failed for town {spec.name} ({path}): {last}")
     # The header comment holds the build time and the temporary path: drop it, so the same
     # town is the same bytes on every machine.
-    text = tmp.read_text()
-    tmp.write_text(_HEADER.sub("", text, count=1))
+    data = _HEADER.sub("", tmp.read_text(), count=1).encode()
+    tmp.write_bytes(data)
+    atomic_write_bytes(checksum_path(path), hashlib.sha256(data).hexdigest().encode())
     os.replace(tmp, path)  # atomic: readers never see a half-written net
-    return path
+
+
+_CHECKED: dict[str, tuple] = {}  # per process: net path -> the file's stat when it last checked out
+
+
+def net_problem(path: Path) -> str | None:
+    """None if the cached net at `path` is intact, else what is wrong with it. Intact: well-formed
+    XML with a <net> root whose bytes hash to the checksum beside it (a net cached before
+    checksums were written gets its checksum now). Each file is read once per process while
+    its size and modification time stay the same."""
+    st = path.stat()
+    stamp = (st.st_ino, st.st_size, st.st_mtime_ns)
+    if _CHECKED.get(str(path)) == stamp:
+        return None
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    recorded = checksum_path(path)
+    if recorded.exists() and recorded.read_text().strip() != digest:
+        return f"its checksum differs from {recorded.name}, written when it was built"
+    problem = _xml_problem(data)
+    if problem:
+        return problem
+    if not recorded.exists():
+        atomic_write_bytes(recorded, digest.encode())
+    _CHECKED[str(path)] = stamp
+    return None
+
+
+def _xml_problem(data: bytes) -> str | None:
+    root: list[str] = []
+    parser = expat.ParserCreate()
+    parser.StartElementHandler = lambda name, attrs: root.append(name) if not root else None
+    try:
+        parser.Parse(data, True)
+    except expat.ExpatError as e:
+        return f"not well-formed XML: {e}"
+    return None if root == ["net"] else f"its root element is {root[0] if root else 'missing'}, not <net>"
