@@ -3,7 +3,9 @@
 Every (route, seed index) pair is one task. A task runs the expert; an attempt whose driving
 score is below `min_ds` (or that hits a simulator error) is discarded and repeated with a new
 seed, up to `max_attempts`, so the dataset keeps its size. Every attempt is recorded in the
-episode index. Tasks are independent, written atomically, and skipped on resume.
+episode index. Tasks are independent, written atomically, and skipped on resume. A task whose
+every attempt hit a simulator error has failed: it writes no index entry, the command exits 1
+naming the cause, and the next run retries it.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from bevkit.backends import BACKENDS, BEHAVIOUR, make_backend, worker_backend
 from bevkit.stages import prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
+from bevkit.stores.manifest import Manifest
 
 STAGE = "collect"
 
@@ -97,7 +100,7 @@ def run_task(task: Task) -> dict:
     spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
     backend = worker_backend(cfg.backend, **cfg.backend_options())
     attempts = []
-    kept = None
+    kept, first_error = None, None
     for attempt in range(cfg.max_attempts):
         seed = attempt_seed(cfg.seed, spec.route_id, task.seed_index, attempt)
         row = dict(episode_id=task.episode_id, route_id=spec.route_id, town=spec.town,
@@ -111,6 +114,7 @@ def run_task(task: Task) -> dict:
                        frames=0, steps=0, distance_driven=0.0, sim_time=0.0,
                        wall_time=time.perf_counter() - t0, traceback=traceback.format_exc()[-2000:])
             attempts.append(row)
+            first_error = first_error or e
             continue
         r = ep.result
         good = r.driving_score >= cfg.min_ds
@@ -126,6 +130,12 @@ def run_task(task: Task) -> dict:
             kept = ep
             break
     ep_dir = layout.episode_dir(root, task.episode_id)
+    if first_error is not None and all(a["status"] == "error" for a in attempts):
+        # the simulator never ran the route: not a result, a failure the next run retries (no
+        # index entry), unlike an episode whose attempts all drove and scored too low
+        if ep_dir.exists():
+            shutil.rmtree(ep_dir)
+        raise first_error
     if kept is not None:
         write_episode(ep_dir, kept, dict(route=task.route, attempt=attempts[-1]))
     elif ep_dir.exists():
@@ -150,7 +160,7 @@ class CollectSummary:
     episodes: int = 0
     kept: int = 0
     retried: int = 0  # episodes that needed more than one attempt
-    failed: int = 0  # episodes with no good attempt
+    failed: int = 0  # episodes given up: no attempt reached min_ds
     attempts: int = 0
     frames: int = 0
     skipped: int = 0  # already done before this run
@@ -159,8 +169,10 @@ class CollectSummary:
     errors: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
-        return [f"episodes {self.episodes}: kept {self.kept}, retried {self.retried}, failed {self.failed} "
-                f"({self.attempts} attempts; {self.skipped} already done)",
+        # given up: every attempt drove and scored below min_ds; failed: the simulator never ran it
+        return [f"episodes {self.episodes}: kept {self.kept}, retried {self.retried}, given up {self.failed}"
+                + (f", failed {len(self.errors)}" if self.errors else "")
+                + f" ({self.attempts} attempts; {self.skipped} already done)",
                 f"frames {self.frames}, expert mean DS {self.mean_ds:.1f}, wall time {self.wall_time:.1f} s"]
 
 
@@ -183,11 +195,15 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     backend = make_backend(cfg.backend, **cfg.backend_options())
     for town in cfg.towns:
         backend.check_town(town)
+    # before the stage is recorded: planning reads (and builds) every town's network, and a
+    # town that cannot be built leaves no record of a stage that never ran
+    if not force:
+        Manifest.load(root).check(STAGE, cfg.params())  # other parameters: refused before planning
+    routes = plan_routes(cfg, backend)
     manifest = prepare_stage(root, STAGE, cfg.params(), force, lambda: layout.clear_collect(root))
     for town in cfg.towns:  # static geometry, once per town
         if not layout.map_path(root, town).exists():
             layout.write_map(root, backend.map_geometry(town))
-    routes = plan_routes(cfg, backend)
     write_parquet(pa.Table.from_pylist([{k: r[k] for k in ("route_id", "town", "edges", "length")} for r in routes]),
                   layout.routes_path(root), "routes")
     tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]

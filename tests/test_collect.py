@@ -422,3 +422,36 @@ def test_the_expert_drives_along_the_route_polyline(small_dataset):
         d = np.sqrt(((ego[:, None] - route[["x", "y"]].to_numpy()[None]) ** 2).sum(-1)).min(1)
         far, total = far + int((d > 1.5).sum()), total + len(d)
     assert far <= 0.02 * total, f"{far} of {total} frames more than 1.5 m from the route polyline"
+
+
+# ---- a simulator that fails every attempt ------------------------------------------------
+
+def test_episodes_the_simulator_never_runs_fail_the_command_and_the_next_run_retries_them(tmp_path, monkeypatch,
+                                                                                          capsys):
+    import re
+
+    from bevkit.backends.sumo.towns import build_town, checksum_path, parse_town
+
+    monkeypatch.setenv("BEVKIT_CACHE", str(tmp_path / "cache"))  # the session's nets stay intact
+    net = build_town(parse_town("grid"))
+    good = net.read_bytes()
+    # a net cached before checksums, edited where the parse check cannot see: libsumo refuses it
+    checksum_path(net).unlink()
+    net.write_text(re.sub(r'state="([GgyrRs]+)"', lambda m: 'state="' + "Q" * len(m[1]) + '"', good.decode(),
+                          count=1))
+    root = tmp_path / "ds"
+    args = ["collect", str(root), "--routes", "1", "--seeds", "2", "--route-length", "100", "--max-attempts", "2",
+            "--quiet"]
+    assert main(args) == 1
+    cap = capsys.readouterr()
+    assert "given up 0, failed 2" in cap.out, cap.out
+    causes = [line for line in cap.err.splitlines() if line.startswith("  ")]
+    assert len(causes) == 1 and "Illegal character 'Q'" in causes[0] and "grid-r000-s00" in causes[0], cap.err
+    assert "Traceback" not in cap.err
+    assert json.loads((root / "manifest.json").read_text())["stages"]["collect"]["status"] != "complete"
+    assert not list((root / "index").glob("*.json"))
+    net.write_bytes(good)  # repaired
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "kept 2" in out and "0 already done" in out, out
+    _check_complete(root, 2)
