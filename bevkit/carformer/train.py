@@ -176,18 +176,17 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
               **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {}),
               # a run started from a checkpoint is another run when that checkpoint changes
               **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
+    torch.manual_seed(cfg.seed)
+    model = CarFormer(mcfg).to(device)
+    if mcfg.scene_standardise:
+        model.set_scene_statistics(*(t.to(device) for t in scene_statistics(train_ds)))
+    if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written
+        init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     if main_proc:
         prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
         out.mkdir(parents=True, exist_ok=True)
     if world > 1:
         torch.distributed.barrier()
-
-    torch.manual_seed(cfg.seed)
-    model = CarFormer(mcfg).to(device)
-    if mcfg.scene_standardise:
-        model.set_scene_statistics(*(t.to(device) for t in scene_statistics(train_ds)))
-    if cfg.init:
-        init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2]  # no decay on biases, norms, gains
     no_decay = [p for n, p in model.named_parameters() if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},

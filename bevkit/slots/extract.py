@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from bevkit.progress import progress_bar
+from bevkit.raster.store import BEVStore
 from bevkit.slots.data import FrameBank
 from bevkit.slots.store import slots_dir, write_slots
 from bevkit.stages import prepare_stage
@@ -109,6 +110,7 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     digest = checkpoint_hash(checkpoint)
     params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
     out = slots_dir(root, name)
+    BEVStore(root, bev_name)  # no such BEV store: refused before the stage is recorded
     manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
     summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress)

@@ -124,15 +124,16 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
             and (out / "eval.json").exists():
         # finished before: rewriting checkpoint.pt would change the hash its slots were extracted with
         return read_json(out / "eval.json")
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
-    out.mkdir(parents=True, exist_ok=True)
-    device = _device()
-    torch.manual_seed(cfg.seed)
+    # the frames first: a dataset without them refuses the run before it is recorded
     bank = FrameBank(root, "train", model_cfg.resolution, bev_name)
     try:
         val_bank = FrameBank(root, "val", model_cfg.resolution, bev_name, with_instances=True)
     except SchemaError:
         val_bank = None  # no val routes in a tiny dataset
+    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
+    out.mkdir(parents=True, exist_ok=True)
+    device = _device()
+    torch.manual_seed(cfg.seed)
     model = SAVi(model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
