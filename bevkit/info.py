@@ -1,13 +1,14 @@
 """A short human summary of whatever stages a dataset folder holds."""
 from __future__ import annotations
 
+import os
+import platform
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from bevkit.stores import layout
-from bevkit.stores.io import read_parquet
+from bevkit.stores.io import TMP_PREFIX, read_json, read_parquet
 from bevkit.stores.manifest import Manifest
 
 
@@ -19,7 +20,7 @@ def dataset_info(root: Path) -> list[str]:
     lines = [f"dataset {root}  (bevkit {m.data.get('bevkit_version', '?')})"]
     for name, st in m.data["stages"].items():
         p = st["params"]
-        lines.append(f"  stage {name}: {st['status']}, finished {st.get('finished') or '-'}")
+        lines.append(f"  stage {name}: {stage_state(root, name, st)}")
         if name == "collect":
             lines.append(f"    backend {p['backend']}, towns {', '.join(p['towns'])}, {p['routes']} routes x "
                          f"{p['seeds']} seeds, route length {p['route_length']:g} m, density {p['density']:g}/km")
@@ -27,18 +28,77 @@ def dataset_info(root: Path) -> list[str]:
     return lines
 
 
+def stage_state(root: Path, name: str, st: dict) -> str:
+    """complete (finished when), failed (some items failed: the command exited 1), running, or
+    interrupted (begun by a process that is gone); with how far it got where that is countable."""
+    done = progress(root, name, st)
+    far = f", {done[0]} of {done[1]} {done[2]}s done" if done and done[1] else ""
+    if st["status"] == "complete":
+        return f"complete, finished {st.get('finished') or '-'}"
+    if st["status"] == "partial":
+        return f"failed{far}; the same command retries what failed"
+    alive = _alive(st)
+    if alive:
+        return f"running (process {st['pid']}){far}"
+    if alive is None:  # recorded before stages said who ran them
+        return f"not finished: interrupted or still running{far}; rerun the same command to resume"
+    return f"interrupted{far}; rerun the same command to resume"
+
+
+def _alive(st: dict) -> bool | None:
+    """Whether the process that began the stage still runs; None where that cannot be told."""
+    pid, host = st.get("pid"), st.get("host")
+    if pid is None or host != platform.node():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def _count(folder: Path, pattern: str) -> int:
+    return sum(1 for p in folder.glob(pattern) if not p.name.startswith(TMP_PREFIX)) if folder.is_dir() else 0
+
+
+def progress(root: Path, name: str, st: dict) -> tuple[int, int, str] | None:
+    """(done, total, unit) of the stages made of countable items: episodes collected (an
+    index entry each), rasterised, or with their slots extracted."""
+    p = st["params"]
+    if name == "collect":
+        return _count(root / "index", "*.json"), len(p["towns"]) * p["routes"] * p["seeds"], "episode"
+    if name.startswith("rasterize:"):
+        return _count(root / name.split(":", 1)[1], "*.zarr"), len(layout.kept_episodes(root)), "episode"
+    if name.startswith("slots-extract:"):
+        bev = root / p.get("bev", "bev")
+        return _count(root / "slots" / name.split(":", 1)[1], "*.zarr"), _count(bev, "*.zarr"), "episode"
+    return None
+
+
+def _attempt_rows(root: Path) -> dict[str, list]:
+    """Every recorded attempt: from the per-episode index entries, which a run writes as each
+    episode ends (attempts.parquet only gathers them when the run ends)."""
+    entries = sorted(p for p in (root / "index").glob("*.json") if not p.name.startswith(TMP_PREFIX)) \
+        if (root / "index").is_dir() else []
+    if not entries and layout.attempts_path(root).exists():
+        return read_parquet(layout.attempts_path(root), "attempts").to_pydict()
+    rows = [a for p in entries for a in read_json(p)["attempts"]]
+    keys = ("episode_id", "attempt", "status", "driving_score", "termination", "frames")
+    return {k: [r[k] for r in rows] for k in keys}
+
+
 def _collect_lines(root: Path) -> list[str]:
-    path = layout.attempts_path(root)
-    if not path.exists():
+    t = _attempt_rows(root)
+    if not t or not t["status"]:
         return ["    no finished episodes yet"]
-    t = read_parquet(path, "attempts").to_pydict()
     status = np.array(t["status"])
     ds = np.array(t["driving_score"], dtype=float)
     eps = sorted(set(t["episode_id"]))
     kept = status == "kept"
     first = np.array(t["attempt"]) == 0
-    frames = sum(pq.ParquetFile(layout.episode_dir(root, e) / "frames.parquet").metadata.num_rows
-                 for e in layout.kept_episodes(root))
+    frames = int(np.array(t["frames"])[kept].sum())  # as recorded: info reads no episode's tables
     retried = len({e for e, a in zip(t["episode_id"], t["attempt"]) if a > 0})
     out = [f"    episodes {len(eps)}: kept {int(kept.sum())}, retried {retried}, attempts {len(status)} "
            f"(discarded {int((status == 'discarded').sum())}, errors {int((status == 'error').sum())})",

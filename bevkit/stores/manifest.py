@@ -9,6 +9,7 @@ import dataclasses
 import fcntl
 import hashlib
 import json
+import os
 import platform
 from datetime import datetime, timezone
 from pathlib import Path
@@ -83,7 +84,9 @@ class Manifest:
             stages[name] = {
                 "params": params, "params_hash": params_hash(params), "inputs": inputs or {},
                 "status": "running", "started": st.get("started", _now()), "finished": None,
-                "counts": st.get("counts", {}), "versions": _versions()}
+                "counts": st.get("counts", {}), "versions": _versions(),
+                # who runs it: `bevkit info` tells a live run from one that was killed
+                "pid": os.getpid(), "host": platform.node()}
         self._update(change)
 
     def complete(self, name: str, counts: dict, status: str = "complete") -> None:
