@@ -17,7 +17,9 @@ import click
 from bevkit import __version__
 from bevkit.backends.base import SimulationError
 from bevkit.failures import failure_report
+from bevkit.stores.manifest import StageConflict
 from bevkit.stores.names import BadName, plain_name
+from bevkit.stores.schema import SchemaError
 
 
 class UserError(click.ClickException):
@@ -104,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         for line in e.lines:
             click.echo(line, err=True)
         return 1
-    except BadName as e:  # a name that reached a stage unchecked is still bad input
-        click.echo(f"bevkit: error: {e}", err=True)
+    except (BadName, StageConflict, SchemaError) as e:  # bad input a command did not catch itself
+        click.echo(f"bevkit: error: {one_line(e)}", err=True)
         return 2
     except (OSError, SimulationError) as e:  # disk full, a simulator that cannot start: no traceback either
         click.echo(f"bevkit: error: {one_line(e)}", err=True)
