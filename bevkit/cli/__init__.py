@@ -1,9 +1,9 @@
 """The `bevkit` command: a thin layer over the Python API.
 
-Every command ends with one of four exit codes (README, "Exit codes"), all set here in `main`:
-0 everything asked for is done; 1 some work failed (the summary names what and why, and the
-stage stays resumable); 2 bad input (one line naming the file or option, nothing written);
-130 interrupted (one line). None of them prints a traceback.
+Every command ends with one of four exit codes (README, "Conventions and exit codes"), all set
+here in `main`: 0 everything asked for is done; 1 some work failed (the summary names what and
+why, and the stage stays resumable); 2 bad input (one line naming the file or option, nothing
+written); 130 interrupted (one line). None of them prints a traceback.
 """
 from __future__ import annotations
 

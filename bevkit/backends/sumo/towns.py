@@ -10,10 +10,10 @@ import hashlib
 import os
 import re
 import subprocess
-from xml.parsers import expat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
+from xml.parsers import expat
 
 import numpy as np
 
