@@ -155,7 +155,10 @@ def net_problem(path: Path) -> str | None:
     if problem:
         return problem
     if not recorded.exists():
-        atomic_write_bytes(recorded, digest.encode())
+        try:
+            atomic_write_bytes(recorded, digest.encode())
+        except OSError:  # a cache we may only read is still used as it is
+            pass
     _CHECKED[str(path)] = stamp
     return None
 
