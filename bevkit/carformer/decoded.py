@@ -5,7 +5,7 @@ residual t+1 forecast has 56% less MSE than Input-Copy but a lower FG-ARI (0.556
 0.691), and moving each slot only part of the way from frame t to the forecast loses FG-ARI
 at every step. The MSE-optimal forecast is the conditional mean of the next slot, and the mean
 of two slot vectors does not decode to either mask: it blurs, and the blurred slots take
-pixels from the others (reports/cpu-reference.md, session 10).
+pixels from the others (reports/cpu-reference.md).
 
 `DecodedForecastLoss` scores the forecast in mask space instead: the frozen decoder turns the
 forecast slots into per-pixel slot logits, the true t+f slots into per-pixel slot
@@ -14,7 +14,7 @@ vehicle (FG-ARI, too, looks only at vehicle pixels), or over every pixel. On veh
 alone a forecast that draws each slot wider, over where its vehicle may go, is not charged for
 the background it takes: on col32-k18 it drew 65% more pixels than Input-Copy and lost to it on
 mIoU by 0.040; over every pixel it drew 45% to 53% more (three seeds), for the same FG-ARI and
-0.009 to 0.012 of mIoU (reports/cpu-reference.md, session 32). Slots keep their identity from
+0.009 to 0.012 of mIoU (reports/cpu-reference.md). Slots keep their identity from
 frame to frame (the store's slot k at t and at t+f come from the same SAVi), so "which slot
 owns this pixel at t+f" is a well-posed target.
 """

@@ -78,7 +78,7 @@ class CarFormerConfig:
     # many grid units per m/s (horizon [s] / metres per grid unit); a slot whose velocity is not
     # known moves by the ego's speed alone. On col32-k18 that start, with no change learned,
     # scores t+1 FG-ARI 0.759 against Input-Copy's 0.742; fine-tuned over three seeds it does no
-    # better than from the slot at t (reports/cpu-reference.md, session 31).
+    # better than from the slot at t (reports/cpu-reference.md).
     forecast_shift: float = 0.0
     # slots only, with forecast_residual: the forecast changes each slot's place alone (its last
     # 4 numbers: centroid and spread) and keeps its vector from t. A vehicle looks the same half
@@ -87,13 +87,13 @@ class CarFormerConfig:
     # cost the t+1 FG-ARI that the learned place won (mostly by drawing slots wider, which costs
     # mIoU). The loss still sees the whole change ("forecast_trained"): trained on the place
     # alone, the head learned a worse place (t+1 FG-ARI +0.004 against +0.036 over Input-Copy on
-    # val; bench/forecast_parts.py, reports/cpu-reference.md, session 32).
+    # val; bench/forecast_parts.py, reports/cpu-reference.md).
     forecast_place_only: bool = False
     # what a step sees of the steps before it (context > 1): "all" their tokens (the paper's
     # multi-step context), or "scene": only their scene tokens, which then see nothing but
     # scene tokens themselves. With "all", a driving model learns to copy its past speed and
     # actions (the copycat problem): on data/cpu-ref context 2 halved the val waypoint error
-    # and collided 19.5 times per km (reports/cpu-reference.md, session 13).
+    # and collided 19.5 times per km (reports/cpu-reference.md).
     history: str = "all"
     # slots only: each slot dimension is standardised (the training samples' mean and spread,
     # buffers the checkpoint carries) before the scene MLP. Raw, where a slot is (4 numbers in

@@ -156,7 +156,7 @@ class CarFormerDataset:
         - `brake_repeat` puts each sample in which the ego moves and its labels brake (the
           controller's rule, bevkit.control.brakes) this many times into an epoch: a fast
           approach to a standing queue is a few frames of a drive, and the learned models'
-          collisions are mostly there (reports/cpu-reference.md, Session 24)."""
+          collisions are mostly there (reports/cpu-reference.md)."""
         if brake_repeat < 1:
             raise ValueError(f"brake_repeat must be >= 1, got {brake_repeat}")
         self.brake_repeat = brake_repeat

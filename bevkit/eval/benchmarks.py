@@ -127,8 +127,7 @@ BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (
         description=f"the longest route (of 3 x 60 planned) in each of sumo-longest6's six towns: a sixth of its "
                     f"time, its std over runs far larger (the expert: 7.7 against 0.8, reports/cpu-reference.md), {_DENSE}",
         backend="sumo",
-        # each the longest of seeds 0 to 2's: the definition of sumo-longest6 before session 30,
-        # which every driving figure in reports/cpu-reference.md before that session is on
+        # each the longest of seeds 0 to 2's, one route per town
         routes=tuple(BenchmarkRoute(t, f"longest-{t.replace('@', '')}", LONGEST, (0, 1, 2)) for t in _LONGEST6_TOWNS),
         density=15.0),
     Benchmark(

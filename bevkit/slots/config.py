@@ -176,12 +176,12 @@ PRESETS["cpu-fg"] = replace(PRESETS["cpu"], attend_foreground=True)
 # colour is not in the frame something to take other than a copy of a vehicle
 # (reports/slots.md).
 # Give it more slots than the 14 colours (the cpu-reference pipeline: 18): with 14, training
-# leaves a slot on no colour and two colours on one slot (reports/cpu-reference.md, Session 29).
+# leaves a slot on no colour and two colours on one slot (reports/cpu-reference.md).
 PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_position=False, enc_kernel=1,
                                 enc_strides=(1, 1, 1, 1), empty_inputs=4)
 # cpu-colour whose encoder also reads Fourier features of the colour. An experiment: cpu-colour's
 # slots hold 13 of the 14 colours apart, and on this input no two colours look alike, yet its
-# slots merge more colours, with keys trained to cosine 1.000 (reports/cpu-reference.md, Session 29)
+# slots merge more colours, with keys trained to cosine 1.000 (reports/cpu-reference.md)
 PRESETS["cpu-colour-fourier"] = replace(PRESETS["cpu-colour"], colour_features=16)
 
 

@@ -318,7 +318,7 @@ def test_sumo_route_lanes_need_the_fewest_lane_changes():
 def test_an_ego_gone_in_its_placing_step_in_the_fork_gives_no_waypoints():
     """The fork's ego can vanish in the step that places it (it arrives, or SUMO removes it):
     that look-ahead has no waypoints to give, not a TraCIException for the missing vehicle
-    (it failed a DAgger episode in session 32)."""
+    (it once failed a DAgger episode)."""
     from types import SimpleNamespace
 
     from bevkit.backends.sumo.backend import SumoBackend
