@@ -10,10 +10,7 @@ with the forecast centroid and spread), `forecast centroid` and `forecast spread
 only that half of the place forecast), `forecast vector` (the forecast vector at frame t's
 position), `forecast owners` (the forecast for the slots that own vehicle pixels at frame t, in
 the argmax of their decoded alphas, frame t's slots for the rest), `forecast others` (the
-reverse), and `true frame` (SAVi on frame t + f); for a model whose forecast starts from each
-slot moved at its velocity (`forecast_base = "kinematic"`), also `kinematic start` (that start,
-no change learned), `kinematic start, forecast spread` and `..., forecast vector and spread`
-(the centroid alone kinematic). Each row's paired difference to `copy` follows its mean (±
+reverse), and `true frame` (SAVi on frame t + f). Each row's paired difference to `copy` follows its mean (±
 standard error), then its mIoU and how much the decoded slots draw (FG-ARI looks only at the
 true vehicles' pixels: a forecast that draws more around them is not charged for it). Then, for
 the owners and for the rest: how far their centroid moves from t to t + f, how far the
@@ -48,11 +45,8 @@ def main() -> None:
     if not savi.config.slot_position:
         raise SystemExit("this SAVi's slots carry no position")
     d, K = savi.config.slot_size, savi.config.num_slots  # the vector; then centroid and spread
-    kinematic = policy.model.config.forecast_shift > 0
     rows = ("forecast", "copy", "forecast position", "forecast centroid", "forecast spread", "forecast vector",
-            "forecast owners", "forecast others", "true frame") + \
-        (("kinematic start", "kinematic start, forecast spread", "kinematic start, forecast vector and spread")
-         if kinematic else ())
+            "forecast owners", "forecast others", "true frame")
     scores = {r: [] for r in rows}
     mious = {r: [] for r in rows}
     pixels = {r: np.zeros(2) for r in rows}  # drawn, of them outside the true vehicles
@@ -80,12 +74,6 @@ def main() -> None:
                  "forecast owners": torch.where(own[..., None], pred, copy),
                  "forecast others": torch.where(own[..., None], copy, pred),
                  "true frame": fut}
-        if kinematic:
-            start = policy.model.forecast_start(policy._inputs(fb.batch))[:, -1].float().cpu()
-            slots |= {"kinematic start": start,
-                      "kinematic start, forecast spread": torch.cat([start[..., :d + 2], pred[..., d + 2:]], -1),
-                      "kinematic start, forecast vector and spread":
-                          torch.cat([pred[..., :d], start[..., d:d + 2], pred[..., d + 2:]], -1)}
         vehicles = fb.truth > 0  # (B, h, w) the true vehicles at t + f
         for r, z in slots.items():
             recon, _, masks = savi.decode(z)

@@ -21,7 +21,7 @@ import pyarrow as pa
 from bevkit.backends.base import Observation
 from bevkit.data.attributes import object_vectors
 from bevkit.data.carformer import POSE_COLUMNS, SampleConfig, frame_inputs, normalise_attributes
-from bevkit.data.slot_features import nearest_first, slot_motion, slot_object_vectors, slot_velocity
+from bevkit.data.slot_features import nearest_first, slot_object_vectors, slot_velocity
 from bevkit.episode import Recorder
 from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
@@ -65,7 +65,7 @@ class InputBuilder:
     def __init__(self, tokenizers: TokenizerSet, cfg: SampleConfig):
         self.tokenizers, self.cfg = tokenizers, cfg
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.context)
-        self._last_scene: np.ndarray | None = None  # slot_motion, slot_velocity: the frame before's slots
+        self._last_scene: np.ndarray | None = None  # slot_velocity: the frame before's slots
         self._last_pose: np.ndarray | None = None  # slot_velocity: ... and the ego's pose then
 
     def reset(self) -> None:
@@ -88,8 +88,6 @@ class InputBuilder:
         item["scene"] = np.asarray(scene)
         # the episode's first frame pairs with itself, as in the dataset: it moved nowhere
         before = item["scene"] if self._last_scene is None else self._last_scene
-        if self.cfg.slot_motion:
-            item["scene_motion"] = slot_motion(item["scene"], before)
         if self.cfg.slot_grid is not None:
             pose = np.array([np.asarray(frames[k])[0] for k in POSE_COLUMNS], np.float64)
             item["scene_velocity"] = slot_velocity(item["scene"], before, pose,
@@ -99,9 +97,9 @@ class InputBuilder:
         self._last_scene = item["scene"]
         if self.cfg.object_slots is not None:
             item["scene"], scene_mask = slot_scene(item["scene"], item.pop("scene_velocity"), self.cfg, self.tokenizers)
-        if self.cfg.slot_ego is not None:  # after the motion, which pairs slots in SAVi's order
+        if self.cfg.slot_ego is not None:  # after the velocity, which pairs slots in SAVi's order
             order = nearest_first(item["scene"], self.cfg.slot_ego)
-            item.update({k: item[k][order] for k in ("scene", "scene_motion", "scene_velocity") if k in item})
+            item.update({k: item[k][order] for k in ("scene", "scene_velocity") if k in item})
         if scene_mask is not None:
             item["scene_mask"] = np.asarray(scene_mask, dtype=bool)
         self._history.append(item)

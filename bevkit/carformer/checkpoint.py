@@ -70,7 +70,7 @@ def to_device(batch: dict[str, Tensor], device: torch.device, vqvae=None) -> dic
 
 
 # what a fine-tune may change of the model it starts from: how outputs are used, not the weights
-FINE_TUNE_MAY_CHANGE = ("forecast_shift", "forecast_place_only")
+FINE_TUNE_MAY_CHANGE = ("forecast_place_only",)
 
 
 def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Path,

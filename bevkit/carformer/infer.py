@@ -31,7 +31,7 @@ class Policy:
     def __init__(self, model: CarFormer, ckpt: dict, device: torch.device, vqvae=None):
         self.model = model.eval()
         self.device = device
-        self.sample_config = SampleConfig(**ckpt["sample_config"])
+        self.sample_config = SampleConfig.from_dict(ckpt["sample_config"])
         self.tokenizers = _tokenizers_from_json(ckpt["tokenizers"])
         self.representation = self.sample_config.representation
         self.vqvae = vqvae

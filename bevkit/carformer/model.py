@@ -28,12 +28,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevkit.data.slot_features import VELOCITY_SCALE
 from bevkit.slots.grid import duplicate_slots, holds_vehicle
 
 # config keys added after checkpoints were recorded
-LATER_KEYS = ("scene_standardise", "slot_motion", "slot_features", "slot_velocity", "blank_empty_slots",
-              "speed_dropout", "blank_duplicate_slots", "forecast_shift", "forecast_place_only")
+LATER_KEYS = ("slot_features", "slot_velocity", "blank_empty_slots", "blank_duplicate_slots", "forecast_place_only")
+# config keys of features removed because they drove no better (reports/cpu-reference.md, "what
+# we learned"), with the value that means "off": a checkpoint that has one on cannot be loaded
+REMOVED_KEYS = {"scene_standardise": False, "slot_motion": False, "speed_dropout": 0.0, "forecast_shift": 0.0}
 BLOCK_MEMBERS = ("target_point", "light", "speed", "objects", "route")
 HISTORIES = ("all", "scene")
 SLOT_FEATURES = ("all", "place")
@@ -72,14 +73,6 @@ class CarFormerConfig:
     # far as slot k at t + f is slot k at t moved: within a SAVi clip the predictor keeps it so,
     # across the store's independent 2-frame windows only partly.
     forecast_residual: bool = False
-    # slots only, with forecast_residual and slot_velocity, > 0: the change is predicted from
-    # each slot moved as constant velocity says instead of from the slot at t. Its centroid goes
-    # by its velocity over the ground less the ego's speed straight ahead, for the horizon: this
-    # many grid units per m/s (horizon [s] / metres per grid unit); a slot whose velocity is not
-    # known moves by the ego's speed alone. On col32-k18 that start, with no change learned,
-    # scores t+1 FG-ARI 0.759 against Input-Copy's 0.742; fine-tuned over three seeds it does no
-    # better than from the slot at t (reports/cpu-reference.md).
-    forecast_shift: float = 0.0
     # slots only, with forecast_residual: the forecast changes each slot's place alone (its last
     # 4 numbers: centroid and spread) and keeps its vector from t. A vehicle looks the same half
     # a second on; the learned change of the 64-number vector put the vehicles' slots further
@@ -95,16 +88,6 @@ class CarFormerConfig:
     # actions (the copycat problem): on data/cpu-ref context 2 halved the val waypoint error
     # and collided 19.5 times per km (reports/cpu-reference.md).
     history: str = "all"
-    # slots only: each slot dimension is standardised (the training samples' mean and spread,
-    # buffers the checkpoint carries) before the scene MLP. Raw, where a slot is (4 numbers in
-    # grid units: 1 m = 0.026, spread 0.2) is quiet beside its 64 latent numbers (spread about
-    # 1, up to 10, on data/cpu-ref's col32), though SAVi places the vehicle ahead within 0.2 m
-    # (so measured). Attribute vectors are standardised by the dataset already.
-    scene_standardise: bool = False
-    # slots only: each slot's token also gets the batch's scene_motion (B, T, K, 2), the change
-    # of its centroid since the frame before (bevkit.data.slot_features.slot_motion): how fast the
-    # vehicle ahead closes in, which a position-free SAVi's slot of one frame does not hold.
-    slot_motion: bool = False
     # slots only: what of each slot its token sees. "all": the slot vector; "place": only its
     # last 4 numbers (attention centroid and spread) times PLACE_GAIN, not the 64 latent ones.
     # A probe tells the vehicle ahead's speed better from the place than from the whole slot
@@ -125,10 +108,6 @@ class CarFormerConfig:
     # hold: col32 gives the vehicle ahead 1.9 object slots, 43% of the
     # vehicles in view two (bench/slot_objects.py).
     blank_duplicate_slots: float = 0.0
-    # share of the training steps whose speed token is a learned "speed unknown" token instead
-    # (ChauffeurNet's past-motion dropout). A policy that reads its own speed learns to ask for
-    # about the speed it has, and in closed loop drives on into the queue ahead.
-    speed_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("target_bins", "waypoint_bins", "block_members"):
@@ -150,38 +129,27 @@ class CarFormerConfig:
             raise ValueError(f"unknown history {self.history!r}: use one of {', '.join(HISTORIES)}")
         if self.history != "all" and self.context == 1:
             raise ValueError(f"history {self.history!r} needs context > 1 (one step has no earlier steps)")
-        if self.scene_standardise and self.representation != "slots":
-            raise ValueError("scene_standardise is for slots (attribute vectors are standardised by the dataset)")
-        if self.slot_motion and self.representation != "slots":
-            raise ValueError("slot_motion is for slots (attribute vectors hold each vehicle's speed)")
         if self.slot_velocity and self.representation != "slots":
             raise ValueError("slot_velocity is for slots (attribute vectors hold each vehicle's speed)")
         if self.slot_features not in SLOT_FEATURES:
             raise ValueError(f"unknown slot_features {self.slot_features!r}: use one of {', '.join(SLOT_FEATURES)}")
         if self.slot_features != "all" and self.representation != "slots":
             raise ValueError("slot_features is for slots")
-        if not 0.0 <= self.speed_dropout < 1.0:
-            raise ValueError(f"speed_dropout must be within [0, 1), got {self.speed_dropout}")
         if (self.blank_empty_slots or self.blank_duplicate_slots) and self.representation != "slots":
             raise ValueError("blank_empty_slots and blank_duplicate_slots are for slots (attribute vectors mark "
                              "absent objects themselves)")
         if self.blank_duplicate_slots < 0:
             raise ValueError(f"blank_duplicate_slots is a gap >= 0, got {self.blank_duplicate_slots}")
-        if self.slot_features == "place" and self.scene_standardise:
-            raise ValueError("slot_features 'place' scales the place itself: it excludes scene_standardise")
         if self.forecast_residual and self.representation != "slots":
             raise ValueError("forecast_residual needs the slots representation (attribute vectors and codes "
                              "do not keep their objects in order)")
-        if self.forecast_shift < 0 or (self.forecast_shift and not (self.forecast_residual and self.slot_velocity)):
-            raise ValueError("forecast_shift is >= 0, and > 0 needs forecast_residual and slot_velocity (it moves each "
-                             "slot by its velocity)")
         if self.forecast_place_only and not self.forecast_residual:
             raise ValueError("forecast_place_only keeps each slot's vector from t: it needs forecast_residual")
 
     @property
     def obj_dim(self) -> int:
         """Numbers per scene token that the object MLP reads."""
-        return (4 if self.slot_features == "place" else self.scene_dim) + 2 * self.slot_motion + 3 * self.slot_velocity
+        return (4 if self.slot_features == "place" else self.scene_dim) + 3 * self.slot_velocity
 
     @property
     def step_len(self) -> int:  # S
@@ -210,6 +178,11 @@ class CarFormerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CarFormerConfig":
+        for key, off in REMOVED_KEYS.items():
+            if d.get(key, off) != off:
+                raise ValueError(f"the checkpoint's model uses {key}, which bevkit no longer has (it drove no "
+                                 f"better): retrain it with `bevkit train`")
+        d = {k: v for k, v in d.items() if k not in REMOVED_KEYS}
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown CarFormer config keys {sorted(unknown)}")
@@ -337,16 +310,11 @@ class CarFormer(nn.Module):
         self.type_emb = nn.Embedding(8, H)
         if cfg.representation != "bev":
             self.obj_mlp = _mlp(cfg.obj_dim, H)
-        if cfg.scene_standardise:  # set from the training samples (set_scene_statistics)
-            self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
-            self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
         if cfg.representation == "attributes" or cfg.blank_empty_slots or cfg.blank_duplicate_slots:
             self.empty_object = nn.Parameter(torch.zeros(H))  # stands in for absent vehicles
         self.route_mlp = _mlp(ROUTE_DIM, H)
         if cfg.continuous_speed:
             self.speed_mlp = _mlp(1, H)
-        if cfg.speed_dropout > 0:
-            self.unknown_speed = nn.Parameter(torch.zeros(H))
         self.gru = GRUHead(H, cfg.gru_hidden, cfg.waypoints)
         self.lm_head = nn.Linear(H, cfg.waypoint_bins[0] + cfg.waypoint_bins[1], bias=False)
         # slots / attributes: regress the vector; bev: logits over the codebook
@@ -370,11 +338,6 @@ class CarFormer(nn.Module):
                 nn.init.zeros_(m.bias)
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, mean=0.0, std=0.02)
-
-    def set_scene_statistics(self, mean: Tensor, std: Tensor) -> None:
-        """(D,) each slot dimension's mean and spread over the training samples (scene_standardise)."""
-        self.scene_mean.copy_(mean)
-        self.scene_std.copy_(std.clamp_min(1e-3))
 
     def num_parameters(self, trainable_only: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
@@ -403,15 +366,9 @@ class CarFormer(nn.Module):
             if cfg.blank_duplicate_slots:
                 twice = duplicate_slots(scene, cfg.blank_duplicate_slots)  # (B, T, K)
                 empty = twice if empty is None else empty | twice
-            if cfg.scene_standardise:
-                scene = (scene.float() - self.scene_mean) / self.scene_std  # (B, T, K, D)
             scene = scene.to(wte.weight.dtype)
             if cfg.slot_features == "place":
                 scene = scene[..., -4:] * PLACE_GAIN  # (B, T, K, 4)
-            if cfg.slot_motion:
-                if "scene_motion" not in batch:
-                    raise ValueError("this model reads each slot's motion: the batch needs scene_motion (B, T, K, 2)")
-                scene = torch.cat([scene, batch["scene_motion"].to(scene.dtype)], dim=-1)  # (B, T, K, D + 2)
             if cfg.slot_velocity:
                 if "scene_velocity" not in batch:
                     raise ValueError("this model reads each slot's velocity: the batch needs scene_velocity (B, T, K, 3)")
@@ -429,10 +386,6 @@ class CarFormer(nn.Module):
         if cfg.continuous_speed:
             speed = self.speed_mlp(batch["speed_value"].to(tokens.dtype)[..., None] * INPUT_SCALE)  # (B, T, H)
             tokens = torch.cat([tokens[:, :, :3], (tokens[:, :, 3] + speed)[:, :, None]], dim=2)
-        if self.training and cfg.speed_dropout > 0:
-            drop = torch.rand(B, T, device=tokens.device) < cfg.speed_dropout  # (B, T)
-            speed = torch.where(drop[..., None], self.unknown_speed.to(tokens.dtype), tokens[:, :, 3])  # (B, T, H)
-            tokens = torch.cat([tokens[:, :, :3], speed[:, :, None]], dim=2)
         x = torch.cat([tokens, obj, route, wte(q + self.wp_offsets)], dim=2)  # (B, T, S, H)
         x = x.reshape(B, T * cfg.step_len, -1)  # (B, L, H)
         return x + self.transformer.wpe(self.positions) + self.type_emb(self.token_type)
@@ -443,20 +396,6 @@ class CarFormer(nn.Module):
         for block in self.transformer.h:
             x = block(x, self.attn_mask)
         return self.transformer.ln_f(x)
-
-    def forecast_start(self, batch: dict[str, Tensor]) -> Tensor:
-        """(B, T, K, D) each slot of the batch's scene with its centroid moved at constant velocity
-        over the horizon (forecast_shift), the ego driving straight at its speed."""
-        s = self.config.forecast_shift  # [grid units per m/s]
-        scene = batch["scene"].float()
-        vel = batch["scene_velocity"].float()  # (B, T, K, 3): x forward, y left [m/s] x VELOCITY_SCALE, known
-        v = torch.where(vel[..., 2:] > 0, vel[..., :2] / VELOCITY_SCALE, torch.zeros_like(vel[..., :2]))
-        ego = batch["speed_value"].float()[..., None]  # (B, T, 1) [m/s]
-        # grid y grows backwards and grid x to the right (bevkit.slots.grid.centroids_in_metres)
-        dy = -(v[..., 0] - ego) * s  # (B, T, K) grid y
-        dx = -v[..., 1] * s  # grid x
-        return torch.cat([scene[..., :-4], scene[..., -4:-3] + dy[..., None], scene[..., -3:-2] + dx[..., None],
-                          scene[..., -2:]], dim=-1)
 
     def forward(self, batch: dict[str, Tensor], heads: tuple[str, ...] = ("gru", "lm", "forecast")) -> dict:
         """-> {"waypoints": (B, T, W, 2) [m], "lm_x"/"lm_y": (B, T, W, bins) logits,
@@ -478,7 +417,7 @@ class CarFormer(nn.Module):
             out["lm_x"], out["lm_y"] = logits[:, :, 0::2, :nx], logits[:, :, 1::2, nx:]
         if "forecast" in heads:
             f = self.forecast_head(h[:, :, cfg.obj_start:cfg.route_start])  # (B, T, K, D)
-            start = self.forecast_start(batch).to(f.dtype) if cfg.forecast_shift else batch["scene"].to(f.dtype)
+            start = batch["scene"].to(f.dtype)
             out["forecast"] = start + f if cfg.forecast_residual else f
             if cfg.forecast_place_only:  # the loss's; the forecast keeps the vector, moves the place
                 out["forecast_trained"] = out["forecast"]

@@ -174,8 +174,6 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
               **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
     torch.manual_seed(cfg.seed)
     model = CarFormer(mcfg).to(device)
-    if mcfg.scene_standardise:
-        model.set_scene_statistics(*(t.to(device) for t in scene_statistics(train_ds)))
     if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written
         init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     if main_proc:
@@ -344,14 +342,6 @@ def check_slot_positions(root: Path, slots_name: str) -> None:
 def _sample_rows(ds: CarFormerDataset, max_rows: int) -> np.ndarray:
     """At most max_rows of ds's sample rows, evenly spread."""
     return ds.index[np.linspace(0, len(ds.index) - 1, min(max_rows, len(ds.index))).astype(np.int64)]
-
-
-def scene_statistics(ds: CarFormerDataset, max_rows: int = 20000) -> tuple[torch.Tensor, torch.Tensor]:
-    """(D,) mean and (D,) spread of each slot dimension over ds's samples (all K slots)."""
-    scene = ds.scene[_sample_rows(ds, max_rows)].astype(np.float64)  # (n, K, D)
-    flat = scene.reshape(-1, scene.shape[-1])
-    return (torch.from_numpy(flat.mean(axis=0).astype(np.float32)),
-            torch.from_numpy(np.maximum(flat.std(axis=0), 1e-3).astype(np.float32)))
 
 
 def forecast_scale(ds: CarFormerDataset, residual: bool, max_rows: int = 20000) -> torch.Tensor:

@@ -10,7 +10,6 @@ A sample is the context window ending at frame t (T = `context` steps, 0.5 s apa
     route            (T, 2, 6) float the two PlanT route vectors (normalised)
     scene            slots: (T, K, D) float16 | attributes: (T, M, 6) float32 | bev: (T, 8, H, W) uint8 0/1
     scene_mask       attributes only: (T, M) bool, True where an object is present
-    scene_motion     slots with slot_motion: (T, K, 2) float32, each slot's centroid change since the frame before
     scene_velocity   slots with slot_grid: (T, K, 3) float32, each slot's velocity over the ground and whether it is known
 With slot_ego set, the K slots of each step (and of its future scene) come nearest the ego first.
     scene_future     the scene at t + f for every context step (when forecast > 0)
@@ -35,7 +34,7 @@ from bevkit.control import brakes
 from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
 from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
-from bevkit.data.slot_features import episode_slot_velocity, nearest_first, slot_motion, slot_object_vectors
+from bevkit.data.slot_features import episode_slot_velocity, nearest_first, slot_object_vectors
 from bevkit.stores import layout
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
@@ -60,7 +59,6 @@ class SampleConfig:
     slots_name: str = "default"  # DATASET/slots/NAME
     bev_name: str = "bev"  # DATASET/NAME
     normalise: bool = True
-    slot_motion: bool = False  # slots: add scene_motion (slots whose last 4 numbers are their place)
     # slots: the ego's (y, x) on SAVi's grid; set, each step's slots come nearest it first
     # (nearest_first). The training run sets it from the BEV geometry; the checkpoint carries it.
     slot_ego: tuple[float, float] | None = None
@@ -73,6 +71,14 @@ class SampleConfig:
     # with slot_grid: a slot whose own velocity is not known takes the one from the object
     # slot of the frame before that lies nearest over the ground (slot_velocity's `match`)
     velocity_match: bool = False
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SampleConfig":
+        """As a checkpoint records it; slot_motion, a removed input, only where it was off."""
+        if d.get("slot_motion"):
+            raise ValueError("the checkpoint's samples use slot_motion, which bevkit no longer has (it drove no "
+                             "better): retrain it with `bevkit train`")
+        return cls(**{k: v for k, v in d.items() if k != "slot_motion"})
 
     def __post_init__(self) -> None:
         if self.slot_ego is not None:
@@ -90,8 +96,6 @@ class SampleConfig:
             raise ValueError("object_slots is for attributes, with the slot_grid of that store")
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"unknown representation {self.representation!r}: use one of {', '.join(REPRESENTATIONS)}")
-        if self.slot_motion and self.representation != "slots":
-            raise ValueError(f"slot_motion is for slots, not {self.representation}")
         if not 1 <= self.context <= 4:
             raise ValueError(f"context must be 1..4, got {self.context}")
         if self.forecast < 0 or self.max_objects < 1 or self.object_radius <= 0:
@@ -171,7 +175,6 @@ class CarFormerDataset:
             raise ValueError(f"pose augmentation needs the attributes representation, not {config.representation}")
         self.root, self.split, self.cfg, self.augment = Path(root), split, config, augment
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
-        self.scene_motion: np.ndarray | None = None  # slots with slot_motion: (N, K, 2)
         self.scene_velocity: np.ndarray | None = None  # slots with slot_grid: (N, K, 3)
         self.slot_order: np.ndarray | None = None  # slots with slot_ego: (N, K) nearest_first of each frame
         dataset = collect_hash(self.root)
@@ -262,9 +265,6 @@ class CarFormerDataset:
             return normalise_attributes(v, m, self.tokenizers, cfg.normalise), m
         if cfg.representation == "slots":
             arrays = self._read_slots(cfg.slots_name)
-            if cfg.slot_motion:  # an episode's first frame has none before it: it moved nowhere
-                self.scene_motion = np.concatenate([slot_motion(a, np.concatenate([a[:1], a[:-1]])) for a in arrays]) \
-                    if arrays else np.zeros((n, 1, 2), np.float32)
             if cfg.slot_grid is not None:  # an episode's first frame pairs with itself: no time passed
                 self.scene_velocity = np.concatenate([
                     episode_slot_velocity(a, p, cfg.slot_grid, cfg.velocity_match)
@@ -353,10 +353,9 @@ class CarFormerDataset:
         }
         if self.scene_mask is not None:
             out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
-        for key in ("scene_motion", "scene_velocity"):
-            if getattr(self, key) is not None:
-                x = getattr(self, key)[rows]
-                out[key] = torch.from_numpy(x if self.slot_order is None else _ordered(x, self.slot_order[rows]))
+        if self.scene_velocity is not None:
+            x = self.scene_velocity[rows]
+            out["scene_velocity"] = torch.from_numpy(x if self.slot_order is None else _ordered(x, self.slot_order[rows]))
         if self.augment is not None:
             out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
         if self.cfg.forecast:

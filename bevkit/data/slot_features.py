@@ -13,9 +13,6 @@ import numpy as np
 from bevkit.records import to_ego_frame, to_world_frame
 from bevkit.slots.grid import centroids_in_metres, duplicate_slots, holds_vehicle
 
-# slot_motion's unit: a centroid change of 0.1 of SAVi's grid per frame reads 1.0. On the
-# cpu-reference BEV (the grid spans 37 m, 2 frames/s) that is about 7.5 m/s of closing speed.
-MOTION_GAIN = 10.0
 VELOCITY_SCALE = 0.25  # slot_velocity's unit: 4 m/s reads 1.0 (attribute speeds spread about 3.6 m/s)
 # [m/s] faster reads as not known: the slot's colour went to another vehicle (more vehicles
 # than palette colours) or it entered the view; town traffic drives at most 13.9 m/s
@@ -23,21 +20,6 @@ MAX_SLOT_SPEED = 20.0
 # [m] object slots nearer each other than this hold one vehicle: their centroids pair within
 # 0.1 m or from 1.5 m up (parked or queued vehicles' centres lie 5 m or more apart)
 DUPLICATE_GAP = 1.0
-
-
-def slot_motion(slots: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    """Slots (..., K, D) of a frame and (..., K, D) of the frame before -> (..., K, 2) float32:
-    how far each slot's attention centroid (y, x: the slot's numbers -4 and -3) moved, times
-    MOTION_GAIN. The dataset and the closed-loop agent both call this.
-
-    A slot of a position-free SAVi (such as the cpu-colour preset's) holds what it looks like
-    and where it is at t, nothing of where it was: the vehicle ahead standing and the one
-    driving away at the same gap give the same slot. With slots bound
-    to a colour, slot k is the same vehicle in both frames, so the change is its motion in the
-    ego frame."""
-    now = np.asarray(slots, np.float32)[..., -4:-2]
-    before = np.asarray(previous, np.float32)[..., -4:-2]
-    return ((now - before) * MOTION_GAIN).astype(np.float32)
 
 
 def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, previous_pose: np.ndarray,
@@ -49,10 +31,10 @@ def slot_velocity(slots: np.ndarray, previous: np.ndarray, pose: np.ndarray, pre
     first frame), the slot held no single vehicle in either frame (mean spread from
     COMPACT_SPREAD up), or it moved faster than MAX_SLOT_SPEED.
 
-    slot_motion's centroid change is relative to the ego: a standing queue comes at the ego
-    with its own speed, so the model would have to subtract the ego's speed token from every
-    slot. Here the ego's own move between the frames is taken out, so a standing vehicle reads
-    0 whether the ego drives or not, as an attribute vector's speed does.
+    A centroid's change alone is relative to the ego: a standing queue comes at the ego with
+    its own speed, so the model would have to subtract the ego's speed token from every slot.
+    Here the ego's own move between the frames is taken out, so a standing vehicle reads 0
+    whether the ego drives or not, as an attribute vector's speed does.
 
     `match`: an object slot at t whose own velocity is not known is paired instead with the
     object slot of the frame before, of any colour, that lies nearest it over the ground (known

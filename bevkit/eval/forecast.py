@@ -151,9 +151,8 @@ def forecast_kind(cfg: CarFormerConfig) -> str:
     """What a slots model's forecast is, in words, from its CarFormerConfig."""
     if not cfg.forecast_residual:
         return "the slots predicted whole"
-    start = "each slot moved at its velocity over the ground" if cfg.forecast_shift else "each slot as at t"
     change = "of its place (centroid and spread), its vector kept" if cfg.forecast_place_only else ""
-    return f"{start} plus a learned change {change}".rstrip()
+    return f"each slot as at t plus a learned change {change}".rstrip()
 
 
 def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path:

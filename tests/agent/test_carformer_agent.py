@@ -96,7 +96,7 @@ def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_pa
     assert CarFormerPolicy(pipeline_dataset, checkpoint=right_bev).representation == "slots"  # the same params pass
 
 
-def test_slot_motion_refuses_slots_that_do_not_carry_their_place(pipeline_dataset):
+def test_placed_slot_inputs_refuse_slots_that_do_not_carry_their_place(pipeline_dataset):
     from bevkit.carformer.train import check_slot_positions
     from bevkit.stores.schema import SchemaError
 

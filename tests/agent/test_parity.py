@@ -56,25 +56,24 @@ def replay(root, episode):
     return route, read_json(d / "episode.json")["route"]["town"], out
 
 
-@pytest.mark.parametrize("representation", ["slots", "slots+motion", "slots+motion+nearest", "slots+velocity+nearest",
+@pytest.mark.parametrize("representation", ["slots", "slots+nearest", "slots+velocity+nearest",
                                             "slots+velocity+match", "attributes", "attributes+slots",
                                             "attributes+slots+match", "bev"])
 @pytest.mark.parametrize("context", [1, 2])
 def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, representation, context):
     from bevkit.agent.carformer import CarFormerPolicy
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
-    from bevkit.data.slot_features import MOTION_GAIN, VELOCITY_SCALE
+    from bevkit.data.slot_features import VELOCITY_SCALE
     from bevkit.raster.store import BEVStore
 
     root = pipeline_dataset
-    # each slot's centroid change, the slots nearest an ego first (their numbers -4..-1 here: any)
+    # the slots nearest an ego first (their numbers -4..-1 here: any); each slot's ground velocity
     # attributes+slots: object vectors read off the slots (SampleConfig.object_slots); +match:
     # unknown slot velocities from the nearest object slot before (SampleConfig.velocity_match)
-    motion, nearest, velocity, off_slots, match = ("+" + w in representation
-                                                   for w in ("motion", "nearest", "velocity", "slots", "match"))
+    nearest, velocity, off_slots, match = ("+" + w in representation for w in ("nearest", "velocity", "slots", "match"))
     representation = representation.split("+")[0]
     grid = (0.2, -0.1, 37.0)  # the ego's grid (y, x) and metres per grid unit
-    cfg = SampleConfig(representation=representation, context=context, slot_motion=motion,
+    cfg = SampleConfig(representation=representation, context=context,
                        slot_ego=grid[:2] if nearest else None, slot_grid=grid if velocity or off_slots else None,
                        object_slots="default" if off_slots else None, velocity_match=match)
     checked = objects = 0
@@ -95,17 +94,15 @@ def test_live_inputs_equal_the_dataset_samples(pipeline_dataset, fake_policy, re
                 want = ds.__getitems__([i])
                 got = fake.batches[int(ds.index[i] - ds.offsets[e])]
                 extra = ("scene_mask",) if representation == "attributes" else \
-                    ("scene_motion",) * motion + ("scene_velocity",) * velocity
+                    ("scene_velocity",) * velocity
                 for k in INPUT_KEYS + extra:
                     assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
                     if k == "scene" and off_slots:  # metres off fp16 slots, standardised
                         assert torch.allclose(got[k], want[k], atol=2e-3 * grid[2] * np.sqrt(12) / 0.5), k
-                    elif k in ("scene", "scene_motion", "scene_velocity") and representation == "slots":
+                    elif k in ("scene", "scene_velocity") and representation == "slots":
                         # one frame at a time vs extraction's batches: float rounding, then fp16
-                        # (the motion: the difference of two such slots, times MOTION_GAIN; the
-                        # velocity: in metres over the 0.5 s between frames, times VELOCITY_SCALE)
-                        tol = 2e-3 * {"scene": 1, "scene_motion": 2 * MOTION_GAIN,
-                                      "scene_velocity": 2 * grid[2] * VELOCITY_SCALE / 0.5}[k]
+                        # (the velocity: in metres over the 0.5 s between frames, times VELOCITY_SCALE)
+                        tol = 2e-3 * {"scene": 1, "scene_velocity": 2 * grid[2] * VELOCITY_SCALE / 0.5}[k]
                         assert torch.allclose(got[k].float(), want[k].float(), atol=tol), k
                     else:
                         assert torch.equal(got[k], want[k]), (k, episode, i)

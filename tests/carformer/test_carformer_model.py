@@ -320,50 +320,6 @@ def test_an_unknown_history_or_one_without_earlier_steps_is_refused():
         tiny(history="scene", context=1)
 
 
-def test_scene_standardise_makes_the_model_blind_to_each_slot_dimensions_scale():
-    """With the statistics moved along with the slots, a rescaled and shifted slot dimension
-    changes nothing; the statistics travel in the state dict; a config without it records
-    what it recorded before the option existed."""
-    torch.manual_seed(0)
-    cfg = tiny(scene_standardise=True)
-    model = CarFormer(cfg).eval()
-    b = batch(cfg)
-    scale, shift = torch.rand(cfg.scene_dim) * 50 + 0.01, torch.randn(cfg.scene_dim) * 10
-    model.set_scene_statistics(torch.zeros(cfg.scene_dim), torch.ones(cfg.scene_dim))
-    ref = model(b, heads=("gru",))["waypoints"]
-    moved = CarFormer(cfg).eval()
-    moved.load_state_dict(model.state_dict())
-    moved.set_scene_statistics(shift, scale)
-    out = moved(dict(b, scene=b["scene"] * scale + shift), heads=("gru",))["waypoints"]
-    assert torch.allclose(out, ref, atol=1e-4)
-    assert not torch.allclose(model(dict(b, scene=b["scene"] * scale + shift), heads=("gru",))["waypoints"], ref)
-    assert torch.equal(moved.state_dict()["scene_std"], scale)
-    assert "scene_standardise" not in tiny().to_dict() and tiny().to_dict() == CarFormerConfig.from_dict(tiny().to_dict()).to_dict()
-    with pytest.raises(ValueError, match="scene_standardise is for slots"):
-        tiny("attributes", scene_standardise=True)
-
-
-def test_slot_motion_gives_each_slot_token_its_centroids_change():
-    """A slot_motion model reads scene_motion beside the slots (and refuses a batch without
-    it); a model without it ignores it; a config without it records what it recorded before."""
-    torch.manual_seed(0)
-    cfg = tiny(slot_motion=True)
-    model = CarFormer(cfg).eval()
-    b = batch(cfg)
-    b["scene_motion"] = torch.zeros(*b["scene"].shape[:3], 2)
-    ref = model(b, heads=("gru",))["waypoints"]
-    moved = model(dict(b, scene_motion=torch.randn(*b["scene"].shape[:3], 2)), heads=("gru",))["waypoints"]
-    assert not torch.allclose(moved, ref)
-    with pytest.raises(ValueError, match="needs scene_motion"):
-        model({k: v for k, v in b.items() if k != "scene_motion"}, heads=("gru",))
-    plain = CarFormer(tiny()).eval()
-    assert torch.equal(plain(b, heads=("gru",))["waypoints"],
-                       plain(dict(b, scene_motion=torch.randn(*b["scene"].shape[:3], 2)), heads=("gru",))["waypoints"])
-    assert "slot_motion" not in tiny().to_dict() and CarFormerConfig.from_dict(cfg.to_dict()).slot_motion
-    with pytest.raises(ValueError, match="slot_motion is for slots"):
-        tiny("attributes", slot_motion=True)
-
-
 def test_slot_features_place_reads_only_where_each_slot_is():
     """A "place" model's waypoints move with a slot's last 4 numbers (its centroid and spread)
     and not with its latent numbers; the config records the choice only when it is made."""
@@ -447,79 +403,22 @@ def test_duplicate_slots_agrees_on_numpy_and_torch_and_keeps_the_lowest_rank():
     assert duplicate_slots(s, 0.02, rank=rank).tolist() == [[True, False, False, False]]
 
 
-def test_speed_dropout_hides_the_speed_in_training_only():
-    """In training a share of the steps reads the learned 'speed unknown' token, whatever the
-    speed; in eval the speed always counts."""
-    torch.manual_seed(0)
-    cfg = tiny(speed_dropout=0.5)
-    model = CarFormer(cfg).train()
-    b = batch(cfg)
-    other = dict(b, speed=(b["speed"] + 1) % cfg.speed_bins)
-    torch.manual_seed(1)
-    seen = model.embed(b)
-    torch.manual_seed(1)
-    moved = model.embed(other)  # the same steps dropped
-    speed_pos = 3  # g_x g_y l v: the fourth token of each step
-    per_step = (seen - moved).reshape(*b["speed"].shape, cfg.step_len, -1)[:, :, speed_pos].abs().sum(-1)  # (B, T)
-    assert (per_step == 0).any() and (per_step > 0).any()  # some steps hid the speed, others did not
-    model.eval()
-    shown = model.embed(b)
-    assert not torch.equal(shown, model.embed(other)) and shown.shape == seen.shape
-    assert "speed_dropout" not in tiny().to_dict()
-    with pytest.raises(ValueError, match="speed_dropout"):
-        tiny(speed_dropout=1.0)
-
-
 def test_slot_velocity_gives_each_slot_token_its_velocity():
     """A slot_velocity model reads scene_velocity beside the slots and refuses a batch without it."""
     torch.manual_seed(0)
-    cfg = tiny(slot_velocity=True, slot_motion=True)
+    cfg = tiny(slot_velocity=True)
     model = CarFormer(cfg).eval()
     b = batch(cfg)
-    b["scene_motion"] = torch.zeros(*b["scene"].shape[:3], 2)
     b["scene_velocity"] = torch.zeros(*b["scene"].shape[:3], 3)
     ref = model(b, heads=("gru",))["waypoints"]
     fast = dict(b, scene_velocity=torch.randn(*b["scene"].shape[:3], 3))
     assert not torch.allclose(model(fast, heads=("gru",))["waypoints"], ref)
-    assert model.obj_mlp[0].in_features == cfg.scene_dim + 2 + 3
+    assert model.obj_mlp[0].in_features == cfg.scene_dim + 3
     with pytest.raises(ValueError, match="needs scene_velocity"):
         model({k: v for k, v in b.items() if k != "scene_velocity"}, heads=("gru",))
     assert "slot_velocity" not in tiny().to_dict()
     with pytest.raises(ValueError, match="slot_velocity is for slots"):
         tiny("attributes", slot_velocity=True)
-
-
-def test_a_kinematic_forecast_starts_from_each_slot_moved_at_its_velocity():
-    """forecast_shift: with no change predicted, the forecast is each slot moved at constant
-    velocity over the ground, less the ego's own straight move (grid y grows backwards, x to
-    the right); a slot whose velocity is not known moves by the ego's alone."""
-    from bevkit.data.slot_features import VELOCITY_SCALE
-
-    torch.manual_seed(0)
-    shift = 0.5 / 40.0  # 0.5 s on a grid of 40 m per unit
-    cfg = tiny(slot_velocity=True, forecast_residual=True, forecast_shift=shift)
-    model = CarFormer(cfg).eval()
-    b = batch(cfg)
-    B, T, K = b["scene"].shape[:3]
-    vel = torch.zeros(B, T, K, 3)
-    vel[..., 0, :] = torch.tensor([8.0 * VELOCITY_SCALE, 2.0 * VELOCITY_SCALE, 1.0])  # slot 0: 8 m/s ahead, 2 left
-    vel[..., 1, :] = torch.tensor([8.0 * VELOCITY_SCALE, 0.0, 0.0])  # slot 1: not known
-    b.update(scene_velocity=vel, speed_value=torch.full((B, T), 6.0))  # the ego at 6 m/s
-    with torch.no_grad():
-        model.forecast_head[1].weight.zero_()
-        model.forecast_head[1].bias.zero_()
-        f = model(b, heads=("forecast",))["forecast"]
-    s = b["scene"]
-    moved = f - s
-    assert torch.equal(moved[..., :-4], torch.zeros_like(moved[..., :-4]))  # the vector as at t
-    assert torch.equal(moved[..., -2:], torch.zeros_like(moved[..., -2:]))  # and the spread
-    assert torch.allclose(moved[..., 0, -4], torch.tensor(-(8.0 - 6.0) * shift))  # 1 m ahead: grid y down
-    assert torch.allclose(moved[..., 0, -3], torch.tensor(-2.0 * shift))  # 1 m left: grid x down
-    assert torch.allclose(moved[..., 1, -4], torch.tensor(6.0 * shift))  # stands: comes back at the ego's speed
-    assert torch.allclose(moved[..., 1, -3], torch.tensor(0.0))
-    with pytest.raises(ValueError, match="needs forecast_residual and slot_velocity"):
-        tiny(forecast_residual=True, forecast_shift=shift)
-    assert "forecast_shift" not in tiny().to_dict()  # checkpoints recorded before it stay equal
 
 
 def test_a_place_only_forecast_keeps_each_slot_vector_and_moves_its_place():
@@ -544,3 +443,18 @@ def test_a_place_only_forecast_keeps_each_slot_vector_and_moves_its_place():
     with pytest.raises(ValueError, match="needs forecast_residual"):
         tiny(forecast_place_only=True)
     assert "forecast_place_only" not in tiny().to_dict()  # checkpoints recorded before it stay equal
+
+
+@pytest.mark.parametrize("key, on", [("scene_standardise", True), ("slot_motion", True), ("speed_dropout", 0.3),
+                                     ("forecast_shift", 0.01)])
+def test_a_checkpoint_of_a_removed_feature_loads_where_it_was_off_and_is_refused_in_one_line_where_on(key, on):
+    from bevkit.carformer.model import REMOVED_KEYS
+    from bevkit.data.carformer import SampleConfig
+
+    d = tiny().to_dict()
+    assert CarFormerConfig.from_dict({**d, key: REMOVED_KEYS[key]}) == tiny()  # as older checkpoints wrote it
+    with pytest.raises(ValueError, match=f"uses {key}, which bevkit no longer has.*retrain it with `bevkit train`"):
+        CarFormerConfig.from_dict({**d, key: on})
+    assert SampleConfig.from_dict({"representation": "slots", "slot_motion": False}) == SampleConfig()
+    with pytest.raises(ValueError, match="slot_motion, which bevkit no longer has"):
+        SampleConfig.from_dict({"representation": "slots", "slot_motion": True})

@@ -61,8 +61,6 @@ def test_the_forecast_report_says_what_the_forecast_starts_from_and_changes():
     assert forecast_kind(CarFormerConfig(forecast_residual=True)) == "each slot as at t plus a learned change"
     assert forecast_kind(CarFormerConfig(forecast_residual=True, forecast_place_only=True)) == \
         "each slot as at t plus a learned change of its place (centroid and spread), its vector kept"
-    assert forecast_kind(CarFormerConfig(forecast_residual=True, slot_velocity=True, forecast_shift=0.01)) == \
-        "each slot moved at its velocity over the ground plus a learned change"
 
 
 def test_forecast_refuses_a_mismatched_savi_and_non_slots_models(trained, tmp_path, capsys):
