@@ -25,8 +25,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from bevkit.dagger import dagger_episodes
-from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.stores import layout
+from bevkit.stores.dataset import Dataset
 from bevkit.tokenize.split import load_split
 
 
@@ -55,8 +55,8 @@ def main() -> None:
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--round", default="d1")
     a = ap.parse_args()
-    split = load_split(split_path(a.dataset))["routes"]
-    expert = [e for e, r in episode_routes(a.dataset).items() if split.get(r) == "train"]
+    split = load_split(Dataset(a.dataset).split_path)["routes"]
+    expert = [e for e, r in Dataset(a.dataset).episode_routes().items() if split.get(r) == "train"]
     rows = [("expert episodes", expert), (f"round {a.round}", dagger_episodes(a.dataset, a.round))]
     print(f"{'':18} {'frames':>8} {'moving >5 m/s':>14} {'hard braking':>13} {'share of moving':>16} "
           f"{'stops dead':>11} {'share':>7}")

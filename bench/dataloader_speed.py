@@ -56,8 +56,9 @@ def main() -> None:
     from torch.utils.data import DataLoader
 
     from bevkit.data.carformer import CarFormerDataset, SampleConfig, make_loader
-    from bevkit.slots.store import SlotStore, slots_dir, write_slots
+    from bevkit.slots.store import SlotStore, write_slots
     from bevkit.stores import layout
+    from bevkit.stores.dataset import Dataset
 
     root = args.dataset
     try:
@@ -66,7 +67,7 @@ def main() -> None:
     except Exception:
         name = "bench-random"
         for e in layout.kept_episodes(root):
-            p = slots_dir(root, name) / f"{e}.zarr"
+            p = Dataset(root).slots_episode(name, e)
             if not p.exists():
                 n = pq.ParquetFile(layout.episode_dir(root, e) / "frames.parquet").metadata.num_rows
                 write_slots(p, np.random.default_rng(0).standard_normal((n, 30, 128)), "random")

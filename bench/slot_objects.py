@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from bevkit.agent.raster import recorded_raster_config
+from bevkit.raster.store import recorded_raster_config
 from bevkit.carformer.train import slot_grid
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
 from bevkit.data.slot_features import DUPLICATE_GAP, slot_object_vectors

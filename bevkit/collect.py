@@ -21,12 +21,15 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends import BACKENDS, BEHAVIOUR, make_backend, worker_backend
-from bevkit.stages import prepare_stage, run_tasks
+from bevkit.backends.base import RouteSpec
+from bevkit.episode import run_episode
+from bevkit.executor import run_tasks
 from bevkit.stores import layout
+from bevkit.stores.dataset import COLLECT
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
-from bevkit.stores.manifest import Manifest
+from bevkit.stores.manifest import Manifest, prepare_stage
 
-STAGE = "collect"
+STAGE = COLLECT
 
 
 @dataclass(frozen=True)
@@ -93,9 +96,6 @@ def attempt_seed(base: int, route_id: str, seed_index: int, attempt: int) -> int
 
 def run_task(task: Task) -> dict:
     """All attempts of one (route, seed index); writes the kept episode and its index entry."""
-    from bevkit.backends.base import RouteSpec
-    from bevkit.episode import run_episode
-
     cfg, root = task.config, Path(task.root)
     spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
     backend = worker_backend(cfg.backend, **cfg.backend_options())

@@ -24,23 +24,24 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.agent.loop import AgentDriver
-from bevkit.backends import CLOSED_LOOP
+from bevkit.backends import CLOSED_LOOP, worker_backend
+from bevkit.backends.base import RouteSpec
 from bevkit.collect import CollectConfig, attempt_seed, write_episode
-from bevkit.episode import N_WAYPOINTS
+from bevkit.episode import N_WAYPOINTS, run_episode
+from bevkit.eval.drive import DriveConfig, worker_policy
+from bevkit.executor import run_tasks
 from bevkit.records import to_ego_frame
-from bevkit.stages import collect_entry, prepare_stage, run_tasks
 from bevkit.stores import layout
 from bevkit.stores.checkpoint import file_hash
+from bevkit.stores.dataset import DAGGER, Dataset, dagger_record
 from bevkit.stores.io import read_json, read_parquet
+from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import plain_name, remove_inside
 from bevkit.stores.schema import SchemaError
+from bevkit.tokenize.split import load_split
 
-STAGE = "dagger"
+STAGE = DAGGER  # also the `driver.kind` of a round's episodes
 _SEED_SALT = 0xDA66E  # DAgger traffic seeds differ from the expert's seeds of the same route
-
-
-def stage_name(name: str) -> str:
-    return f"{STAGE}:{plain_name(name, 'DAgger round name')}"
 
 
 def episode_name(route_id: str, name: str, seed_index: int) -> str:
@@ -68,7 +69,6 @@ class DaggerConfig:
 
     def drive_config(self):
         """The policy as `bevkit eval drive` builds it (bevkit.eval.drive.worker_policy)."""
-        from bevkit.eval.drive import DriveConfig
         return DriveConfig(policy="carformer", checkpoint=self.checkpoint, savi=self.savi)
 
     def params(self, checkpoint_hash: str, collect: str) -> dict:
@@ -143,11 +143,6 @@ def run_dagger_task(task: DaggerTask) -> dict:
     """One learner-driven, expert-labelled episode, written with its `driver` entry."""
     import torch
 
-    from bevkit.backends import worker_backend
-    from bevkit.backends.base import RouteSpec
-    from bevkit.episode import run_episode
-    from bevkit.eval.drive import worker_policy
-
     cfg, col = task.config, task.collect
     torch.set_num_threads(1)  # batch-1 inference: threads cost more than they give (eval.drive)
     spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
@@ -195,13 +190,11 @@ def episode_driver(root: Path, episode: str) -> dict | None:
 
 def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False, progress: bool = True) -> DaggerSummary:
     """Run (or resume) DAgger round `cfg.name` over the training split's routes."""
-    from bevkit.fit_tokenizers import split_path
-    from bevkit.tokenize.split import load_split
-
     root = Path(root)
     t0 = time.perf_counter()
-    collect = collect_entry(root)
-    if not split_path(root).exists():
+    ds = Dataset(root)
+    collect = ds.collect_entry()
+    if not ds.split_path.exists():
         raise SchemaError(f"{root} has no split (run `bevkit fit-tokenizers` first)")
     if not Path(cfg.checkpoint).is_file():
         raise SchemaError(f"no checkpoint at {cfg.checkpoint}")
@@ -209,22 +202,21 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
     col = CollectConfig(**{k: (tuple(v) if k == "towns" else v) for k, v in collect["params"].items() if k in known})
     if col.backend != "sumo":
         raise ValueError(f"DAgger needs the sumo backend's expert fork; {root} was collected with {col.backend}")
-    from bevkit.eval.drive import worker_policy
     # the policy once here: a checkpoint that does not fit the dataset fails in one line, not per worker
     worker_policy(cfg.drive_config(), root)
     params = cfg.params(file_hash(cfg.checkpoint), collect["params_hash"])
-    stage = stage_name(cfg.name)
+    stage = dagger_record(cfg.name)
 
     def clear() -> None:
         for e in dagger_episodes(root, cfg.name):
             remove_inside(root, layout.episode_dir(root, e))
             # and what was made from it: its BEV (any store) and slots (any store)
-            for made in [*root.glob(f"*/{e}.zarr"), *root.glob(f"slots/*/{e}.zarr")]:
+            for made in ds.made_from(e):
                 remove_inside(root, made)
 
     manifest = prepare_stage(root, stage, params, force, clear, inputs={"collect": collect["params_hash"]})
     stage_hash = manifest.stage(stage)["params_hash"]
-    split = load_split(split_path(root))["routes"]
+    split = load_split(ds.split_path)["routes"]
     routes = [r for r in read_parquet(layout.routes_path(root), "routes").to_pylist() if split.get(r["route_id"]) == "train"]
     tasks = [DaggerTask(str(root), cfg, col, r, j, stage_hash) for r in routes for j in range(cfg.seeds)]
     todo = [t for t in tasks if not layout.episode_dir(root, t.episode_id).exists()]

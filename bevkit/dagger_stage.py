@@ -28,7 +28,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from bevkit.carformer.stage import TrainStageConfig
+from bevkit.backends import CLOSED_LOOP
+from bevkit.carformer import stage as train_stage
+from bevkit.carformer.stage import TrainStageConfig, train_or_keep
+from bevkit.dagger import DaggerConfig, dagger, dagger_episodes
+from bevkit.raster.store import recorded_raster_config
+from bevkit.rasterize import rasterize_episodes
+from bevkit.slots.extract import extract_episodes
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.manifest import Manifest, StageConflict, params_hash, prepare_stage
 
 RECORD = "dagger"
 RETRAINED = ("attributes", "slots")
@@ -48,8 +56,6 @@ class DaggerStageConfig:
     train: TrainStageConfig | None = field(default=None, compare=False)  # from [train] (link)
 
     def __post_init__(self) -> None:
-        from bevkit.dagger import DaggerConfig
-
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         DaggerConfig(checkpoint=self.policy, name=self.round_name(1), beta=self.beta, seeds=self.seeds, seed=self.seed)
@@ -67,9 +73,8 @@ class DaggerStageConfig:
     def round(self, root: Path, k: int = 1):
         """Round k's DaggerConfig (k from 1): the policy drives the first, the policy's run
         retrained after round k - 1 each later one."""
-        from bevkit.dagger import DaggerConfig
         driver = self.policy if k == 1 else f"{self.later_policy or self.policy}-{self.round_name(k - 1)}"
-        return DaggerConfig(checkpoint=str(Path(root) / "carformer" / driver / "best.pt"), name=self.round_name(k),
+        return DaggerConfig(checkpoint=str(Dataset(root).carformer_checkpoint(driver)), name=self.round_name(k),
                             beta=self.beta, seeds=self.seeds, seed=self.seed + k - 1, creep=self.creep)
 
     def runs(self, k: int | None = None) -> list[tuple[str, object]]:
@@ -105,10 +110,6 @@ def params(cfg: DaggerStageConfig) -> dict:
     """The round's settings, the [train] stage's parameters hash (its runs drive the round),
     the retrained runs' parameters, and the backend's closed-loop version (a round records
     it: a round driven before a change of how the learner's ego is simulated is stale)."""
-    from bevkit.backends import CLOSED_LOOP
-    from bevkit.carformer import stage as train_stage
-    from bevkit.stores.manifest import params_hash
-
     d = {k: v for k, v in asdict(cfg).items() if k != "train"}
     d["representations"] = list(cfg.representations)
     if not cfg.later_policy:  # added later: records made before it stay current
@@ -132,11 +133,6 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     `train_changed_only` (the pipeline redid only [train], for some runs' parameters): then a
     run is kept where its record still matches, its rounds' hashes included, so a round
     driven again by a retrained policy retrains the runs that learn from it."""
-    from bevkit.carformer.stage import train_or_keep
-    from bevkit.dagger import dagger
-    from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest, StageConflict
-
     root = Path(root)
     keep = force and changed is not None
     keep_rounds = keep or (force and not requested)
@@ -182,12 +178,6 @@ def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 
     """Round k's episodes rasterised and their slots extracted, for each slots store the
     retrained runs read (slots runs, and attribute runs read off object slots); -> (summary
     lines, per-episode errors)."""
-    from bevkit.agent.raster import recorded_raster_config
-    from bevkit.dagger import dagger_episodes
-    from bevkit.rasterize import rasterize_episodes
-    from bevkit.slots.extract import extract_episodes
-    from bevkit.slots.train import run_dir
-
     stores = scene_stores(cfg, k)
     if not stores:
         return [], []
@@ -198,7 +188,7 @@ def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 
         r = rasterize_episodes(root, recorded_raster_config(root, bev), episodes, bev, workers, progress)
         if r.errors:
             return lines, r.errors
-        x = extract_episodes(root, run_dir(root, slots) / "checkpoint.pt", slots, bev, episodes, progress=progress)
+        x = extract_episodes(root, Dataset(root).savi_checkpoint(slots), slots, bev, episodes, progress=progress)
         lines.append(f"round {name} in {bev}/ and slots/{slots}/: {r.episodes} episodes "
                      f"({r.skipped} rasterised before), {x.frames} frames encoded")
     return lines, []

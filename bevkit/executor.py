@@ -9,7 +9,10 @@ import multiprocessing as mp
 import pickle
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Callable, Iterable, Iterator, Protocol, TypeVar
+from typing import Callable, Iterable, Iterator, Protocol, Sequence, TypeVar
+
+from bevkit.failures import task_failure
+from bevkit.progress import progress_bar
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -137,3 +140,21 @@ class LocalExecutor:
 
 def make_executor(workers: int) -> Executor:
     return InlineExecutor() if workers == 1 else LocalExecutor(workers)
+
+
+def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,
+              progress: bool = True, name: Callable[[object], str] = str) -> list[str]:
+    """Run `fn` over `todo` (of `total` items; the rest are already done) with a progress
+    bar; returns one `TaskFailure` line per task that raised (the others' results are on disk)."""
+    errors: list[str] = []
+    executor = make_executor(min(workers, max(len(todo), 1)))
+    bar = progress_bar(total=total, initial=total - len(todo), desc=desc, unit=unit, enabled=progress)
+    try:
+        for task, res in executor.map_unordered(fn, todo):
+            if isinstance(res, BaseException):
+                errors.append(task_failure(name(task), res))
+            bar.update(1)
+    finally:
+        executor.shutdown()
+        bar.close()
+    return errors

@@ -2,65 +2,40 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 
 from bevkit.data.attributes import object_vectors
-from bevkit.stages import collect_entry, prepare_stage
 from bevkit.stores import layout
-from bevkit.stores.io import read_json, read_parquet
+from bevkit.stores.dataset import TOKENIZE, Dataset
+from bevkit.stores.io import read_parquet
+from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.schema import SchemaError
-from bevkit.tokenize.kmeans import DEFAULT_BINS, TokenizerSet, data_hash, fit_tokenizers
+from bevkit.tokenize.kmeans import DEFAULT_BINS, ROUTE_COLUMNS, TokenizerSet, data_hash, fit_tokenizers
 from bevkit.tokenize.split import save_split, split_routes
 
-STAGE = "tokenize"
-ROUTE_COLUMNS = [f"route{k}_{n}" for k in (1, 2) for n in ("x", "y", "yaw", "id", "width", "length")]
-
-
-def tokenizers_path(root: Path) -> Path:
-    return Path(root) / "tokenizers.json"
-
-
-def split_path(root: Path) -> Path:
-    return Path(root) / "split.json"
-
-
-def collect_hash(root: Path) -> str:
-    return collect_entry(root)["params_hash"]
-
-
-def episode_routes(root: Path, dagger: Sequence[str] = ()) -> dict[str, str]:
-    """kept episode -> its route id: the expert's episodes, and those of the DAgger rounds
-    named in `dagger` (bevkit.dagger; by default none, so a round leaves every user of the
-    expert data as it was)."""
-    out = {}
-    for e in layout.kept_episodes(root):
-        meta = read_json(layout.episode_dir(root, e) / "episode.json")
-        driver = meta.get("driver")
-        if driver is None or driver.get("name") in dagger:
-            out[e] = meta["route"]["route_id"]
-    return out
+STAGE = TOKENIZE
 
 
 def fit(root: Path, bins: dict[str, int] | None = None, split: tuple[float, float, float] = (0.94, 0.03, 0.03),
         split_seed: int = 0, seed: int = 0, force: bool = False) -> TokenizerSet:
     root = Path(root)
+    ds = Dataset(root)
     bins = {**DEFAULT_BINS, **(bins or {})}
     if any(k < 1 for k in bins.values()):
         raise ValueError(f"bin counts must be positive, got {bins}")
-    dataset = collect_hash(root)
+    dataset = ds.collect_entry()["params_hash"]
     params = {"bins": bins, "split": list(split), "split_seed": split_seed, "seed": seed, "collect": dataset}
 
     def clear() -> None:
-        tokenizers_path(root).unlink(missing_ok=True)
-        split_path(root).unlink(missing_ok=True)
+        ds.tokenizers_path.unlink(missing_ok=True)
+        ds.split_path.unlink(missing_ok=True)
 
     manifest = prepare_stage(root, STAGE, params, force, clear, inputs={"collect": dataset})
-    routes = episode_routes(root)
+    routes = ds.episode_routes()
     assignment = split_routes(list(routes.values()), split, split_seed)
-    save_split(split_path(root), assignment, split, split_seed, dataset)
+    save_split(ds.split_path, assignment, split, split_seed, dataset)
     train = [e for e, r in routes.items() if assignment[r] == "train"]
     tables = [read_parquet(layout.episode_dir(root, e) / "frames.parquet", "frames") for e in train]
     frames = pa.concat_tables(tables) if tables else None
@@ -71,7 +46,7 @@ def fit(root: Path, bins: dict[str, int] | None = None, split: tuple[float, floa
     fitted_on = {"dataset": dataset, "split": "train", "episodes": len(train), "frames": frames.num_rows,
                  "data_hash": data_hash(cols)}
     ts = TokenizerSet(toks, fitted_on, normalisation=_normalisation(root, train, cols))
-    ts.save(tokenizers_path(root))
+    ts.save(ds.tokenizers_path)
     manifest.complete(STAGE, counts={"train_episodes": len(train), "train_frames": frames.num_rows,
                                      "splits": {s: sum(v == s for v in assignment.values()) for s in ("train", "val", "test")}})
     return ts

@@ -8,8 +8,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from bevkit import dagger_stage
+from bevkit.backends import make_backend
+from bevkit.carformer import stage as train_stage
+from bevkit.carformer.config import TrainConfig
+from bevkit.carformer.stage import ForecastTune
+from bevkit.collect import CollectConfig, collect
+from bevkit.eval import stage as eval_stage
+from bevkit.fit_tokenizers import fit
 from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_keys
+from bevkit.raster.render import RasterConfig
+from bevkit.rasterize import rasterize
+from bevkit.slots import stage as slots_stage
+from bevkit.stores.dataset import rasterize_record
 from bevkit.stores.names import bev_store_name
+from bevkit.tokenize.kmeans import DEFAULT_BINS, describe
+from bevkit.tokenize.split import parse_fractions
 
 # The canonical order; stages not in STAGES yet give "not available yet" when a pipeline names them.
 ORDER: tuple[str, ...] = ("collect", "rasterize", "tokenize", "slots", "train", "dagger", "eval")
@@ -64,14 +78,10 @@ class StageSpec:
 # collect ---------------------------------------------------------------------------------
 
 def _collect_keys() -> dict[str, Key]:
-    from bevkit.collect import CollectConfig
     return dataclass_keys(CollectConfig, exclude=("sabotage_attempts",))
 
 
 def _collect_build(values: dict) -> Any:
-    from bevkit.backends import make_backend
-    from bevkit.collect import CollectConfig
-
     cfg = build_dataclass(CollectConfig, values)
     backend = make_backend(cfg.backend, **cfg.backend_options())
     if "towns" not in values:  # the backend's first town, as `bevkit collect` does
@@ -87,7 +97,6 @@ def _collect_build(values: dict) -> Any:
 
 
 def _collect_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
-    from bevkit.collect import collect
     s = collect(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
     return StageRun(s.lines(), s.errors)
 
@@ -109,13 +118,10 @@ class RasterizeStage:
 
 
 def _rasterize_keys() -> dict[str, Key]:
-    from bevkit.raster.render import RasterConfig
     return {**dataclass_keys(RasterConfig), "output": Key(str)}
 
 
 def _rasterize_build(values: dict) -> RasterizeStage:
-    from bevkit.raster.render import RasterConfig
-
     values = dict(values)
     output = values.pop("output", "bev")
     try:
@@ -130,11 +136,10 @@ def _rasterize_params(cfg: RasterizeStage, hash_of: Callable[[str], str]) -> dic
 
 
 def _rasterize_record(cfg: RasterizeStage) -> str:
-    return f"rasterize:{cfg.output}"  # bevkit.rasterize.stage_name
+    return rasterize_record(cfg.output)
 
 
 def _rasterize_run(root: Path, cfg: RasterizeStage, ctx: RunContext) -> StageRun:
-    from bevkit.rasterize import rasterize
     s = rasterize(root, cfg.raster, output=cfg.output, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
     return StageRun(s.lines(), s.errors)
 
@@ -164,11 +169,9 @@ class TokenizeConfig:
         self.fractions()
 
     def fractions(self) -> tuple[float, float, float]:
-        from bevkit.tokenize.split import parse_fractions
         return parse_fractions(self.split)
 
     def bins(self) -> dict[str, int]:
-        from bevkit.tokenize.kmeans import DEFAULT_BINS
         return {**DEFAULT_BINS, "speed": self.speed_bins, "waypoints": self.waypoint_bins,
                 "target_point": self.target_bins}
 
@@ -180,9 +183,6 @@ def _tokenize_params(cfg: TokenizeConfig, hash_of: Callable[[str], str]) -> dict
 
 
 def _tokenize_run(root: Path, cfg: TokenizeConfig, ctx: RunContext) -> StageRun:
-    from bevkit.fit_tokenizers import fit
-    from bevkit.tokenize.kmeans import describe
-
     ts = fit(root, cfg.bins(), split=cfg.fractions(), split_seed=cfg.split_seed, seed=cfg.seed, force=ctx.force)
     f = ts.fitted_on
     return StageRun([f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames",
@@ -197,21 +197,12 @@ def _tokenize_figures(entry: dict) -> str:
 
 # slots ------------------------------------------------------------------------------------
 
-def _slots():
-    from bevkit.slots import stage
-    return stage
-
-
-def _slots_config_cls() -> type:
-    return _slots().SlotsStageConfig
-
-
 def _slots_keys() -> dict[str, Key]:
-    return dataclass_keys(_slots_config_cls())
+    return dataclass_keys(slots_stage.SlotsStageConfig)
 
 
 def _slots_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
-    return StageRun(_slots().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None))
+    return StageRun(slots_stage.run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None))
 
 
 def _slots_figures(entry: dict) -> str:
@@ -222,38 +213,26 @@ def _slots_figures(entry: dict) -> str:
 
 # train ------------------------------------------------------------------------------------
 
-def _train():
-    from bevkit.carformer import stage
-    return stage
-
-
 def _train_keys() -> dict[str, Key]:
-    from bevkit.carformer.stage import ForecastTune
-    from bevkit.carformer.config import TrainConfig
     return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]"),
             "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune)),
             "variants": Key("tables", dataclass_keys(TrainConfig))}
 
 
 def _train_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
-    lines, _ = _train().run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None,
+    lines, _ = train_stage.run(root, cfg, force=ctx.force, progress=ctx.progress, log=lambda *_: None,
                             changed=ctx.changed)
     return StageRun(lines)
 
 
 # dagger -----------------------------------------------------------------------------------
 
-def _dagger():
-    from bevkit import dagger_stage
-    return dagger_stage
-
-
 def _dagger_keys() -> dict[str, Key]:
-    return dataclass_keys(_dagger().DaggerStageConfig, exclude=("train",))
+    return dataclass_keys(dagger_stage.DaggerStageConfig, exclude=("train",))
 
 
 def _dagger_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
-    return StageRun(*_dagger().run(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress,
+    return StageRun(*dagger_stage.run(root, cfg, workers=ctx.workers, force=ctx.force, progress=ctx.progress,
                                    changed=ctx.changed, requested=ctx.requested,
                                    train_changed_only=_train_changed_only(ctx)))
 
@@ -266,20 +245,15 @@ def _train_changed_only(ctx: RunContext) -> bool:
 
 # eval -------------------------------------------------------------------------------------
 
-def _eval():
-    from bevkit.eval import stage
-    return stage
-
-
 def _eval_keys() -> dict[str, Key]:
-    return dataclass_keys(_eval().EvalStageConfig)
+    return dataclass_keys(eval_stage.EvalStageConfig)
 
 
 def _eval_run(root: Path, cfg: Any, ctx: RunContext) -> StageRun:
     # a drive result records what it depends on (its policy's config, the checkpoint's hash),
     # so a redo because earlier stages changed keeps those that still match: the baselines and
     # every model that was not retrained. --force eval drives everything again.
-    lines, _ = _eval().run(root, cfg, list(cfg.checkpoints), workers=ctx.workers, force=ctx.force,
+    lines, _ = eval_stage.run(root, cfg, list(cfg.checkpoints), workers=ctx.workers, force=ctx.force,
                            progress=ctx.progress, redrive=ctx.requested)
     return StageRun(lines)
 
@@ -293,7 +267,7 @@ def link(stages: list) -> None:
         if "train" not in by_name:
             raise ValueError("[dagger] needs [train] before it")
         try:
-            by_name["dagger"].config = _dagger().link(by_name["dagger"].config, by_name["train"].config)
+            by_name["dagger"].config = dagger_stage.link(by_name["dagger"].config, by_name["train"].config)
         except ValueError as e:
             raise ValueError(f"[dagger] {e}") from None
     if "eval" in by_name and "train" in by_name:
@@ -323,19 +297,19 @@ STAGES: dict[str, StageSpec] = {
         params=_tokenize_params, record=lambda cfg: "tokenize", run=_tokenize_run, figures=_tokenize_figures,
         requires=("collect",)),
     "slots": StageSpec(
-        keys=_slots_keys(), build=lambda v: build_dataclass(_slots_config_cls(), v),
-        params=lambda cfg, hash_of: _slots().params(cfg), record=lambda cfg: _slots().record(cfg),
+        keys=_slots_keys(), build=lambda v: build_dataclass(slots_stage.SlotsStageConfig, v),
+        params=lambda cfg, hash_of: slots_stage.params(cfg), record=lambda cfg: slots_stage.record(cfg),
         run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize")),
     "train": StageSpec(
-        keys=_train_keys(), build=lambda v: _train().build(v), params=lambda cfg, hash_of: _train().params(cfg),
-        record=lambda cfg: _train().RECORD, run=_train_run, figures=lambda e: _train().figures(e),
+        keys=_train_keys(), build=lambda v: train_stage.build(v), params=lambda cfg, hash_of: train_stage.params(cfg),
+        record=lambda cfg: train_stage.RECORD, run=_train_run, figures=lambda e: train_stage.figures(e),
         requires=("tokenize",)),
     "dagger": StageSpec(
-        keys=_dagger_keys(), build=lambda v: build_dataclass(_dagger().DaggerStageConfig, v),
-        params=lambda cfg, hash_of: _dagger().params(cfg), record=lambda cfg: _dagger().RECORD,
-        run=_dagger_run, figures=lambda e: _dagger().figures(e), requires=("train",)),
+        keys=_dagger_keys(), build=lambda v: build_dataclass(dagger_stage.DaggerStageConfig, v),
+        params=lambda cfg, hash_of: dagger_stage.params(cfg), record=lambda cfg: dagger_stage.RECORD,
+        run=_dagger_run, figures=lambda e: dagger_stage.figures(e), requires=("train",)),
     "eval": StageSpec(
-        keys=_eval_keys(), build=lambda v: build_dataclass(_eval().EvalStageConfig, v),
-        params=lambda cfg, hash_of: _eval().params(cfg, list(cfg.checkpoints)), record=lambda cfg: _eval().RECORD,
-        run=_eval_run, figures=lambda e: _eval().figures(e), requires=("tokenize",)),
+        keys=_eval_keys(), build=lambda v: build_dataclass(eval_stage.EvalStageConfig, v),
+        params=lambda cfg, hash_of: eval_stage.params(cfg, list(cfg.checkpoints)), record=lambda cfg: eval_stage.RECORD,
+        run=_eval_run, figures=lambda e: eval_stage.figures(e), requires=("tokenize",)),
 }

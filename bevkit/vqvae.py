@@ -28,8 +28,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bevkit.progress import progress_bar
+from bevkit.raster.bev import CHANNELS
+from bevkit.raster.store import BEVStore, unpack_bev
+from bevkit.slots.data import split_episodes
 from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
-from bevkit.stores.names import plain_name, remove_inside
+from bevkit.stores.dataset import Dataset, vqvae_train_record
+from bevkit.stores.io import atomic_write_json
+from bevkit.stores.manifest import prepare_stage
+from bevkit.stores.names import remove_inside
+from bevkit.stores.schema import SchemaError
 
 
 @dataclass(frozen=True)
@@ -237,23 +245,11 @@ def load_vqvae(path: str | Path, map_location="cpu") -> tuple[VQVAE, dict]:
 EVAL_BATCH = 32
 
 
-def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "vqvae" / plain_name(name, "VQ-VAE run name")
-
-
-def stage_name(name: str) -> str:
-    return f"vqvae-train:{plain_name(name, 'VQ-VAE run name')}"
-
-
 class PackedFrames:
     """The bit-packed BEV frames (N, 8, H*W/8) of one split, in memory (~37 KB a frame);
     unpacked per batch, which keeps 10k frames at ~0.4 GB instead of 3 GB."""
 
     def __init__(self, root: Path, split: str, bev_name: str = "bev"):
-        from bevkit.raster.store import BEVStore
-        from bevkit.slots.data import split_episodes
-        from bevkit.stores.schema import SchemaError
-
         store = BEVStore(root, bev_name)
         self.episodes = split_episodes(root, split, store)
         if not self.episodes:
@@ -269,7 +265,6 @@ class PackedFrames:
 
     def batch(self, idx: np.ndarray) -> Tensor:
         """(B,) frame indices -> (B, 8, H, W) uint8 0/1."""
-        from bevkit.raster.store import unpack_bev
         return torch.from_numpy(unpack_bev(self.packed[idx], self.height, self.width))
 
 
@@ -285,18 +280,14 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
                 name: str = "default", force: bool = False, progress: bool = True, seed: int = 0,
                 bev_name: str = "bev", eval_frames: int = 512, log=print) -> dict:
     """Train (or resume from last.pt) on the training split; returns the held-out evaluation."""
-    from bevkit.progress import progress_bar
-    from bevkit.stages import prepare_stage
-    from bevkit.stores.io import atomic_write_json
-
     if steps < 1 or batch_size < 1 or lr <= 0 or eval_frames < 1:
         raise ValueError("steps, batch_size and eval_frames must be >= 1, lr > 0")
     root = Path(root)
-    out = run_dir(root, name)
+    out = Dataset(root).vqvae_dir(name)
     train_params = {"steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed, "bev": bev_name}
     params = {**train_params, "model": cfg.to_dict()}
     frames = PackedFrames(root, "train", bev_name)  # before the manifest: a missing store fails cleanly
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
+    manifest = prepare_stage(root, vqvae_train_record(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(seed)
@@ -340,11 +331,11 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     finally:
         bar.close()
         logf.close()
-    save_vqvae(out / "checkpoint.pt", model, {"step": step, "train": train_params})
-    result = evaluate_vqvae(root, out / "checkpoint.pt", bev_name=bev_name, frames=eval_frames)
+    save_vqvae(Dataset(root).vqvae_checkpoint(name), model, {"step": step, "train": train_params})
+    result = evaluate_vqvae(root, Dataset(root).vqvae_checkpoint(name), bev_name=bev_name, frames=eval_frames)
     result["train_seconds_this_run"] = time.perf_counter() - t0
     atomic_write_json(out / "eval.json", result)
-    manifest.complete(stage_name(name), counts={"steps": step, "parameters": model.num_parameters(),
+    manifest.complete(vqvae_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "miou": result["miou"], "perplexity": result["perplexity"]})
     return result
 
@@ -355,9 +346,6 @@ def evaluate_vqvae(root: Path, checkpoint: Path, split: str = "test", bev_name: 
     """Per-channel IoU (pooled over the frames) of the thresholded reconstruction decoded from
     the codes, and codebook usage, on `frames` evenly spread frames of `split` (tiny datasets
     without test routes fall back to val, then train; `split` in the result says which)."""
-    from bevkit.raster.bev import CHANNELS
-    from bevkit.stores.schema import SchemaError
-
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model, _ = load_vqvae(checkpoint, map_location=device)
     data = None
@@ -390,3 +378,14 @@ def evaluate_vqvae(root: Path, checkpoint: Path, split: str = "test", bev_name: 
             "bce": bce / (len(idx) * c * data.height * data.width), "perplexity": perplexity(hist),
             "codes_used": int((hist > 0).sum()), "codebook_size": model.config.codebook_size,
             "parameters": model.num_parameters(), "config": model.config.to_dict()}
+
+
+def load_frozen_vqvae(path: str | Path, device: torch.device):
+    """The frozen VQ-VAE of the bev representation (bevkit.vqvae interface: load_vqvae, encode_codes)."""
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError(f"{path}: no VQ-VAE checkpoint (train one with `bevkit vqvae train` or pass --vqvae)")
+    vq, _ = load_vqvae(path, map_location=device)
+    for p in vq.parameters():
+        p.requires_grad_(False)
+    return vq.eval()

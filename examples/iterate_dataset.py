@@ -17,8 +17,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from bevkit.data.carformer import CarFormerDataset, SampleConfig
-from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.info import dataset_info
+from bevkit.stores.dataset import Dataset
 from bevkit.tokenize.split import load_split
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -31,8 +31,8 @@ torch.set_num_threads(1)
 
 # 1. What the folder holds: the same lines as `bevkit info DATASET`, then the split by route.
 print("\n".join(dataset_info(args.dataset)))
-split = load_split(split_path(args.dataset))["routes"]  # route id -> train / val / test
-per_split = Counter(split[route] for route in episode_routes(args.dataset).values())
+split = load_split(Dataset(args.dataset).split_path)["routes"]  # route id -> train / val / test
+per_split = Counter(split[route] for route in Dataset(args.dataset).episode_routes().values())
 print("episodes per split:", {s: per_split.get(s, 0) for s in ("train", "val", "test")})
 
 # 2. The model-ready samples: a context window of 1 step (0.5 s), the scene 4 steps ahead as

@@ -175,12 +175,12 @@ def test_a_round_writes_relabelled_episodes_on_the_training_routes(round_one, ca
 
 def test_rounds_join_training_only_when_named(round_one, capsys):
     from bevkit.data.carformer import CarFormerDataset, SampleConfig
-    from bevkit.fit_tokenizers import episode_routes
+    from bevkit.stores.dataset import Dataset
 
     root, ckpt = round_one
-    plain = episode_routes(root)
+    plain = Dataset(root).episode_routes()
     assert not any("-d1-" in e for e in plain)
-    with_round = episode_routes(root, ("d1",))
+    with_round = Dataset(root).episode_routes(("d1",))
     assert set(with_round) - set(plain) and all("-d1-" in e for e in set(with_round) - set(plain))
     cfg = SampleConfig(representation="attributes")
     assert len(CarFormerDataset(root, "train", cfg, dagger=("d1",))) > len(CarFormerDataset(root, "train", cfg))

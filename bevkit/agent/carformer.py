@@ -10,19 +10,24 @@ from pathlib import Path
 
 import numpy as np
 
+from bevkit.agent.frames import AgentFrame, DrivingPolicy, EpisodeInfo
 from bevkit.agent.inputs import InputBuilder, attribute_scene, live_frame_tables
-from bevkit.agent.policies import AgentFrame, DrivingPolicy, EpisodeInfo
-from bevkit.agent.raster import LiveRasterizer, recorded_raster_config
+from bevkit.agent.raster import LiveRasterizer
+from bevkit.agent.savi import LiveSlotEncoder
+from bevkit.carformer.infer import load_policy
+from bevkit.raster.store import BEVStore, recorded_raster_config
+from bevkit.slots.model import load_checkpoint
+from bevkit.slots.store import check_savi_checkpoint, find_savi_checkpoint
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.schema import SchemaError
+from bevkit.tokenize.kmeans import TokenizerSet
 
 
 def check_policy_matches_dataset(root: Path, policy) -> None:
     """Refuse a checkpoint that was not trained on this dataset's data pipeline: its
     tokenizers (bins and the dataset they were fitted on), and the scene store it needs."""
-    from bevkit.fit_tokenizers import tokenizers_path
-    from bevkit.tokenize.kmeans import TokenizerSet
-
-    ours = TokenizerSet.load(tokenizers_path(root))
+    tokenizers_path = Dataset(root).tokenizers_path
+    ours = TokenizerSet.load(tokenizers_path)
     theirs = policy.tokenizers
     if theirs.fitted_on.get("dataset") != ours.fitted_on.get("dataset") or \
             theirs.fitted_on.get("data_hash") != ours.fitted_on.get("data_hash"):
@@ -32,10 +37,10 @@ def check_policy_matches_dataset(root: Path, policy) -> None:
         other = theirs.tokenizers.get(name)
         if other is None or other.bins != tok.bins or \
                 any(not np.array_equal(a.centroids, b.centroids) for a, b in zip(tok.axes, other.axes)):
-            raise SchemaError(f"the checkpoint's {name!r} tokenizer differs from {tokenizers_path(root)} "
+            raise SchemaError(f"the checkpoint's {name!r} tokenizer differs from {tokenizers_path} "
                               f"(refitted since training?)")
     if theirs.normalisation != ours.normalisation:
-        raise SchemaError(f"the checkpoint's input normalisation differs from {tokenizers_path(root)}")
+        raise SchemaError(f"the checkpoint's input normalisation differs from {tokenizers_path}")
     cfg = policy.sample_config
     if cfg.representation in ("slots", "bev") or cfg.object_slots is not None:
         raster = recorded_raster_config(root, cfg.bev_name)  # raises when the store is missing
@@ -62,8 +67,6 @@ class CarFormerPolicy(DrivingPolicy):
                 raise ValueError("the carformer policy needs a checkpoint")
             if not Path(checkpoint).exists():
                 raise SchemaError(f"{checkpoint}: no such CarFormer checkpoint")
-            from bevkit.carformer.infer import load_policy
-
             try:
                 policy = load_policy(checkpoint, device=device)
             except Exception as e:  # a stray file, another model's state dict, an old format
@@ -87,15 +90,11 @@ class CarFormerPolicy(DrivingPolicy):
         self.last_raster: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # for videos / debugging
 
     def _slot_encoder(self, savi: str | Path | None, device: str):
-        from bevkit.agent.savi import LiveSlotEncoder, check_savi_checkpoint, extraction_bf16, find_savi_checkpoint
-        from bevkit.raster.store import BEVStore
-        from bevkit.slots.model import load_checkpoint
-
         if savi is None:
             path, bf16 = find_savi_checkpoint(self.root, self.slots_name)
         else:
             check_savi_checkpoint(self.root, Path(savi), self.slots_name)
-            path, bf16 = Path(savi), extraction_bf16(self.root, self.slots_name)
+            path, bf16 = Path(savi), Dataset(self.root).slots_extraction_bf16(self.slots_name)
         model, _ = load_checkpoint(path, map_location=device)
         mcfg = getattr(self.policy, "config", None)
         if mcfg is not None and self.representation == "slots" and (

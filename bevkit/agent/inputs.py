@@ -23,9 +23,8 @@ from bevkit.data.attributes import object_vectors
 from bevkit.data.carformer import POSE_COLUMNS, SampleConfig, frame_inputs, normalise_attributes
 from bevkit.data.slot_features import nearest_first, slot_object_vectors, slot_velocity
 from bevkit.episode import Recorder
-from bevkit.fit_tokenizers import ROUTE_COLUMNS
 from bevkit.records import Route, SimState
-from bevkit.tokenize.kmeans import TokenizerSet
+from bevkit.tokenize.kmeans import ROUTE_COLUMNS, TokenizerSet
 
 FRAME_COLUMNS = ["ego_speed", "light_hazard", "target_x", "target_y"] + ROUTE_COLUMNS
 

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from bevkit.agent.policies import AgentFrame, DrivingPolicy, EpisodeInfo
+from bevkit.agent.frames import AgentFrame, DrivingPolicy, EpisodeInfo
 from bevkit.backends.base import Backend, Observation
 from bevkit.control import Control, ControllerConfig, Creeper, WaypointController
 from bevkit.metrics.geometry import overlapping_indices

@@ -7,55 +7,12 @@ recorder), which is how the expert is benchmarked beside the learned policies.
 """
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-from dataclasses import dataclass
-from typing import Callable, ClassVar
+from typing import Callable
 
 import numpy as np
 
-from bevkit.backends.base import Backend, Observation
-from bevkit.records import Route, SimState, to_ego_frame
-
-N_WAYPOINTS = 4
-WAYPOINT_DT = 0.5  # [s] between predicted waypoints
-
-
-@dataclass
-class EpisodeInfo:
-    episode: str  # unique id of this rollout (route id and run), seeds the raster colours
-    town: str
-    route: Route
-    backend: Backend
-    sim_dt: float  # [s] simulation step
-
-
-@dataclass
-class AgentFrame:
-    """What a policy sees at one policy step."""
-
-    index: int  # policy step within the episode, from 0
-    state: SimState
-    obs: Observation
-    progress: float  # [m] along the route, as the scorer measures it
-    route: Route
-    sim_dt: float  # [s]
-
-
-class DrivingPolicy(ABC):
-    name: ClassVar[str] = ""
-    expert: ClassVar[bool] = False  # True: the backend's expert drives; `act` is never called
-
-    def reset(self, episode: EpisodeInfo) -> None:
-        """A new episode begins (clear any memory)."""
-
-    @abstractmethod
-    def act(self, frame: AgentFrame) -> np.ndarray:
-        """-> waypoints (W, 2) [m] in the ego frame at this step, WAYPOINT_DT apart."""
-
-    def describe(self) -> dict:
-        """What identifies this policy in a result file."""
-        return {"policy": self.name}
-
+from bevkit.agent.frames import N_WAYPOINTS, WAYPOINT_DT, AgentFrame, DrivingPolicy, EpisodeInfo
+from bevkit.records import to_ego_frame
 
 class ExpertPolicy(DrivingPolicy):
     """SUMO's car-following / highway-env's IDM expert, as collected."""
@@ -118,7 +75,8 @@ class ExpertWaypointsPolicy(DrivingPolicy):
 
 
 def _carformer(**options) -> DrivingPolicy:
-    from bevkit.agent.carformer import CarFormerPolicy  # torch is only imported when used
+    # lazy: the CarFormer policy brings torch and the models; the other policies drive without them
+    from bevkit.agent.carformer import CarFormerPolicy
 
     return CarFormerPolicy(**options)
 
@@ -146,5 +104,5 @@ def register_policy(name: str, factory: Callable[..., DrivingPolicy], needs_chec
         NEEDS_CHECKPOINT.add(name)
 
 
-__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "ExpertPolicy", "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
+__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "N_WAYPOINTS", "WAYPOINT_DT", "ExpertPolicy", "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
            "POLICIES", "make_policy", "register_policy"]

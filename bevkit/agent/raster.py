@@ -7,28 +7,12 @@ BEV store recorded, never from defaults: the agent must see what the model was t
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from bevkit.backends.base import MapGeometry, Observation
 from bevkit.raster.bev import FrameObjects, MapRaster
 from bevkit.raster.render import FrameRasterizer, RasterConfig, colour_seed, route_window
 from bevkit.records import PEDESTRIAN, Route, SimState
-from bevkit.stores.schema import SchemaError
-
-
-def recorded_raster_config(root: Path, bev_name: str = "bev") -> RasterConfig:
-    """The RasterConfig a dataset's BEV store DATASET/BEV_NAME was written with."""
-    from bevkit.raster.store import BEVStore
-
-    store = BEVStore(root, bev_name)
-    if not store.episodes:
-        raise SchemaError(f"{store.dir}: the BEV store holds no episodes (run `bevkit rasterize` first)")
-    params = store.group(store.episodes[0]).attrs.get("params")
-    if not params or "bev" not in params:
-        raise SchemaError(f"{store.dir}: the BEV store does not record its raster parameters")
-    return RasterConfig.from_params(params)
 
 
 def live_frame_objects(state: SimState, obs: Observation, route: Route, progress: float,

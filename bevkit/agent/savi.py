@@ -3,12 +3,12 @@ with the same 2-frame context as `bevkit slots extract` (the clip (t-1, t), the 
 paired with itself), through extraction's own `encode_windows` and `FrameBank.rgb`."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
+import torch
 
+from bevkit.slots.data import FrameBank
+from bevkit.slots.extract import encode_windows
 from bevkit.slots.grid import downsample
-from bevkit.stores.manifest import Manifest
 from bevkit.stores.schema import SchemaError
 
 
@@ -21,8 +21,6 @@ class _ClipBank:
         self.images: np.ndarray | None = None  # (2, h, w) uint8 palette indices
 
     def rgb(self, idx: np.ndarray):
-        from bevkit.slots.data import FrameBank
-
         return FrameBank.rgb(self, idx)  # type: ignore[arg-type]  # duck-typed: images + palette
 
 
@@ -30,8 +28,6 @@ class LiveSlotEncoder:
     """Carries the previous frame's image from one policy step to the next."""
 
     def __init__(self, model, palette: np.ndarray, bev_size: int, bf16: bool = False):
-        import torch
-
         self.model = model.eval()
         res = model.config.resolution
         if bev_size % res:
@@ -46,8 +42,6 @@ class LiveSlotEncoder:
 
     def encode(self, savi: np.ndarray) -> np.ndarray:
         """SAVi image (H, W) uint8 palette indices -> slots (K, D) float16 (the store's dtype)."""
-        from bevkit.slots.extract import encode_windows
-
         img = np.ascontiguousarray(downsample(savi, self.stride))
         if self._prev is None:  # the episode's first frame pairs with itself, as in extraction
             self._bank.images, prev, cur = img[None], np.array([0]), np.array([0])
@@ -56,40 +50,3 @@ class LiveSlotEncoder:
         slots = encode_windows(self.model, self._bank, prev, cur, batch=1, bf16=self.bf16)
         self._prev = img
         return slots[0].astype(np.float16)
-
-
-def find_savi_checkpoint(root: Path, slots_name: str = "default") -> tuple[Path, bool]:
-    """The SAVi checkpoint the slots store DATASET/slots/NAME was extracted with (found among
-    DATASET/savi/*/checkpoint.pt by hash) and whether extraction ran under bf16."""
-    from bevkit.slots.model import checkpoint_hash
-    from bevkit.slots.store import SlotStore
-
-    store = SlotStore(root, slots_name)
-    digests = store.checkpoints() if store.episodes else set()
-    if len(digests) != 1:
-        raise SchemaError(f"{store.dir}: expected slots of exactly one SAVi checkpoint, found {len(digests)}")
-    digest = digests.pop()
-    for path in sorted(Path(root).glob("savi/*/checkpoint.pt")):
-        if checkpoint_hash(path) == digest:
-            return path, extraction_bf16(root, slots_name)
-    raise SchemaError(f"no SAVi checkpoint under {Path(root) / 'savi'} matches the slots store {store.dir} "
-                      f"(checkpoint {digest}); pass --savi PATH")
-
-
-def extraction_bf16(root: Path, slots_name: str = "default") -> bool:
-    stage = Manifest.load(root).stage(f"slots-extract:{slots_name}")
-    return bool(stage and stage.get("params", {}).get("bf16", False))
-
-
-def check_savi_checkpoint(root: Path, path: Path, slots_name: str = "default") -> None:
-    """A SAVi checkpoint given by hand must be the one the slots were extracted with."""
-    from bevkit.slots.model import checkpoint_hash
-    from bevkit.slots.store import SlotStore
-
-    if not Path(path).exists():
-        raise SchemaError(f"{path}: no such SAVi checkpoint")
-    store = SlotStore(root, slots_name)
-    digest = checkpoint_hash(path)
-    if store.episodes and digest not in store.checkpoints():
-        raise SchemaError(f"SAVi checkpoint {path} ({digest}) is not the one the slots store {store.dir} was "
-                          f"extracted with ({', '.join(sorted(store.checkpoints()))})")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 
 from bevkit.carformer.loss import LossWeights
 from bevkit.carformer.model import CarFormerConfig
@@ -305,14 +304,6 @@ PRESETS: dict[str, dict] = {
     "paper": dict(n_layer=6, n_head=12, n_embd=768, n_inner=3072, dropout=0.1, epochs=100, batch_size=128,
                   effective_batch=512, lr=5e-5, weight_decay=1e-4, warmup_epochs=5.0, grad_clip=1.0),
 }
-
-
-def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "carformer" / plain_name(name, "run name")
-
-
-def stage_name(name: str) -> str:
-    return f"train:{plain_name(name, 'run name')}"
 
 
 def default_name(cfg: TrainConfig) -> str:

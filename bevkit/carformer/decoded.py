@@ -25,6 +25,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from bevkit.slots.model import savi_for
+
 
 VEHICLE_BRIGHTNESS = 0.1  # a pixel whose true reconstruction is brighter than this shows a vehicle
 
@@ -71,7 +73,5 @@ def decoded_loss(root: Path, cfg, device: torch.device) -> DecodedForecastLoss |
     """The frozen SAVi decoder's loss on the forecast, where asked for (slots), else None."""
     if cfg.weights().forecast_decoded <= 0 or cfg.forecast_weight <= 0:
         return None
-    from bevkit.eval.forecast import savi_for
-
     foreground = None if cfg.slots.forecast_decoded_pixels == "all" else VEHICLE_BRIGHTNESS
     return DecodedForecastLoss(savi_for(root, cfg.slots.store), foreground=foreground).to(device)

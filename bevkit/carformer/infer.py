@@ -22,7 +22,8 @@ from torch import Tensor
 from bevkit.carformer.checkpoint import load_checkpoint, to_device
 from bevkit.carformer.model import CarFormer
 from bevkit.data.carformer import SampleConfig
-from bevkit.tokenize.kmeans import TokenizerSet
+from bevkit.tokenize.kmeans import AxisBins, Tokenizer, TokenizerSet
+from bevkit.vqvae import load_frozen_vqvae
 
 MODES = ("gru", "lm")
 
@@ -89,7 +90,6 @@ class Policy:
 
 def _tokenizers_from_json(d: dict) -> TokenizerSet:
     """TokenizerSet from its to_json() dict (the checkpoint embeds the tokenizers)."""
-    from bevkit.tokenize.kmeans import AxisBins, Tokenizer
     toks = {n: Tokenizer(n, [AxisBins(c) for c in a["centroids"]], a.get("error", {}))
             for n, a in d["attributes"].items()}
     return TokenizerSet(toks, d["fitted_on"], d.get("normalisation", {}))
@@ -102,6 +102,5 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     model, ckpt = load_checkpoint(path, map_location=device)
     vqvae = None
     if model.config.representation == "bev":
-        from bevkit.carformer.train import load_frozen_vqvae
         vqvae = load_frozen_vqvae(ckpt["train_config"]["vqvae"], device)
     return Policy(model, ckpt, device, vqvae)

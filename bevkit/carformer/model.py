@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevkit.slots.grid import duplicate_slots, holds_vehicle
+from bevkit.stores.manifest import omit_at_default
 
 # config keys added after checkpoints were recorded
 LATER_KEYS = ("slot_features", "slot_velocity", "blank_empty_slots", "blank_duplicate_slots", "forecast_place_only")
@@ -172,7 +173,6 @@ class CarFormerConfig:
         return self.route_start + 2
 
     def to_dict(self) -> dict:
-        from bevkit.stores.manifest import omit_at_default
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
         return omit_at_default(d, self, LATER_KEYS)  # runs recorded before such a key stay current
 

@@ -18,7 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from bevkit.carformer.config import TrainConfig
+from bevkit.carformer.config import TrainConfig, default_name
+from bevkit.carformer.train import train
+from bevkit.pipeline_config import ConfigError, build_dataclass
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.manifest import Manifest, StageConflict, prepare_stage
 from bevkit.stores.names import plain_name
 
 
@@ -60,8 +64,6 @@ class TrainStageConfig:
     variants: tuple[tuple[str, TrainConfig], ...] = ()
 
     def __post_init__(self) -> None:
-        from bevkit.carformer.config import default_name
-
         object.__setattr__(self, "representations", tuple(self.representations) or (self.config.representation,))
         object.__setattr__(self, "variants", tuple((str(n), c) for n, c in self.variants))
         if len(set(self.representations)) != len(self.representations):
@@ -78,7 +80,6 @@ class TrainStageConfig:
     def runs(self) -> list[tuple[str, TrainConfig]]:
         """(run name, config) per representation, named as `bevkit train` names them, then the
         variants."""
-        from bevkit.carformer.config import default_name
         out = []
         for rep in self.representations:
             cfg = replace(self.config, representation=rep)
@@ -94,16 +95,13 @@ class TrainStageConfig:
         out = []
         for name, cfg in self.runs():
             if cfg.representation == "slots":
-                init = Path("carformer") / name / "best.pt"
-                init = Path(root).resolve() / init if root is not None else init
+                init = Dataset(Path(root).resolve() if root is not None else "").carformer_checkpoint(name)
                 out.append((f"{name}-f{self.forecast_tune.horizon}", self.forecast_tune.config(cfg, str(init)), name))
         return out
 
 
 def build(values: dict) -> TrainStageConfig:
     """From a pipeline table: `config` is applied over its preset's sizes, as `bevkit train --preset` does."""
-    from bevkit.pipeline_config import ConfigError, build_dataclass
-
     values = dict(values)
     config = dict(values.pop("config", {}))
     preset = config.pop("preset", "quickstart")
@@ -148,9 +146,6 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
     changed: with force, the runs whose parameters changed (a pipeline's redo for changed
     parameters). Any other run is kept if its own record still matches (its tokenizers and
     model included), and redone otherwise. None: force redoes every run."""
-    from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest
-
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg), force, lambda: None)  # each run clears its own folder on force
     lines, counts = [], {}
@@ -175,9 +170,6 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
 def train_or_keep(root: Path, c, name: str, force: bool, keep: bool, progress: bool = True, log=print) -> dict:
     """train(), except that with `keep` a finished run whose own record still matches only
     reloads its best checkpoint (a pipeline's redo for parameters of other runs)."""
-    from bevkit.carformer.train import train
-    from bevkit.stores.manifest import StageConflict
-
     if keep:
         try:
             return train(root, c, name=name, force=False, progress=progress, log=log)

@@ -21,17 +21,24 @@ import torch
 from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
 from bevkit.carformer.checkpoint import (check_compatible, code_version, init_model, load_checkpoint, save_checkpoint,
                                         to_device)
-from bevkit.carformer.config import TrainConfig, default_name, run_dir, stage_name
+from bevkit.carformer.config import TrainConfig, default_name
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.loss import compute_loss
 from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.data.slot_features import DUPLICATE_GAP
 from bevkit.progress import progress_bar
-from bevkit.stages import prepare_stage
+from bevkit.raster.store import recorded_raster_config
+from bevkit.slots.grid import ego_on_grid, metres_per_unit
+from bevkit.slots.model import savi_for
+from bevkit.slots.store import SlotStore
 from bevkit.stores.checkpoint import file_hash
+from bevkit.stores.dataset import Dataset, train_record
+from bevkit.stores.io import atomic_write_json
+from bevkit.stores.manifest import Manifest, prepare_stage
 from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
+from bevkit.vqvae import load_frozen_vqvae
 
 
 def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
@@ -39,36 +46,6 @@ def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
         return cfg.lr * (step + 1) / warmup
     t = min((step - warmup) / max(total - warmup, 1), 1.0)
     return cfg.lr * (0.5 * (1 + math.cos(math.pi * t)) if cfg.schedule == "cosine" else 1 - t)
-
-
-def default_vqvae(root: Path) -> Path:
-    return Path(root) / "vqvae" / "default" / "checkpoint.pt"
-
-
-def dagger_inputs(root: Path, names: tuple[str, ...]) -> dict[str, str]:
-    """Each DAgger round's parameter hash: a redone round makes the runs trained on it stale."""
-    from bevkit.dagger import stage_name as dagger_stage
-    from bevkit.stores.manifest import Manifest
-
-    manifest, out = Manifest.load(root), {}
-    for n in names:
-        st = manifest.stage(dagger_stage(n))
-        if st is None or st.get("status") != "complete":
-            raise SchemaError(f"{root} has no complete DAgger round {n!r} (run `bevkit dagger {root} --name {n} ...`)")
-        out[n] = st["params_hash"]
-    return out
-
-
-def load_frozen_vqvae(path: str | Path, device: torch.device):
-    """The frozen VQ-VAE of the bev representation (bevkit.vqvae interface: load_vqvae, encode_codes)."""
-    path = Path(path)
-    if not path.exists():
-        raise SchemaError(f"{path}: no VQ-VAE checkpoint (train one with `bevkit vqvae train` or pass --vqvae)")
-    from bevkit.vqvae import load_vqvae
-    vq, _ = load_vqvae(path, map_location=device)
-    for p in vq.parameters():
-        p.requires_grad_(False)
-    return vq.eval()
 
 
 def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_gap: float = 0.0) -> CarFormerConfig:
@@ -118,7 +95,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     constant-velocity baseline on the same samples)."""
     root = Path(root)
     name = name or default_name(cfg)
-    out = run_dir(root, name)
+    out = Dataset(root).carformer_dir(name)
     rank, local_rank, world = _dist()
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -161,7 +138,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     decoded = decoded_loss(root, cfg, device)
     vqvae = None
     if cfg.representation == "bev":
-        vqvae_path = Path(cfg.bev.vqvae) if cfg.bev.vqvae else default_vqvae(root)
+        vqvae_path = Path(cfg.bev.vqvae) if cfg.bev.vqvae else Dataset(root).vqvae_checkpoint()
         vqvae = load_frozen_vqvae(vqvae_path, device)
         cfg = replace(cfg, bev=replace(cfg.bev, vqvae=str(vqvae_path.resolve())))
         train_ds.encode_bev(vqvae)
@@ -169,7 +146,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     mcfg = model_config(cfg, train_ds, vqvae, duplicate_gap)
     tokenizers = train_ds.tokenizers.to_json()
     params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],
-              **({"dagger_rounds": dagger_inputs(root, cfg.dagger)} if cfg.dagger else {}),
+              **({"dagger_rounds": Dataset(root).dagger_inputs(cfg.dagger)} if cfg.dagger else {}),
               # a run started from a checkpoint is another run when that checkpoint changes
               **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
     torch.manual_seed(cfg.seed)
@@ -177,7 +154,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written
         init_model(model, mcfg, tokenizers, Path(cfg.init), log)
     if main_proc:
-        prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
+        prepare_stage(root, train_record(name), params, force, lambda: remove_inside(root, out))
         out.mkdir(parents=True, exist_ok=True)
     if world > 1:
         torch.distributed.barrier()
@@ -257,7 +234,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                          "version": code_version(), "epoch": epoch, "step": step, "val": val, **bev_params}
                 if val["loss"] < best:
                     best = val["loss"]
-                    save_checkpoint(out / "best.pt", model, {**extra, "best_val": best})
+                    save_checkpoint(Dataset(root).carformer_checkpoint(name), model, {**extra, "best_val": best})
                 save_checkpoint(last, model, {**extra, "best_val": best, "optimizer": opt.state_dict(),
                                               "torch_rng": torch.get_rng_state()})
                 bar.write(f"epoch {epoch}/{cfg.epochs}: train loss {train_means['loss']:.4f}, val loss "
@@ -271,20 +248,18 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
             logf.close()
     if not main_proc:
         return {}
-    _, ck = load_checkpoint(out / "best.pt")
+    _, ck = load_checkpoint(Dataset(root).carformer_checkpoint(name))
     result = {"name": name, "epochs": epoch, "steps": step, "trainable_parameters": trainable,
               "best_epoch": ck["epoch"], "val": ck["val"], "constant_velocity": baseline,
               "train_seconds_this_run": time.perf_counter() - t0}
     if "waypoint_l1" in ck["val"]:
         result["l1_vs_constant_velocity"] = 1 - ck["val"]["waypoint_l1"] / baseline["waypoint_l1"]
-    from bevkit.stores.io import atomic_write_json
-    from bevkit.stores.manifest import Manifest
     atomic_write_json(out / "result.json", result)
     # reload: other stages (e.g. SAVi training) may have written the manifest since we began
     m = Manifest.load(root)
-    if m.stage(stage_name(name)) is None:
-        m.begin(stage_name(name), params)
-    m.complete(stage_name(name), counts={"epochs": epoch, "steps": step, "parameters": trainable,
+    if m.stage(train_record(name)) is None:
+        m.begin(train_record(name), params)
+    m.complete(train_record(name), counts={"epochs": epoch, "steps": step, "parameters": trainable,
                                          "best_val_loss": ck["best_val"]})
     return result
 
@@ -295,17 +270,13 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
     if cfg.representation == "attributes":
         return {}
     try:
-        from bevkit.agent.raster import recorded_raster_config
         return {"bev_params": recorded_raster_config(root, cfg.bev.store).params()}
-    except (SchemaError, ImportError, FileNotFoundError):
+    except (SchemaError, FileNotFoundError):
         return {}
 
 
 def _slot_geometry(root: Path, slots_name: str):
     """(BEV config, SAVi resolution) of slots/NAME, from its BEV store."""
-    from bevkit.agent.raster import recorded_raster_config
-    from bevkit.slots.store import SlotStore
-
     store = SlotStore(root, slots_name)
     if not store.episodes:
         raise SchemaError(f"{store.dir}: the slots store holds no episodes")
@@ -315,13 +286,11 @@ def _slot_geometry(root: Path, slots_name: str):
 
 def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
     """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry."""
-    from bevkit.slots.grid import ego_on_grid
     return ego_on_grid(*_slot_geometry(root, slots_name))
 
 
 def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
     """SampleConfig.slot_grid of slots/NAME: the ego's (y, x) on SAVi's grid and its metres per unit."""
-    from bevkit.slots.grid import ego_on_grid, metres_per_unit
     bev, res = _slot_geometry(root, slots_name)
     return (*ego_on_grid(bev, res), metres_per_unit(bev, res))
 
@@ -330,8 +299,6 @@ def check_slot_positions(root: Path, slots_name: str) -> None:
     """The options that read each slot's centroid or spread (slots.nearest_first, .velocity,
     .features "place", .blank, .forecast_place_only; attributes.object_slots) need a SAVi that
     ends its slots with them."""
-    from bevkit.eval.forecast import savi_for
-
     if not savi_for(root, slots_name).config.slot_position:
         raise SchemaError(f"the slot-place options (slots.nearest_first, .velocity, .features 'place', .blank, "
                           f".forecast_place_only; attributes.object_slots) need slots "

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from bevkit.backends import BACKENDS
-from bevkit.cli import UserError, check_output_dir, cli, report
+from bevkit.cli.group import UserError, check_output_dir, cli, report
 from bevkit.collect import CollectConfig
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option, report
+from bevkit.cli.group import UserError, cli, plain_name_option, report
 
 
 @cli.command("dagger")

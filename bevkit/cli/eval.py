@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
 from bevkit.control import LATERAL
 
 
@@ -58,8 +58,7 @@ def drive_cmd(dataset: Path, policy: str, checkpoint: Path | None, benchmark: st
     from bevkit.eval.drive import DriveConfig, evaluate
     from bevkit.eval.report import write_results
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     if checkpoint is not None and not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such checkpoint")
     # the canonical command line that reproduces these numbers (printed into the report)

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError
+from bevkit.cli.group import UserError, require_dataset
 from bevkit.cli.eval import _errors, eval_group
+from bevkit.stores.dataset import Dataset
 
 
 @eval_group.command("forecast")
@@ -27,11 +28,9 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
     frame t+f, as in the paper's forecasting table. Writes DATASET/results/forecast-NAME.json /
     .md and an R/G/B overlay PNG (red truth, green SAVi, blue forecast)."""
     from bevkit.eval.forecast import evaluate_forecast, markdown, overlay_png
-    from bevkit.eval.report import results_dir
     from bevkit.stores.io import atomic_write_bytes, atomic_write_json
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such checkpoint")
     try:
@@ -41,13 +40,11 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
     command = "bevkit eval forecast " + " ".join(shlex.quote(a) for a in (
         [str(dataset), "--checkpoint", str(checkpoint)] + (["--savi", str(savi)] if savi else []) +
         ["--split", split, "--samples", str(samples)]))
-    out = results_dir(dataset)
-    # the test split's is the table of record (the eval stage writes it); another split's sits beside it
-    stem = f"forecast-{checkpoint.parent.name}-t{result['horizon']}" + ("" if split == "test" else f"-{split}")
+    path = lambda suffix: Dataset(dataset).forecast_result(checkpoint.parent.name, result["horizon"], split, suffix)  # noqa: E731
     pics = result.pop("overlays")
     result["command"] = command
-    atomic_write_json(out / f"{stem}.json", result)
-    atomic_write_bytes(out / f"{stem}.md", markdown(result, command).encode())
+    atomic_write_json(path(".json"), result)
+    atomic_write_bytes(path(".md"), markdown(result, command).encode())
     f = result["horizon"]
     for row, m in result["rows"].items():
         click.echo(f"{row:18s} FG-ARI t+{f} {m['fg_ari']['mean']:.3f}  mIoU t+{f} {m['miou']['mean']:.3f}")
@@ -55,8 +52,8 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
     click.echo(f"CarFormer - Input-Copy, paired (± s.e.): FG-ARI {d['fg_ari']['mean']:+.3f} ± {d['fg_ari']['se']:.3f}, "
                f"mIoU {d['miou']['mean']:+.3f} ± {d['miou']['se']:.3f} over {d['fg_ari']['n']} samples")
     if pics:
-        click.echo(f"overlay: {overlay_png(pics, out / f'{stem}.png')}")
-    click.echo(f"results: {out / (stem + '.json')}, {out / (stem + '.md')}")
+        click.echo(f"overlay: {overlay_png(pics, path('.png'))}")
+    click.echo(f"results: {path('.json')}, {path('.md')}")
 
 
 @eval_group.command("timing")
@@ -73,12 +70,10 @@ def timing_cmd(dataset: Path, checkpoints: tuple[Path, ...], savi: Path | None, 
     """Per-step latency (batch 1) of rasterising, SAVi and CarFormer as the closed-loop agent
     runs them, with parameter counts, as in the paper's timing table. Writes
     DATASET/results/timing.json / .md."""
-    from bevkit.eval.report import results_dir
     from bevkit.eval.timing import markdown, measure
     from bevkit.stores.io import atomic_write_bytes, atomic_write_json
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     rows = []
     for ck in checkpoints:
         if not ck.exists():
@@ -91,8 +86,7 @@ def timing_cmd(dataset: Path, checkpoints: tuple[Path, ...], savi: Path | None, 
         [str(dataset)] + [x for ck in checkpoints for x in ("--checkpoint", str(ck))] +
         (["--savi", str(savi)] if savi else []) + ["--frames", str(frames)] + (["--lm"] if lm else []) +
         (["--threads", str(threads)] if threads != 1 else [])))
-    out = results_dir(dataset)
-    atomic_write_json(out / "timing.json", {"command": command, "rows": rows})
+    atomic_write_json(Dataset(dataset).timing_result(), {"command": command, "rows": rows})
     text = markdown(rows, command)
-    atomic_write_bytes(out / "timing.md", text.encode())
+    atomic_write_bytes(Dataset(dataset).timing_result(".md"), text.encode())
     click.echo(text)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option, report
+from bevkit.cli.group import UserError, cli, plain_name_option, report, require_dataset
 
 
 @cli.command()
@@ -37,8 +37,7 @@ def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, output: str, se
     from bevkit.stores.manifest import StageConflict
     from bevkit.stores.schema import SchemaError
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     try:
         cfg = RasterConfig(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed, crowded_colours=crowded_colours)
         summary = run(dataset, cfg, output=output, workers=workers, force=force, progress=not quiet)

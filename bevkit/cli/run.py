@@ -5,8 +5,9 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import StageFailed, UserError, check_output_dir, cli
+from bevkit.cli.group import StageFailed, UserError, check_output_dir, cli
 from bevkit.failures import by_cause
+from bevkit.stores.dataset import Dataset
 
 
 @cli.command("run")
@@ -38,7 +39,7 @@ def run(pipeline: Path, start: str | None, stop: str | None, force: tuple[str, .
             raise PipelineError(f"{pipeline}: no dataset folder (add dataset = \"...\" or pass --dataset)")
         if root.exists() and not root.is_dir():
             raise PipelineError(f"{root} exists and is not a folder")
-        if root.is_dir() and any(root.iterdir()) and not (root / "manifest.json").exists():
+        if root.is_dir() and any(root.iterdir()) and not Dataset(root).exists():
             raise PipelineError(f"{root} is not empty and holds no bevkit dataset; choose another dataset folder")
         runner = Runner(pipe, root, start, stop, force)
         steps = runner.plan()

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option, report
+from bevkit.cli.group import UserError, cli, plain_name_option, report, require_dataset
+from bevkit.stores.dataset import Dataset
 
 
 def _errors():
@@ -16,8 +17,7 @@ def _errors():
 
 
 def _need_dataset(dataset: Path) -> None:
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
 
 
 @cli.group()
@@ -61,7 +61,7 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps by default).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split."""
-    from bevkit.slots.train import SlotTrainConfig, run_dir, train
+    from bevkit.slots.train import SlotTrainConfig, train
 
     _need_dataset(dataset)
     if threads:
@@ -75,7 +75,7 @@ def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int
     except _errors() as e:
         raise UserError(str(e)) from None
     _print_eval(result)
-    click.echo(f"checkpoint: {run_dir(dataset, name) / 'checkpoint.pt'}")
+    click.echo(f"checkpoint: {Dataset(dataset).savi_checkpoint(name)}")
 
 
 @slots.command("extract")
@@ -95,7 +95,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
     from bevkit.slots.extract import extract
 
     _need_dataset(dataset)
-    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         summary = extract(dataset, checkpoint, name=name, bev_name=bev_name, batch=batch_size, bf16=bf16,
                           force=force, progress=not quiet)
@@ -119,7 +119,7 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     from bevkit.stores.io import atomic_write_json
 
     _need_dataset(dataset)
-    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
     try:

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli
+from bevkit.cli.group import UserError, cli, require_dataset
+from bevkit.stores.dataset import Dataset
 
 
 @cli.command("fit-tokenizers")
@@ -23,14 +24,13 @@ def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bi
     """Split DATASET by route (train/val/test) and fit the k-means tokenizers on the training
     split: speed, traffic-light flag (2), waypoints and target point (per axis). Writes
     DATASET/split.json and DATASET/tokenizers.json and prints the bins and their errors."""
-    from bevkit.fit_tokenizers import fit, tokenizers_path
+    from bevkit.fit_tokenizers import fit
     from bevkit.stores.manifest import StageConflict
     from bevkit.stores.schema import SchemaError
     from bevkit.tokenize.kmeans import describe
     from bevkit.tokenize.split import parse_fractions
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     try:
         split = parse_fractions(split_text)
         ts = fit(dataset, {"speed": speed_bins, "waypoints": waypoint_bins, "target_point": target_bins},
@@ -39,6 +39,6 @@ def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bi
         raise UserError(str(e)) from None
     f = ts.fitted_on
     click.echo(f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames "
-               f"-> {tokenizers_path(dataset)}")
+               f"-> {Dataset(dataset).tokenizers_path}")
     for line in describe(ts):
         click.echo("  " + line)

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
 from bevkit.pipeline_config import ConfigError, coerce, dataclass_keys, key_lines, parse_assignment, read_toml, \
     set_nested
+from bevkit.stores.dataset import Dataset
 
 
 REPRESENTATIONS = ("slots", "attributes", "bev")
@@ -110,11 +111,10 @@ def train_cmd(dataset: Path, representation: str | None, preset: str | None, con
       bevkit train data/ds --set block_attention=false --name slots-noba      # an ablation
       bevkit train data/ds --config my-run.toml --epochs 20
     """
-    from bevkit.carformer.config import TrainConfig, run_dir
+    from bevkit.carformer.config import TrainConfig
     from bevkit.carformer.train import train
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     options = {"representation": representation, "preset": preset, "context": context, "forecast": horizon,
                "epochs": epochs, "batch_size": batch_size, "lr": lr, "init": str(init) if init else None,
                "slots.store": slots_name, "dagger": list(dagger) or None, "seed": seed}
@@ -149,4 +149,4 @@ def train_cmd(dataset: Path, representation: str | None, preset: str | None, con
                    f"{cv['waypoint_l1']:.3f} m (ADE {cv['waypoint_ade']:.3f} m): "
                    + (f"{100 * gain:.1f}% lower" if (gain := result['l1_vs_constant_velocity']) >= 0
                       else f"{-100 * gain:.1f}% higher"))
-    click.echo(f"checkpoint: {run_dir(dataset, result['name']) / 'best.pt'}")
+    click.echo(f"checkpoint: {Dataset(dataset).carformer_checkpoint(result['name'])}")

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli.group import UserError, cli, plain_name_option
+from bevkit.stores.dataset import Dataset
 
 
 @cli.command()
@@ -39,7 +40,7 @@ def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bo
     episode = episode or bev_store.episodes[0]
     if episode not in bev_store.episodes:
         raise UserError(f"no episode {episode!r} in {bev_store.dir} (e.g. {bev_store.episodes[0]})")
-    out = out or dataset / "viz"
+    out = out or Dataset(dataset).viz_dir
     count = bev_store.frames(episode)
     idx = np.unique(np.linspace(0, count - 1, min(n_frames, count)).round().astype(int))
     palette = bev_store.palette

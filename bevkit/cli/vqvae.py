@@ -5,7 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli import UserError, cli, plain_name_option
+from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
+from bevkit.stores.dataset import Dataset
 
 
 def _errors():
@@ -38,10 +39,9 @@ def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps:
     `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
     checkpoint. Writes DATASET/vqvae/NAME/{checkpoint.pt, last.pt, log.jsonl, eval.json} and
     ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
-    from bevkit.vqvae import preset, run_dir, train_vqvae
+    from bevkit.vqvae import preset, train_vqvae
 
-    if not (dataset / "manifest.json").exists():
-        raise UserError(f"{dataset} holds no bevkit dataset (no manifest.json)")
+    require_dataset(dataset)
     if not (dataset / bev_name).is_dir():
         raise UserError(f"{dataset / bev_name}: no BEV store (run `bevkit rasterize {dataset}` first)")
     try:
@@ -51,7 +51,7 @@ def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps:
     except _errors() as e:
         raise UserError(str(e)) from None
     print_eval(result)
-    click.echo(f"checkpoint: {run_dir(dataset, name) / 'checkpoint.pt'}")
+    click.echo(f"checkpoint: {Dataset(dataset).vqvae_checkpoint(name)}")
 
 
 def print_eval(r: dict) -> None:

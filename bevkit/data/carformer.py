@@ -33,12 +33,13 @@ import pyarrow as pa
 from bevkit.control import brakes
 from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
-from bevkit.fit_tokenizers import ROUTE_COLUMNS, collect_hash, episode_routes, split_path, tokenizers_path
 from bevkit.data.slot_features import episode_slot_velocity, nearest_first, slot_object_vectors
-from bevkit.stores import layout
+from bevkit.raster.store import BEVStore, unpack_bev
+from bevkit.slots.store import SlotStore
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SchemaError
-from bevkit.tokenize.kmeans import TokenizerSet
+from bevkit.tokenize.kmeans import ROUTE_COLUMNS, TokenizerSet
 from bevkit.tokenize.split import SPLITS, load_split
 
 REPRESENTATIONS = ("slots", "attributes", "bev")
@@ -177,17 +178,18 @@ class CarFormerDataset:
         self.bev_encoded = False  # bev: scene holds VQ-VAE codes (encode_bev), not frames
         self.scene_velocity: np.ndarray | None = None  # slots with slot_grid: (N, K, 3)
         self.slot_order: np.ndarray | None = None  # slots with slot_ego: (N, K) nearest_first of each frame
-        dataset = collect_hash(self.root)
-        self.tokenizers = tokenizers or TokenizerSet.load(tokenizers_path(self.root))
+        ds = Dataset(self.root)
+        dataset = ds.collect_entry()["params_hash"]
+        self.tokenizers = tokenizers or TokenizerSet.load(ds.tokenizers_path)
         if self.tokenizers.fitted_on.get("dataset") != dataset:
             raise SchemaError(f"the tokenizers were fitted on another dataset ({self.tokenizers.fitted_on.get('dataset')}"
                               f", this is {dataset}); run `bevkit fit-tokenizers {self.root} --force`")
-        assignment = load_split(split_path(self.root))
+        assignment = load_split(ds.split_path)
         if assignment["dataset"] != dataset:
-            raise SchemaError(f"{split_path(self.root)} belongs to another dataset; rerun `bevkit fit-tokenizers --force`")
-        routes = episode_routes(self.root, dagger)
+            raise SchemaError(f"{ds.split_path} belongs to another dataset; rerun `bevkit fit-tokenizers --force`")
+        routes = ds.episode_routes(dagger)
         self.episodes = [e for e, r in routes.items() if assignment["routes"].get(r) == split]
-        expert = episode_routes(self.root) if dagger else routes
+        expert = ds.episode_routes() if dagger else routes
         self.learner_driven = np.array([e not in expert for e in self.episodes], dtype=bool)
         self._load()
 
@@ -200,7 +202,7 @@ class CarFormerDataset:
             cols += POSE_COLUMNS
         tables, lengths = [], []
         for e in self.episodes:
-            t = read_parquet(layout.episode_dir(self.root, e) / "frames.parquet", "frames", columns=cols)
+            t = read_parquet(Dataset(self.root).episode_dir(e) / "frames.parquet", "frames", columns=cols)
             tables.append(t)
             lengths.append(t.num_rows)
         self.lengths = np.array(lengths, dtype=np.int64)
@@ -254,7 +256,7 @@ class CarFormerDataset:
                                                 cfg.velocity_match)
                     v, cnt = slot_object_vectors(slots[i], vel, cfg.slot_grid, cfg.max_objects, cfg.object_radius)
                 else:
-                    v, cnt = object_vectors(read_parquet(layout.episode_dir(self.root, e) / "actors.parquet", "actors"),
+                    v, cnt = object_vectors(read_parquet(Dataset(self.root).episode_dir(e) / "actors.parquet", "actors"),
                                             int(length), cfg.max_objects, cfg.object_radius)
                 vecs.append(v)
                 masks.append(np.arange(cfg.max_objects)[None, :] < cnt[:, None])
@@ -274,7 +276,6 @@ class CarFormerDataset:
                 self.slot_order = np.concatenate([nearest_first(a, cfg.slot_ego) for a in arrays]) \
                     if arrays else np.zeros((n, 1), np.int64)
             return (np.concatenate(arrays) if arrays else np.zeros((n, 1, 1), np.float16)), None
-        from bevkit.raster.store import BEVStore
         store = BEVStore(self.root, cfg.bev_name)
         missing = [e for e in self.episodes if e not in store.episodes]
         if missing:
@@ -289,7 +290,6 @@ class CarFormerDataset:
 
     def _read_slots(self, name: str) -> list[np.ndarray]:
         """Each episode's slots (F, K, D) from the store slots/NAME, checked against the frames."""
-        from bevkit.slots.store import SlotStore
         store = SlotStore(self.root, name)
         missing = [e for e in self.episodes if e not in store.episodes]
         if missing:
@@ -311,7 +311,6 @@ class CarFormerDataset:
         """bev: replace the frames by their codes under the frozen `vqvae`, once, rather than
         every epoch (the VQ-VAE encoder costs far more than CarFormer on a CPU)."""
         import torch
-        from bevkit.raster.store import unpack_bev
         if self.cfg.representation != "bev" or self.bev_encoded:
             return
         device = next(vqvae.parameters()).device
@@ -331,7 +330,6 @@ class CarFormerDataset:
         if self.bev_encoded:
             return torch.from_numpy(self.scene[rows].astype(np.int64))
         if self.cfg.representation == "bev":
-            from bevkit.raster.store import unpack_bev
             return torch.from_numpy(unpack_bev(self.scene[rows], *self._bev_hw))
         return torch.from_numpy(self.scene[rows])
 

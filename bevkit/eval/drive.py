@@ -17,11 +17,25 @@ from pathlib import Path
 
 import numpy as np
 
-from bevkit.backends import worker_backend
+from bevkit.agent.loop import AgentDriver
+from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES, make_policy
+from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend, worker_backend
+from bevkit.backends.base import RouteSpec
 from bevkit.control import LATERAL, ControllerConfig
+from bevkit.episode import run_episode
 from bevkit.eval.benchmarks import get_benchmark, seen_towns
-from bevkit.metrics.driving import PENALTY
+from bevkit.executor import make_executor
+from bevkit.metrics.driving import PENALTY, SCORER_VERSION
+from bevkit.progress import progress_bar
+from bevkit.raster.bev import MapRaster
+from bevkit.raster.instances import PALETTE_WITH_BG
+from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed
+from bevkit.raster.store import recorded_raster_config
+from bevkit.stores.checkpoint import file_hash
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.manifest import Manifest
 from bevkit.stores.names import plain_name
+from bevkit.viz import episode_video, frame_tile
 
 FAILURES = ("blocked", "route_deviation", "timeout")
 
@@ -95,8 +109,6 @@ _POLICY: tuple | None = None
 def worker_policy(cfg: DriveConfig, root: Path):
     """One policy per process, reused across its episodes (a model loads once)."""
     global _POLICY
-    from bevkit.agent.policies import make_policy
-
     options = cfg.policy_options(Path(root))
     key = (cfg.policy, json.dumps(options, sort_keys=True, default=str))
     if _POLICY is None or _POLICY[0] != key:
@@ -108,10 +120,6 @@ def worker_policy(cfg: DriveConfig, root: Path):
 def drive_task(task: DriveTask) -> dict:
     """One closed-loop episode; never raises for a simulator or policy failure (the row says)."""
     import cv2
-
-    from bevkit.agent.loop import AgentDriver
-    from bevkit.backends.base import RouteSpec
-    from bevkit.episode import run_episode
 
     cv2.setNumThreads(1)
     bench = get_benchmark(task.benchmark)
@@ -143,12 +151,6 @@ def drive_task(task: DriveTask) -> dict:
 
 def _write_video(task: DriveTask, ep, backend) -> Path:
     """The rollout's frames rasterised (offline, the same per-frame path as live) -> MP4."""
-    from bevkit.agent.raster import recorded_raster_config
-    from bevkit.raster.bev import MapRaster
-    from bevkit.raster.instances import PALETTE_WITH_BG
-    from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed
-    from bevkit.viz import episode_video, frame_tile
-
     try:
         cfg = recorded_raster_config(Path(task.root))
     except Exception:  # a dataset without a BEV store still gets a video, with the defaults
@@ -236,20 +238,12 @@ def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict
 
 def checkpoint_sha(cfg: DriveConfig) -> str | None:
     """The hash of the checkpoint a drive loads (None for a checkpoint-free policy)."""
-    from bevkit.stores.checkpoint import file_hash
     return file_hash(cfg.checkpoint) if cfg.checkpoint else None
 
 
 def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = True, command: str = "",
              log=print) -> DriveResult:
     """Run the benchmark and return the result (written by `write_results`)."""
-    from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
-    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend
-    from bevkit.executor import make_executor
-    from bevkit.metrics.driving import SCORER_VERSION
-    from bevkit.progress import progress_bar
-    from bevkit.stores.manifest import Manifest
-
     root = Path(root)
     bench = get_benchmark(cfg.benchmark)
     if cfg.policy not in POLICIES:
@@ -272,7 +266,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     backend = make_backend(bench.backend, **bench.backend_options())
     specs = [s.to_dict() for s in bench.plan(backend)]
     variant = cfg.variant()
-    video_dir = str(root / "results" / "videos" / f"drive-{bench.name}-{variant}") if cfg.video else None
+    video_dir = str(Dataset(root).drive_videos(bench.name, variant)) if cfg.video else None
     workers = min(workers, cfg.runs * len(specs))
     tasks = [DriveTask(str(root), cfg, bench.name, s, run, bench.traffic_seed(s["route_id"], run), video_dir,
                        cfg.threads)

@@ -16,8 +16,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from bevkit.carformer.infer import load_policy
+from bevkit.data.carformer import CarFormerDataset
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, paired_difference, summarise
+from bevkit.raster.store import BEVStore
 from bevkit.slots.grid import downsample
+from bevkit.slots.model import savi_for
 from bevkit.stores.schema import SchemaError
+from bevkit.viz import grid_png
 
 if TYPE_CHECKING:
     from bevkit.carformer.model import CarFormerConfig
@@ -29,19 +35,6 @@ DRAWN = 0.3  # a decoded pixel brighter than this (summed over RGB) shows someth
 def drawn(recon: torch.Tensor) -> np.ndarray:
     """(B, 3, h, w) decoded frames -> (B, h, w) bool, where something was drawn."""
     return recon.sum(dim=1).numpy() > DRAWN
-
-
-def savi_for(root: Path, slots_name: str, savi: Path | None = None):
-    """The frozen SAVi the slots store was extracted with (found by hash, or checked if given)."""
-    from bevkit.agent.savi import check_savi_checkpoint, find_savi_checkpoint
-    from bevkit.slots.model import load_checkpoint
-
-    if savi is None:
-        path, _ = find_savi_checkpoint(root, slots_name)
-    else:
-        path = Path(savi)
-        check_savi_checkpoint(root, path, slots_name)
-    return load_checkpoint(path)[0].eval()
 
 
 def _truth(store, ds, rows: np.ndarray, resolution: int) -> np.ndarray:
@@ -74,9 +67,6 @@ class ForecastSamples:
 
     def __init__(self, root: Path, policy, savi: Path | None = None, split: str = "test", samples: int = 256,
                  checkpoint: Path | str = "the checkpoint"):
-        from bevkit.data.carformer import CarFormerDataset
-        from bevkit.raster.store import BEVStore
-
         self.root, self.policy = Path(root), policy
         sc = self.sc = policy.sample_config
         if sc.representation != "slots" or sc.forecast < 1:
@@ -117,9 +107,6 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     """FG-ARI / mIoU of the three rows at the checkpoint's horizon f on `samples` evenly spread
     samples of `split` (val when a tiny dataset has no test routes). `policy`: the checkpoint
     already loaded (`load_policy`), if the caller has it."""
-    from bevkit.carformer.infer import load_policy
-    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, paired_difference, summarise
-
     policy = policy or load_policy(checkpoint)
     fs = ForecastSamples(root, policy, savi, split, samples, checkpoint)
     scores = {r: {"fg_ari": [], "miou": []} for r in ROWS}
@@ -160,7 +147,6 @@ def overlay_png(overlays: list[np.ndarray], path: Path, size: int = 192) -> Path
     that frame, blue CarFormer's forecast; white where all three agree."""
     import cv2
 
-    from bevkit.viz import grid_png
     tiles = [cv2.resize((o * 255).astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) for o in overlays]
     return grid_png(tiles, path, columns=4)
 

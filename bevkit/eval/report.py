@@ -16,13 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import atomic_write_bytes, atomic_write_json, atomic_write_png, read_json
 
 METRICS = ("DS", "RC", "IS")
-
-
-def results_dir(root: Path) -> Path:
-    return Path(root) / "results"
 
 
 def _pm(d: dict, scale: float = 1.0, digits: int = 1) -> str:
@@ -131,14 +128,14 @@ def bar_plot(results: list[dict], path: Path) -> Path:
 
 def write_results(root: Path, result: dict) -> dict[str, Path]:
     """Write one evaluation's JSON and Markdown, then refresh the benchmark's variant table and plot."""
-    out = results_dir(root)
-    out.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(root)
+    ds.results_dir.mkdir(parents=True, exist_ok=True)
     bench = result["benchmark"]["name"]
-    stem = out / f"drive-{bench}-{result['variant']}"
-    atomic_write_json(stem.with_suffix(".json"), result)
-    atomic_write_bytes(stem.with_suffix(".md"), markdown(result).encode())
+    paths = {"json": ds.drive_result(bench, result["variant"]), "markdown": ds.drive_result(bench, result["variant"], ".md")}
+    atomic_write_json(paths["json"], result)
+    atomic_write_bytes(paths["markdown"], markdown(result).encode())
     everything = []
-    for p in sorted(out.glob(f"drive-{bench}-*.json")):
+    for p in ds.drive_results(bench):
         try:
             d = read_json(p)
         except (OSError, ValueError):
@@ -148,7 +145,7 @@ def write_results(root: Path, result: dict) -> dict[str, Path]:
         same_scorer = d.get("scorer", 1) == result.get("scorer", 1)
         if d.get("benchmark") == result["benchmark"] and "summary" in d and same_scorer:
             everything.append(d)
-    table = out / f"drive-{bench}.md"
+    table = ds.drive_summary(bench)
     atomic_write_bytes(table, variant_table(everything).encode())
-    plot = bar_plot(everything, out / f"drive-{bench}.png")
-    return {"json": stem.with_suffix(".json"), "markdown": stem.with_suffix(".md"), "table": table, "plot": plot}
+    plot = bar_plot(everything, ds.drive_summary(bench, ".png"))
+    return {**paths, "table": table, "plot": plot}

@@ -10,7 +10,20 @@ import shlex
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-RECORD = "eval"
+from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
+from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
+from bevkit.carformer.infer import load_policy
+from bevkit.eval import drive
+from bevkit.eval.benchmarks import get_benchmark
+from bevkit.eval.drive import DriveConfig, checkpoint_sha
+from bevkit.eval.forecast import evaluate_forecast, markdown
+from bevkit.eval.report import write_results
+from bevkit.eval.timing import markdown as timing_md, measure
+from bevkit.stores.dataset import EVAL, Dataset
+from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
+from bevkit.stores.manifest import Manifest, omit_at_default, prepare_stage
+
+RECORD = EVAL
 
 
 @dataclass(frozen=True)
@@ -27,9 +40,6 @@ class EvalStageConfig:
     forecast_samples: int = 256
 
     def __post_init__(self) -> None:
-        from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
-        from bevkit.eval.benchmarks import get_benchmark
-
         get_benchmark(self.benchmark)  # unknown names fail here, before any work
         object.__setattr__(self, "baselines", tuple(self.baselines))
         object.__setattr__(self, "checkpoints", tuple(self.checkpoints))
@@ -93,17 +103,12 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     A drive whose stored result matches its config and checkpoint hash is not driven again,
     unless `redrive` (default: `force`)."""
     redrive = force if redrive is None else redrive
-    from bevkit.eval.drive import DriveConfig, checkpoint_sha, evaluate
-    from bevkit.eval.report import results_dir, write_results
-    from bevkit.stages import prepare_stage
-    from bevkit.stores.io import atomic_write_bytes, atomic_write_json
-    from bevkit.stores.manifest import Manifest
 
     root = Path(root)
     prepare_stage(root, RECORD, params(cfg, runs), force, lambda: None)
-    out = results_dir(root)
-    checkpoints = [root / "carformer" / n / "best.pt" for n in runs]
-    forecast_only = [root / "carformer" / n / "best.pt" for n in cfg.forecast_checkpoints]
+    ds = Dataset(root)
+    checkpoints = [ds.carformer_checkpoint(n) for n in runs]
+    forecast_only = [ds.carformer_checkpoint(n) for n in cfg.forecast_checkpoints]
     for ck in checkpoints + forecast_only:  # before any work
         if not ck.exists():
             raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
@@ -112,12 +117,13 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
                            creep=cfg.creep) for ck in checkpoints]
     lines, counts = [], {"drive": {}}
     for d in drives:
-        path = out / f"drive-{cfg.benchmark}-{d.variant()}.json"
+        path = ds.drive_result(cfg.benchmark, d.variant())
         sha = checkpoint_sha(d)
         result = None if redrive else stored_result(path, d, sha)  # done before an interruption or redo
         stored = result is not None
         if result is None:
-            result = evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
+            # drive.evaluate looked up here, so that a test can stand in for it
+            result = drive.evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
                               log=lambda *_: None).to_dict()
             write_results(root, result)
         s = result["summary"]
@@ -126,8 +132,6 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         lines.append(f"{d.variant()}: DS {s['DS']['mean']:.1f} ± {s['DS']['std']:.1f}, RC {s['RC']['mean']:.1f}, "
                      f"IS {s['IS']['mean']:.3f} ({s['runs']} runs{', stored result' if stored else ''})")
     if cfg.forecast:
-        from bevkit.carformer.infer import load_policy
-        from bevkit.eval.forecast import evaluate_forecast, markdown
         counts["forecast"] = {}
         for ck in checkpoints + forecast_only:
             policy = load_policy(ck)
@@ -135,9 +139,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
                 continue
             r = evaluate_forecast(root, ck, samples=cfg.forecast_samples, policy=policy)
             r.pop("overlays")
-            stem = out / f"forecast-{ck.parent.name}-t{r['horizon']}"
-            atomic_write_json(stem.with_suffix(".json"), r)
-            atomic_write_bytes(stem.with_suffix(".md"), markdown(r).encode())
+            atomic_write_json(ds.forecast_result(ck.parent.name, r["horizon"]), r)
+            atomic_write_bytes(ds.forecast_result(ck.parent.name, r["horizon"], suffix=".md"), markdown(r).encode())
             d = r["vs_input_copy"]["fg_ari"]
             counts["forecast"][ck.parent.name] = {row: m["fg_ari"]["mean"] for row, m in r["rows"].items()} | \
                 {"horizon": r["horizon"], "vs_input_copy": d["mean"], "vs_input_copy_se": d["se"]}
@@ -145,10 +148,9 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
                 f"{row} {m['fg_ari']['mean']:.3f}" for row, m in r["rows"].items()) +
                 f" (CarFormer - Input-Copy, paired: {d['mean']:+.3f} ± {d['se']:.3f})")
     if cfg.timing and checkpoints:
-        from bevkit.eval.timing import markdown as timing_md, measure
         rows = [measure(root, ck) for ck in checkpoints]
-        atomic_write_json(out / "timing.json", {"rows": rows})
-        atomic_write_bytes(out / "timing.md", timing_md(rows).encode())
+        atomic_write_json(ds.timing_result(), {"rows": rows})
+        atomic_write_bytes(ds.timing_result(".md"), timing_md(rows).encode())
         counts["timing_ms"] = {r["run"]: r["total_ms"] for r in rows}  # two runs may share a representation
         lines.append("per-step latency: " + ", ".join(f"{r['run']} {r['total_ms']:.1f} ms" for r in rows))
     Manifest.load(root).complete(RECORD, counts=counts)

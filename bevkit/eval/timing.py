@@ -15,6 +15,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevkit.agent.carformer import CarFormerPolicy
+from bevkit.carformer.infer import load_policy
+from bevkit.data.carformer import CarFormerDataset
+from bevkit.raster.render import EpisodeRasterizer, colour_seed, episode_tables, map_raster_for
+
 
 def _median_ms(fn, items, warmup: int = 3) -> float:
     for it in items[:warmup]:
@@ -29,12 +34,6 @@ def _median_ms(fn, items, warmup: int = 3) -> float:
 
 def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int = 40, lm: bool = False,
             threads: int | None = 1) -> dict:
-    from bevkit.agent.carformer import CarFormerPolicy
-    from bevkit.carformer.infer import load_policy
-    from bevkit.data.carformer import CarFormerDataset
-    from bevkit.raster.render import EpisodeRasterizer, colour_seed
-    from bevkit.rasterize import episode_tables, map_raster_for
-
     if threads:
         torch.set_num_threads(threads)
     root = Path(root)

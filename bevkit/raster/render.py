@@ -1,8 +1,10 @@
 """One collected episode -> BEV, SAVi image and instance masks, frame by frame."""
 from __future__ import annotations
 
+import json
 import zlib
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,6 +14,8 @@ from bevkit.backends.base import LaneGeometry, MapGeometry
 from bevkit.raster.bev import VEHICLES, BEVConfig, FrameObjects, MapRaster, render_bev, world_to_pixel_matrix
 from bevkit.raster.instances import (ENLARGE_METHODS, MIN_AREA, ColourTracker, box_instances, components,
                                      enlarge_components)
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.io import read_json, read_parquet
 
 
 CROWDED_COLOURS = ("random", "nearest")
@@ -63,6 +67,26 @@ def map_from_tables(town: str, lanes: pa.Table) -> MapGeometry:
     return MapGeometry(town=town, stop_lines=[], lanes=[
         LaneGeometry(id=i, edge=e, in_junction=j, width=w, shape=np.column_stack([xs, ys]))
         for i, e, j, w, xs, ys in zip(d["lane_id"], d["edge"], d["in_junction"], d["width"], d["xs"], d["ys"])])
+
+
+_MAPS: dict[tuple[str, str], MapRaster] = {}  # per worker process: (root, town) -> static raster
+
+
+def map_raster_for(root: Path, town: str, cfg: RasterConfig) -> MapRaster:
+    """The town's static map raster (cached per process)."""
+    key = (str(root), town, json.dumps(cfg.bev.to_dict(), sort_keys=True))
+    if key not in _MAPS:
+        lanes = read_parquet(Dataset(root).map_path(town), "map_lanes")
+        _MAPS.clear()  # one town at a time is plenty; a town raster is tens of MB
+        _MAPS[key] = MapRaster(map_from_tables(town, lanes), cfg.bev)
+    return _MAPS[key]
+
+
+def episode_tables(root: Path, episode: str) -> tuple[list, str]:
+    """The recorded tables the rasteriser reads (frames, actors, lights, route) and the town."""
+    ep_dir = Dataset(root).episode_dir(episode)
+    town = read_json(ep_dir / "episode.json")["route"]["town"]
+    return [read_parquet(ep_dir / f"{n}.parquet", n) for n in ("frames", "actors", "lights", "route")], town
 
 
 def colour_seed(cfg: RasterConfig, episode: str) -> int:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from bevkit.fit_tokenizers import episode_routes, split_path
 from bevkit.raster.store import BEVStore
 from bevkit.slots.grid import downsample
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.schema import SchemaError
 from bevkit.tokenize.split import SPLITS, load_split
 
@@ -18,8 +18,9 @@ def split_episodes(root, split: str | None, store: BEVStore) -> list[str]:
         return list(store.episodes)
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}")
-    assignment = load_split(split_path(root))["routes"]
-    routes = episode_routes(root)
+    ds = Dataset(root)
+    assignment = load_split(ds.split_path)["routes"]
+    routes = ds.episode_routes()
     eps = [e for e in store.episodes if assignment.get(routes.get(e)) == split]
     return eps
 

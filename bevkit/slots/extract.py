@@ -16,14 +16,12 @@ import torch
 from bevkit.progress import progress_bar
 from bevkit.raster.store import BEVStore
 from bevkit.slots.data import FrameBank
-from bevkit.slots.store import slots_dir, write_slots
-from bevkit.stages import prepare_stage
-from bevkit.stores.names import plain_name, remove_inside
+from bevkit.slots.model import checkpoint_hash, load_checkpoint
+from bevkit.slots.store import SlotStore, write_slots
+from bevkit.stores.dataset import Dataset, slots_extract_record
+from bevkit.stores.manifest import prepare_stage
+from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
-
-
-def stage_name(name: str) -> str:
-    return f"slots-extract:{plain_name(name, 'slots store name')}"
 
 
 @dataclass
@@ -66,14 +64,11 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
     """Encode those of `episodes` (None: every rasterised one) that DATASET/slots/NAME lacks;
     touches no manifest entry (the caller's stage records the work: `slots extract`, or a
     DAgger round's own episodes). SchemaError if the store holds another checkpoint's slots."""
-    from bevkit.slots.model import checkpoint_hash, load_checkpoint
-    from bevkit.slots.store import SlotStore
-
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
     digest = checkpoint_hash(checkpoint)
-    out = slots_dir(root, name)
+    out = Dataset(root).slots_dir(name)
     if out.exists() and SlotStore(root, name).checkpoints() - {digest}:
         raise SchemaError(f"{out} holds slots of another SAVi checkpoint; re-extract it with --force")
     model, _ = load_checkpoint(checkpoint, map_location="cuda" if torch.cuda.is_available() else "cpu")
@@ -83,7 +78,7 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
     bar = progress_bar(total=len(bank.episodes), desc="slots extract", unit="episode", enabled=progress)
     try:
         for i, ep in enumerate(bank.episodes):
-            path = out / f"{ep}.zarr"
+            path = Dataset(root).slots_episode(name, ep)
             if path.exists():
                 summary.skipped += 1
                 bar.update(1)
@@ -102,19 +97,17 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
 
 def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,
             bf16: bool = False, force: bool = False, progress: bool = True) -> ExtractSummary:
-    from bevkit.slots.model import checkpoint_hash
-
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
     digest = checkpoint_hash(checkpoint)
     params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
-    out = slots_dir(root, name)
+    out = Dataset(root).slots_dir(name)
     BEVStore(root, bev_name)  # no such BEV store: refused before the stage is recorded
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out),
+    manifest = prepare_stage(root, slots_extract_record(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
     summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress)
-    manifest.complete(stage_name(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
+    manifest.complete(slots_extract_record(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
                                                 "frames_per_second": summary.frames / summary.seconds
                                                 if summary.seconds else None})
     return summary

@@ -7,7 +7,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bevkit.slots.train import SlotTrainConfig
+from bevkit.slots.extract import extract
+from bevkit.slots.train import SlotTrainConfig, train
+from bevkit.stores.dataset import Dataset, slots_extract_record, slots_record, slots_train_record
+from bevkit.stores.manifest import Manifest, prepare_stage
 from bevkit.stores.names import plain_name, remove_inside
 
 
@@ -27,7 +30,7 @@ class SlotsStageConfig:
 
 
 def record(cfg: SlotsStageConfig) -> str:
-    return f"slots:{cfg.name}"
+    return slots_record(cfg.name)
 
 
 def params(cfg: SlotsStageConfig) -> dict:
@@ -38,34 +41,29 @@ def params(cfg: SlotsStageConfig) -> dict:
 
 def run(root: Path, cfg: SlotsStageConfig, force: bool = False, progress: bool = True, log=print) -> list[str]:
     """Train (or resume) SAVi, extract every episode's slots; returns summary lines."""
-    from bevkit.slots.extract import extract, stage_name as extract_stage
-    from bevkit.slots.store import slots_dir
-    from bevkit.slots.train import run_dir, stage_name as train_stage, train
-    from bevkit.stages import prepare_stage
-    from bevkit.stores.manifest import Manifest
-
     root = Path(root)
+    ds = Dataset(root)
 
     def clear() -> None:
-        remove_inside(root, run_dir(root, cfg.name))
-        remove_inside(root, slots_dir(root, cfg.name))
+        remove_inside(root, ds.savi_dir(cfg.name))
+        remove_inside(root, ds.slots_dir(cfg.name))
         # and the halves' own entries: a redo interrupted after training would otherwise
         # resume into the old extraction's entry, made with the old checkpoint
         done = Manifest.load(root)
-        for half in (train_stage(cfg.name), extract_stage(cfg.name)):
+        for half in (slots_train_record(cfg.name), slots_extract_record(cfg.name)):
             if done.stage(half) is not None:
                 done.drop(half)
 
     manifest = prepare_stage(root, record(cfg), params(cfg), force, clear)
     result = train(root, cfg.train, name=cfg.name, bev_name=cfg.bev, force=force, progress=progress, log=log)
-    ckpt = run_dir(root, cfg.name) / "checkpoint.pt"
+    ckpt = ds.savi_checkpoint(cfg.name)
     summary = extract(root, ckpt, name=cfg.name, bev_name=cfg.bev, batch=cfg.extract_batch, bf16=cfg.extract_bf16,
                       force=force, progress=progress)
     manifest = Manifest.load(root)  # the halves wrote their own entries in the meantime
     manifest.complete(record(cfg), counts={
         "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"], "eval_split": result["split"],
         "parameters": result["parameters"], "episodes": summary.episodes,
-        "train_entry": train_stage(cfg.name), "extract_entry": extract_stage(cfg.name)})
+        "train_entry": slots_train_record(cfg.name), "extract_entry": slots_extract_record(cfg.name)})
     a, m = result["fg_ari"], result["miou"]
     return [f"SAVi {cfg.train.preset}: {result['parameters']:,} parameters; {result['split']} split FG-ARI "
             f"{a['mean']:.3f} +- {a['std']:.3f}, mIoU {m['mean']:.3f} +- {m['std']:.3f}", *summary.lines()]

@@ -15,12 +15,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
 from bevkit.progress import progress_bar
+from bevkit.slots.config import PRESETS, preset
 from bevkit.slots.data import FrameBank
-from bevkit.stages import prepare_stage
+from bevkit.slots.model import SAVi, load_checkpoint, save_checkpoint
+from bevkit.stores.dataset import Dataset, slots_train_record
 from bevkit.stores.io import atomic_write_json, read_json
-from bevkit.stores.manifest import Manifest, omit_at_default, params_hash
-from bevkit.stores.names import plain_name, remove_inside
+from bevkit.stores.manifest import Manifest, omit_at_default, params_hash, prepare_stage
+from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
@@ -46,7 +49,6 @@ class SlotTrainConfig:
     checkpoint_every: int = 250  # steps between last.pt saves (and validation FG-ARI)
 
     def __post_init__(self) -> None:
-        from bevkit.slots.config import PRESETS
         if self.preset not in PRESETS:
             raise ValueError(f"unknown SAVi config {self.preset!r}: use one of {', '.join(PRESETS)}")
         for name in ("steps", "batch_size", "clip_length", "eval_clips", "checkpoint_every"):
@@ -61,7 +63,6 @@ class SlotTrainConfig:
         self.model_config()  # the SAVi configuration it asks for must exist
 
     def model_config(self):
-        from bevkit.slots.config import preset
         return preset(self.preset, num_slots=self.num_slots, resolution=self.resolution)
 
     def params(self) -> dict:
@@ -69,14 +70,6 @@ class SlotTrainConfig:
         p = asdict(self)
         p.pop("checkpoint_every")
         return omit_at_default(p, self, LATER_KEYS)
-
-
-def run_dir(root: Path, name: str) -> Path:
-    return Path(root) / "savi" / plain_name(name, "SAVi run name")
-
-
-def stage_name(name: str) -> str:
-    return f"slots-train:{plain_name(name, 'SAVi run name')}"
 
 
 def lr_at(step: int, cfg: SlotTrainConfig) -> float:
@@ -113,13 +106,11 @@ def _autocast(device: torch.device, bf16: bool):
 def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str = "bev", force: bool = False,
           progress: bool = True, log=print) -> dict:
     """Train (or resume) SAVi; returns the final evaluation."""
-    from bevkit.slots.model import SAVi, load_checkpoint, save_checkpoint
-
     root = Path(root)
-    out = run_dir(root, name)
+    out = Dataset(root).savi_dir(name)
     model_cfg = cfg.model_config()
     params = {**cfg.params(), "bev": bev_name, "model": model_cfg.to_dict()}
-    done = Manifest.load(root).stage(stage_name(name))
+    done = Manifest.load(root).stage(slots_train_record(name))
     if not force and done and done["status"] == "complete" and done["params_hash"] == params_hash(params) \
             and (out / "eval.json").exists():
         # finished before: rewriting checkpoint.pt would change the hash its slots were extracted with
@@ -130,7 +121,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
         val_bank = FrameBank(root, "val", model_cfg.resolution, bev_name, with_instances=True)
     except SchemaError:
         val_bank = None  # no val routes in a tiny dataset
-    manifest = prepare_stage(root, stage_name(name), params, force, lambda: remove_inside(root, out))
+    manifest = prepare_stage(root, slots_train_record(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = _device()
     torch.manual_seed(cfg.seed)
@@ -175,11 +166,11 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     finally:
         bar.close()
         logf.close()
-    save_checkpoint(out / "checkpoint.pt", model, {"step": step, "train": cfg.params(), "bev": bev_name})
-    result = evaluate(root, out / "checkpoint.pt", bev_name=bev_name, clips=cfg.eval_clips)
+    save_checkpoint(Dataset(root).savi_checkpoint(name), model, {"step": step, "train": cfg.params(), "bev": bev_name})
+    result = evaluate(root, Dataset(root).savi_checkpoint(name), bev_name=bev_name, clips=cfg.eval_clips)
     result["train_seconds_this_run"] = time.perf_counter() - t0
     atomic_write_json(out / "eval.json", result)
-    manifest.complete(stage_name(name), counts={"steps": step, "parameters": model.num_parameters(),
+    manifest.complete(slots_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"]})
     return result
 
@@ -198,8 +189,6 @@ def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False)
     """FG-ARI and mIoU of the reconstructions' masks (argmax over slots) against the instance
     ids, over both frames of `clips` evenly spread 2-frame clips of the bank (bf16: under
     bfloat16 autocast on CPU, to see what it costs in the metrics)."""
-    from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
-
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -221,8 +210,6 @@ def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False)
 def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = "bev", clips: int = 256,
              bf16: bool = False) -> dict:
     """evaluate_model on `split` (the test split; val when a tiny dataset has no test routes)."""
-    from bevkit.slots.model import load_checkpoint
-
     model, _ = load_checkpoint(checkpoint, map_location=_device())
     bank = _eval_bank(Path(root), split, model.config.resolution, bev_name)
     split = bank.split

@@ -1,13 +1,5 @@
-"""Where each stage's files live inside a dataset folder.
-
-    DATASET/
-      manifest.json            stages, parameters, counts
-      routes.parquet           planned routes
-      attempts.parquet         the episode index: every expert attempt
-      index/EPISODE.json       per-episode attempts (the unit of resume)
-      episodes/EPISODE/        frames, actors, lights, route (.parquet), episode.json
-      maps/TOWN.lanes.parquet  static map geometry, once per town
-"""
+"""The collected part of a dataset folder (episodes, index, maps; the layout is
+`bevkit.stores.dataset`'s), as functions of the folder, and what collection writes there."""
 from __future__ import annotations
 
 import shutil
@@ -16,32 +8,33 @@ from pathlib import Path
 import pyarrow as pa
 
 from bevkit.backends.base import MapGeometry
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import TMP_PREFIX, read_json, write_parquet
 from bevkit.stores.schema import SchemaError
 
 
 def episode_dir(root: Path, episode_id: str) -> Path:
-    return Path(root) / "episodes" / episode_id
+    return Dataset(root).episode_dir(episode_id)
 
 
 def index_entry(root: Path, episode_id: str) -> Path:
-    return Path(root) / "index" / f"{episode_id}.json"
+    return Dataset(root).index_entry(episode_id)
 
 
 def routes_path(root: Path) -> Path:
-    return Path(root) / "routes.parquet"
+    return Dataset(root).routes_path
 
 
 def attempts_path(root: Path) -> Path:
-    return Path(root) / "attempts.parquet"
+    return Dataset(root).attempts_path
 
 
 def map_path(root: Path, town: str) -> Path:
-    return Path(root) / "maps" / f"{town}.lanes.parquet"
+    return Dataset(root).map_path(town)
 
 
 def stop_lines_path(root: Path, town: str) -> Path:
-    return Path(root) / "maps" / f"{town}.stop_lines.parquet"
+    return Dataset(root).stop_lines_path(town)
 
 
 def write_map(root: Path, geometry: MapGeometry) -> None:
@@ -59,7 +52,7 @@ def write_map(root: Path, geometry: MapGeometry) -> None:
 def consolidate_index(root: Path) -> pa.Table:
     """attempts.parquet from the per-episode index entries (sorted, so it is reproducible)."""
     rows = []
-    for p in sorted((Path(root) / "index").glob("*.json")):
+    for p in sorted(Dataset(root).index_dir.glob("*.json")):
         if p.name.startswith(TMP_PREFIX):
             continue
         for a in read_json(p)["attempts"]:
@@ -74,18 +67,16 @@ def consolidate_index(root: Path) -> pa.Table:
 
 
 def clear_collect(root: Path) -> None:
-    for name in ("episodes", "index", "maps"):
-        shutil.rmtree(Path(root) / name, ignore_errors=True)
-    for p in (routes_path(root), attempts_path(root)):
+    ds = Dataset(root)
+    for d in (ds.episodes_dir, ds.index_dir, ds.maps_dir):
+        shutil.rmtree(d, ignore_errors=True)
+    for p in (ds.routes_path, ds.attempts_path):
         p.unlink(missing_ok=True)
 
 
 def kept_episodes(root: Path) -> list[str]:
-    d = Path(root) / "episodes"
-    if not d.exists():
-        return []
-    return sorted(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith(TMP_PREFIX))
+    return Dataset(root).kept_episodes()
 
 
 __all__ = ["SchemaError", "episode_dir", "index_entry", "routes_path", "attempts_path", "map_path",
-           "write_map", "consolidate_index", "clear_collect", "kept_episodes"]
+           "stop_lines_path", "write_map", "consolidate_index", "clear_collect", "kept_episodes"]

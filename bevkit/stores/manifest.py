@@ -13,12 +13,13 @@ import os
 import platform
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 from bevkit import __version__
-from bevkit.stores.io import atomic_write_json, read_json
+from bevkit.stores.io import atomic_write_json, read_json, remove_stale_tmp
 
 FORMAT = "bevkit-dataset"
+MANIFEST = "manifest.json"  # the file in the dataset folder
 VERSION = 1
 
 
@@ -47,11 +48,11 @@ class Manifest:
 
     @property
     def path(self) -> Path:
-        return self.root / "manifest.json"
+        return self.root / MANIFEST
 
     @classmethod
     def load(cls, root: Path) -> "Manifest":
-        path = Path(root) / "manifest.json"
+        path = Path(root) / MANIFEST
         if not path.exists():
             return cls(root, {"format": FORMAT, "version": VERSION, "stages": {}})
         data = read_json(path)
@@ -61,7 +62,7 @@ class Manifest:
 
     @classmethod
     def exists(cls, root: Path) -> bool:
-        return (Path(root) / "manifest.json").exists()
+        return (Path(root) / MANIFEST).exists()
 
     def stage(self, name: str) -> dict | None:
         return self.data["stages"].get(name)
@@ -135,3 +136,18 @@ def _versions() -> dict:
         except Exception:  # not installed: not part of this run
             pass
     return out
+
+
+def prepare_stage(root: Path, name: str, params: dict, force: bool, clear: Callable[[], None],
+                  inputs: dict | None = None) -> Manifest:
+    """What every stage does before work: refuse other parameters (unless `force`, which
+    clears the stage's outputs first), remove what killed writers left behind, and mark the
+    stage as running."""
+    manifest = Manifest.load(root)
+    if force and manifest.stage(name):
+        clear()
+        manifest.drop(name)
+    manifest.check(name, params)
+    remove_stale_tmp(Path(root))
+    manifest.begin(name, params, inputs)
+    return manifest

@@ -21,6 +21,8 @@ ATTRIBUTE_COLUMNS: dict[str, tuple[tuple[str, ...], ...]] = {
     "target_point": (("target_x",), ("target_y",)),
 }
 DEFAULT_BINS = {"speed": 14, "light": 2, "waypoints": 24, "target_point": 16}
+# the route inputs whose mean / std the tokenizer file records beside the bins (`normalisation`)
+ROUTE_COLUMNS = [f"route{k}_{n}" for k in (1, 2) for n in ("x", "y", "yaw", "id", "width", "length")]
 CATEGORICAL = {"light": np.array([0.0, 1.0])}  # a 0/1 flag: its two "clusters" are the values
 
 

@@ -170,10 +170,10 @@ def test_input_builder_pads_the_context_and_tokenises_its_own_predictions(pipeli
 
     from bevkit.agent.inputs import FRAME_COLUMNS, InputBuilder
     from bevkit.data.carformer import SampleConfig
-    from bevkit.fit_tokenizers import tokenizers_path
+    from bevkit.stores.dataset import Dataset
     from bevkit.tokenize.kmeans import TokenizerSet
 
-    tk = TokenizerSet.load(tokenizers_path(pipeline_dataset))
+    tk = TokenizerSet.load(Dataset(pipeline_dataset).tokenizers_path)
     b = InputBuilder(tk, SampleConfig(representation="bev", context=3))
 
     def push(speed):

@@ -18,10 +18,10 @@ def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, 
     from bevkit.carformer.checkpoint import save_checkpoint
     from bevkit.carformer.model import CarFormer, CarFormerConfig
     from bevkit.data.carformer import SampleConfig
-    from bevkit.fit_tokenizers import tokenizers_path
+    from bevkit.stores.dataset import Dataset
     from bevkit.tokenize.kmeans import TokenizerSet
 
-    tk = TokenizerSet.load(tokenizers_path(root))
+    tk = TokenizerSet.load(Dataset(root).tokenizers_path)
     cfg = CarFormerConfig(representation=representation, context=context, num_objects=num_objects,
                           scene_dim=scene_dim, target_bins=tuple(tk["target_point"].bins),
                           light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
@@ -66,16 +66,16 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
 
 
 def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_path, capsys):
-    from bevkit.fit_tokenizers import tokenizers_path
+    from bevkit.stores.dataset import Dataset
     from bevkit.tokenize.kmeans import TokenizerSet
 
-    tk = TokenizerSet.load(tokenizers_path(pipeline_dataset)).to_json()
+    tk = TokenizerSet.load(Dataset(pipeline_dataset).tokenizers_path).to_json()
     other = copy.deepcopy(tk)
     other["fitted_on"]["dataset"] = "0123456789abcdef"
     refitted = copy.deepcopy(tk)
     refitted["attributes"]["speed"]["centroids"][0][0] -= 0.5
     wrong_slots = _checkpoint(pipeline_dataset, tmp_path / "k" / "best.pt", num_objects=7)
-    from bevkit.agent.raster import recorded_raster_config
+    from bevkit.raster.store import recorded_raster_config
     plain = recorded_raster_config(pipeline_dataset).params()
     plain["enlarge"] = False  # trained on a rasterisation without enlargement
     wrong_bev = _checkpoint(pipeline_dataset, tmp_path / "e" / "best.pt", extra={"bev_params": plain})

@@ -130,7 +130,8 @@ def test_live_raster_of_a_real_run_equals_the_offline_rasterisation_of_its_recor
     the rasterize stage makes of the same run's recording."""
     from bevkit.agent.loop import AgentDriver
     from bevkit.agent.policies import ConstantVelocityPolicy
-    from bevkit.agent.raster import LiveRasterizer, recorded_raster_config
+    from bevkit.agent.raster import LiveRasterizer
+    from bevkit.raster.store import recorded_raster_config
     from bevkit.backends import make_backend
     from bevkit.episode import run_episode
     from bevkit.raster.bev import MapRaster

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from bevkit.cli import main
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.schema import SchemaError
 from bevkit.slots.model import SAVi, SAViConfig, checkpoint_hash, load_checkpoint, preset, save_checkpoint
 
@@ -319,22 +320,22 @@ def test_train_resumes_after_a_crash_to_the_same_weights(rastered_dataset, tmp_p
     monkeypatch.setattr(FrameBank, "sample", crash_at_step_5)
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(b, _cfg(), progress=False, log=lambda *_: None)
-    assert not (train_mod.run_dir(b, "default") / "checkpoint.pt").exists()
+    assert not Dataset(b).savi_checkpoint().exists()
     monkeypatch.setattr(FrameBank, "sample", real)
     train_mod.train(b, _cfg(), progress=False, log=lambda *_: None)  # resumes from step 3
-    wa = load_checkpoint(train_mod.run_dir(a, "default") / "checkpoint.pt")[0].state_dict()
-    wb = load_checkpoint(train_mod.run_dir(b, "default") / "checkpoint.pt")[0].state_dict()
+    wa = load_checkpoint(Dataset(a).savi_checkpoint())[0].state_dict()
+    wb = load_checkpoint(Dataset(b).savi_checkpoint())[0].state_dict()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 @pytest.fixture(scope="module")
 def trained(rastered_dataset, tmp_path_factory):
-    from bevkit.slots.train import run_dir, train
+    from bevkit.slots.train import train
 
     root = tmp_path_factory.mktemp("trained") / "ds"
     shutil.copytree(rastered_dataset, root)
     train(root, _cfg(), progress=False, log=lambda *_: None)
-    return root, run_dir(root, "default") / "checkpoint.pt"
+    return root, Dataset(root).savi_checkpoint()
 
 
 @pytest.mark.parametrize("length", [2, 4])
@@ -403,10 +404,10 @@ def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction
                                                                                  monkeypatch):
     """The pipeline redoes the stage when what it depends on changed; killed between the
     halves, the next run must extract with the new checkpoint, not meet the old one's entry."""
-    import bevkit.slots.extract as extract_module
+    import bevkit.slots.stage as stage_module
     from bevkit.slots.stage import SlotsStageConfig, run
     from bevkit.slots.store import SlotStore
-    from bevkit.slots.train import SlotTrainConfig, run_dir
+    from bevkit.slots.train import SlotTrainConfig
 
     root = tmp_path / "ds"
     shutil.copytree(rastered_dataset, root)
@@ -419,9 +420,9 @@ def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(extract_module, "extract", killed)
+        m.setattr(stage_module, "extract", killed)  # the stage's second half
         with pytest.raises(KeyboardInterrupt):
             run(root, redo, force=True, **quiet)
     run(root, redo, **quiet)  # resumes: training is done, extraction starts afresh
-    ckpt = run_dir(root, redo.name) / "checkpoint.pt"
+    ckpt = Dataset(root).savi_checkpoint(redo.name)
     assert SlotStore(root, redo.name).checkpoints() == {checkpoint_hash(ckpt)}

@@ -6,10 +6,10 @@ from pathlib import Path
 import pytest
 
 from bevkit import pipeline
-from bevkit.carformer.config import TrainConfig, run_dir
+from bevkit.carformer.config import TrainConfig
 from bevkit.carformer.stage import TrainStageConfig
 from bevkit.cli import main
-from bevkit.slots.store import slots_dir
+from bevkit.stores.dataset import Dataset
 from bevkit.stores.names import BadName, bev_store_name, plain_name, remove_inside
 
 ESCAPES = ["../..", "..", ".", "../x", "a/b", "/tmp/elsewhere", "", ".hidden", "-x", "a\\b", "x" * 129]
@@ -28,9 +28,9 @@ def test_plain_names_pass(name):
 
 def test_path_builders_refuse_escaping_names(tmp_path):
     with pytest.raises(BadName):
-        run_dir(tmp_path, "../..")
+        Dataset(tmp_path).carformer_dir("../..")
     with pytest.raises(BadName):
-        slots_dir(tmp_path, "/abs")
+        Dataset(tmp_path).slots_dir("/abs")
     with pytest.raises(BadName, match="uses for something else"):
         bev_store_name("episodes")
 

@@ -68,7 +68,8 @@ def fitted(small_dataset, tmp_path_factory):
     """The tiny dataset, rasterised, with a slots store of random slots, split 1/1/0 by route."""
     from bevkit.raster.render import RasterConfig
     from bevkit.rasterize import rasterize
-    from bevkit.slots.store import slots_dir, write_slots
+    from bevkit.slots.store import write_slots
+    from bevkit.stores.dataset import Dataset
     from bevkit.stores import layout
 
     root = tmp_path_factory.mktemp("tok") / "ds"
@@ -76,7 +77,7 @@ def fitted(small_dataset, tmp_path_factory):
     rasterize(root, RasterConfig(), progress=False)
     for e in layout.kept_episodes(root):
         n = pq.ParquetFile(layout.episode_dir(root, e) / "frames.parquet").metadata.num_rows
-        write_slots(slots_dir(root) / f"{e}.zarr", np.random.default_rng(0).standard_normal((n, 7, 128)), "ckpt")
+        write_slots(Dataset(root).slots_episode("default", e), np.random.default_rng(0).standard_normal((n, 7, 128)), "ckpt")
     assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
                  "--waypoint-bins", "8", "--target-bins", "6"]) == 0
     return root

@@ -1,0 +1,88 @@
+"""What every `bevkit` command shares: the click group, the errors that set its exit code
+(`bevkit.cli.main`), the end-of-stage report and the checks of a command's dataset and names.
+The commands import it; `bevkit.cli` imports the commands (so that they register) and runs
+the group."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from bevkit import __version__
+from bevkit.failures import failure_report
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.names import plain_name
+
+
+class UserError(click.ClickException):
+    """Bad input: a file or option that cannot be used as given. Exit 2."""
+    exit_code = 2
+
+
+class StageFailed(click.ClickException):
+    """Some of the work asked for failed; what was done is kept. Exit 1."""
+    exit_code = 1
+
+
+class WorkFailed(Exception):
+    """Some tasks of a stage failed: `lines` name them, grouped by cause. Exit 1."""
+
+    def __init__(self, lines: list[str]):
+        super().__init__(lines[0] if lines else "")
+        self.lines = lines
+
+
+def report(summary, unit: str = "episode") -> None:
+    """The end of every stage command: the summary's lines, then, where tasks failed, the
+    failures grouped by cause on stderr and exit 1 (WorkFailed)."""
+    for line in summary.lines():
+        click.echo(line)
+    errors = list(getattr(summary, "errors", None) or [])
+    if errors:
+        raise WorkFailed(failure_report(errors, unit))
+
+
+def plain_name_option(ctx: click.Context, param: click.Parameter, value):
+    """Click callback for an option naming a run, round or store: one plain folder name inside
+    the dataset (`bevkit.stores.names`), refused before any work otherwise."""
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if v is not None:
+            try:
+                plain_name(v, "")
+            except ValueError as e:
+                raise click.BadParameter(str(e).strip(), ctx=ctx, param=param) from None
+    return value
+
+
+def check_output_dir(path: Path) -> None:
+    """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
+    since permission bits say little to root), non-empty folders that are not datasets."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} exists and is not a folder")
+    if path.exists() and any(path.iterdir()) and not Dataset(path).exists():
+        raise UserError(f"{path} is not empty and holds no bevkit dataset; choose another output folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".bevkit-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"cannot write to {path}: {e.strerror or e}") from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="bevkit")
+def cli() -> None:
+    """bevkit: open traffic simulators -> a CarFormer research pipeline.
+
+    Each command is one stage; `bevkit COMMAND --help` explains it.
+    """
+
+
+def require_dataset(path: Path) -> None:
+    """A command that reads a dataset refuses a folder without one, in one line."""
+    if not Dataset(path).exists():
+        raise UserError(f"{path} holds no bevkit dataset (no manifest.json)")
