@@ -35,10 +35,10 @@ from bevkit.dagger import DaggerConfig, dagger, dagger_episodes
 from bevkit.raster.store import recorded_raster_config
 from bevkit.rasterize import rasterize_episodes
 from bevkit.slots.extract import extract_episodes
-from bevkit.stores.dataset import Dataset
+from bevkit.stores.dataset import DAGGER, Dataset
 from bevkit.stores.manifest import Manifest, StageConflict, params_hash, prepare_stage
 
-RECORD = "dagger"
+RECORD = DAGGER
 RETRAINED = ("attributes", "slots")
 
 

@@ -17,7 +17,6 @@ from bevkit.agent.savi import LiveSlotEncoder
 from bevkit.carformer.infer import load_policy
 from bevkit.raster.store import BEVStore, recorded_raster_config
 from bevkit.slots.model import load_checkpoint
-from bevkit.slots.store import check_savi_checkpoint, find_savi_checkpoint
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.schema import SchemaError
 from bevkit.tokenize.kmeans import TokenizerSet
@@ -90,11 +89,11 @@ class CarFormerPolicy(DrivingPolicy):
         self.last_raster: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # for videos / debugging
 
     def _slot_encoder(self, savi: str | Path | None, device: str):
+        ds = Dataset(self.root)
         if savi is None:
-            path, bf16 = find_savi_checkpoint(self.root, self.slots_name)
+            path, bf16 = ds.savi_of_slots(self.slots_name)
         else:
-            check_savi_checkpoint(self.root, Path(savi), self.slots_name)
-            path, bf16 = Path(savi), Dataset(self.root).slots_extraction_bf16(self.slots_name)
+            path, bf16 = Path(savi), ds.check_savi_of_slots(Path(savi), self.slots_name)
         model, _ = load_checkpoint(path, map_location=device)
         mcfg = getattr(self.policy, "config", None)
         if mcfg is not None and self.representation == "slots" and (

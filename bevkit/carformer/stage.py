@@ -21,7 +21,7 @@ from pathlib import Path
 from bevkit.carformer.config import TrainConfig, default_name
 from bevkit.carformer.train import train
 from bevkit.pipeline_config import ConfigError, build_dataclass
-from bevkit.stores.dataset import Dataset
+from bevkit.stores.dataset import TRAIN, Dataset
 from bevkit.stores.manifest import Manifest, StageConflict, prepare_stage
 from bevkit.stores.names import plain_name
 
@@ -132,7 +132,7 @@ def merged(base: dict, over: dict) -> dict:
     return out
 
 
-RECORD = "train"
+RECORD = TRAIN
 
 
 def params(cfg: TrainStageConfig) -> dict:

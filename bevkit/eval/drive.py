@@ -32,7 +32,7 @@ from bevkit.raster.instances import PALETTE_WITH_BG
 from bevkit.raster.render import EpisodeRasterizer, RasterConfig, colour_seed
 from bevkit.raster.store import recorded_raster_config
 from bevkit.stores.checkpoint import file_hash
-from bevkit.stores.dataset import Dataset
+from bevkit.stores.dataset import COLLECT, Dataset
 from bevkit.stores.manifest import Manifest
 from bevkit.stores.names import plain_name
 from bevkit.viz import episode_video, frame_tile
@@ -258,7 +258,7 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     worker_policy(cfg, root)
     sha = checkpoint_sha(cfg)  # before the drives: the file they load
     warnings = []
-    collect = Manifest.load(root).stage("collect")
+    collect = Manifest.load(root).stage(COLLECT)
     if collect is not None:
         seen = seen_towns(bench, list(collect["params"].get("towns", [])))
         if seen:

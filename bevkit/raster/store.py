@@ -21,7 +21,7 @@ from bevkit.raster.bev import CHANNELS
 from bevkit.raster.instances import PALETTE
 from bevkit.raster.render import EpisodeRaster, RasterConfig
 from bevkit.stores.dataset import Dataset
-from bevkit.stores.io import TMP_PREFIX, atomic_dir
+from bevkit.stores.io import atomic_dir
 from bevkit.stores.schema import SchemaError, load_schema, schema_tag
 
 SCHEMA = "bev"
@@ -70,14 +70,15 @@ class BEVStore:
     """Random access by (episode, frame) to a dataset's BEV store."""
 
     def __init__(self, root: Path, name: str = "bev"):
-        self.dir = Dataset(root).bev_dir(name)
+        self.dataset, self.name = Dataset(root), name
+        self.dir = self.dataset.bev_dir(name)
         if not self.dir.exists():
             raise SchemaError(f"{self.dir}: no BEV store (run `bevkit rasterize {root}` first)")
-        self.episodes = sorted(p.name[:-5] for p in self.dir.glob("*.zarr") if not p.name.startswith(TMP_PREFIX))
+        self.episodes = self.dataset.bev_episodes(name)
 
     @lru_cache(maxsize=64)
     def group(self, episode: str) -> zarr.Group:
-        return open_episode(self.dir / f"{episode}.zarr")
+        return open_episode(self.dataset.bev_episode(self.name, episode))
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -140,12 +141,5 @@ class BEVDataset:
 
 
 def recorded_raster_config(root: Path, bev_name: str = "bev") -> RasterConfig:
-    """The RasterConfig a dataset's BEV store DATASET/BEV_NAME was written with: whatever
-    rasterises for a model trained on the store (live, a DAgger round) uses these, never defaults."""
-    store = BEVStore(root, bev_name)
-    if not store.episodes:
-        raise SchemaError(f"{store.dir}: the BEV store holds no episodes (run `bevkit rasterize` first)")
-    params = store.group(store.episodes[0]).attrs.get("params")
-    if not params or "bev" not in params:
-        raise SchemaError(f"{store.dir}: the BEV store does not record its raster parameters")
-    return RasterConfig.from_params(params)
+    """The RasterConfig the BEV store DATASET/BEV_NAME was written with (`Dataset.raster_params`)."""
+    return RasterConfig.from_params(Dataset(root).raster_params(bev_name))

@@ -27,8 +27,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevkit.slots.config import LATER_KEYS, POSITION_DIM, PRESETS, SAViConfig, preset  # noqa: F401 (re-exported)
-from bevkit.slots.store import check_savi_checkpoint, find_savi_checkpoint
 from bevkit.stores.checkpoint import file_hash, load_model_checkpoint, save_model_checkpoint
+from bevkit.stores.dataset import Dataset
 
 
 MIN_SPREAD, MAX_SPREAD = 0.02, 0.5  # keeps the relative grid finite for a slot on one cell
@@ -349,11 +349,12 @@ checkpoint_hash = file_hash  # names the slots extracted with a checkpoint
 
 def savi_for(root: Path, slots_name: str, savi: Path | None = None) -> SAVi:
     """The frozen SAVi the slots store was extracted with (found by hash, or checked if given)."""
+    ds = Dataset(root)
     if savi is None:
-        path, _ = find_savi_checkpoint(root, slots_name)
+        path, _ = ds.savi_of_slots(slots_name)
     else:
         path = Path(savi)
-        check_savi_checkpoint(root, path, slots_name)
+        ds.check_savi_of_slots(path, slots_name)
     return load_checkpoint(path)[0].eval()
 
 

@@ -3,13 +3,12 @@
 crash mid-save never leaves a half-written checkpoint where a resume would read it."""
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
 import torch
 
-from bevkit.stores.io import atomic_file
+from bevkit.stores.io import atomic_file, file_hash  # noqa: F401 (file_hash: where model code looks for it)
 
 
 def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict | None = None) -> None:
@@ -34,13 +33,3 @@ def load_model_checkpoint(path: str | Path, from_config, map_location="cpu") -> 
     if isinstance(map_location, (str, torch.device)):
         model = model.to(map_location)
     return model, ckpt
-
-
-def file_hash(path: str | Path) -> str:
-    """sha256 of a checkpoint file, first 16 hex digits: names what was made with it (slots
-    extracted, closed-loop results) so that a retrained file at the same path never passes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]

@@ -26,7 +26,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from bevkit.stores.io import TMP_PREFIX, read_json
+from bevkit.stores.io import TMP_PREFIX, file_hash, read_json
 from bevkit.stores.manifest import MANIFEST, Manifest
 from bevkit.stores.names import plain_name
 from bevkit.stores.schema import SchemaError
@@ -70,6 +70,10 @@ def vqvae_train_record(name: str) -> str:
 
 def dagger_record(name: str) -> str:
     return f"{DAGGER}:{plain_name(name, _ROUND)}"
+
+
+def _finished_episodes(store: Path) -> list[str]:
+    return sorted(p.name[:-len(".zarr")] for p in store.glob("*.zarr") if not p.name.startswith(TMP_PREFIX))
 
 
 class Dataset:
@@ -167,6 +171,10 @@ class Dataset:
     def bev_episode(self, bev: str, episode: str) -> Path:
         return self.bev_dir(bev) / f"{episode}.zarr"
 
+    def bev_episodes(self, bev: str = "bev") -> list[str]:
+        """The episodes the BEV store holds (finished writes only), sorted."""
+        return _finished_episodes(self.bev_dir(bev))
+
     @property
     def savi_runs(self) -> Path:
         return self.root / "savi"
@@ -186,6 +194,10 @@ class Dataset:
 
     def slots_episode(self, name: str, episode: str) -> Path:
         return self.slots_dir(name) / f"{episode}.zarr"
+
+    def slots_episodes(self, name: str = "default") -> list[str]:
+        """The episodes the slots store holds (finished writes only), sorted."""
+        return _finished_episodes(self.slots_dir(name))
 
     def carformer_dir(self, name: str) -> Path:
         return self.root / "carformer" / plain_name(name, _RUN)
@@ -241,10 +253,49 @@ class Dataset:
         return self.results_dir / "videos" / f"drive-{benchmark}-{variant}"
 
     # -------------------------------------------------------------------------- recorded facts
-    def slots_extraction_bf16(self, slots_name: str = "default") -> bool:
-        """Whether the slots store was extracted under bf16 (the live encoder does the same)."""
-        stage = self.manifest().stage(slots_extract_record(slots_name))
-        return bool(stage and stage.get("params", {}).get("bf16", False))
+    def raster_params(self, bev: str = "bev") -> dict:
+        """The raster parameters the BEV store DATASET/BEV was written with, as its stage recorded
+        them (`RasterConfig.from_params` reads them): whatever rasterises for a model trained on the
+        store (live driving, a DAgger round) uses these, never defaults."""
+        st, where = self.manifest().stage(rasterize_record(bev)), self.bev_dir(bev)
+        if not where.is_dir():
+            raise SchemaError(f"{where}: no BEV store (run `bevkit rasterize {self.root}` first)")
+        if st is None:
+            raise SchemaError(f"{where}: the manifest does not record the raster parameters of this BEV store "
+                              f"(write it with `bevkit rasterize`)")
+        return st["params"]
+
+    def slots_extraction(self, slots_name: str = "default") -> dict:
+        """How the slots store DATASET/slots/NAME was extracted: the SAVi checkpoint's hash
+        (`checkpoint`), the BEV store it read (`bev`) and whether under bf16 (`bf16`)."""
+        st, where = self.manifest().stage(slots_extract_record(slots_name)), self.slots_dir(slots_name)
+        if not where.is_dir():
+            raise SchemaError(f"{where}: no slots store (run `bevkit slots extract` first)")
+        if st is None:
+            raise SchemaError(f"{where}: the manifest does not record which SAVi checkpoint extracted these slots "
+                              f"(extract them with `bevkit slots extract`)")
+        return st["params"]
+
+    def savi_of_slots(self, slots_name: str = "default") -> tuple[Path, bool]:
+        """The SAVi checkpoint the slots store was extracted with (found among
+        DATASET/savi/*/checkpoint.pt by its hash) and whether extraction ran under bf16."""
+        done = self.slots_extraction(slots_name)
+        for path in self.savi_checkpoints():
+            if file_hash(path) == done["checkpoint"]:
+                return path, bool(done.get("bf16", False))
+        raise SchemaError(f"no SAVi checkpoint under {self.savi_runs} matches the slots store "
+                          f"{self.slots_dir(slots_name)} (checkpoint {done['checkpoint']}); pass --savi PATH")
+
+    def check_savi_of_slots(self, path: Path, slots_name: str = "default") -> bool:
+        """A SAVi checkpoint given by hand must be the one the slots were extracted with;
+        -> whether extraction ran under bf16 (the live encoder does the same)."""
+        if not Path(path).is_file():
+            raise SchemaError(f"{path}: no such SAVi checkpoint")
+        done, digest = self.slots_extraction(slots_name), file_hash(path)
+        if digest != done["checkpoint"]:
+            raise SchemaError(f"SAVi checkpoint {path} ({digest}) is not the one the slots store "
+                              f"{self.slots_dir(slots_name)} was extracted with ({done['checkpoint']})")
+        return bool(done.get("bf16", False))
 
     def dagger_inputs(self, names: Iterable[str]) -> dict[str, str]:
         """Each DAgger round's parameter hash: a redone round makes the runs trained on it stale."""

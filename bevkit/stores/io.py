@@ -6,6 +6,7 @@ temporary name and renamed into place (rename is atomic on one filesystem).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -134,3 +135,13 @@ def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> p
     if columns is None:
         check_table(table, schema)
     return table
+
+
+def file_hash(path: str | Path) -> str:
+    """sha256 of a checkpoint file, first 16 hex digits: names what was made with it (slots
+    extracted, closed-loop results) so that a retrained file at the same path never passes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]

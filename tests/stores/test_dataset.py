@@ -6,7 +6,7 @@ import pytest
 
 from bevkit.stores import dataset as dsmod
 from bevkit.stores.dataset import Dataset
-from bevkit.stores.io import TMP_PREFIX
+from bevkit.stores.io import TMP_PREFIX, file_hash
 from bevkit.stores.manifest import Manifest
 from bevkit.stores.names import BadName
 from bevkit.stores.schema import SchemaError
@@ -24,7 +24,8 @@ def test_paths_follow_the_documented_layout(tmp_path):
     assert rel(ds.slots_episode("s", "e1")) == "slots/s/e1.zarr"
     assert rel(ds.carformer_checkpoint("r")) == "carformer/r/best.pt"
     assert rel(ds.vqvae_checkpoint()) == "vqvae/default/checkpoint.pt"
-    assert rel(ds.drive_stem("sumo-smoke", "expert")) == "results/drive-sumo-smoke-expert"
+    assert rel(ds.drive_result("sumo-smoke", "expert", ".md")) == "results/drive-sumo-smoke-expert.md"
+    assert rel(ds.forecast_result("r.1", 4)) == "results/forecast-r.1-t4.json"  # a dot in the name stays
     for name, layout_line in (("savi", "savi/NAME/checkpoint.pt"), ("slots", "slots/NAME/EPISODE.zarr"),
                               ("carformer", "carformer/NAME/best.pt"), ("results", "results/")):
         assert layout_line in dsmod.__doc__, name
@@ -44,10 +45,13 @@ def test_the_manifest_facts_are_read_back(tmp_path):
     assert not ds.exists()
     with pytest.raises(SchemaError, match="no collected episodes"):
         ds.collect_entry()
+    with pytest.raises(SchemaError, match="no BEV store"):
+        ds.raster_params("bev")
+    ds.bev_dir("bev").mkdir()
     m = Manifest.load(tmp_path)
-    m.begin(dsmod.slots_extract_record("fast"), {"bf16": True})
+    m.begin(dsmod.rasterize_record("bev"), {"bev": {"size": 64}, "collect": "c0"})
     m.begin(dsmod.dagger_record("d1"), {"beta": 0.5})
-    assert ds.exists() and ds.slots_extraction_bf16("fast") and not ds.slots_extraction_bf16("default")
+    assert ds.exists() and ds.raster_params() == {"bev": {"size": 64}, "collect": "c0"}
     with pytest.raises(SchemaError, match="no complete DAgger round 'd1'"):
         ds.dagger_inputs(["d1"])  # begun, not complete
     Manifest.load(tmp_path).complete(dsmod.dagger_record("d1"), counts={})
@@ -61,3 +65,22 @@ def test_kept_episodes_skip_unfinished_writes_and_made_from_finds_every_store(tm
         Path(p).mkdir(parents=True)
     assert ds.kept_episodes() == ["e1"]
     assert ds.made_from("e1") == sorted([ds.bev_episode("bev", "e1"), ds.slots_episode("k7", "e1")])
+
+
+def test_the_savi_of_a_slots_store_is_found_by_the_hash_its_extraction_recorded(tmp_path):
+    ds = Dataset(tmp_path)
+    for name, content in (("a", b"one"), ("b", b"two")):
+        ds.savi_dir(name).mkdir(parents=True)
+        ds.savi_checkpoint(name).write_bytes(content)
+    with pytest.raises(SchemaError, match="no slots store"):
+        ds.savi_of_slots("k7")
+    ds.slots_dir("k7").mkdir(parents=True)
+    Manifest.load(tmp_path).begin(dsmod.slots_extract_record("k7"),
+                                  {"checkpoint": file_hash(ds.savi_checkpoint("b")), "bev": "bev", "bf16": True})
+    assert ds.savi_of_slots("k7") == (ds.savi_checkpoint("b"), True)
+    assert ds.check_savi_of_slots(ds.savi_checkpoint("b"), "k7") is True
+    with pytest.raises(SchemaError, match="is not the one the slots store"):
+        ds.check_savi_of_slots(ds.savi_checkpoint("a"), "k7")
+    ds.savi_checkpoint("b").write_bytes(b"retrained")
+    with pytest.raises(SchemaError, match="no SAVi checkpoint under"):
+        ds.savi_of_slots("k7")
