@@ -21,11 +21,11 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends import BACKENDS, BEHAVIOUR, make_backend, worker_backend
-from bevkit.backends.base import RouteSpec
+from bevkit.backends.base import MapGeometry, RouteSpec
 from bevkit.episode import run_episode
 from bevkit.executor import run_tasks
 from bevkit.stores import layout
-from bevkit.stores.dataset import COLLECT
+from bevkit.stores.dataset import COLLECT, Dataset
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
 from bevkit.stores.manifest import Manifest, prepare_stage
 
@@ -92,6 +92,19 @@ def attempt_seed(base: int, route_id: str, seed_index: int, attempt: int) -> int
     """A seed per attempt, stable across runs and machines."""
     ss = np.random.SeedSequence([base, zlib.crc32(route_id.encode()), seed_index, attempt])
     return int(ss.generate_state(1)[0] % (2**31 - 1))
+
+
+def write_map(root: Path, geometry: MapGeometry) -> None:
+    """A town's static map, once per dataset (`bevkit.raster.render.map_from_tables` reads it back)."""
+    lanes = pa.table({
+        "lane_id": [l.id for l in geometry.lanes], "edge": [l.edge for l in geometry.lanes],
+        "in_junction": [l.in_junction for l in geometry.lanes], "width": [l.width for l in geometry.lanes],
+        "xs": [l.shape[:, 0].tolist() for l in geometry.lanes], "ys": [l.shape[:, 1].tolist() for l in geometry.lanes]})
+    lines = pa.table({"id": pa.array([s.id for s in geometry.stop_lines], pa.string()),
+                      **{k: pa.array([getattr(s, k) for s in geometry.stop_lines], pa.float64())
+                         for k in ("x1", "y1", "x2", "y2")}})
+    write_parquet(lines, Dataset(root).stop_lines_path(geometry.town), "map_stop_lines")
+    write_parquet(lanes, Dataset(root).map_path(geometry.town), "map_lanes")  # last: its presence means done
 
 
 def run_task(task: Task) -> dict:
@@ -203,7 +216,7 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     manifest = prepare_stage(root, STAGE, cfg.params(), force, lambda: layout.clear_collect(root))
     for town in cfg.towns:  # static geometry, once per town
         if not layout.map_path(root, town).exists():
-            layout.write_map(root, backend.map_geometry(town))
+            write_map(root, backend.map_geometry(town))
     write_parquet(pa.Table.from_pylist([{k: r[k] for k in ("route_id", "town", "edges", "length")} for r in routes]),
                   layout.routes_path(root), "routes")
     tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]

@@ -7,21 +7,21 @@ from pathlib import Path
 
 import numpy as np
 
-from bevkit.stores import layout
-from bevkit.stores.io import TMP_PREFIX, read_json, read_parquet
+from bevkit.stores.dataset import COLLECT, Dataset, split_record
+from bevkit.stores.io import read_json, read_parquet
 from bevkit.stores.manifest import Manifest
 
 
 def dataset_info(root: Path) -> list[str]:
     root = Path(root)
-    if not Manifest.exists(root):
+    if not Dataset(root).exists():
         raise FileNotFoundError(f"{root} holds no bevkit dataset (no manifest.json)")
     m = Manifest.load(root)
     lines = [f"dataset {root}  (bevkit {m.data.get('bevkit_version', '?')})"]
     for name, st in m.data["stages"].items():
         p = st["params"]
         lines.append(f"  stage {name}: {stage_state(root, name, st)}")
-        if name == "collect":
+        if name == COLLECT:
             lines.append(f"    backend {p['backend']}, towns {', '.join(p['towns'])}, {p['routes']} routes x "
                          f"{p['seeds']} seeds, route length {p['route_length']:g} m, density {p['density']:g}/km")
             lines += _collect_lines(root)
@@ -59,31 +59,26 @@ def _alive(st: dict) -> bool | None:
     return True
 
 
-def _count(folder: Path, pattern: str) -> int:
-    return sum(1 for p in folder.glob(pattern) if not p.name.startswith(TMP_PREFIX)) if folder.is_dir() else 0
-
-
 def progress(root: Path, name: str, st: dict) -> tuple[int, int, str] | None:
     """(done, total, unit) of the stages made of countable items: episodes collected (an
     index entry each), rasterised, or with their slots extracted."""
-    p = st["params"]
-    if name == "collect":
-        return _count(root / "index", "*.json"), len(p["towns"]) * p["routes"] * p["seeds"], "episode"
-    if name.startswith("rasterize:"):
-        return _count(root / name.split(":", 1)[1], "*.zarr"), len(layout.kept_episodes(root)), "episode"
-    if name.startswith("slots-extract:"):
-        bev = root / p.get("bev", "bev")
-        return _count(root / "slots" / name.split(":", 1)[1], "*.zarr"), _count(bev, "*.zarr"), "episode"
+    p, ds, (stage, store) = st["params"], Dataset(root), split_record(name)
+    if stage == COLLECT:
+        return len(ds.index_entries()), len(p["towns"]) * p["routes"] * p["seeds"], "episode"
+    if stage == "rasterize" and store:
+        return len(ds.bev_episodes(store)), len(ds.kept_episodes()), "episode"
+    if stage == "slots-extract" and store:
+        return len(ds.slots_episodes(store)), len(ds.bev_episodes(p.get("bev", "bev"))), "episode"
     return None
 
 
 def _attempt_rows(root: Path) -> dict[str, list]:
     """Every recorded attempt: from the per-episode index entries, which a run writes as each
     episode ends (attempts.parquet only gathers them when the run ends)."""
-    entries = sorted(p for p in (root / "index").glob("*.json") if not p.name.startswith(TMP_PREFIX)) \
-        if (root / "index").is_dir() else []
-    if not entries and layout.attempts_path(root).exists():
-        return read_parquet(layout.attempts_path(root), "attempts").to_pydict()
+    ds = Dataset(root)
+    entries = ds.index_entries()
+    if not entries and ds.attempts_path.exists():
+        return read_parquet(ds.attempts_path, "attempts").to_pydict()
     rows = [a for p in entries for a in read_json(p)["attempts"]]
     keys = ("episode_id", "attempt", "status", "driving_score", "termination", "frames")
     return {k: [r[k] for r in rows] for k in keys}

@@ -19,9 +19,12 @@ PACKAGE = Path(__file__).resolve().parents[1] / "bevkit"
 # above. A module is placed by its longest matching prefix ("bevkit.eval.stage" is a stage
 # although "bevkit.eval" is a library package).
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("base", ("bevkit", "bevkit.schemas", "bevkit.records", "bevkit.executor", "bevkit.progress")),
-    ("simulation", ("bevkit.backends", "bevkit.metrics", "bevkit.control", "bevkit.episode")),
+    ("base", ("bevkit", "bevkit.schemas", "bevkit.records", "bevkit.executor", "bevkit.progress",
+              "bevkit.failures")),
+    # the stores know no simulator (what collection writes of one is bevkit.collect's); the SUMO
+    # town cache writes its files through them
     ("stores", ("bevkit.stores",)),
+    ("simulation", ("bevkit.backends", "bevkit.metrics", "bevkit.control", "bevkit.episode")),
     ("raster", ("bevkit.raster", "bevkit.viz")),
     ("tokenize", ("bevkit.tokenize",)),
     ("slots", ("bevkit.slots",)),

@@ -19,6 +19,7 @@ from bevkit.eval.drive import DriveConfig, checkpoint_sha
 from bevkit.eval.forecast import evaluate_forecast, markdown
 from bevkit.eval.report import write_results
 from bevkit.eval.timing import markdown as timing_md, measure
+from bevkit.metrics.driving import SCORER_VERSION
 from bevkit.stores.dataset import EVAL, Dataset
 from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
 from bevkit.stores.manifest import Manifest, omit_at_default, prepare_stage
@@ -56,10 +57,6 @@ def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
     """The stage's settings, the versions of how its benchmark's backend drives and of how its
     episodes are scored (its drive results record them, `stored_result`): a change there makes
     the stage stale."""
-    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
-    from bevkit.eval.benchmarks import get_benchmark
-    from bevkit.metrics.driving import SCORER_VERSION
-    from bevkit.stores.manifest import omit_at_default
     backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
          "forecast_checkpoints": list(cfg.forecast_checkpoints),
@@ -80,10 +77,6 @@ def stored_result(path: Path, d, sha: str | None) -> dict | None:
     scored as episodes are scored now (`bevkit.metrics.driving.SCORER_VERSION`) and, for a
     checkpoint, with the file whose hash is `sha`: a checkpoint retrained at the same path is
     not that result."""
-    from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
-    from bevkit.eval.benchmarks import get_benchmark
-    from bevkit.metrics.driving import SCORER_VERSION
-    from bevkit.stores.io import read_json
     if not path.exists():
         return None
     old = read_json(path)

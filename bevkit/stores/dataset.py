@@ -43,6 +43,13 @@ _BEV_STORE, _SAVI_RUN, _SLOTS_STORE = "BEV store name", "SAVi run name", "slots 
 _RUN, _VQVAE_RUN, _ROUND = "run name", "VQ-VAE run name", "DAgger round name"
 
 
+def split_record(record: str) -> tuple[str, str | None]:
+    """A record name -> (its stage, the store, run or round it names, or None): the inverse of
+    the functions below ("rasterize:bev" -> ("rasterize", "bev"), "collect" -> ("collect", None))."""
+    stage, _, name = record.partition(":")
+    return stage, name or None
+
+
 def rasterize_record(bev: str) -> str:
     return f"rasterize:{plain_name(bev, _BEV_STORE)}"
 
@@ -119,6 +126,10 @@ class Dataset:
 
     def index_entry(self, episode: str) -> Path:
         return self.index_dir / f"{episode}.json"
+
+    def index_entries(self) -> list[Path]:
+        """Every finished per-episode index entry, sorted (collection writes one as each episode ends)."""
+        return sorted(p for p in self.index_dir.glob("*.json") if not p.name.startswith(TMP_PREFIX))
 
     @property
     def episodes_dir(self) -> Path:
@@ -310,4 +321,4 @@ class Dataset:
 
 
 __all__ = ["COLLECT", "DAGGER", "EVAL", "TOKENIZE", "TRAIN", "Dataset", "dagger_record", "rasterize_record",
-           "slots_extract_record", "slots_record", "slots_train_record", "train_record", "vqvae_train_record"]
+           "slots_extract_record", "slots_record", "slots_train_record", "split_record", "train_record", "vqvae_train_record"]

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from bevkit.backends.base import MapGeometry
 from bevkit.stores.dataset import Dataset
-from bevkit.stores.io import TMP_PREFIX, read_json, write_parquet
+from bevkit.stores.io import read_json, write_parquet
 from bevkit.stores.schema import SchemaError
 
 
@@ -37,24 +36,10 @@ def stop_lines_path(root: Path, town: str) -> Path:
     return Dataset(root).stop_lines_path(town)
 
 
-def write_map(root: Path, geometry: MapGeometry) -> None:
-    lanes = pa.table({
-        "lane_id": [l.id for l in geometry.lanes], "edge": [l.edge for l in geometry.lanes],
-        "in_junction": [l.in_junction for l in geometry.lanes], "width": [l.width for l in geometry.lanes],
-        "xs": [l.shape[:, 0].tolist() for l in geometry.lanes], "ys": [l.shape[:, 1].tolist() for l in geometry.lanes]})
-    lines = pa.table({"id": pa.array([s.id for s in geometry.stop_lines], pa.string()),
-                      **{k: pa.array([getattr(s, k) for s in geometry.stop_lines], pa.float64())
-                         for k in ("x1", "y1", "x2", "y2")}})
-    write_parquet(lines, stop_lines_path(root, geometry.town), "map_stop_lines")
-    write_parquet(lanes, map_path(root, geometry.town), "map_lanes")  # last: its presence means done
-
-
 def consolidate_index(root: Path) -> pa.Table:
     """attempts.parquet from the per-episode index entries (sorted, so it is reproducible)."""
     rows = []
-    for p in sorted(Dataset(root).index_dir.glob("*.json")):
-        if p.name.startswith(TMP_PREFIX):
-            continue
+    for p in Dataset(root).index_entries():
         for a in read_json(p)["attempts"]:
             a = dict(a)
             a.pop("traceback", None)
@@ -79,4 +64,4 @@ def kept_episodes(root: Path) -> list[str]:
 
 
 __all__ = ["SchemaError", "episode_dir", "index_entry", "routes_path", "attempts_path", "map_path",
-           "stop_lines_path", "write_map", "consolidate_index", "clear_collect", "kept_episodes"]
+           "stop_lines_path", "consolidate_index", "clear_collect", "kept_episodes"]
