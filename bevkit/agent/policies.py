@@ -104,5 +104,6 @@ def register_policy(name: str, factory: Callable[..., DrivingPolicy], needs_chec
         NEEDS_CHECKPOINT.add(name)
 
 
-__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "N_WAYPOINTS", "WAYPOINT_DT", "ExpertPolicy", "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
+__all__ = ["AgentFrame", "EpisodeInfo", "DrivingPolicy", "N_WAYPOINTS", "WAYPOINT_DT", "ExpertPolicy",
+           "ConstantVelocityPolicy", "ExpertWaypointsPolicy",
            "POLICIES", "make_policy", "register_policy"]

@@ -19,7 +19,7 @@ from bevkit.eval.drive import DriveConfig, checkpoint_sha
 from bevkit.eval.forecast import evaluate_forecast, markdown
 from bevkit.eval.report import write_results
 from bevkit.eval.timing import markdown as timing_md, measure
-from bevkit.metrics.driving import SCORER_VERSION
+from bevkit.metrics import driving
 from bevkit.stores.dataset import EVAL, Dataset
 from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
 from bevkit.stores.manifest import Manifest, omit_at_default, prepare_stage
@@ -60,7 +60,8 @@ def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
     backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
          "forecast_checkpoints": list(cfg.forecast_checkpoints),
-         "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend], "scorer": SCORER_VERSION}
+         "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend],
+         "scorer": driving.SCORER_VERSION}  # looked up when asked, so that a test may stand in another version
     return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
 
 
@@ -85,7 +86,7 @@ def stored_result(path: Path, d, sha: str | None) -> dict | None:
     # the benchmark's definition too: a name whose routes changed is another benchmark
     same = (old.get("config") == asdict(d) and old.get("benchmark") == bench.to_dict()
             and old.get("backend_behaviour", 1) == BEHAVIOUR[backend]
-            and old.get("closed_loop", 1) == CLOSED_LOOP[backend] and old.get("scorer", 1) == SCORER_VERSION)
+            and old.get("closed_loop", 1) == CLOSED_LOOP[backend] and old.get("scorer", 1) == driving.SCORER_VERSION)
     return old if same and old.get("checkpoint_sha") == sha else None
 
 

@@ -84,8 +84,9 @@ def _finished_episodes(store: Path) -> list[str]:
 
 
 class Dataset:
-    """A dataset folder (which need not exist yet). Paths only: reading and writing the
-    files is the business of the store that owns each format."""
+    """A dataset folder (which need not exist yet): its paths, and what its manifest records of
+    the stages and stores in it. Reading and writing the files themselves is the business of the
+    store that owns each format (bevkit.raster.store, bevkit.slots.store, ...)."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
