@@ -14,6 +14,7 @@ import numpy as np
 from bevkit.agent.frames import N_WAYPOINTS, WAYPOINT_DT, AgentFrame, DrivingPolicy, EpisodeInfo
 from bevkit.records import to_ego_frame
 
+
 class ExpertPolicy(DrivingPolicy):
     """SUMO's car-following / highway-env's IDM expert, as collected."""
 
