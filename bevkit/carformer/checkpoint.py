@@ -6,6 +6,7 @@ config and the code version. Loading uses weights_only=True, so everything else 
 """
 from __future__ import annotations
 
+import hashlib
 import subprocess
 from dataclasses import replace
 from pathlib import Path
@@ -14,9 +15,9 @@ import torch
 from torch import Tensor
 
 from bevkit import __version__
-from bevkit.carformer.gpt2 import load_gpt2, read_state_dict, state_dict_of
+from bevkit.carformer.gpt2 import HF_WEIGHTS, check_folder_config, load_gpt2, read_folder, read_state_dict, state_dict_of
 from bevkit.carformer.model import CarFormer, CarFormerConfig
-from bevkit.stores.checkpoint import save_model_checkpoint
+from bevkit.stores.checkpoint import file_hash, save_model_checkpoint
 from bevkit.stores.schema import SchemaError
 
 SCENE_FLOAT = ("scene", "scene_future")
@@ -87,10 +88,26 @@ def check_compatible(ck: dict, mcfg: CarFormerConfig, tokenizers: dict, path: Pa
         raise ValueError(f"{path} holds a model of another configuration; use another --name or --force")
 
 
+def init_sha(path: Path) -> str | None:
+    """What names an --init: the file's hash; a GPT-2 folder's, of its config.json and the
+    weight file read from it (None where the folder has neither)."""
+    if path.is_file():
+        return file_hash(path)
+    weights = [path / n for n in HF_WEIGHTS if (path / n).is_file()]
+    if not (path / "config.json").is_file() or not weights:
+        return None
+    both = f"{file_hash(path / 'config.json')} {file_hash(weights[0])}"
+    return hashlib.sha256(both.encode()).hexdigest()[:16]
+
+
 def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: Path, log) -> None:
     """Start from a CarFormer checkpoint of the same model and tokenizers (fine-tuning: every
-    weight), or from a GPT-2 / distilgpt2 state dict (the backbone only)."""
-    if path.suffix == ".safetensors" or not path.exists():
+    weight), from a GPT-2 / distilgpt2 state dict, or from a Hugging Face GPT-2 folder whose
+    config.json has the model's sizes (the backbone only)."""
+    if path.is_dir():
+        config, state = read_folder(path)
+        check_folder_config(config, mcfg, path)
+    elif path.suffix == ".safetensors" or not path.exists():
         state = read_state_dict(path)  # says what is wrong with a missing file
     else:
         ck = torch.load(path, map_location="cpu", weights_only=True)

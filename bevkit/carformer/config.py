@@ -128,8 +128,8 @@ class TrainConfig:
     seed: int = option(0, "seed of initialisation, shuffling and augmentation")
     loader_workers: int = option(0, "DataLoader worker processes (batches are gathered vectorised: 0 is fine "
                                     "on CPU)")
-    init: str | None = option(None, "GPT-2 state dict to start the backbone from, or a CarFormer checkpoint to "
-                                    "fine-tune")
+    init: str | None = option(None, "GPT-2 state dict or Hugging Face GPT-2 folder to start the backbone from, "
+                                    "or a CarFormer checkpoint to fine-tune")
     bf16: bool = option(False, "bfloat16 autocast on CPU (CUDA always uses mixed precision)")
     continuous_speed: bool = option(False, "the exact speed [m/s] beside its k-means bin")
     keep_standing: float = option(1.0, "share kept of the training samples in which the ego stands and stays "

@@ -1,6 +1,8 @@
-"""A GPT-2 / distilgpt2 state dict as the CarFormer backbone's initial weights (`bevkit train --init`)."""
+"""A GPT-2 / distilgpt2 state dict, or a Hugging Face GPT-2 folder, as the CarFormer backbone's
+initial weights (`bevkit train --init`)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -9,6 +11,16 @@ from torch import Tensor
 from bevkit.carformer.model import CarFormer
 
 _CONV1D = ("attn.c_attn.weight", "attn.c_proj.weight", "mlp.c_fc.weight", "mlp.c_proj.weight")
+# the weight files of a folder that `save_pretrained` wrote (or a hub snapshot), in the order read
+HF_WEIGHTS = ("model.safetensors", "pytorch_model.bin")
+# transformers' GPT2Config defaults, for the keys a config.json may leave out
+HF_DEFAULTS = {"n_layer": 12, "n_head": 12, "n_embd": 768, "n_inner": None, "n_positions": 1024,
+               "activation_function": "gelu_new", "layer_norm_epsilon": 1e-5, "scale_attn_weights": True,
+               "scale_attn_by_inverse_layer_idx": False}
+# what a bevkit block computes where a GPT-2 config could choose otherwise
+SAME_BLOCK = {"activation_function": ("gelu_new", "gelu_pytorch_tanh"), "layer_norm_epsilon": (1e-5,),
+              "scale_attn_weights": (True,), "scale_attn_by_inverse_layer_idx": (False,)}
+SIZES = ("n_layer", "n_head", "n_embd", "n_inner")
 
 
 def read_state_dict(path: str | Path) -> dict[str, Tensor]:
@@ -24,6 +36,54 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
                              f"convert it to .bin or install safetensors") from None
         return load_file(str(path))
     return state_dict_of(torch.load(path, map_location="cpu", weights_only=True), path)
+
+
+def read_folder(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
+    """A Hugging Face GPT-2 folder (config.json + model.safetensors or pytorch_model.bin)
+    -> (its config, its state dict)."""
+    path = Path(path)
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise ValueError(f"{path}: a GPT-2 folder holds config.json beside its weights (as save_pretrained writes "
+                         f"them); this one has none")
+    try:
+        config = json.loads(config_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{config_file}: not a readable JSON file ({e})") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{config_file}: not a model config (a JSON object)")
+    for name in HF_WEIGHTS:
+        if (path / name).is_file():
+            return config, read_state_dict(path / name)
+    if any(path.glob("*.index.json")):
+        raise ValueError(f"{path}: the weights are sharded (an .index.json); bevkit reads one weight file: save them "
+                         f"with a larger max_shard_size")
+    raise ValueError(f"{path}: neither {' nor '.join(HF_WEIGHTS)} beside config.json")
+
+
+def check_folder_config(config: dict, cfg, path: str | Path) -> None:
+    """Refuse, in one line naming each mismatch, a GPT-2 config.json whose sizes are not the
+    model's (n_layer, n_head, n_embd, n_inner), whose n_positions are fewer than the sequence's,
+    or whose blocks compute something else."""
+    kind = config.get("model_type", "gpt2")
+    if kind != "gpt2":
+        raise ValueError(f"{path}: a {kind} model, not GPT-2")
+    c = {**HF_DEFAULTS, **{k: v for k, v in config.items() if k in HF_DEFAULTS}}
+    if c["n_inner"] is None:  # GPT-2's MLP is 4 x n_embd wide unless set
+        c["n_inner"] = 4 * c["n_embd"]
+    wrong, sets = [], []
+    for k in SIZES:
+        if c[k] != getattr(cfg, k):
+            wrong.append(f"{k} {c[k]} (this model {getattr(cfg, k)})")
+            sets.append(f"--set {k}={c[k]}")
+    if c["n_positions"] < cfg.seq_len:
+        wrong.append(f"n_positions {c['n_positions']} (the sequence has {cfg.seq_len}: use a shorter context)")
+    for k, ours in SAME_BLOCK.items():
+        if c[k] not in ours:
+            wrong.append(f"{k} {c[k]} (bevkit's blocks use {ours[0]})")
+    if wrong:
+        fix = f"; train with {' '.join(sets)}" if sets else ""
+        raise ValueError(f"{Path(path) / 'config.json'} does not fit this model: {', '.join(wrong)}{fix}")
 
 
 def state_dict_of(obj, path: str | Path) -> dict[str, Tensor]:

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from bevkit.carformer.baselines import constant_velocity, waypoint_ade, waypoint_l1
-from bevkit.carformer.checkpoint import (check_compatible, code_version, init_model, load_checkpoint, save_checkpoint,
-                                        to_device)
+from bevkit.carformer.checkpoint import (check_compatible, code_version, init_model, init_sha, load_checkpoint,
+                                        save_checkpoint, to_device)
 from bevkit.carformer.config import TrainConfig, default_name
 from bevkit.carformer.decoded import decoded_loss
 from bevkit.carformer.loss import compute_loss
@@ -32,7 +32,6 @@ from bevkit.raster.store import recorded_raster_config
 from bevkit.slots.grid import ego_on_grid, metres_per_unit
 from bevkit.slots.model import savi_for
 from bevkit.slots.store import SlotStore
-from bevkit.stores.checkpoint import file_hash
 from bevkit.stores.dataset import Dataset, train_record
 from bevkit.stores.io import atomic_write_json
 from bevkit.stores.manifest import Manifest, prepare_stage
@@ -148,7 +147,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     params = {**cfg.params(), "model": mcfg.to_dict(), "tokenizers": tokenizers["fitted_on"],
               **({"dagger_rounds": Dataset(root).dagger_inputs(cfg.dagger)} if cfg.dagger else {}),
               # a run started from a checkpoint is another run when that checkpoint changes
-              **({"init_sha": file_hash(Path(cfg.init))} if cfg.init and Path(cfg.init).is_file() else {})}
+              **({"init_sha": sha} if cfg.init and (sha := init_sha(Path(cfg.init))) else {})}
     torch.manual_seed(cfg.seed)
     model = CarFormer(mcfg).to(device)
     if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written

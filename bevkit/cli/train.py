@@ -73,9 +73,11 @@ def train_values(config: Path | None, sets: tuple[str, ...], options: dict) -> d
 @click.option("--epochs", type=click.IntRange(min=1), help="Override the preset's epochs.")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Per-process micro-batch (preset's by default).")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Peak learning rate (preset's by default).")
-@click.option("--init", type=click.Path(path_type=Path, exists=True, dir_okay=False),
-              help="Start the backbone from a local GPT-2 / distilgpt2 state dict (.bin, .pt, .safetensors), or "
-                   "every weight from a CarFormer checkpoint of the same model and tokenizers (fine-tuning).")
+@click.option("--init", type=click.Path(path_type=Path, exists=True),
+              help="Start the backbone from a local GPT-2 / distilgpt2 state dict (.bin, .pt, .safetensors) or "
+                   "Hugging Face GPT-2 folder (config.json of this model's sizes + model.safetensors or "
+                   "pytorch_model.bin), or every weight from a CarFormer checkpoint of the same model and "
+                   "tokenizers (fine-tuning).")
 @click.option("--slots-name", callback=plain_name_option, help="slots: the slots store DATASET/slots/NAME "
                                                                 "(the key slots.store) [default: default].")
 @click.option("--dagger", "dagger", callback=plain_name_option, multiple=True, metavar="ROUND",
