@@ -54,10 +54,10 @@ def open_episode(path: Path) -> zarr.Group:
     g = zarr.open_group(path, mode="r")
     tag = g.attrs.get("schema")
     if tag != schema_tag(SCHEMA):
-        raise SchemaError(f"{path}: BEV store schema {tag!r}, this bevkit reads {schema_tag(SCHEMA)!r}")
+        raise SchemaError.mismatch(path, tag, SCHEMA, "BEV store ")
     missing = [a for a in load_schema(SCHEMA)["arrays"] if a not in g]
     if missing:
-        raise SchemaError(f"{path}: BEV store lacks arrays {missing}")
+        raise SchemaError.in_file(path, SCHEMA, f"BEV store lacks arrays {missing}")
     return g
 
 

@@ -47,7 +47,7 @@ class SlotStore:
             raise SchemaError(f"{path}: episode missing from the slots store")
         g = zarr.open_group(path, mode="r")
         if g.attrs.get("schema") != schema_tag(SCHEMA):
-            raise SchemaError(f"{path}: slots schema {g.attrs.get('schema')!r}, this bevkit reads {schema_tag(SCHEMA)!r}")
+            raise SchemaError.mismatch(path, g.attrs.get("schema"), SCHEMA, "slots ")
         return g
 
     def read(self, episode: str) -> np.ndarray:

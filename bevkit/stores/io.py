@@ -127,13 +127,16 @@ def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> p
         raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     tag = meta.get(b"bevkit.schema", b"").decode()
     if tag != schema_tag(schema):
-        raise SchemaError(f"{path}: schema {tag or 'untagged'!r}, this bevkit reads {schema_tag(schema)!r}")
+        raise SchemaError.mismatch(path, tag, schema)
     try:
         table = pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as e:  # a footer intact over damaged pages
         raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     if columns is None:
-        check_table(table, schema)
+        try:
+            check_table(table, schema)
+        except SchemaError as e:  # the tag fits, the columns do not
+            raise SchemaError.in_file(path, schema, str(e)) from None
     return table
 
 

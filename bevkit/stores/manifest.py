@@ -57,7 +57,8 @@ class Manifest:
             return cls(root, {"format": FORMAT, "version": VERSION, "stages": {}})
         data = read_json(path)
         if data.get("format") != FORMAT or data.get("version") != VERSION:
-            raise StageConflict(f"{path}: not a bevkit dataset manifest of version {VERSION}")
+            raise StageConflict(f"{path}: not a bevkit dataset manifest of version {VERSION} (another bevkit made "
+                                f"it); collect the data anew into another folder: `bevkit collect NEW_FOLDER ...`")
         return cls(root, data)
 
     @classmethod

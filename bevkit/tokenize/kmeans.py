@@ -117,7 +117,7 @@ class TokenizerSet:
             raise SchemaError(f"{path}: no tokenizers (run `bevkit fit-tokenizers` first)")
         d = read_json(path)
         if d.get("schema") != schema_tag(SCHEMA):
-            raise SchemaError(f"{path}: tokenizer schema {d.get('schema')!r}, this bevkit reads {schema_tag(SCHEMA)!r}")
+            raise SchemaError.mismatch(path, d.get("schema"), SCHEMA, "tokenizer ")
         toks = {n: Tokenizer(n, [AxisBins(c) for c in a["centroids"]], a.get("error", {}))
                 for n, a in d["attributes"].items()}
         return cls(toks, d["fitted_on"], d.get("normalisation", {}))

@@ -53,5 +53,5 @@ def load_split(path: Path) -> dict:
         raise SchemaError(f"{path}: no split (run `bevkit fit-tokenizers` first)")
     d = read_json(path)
     if d.get("schema") != schema_tag(SCHEMA):
-        raise SchemaError(f"{path}: split schema {d.get('schema')!r}, this bevkit reads {schema_tag(SCHEMA)!r}")
+        raise SchemaError.mismatch(path, d.get("schema"), SCHEMA, "split ")
     return d
