@@ -105,8 +105,9 @@ def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: 
     weight), from a GPT-2 / distilgpt2 state dict, or from a Hugging Face GPT-2 folder whose
     config.json has the model's sizes (the backbone only)."""
     if path.is_dir():
-        config, state = read_folder(path)
-        check_folder_config(config, mcfg, path)
+        config, weights = read_folder(path)
+        check_folder_config(config, mcfg, path)  # before reading the weights
+        state = read_state_dict(weights)
     elif path.suffix == ".safetensors" or not path.exists():
         state = read_state_dict(path)  # says what is wrong with a missing file
     else:

@@ -38,9 +38,9 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     return state_dict_of(torch.load(path, map_location="cpu", weights_only=True), path)
 
 
-def read_folder(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
+def read_folder(path: str | Path) -> tuple[dict, Path]:
     """A Hugging Face GPT-2 folder (config.json + model.safetensors or pytorch_model.bin)
-    -> (its config, its state dict)."""
+    -> (its config, the weight file to read)."""
     path = Path(path)
     config_file = path / "config.json"
     if not config_file.is_file():
@@ -54,7 +54,7 @@ def read_folder(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
         raise ValueError(f"{config_file}: not a model config (a JSON object)")
     for name in HF_WEIGHTS:
         if (path / name).is_file():
-            return config, read_state_dict(path / name)
+            return config, path / name
     if any(path.glob("*.index.json")):
         raise ValueError(f"{path}: the weights are sharded (an .index.json); bevkit reads one weight file: save them "
                          f"with a larger max_shard_size")
