@@ -14,9 +14,10 @@ manifest shows as done with the same parameters and inputs.
     split = "94/3/3"
 
 A stage is skipped when the manifest records it with the parameters hash the pipeline
-expects, status "complete", and the pipeline token of the stage before it (a hash of that
-stage's parameters and run stamps, chained back to the first stage) unchanged; a stage that
-runs again from scratch forces every later stage too. The stages themselves are registered in
+expects, status "complete", its outputs in the dataset, and the pipeline token of the stage
+before it (a hash of that stage's parameters and run stamps, chained back to the first stage)
+unchanged: a stage redone by hand (`bevkit rasterize --force`) makes the later ones run again.
+A stage that runs again from scratch forces every later stage too. The stages themselves are registered in
 `bevkit.pipeline_stages`; the key types of pipeline files live in `bevkit.pipeline_config`.
 """
 from __future__ import annotations
@@ -175,8 +176,9 @@ def _token(upstream: str, entry: dict | None) -> str:
 
 
 def decide(stage: str, entry: dict | None, expected: dict, upstream: str, forced: bool,
-           upstream_forced: bool, upstream_ran: bool) -> Step:
-    """The skip / run / resume / redo rule for one stage (see the module docstring)."""
+           upstream_forced: bool, upstream_ran: bool, missing: tuple[str, ...] = ()) -> Step:
+    """The skip / run / resume / redo rule for one stage (see the module docstring);
+    `missing`: the outputs of the stage that are not in the dataset."""
     if forced:
         return Step(stage, "redo", "--force", requested=True)
     if upstream_forced:
@@ -189,6 +191,8 @@ def decide(stage: str, entry: dict | None, expected: dict, upstream: str, forced
         return Step(stage, "redo", f"parameters changed ({', '.join(changed) or 'hash'})", tuple(changed) or None)
     if entry.get("status") != "complete":
         return Step(stage, "resume", f"status {entry.get('status')}")
+    if missing:
+        return Step(stage, "redo", f"its output {missing[0]} is gone")
     record = entry.get("pipeline")
     if record is None:  # made outside a pipeline: trust it unless something before it ran now
         return Step(stage, "redo", "an earlier stage ran") if upstream_ran else Step(stage, "skip", "up to date")
@@ -246,6 +250,11 @@ class Runner:
             token = _token(token, manifest.stage(self.pipe.record(n)))
         raise KeyError(name)
 
+    def missing(self, name: str) -> tuple[str, ...]:
+        """The outputs of stage `name` that are not in the dataset (relative to it)."""
+        st = self.pipe.stage(name)
+        return tuple(str(p.relative_to(self.root)) for p in st.spec.outputs(self.root, st.config) if not p.exists())
+
     def plan(self) -> list[Step]:
         """What a run would do now (nothing is written)."""
         manifest = Manifest.load(self.root)
@@ -253,7 +262,7 @@ class Runner:
         ran = forced = False
         for name in self.chosen:
             step = decide(name, manifest.stage(self.pipe.record(name)), self.pipe.params(name),
-                          self.upstream_token(manifest, name), name in self.force, forced, ran)
+                          self.upstream_token(manifest, name), name in self.force, forced, ran, self.missing(name))
             steps.append(step)
             ran |= step.action != "skip"
             forced |= step.force
@@ -271,7 +280,7 @@ class Runner:
             manifest = Manifest.load(self.root)
             upstream = self.upstream_token(manifest, name)
             step = decide(name, manifest.stage(record), self.pipe.params(name), upstream,
-                          name in self.force, forced, ran)
+                          name in self.force, forced, ran, self.missing(name))
             if step.action == "skip":
                 self.results.append(Result(name, "skipped", 0.0, st.spec.figures(manifest.stage(record))))
                 echo(f"[{k}/{len(self.chosen)}] {name}: skipped ({step.reason})")

@@ -20,7 +20,7 @@ from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_
 from bevkit.raster.render import RasterConfig
 from bevkit.rasterize import rasterize
 from bevkit.slots import stage as slots_stage
-from bevkit.stores.dataset import rasterize_record
+from bevkit.stores.dataset import Dataset, rasterize_record
 from bevkit.stores.names import bev_store_name
 from bevkit.tokenize.kmeans import DEFAULT_BINS, describe
 from bevkit.tokenize.split import parse_fractions
@@ -65,6 +65,8 @@ class StageSpec:
               leaves the manifest entry "complete" when everything is done.
     figures   manifest entry (params, counts, ...) -> the key figures for the final table.
     requires  stages whose outputs it reads; they must come before it in the pipeline.
+    outputs   (dataset root, config) -> what a complete stage leaves in the dataset; one that
+              is gone (deleted by hand) makes the stage, and so the stages after it, run again.
     """
     keys: dict[str, Key]
     build: Callable[[dict], Any]
@@ -73,6 +75,7 @@ class StageSpec:
     run: Callable[[Path, Any, RunContext], StageRun]
     figures: Callable[[dict], str]
     requires: tuple[str, ...] = ()
+    outputs: Callable[[Path, Any], list[Path]] = lambda root, cfg: []
 
 
 # collect ---------------------------------------------------------------------------------
@@ -285,25 +288,33 @@ def link(stages: list) -> None:
                                  f"({', '.join(known) or 'none'})")
 
 
+def _train_outputs(root: Path, cfg: Any) -> list[Path]:
+    names = [name for name, _ in cfg.runs()] + [name for name, _, _ in cfg.tune_runs()]
+    return [Dataset(root).carformer_checkpoint(name) for name in names]
+
+
 STAGES: dict[str, StageSpec] = {
     "collect": StageSpec(
         keys=_collect_keys(), build=_collect_build, params=lambda cfg, hash_of: cfg.params(),
-        record=lambda cfg: "collect", run=_collect_run, figures=_collect_figures),
+        record=lambda cfg: "collect", run=_collect_run, figures=_collect_figures,
+        outputs=lambda root, cfg: [Dataset(root).index_dir, Dataset(root).episodes_dir]),
     "rasterize": StageSpec(
         keys=_rasterize_keys(), build=_rasterize_build, params=_rasterize_params, record=_rasterize_record,
-        run=_rasterize_run, figures=_rasterize_figures, requires=("collect",)),
+        run=_rasterize_run, figures=_rasterize_figures, requires=("collect",),
+        outputs=lambda root, cfg: [Dataset(root).bev_dir(cfg.output)]),
     "tokenize": StageSpec(
         keys=dataclass_keys(TokenizeConfig), build=lambda v: build_dataclass(TokenizeConfig, v),
         params=_tokenize_params, record=lambda cfg: "tokenize", run=_tokenize_run, figures=_tokenize_figures,
-        requires=("collect",)),
+        requires=("collect",), outputs=lambda root, cfg: [Dataset(root).split_path, Dataset(root).tokenizers_path]),
     "slots": StageSpec(
         keys=_slots_keys(), build=lambda v: build_dataclass(slots_stage.SlotsStageConfig, v),
         params=lambda cfg, hash_of: slots_stage.params(cfg), record=lambda cfg: slots_stage.record(cfg),
-        run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize")),
+        run=_slots_run, figures=_slots_figures, requires=("rasterize", "tokenize"),
+        outputs=lambda root, cfg: [Dataset(root).savi_checkpoint(cfg.name), Dataset(root).slots_dir(cfg.name)]),
     "train": StageSpec(
         keys=_train_keys(), build=lambda v: train_stage.build(v), params=lambda cfg, hash_of: train_stage.params(cfg),
         record=lambda cfg: train_stage.RECORD, run=_train_run, figures=lambda e: train_stage.figures(e),
-        requires=("tokenize",)),
+        requires=("tokenize",), outputs=_train_outputs),
     "dagger": StageSpec(
         keys=_dagger_keys(), build=lambda v: build_dataclass(dagger_stage.DaggerStageConfig, v),
         params=lambda cfg, hash_of: dagger_stage.params(cfg), record=lambda cfg: dagger_stage.RECORD,

@@ -193,6 +193,39 @@ def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(smal
                                                  "slots": "done"}
 
 
+def test_a_stage_redone_by_hand_or_an_output_deleted_makes_the_later_stages_run_again(small_dataset, tmp_path,
+                                                                                      monkeypatch, capsys):
+    """The manifest alone does not keep a stage current: rasterize redone outside `bevkit run`
+    reruns the stages after it, and a deleted output reruns its stage and the later ones."""
+    from bevkit.rasterize import rasterize
+
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    toml = write(tmp_path, COLLECT + REST.format(seed=0).split("[slots]")[0])  # collect, rasterize, tokenize
+    assert main(["run", str(toml), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert set(statuses(capsys.readouterr().out).values()) == {"skipped"}
+
+    rasterize(tmp_path / "ds", pipeline.load_pipeline(toml).stage("rasterize").config.raster, force=True,
+              progress=False)  # the same parameters, redone by hand
+    assert main(["run", str(toml), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert statuses(out) == {"collect": "skipped", "rasterize": "skipped", "tokenize": "done"}, out
+    assert "tokenize: redo (its inputs changed)" in out
+
+    shutil.rmtree(tmp_path / "ds" / "bev")
+    assert main(["run", str(toml), "--quiet", "--dry-run"]) == 0
+    assert "its output bev is gone" in capsys.readouterr().out
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done"}
+    assert (tmp_path / "ds" / "bev").is_dir()
+    (tmp_path / "ds" / "tokenizers.json").unlink()
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "skipped", "tokenize": "done"}
+    assert (tmp_path / "ds" / "tokenizers.json").is_file()
+
+
 def test_a_changed_train_run_is_redone_alone(small_dataset, tmp_path, monkeypatch, capsys):
     """Renaming the slots store changes the slots run's parameters only: the attributes run,
     whose record still matches, keeps its checkpoint."""
