@@ -1,4 +1,4 @@
-"""`bevkit slots train | extract | eval`"""
+"""`bevkit slots train | extract | eval | probe`"""
 from __future__ import annotations
 
 import json
@@ -22,7 +22,7 @@ def _need_dataset(dataset: Path) -> None:
 
 @cli.group()
 def slots() -> None:
-    """SAVi object-centric slots: train the model, extract frozen slots, evaluate."""
+    """SAVi object-centric slots: train the model, extract frozen slots, evaluate, probe."""
 
 
 @slots.command("train")
@@ -129,6 +129,42 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     _print_eval(result)
     if out:
         atomic_write_json(out, result)
+
+
+@slots.command("probe")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--checkpoint", type=click.Path(path_type=Path),
+              help="The SAVi the slots were extracted with. Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--slots-name", "--name", "slots_name", callback=plain_name_option, default="default",
+              show_default=True, help="Slots store to probe: DATASET/slots/NAME.")
+@click.option("--split-seed", type=int,
+              help="Draw the route split afresh with this seed and split.json's shares [default: split.json as it is].")
+@click.option("--alpha", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
+              help="Ridge penalty on the standardised latent.")
+@click.option("--out", type=click.Path(path_type=Path),
+              help="Write the figures as JSON here [default: DATASET/results/slots-probe-NAME.json].")
+def probe_cmd(dataset: Path, checkpoint: Path | None, slots_name: str, split_seed: int | None, alpha: float,
+              out: Path | None) -> None:
+    """Linear probe from each object slot's latent (without its centroid and spread) to its
+    vehicle's ego-frame x, y, heading (sin, cos) and speed: fitted on the training routes,
+    R^2 on the held-out (val, test) routes, beside the goals of a good SAVi. A slot is paired
+    with the vehicle its centroid lies on (within 2 m, one slot per vehicle); the stored slot of
+    frame t has seen frame t - 1 through SAVi's predictor, so speed is read from that."""
+    from bevkit.slots.probe import jsonable, lines, probe_dataset, result_path
+    from bevkit.stores.io import atomic_write_json
+
+    _need_dataset(dataset)
+    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    try:
+        result = probe_dataset(dataset, checkpoint, slots_name, split_seed, alpha)
+    except _errors() as e:
+        raise UserError(str(e)) from None
+    for line in lines(result):
+        click.echo(line)
+    out = out or result_path(dataset, slots_name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, jsonable(result))
+    click.echo(f"figures: {out}")
 
 
 def _print_eval(r: dict) -> None:
