@@ -115,7 +115,7 @@ def episode_pairs(slots: np.ndarray, vehicles: list[np.ndarray], cfg: SAViConfig
 
     latent, place = slot_parts(np.asarray(slots, np.float32), cfg)
     centroids, objects = centroids_in_metres(place, grid), holds_vehicle(place)  # (F, K, 2) [m], (F, K)
-    lat, tgt = [], []
+    lat, tgt = [np.zeros((0, latent.shape[-1]), np.float32)], [np.zeros((0, len(TARGETS)))]
     for f, v in enumerate(vehicles):
         s, j = match_frame(centroids[f], objects[f], v)
         lat.append(latent[f, s])
@@ -162,7 +162,9 @@ def fit_probe(latents: np.ndarray, targets: np.ndarray, routes: np.ndarray, assi
 
 def probe_assignment(root: Path, split_seed: int | None) -> tuple[dict[str, str], str]:
     """route -> split: the dataset's split.json, or (split_seed) a route split drawn afresh
-    with its fractions; and a line saying which."""
+    with its fractions; and a line saying which. A redrawn split keeps the probe's two parts
+    apart by route, but SAVi itself trained on split.json's training routes: some held-out
+    routes of the probe may then be routes SAVi saw."""
     from bevkit.fit_tokenizers import split_path
     from bevkit.tokenize.split import load_split, split_routes
 

@@ -72,6 +72,29 @@ def test_slots_pair_one_to_one_with_the_vehicle_their_centroid_lies_on():
     assert len(match_frame(centroids, objects, vehicles[:0])[0]) == 0
 
 
+def test_a_pair_reads_the_latent_without_the_place_and_its_vehicle_in_the_ego_frame():
+    import pyarrow as pa
+
+    from bevkit.slots.config import preset
+    from bevkit.slots.probe import episode_pairs, vehicles_in_view
+
+    cfg = preset("cpu")  # 64 latent numbers, then centroid and spread
+    grid = (0.8, 0.5, 30.0)  # ego (y, x) on the grid, metres per grid unit
+    slots = np.zeros((1, 3, cfg.slot_dim), np.float32)
+    slots[0, :, :cfg.slot_size] = np.arange(3)[:, None] + 1.0
+    slots[0, 0, cfg.slot_size:] = [0.6, 0.6, 0.02, 0.02]  # 6 m ahead, 3 m to the right, compact
+    slots[0, 1, cfg.slot_size:] = [0.6, 0.6, 0.3, 0.3]  # the same centroid, spread wide: no single vehicle
+    slots[0, 2, cfg.slot_size:] = [0.2, 0.2, 0.02, 0.02]  # compact, on nothing
+    actors = pa.table({"frame": [0, 0, 0], "cls": ["car", "pedestrian", "car"], "ego_x": [6.2, 6.0, 100.0],
+                       "ego_y": [-3.0, -3.0, 0.0], "ego_yaw": [0.5, 0.0, 0.0], "speed": [4.0, 1.0, 9.0]})
+    vehicles = vehicles_in_view(actors, 1, (30.4, 8.0, 19.2))
+    assert len(vehicles[0]) == 1  # the pedestrian is no vehicle, the far car is out of view
+    latents, targets, counts = episode_pairs(slots, vehicles, cfg, grid)
+    assert latents.shape == (1, cfg.slot_size) and (latents == 1.0).all()
+    np.testing.assert_allclose(targets, [[6.2, -3.0, np.sin(0.5), np.cos(0.5), 4.0]])
+    assert counts == {"object_slots": 2, "vehicles": 1}
+
+
 @pytest.fixture(scope="module")
 def probed(rastered_dataset, tmp_path_factory):
     """The tiny dataset with a SAVi trained a few steps and its slots extracted."""
