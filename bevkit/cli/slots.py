@@ -154,7 +154,7 @@ def probe_cmd(dataset: Path, checkpoint: Path | None, slots_name: str, split_see
     from bevkit.stores.io import atomic_write_json
 
     _need_dataset(dataset)
-    checkpoint = checkpoint or dataset / "savi" / "default" / "checkpoint.pt"
+    checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         result = probe_dataset(dataset, checkpoint, slots_name, split_seed, alpha)
     except _errors() as e:

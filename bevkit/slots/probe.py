@@ -24,16 +24,28 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from sklearn.linear_model import Ridge
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
-from bevkit.data.attributes import VEHICLE_CLASSES
+from bevkit.raster.store import recorded_raster_config
+from bevkit.records import ACTOR_CLASSES
 from bevkit.slots.config import POSITION_DIM, SAViConfig
+from bevkit.slots.grid import centroids_in_metres, ego_on_grid, holds_vehicle, metres_per_unit
+from bevkit.slots.store import SlotStore
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.io import file_hash, read_parquet
 from bevkit.stores.schema import SchemaError
+from bevkit.tokenize.split import load_split, split_routes
 
 MATCH = 2.0  # [m] a centroid this near a vehicle's centre is on it (bench/slot_objects.py uses the same)
 TARGETS = ("x", "y", "heading_sin", "heading_cos", "speed")  # columns of the probe's targets
 # R^2 on the held-out routes that a good SAVi reaches; heading is sin and cos together
 GOALS = {"x": 0.95, "y": 0.95, "heading": 0.8, "speed": 0.7}
 ALPHA = 1.0  # ridge penalty on the standardised latent: keeps a probe on few pairs finite
+VEHICLES = tuple(c for c in ACTOR_CLASSES if c != "pedestrian")  # PlanT's object set
 
 
 @dataclass
@@ -47,8 +59,6 @@ class Pairs:
 def load_savi_config(path: Path) -> SAViConfig:
     """The SAVi configuration a checkpoint file carries; SchemaError in one line for anything
     else (a missing file, a CarFormer or VQ-VAE checkpoint, not a torch file)."""
-    import torch
-
     path = Path(path)
     if not path.is_file():
         raise SchemaError(f"{path}: no such SAVi checkpoint (run `bevkit slots train` first)")
@@ -81,7 +91,7 @@ def vehicles_in_view(actors, frames: int, view: tuple[float, float, float]) -> l
     x, y = np.asarray(actors["ego_x"], np.float64), np.asarray(actors["ego_y"], np.float64)
     cls = actors["cls"].to_numpy(zero_copy_only=False)
     ahead, behind, side = view
-    keep = np.isin(cls, VEHICLE_CLASSES) & (x <= ahead) & (x >= -behind) & (np.abs(y) <= side) & (f < frames)
+    keep = np.isin(cls, VEHICLES) & (x <= ahead) & (x >= -behind) & (np.abs(y) <= side) & (f < frames)
     rows = np.column_stack([x, y, np.asarray(actors["ego_yaw"], np.float64), np.asarray(actors["speed"], np.float64)])
     f, rows = f[keep], rows[keep]
     order = np.argsort(f, kind="stable")
@@ -95,8 +105,6 @@ def match_frame(centroids: np.ndarray, objects: np.ndarray, vehicles: np.ndarray
     """One frame's slot centroids (K, 2) [m], which slots hold a vehicle (K,) bool and the
     vehicles' ego-frame places (V, 2) [m] -> (slot indices, vehicle indices) of the pairs: a
     one-to-one assignment of least total distance among the object slots, kept within `radius`."""
-    from scipy.optimize import linear_sum_assignment
-
     slots = np.flatnonzero(objects)
     if not len(slots) or not len(vehicles):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -111,8 +119,6 @@ def episode_pairs(slots: np.ndarray, vehicles: list[np.ndarray], cfg: SAViConfig
                   grid: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, dict]:
     """One episode's stored slots (F, K, slot_dim) and vehicles in view (vehicles_in_view) ->
     latents (P, slot_size), targets (P, 5: TARGETS) and counts (object slots, vehicles)."""
-    from bevkit.slots.grid import centroids_in_metres, holds_vehicle
-
     latent, place = slot_parts(np.asarray(slots, np.float32), cfg)
     centroids, objects = centroids_in_metres(place, grid), holds_vehicle(place)  # (F, K, 2) [m], (F, K)
     lat, tgt = [np.zeros((0, latent.shape[-1]), np.float32)], [np.zeros((0, len(TARGETS)))]
@@ -136,10 +142,6 @@ def fit_probe(latents: np.ndarray, targets: np.ndarray, routes: np.ndarray, assi
     """Fit on the pairs of the routes `assignment` puts in "train", score on those it puts in
     val or test -> {"r2": {x, y, heading (sin and cos together), heading_sin, heading_cos,
     speed}, pairs and routes of either part}. Standardised latents, ridge regression."""
-    from sklearn.linear_model import Ridge
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-
     routes = np.asarray(routes).astype(str)
     missing = sorted(set(routes) - set(assignment))
     if missing:
@@ -165,10 +167,7 @@ def probe_assignment(root: Path, split_seed: int | None) -> tuple[dict[str, str]
     with its fractions; and a line saying which. A redrawn split keeps the probe's two parts
     apart by route, but SAVi itself trained on split.json's training routes: some held-out
     routes of the probe may then be routes SAVi saw."""
-    from bevkit.fit_tokenizers import split_path
-    from bevkit.tokenize.split import load_split, split_routes
-
-    split = load_split(split_path(root))
+    split = load_split(Dataset(root).split_path)
     if split_seed is None:
         return dict(split["routes"]), f"split.json (seed {split.get('seed')})"
     fractions = tuple(split["fractions"])
@@ -178,9 +177,6 @@ def probe_assignment(root: Path, split_seed: int | None) -> tuple[dict[str, str]
 def _geometry(root: Path, store) -> tuple[tuple[float, float, float], tuple[float, float, float], int]:
     """SAVi's grid (ego y, ego x, metres per unit), the BEV's view (ahead, behind, side) [m] and
     the resolution of the slots store, from the BEV store it was extracted from."""
-    from bevkit.agent.raster import recorded_raster_config
-    from bevkit.slots.grid import ego_on_grid, metres_per_unit
-
     if not store.episodes:
         raise SchemaError(f"{store.dir}: the slots store holds no episodes")
     attrs = store.group(store.episodes[0]).attrs
@@ -190,25 +186,19 @@ def _geometry(root: Path, store) -> tuple[tuple[float, float, float], tuple[floa
 
 def dataset_pairs(root: Path, checkpoint: Path, slots_name: str = "default") -> tuple[Pairs, dict]:
     """Every (slot, vehicle) pair of the expert's episodes in slots/NAME, and what was counted."""
-    from bevkit.agent.savi import check_savi_checkpoint
-    from bevkit.fit_tokenizers import episode_routes
-    from bevkit.slots.store import SlotStore
-    from bevkit.stores import layout
-    from bevkit.stores.io import read_parquet
-
-    root = Path(root)
+    data = Dataset(root)
     cfg = load_savi_config(checkpoint)
     store = SlotStore(root, slots_name)
-    check_savi_checkpoint(root, checkpoint, slots_name)
+    data.check_savi_of_slots(checkpoint, slots_name)
     grid, view, res = _geometry(root, store)
     if res != cfg.resolution:
         raise SchemaError(f"{store.dir} holds slots of {res} px images, the checkpoint's SAVi reads {cfg.resolution} px")
-    routes = episode_routes(root)  # the expert's episodes: those the route split covers
+    routes = data.episode_routes()  # the expert's episodes: those the route split covers
     lat, tgt, rts = [], [], []
     counts = {"episodes": 0, "frames": 0, "object_slots": 0, "vehicles": 0}
     for e in (e for e in store.episodes if e in routes):
         slots = store.read(e)
-        actors = read_parquet(layout.episode_dir(root, e) / "actors.parquet", "actors")
+        actors = read_parquet(data.episode_dir(e) / "actors.parquet", "actors")
         a, b, c = episode_pairs(slots, vehicles_in_view(actors, len(slots), view), cfg, grid)
         lat.append(a)
         tgt.append(b)
@@ -224,22 +214,19 @@ def dataset_pairs(root: Path, checkpoint: Path, slots_name: str = "default") -> 
 def probe_dataset(root: Path, checkpoint: Path, slots_name: str = "default", split_seed: int | None = None,
                   alpha: float = ALPHA) -> dict:
     """The probe of slots/NAME (extracted with `checkpoint`) on the dataset's route split."""
-    from bevkit.slots.model import checkpoint_hash
-
     assignment, source = probe_assignment(Path(root), split_seed)  # no split: refused before any reading
     pairs, counts = dataset_pairs(root, checkpoint, slots_name)
     result = fit_probe(pairs.latents, pairs.targets, pairs.routes, assignment, alpha)
     r = result["r2"]
     return {"dataset": str(root), "slots": slots_name, "checkpoint": str(checkpoint),
-            "checkpoint_hash": checkpoint_hash(checkpoint), "split": source, "split_seed": split_seed,
+            "checkpoint_hash": file_hash(checkpoint), "split": source, "split_seed": split_seed,
             "latent": int(pairs.latents.shape[1]), "match_radius_m": MATCH, **result, "counts": counts,
             "goals": {k: {"target": g, "measured": r[k], "pass": bool(r[k] >= g)} for k, g in GOALS.items()}}
 
 
 def result_path(root: Path, slots_name: str) -> Path:
     """Where `slots probe` writes its figures by default."""
-    from bevkit.eval.report import results_dir
-    return results_dir(root) / f"slots-probe-{slots_name}.json"
+    return Dataset(root).results_dir / f"slots-probe-{slots_name}.json"
 
 
 def lines(result: dict) -> list[str]:

@@ -4,11 +4,18 @@ import json
 import shutil
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import torch
 
 from bevkit.cli import main
-from bevkit.slots.probe import TARGETS, fit_probe, match_frame
+from bevkit.slots.config import preset
+from bevkit.slots.extract import extract
+from bevkit.slots.model import load_checkpoint, save_checkpoint
+from bevkit.slots.probe import TARGETS, episode_pairs, fit_probe, match_frame, vehicles_in_view
+from bevkit.slots.train import SlotTrainConfig, train
+from bevkit.stores.dataset import Dataset
+from bevkit.stores.schema import SchemaError
 
 ROUTES = [f"r{i}" for i in range(6)]
 ASSIGNMENT = {"r0": "train", "r1": "train", "r2": "train", "r3": "train", "r4": "val", "r5": "test"}
@@ -52,8 +59,6 @@ def test_the_split_is_by_route_so_a_probe_cannot_score_by_recognising_the_route(
 
 
 def test_a_probe_needs_pairs_on_both_sides_and_every_route_in_the_split():
-    from bevkit.stores.schema import SchemaError
-
     _, routes, latents = synthetic(10)
     targets = np.zeros((len(routes), len(TARGETS)))
     with pytest.raises(SchemaError, match="held-out"):
@@ -73,11 +78,6 @@ def test_slots_pair_one_to_one_with_the_vehicle_their_centroid_lies_on():
 
 
 def test_a_pair_reads_the_latent_without_the_place_and_its_vehicle_in_the_ego_frame():
-    import pyarrow as pa
-
-    from bevkit.slots.config import preset
-    from bevkit.slots.probe import episode_pairs, vehicles_in_view
-
     cfg = preset("cpu")  # 64 latent numbers, then centroid and spread
     grid = (0.8, 0.5, 30.0)  # ego (y, x) on the grid, metres per grid unit
     slots = np.zeros((1, 3, cfg.slot_dim), np.float32)
@@ -98,9 +98,6 @@ def test_a_pair_reads_the_latent_without_the_place_and_its_vehicle_in_the_ego_fr
 @pytest.fixture(scope="module")
 def probed(rastered_dataset, tmp_path_factory):
     """The tiny dataset with a SAVi trained a few steps and its slots extracted."""
-    from bevkit.slots.extract import extract
-    from bevkit.slots.train import SlotTrainConfig, run_dir, train
-
     root = tmp_path_factory.mktemp("probe") / "ds"
     shutil.copytree(rastered_dataset, root)
     threads = torch.get_num_threads()
@@ -109,7 +106,7 @@ def probed(rastered_dataset, tmp_path_factory):
         cfg = SlotTrainConfig(preset="cpu-fg", num_slots=6, steps=6, batch_size=2, warmup=2, eval_clips=4,
                               checkpoint_every=3)
         train(root, cfg, progress=False, log=lambda *_: None)
-        ckpt = run_dir(root, "default") / "checkpoint.pt"
+        ckpt = Dataset(root).savi_checkpoint()
         extract(root, ckpt, progress=False)
     finally:
         torch.set_num_threads(threads)
@@ -134,8 +131,6 @@ def test_cli_probe_prints_every_target_and_writes_the_figures(probed, tmp_path, 
 
 
 def test_cli_probe_refuses_bad_input_in_one_line(probed, tmp_path, capsys):
-    from bevkit.slots.model import load_checkpoint, save_checkpoint
-
     root, ckpt = probed
     other = tmp_path / "carformer.pt"
     torch.save({"config": {"d_model": 8}, "state_dict": {}}, other)  # another model's checkpoint
