@@ -93,6 +93,8 @@ def test_a_pair_reads_the_latent_without_the_place_and_its_vehicle_in_the_ego_fr
     assert latents.shape == (1, cfg.slot_size) and (latents == 1.0).all()
     np.testing.assert_allclose(targets, [[6.2, -3.0, np.sin(0.5), np.cos(0.5), 4.0]])
     assert counts == {"object_slots": 2, "vehicles": 1}
+    with pytest.raises(SchemaError, match="without slot_position"):  # no centroid to pair slots by
+        episode_pairs(slots, vehicles, preset("light"), grid)
 
 
 @pytest.fixture(scope="module")
