@@ -212,6 +212,7 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     # town that cannot be built leaves no record of a stage that never ran
     if not force:
         Manifest.load(root).check(STAGE, cfg.params())  # other parameters: refused before planning
+        Dataset(root).index_attempts()  # so is a damaged index entry (it would fail the run at its end)
     routes = plan_routes(cfg, backend)
     manifest = prepare_stage(root, STAGE, cfg.params(), force, lambda: layout.clear_collect(root))
     for town in cfg.towns:  # static geometry, once per town

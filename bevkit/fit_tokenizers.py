@@ -32,12 +32,13 @@ def fit(root: Path, bins: dict[str, int] | None = None, split: tuple[float, floa
         ds.tokenizers_path.unlink(missing_ok=True)
         ds.split_path.unlink(missing_ok=True)
 
-    manifest = prepare_stage(root, STAGE, params, force, clear, inputs={"collect": dataset})
+    # the episodes' files first: a damaged one is refused before --force clears anything
     routes = ds.episode_routes()
     assignment = split_routes(list(routes.values()), split, split_seed)
-    save_split(ds.split_path, assignment, split, split_seed, dataset)
     train = [e for e, r in routes.items() if assignment[r] == "train"]
     tables = [read_parquet(layout.episode_dir(root, e) / "frames.parquet", "frames") for e in train]
+    manifest = prepare_stage(root, STAGE, params, force, clear, inputs={"collect": dataset})
+    save_split(ds.split_path, assignment, split, split_seed, dataset)
     frames = pa.concat_tables(tables) if tables else None
     if frames is None or frames.num_rows == 0:
         raise SchemaError("the training split holds no frames")

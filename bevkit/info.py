@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.stores.dataset import COLLECT, Dataset, split_record
-from bevkit.stores.io import read_json, read_parquet
+from bevkit.stores.io import read_parquet
 from bevkit.stores.manifest import Manifest
+from bevkit.stores.read import index_attempts
 
 
 def dataset_info(root: Path) -> list[str]:
@@ -79,7 +80,7 @@ def _attempt_rows(root: Path) -> dict[str, list]:
     entries = ds.index_entries()
     if not entries and ds.attempts_path.exists():
         return read_parquet(ds.attempts_path, "attempts").to_pydict()
-    rows = [a for p in entries for a in read_json(p)["attempts"]]
+    rows = [a for p in entries for a in index_attempts(p)]
     keys = ("episode_id", "attempt", "status", "driving_score", "termination", "frames")
     return {k: [r[k] for r in rows] for k in keys}
 

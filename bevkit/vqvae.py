@@ -234,15 +234,17 @@ def save_vqvae(path: str | Path, model: VQVAE, extra: dict | None = None) -> Non
     save_model_checkpoint(path, model, extra)
 
 
-def load_vqvae(path: str | Path, map_location="cpu") -> tuple[VQVAE, dict]:
+def load_vqvae(path: str | Path, map_location="cpu", needs: tuple[str, ...] = ()) -> tuple[VQVAE, dict]:
     """-> (model rebuilt from the checkpoint's own config, in eval mode, the checkpoint dict)."""
-    model, ckpt = load_model_checkpoint(path, lambda c: VQVAE(VQVAEConfig.from_dict(c)), map_location)
+    model, ckpt = load_model_checkpoint(path, lambda c: VQVAE(VQVAEConfig.from_dict(c)), map_location, "VQ-VAE",
+                                        needs)
     return model.eval(), ckpt
 
 
 # ---------------------------------------------------------------------------------------- training
 
 EVAL_BATCH = 32
+RESUME_KEYS = ("optimizer", "step", "rng", "torch_rng")  # what last.pt holds beside the weights
 
 
 class PackedFrames:
@@ -256,7 +258,7 @@ class PackedFrames:
             raise SchemaError(f"no rasterised episodes in the {split} split of {root}")
         g = store.group(self.episodes[0])
         self.height, self.width = int(g.attrs["height"]), int(g.attrs["width"])
-        self.packed = np.concatenate([store.group(e)["bev"][:] for e in self.episodes])  # (N, 8, H*W/8)
+        self.packed = np.concatenate([store.packed(e) for e in self.episodes])  # (N, 8, H*W/8)
         if not len(self.packed):
             raise SchemaError(f"the {split} split of {root} holds no BEV frames")
 
@@ -287,6 +289,8 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     train_params = {"steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed, "bev": bev_name}
     params = {**train_params, "model": cfg.to_dict()}
     frames = PackedFrames(root, "train", bev_name)  # before the manifest: a missing store fails cleanly
+    if not force and (out / "last.pt").exists():  # so is a damaged last.pt
+        load_vqvae(out / "last.pt", needs=RESUME_KEYS)
     manifest = prepare_stage(root, vqvae_train_record(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -296,7 +300,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     step, last = 0, out / "last.pt"
     if last.exists():  # resume exactly where the last checkpoint left off
-        model, ck = load_vqvae(last, map_location=device)
+        model, ck = load_vqvae(last, map_location=device, needs=RESUME_KEYS)
         opt = torch.optim.Adam(model.parameters(), lr=lr)
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])

@@ -18,6 +18,7 @@ from bevkit import __version__
 from bevkit.carformer.gpt2 import HF_WEIGHTS, check_folder_config, load_gpt2, read_folder, read_state_dict, state_dict_of
 from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.stores.checkpoint import file_hash, save_model_checkpoint
+from bevkit.stores.read import Unreadable, build_model, check_checkpoint, checkpoint_kind, load_torch, read_checkpoint
 from bevkit.stores.schema import SchemaError
 
 SCENE_FLOAT = ("scene", "scene_future")
@@ -39,16 +40,15 @@ def save_checkpoint(path: str | Path, model: CarFormer, extra: dict | None = Non
     save_model_checkpoint(path, model, extra)
 
 
-def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[CarFormer, dict]:
-    """-> (model rebuilt from the checkpoint's own config, on map_location, eval mode; the dict)."""
+def load_checkpoint(path: str | Path, map_location="cpu", needs: tuple[str, ...] = ()) -> tuple[CarFormer, dict]:
+    """-> (model rebuilt from the checkpoint's own config, on map_location, eval mode; the dict).
+    A file that is not a whole CarFormer checkpoint (with the keys `needs`) is refused in one
+    line naming it."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such CarFormer checkpoint")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(ckpt, dict) or "config" not in ckpt or "sample_config" not in ckpt:
-        raise ValueError(f"{path}: not a CarFormer checkpoint")
-    model = CarFormer(CarFormerConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
+    ckpt = read_checkpoint(path, "CarFormer", ("epoch", "tokenizers", *needs))
+    model = build_model(path, ckpt, "CarFormer", lambda c: CarFormer(CarFormerConfig.from_dict(c)))
     return model.to(map_location).eval(), ckpt
 
 
@@ -111,13 +111,20 @@ def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: 
     elif path.suffix == ".safetensors" or not path.exists():
         state = read_state_dict(path)  # says what is wrong with a missing file
     else:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(ck, dict) and "sample_config" in ck and "state_dict" in ck:
+        ck = load_torch(path, "CarFormer")
+        if checkpoint_kind(ck) in ("SAVi", "VQ-VAE"):
+            raise Unreadable(f"{path}: a {checkpoint_kind(ck)} checkpoint, where a CarFormer checkpoint or a "
+                             f"GPT-2 state dict is needed - pass one of those")
+        if checkpoint_kind(ck) == "CarFormer":
+            check_checkpoint(path, ck, "CarFormer", ("epoch", "tokenizers"))
             check_compatible(ck, mcfg, tokenizers, path, may_change=FINE_TUNE_MAY_CHANGE)
             model.load_state_dict(ck["state_dict"])
             log(f"initialised every weight from CarFormer checkpoint {path} (epoch {ck.get('epoch')})")
             return
         state = state_dict_of(ck, path)
-    report = load_gpt2(model, state)
+    try:
+        report = load_gpt2(model, state)
+    except ValueError as e:  # what is wrong with the weights, said of this file
+        raise Unreadable(f"{path}: {e} - pass a CarFormer checkpoint or a GPT-2 / distilgpt2 state dict") from None
     log(f"initialised {len(report['loaded'])} backbone tensors from {path} "
         f"(not from it: {', '.join(report['skipped']) or 'none'})")

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from bevkit.carformer.model import CarFormer
+from bevkit.stores.read import decoding, load_torch
 
 _CONV1D = ("attn.c_attn.weight", "attn.c_proj.weight", "mlp.c_fc.weight", "mlp.c_proj.weight")
 # the weight files of a folder that `save_pretrained` wrote (or a hub snapshot), in the order read
@@ -34,8 +35,9 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
         except ImportError:
             raise ValueError(f"{path}: reading .safetensors needs the safetensors package; "
                              f"convert it to .bin or install safetensors") from None
-        return load_file(str(path))
-    return state_dict_of(torch.load(path, map_location="cpu", weights_only=True), path)
+        with decoding(path, ".safetensors file"):
+            return load_file(str(path))
+    return state_dict_of(load_torch(path), path)
 
 
 def read_folder(path: str | Path) -> tuple[dict, Path]:

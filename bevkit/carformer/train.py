@@ -40,6 +40,9 @@ from bevkit.stores.schema import SchemaError
 from bevkit.vqvae import load_frozen_vqvae
 
 
+RESUME_KEYS = ("optimizer", "step", "best_val", "torch_rng")  # what last.pt holds beside the weights
+
+
 def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
     if step < warmup:
         return cfg.lr * (step + 1) / warmup
@@ -152,6 +155,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     model = CarFormer(mcfg).to(device)
     if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written
         init_model(model, mcfg, tokenizers, Path(cfg.init), log)
+    if main_proc and not force and (out / "last.pt").exists():  # a damaged one: refused before the run is recorded
+        load_checkpoint(out / "last.pt", needs=RESUME_KEYS)
     if main_proc:
         prepare_stage(root, train_record(name), params, force, lambda: remove_inside(root, out))
         out.mkdir(parents=True, exist_ok=True)
@@ -166,7 +171,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     epoch, step, best = 0, 0, float("inf")
     last = out / "last.pt"
     if last.exists():  # resume at the epoch boundary the last checkpoint recorded
-        _, ck = load_checkpoint(last)
+        _, ck = load_checkpoint(last, needs=RESUME_KEYS)
         check_compatible(ck, mcfg, tokenizers, last)
         model.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["optimizer"])

@@ -71,10 +71,7 @@ def _reconstructions(bev_store, episode: str, idx, checkpoint: Path, out: Path) 
 
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint")
-    try:
-        model = load_checkpoint(checkpoint)[0].eval()
-    except (KeyError, RuntimeError, ValueError) as e:
-        raise UserError(f"{checkpoint}: not a SAVi checkpoint ({e})") from None
+    model = load_checkpoint(checkpoint)[0].eval()  # a file that is not one: one line, exit 2
     size = int(bev_store.group(episode).attrs["height"])
     s = size // model.config.resolution
     if size % model.config.resolution:

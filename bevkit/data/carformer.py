@@ -282,7 +282,7 @@ class CarFormerDataset:
             raise SchemaError(f"{store.dir} lacks episodes of the {self.split} split (e.g. {missing[0]}); "
                               f"run `bevkit rasterize`")
         self._bev_hw = (192, 192)
-        packed = [store.group(e)["bev"][:] for e in self.episodes]  # kept bit-packed in memory: 8x smaller
+        packed = [store.packed(e) for e in self.episodes]  # kept bit-packed in memory: 8x smaller
         if packed:
             g = store.group(self.episodes[0])
             self._bev_hw = (int(g.attrs["height"]), int(g.attrs["width"]))

@@ -22,6 +22,7 @@ from bevkit.raster.instances import PALETTE
 from bevkit.raster.render import EpisodeRaster, RasterConfig
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import atomic_dir
+from bevkit.stores.read import decoding
 from bevkit.stores.schema import SchemaError, load_schema, schema_tag
 
 SCHEMA = "bev"
@@ -51,8 +52,9 @@ def open_episode(path: Path) -> zarr.Group:
     path = Path(path)
     if not path.exists():
         raise SchemaError(f"{path}: no BEV store (run `bevkit rasterize` first)")
-    g = zarr.open_group(path, mode="r")
-    tag = g.attrs.get("schema")
+    with decoding(path, "BEV store episode"):
+        g = zarr.open_group(path, mode="r")
+        tag = g.attrs.get("schema")
     if tag != schema_tag(SCHEMA):
         raise SchemaError.mismatch(path, tag, SCHEMA, "BEV store ")
     missing = [a for a in load_schema(SCHEMA)["arrays"] if a not in g]
@@ -91,13 +93,19 @@ class BEVStore:
         """Arrays of the frames asked for; `bev` unpacked to (F, 8, H, W)."""
         g = self.group(episode)
         out = {}
-        for name in arrays:
-            a = g[name]
-            data = a.get_orthogonal_selection((frames,)) if isinstance(frames, np.ndarray) else a[frames]
+        for name in arrays:  # "bev_packed": the bev array as stored
+            stored = name.removesuffix("_packed")
+            with decoding(self.dataset.bev_episode(self.name, episode) / stored, "BEV store array"):  # a damaged chunk
+                a = g[stored]
+                data = a.get_orthogonal_selection((frames,)) if isinstance(frames, np.ndarray) else a[frames]
             if name == "bev":
                 data = unpack_bev(data, g.attrs["height"], g.attrs["width"])
             out[name] = data
         return out
+
+    def packed(self, episode: str) -> np.ndarray:
+        """Every frame's `bev` as stored, bit-packed (F, 8, H*W/8)."""
+        return self.read(episode, arrays=("bev_packed",))["bev_packed"]
 
     @property
     def palette(self) -> np.ndarray:

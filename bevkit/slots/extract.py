@@ -14,13 +14,14 @@ import numpy as np
 import torch
 
 from bevkit.progress import progress_bar
-from bevkit.raster.store import BEVStore
+from bevkit.slots.config import SAViConfig
 from bevkit.slots.data import FrameBank
-from bevkit.slots.model import checkpoint_hash, load_checkpoint
+from bevkit.slots.model import SAVi, checkpoint_hash, load_checkpoint
 from bevkit.slots.store import SlotStore, write_slots
 from bevkit.stores.dataset import Dataset, slots_extract_record
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import remove_inside
+from bevkit.stores.read import build_model, read_checkpoint
 from bevkit.stores.schema import SchemaError
 
 
@@ -60,10 +61,11 @@ def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, ba
 
 def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev",
                      episodes: list[str] | None = None, batch: int = 64, bf16: bool = False,
-                     progress: bool = True) -> ExtractSummary:
+                     progress: bool = True, bank: FrameBank | None = None) -> ExtractSummary:
     """Encode those of `episodes` (None: every rasterised one) that DATASET/slots/NAME lacks;
     touches no manifest entry (the caller's stage records the work: `slots extract`, or a
-    DAgger round's own episodes). SchemaError if the store holds another checkpoint's slots."""
+    DAgger round's own episodes). SchemaError if the store holds another checkpoint's slots.
+    `bank`: those episodes' frames, where the caller read them already."""
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
@@ -73,7 +75,7 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
         raise SchemaError(f"{out} holds slots of another SAVi checkpoint; re-extract it with --force")
     model, _ = load_checkpoint(checkpoint, map_location="cuda" if torch.cuda.is_available() else "cpu")
     model.eval()
-    bank = FrameBank(root, None, model.config.resolution, bev_name, episodes=episodes)
+    bank = bank or FrameBank(root, None, model.config.resolution, bev_name, episodes=episodes)
     summary = ExtractSummary(episodes=len(bank.episodes))
     bar = progress_bar(total=len(bank.episodes), desc="slots extract", unit="episode", enabled=progress)
     try:
@@ -100,13 +102,17 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
+    # what it reads, read before the stage is recorded (or --force clears the store): a file
+    # that is not a SAVi checkpoint, a missing or damaged BEV store is refused with nothing written
+    ck = read_checkpoint(checkpoint, "SAVi")
     digest = checkpoint_hash(checkpoint)
     params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
     out = Dataset(root).slots_dir(name)
-    BEVStore(root, bev_name)  # no such BEV store: refused before the stage is recorded
+    model = build_model(checkpoint, ck, "SAVi", lambda c: SAVi(SAViConfig.from_dict(c)))
+    bank = FrameBank(root, None, model.config.resolution, bev_name)
     manifest = prepare_stage(root, slots_extract_record(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
-    summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress)
+    summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress, bank)
     manifest.complete(slots_extract_record(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
                                                 "frames_per_second": summary.frames / summary.seconds
                                                 if summary.seconds else None})

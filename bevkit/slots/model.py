@@ -339,9 +339,10 @@ def save_checkpoint(path: str | Path, model: SAVi, extra: dict | None = None) ->
     save_model_checkpoint(path, model, extra)
 
 
-def load_checkpoint(path: str | Path, map_location="cpu") -> tuple[SAVi, dict]:
-    """-> (model rebuilt from the checkpoint's own config, on map_location, the checkpoint dict)."""
-    return load_model_checkpoint(path, lambda c: SAVi(SAViConfig.from_dict(c)), map_location)
+def load_checkpoint(path: str | Path, map_location="cpu", needs: tuple[str, ...] = ()) -> tuple[SAVi, dict]:
+    """-> (model rebuilt from the checkpoint's own config, on map_location, the checkpoint dict);
+    `needs`: keys the caller reads besides the weights (a resume's optimizer state)."""
+    return load_model_checkpoint(path, lambda c: SAVi(SAViConfig.from_dict(c)), map_location, "SAVi", needs)
 
 
 checkpoint_hash = file_hash  # names the slots extracted with a checkpoint

@@ -14,6 +14,7 @@ from zarr.codecs import ZstdCodec
 
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import atomic_dir
+from bevkit.stores.read import decoding
 from bevkit.stores.schema import SchemaError, schema_tag
 
 SCHEMA = "slots"
@@ -45,13 +46,16 @@ class SlotStore:
         path = self.dataset.slots_episode(self.name, episode)
         if not path.exists():
             raise SchemaError(f"{path}: episode missing from the slots store")
-        g = zarr.open_group(path, mode="r")
-        if g.attrs.get("schema") != schema_tag(SCHEMA):
-            raise SchemaError.mismatch(path, g.attrs.get("schema"), SCHEMA, "slots ")
+        with decoding(path, "slots store episode"):
+            g = zarr.open_group(path, mode="r")
+            tag = g.attrs.get("schema")
+        if tag != schema_tag(SCHEMA):
+            raise SchemaError.mismatch(path, tag, SCHEMA, "slots ")
         return g
 
     def read(self, episode: str) -> np.ndarray:
-        return self.group(episode)["slots"][:]
+        with decoding(self.dataset.slots_episode(self.name, episode) / "slots", "slots store array"):  # a damaged chunk
+            return self.group(episode)["slots"][:]
 
     def checkpoints(self) -> set[str]:
         return {self.group(e).attrs["checkpoint"] for e in self.episodes}

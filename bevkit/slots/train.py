@@ -72,6 +72,9 @@ class SlotTrainConfig:
         return omit_at_default(p, self, LATER_KEYS)
 
 
+RESUME_KEYS = ("optimizer", "step", "rng", "torch_rng")  # what last.pt holds beside the weights
+
+
 def lr_at(step: int, cfg: SlotTrainConfig) -> float:
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
@@ -121,6 +124,9 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
         val_bank = FrameBank(root, "val", model_cfg.resolution, bev_name, with_instances=True)
     except SchemaError:
         val_bank = None  # no val routes in a tiny dataset
+    last = out / "last.pt"
+    if not force and last.exists():  # a damaged one: refused before the run is recorded
+        load_checkpoint(last, needs=RESUME_KEYS)
     manifest = prepare_stage(root, slots_train_record(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = _device()
@@ -129,9 +135,8 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     step = 0
-    last = out / "last.pt"
     if last.exists():  # resume exactly where the last checkpoint left off
-        model, ck = load_checkpoint(last, map_location=device)
+        model, ck = load_checkpoint(last, map_location=device, needs=RESUME_KEYS)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from bevkit.stores.io import atomic_file, file_hash  # noqa: F401 (file_hash: where model code looks for it)
+from bevkit.stores.read import build_model, read_checkpoint
 
 
 def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict | None = None) -> None:
@@ -25,11 +26,13 @@ def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict 
         os.fsync(f.fileno())
 
 
-def load_model_checkpoint(path: str | Path, from_config, map_location="cpu") -> tuple[torch.nn.Module, dict]:
-    """-> (from_config(checkpoint["config"]) with the saved weights, on map_location; the dict)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    model = from_config(ckpt["config"])
-    model.load_state_dict(ckpt["state_dict"])
+def load_model_checkpoint(path: str | Path, from_config, map_location="cpu", kind: str = "SAVi",
+                          needs: tuple[str, ...] = ()) -> tuple[torch.nn.Module, dict]:
+    """-> (from_config(checkpoint["config"]) with the saved weights, on map_location; the dict).
+    A file that is not a whole checkpoint of `kind` (with the keys `needs`) is refused in one
+    line naming it (`bevkit.stores.read.Unreadable`)."""
+    ckpt = read_checkpoint(Path(path), kind, needs)
+    model = build_model(Path(path), ckpt, kind, from_config)
     if isinstance(map_location, (str, torch.device)):
         model = model.to(map_location)
     return model, ckpt

@@ -29,6 +29,7 @@ from typing import Iterable, Sequence
 from bevkit.stores.io import TMP_PREFIX, file_hash, read_json
 from bevkit.stores.manifest import MANIFEST, Manifest
 from bevkit.stores.names import plain_name
+from bevkit.stores.read import index_attempts, require
 from bevkit.stores.schema import SchemaError
 
 # Record names of the manifest (the stages' entries). Changing one orphans every dataset on
@@ -132,6 +133,10 @@ class Dataset:
         """Every finished per-episode index entry, sorted (collection writes one as each episode ends)."""
         return sorted(p for p in self.index_dir.glob("*.json") if not p.name.startswith(TMP_PREFIX))
 
+    def index_attempts(self) -> list[dict]:
+        """Every attempt of the index entries; Unreadable names a damaged entry."""
+        return [a for p in self.index_entries() for a in index_attempts(p)]
+
     @property
     def episodes_dir(self) -> Path:
         return self.root / "episodes"
@@ -161,7 +166,8 @@ class Dataset:
         it was)."""
         out = {}
         for e in self.kept_episodes():
-            meta = read_json(self.episode_dir(e) / "episode.json")
+            path = self.episode_dir(e) / "episode.json"
+            meta = require(path, read_json(path), {"route": dict}, "an episode's record")
             driver = meta.get("driver")
             if driver is None or driver.get("name") in dagger:
                 out[e] = meta["route"]["route_id"]

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bevkit.stores import read
 from bevkit.stores.schema import SchemaError, check_table, schema_tag
 
 TMP_PREFIX = ".tmp-"
@@ -70,10 +71,8 @@ def _jsonable(o: object) -> object:
 
 
 def read_json(path: Path) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:  # truncated or overwritten: say which file
-        raise SchemaError(f"{path}: not readable JSON ({e})") from None
+    """A JSON object, or one line naming the file and its fix (`bevkit.stores.read`)."""
+    return read.read_json(path)
 
 
 @contextlib.contextmanager
@@ -120,18 +119,14 @@ def read_parquet(path: Path, schema: str, columns: list[str] | None = None) -> p
     """Read and validate: a file of another schema or version fails with a clear message."""
     path = Path(path)
     if not path.exists():
-        raise SchemaError(f"{path}: missing (expected a {schema} table)")
-    try:
+        raise read.unreadable(path, f"missing (expected a {schema} table)")
+    with read.decoding(path, f"{schema} table"):  # truncated or overwritten: say which file
         meta = pq.read_schema(path).metadata or {}
-    except (pa.ArrowException, OSError) as e:  # truncated or overwritten: say which file
-        raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     tag = meta.get(b"bevkit.schema", b"").decode()
     if tag != schema_tag(schema):
         raise SchemaError.mismatch(path, tag, schema)
-    try:
+    with read.decoding(path, f"{schema} table"):  # a footer intact over damaged pages
         table = pq.read_table(path, columns=columns)
-    except (pa.ArrowException, OSError) as e:  # a footer intact over damaged pages
-        raise SchemaError(f"{path}: not a readable {schema} table ({e})") from None
     if columns is None:
         try:
             check_table(table, schema)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from bevkit.stores.dataset import Dataset
-from bevkit.stores.io import read_json, write_parquet
+from bevkit.stores.io import write_parquet
 from bevkit.stores.schema import SchemaError
 
 
@@ -39,11 +39,10 @@ def stop_lines_path(root: Path, town: str) -> Path:
 def consolidate_index(root: Path) -> pa.Table:
     """attempts.parquet from the per-episode index entries (sorted, so it is reproducible)."""
     rows = []
-    for p in Dataset(root).index_entries():
-        for a in read_json(p)["attempts"]:
-            a = dict(a)
-            a.pop("traceback", None)
-            rows.append(a)
+    for a in Dataset(root).index_attempts():
+        a = dict(a)
+        a.pop("traceback", None)
+        rows.append(a)
     rows.sort(key=lambda r: (r["episode_id"], r["attempt"]))
     table = pa.Table.from_pylist(rows) if rows else pa.table({})
     if rows:

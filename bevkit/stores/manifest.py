@@ -17,6 +17,7 @@ from typing import Callable, Iterable
 
 from bevkit import __version__
 from bevkit.stores.io import atomic_write_json, read_json, remove_stale_tmp
+from bevkit.stores.read import require, unreadable
 
 FORMAT = "bevkit-dataset"
 MANIFEST = "manifest.json"  # the file in the dataset folder
@@ -59,6 +60,7 @@ class Manifest:
         if data.get("format") != FORMAT or data.get("version") != VERSION:
             raise StageConflict(f"{path}: not a bevkit dataset manifest of version {VERSION} (another bevkit made "
                                 f"it); collect the data anew into another folder: `bevkit collect NEW_FOLDER ...`")
+        check_stages(path, data)
         return cls(root, data)
 
     @classmethod
@@ -120,6 +122,19 @@ class Manifest:
                 self.data = fresh
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+STAGE_KEYS = {"params": dict, "params_hash": str, "status": str}
+
+
+def check_stages(path: Path, data: dict) -> None:
+    """A manifest whose stages lack what every stage records was damaged or hand-edited:
+    refused in one line rather than failing later on a missing key."""
+    stages = data.get("stages")
+    if not isinstance(stages, dict):
+        raise unreadable(path, "no 'stages' table: not a whole bevkit manifest")
+    for name, st in stages.items():
+        require(path, st if isinstance(st, dict) else {}, STAGE_KEYS, f"a whole manifest (stage {name!r})")
 
 
 def _now() -> str:

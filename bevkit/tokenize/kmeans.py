@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from bevkit.stores.io import atomic_write_json, read_json
+from bevkit.stores.read import decoding
 from bevkit.stores.schema import SchemaError, schema_tag
 
 SCHEMA = "tokenizers"
@@ -118,9 +119,10 @@ class TokenizerSet:
         d = read_json(path)
         if d.get("schema") != schema_tag(SCHEMA):
             raise SchemaError.mismatch(path, d.get("schema"), SCHEMA, "tokenizer ")
-        toks = {n: Tokenizer(n, [AxisBins(c) for c in a["centroids"]], a.get("error", {}))
-                for n, a in d["attributes"].items()}
-        return cls(toks, d["fitted_on"], d.get("normalisation", {}))
+        with decoding(path, "tokenizer set"):  # the right tag over a damaged or hand-edited body
+            toks = {n: Tokenizer(n, [AxisBins(c) for c in a["centroids"]], a.get("error", {}))
+                    for n, a in d["attributes"].items()}
+            return cls(toks, d["fitted_on"], d.get("normalisation", {}))
 
 
 def attribute_values(frames: dict[str, np.ndarray], name: str) -> list[np.ndarray]:
