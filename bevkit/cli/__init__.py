@@ -15,6 +15,7 @@ import click
 from bevkit.backends.base import SimulationError
 from bevkit.cli.group import (StageFailed, UserError, WorkFailed, check_output_dir, cli,  # noqa: F401 (the API)
                               plain_name_option, report, require_dataset)
+from bevkit.stores.lock import release_all
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.names import BadName
 from bevkit.stores.schema import SchemaError
@@ -51,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, click.exceptions.Abort):
         click.echo("\nbevkit: interrupted; run the same command again to resume", err=True)
         return 130
+    finally:
+        release_all()  # the stage locks this command took (bevkit.stores.lock)
 
 
 def one_line(e: BaseException) -> str:

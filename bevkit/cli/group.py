@@ -56,13 +56,16 @@ def plain_name_option(ctx: click.Context, param: click.Parameter, value):
     return value
 
 
+BOOKKEEPING = (".locks", ".manifest.lock")  # what a run killed before its first record leaves
+
+
 def check_output_dir(path: Path) -> None:
     """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
     since permission bits say little to root), non-empty folders that are not datasets."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise UserError(f"{path} exists and is not a folder")
-    if path.exists() and any(path.iterdir()) and not Dataset(path).exists():
+    if path.exists() and any(p.name not in BOOKKEEPING for p in path.iterdir()) and not Dataset(path).exists():
         raise UserError(f"{path} is not empty and holds no bevkit dataset; choose another output folder")
     try:
         path.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,7 @@ def save_model_checkpoint(path: str | Path, model: torch.nn.Module, extra: dict 
     for wrapper in ("module", "_orig_mod"):  # DDP / torch.compile wrap the module
         model = getattr(model, wrapper, model)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    with atomic_file(Path(path)) as tmp, open(tmp, "wb") as f:
+    with atomic_file(Path(path), required=True) as tmp, open(tmp, "wb") as f:
         torch.save({"config": model.config.to_dict(), "state_dict": state, **extra}, f)
         f.flush()
         os.fsync(f.fileno())

@@ -25,24 +25,34 @@ TMP_PREFIX = ".tmp-"
 
 
 @contextlib.contextmanager
-def atomic_file(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
+def atomic_file(path: Path, keep_suffix: bool = False, required: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside `path`; once the block succeeds, what was written there
     replaces `path` in one rename. On failure, or where nothing was written, `path` is left as
-    it was. The temporary name ends in random letters, so that globs for `path`'s suffix never
+    it was; with `required` (writers that always write), a temporary file gone by then is an
+    OSError. The temporary name ends in random letters, so that globs for `path`'s suffix never
     see it, unless `keep_suffix` (for writers that choose the format by the suffix)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}" + (path.suffix if keep_suffix else ""))
+    tmp = path.with_name(tmp_name(path) + (path.suffix if keep_suffix else ""))
     try:
         yield tmp
         if tmp.exists():
             os.replace(tmp, path)
+        elif required:
+            raise OSError(f"{tmp} vanished before it could be renamed to {path} (removed by another "
+                          f"process?); {path} was not written")
     finally:
         tmp.unlink(missing_ok=True)
 
 
+def tmp_name(path: Path) -> str:
+    """A hidden temporary name beside `path` holding this process's pid, so that clean-up
+    tells a live writer's file from a killed one's (`bevkit.stores.lock.remove_dead_tmp`)."""
+    return f"{TMP_PREFIX}{Path(path).name}.{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+    with atomic_file(path, required=True) as tmp, open(tmp, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
@@ -79,10 +89,13 @@ def read_json(path: Path) -> dict:
 def atomic_dir(path: Path) -> Iterator[Path]:
     """Yield a temporary folder; on success it replaces `path` in one rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(tmp_name(path))
     tmp.mkdir()
     try:
         yield tmp
+        if not tmp.is_dir():
+            raise OSError(f"{tmp} vanished before it could be renamed to {path} (removed by another "
+                          f"process?); {path} was not written")
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -91,27 +104,13 @@ def atomic_dir(path: Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def remove_stale_tmp(root: Path) -> int:
-    """Delete leftovers of writers that were killed; returns how many."""
-    n = 0
-    if not root.exists():
-        return 0
-    for p in root.rglob(f"{TMP_PREFIX}*"):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
-        n += 1
-    return n
-
-
 def write_parquet(table: pa.Table, path: Path, schema: str) -> None:
     """Write `table` tagged with its schema (name/version), after checking it conforms."""
     check_table(table, schema)
     meta = dict(table.schema.metadata or {})
     meta[b"bevkit.schema"] = schema_tag(schema).encode()
     table = table.replace_schema_metadata(meta)
-    with atomic_file(path) as tmp:
+    with atomic_file(path, required=True) as tmp:
         pq.write_table(table, tmp, compression="zstd")
 
 

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from bevkit import __version__
-from bevkit.stores.io import atomic_write_json, read_json, remove_stale_tmp
+from bevkit.stores.io import TMP_PREFIX, atomic_write_json, read_json
+from bevkit.stores.lock import acquire, remove_dead_tmp
 from bevkit.stores.read import require, unreadable
 
 FORMAT = "bevkit-dataset"
@@ -156,14 +157,15 @@ def _versions() -> dict:
 
 def prepare_stage(root: Path, name: str, params: dict, force: bool, clear: Callable[[], None],
                   inputs: dict | None = None) -> Manifest:
-    """What every stage does before work: refuse other parameters (unless `force`, which
-    clears the stage's outputs first), remove what killed writers left behind, and mark the
-    stage as running."""
+    """What every stage does before work: take the stage's lock (a second writer of it is
+    refused: StageBusy), refuse other parameters (unless `force`, which clears the stage's
+    outputs first), remove what killed writers left behind, and mark the stage as running."""
+    acquire(root, name)
     manifest = Manifest.load(root)
     if force and manifest.stage(name):
         clear()
         manifest.drop(name)
     manifest.check(name, params)
-    remove_stale_tmp(Path(root))
+    remove_dead_tmp(Path(root), TMP_PREFIX)
     manifest.begin(name, params, inputs)
     return manifest
