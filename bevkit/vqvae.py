@@ -35,6 +35,7 @@ from bevkit.slots.data import split_episodes
 from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
 from bevkit.stores.dataset import Dataset, vqvae_train_record
 from bevkit.stores.io import atomic_write_json
+from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
@@ -310,6 +311,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     log(f"VQ-VAE: {model.num_parameters():,} parameters, {cfg.codebook_size} codes x {cfg.code_dim}, "
         f"{cfg.grid}x{cfg.grid} grid; {len(frames)} training frames; device {device}")
     bar = progress_bar(total=steps, initial=step, desc="vqvae train", unit="step", enabled=progress)
+    trim_log(out / "log.jsonl", "step", step)  # rows past last.pt's step: a kill before it was saved
     logf = open(out / "log.jsonl", "a")
     t0, every = time.perf_counter(), max(steps // 20, 50)
     try:

@@ -34,6 +34,7 @@ from bevkit.slots.model import savi_for
 from bevkit.slots.store import SlotStore
 from bevkit.stores.dataset import Dataset, train_record
 from bevkit.stores.io import atomic_write_json
+from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import Manifest, prepare_stage
 from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
@@ -196,6 +197,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     baseline = constant_velocity_baseline(val_ds) if main_proc else {}
     bev_params = recorded_bev_params(root, cfg) if main_proc else {}
     bar = progress_bar(total=total, initial=step, desc=f"train {name}", unit="step", enabled=progress and main_proc)
+    if main_proc:  # rows of epochs after the checkpoint's: a kill before last.pt was saved
+        trim_log(out / "metrics.jsonl", "epoch", epoch)
     logf = open(out / "metrics.jsonl", "a") if main_proc else None
     t0 = time.perf_counter()
     try:

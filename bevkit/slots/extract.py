@@ -29,14 +29,15 @@ from bevkit.stores.schema import SchemaError
 class ExtractSummary:
     episodes: int = 0
     skipped: int = 0
-    frames: int = 0
+    frames: int = 0  # encoded by this run
+    stored: int = 0  # frames of the episodes' slots in the store, those of earlier runs too
     seconds: float = 0.0
     errors: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
         fps = self.frames / self.seconds if self.seconds else float("nan")
-        return [f"episodes {self.episodes} ({self.skipped} already done), {self.frames} frames encoded "
-                f"at {fps:.1f} frames/s"]
+        return [f"episodes {self.episodes} ({self.skipped} already done), {self.stored} frames in the store; "
+                f"{self.frames} encoded by this run at {fps:.1f} frames/s"]
 
 
 @torch.inference_mode()
@@ -83,6 +84,7 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
             path = Dataset(root).slots_episode(name, ep)
             if path.exists():
                 summary.skipped += 1
+                summary.stored += int(SlotStore(root, name).group(ep).attrs["frames"])
                 bar.update(1)
                 continue
             prev, cur = bank.windows(i)
@@ -90,6 +92,7 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
             slots = encode_windows(model, bank, prev, cur, batch, bf16)
             summary.seconds += time.perf_counter() - t0
             summary.frames += len(cur)
+            summary.stored += len(cur)
             write_slots(path, slots, digest, {"bev": bev_name, "resolution": model.config.resolution})
             bar.update(1)
     finally:
@@ -113,7 +116,7 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     manifest = prepare_stage(root, slots_extract_record(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
     summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress, bank)
-    manifest.complete(slots_extract_record(name), counts={"episodes": summary.episodes, "frames_encoded": summary.frames,
+    manifest.complete(slots_extract_record(name), counts={"episodes": summary.episodes, "frames_encoded": summary.stored,
                                                 "frames_per_second": summary.frames / summary.seconds
                                                 if summary.seconds else None})
     return summary

@@ -22,6 +22,7 @@ from bevkit.slots.data import FrameBank
 from bevkit.slots.model import SAVi, load_checkpoint, save_checkpoint
 from bevkit.stores.dataset import Dataset, slots_train_record
 from bevkit.stores.io import atomic_write_json, read_json
+from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import Manifest, omit_at_default, params_hash, prepare_stage
 from bevkit.stores.names import remove_inside
 from bevkit.stores.schema import SchemaError
@@ -145,6 +146,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     log(f"SAVi {cfg.preset}: {model.num_parameters():,} parameters, {model_cfg.num_slots} slots, "
         f"{model_cfg.resolution} px; {len(bank)} training frames; device {device}")
     bar = progress_bar(total=cfg.steps, initial=step, desc="slots train", unit="step", enabled=progress)
+    trim_log(out / "log.jsonl", "step", step)  # rows past last.pt's step: a kill before it was saved
     logf = open(out / "log.jsonl", "a")
     t0, every = time.perf_counter(), cfg.checkpoint_every
     try:

@@ -373,3 +373,22 @@ def test_a_forecast_tune_may_forecast_only_each_slot_place(ds, capsys):
     assert main(["train", str(ds), "--representation", "slots", "--set", "slots.forecast_decoded_pixels=some",
                  *FAST]) == 2
     assert "slots.forecast_decoded_pixels must be one of vehicles, all" in capsys.readouterr().err
+
+
+def test_a_kill_between_the_metrics_row_and_last_pt_leaves_no_duplicate_epoch(ds, monkeypatch, capsys):
+    import bevkit.carformer.train as tr
+
+    real = tr.save_checkpoint
+
+    def killed_before_last_pt(path, model, extra=None):
+        if path.name == "last.pt" and extra["epoch"] == 2:  # epoch 2's row is written, last.pt still says 1
+            raise KeyboardInterrupt
+        real(path, model, extra)
+
+    monkeypatch.setattr(tr, "save_checkpoint", killed_before_last_pt)
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "cut"]) == 130
+    monkeypatch.setattr(tr, "save_checkpoint", real)
+    log = ds / "carformer" / "cut" / "metrics.jsonl"
+    assert [json.loads(x)["epoch"] for x in log.read_text().splitlines()] == [1, 2]
+    assert main(["train", str(ds), "--representation", "attributes", *FAST, "--name", "cut"]) == 0
+    assert [json.loads(x)["epoch"] for x in log.read_text().splitlines()] == [1, 2]

@@ -426,3 +426,29 @@ def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction
     run(root, redo, **quiet)  # resumes: training is done, extraction starts afresh
     ckpt = Dataset(root).savi_checkpoint(redo.name)
     assert SlotStore(root, redo.name).checkpoints() == {checkpoint_hash(ckpt)}
+
+
+def test_an_extraction_killed_and_resumed_counts_every_frame(trained, tmp_path, monkeypatch):
+    import bevkit.slots.extract as ex
+    from bevkit.raster.store import BEVStore
+    from bevkit.slots.extract import extract
+    from bevkit.stores.manifest import Manifest
+
+    root, ckpt = trained
+    real, written = ex.write_slots, []
+
+    def killed_after_one_episode(path, *a, **kw):
+        if written:
+            raise KeyboardInterrupt
+        written.append(path)
+        real(path, *a, **kw)
+
+    monkeypatch.setattr(ex, "write_slots", killed_after_one_episode)
+    with pytest.raises(KeyboardInterrupt):
+        extract(root, ckpt, name="killed", progress=False)
+    monkeypatch.setattr(ex, "write_slots", real)
+    summary = extract(root, ckpt, name="killed", progress=False)
+    store = BEVStore(root)
+    total = sum(store.frames(e) for e in store.episodes)
+    assert summary.skipped == 1 and 0 < summary.frames < total and summary.stored == total
+    assert Manifest.load(root).stage("slots-extract:killed")["counts"]["frames_encoded"] == total

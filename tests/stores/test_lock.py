@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from bevkit.stores.io import TMP_PREFIX, atomic_dir, atomic_file, atomic_write_bytes
+from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.lock import StageBusy, acquire, release, remove_dead_tmp
 
 HOLD = "import sys, time; from bevkit.stores.lock import acquire; acquire(sys.argv[1], sys.argv[2]); " \
@@ -83,3 +84,12 @@ def test_a_temporary_file_removed_under_a_writer_fails_loudly(tmp_path):
     atomic_write_bytes(path, b"ok")
     assert path.read_bytes() == b"ok" and str(os.getpid()) not in path.name
 
+
+def test_trim_log_drops_rows_past_the_checkpoint_and_a_cut_last_line(tmp_path):
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (10, 20, 30)) + '{"step": 4')
+    assert trim_log(log, "step", 20) == 2
+    assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [10, 20]
+    assert trim_log(log, "step", 20) == 0
+    assert trim_log(log, "step", 0) == 2 and log.read_text() == ""
+    assert trim_log(tmp_path / "none.jsonl", "step", 5) == 0
