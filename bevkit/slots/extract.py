@@ -76,7 +76,8 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
         raise SchemaError(f"{out} holds slots of another SAVi checkpoint; re-extract it with --force")
     model, _ = load_checkpoint(checkpoint, map_location="cuda" if torch.cuda.is_available() else "cpu")
     model.eval()
-    bank = bank or FrameBank(root, None, model.config.resolution, bev_name, episodes=episodes)
+    if bank is None:
+        bank = FrameBank(root, None, model.config.resolution, bev_name, episodes=episodes)
     summary = ExtractSummary(episodes=len(bank.episodes))
     bar = progress_bar(total=len(bank.episodes), desc="slots extract", unit="episode", enabled=progress)
     try:
