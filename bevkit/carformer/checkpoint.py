@@ -47,7 +47,7 @@ def load_checkpoint(path: str | Path, map_location="cpu", needs: tuple[str, ...]
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such CarFormer checkpoint")
-    ckpt = read_checkpoint(path, "CarFormer", ("epoch", "tokenizers", *needs))
+    ckpt = read_checkpoint(path, "CarFormer", ("tokenizers", *needs))  # what driving needs; a resume asks more
     model = build_model(path, ckpt, "CarFormer", lambda c: CarFormer(CarFormerConfig.from_dict(c)))
     return model.to(map_location).eval(), ckpt
 

@@ -41,7 +41,7 @@ from bevkit.stores.schema import SchemaError
 from bevkit.vqvae import load_frozen_vqvae
 
 
-RESUME_KEYS = ("optimizer", "step", "best_val", "torch_rng")  # what last.pt holds beside the weights
+RESUME_KEYS = ("epoch", "optimizer", "step", "best_val", "torch_rng")  # what last.pt holds beside the weights
 
 
 def lr_at(step: int, total: int, warmup: int, cfg: TrainConfig) -> float:
@@ -255,7 +255,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
             logf.close()
     if not main_proc:
         return {}
-    _, ck = load_checkpoint(Dataset(root).carformer_checkpoint(name))
+    _, ck = load_checkpoint(Dataset(root).carformer_checkpoint(name), needs=("epoch", "val"))
     result = {"name": name, "epochs": epoch, "steps": step, "trainable_parameters": trainable,
               "best_epoch": ck["epoch"], "val": ck["val"], "constant_velocity": baseline,
               "train_seconds_this_run": time.perf_counter() - t0}
