@@ -46,7 +46,6 @@ class CollectConfig:
     min_ds: float = 50.0  # attempts below this driving score are repeated
     max_attempts: int = 5
     seed: int = 0
-    sabotage_attempts: int = 0  # testing aid: the first N attempts of each task stand still
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -59,14 +58,15 @@ class CollectConfig:
         for name in ("route_length", "step_length", "fps", "radius"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.density < 0 or not 0 <= self.min_ds <= 100 or self.sabotage_attempts < 0:
-            raise ValueError("density and sabotage_attempts must be >= 0, min_ds within 0..100")
+        if self.density < 0 or not 0 <= self.min_ds <= 100:
+            raise ValueError("density must be >= 0, min_ds within 0..100")
         if self.fps * self.step_length > 1:
             raise ValueError(f"fps {self.fps} is faster than the simulation step {self.step_length} s")
 
     def params(self) -> dict:
         d = asdict(self)
         d["towns"] = list(self.towns)
+        d["sabotage_attempts"] = 0  # a key every collection recorded once: their records stay current
         if BEHAVIOUR[self.backend] > 1:
             d["backend_behaviour"] = BEHAVIOUR[self.backend]
         return d
@@ -107,6 +107,11 @@ def write_map(root: Path, geometry: MapGeometry) -> None:
     write_parquet(lanes, Dataset(root).map_path(geometry.town), "map_lanes")  # last: its presence means done
 
 
+def run_attempt(backend, spec, seed: int, fps: float, attempt: int):
+    """One expert attempt at a route -> the episode (`bevkit.episode.run_episode`)."""
+    return run_episode(backend, spec, seed, fps=fps)
+
+
 def run_task(task: Task) -> dict:
     """All attempts of one (route, seed index); writes the kept episode and its index entry."""
     cfg, root = task.config, Path(task.root)
@@ -120,7 +125,7 @@ def run_task(task: Task) -> dict:
                    seed_index=task.seed_index, attempt=attempt, seed=seed, route_length=spec.length)
         t0 = time.perf_counter()
         try:
-            ep = run_episode(backend, spec, seed, fps=cfg.fps, sabotage=attempt < cfg.sabotage_attempts)
+            ep = run_attempt(backend, spec, seed, cfg.fps, attempt)
         except Exception as e:  # a simulator failure costs one attempt, never the run
             row.update(status="error", reason=f"{type(e).__name__}: {e}"[:500], driving_score=0.0,
                        route_completion=0.0, infraction_score=0.0, termination="error", infractions="[]",

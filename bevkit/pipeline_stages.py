@@ -81,7 +81,7 @@ class StageSpec:
 # collect ---------------------------------------------------------------------------------
 
 def _collect_keys() -> dict[str, Key]:
-    return dataclass_keys(CollectConfig, exclude=("sabotage_attempts",))
+    return dataclass_keys(CollectConfig)
 
 
 def _collect_build(values: dict) -> Any:

@@ -59,6 +59,20 @@ def small_dataset(town_cache, tmp_path_factory, tiny_config):
 
 
 @pytest.fixture
+def sabotage(monkeypatch):
+    """sabotage(n): the first n attempts of every episode collected in this process stand
+    still under full brake, so that the expert's driving score is too low to keep them."""
+    import bevkit.collect
+    from bevkit.episode import run_episode
+
+    def arm(n: int) -> None:
+        def attempt(backend, spec, seed, fps, attempt):
+            return run_episode(backend, spec, seed, fps=fps, sabotage=attempt < n)
+        monkeypatch.setattr(bevkit.collect, "run_attempt", attempt)
+    return arm
+
+
+@pytest.fixture
 def make_config(tiny_config):
     """tiny_config with some fields changed."""
     return lambda **changes: replace(tiny_config, **changes)

@@ -187,11 +187,12 @@ def test_two_workers_give_the_same_frames(small_dataset, tmp_path):
 
 # ---- seed-repeat filtering ---------------------------------------------------------------
 
-def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, make_config):
+def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, make_config, sabotage):
     root, _cfg, _ = small_dataset
     # Standing still ends as 'blocked' after 180 s only on routes whose timeout
     # (0.8 s/m + 5 s) is longer than that, i.e. longer than ~220 m.
-    cfg = make_config(routes=1, sabotage_attempts=1, route_length=300.0)  # one episode: the slowest test
+    cfg = make_config(routes=1, route_length=300.0)  # one episode: the slowest test
+    sabotage(1)
     out = tmp_path / "sabotage"
     summary = collect(out, cfg, workers=1, progress=False)
     rows = _attempts(out)
@@ -217,8 +218,9 @@ def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, 
     assert summary.kept == 1 and summary.retried == 1 and summary.failed == 0 and summary.attempts == 2
 
 
-def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config):
-    cfg = make_config(routes=1, sabotage_attempts=1, max_attempts=1)
+def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config, sabotage):
+    cfg = make_config(routes=1, max_attempts=1)
+    sabotage(1)
     out = tmp_path / "failed"
     summary = collect(out, cfg, workers=1, progress=False)
     assert summary.kept == 0 and summary.failed == 1

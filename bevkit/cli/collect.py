@@ -41,11 +41,9 @@ from bevkit.stores.schema import SchemaError
               help="Parallel simulations (one process each).")
 @click.option("--force", is_flag=True, help="Redo the stage, discarding what this folder holds of it.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@click.option("--sabotage-attempts", type=click.IntRange(min=0), default=0, hidden=True,
-              help="Testing aid: the first N attempts of each episode stand still.")
 def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tuple[str, ...], routes: int, seeds: int, route_length: float,
             density: float, min_ds: float, max_attempts: int, step_length: float, seed: int, workers: int,
-            force: bool, quiet: bool, sabotage_attempts: int) -> None:
+            force: bool, quiet: bool) -> None:
     """Collect expert driving into DATASET (a folder).
 
     For every route x seed the expert drives the route in traffic; each attempt is scored
@@ -62,8 +60,7 @@ def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tupl
             towns = (make_backend(backend).towns()[0],)
         cfg = CollectConfig(backend=backend, towns=tuple(dict.fromkeys(towns)), routes=routes, seeds=seeds,
                             route_length=route_length, density=density, step_length=step_length,
-                            min_ds=min_ds, max_attempts=max_attempts, seed=seed,
-                            sabotage_attempts=sabotage_attempts)
+                            min_ds=min_ds, max_attempts=max_attempts, seed=seed)
         be = make_backend(backend, **cfg.backend_options())
         for t in cfg.towns:
             be.check_town(t)

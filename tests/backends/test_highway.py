@@ -172,9 +172,9 @@ def test_external_control_follows_the_route(backend):
 # destination at the intersection): the collection loop is shared, and every scenario's
 # episodes are checked by test_episode_frames_actors_waypoints
 @pytest.mark.parametrize("town", ["highway", "intersection"])
-def test_collect_discards_sabotaged_attempt_and_keeps_retry(tmp_path, town):
-    cfg = CollectConfig(backend="highway", towns=(town,), routes=1, route_length=ROUTE_LENGTH,
-                        sabotage_attempts=1, max_attempts=3)
+def test_collect_discards_sabotaged_attempt_and_keeps_retry(tmp_path, town, sabotage):
+    cfg = CollectConfig(backend="highway", towns=(town,), routes=1, route_length=ROUTE_LENGTH, max_attempts=3)
+    sabotage(1)
     summary = collect(tmp_path, cfg, progress=False)
     assert not summary.errors
     assert (summary.kept, summary.retried, summary.failed) == (1, 1, 0)
