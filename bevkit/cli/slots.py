@@ -112,8 +112,9 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
 @click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True)
 @click.option("--bf16", is_flag=True, help="Run SAVi under bfloat16 autocast on CPU, as `slots extract --bf16` does.")
 @click.option("--out", type=click.Path(path_type=Path), help="Write the result as JSON here.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
 def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev_name: str, bf16: bool,
-             out: Path | None) -> None:
+             out: Path | None, quiet: bool) -> None:
     """FG-ARI and mIoU of SAVi's reconstruction masks against the instance ids."""
     from bevkit.slots.train import evaluate
     from bevkit.stores.io import atomic_write_json
@@ -123,7 +124,8 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
     try:
-        result = evaluate(dataset, checkpoint, split=split, bev_name=bev_name, clips=clips, bf16=bf16)
+        result = evaluate(dataset, checkpoint, split=split, bev_name=bev_name, clips=clips, bf16=bf16,
+                          progress=not quiet)
     except _errors() as e:
         raise UserError(str(e)) from None
     _print_eval(result)

@@ -19,8 +19,9 @@ from bevkit.stores.dataset import Dataset
 @click.option("--split-seed", type=int, default=0, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True, help="k-means seed.")
 @click.option("--force", is_flag=True, help="Refit, replacing the split and tokenizers.")
+@click.option("--quiet", is_flag=True, help="Print only the line naming what was fitted, not the bins.")
 def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bins: int, split_text: str,
-                   split_seed: int, seed: int, force: bool) -> None:
+                   split_seed: int, seed: int, force: bool, quiet: bool) -> None:
     """Split DATASET by route (train/val/test) and fit the k-means tokenizers on the training
     split: speed, traffic-light flag (2), waypoints and target point (per axis). Writes
     DATASET/split.json and DATASET/tokenizers.json and prints the bins and their errors."""
@@ -40,5 +41,5 @@ def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bi
     f = ts.fitted_on
     click.echo(f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames "
                f"-> {Dataset(dataset).tokenizers_path}")
-    for line in describe(ts):
+    for line in [] if quiet else describe(ts):
         click.echo("  " + line)

@@ -19,6 +19,7 @@ import torch
 from bevkit.carformer.infer import load_policy
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, paired_difference, summarise
+from bevkit.progress import progress_bar
 from bevkit.raster.store import BEVStore
 from bevkit.slots.grid import downsample
 from bevkit.slots.model import savi_for
@@ -103,7 +104,8 @@ class ForecastSamples:
 
 @torch.inference_mode()
 def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, split: str = "test",
-                      samples: int = 256, batch: int = 32, keep_overlays: int = 0, policy=None) -> dict:
+                      samples: int = 256, batch: int = 32, keep_overlays: int = 0, policy=None,
+                      progress: bool = False) -> dict:
     """FG-ARI / mIoU of the three rows at the checkpoint's horizon f on `samples` evenly spread
     samples of `split` (val when a tiny dataset has no test routes). `policy`: the checkpoint
     already loaded (`load_policy`), if the caller has it."""
@@ -111,7 +113,9 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
     fs = ForecastSamples(root, policy, savi, split, samples, checkpoint)
     scores = {r: {"fg_ari": [], "miou": []} for r in ROWS}
     overlays, spare = [], []
+    bar = progress_bar(total=len(fs.pick), desc="eval forecast", unit="sample", enabled=progress)
     for fb in fs.batches(batch):
+        bar.update(len(fb.rows))
         slots = {"CarFormer": fb.forecast, "Input-Copy": fb.now, "SAVi (true frame)": fb.future}
         recons = {}
         for row, z in slots.items():
@@ -124,6 +128,7 @@ def evaluate_forecast(root: Path, checkpoint: Path, savi: Path | None = None, sp
             keep = overlays if fb.truth[j].any() else spare
             if len(keep) < keep_overlays:
                 keep.append(np.stack([fb.truth[j] > 0, recons["SAVi (true frame)"][j], recons["CarFormer"][j]], -1))
+    bar.close()
     overlays = (overlays + spare)[:keep_overlays]
     table = {r: {m: summarise(np.concatenate(v)) for m, v in s.items()} for r, s in scores.items()}
     # above Input-Copy or not: per sample, since both rows' spread over the samples is ~0.3

@@ -192,7 +192,7 @@ def _eval_bank(root: Path, split: str, resolution: int, bev_name: str) -> "Frame
 
 
 @torch.inference_mode()
-def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False) -> dict:
+def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False, progress: bool = False) -> dict:
     """FG-ARI and mIoU of the reconstructions' masks (argmax over slots) against the instance
     ids, over both frames of `clips` evenly spread 2-frame clips of the bank (bf16: under
     bfloat16 autocast on CPU, to see what it costs in the metrics)."""
@@ -201,24 +201,27 @@ def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False)
     model.eval()
     starts = bank.clip_starts[np.unique(np.linspace(0, len(bank.clip_starts) - 1, clips).round().astype(int))]
     aris, mious = [], []
+    bar = progress_bar(total=len(starts), desc="slots eval", unit="clip", enabled=progress)
     for i in range(0, len(starts), EVAL_BATCH):
         s = starts[i:i + EVAL_BATCH]
+        bar.update(len(s))
         with _autocast(device, bf16):
             out = model(bank.clips(s).to(device))
         pred = masks_to_ids(out["masks"].float().cpu())  # (B, T, h, w)
         gt = bank.instances[s[:, None] + np.arange(2)[None, :]]
         aris.append(fg_ari_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
         mious.append(miou_batch(gt.reshape(-1, *gt.shape[2:]), pred.reshape(-1, *pred.shape[2:])))
+    bar.close()
     model.train(was_training)
     return {"clips": int(len(starts)), "frames": int(2 * len(starts)),
             "fg_ari": summarise(np.concatenate(aris)), "miou": summarise(np.concatenate(mious))}
 
 
 def evaluate(root: Path, checkpoint: Path, split: str = "test", bev_name: str = "bev", clips: int = 256,
-             bf16: bool = False) -> dict:
+             bf16: bool = False, progress: bool = False) -> dict:
     """evaluate_model on `split` (the test split; val when a tiny dataset has no test routes)."""
     model, _ = load_checkpoint(checkpoint, map_location=_device())
     bank = _eval_bank(Path(root), split, model.config.resolution, bev_name)
     split = bank.split
-    return {"split": split, **evaluate_model(model, bank, clips, bf16), "bf16": bf16, "parameters": model.num_parameters(),
+    return {"split": split, **evaluate_model(model, bank, clips, bf16, progress), "bf16": bf16, "parameters": model.num_parameters(),
             "config": model.config.to_dict()}

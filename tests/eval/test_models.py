@@ -52,6 +52,11 @@ def test_forecast_table_has_the_three_rows_with_metrics_in_range(trained, capsys
                  "--split", "train"]) == 0
     assert json.loads((root / "results" / "forecast-slots-quickstart-t4-train.json").read_text())["split"] == "train"
     assert (root / "results" / "forecast-slots-quickstart-t4.json").read_bytes() == before  # not overwritten
+    capsys.readouterr()
+    assert main(["eval", "forecast", str(root), "--checkpoint", str(ckpt), "--samples", "4", "--overlays", "1",
+                 "--split", "train", "--quiet"]) == 0
+    out = capsys.readouterr().out.splitlines()  # the final lines only: the paired difference, the files
+    assert len(out) == 2 and out[0].startswith("CarFormer - Input-Copy") and out[1].startswith("results: ")
 
 
 def test_the_forecast_report_says_what_the_forecast_starts_from_and_changes():
@@ -88,6 +93,9 @@ def test_timing_measures_every_part_of_a_slots_agent(trained, capsys):
         assert row[k] > 0
     assert row["total_ms"] == pytest.approx(row["rasterise_ms"] + row["savi_ms"] + row["carformer_ms"])
     assert row["savi_parameters"] > 0 and row["carformer_parameters"] > 0
+    assert main(["eval", "timing", str(root), "--checkpoint", str(ckpt), "--frames", "5", "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"results: {root / 'results' / 'timing.json'}, "
+                                                    f"{root / 'results' / 'timing.md'}"]
     assert main(["eval", "timing", str(root), "--checkpoint", str(root / "missing.pt")]) == 2
 
 

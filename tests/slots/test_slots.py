@@ -384,11 +384,17 @@ def test_extraction_is_deterministic_matches_the_model_and_feeds_the_dataset(tra
     assert ds[0]["scene"].shape == (1, 4, model.config.slot_dim)
 
 
-def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys):
+def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys, monkeypatch):
+    import bevkit.slots.train as train_mod
     root, ckpt = trained
+    bars = []
+    real_bar = train_mod.progress_bar
+    monkeypatch.setattr(train_mod, "progress_bar", lambda **kw: bars.append(kw["enabled"]) or real_bar(**kw))
     assert main(["slots", "eval", str(root), "--checkpoint", str(ckpt), "--clips", "4",
                  "--out", str(tmp_path / "e.json")]) == 0
     assert "FG-ARI" in capsys.readouterr().out and (tmp_path / "e.json").exists()
+    assert main(["slots", "eval", str(root), "--checkpoint", str(ckpt), "--clips", "4", "--quiet"]) == 0
+    assert bars == [True, False]  # a bar, but not under --quiet
     assert main(["slots", "extract", str(root), "--checkpoint", str(ckpt), "--name", "cli", "--quiet"]) == 0
     assert main(["slots", "train", str(tmp_path / "nowhere")]) == 2
     assert main(["slots", "extract", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2

@@ -91,6 +91,10 @@ def test_fit_tokenizers_prints_bins_and_errors(small_dataset, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "speed[0]  6 bins" in out and "error mean" in out and "waypoints[1]  8 bins" in out
     assert (root / "tokenizers.json").exists() and (root / "split.json").exists()
+    assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
+                 "--waypoint-bins", "8", "--target-bins", "6", "--quiet"]) == 0
+    (line,) = capsys.readouterr().out.splitlines()  # what was fitted, not the bins
+    assert line.startswith("fitted on the train split")
     assert main(["fit-tokenizers", str(root), "--speed-bins", "5000"]) == 2  # other params: refuse
     assert main(["fit-tokenizers", str(root), "--speed-bins", "5000", "--force"]) == 2  # too few frames
     assert "cannot fill 5000 bins" in capsys.readouterr().err
