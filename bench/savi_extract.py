@@ -3,7 +3,7 @@ encoder once per frame, windows gathered, large batches) against a plain per-fra
 the same model (each frame's 2-frame clip through `SAVi.encode`, batch 1), in the same run,
 on the same frames. Target: >= 25 frames/s for SAVi-30-light at 192 px on 2 CPU cores.
 
-    python bench/savi_extract.py DATASET [--config light --slots 30] [--frames 128] [--checkpoint PATH]
+    python bench/savi_extract.py DATASET [--preset light --slots 30] [--frames 128] [--checkpoint PATH]
 
 Without --checkpoint the model has random weights: the cost of a forward pass does not
 depend on them (fixed slot-attention rounds). The bf16 row reports its largest deviation from
@@ -35,7 +35,7 @@ def timed(fn, repeats: int = 2):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset")
-    ap.add_argument("--config", default="light")
+    ap.add_argument("--preset", default="light")
     ap.add_argument("--slots", type=int, default=30)
     ap.add_argument("--checkpoint")
     ap.add_argument("--frames", type=int, default=128)
@@ -45,7 +45,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = (load_checkpoint(args.checkpoint)[0] if args.checkpoint
-             else SAVi(preset(args.config, num_slots=args.slots))).eval()
+             else SAVi(preset(args.preset, num_slots=args.slots))).eval()
     cfg = model.config
     bank = FrameBank(args.dataset, None, cfg.resolution, max_episodes=1)
     prev, cur = bank.windows(0)

@@ -174,6 +174,22 @@ def set_nested(values: dict, parts: list[str], value: Any) -> None:
     values[parts[-1]] = value
 
 
+def command_values(cls: type, config: Any, sets: tuple[str, ...] | list[str], options: dict) -> dict:
+    """A command's keys for the config dataclass `cls`: the --config file's, then the named
+    options given (dotted keys; None: not given), then each --set; checked against cls's keys
+    and types (ConfigError naming the key)."""
+    values: dict = read_toml(config) if config else {}
+    for key, value in options.items():
+        if value is not None:
+            set_nested(values, key.split("."), value)
+    for text in sets:
+        set_nested(values, *parse_assignment(text))
+    try:
+        return coerce(values, dataclass_keys(cls), "")
+    except ConfigError as e:
+        raise ConfigError(f"{e.key}: {e}" if e.key else str(e)) from None
+
+
 def read_toml(path: Any) -> dict:
     """A TOML file's tables; ConfigError naming the file when it cannot be read or parsed."""
     try:

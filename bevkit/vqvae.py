@@ -92,7 +92,7 @@ PRESETS: dict[str, VQVAEConfig] = {
 
 def preset(name: str, **changes) -> VQVAEConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown VQ-VAE config {name!r}: use one of {', '.join(PRESETS)}")
+        raise ValueError(f"unknown VQ-VAE preset {name!r}: use one of {', '.join(PRESETS)}")
     return replace(PRESETS[name], **{k: v for k, v in changes.items() if v is not None})
 
 

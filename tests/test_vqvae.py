@@ -186,9 +186,9 @@ def test_cli_bad_input_exits_2(small_dataset, rastered, tmp_path, capsys):
     assert "no bevkit dataset" in capsys.readouterr().err
     assert main(["vqvae", "train", str(src)]) == 2  # collected, never rasterised
     assert "no BEV store" in capsys.readouterr().err
-    assert main(["vqvae", "train", str(rastered), "--config", "huge"]) == 2
+    assert main(["vqvae", "train", str(rastered), "--preset", "huge"]) == 2
     err = capsys.readouterr().err
-    assert "unknown VQ-VAE config" in err and len(err.strip().splitlines()) == 1
+    assert "unknown VQ-VAE preset" in err and len(err.strip().splitlines()) == 1
     assert main(["vqvae", "train", str(rastered), "--steps", "0"]) == 2
     assert main(["vqvae", "train", "--help"]) == 0
     assert "Resumable" in capsys.readouterr().out

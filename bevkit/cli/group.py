@@ -59,6 +59,31 @@ def plain_name_option(ctx: click.Context, param: click.Parameter, value):
 BOOKKEEPING = (".locks", ".manifest.lock")  # what a run killed before its first record leaves
 
 
+def config_options(config_class, table: str, example: str):
+    """--config FILE.toml, --set KEY=VALUE and --list-keys for a command whose run is one config
+    dataclass (`config_class()` returns it, imported only when used): its keys are those of a
+    pipeline's `table`, so that the command and a pipeline record the same run."""
+    def list_keys(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+        if not value or ctx.resilient_parsing:
+            return
+        from bevkit.pipeline_config import key_lines
+        rows = key_lines(config_class())
+        width = max(len(k) for k, *_ in rows)
+        for key, kind, default, help in rows:
+            click.echo(f"{key:<{width}}  {kind:<15} {default:<18} {help}")
+        ctx.exit(0)
+
+    def decorate(f):
+        f = click.option("--list-keys", is_flag=True, expose_value=False, is_eager=True, callback=list_keys,
+                         help="Print every key with its type, default and help, and exit.")(f)
+        f = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+                         help=f"Set one key (TOML value: --set {example}); repeatable; `--list-keys` shows "
+                              f"them all.")(f)
+        return click.option("--config", "config_file", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+                            metavar="FILE.toml", help=f"Keys from a TOML file (those of a pipeline's {table}).")(f)
+    return decorate
+
+
 def check_output_dir(path: Path) -> None:
     """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
     since permission bits say little to root), non-empty folders that are not datasets."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, report, require_dataset
+from bevkit.cli.group import UserError, cli, config_options, plain_name_option, report, require_dataset
 from bevkit.stores.dataset import Dataset
 
 
@@ -25,52 +25,59 @@ def slots() -> None:
     """SAVi object-centric slots: train the model, extract frozen slots, evaluate, probe."""
 
 
+def _slot_train_config() -> type:
+    from bevkit.slots.train import SlotTrainConfig
+    return SlotTrainConfig
+
+
 @slots.command("train")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--config", "preset", default="cpu", show_default=True,
-              help="SAVi configuration: light, base (the paper's), cpu (small, for CPU runs), cpu-fg (cpu, "
-                   "with slot attention reading only the cells of non-black patches), cpu-colour (cpu-fg "
-                   "comparing the cells by colour alone, with learned initial slots) or cpu-colour-fourier "
-                   "(an experiment: cpu-colour whose encoder also reads Fourier features of the colour).")
-@click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots (default: the config's).")
-@click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] (default: the config's).")
-@click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
-@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True)
-@click.option("--lr", type=float, default=4e-4, show_default=True)
-@click.option("--warmup", type=click.IntRange(min=0), default=200, show_default=True, help="Warm-up steps.")
-@click.option("--clip-length", type=click.IntRange(min=2), default=2, show_default=True,
-              help="Frames per training clip, 0.5 s apart (the paper: 2). Longer clips train the predictor "
-                   "to carry each object in its slot for more than one step.")
-@click.option("--fg-weight", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
-              help="Loss weight of the non-black (vehicle) pixels; the background's is 1.")
-@click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--checkpoint-every", type=click.IntRange(min=1), default=250, show_default=True,
-              help="Steps between resumable checkpoints and a validation FG-ARI in log.jsonl.")
+@click.option("--preset", help="SAVi size: light, base (the paper's), cpu (small, for CPU runs), cpu-fg (cpu, with "
+                               "slot attention reading only the cells of non-black patches), cpu-colour (cpu-fg "
+                               "comparing the cells by colour alone, with learned initial slots) or "
+                               "cpu-colour-fourier (an experiment: cpu-colour whose encoder also reads Fourier "
+                               "features of the colour) [default: cpu].")
+@click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots [default: the preset's].")
+@click.option("--resolution", type=click.IntRange(min=8), help="Input size [px] [default: the preset's].")
+@click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps [default: 3000].")
+@click.option("--batch-size", type=click.IntRange(min=1), help="Clips per step [default: 32].")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Peak learning rate [default: 4e-4].")
+@click.option("--clip-length", type=click.IntRange(min=2),
+              help="Frames per training clip, 0.5 s apart (the paper: 2) [default: 2]. Longer clips train the "
+                   "predictor to carry each object in its slot for more than one step.")
+@click.option("--bf16", is_flag=True, default=None, help="bfloat16 autocast on CPU (CUDA always uses mixed precision).")
+@click.option("--seed", type=int, help="Random seed [default: 0].")
+@config_options(_slot_train_config, "[slots.train]", "fg_weight=4 --set warmup=500")
 @click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Run name: DATASET/savi/NAME.")
-@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
+              help="BEV store to train on: DATASET/NAME.")
 @click.option("--threads", type=click.IntRange(min=1),
               help="torch intra-op CPU threads [default: torch's]. On a CPU shared with other jobs use 1: "
                    "OpenMP threads spin waiting for busy cores.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
-@click.option("--quiet", is_flag=True)
-def train_cmd(dataset: Path, preset: str, num_slots: int | None, resolution: int | None, steps: int,
-              batch_size: int, lr: float, warmup: int, clip_length: int, fg_weight: float, bf16: bool, seed: int,
-              checkpoint_every: int, name: str, bev_name: str,
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resolution: int | None, steps: int | None,
+              batch_size: int | None, lr: float | None, clip_length: int | None, bf16: bool | None,
+              seed: int | None, config_file: Path | None, sets: tuple[str, ...], name: str, bev_name: str,
               threads: int | None, force: bool, quiet: bool) -> None:
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps by default).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
-    on the test split."""
+    on the test split. The options set the common keys; every other one (warmup, fg_weight,
+    checkpoint_every, ...) goes through --set or --config, as in a pipeline's [slots.train]."""
+    from bevkit.pipeline_config import build_dataclass, command_values
     from bevkit.slots.train import SlotTrainConfig, train
 
     _need_dataset(dataset)
+    options = {"preset": preset, "num_slots": num_slots, "resolution": resolution, "steps": steps,
+               "batch_size": batch_size, "lr": lr, "clip_length": clip_length, "bf16": bf16, "seed": seed}
+    try:
+        cfg = build_dataclass(SlotTrainConfig, command_values(SlotTrainConfig, config_file, sets, options))
+    except ValueError as e:
+        raise UserError(str(e) if not getattr(e, "key", None) else f"{e.key}: {e}") from None
     if threads:
         import torch
         torch.set_num_threads(threads)
     try:
-        cfg = SlotTrainConfig(preset=preset, num_slots=num_slots, resolution=resolution, steps=steps,
-                              batch_size=batch_size, lr=lr, warmup=warmup, clip_length=clip_length, bf16=bf16,
-                              fg_weight=fg_weight, seed=seed, checkpoint_every=checkpoint_every)
         result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
     except _errors() as e:
         raise UserError(str(e)) from None

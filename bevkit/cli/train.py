@@ -9,9 +9,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
-from bevkit.pipeline_config import ConfigError, coerce, dataclass_keys, key_lines, parse_assignment, read_toml, \
-    set_nested
+from bevkit.cli.group import UserError, cli, config_options, plain_name_option, require_dataset
+from bevkit.pipeline_config import command_values
 from bevkit.stores.dataset import Dataset
 
 
@@ -24,33 +23,15 @@ def _errors():
     return (ValueError, StageConflict, SchemaError, FileNotFoundError)
 
 
-def _list_keys(ctx: click.Context, param: click.Parameter, value: bool) -> None:
-    if not value or ctx.resilient_parsing:
-        return
+def _train_config() -> type:
     from bevkit.carformer.config import TrainConfig
-
-    rows = key_lines(TrainConfig)
-    width = max(len(k) for k, *_ in rows)
-    for key, kind, default, help in rows:
-        click.echo(f"{key:<{width}}  {kind:<15} {default:<18} {help}")
-    ctx.exit(0)
+    return TrainConfig
 
 
 def train_values(config: Path | None, sets: tuple[str, ...], options: dict) -> dict:
     """The run's keys: the --config file's, then the named options given, then each --set;
     checked against TrainConfig's keys and types (ConfigError names the key)."""
-    from bevkit.carformer.config import TrainConfig
-
-    values: dict = read_toml(config) if config else {}
-    for key, value in options.items():
-        if value is not None:
-            set_nested(values, key.split("."), value)
-    for text in sets:
-        set_nested(values, *parse_assignment(text))
-    try:
-        return coerce(values, dataclass_keys(TrainConfig), "")
-    except ConfigError as e:
-        raise ConfigError(f"{e.key}: {e}" if e.key else str(e)) from None
+    return command_values(_train_config(), config, sets, options)
 
 
 @cli.command("train")
@@ -60,13 +41,7 @@ def train_values(config: Path | None, sets: tuple[str, ...], options: dict) -> d
                    "codes [default: slots].")
 @click.option("--preset", help="Model and optimisation sizes: quickstart (tiny, minutes on CPU), cpu-reference "
                                "(~30 min on 2 CPU cores) or paper (distilgpt2 size, for a GPU) [default: quickstart].")
-@click.option("--config", "config_file", type=click.Path(path_type=Path, exists=True, dir_okay=False),
-              metavar="FILE.toml", help="Training keys from a TOML file (the keys of a pipeline's [train.config]).")
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help="Set one key (dotted, TOML value: --set slots.velocity=true --set forecast_weight=0); "
-                   "repeatable; `--list-keys` shows them all.")
-@click.option("--list-keys", is_flag=True, expose_value=False, is_eager=True, callback=_list_keys,
-              help="Print every training key with its type, default and help, and exit.")
+@config_options(_train_config, "[train.config]", "slots.velocity=true --set forecast_weight=0")
 @click.option("--context", type=click.IntRange(1, 4), help="Time steps per sample [default: 1].")
 @click.option("--forecast", "horizon", type=click.IntRange(min=1), help="Forecast the scene at t + f "
                                                                         "(steps of 0.5 s) [default: 4].")

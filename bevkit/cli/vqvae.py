@@ -22,9 +22,9 @@ def vqvae() -> None:
 
 @vqvae.command("train")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--config", "preset_name", default="cpu", show_default=True,
+@click.option("--preset", "preset_name", default="cpu", show_default=True,
               help="Model size: cpu (small, trains on a CPU) or paper (wider, for a GPU).")
-@click.option("--codebook-size", type=click.IntRange(min=2), help="Codes in the codebook (default: the config's).")
+@click.option("--codebook-size", type=click.IntRange(min=2), help="Codes in the codebook [default: the preset's].")
 @click.option("--steps", type=click.IntRange(min=1), default=2000, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True)

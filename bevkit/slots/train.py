@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,26 +32,32 @@ VAL_CLIPS = 64  # clips of the periodic validation
 LATER_KEYS = ("fg_weight",)  # options added after runs were recorded
 
 
+def _key(default, help: str):
+    """A field with its line of help (`bevkit slots train --list-keys` prints it)."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass(frozen=True)
 class SlotTrainConfig:
-    preset: str = "cpu"
-    num_slots: int | None = None  # None: the preset's
-    resolution: int | None = None  # [px] None: the preset's
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 4e-4
-    warmup: int = 200  # steps
-    grad_clip: float = 0.05  # paper
-    clip_length: int = 2  # frames per clip
-    fg_weight: float = 1.0  # loss weight of the non-black (vehicle) pixels against the background's 1
-    seed: int = 0
-    bf16: bool = False  # CPU autocast (CUDA always uses mixed precision)
-    eval_clips: int = 256
-    checkpoint_every: int = 250  # steps between last.pt saves (and validation FG-ARI)
+    """The keys of `bevkit slots train` (--set, --config) and of a pipeline's [slots.train]."""
+    preset: str = _key("cpu", "SAVi size: light, base, cpu, cpu-fg, cpu-colour, cpu-colour-fourier")
+    num_slots: int | None = _key(None, "number of slots [default: the preset's]")
+    resolution: int | None = _key(None, "input size [px] [default: the preset's]")
+    steps: int = _key(3000, "optimiser steps")
+    batch_size: int = _key(32, "clips per step")
+    lr: float = _key(4e-4, "peak learning rate (linear warm-up, then cosine decay)")
+    warmup: int = _key(200, "warm-up steps")
+    grad_clip: float = _key(0.05, "gradient-norm clipping (the paper's)")
+    clip_length: int = _key(2, "frames per training clip, 0.5 s apart")
+    fg_weight: float = _key(1.0, "loss weight of the non-black (vehicle) pixels; the background's is 1")
+    seed: int = _key(0, "random seed")
+    bf16: bool = _key(False, "bfloat16 autocast on CPU (CUDA always uses mixed precision)")
+    eval_clips: int = _key(256, "clips of the final evaluation (FG-ARI, mIoU)")
+    checkpoint_every: int = _key(250, "steps between last.pt saves and a validation FG-ARI in the run's log")
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise ValueError(f"unknown SAVi config {self.preset!r}: use one of {', '.join(PRESETS)}")
+            raise ValueError(f"unknown SAVi preset {self.preset!r}: use one of {', '.join(PRESETS)}")
         for name in ("steps", "batch_size", "clip_length", "eval_clips", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

@@ -2,6 +2,7 @@
 deterministic and feeds the CarFormer Dataset, the CLI refuses bad input."""
 import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -399,11 +400,36 @@ def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys, monkeyp
     assert main(["slots", "train", str(tmp_path / "nowhere")]) == 2
     assert main(["slots", "extract", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert main(["slots", "eval", str(root), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
-    assert main(["slots", "train", str(root), "--config", "huge"]) == 2
+    assert main(["slots", "train", str(root), "--preset", "huge"]) == 2
+    assert "unknown SAVi preset 'huge'" in capsys.readouterr().err
+    assert main(["slots", "train", str(root), "--set", "fg_weigth=2"]) == 2  # a key's name, checked before work
+    assert "fg_weigth: unknown key (did you mean fg_weight?)" in capsys.readouterr().err
+    assert main(["slots", "train", str(root), "--set", "warmup=-1"]) == 2
+    assert "warmup" in capsys.readouterr().err
     assert main(["slots", "train", str(root), "--clip-length", "1"]) == 2  # a clip needs a frame to carry to
-    assert main(["slots", "train", str(root), "--fg-weight", "0.5"]) == 2  # vehicles weigh at least as much as black
+    assert main(["slots", "train", str(root), "--set", "fg_weight=0.5"]) == 2  # vehicles weigh at least as black
     err = capsys.readouterr().err
-    assert "Traceback" not in err and "unknown SAVi" in err
+    assert "Traceback" not in err and "fg_weight: must be >= 1" in err
+
+
+def test_slots_train_reads_the_keys_of_a_pipelines_slots_train_table(tmp_path, monkeypatch, capsys):
+    """--config reads what a pipeline's [slots.train] holds; options, then --set, go over it."""
+    import bevkit.slots.train as train_mod
+    from bevkit.pipeline_config import read_toml
+    from bevkit.slots.train import SlotTrainConfig
+
+    (tmp_path / "manifest.json").write_text("{}")
+    table = read_toml(Path(__file__).parents[2] / "pipelines" / "cpu-reference.toml")["slots"]["train"]
+    seen = []
+    score = {"mean": 0.0, "std": 0.0, "n": 0}
+    result = {"split": "test", "frames": 0, "fg_ari": score, "miou": score, "parameters": 0}
+    monkeypatch.setattr(train_mod, "train", lambda root, cfg, **kw: seen.append(cfg) or result)
+    config = tmp_path / "savi.toml"
+    config.write_text("\n".join(f"{k} = {v!r}" for k, v in table.items()))
+    assert main(["slots", "train", str(tmp_path), "--config", str(config), "--steps", "5", "--set", "warmup=7"]) == 0
+    assert seen == [SlotTrainConfig(**{**table, "steps": 5, "warmup": 7})]
+    assert main(["slots", "train", "--list-keys"]) == 0
+    assert "fg_weight" in capsys.readouterr().out
 
 
 def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction(rastered_dataset, tmp_path,
