@@ -8,7 +8,9 @@ over its routes), a per-route table, infraction and failure counts per km driven
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import shlex
 import sys
 import time
 import traceback
@@ -40,23 +42,30 @@ from bevkit.viz import episode_video, frame_tile
 FAILURES = ("blocked", "route_deviation", "timeout")
 
 
+def _key(default, help: str):
+    """A field with its line of help (`bevkit eval drive --list-keys` prints it)."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass(frozen=True)
 class DriveConfig:
-    policy: str = "expert"
-    checkpoint: str | None = None
-    savi: str | None = None  # SAVi checkpoint override (slots policies)
-    benchmark: str = "sumo-smoke"
-    runs: int = 3
-    creep: bool = True
-    lateral: str = "pid"  # bevkit.control.ControllerConfig.lateral
-    video: bool = False
-    device: str = "cpu"
-    mode: str = "gru"  # carformer: GRU head or greedy LM decoding
-    min_speed: float = 5.0  # [m/s] constant-velocity: speed floor (it starts at rest)
-    name: str | None = None  # variant name in the results (default from policy / checkpoint / creep)
+    """The keys of `bevkit eval drive` (--set, --config); benchmark, runs and creep mean what they
+    mean in a pipeline's [eval], whose drives are these configs."""
+    policy: str = _key("carformer", "registered policy: carformer, expert, constant-velocity, expert-waypoints")
+    checkpoint: str | None = _key(None, "CarFormer checkpoint (carformer)")
+    savi: str | None = _key(None, "SAVi checkpoint of slots policies [default: the slots store's]")
+    benchmark: str = _key("sumo-longest6", "named benchmark: sumo-longest6, sumo-longest6-lite, sumo-smoke")
+    runs: int = _key(3, "repetitions of every route, each with its own traffic seed")
+    creep: bool = _key(True, "creep: the forced crawl after 12.5 s standing")
+    lateral: str = _key("pid", "how the controller steers to its aim point: pid or pursuit (pure pursuit)")
+    video: bool = _key(False, "an MP4 of every rollout into DATASET/results/videos/")
+    device: str = _key("cpu", "torch device of the models")
+    mode: str = _key("gru", "carformer action head: gru waypoints or lm (greedy decoding of the tokens)")
+    min_speed: float = _key(5.0, "constant-velocity: speed floor [m/s] (the ego starts at rest)")
+    name: str | None = _key(None, "variant name in the results [default: from policy, checkpoint, creep]")
     # torch threads per episode process: the agent runs batch-1 inference, where thread hand-off
     # costs more than it gains (measured here: 7 ms per step on 1 thread, 176 ms on 2 under load)
-    threads: int = 1
+    threads: int = _key(1, "torch threads per episode process")
 
     def __post_init__(self) -> None:
         if self.runs < 1 or self.threads < 1:
@@ -88,6 +97,30 @@ class DriveConfig:
         if self.policy == "constant-velocity":
             return dict(min_speed=self.min_speed)
         return {}
+
+
+# keys with an option of their own in the command line that reproduces a result; video and
+# device change no figure, every other key is written as --set
+_SHOWN = {"checkpoint": "--checkpoint", "savi": "--savi", "lateral": "--lateral", "mode": "--mode",
+          "threads": "--threads", "name": "--name"}
+
+
+def drive_command(dataset: Path, cfg, workers: int) -> str:
+    """The canonical `bevkit eval drive` line of `cfg` (printed into its report)."""
+    default = type(cfg)()
+    args = [str(dataset), "--policy", cfg.policy, "--benchmark", cfg.benchmark, "--runs", str(cfg.runs),
+            "--workers", str(workers)]
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in ("policy", "benchmark", "runs", "video", "device") or value == getattr(default, f.name):
+            continue
+        if f.name == "creep":
+            args.append("--no-creep")
+        elif f.name in _SHOWN:
+            args += [_SHOWN[f.name], str(value)]
+        else:
+            args += ["--set", f"{f.name}={json.dumps(value)}"]  # JSON scalars read as TOML
+    return "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
 
 
 @dataclass(frozen=True)

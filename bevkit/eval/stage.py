@@ -6,7 +6,6 @@ drive` does); an interrupted stage resumes at the first variant whose result is 
 a redo keeps every result whose policy config and checkpoint are unchanged."""
 from __future__ import annotations
 
-import shlex
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -65,13 +64,6 @@ def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
     return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
 
 
-def _drive_command(root: Path, cfg, workers: int) -> str:
-    args = [str(root), "--policy", cfg.policy] + (["--checkpoint", cfg.checkpoint] if cfg.checkpoint else []) + \
-        ["--benchmark", cfg.benchmark, "--runs", str(cfg.runs), "--workers", str(workers)] + \
-        ([] if cfg.creep else ["--no-creep"])
-    return "bevkit eval drive " + " ".join(shlex.quote(a) for a in args)
-
-
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
     """The drive result at `path` if it was made with config `d` on the benchmark as defined
     now, by the backend as it drives now (`bevkit.backends.BEHAVIOUR` and `CLOSED_LOOP`),
@@ -117,8 +109,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         stored = result is not None
         if result is None:
             # drive.evaluate looked up here, so that a test can stand in for it
-            result = drive.evaluate(root, d, workers=workers, progress=progress, command=_drive_command(root, d, workers),
-                              log=lambda *_: None).to_dict()
+            result = drive.evaluate(root, d, workers=workers, progress=progress,
+                                    command=drive.drive_command(root, d, workers), log=lambda *_: None).to_dict()
             write_results(root, result)
         s = result["summary"]
         counts["drive"][d.variant()] = {k: s[k]["mean"] for k in ("DS", "RC", "IS")} | \

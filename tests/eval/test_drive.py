@@ -133,11 +133,12 @@ def test_the_expert_waypoints_through_the_controller_complete_the_route(dataset)
 
 def test_cli_drives_and_writes_the_report(dataset, capsys):
     assert main(["eval", "drive", str(dataset), "--policy", "constant-velocity", "--benchmark", "sumo-smoke",
-                 "--runs", "2", "--workers", "2", "--quiet", "--video"]) == 0
+                 "--runs", "2", "--workers", "2", "--quiet", "--video", "--set", "min_speed=4.0"]) == 0
     out = capsys.readouterr().out
     assert "constant-velocity on sumo-smoke: DS" in out and "(2 runs, 4 episodes" in out
     res = json.loads((dataset / "results" / "drive-sumo-smoke-constant-velocity.json").read_text())
     assert res["command"].startswith("bevkit eval drive") and "--runs 2" in res["command"]
+    assert res["config"]["min_speed"] == 4.0 and "--set min_speed=4.0" in res["command"]
     assert sorted({e["run"] for e in res["episodes"]}) == [0, 1]
     videos = sorted((dataset / "results" / "videos" / "drive-sumo-smoke-constant-velocity").glob("*.mp4"))
     assert len(videos) == 4 and all(v.stat().st_size > 0 for v in videos)
@@ -149,11 +150,36 @@ def test_cli_drives_and_writes_the_report(dataset, capsys):
     (["--policy", "carformer", "--benchmark", "sumo-smoke"], "needs --checkpoint"),
     (["--policy", "carformer", "--checkpoint", "/no/such.pt"], "no such checkpoint"),
     (["--policy", "expert", "--runs", "0"], "runs"),
+    (["--policy", "expert", "--set", "min_sped=1"], "min_sped: unknown key (did you mean min_speed?)"),
+    (["--policy", "expert", "--set", "threads=0"], "threads"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(dataset, capsys, args, message):
     assert main(["eval", "drive", str(dataset), *args]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_results_command_line_drives_the_same_config(dataset, tmp_path, monkeypatch):
+    """The line a report prints reproduces its run: read back, every key is as it was."""
+    import shlex
+
+    import bevkit.eval.drive as drive_mod
+    from bevkit.eval.drive import DriveConfig, drive_command
+
+    cfg = DriveConfig(policy="constant-velocity", benchmark="sumo-smoke", runs=2, creep=False, min_speed=3.0,
+                      lateral="pursuit", threads=2, name="cv3")
+    seen = []
+
+    def evaluate(root, c, **kw):
+        seen.append(c)
+        raise FileNotFoundError("stop here")
+    monkeypatch.setattr(drive_mod, "evaluate", evaluate)
+    assert main(shlex.split(drive_command(dataset, cfg, 1))[1:]) == 2
+    config = tmp_path / "drive.toml"
+    config.write_text('policy = "constant-velocity"\nbenchmark = "sumo-smoke"\nmin_speed = 3.0\nruns = 4')
+    assert main(["eval", "drive", str(dataset), "--config", str(config), "--runs", "2", "--no-creep",
+                 "--lateral", "pursuit", "--threads", "2", "--name", "cv3"]) == 2
+    assert seen == [cfg, cfg]
 
 
 def test_cli_refuses_a_folder_that_is_no_dataset(tmp_path, capsys):
