@@ -117,21 +117,21 @@ def _collect_figures(entry: dict) -> str:
 @dataclass(frozen=True)
 class RasterizeStage:
     raster: Any  # RasterConfig
-    output: str = "bev"
+    bev: str = "bev"  # the BEV store DATASET/BEV, as every command's --bev
 
 
 def _rasterize_keys() -> dict[str, Key]:
-    return {**dataclass_keys(RasterConfig), "output": Key(str)}
+    return {**dataclass_keys(RasterConfig), "bev": Key(str)}
 
 
 def _rasterize_build(values: dict) -> RasterizeStage:
     values = dict(values)
-    output = values.pop("output", "bev")
+    bev = values.pop("bev", "bev")
     try:
-        bev_store_name(output)
+        bev_store_name(bev)
     except ValueError as e:
-        raise ConfigError(str(e), "output") from None
-    return RasterizeStage(build_dataclass(RasterConfig, values), output)
+        raise ConfigError(str(e), "bev") from None
+    return RasterizeStage(build_dataclass(RasterConfig, values), bev)
 
 
 def _rasterize_params(cfg: RasterizeStage, hash_of: Callable[[str], str]) -> dict:
@@ -139,11 +139,11 @@ def _rasterize_params(cfg: RasterizeStage, hash_of: Callable[[str], str]) -> dic
 
 
 def _rasterize_record(cfg: RasterizeStage) -> str:
-    return rasterize_record(cfg.output)
+    return rasterize_record(cfg.bev)
 
 
 def _rasterize_run(root: Path, cfg: RasterizeStage, ctx: RunContext) -> StageRun:
-    s = rasterize(root, cfg.raster, output=cfg.output, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
+    s = rasterize(root, cfg.raster, output=cfg.bev, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
     return StageRun(s.lines(), s.errors)
 
 

@@ -89,7 +89,8 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
 @click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
-@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True)
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
+              help="BEV store to read: DATASET/NAME.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU.")
 @click.option("--force", is_flag=True, help="Re-extract everything.")
@@ -116,7 +117,8 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--clips", type=click.IntRange(min=1), default=256, show_default=True)
-@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True)
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
+              help="BEV store to read: DATASET/NAME.")
 @click.option("--bf16", is_flag=True, help="Run SAVi under bfloat16 autocast on CPU, as `slots extract --bf16` does.")
 @click.option("--out", type=click.Path(path_type=Path), help="Write the result as JSON here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")

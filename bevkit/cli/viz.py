@@ -12,7 +12,8 @@ from bevkit.stores.dataset import Dataset
 @cli.command()
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--episode", help="Episode id (default: the first).")
-@click.option("--store", callback=plain_name_option, default="bev", show_default=True, help="BEV store name inside DATASET.")
+@click.option("--bev", "store", callback=plain_name_option, default="bev", show_default=True,
+              help="BEV store to draw: DATASET/NAME.")
 @click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
               help="Frames in the PNG grid, evenly spread over the episode.")
 @click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")

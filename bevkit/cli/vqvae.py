@@ -30,7 +30,8 @@ def vqvae() -> None:
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Run name: DATASET/vqvae/NAME.")
-@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True, help="BEV store to train on.")
+@click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
+              help="BEV store to train on: DATASET/NAME.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps: int, batch_size: int, lr: float,

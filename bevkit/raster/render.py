@@ -24,7 +24,9 @@ CROWDED_COLOURS = ("random", "nearest")
 @dataclass(frozen=True)
 class RasterConfig:
     bev: BEVConfig = BEVConfig()
-    enlarge: bool = False
+    # on by default: SAVi misses vehicles smaller than min_area (bicycles, motorcycles). params()
+    # records it either way, so a store made while the default was off reads as it was made
+    enlarge: bool = True
     enlarge_method: str = "components"
     min_area: int = MIN_AREA  # [px]
     seed: int = 0  # colour choices
@@ -52,7 +54,9 @@ class RasterConfig:
     def from_params(cls, params: dict) -> "RasterConfig":
         """The inverse of `params()` (as a BEV store records it; other keys are ignored)."""
         keys = {"enlarge", "enlarge_method", "min_area", "seed", "crowded_colours"}
-        return cls(bev=BEVConfig(**params["bev"]), **{k: v for k, v in params.items() if k in keys})
+        # a record without the key (none is known) dates from when enlargement was off by default
+        recorded = {"enlarge": False, **{k: v for k, v in params.items() if k in keys}}
+        return cls(bev=BEVConfig(**params["bev"]), **recorded)
 
 
 @dataclass

@@ -185,6 +185,18 @@ def test_crowded_colours_random_is_left_out_of_the_recorded_parameters():
         RasterConfig(crowded_colours="nearst")
 
 
+def test_enlargement_is_the_default_and_stores_of_either_kind_keep_their_meaning():
+    from bevkit.raster.render import RasterConfig
+
+    assert RasterConfig().enlarge
+    enlarged = RasterConfig(enlarge=True).params()
+    assert RasterConfig().params() == enlarged and enlarged["enlarge"] is True  # an enlarged store stays current
+    plain = RasterConfig(enlarge=False).params()
+    assert plain["enlarge"] is False and not RasterConfig.from_params(plain).enlarge  # a plain one reads as plain
+    del plain["enlarge"]
+    assert not RasterConfig.from_params(plain).enlarge  # a record without the key: the old default, off
+
+
 def test_a_town_wider_than_opencv_can_remap_still_renders():
     lane = LaneGeometry("l0", "e0", False, 4.0, np.array([[0.0, 0.0], [8000.0, 0.0]]))  # 40,000 px long
     big = MapRaster(MapGeometry("long", [lane], []), CFG)

@@ -47,8 +47,11 @@ def test_rerun_skips_other_parameters_refuse_force_redoes(rastered):
     assert again.skipped == again.episodes
     with pytest.raises(StageConflict):
         rasterize(root, RasterConfig(enlarge=False), progress=False)
-    other = rasterize(root, RasterConfig(enlarge=False), output="plain", progress=False)
-    assert other.skipped == 0 and other.frames == again.frames
+    assert main(["rasterize", str(root), "--no-enlarge", "--bev", "plain", "--quiet"]) == 0
+    plain_store = BEVStore(root, "plain")
+    assert plain_store.group(plain_store.episodes[0]).attrs["params"]["enlarge"] is False
+    assert main(["rasterize", str(root), "--bev", "plain"]) == 2  # the default enlarges: another store
+    assert main(["rasterize", str(root), "--quiet"]) == 0  # ... the one made with RasterConfig(enlarge=True)
     # enlargement only adds instance pixels
     a, b = BEVStore(root), BEVStore(root, "plain")
     ep = a.episodes[0]

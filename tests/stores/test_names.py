@@ -70,8 +70,8 @@ COMMANDS = [
     ["slots", "train", "{ds}", "--bev", "../bev"],
     ["slots", "extract", "{ds}", "--name", "../../x"],
     ["vqvae", "train", "{ds}", "--name", "../x", "--force"],
-    ["rasterize", "{ds}", "--output", "..", "--force"],
-    ["viz", "{ds}", "--store", "../.."],
+    ["rasterize", "{ds}", "--bev", "..", "--force"],
+    ["viz", "{ds}", "--bev", "../.."],
     ["dagger", "{ds}", "--checkpoint", "{ck}", "--name", "../x", "--force"],
     ["eval", "drive", "{ds}", "--policy", "expert", "--name", "../x"],
 ]
@@ -94,7 +94,7 @@ def test_every_command_refuses_an_escaping_name_and_changes_nothing(tmp_path, ca
 def test_pipeline_names_are_checked_before_any_work(tmp_path):
     base = 'dataset = "ds"\n[collect]\ntowns = ["grid"]\nroutes = 1\n'
     bad = {
-        "rasterize output": base + '[rasterize]\noutput = "../bev"\n',
+        "rasterize bev": base + '[rasterize]\nbev = "../bev"\n',
         "slots name": base + '[rasterize]\n[tokenize]\n[slots]\nname = "../../s"\n',
         "variant": base + '[rasterize]\n[tokenize]\n[train]\nrepresentations = ["attributes"]\n'
                           '[train.variants."../v"]\nrepresentation = "attributes"\n',
