@@ -2,7 +2,7 @@
 the segmentation of the decoded alphas (what FG-ARI scores) with that of slot attention's
 own assignment, and counts how vehicles fail.
 
-    python bench/savi_binding.py data/cpu-ref --checkpoint data/cpu-ref/savi/col32-k18/checkpoint.pt
+    python bench/savi_binding.py data/cpu-ref --checkpoint data/cpu-ref/savi/col32-k18/best.pt
 
 On evenly spread 2-frame clips of the test split, both frames:
 - `decoder`: FG-ARI of the argmax over slots of the decoded alphas (as `bevkit slots eval`);
@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, summarise
 from bevkit.slots.data import FrameBank
 from bevkit.slots.model import load_checkpoint
+from bevkit.stores.runs import existing
 
 
 @torch.inference_mode()
@@ -79,7 +80,7 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    model, _ = load_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(existing(args.checkpoint))  # a run made before best.pt: checkpoint.pt
     model.eval()
     bank = FrameBank(args.dataset, args.split, model.config.resolution, with_instances=True)
     starts = bank.clip_starts[np.unique(np.linspace(0, len(bank.clip_starts) - 1, args.clips).round().astype(int))]

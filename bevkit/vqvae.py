@@ -12,8 +12,8 @@ out of use (EMA count below `dead_threshold` assignments per step, as in Jukebox
 at random encoder outputs of the current batch, and the codebook starts from encoder outputs of the first batch,
 so that (nearly) the whole codebook is used.
 
-`train_vqvae` trains on a dataset's training split: DATASET/vqvae/NAME/{checkpoint.pt, last.pt,
-log.jsonl, eval.json}.
+`train_vqvae` trains on a dataset's training split: DATASET/vqvae/NAME/{best.pt (the final step),
+last.pt, metrics.jsonl, result.json}, the names of every trained run (`bevkit.stores.runs`).
 """
 from __future__ import annotations
 
@@ -38,6 +38,7 @@ from bevkit.stores.io import atomic_write_json
 from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import remove_inside
+from bevkit.stores.runs import BEST, LAST, METRICS, RESULT, adopt, existing
 from bevkit.stores.schema import SchemaError
 
 
@@ -290,8 +291,8 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     train_params = {"steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed, "bev": bev_name}
     params = {**train_params, "model": cfg.to_dict()}
     frames = PackedFrames(root, "train", bev_name)  # before the manifest: a missing store fails cleanly
-    if not force and (out / "last.pt").exists():  # so is a damaged last.pt
-        load_vqvae(out / "last.pt", needs=RESUME_KEYS)
+    if not force and (out / LAST).exists():  # so is a damaged last.pt
+        load_vqvae(out / LAST, needs=RESUME_KEYS)
     manifest = prepare_stage(root, vqvae_train_record(name), params, force, lambda: remove_inside(root, out))
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -299,7 +300,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     rng = np.random.default_rng(seed)
     model = VQVAE(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    step, last = 0, out / "last.pt"
+    step, last = 0, out / LAST
     if last.exists():  # resume exactly where the last checkpoint left off
         model, ck = load_vqvae(last, map_location=device, needs=RESUME_KEYS)
         opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -311,8 +312,8 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     log(f"VQ-VAE: {model.num_parameters():,} parameters, {cfg.codebook_size} codes x {cfg.code_dim}, "
         f"{cfg.grid}x{cfg.grid} grid; {len(frames)} training frames; device {device}")
     bar = progress_bar(total=steps, initial=step, desc="vqvae train", unit="step", enabled=progress)
-    trim_log(out / "log.jsonl", "step", step)  # rows past last.pt's step: a kill before it was saved
-    logf = open(out / "log.jsonl", "a")
+    trim_log(adopt(out, METRICS), "step", step)  # rows past last.pt's step: a kill before it was saved
+    logf = open(out / METRICS, "a")
     t0, every = time.perf_counter(), max(steps // 20, 50)
     try:
         model.train()
@@ -337,10 +338,10 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     finally:
         bar.close()
         logf.close()
-    save_vqvae(Dataset(root).vqvae_checkpoint(name), model, {"step": step, "train": train_params})
-    result = evaluate_vqvae(root, Dataset(root).vqvae_checkpoint(name), bev_name=bev_name, frames=eval_frames)
+    save_vqvae(out / BEST, model, {"step": step, "train": train_params})
+    result = evaluate_vqvae(root, out / BEST, bev_name=bev_name, frames=eval_frames)
     result["train_seconds_this_run"] = time.perf_counter() - t0
-    atomic_write_json(out / "eval.json", result)
+    atomic_write_json(out / RESULT, result)
     manifest.complete(vqvae_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "miou": result["miou"], "perplexity": result["perplexity"]})
     return result
@@ -388,9 +389,9 @@ def evaluate_vqvae(root: Path, checkpoint: Path, split: str = "test", bev_name: 
 
 def load_frozen_vqvae(path: str | Path, device: torch.device):
     """The frozen VQ-VAE of the bev representation (bevkit.vqvae interface: load_vqvae, encode_codes)."""
-    path = Path(path)
+    path = existing(path)  # a run made before the common file names holds checkpoint.pt
     if not path.exists():
-        raise SchemaError(f"{path}: no VQ-VAE checkpoint (train one with `bevkit vqvae train` or pass --vqvae)")
+        raise SchemaError(f"{path}: no VQ-VAE checkpoint (train one with `bevkit vqvae train` or set bev.vqvae)")
     vq, _ = load_vqvae(path, map_location=device)
     for p in vq.parameters():
         p.requires_grad_(False)

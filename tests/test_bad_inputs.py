@@ -15,7 +15,7 @@ import pytest
 
 from bevkit.cli import main
 
-SAVI = "savi/default/checkpoint.pt"
+SAVI = "savi/default/best.pt"
 CF = "carformer/slots-quickstart"
 EP = "grid-r000-s00"
 BEV_CHUNK = f"bev/{EP}.zarr/savi/c/0/0/0"
@@ -76,8 +76,8 @@ CASES = [
     # slots extract: --checkpoint of every wrong kind, a damaged BEV store
     ("extract-checkpoint-json", [], EXTRACT + ["--checkpoint", "{ds}/split.json"], 2, "split.json"),
     ("extract-checkpoint-carformer", [], EXTRACT + ["--checkpoint", f"{{ds}}/{CF}/best.pt"], 2, "best.pt"),
-    ("extract-checkpoint-truncated", [(SAVI, "truncate")], EXTRACT + ["--force"], 2, "checkpoint.pt"),
-    ("extract-checkpoint-garbage", [(SAVI, "garbage")], EXTRACT + ["--force"], 2, "checkpoint.pt"),
+    ("extract-checkpoint-truncated", [(SAVI, "truncate")], EXTRACT + ["--force"], 2, "savi/default/best.pt"),
+    ("extract-checkpoint-garbage", [(SAVI, "garbage")], EXTRACT + ["--force"], 2, "savi/default/best.pt"),
     ("extract-checkpoint-missing", [], EXTRACT + ["--checkpoint", "{ds}/none.pt"], 2, "none.pt"),
     ("extract-checkpoint-folder", [], EXTRACT + ["--checkpoint", "{ds}/savi"], 2, "savi"),
     ("extract-checkpoint-no-weights", [("savi/other.pt", "torch:config")],
@@ -88,7 +88,7 @@ CASES = [
     ("extract-batch-zero", [], EXTRACT + ["--batch-size", "0"], 2, "--batch-size"),
     # train: --init of every wrong kind, damaged checkpoints and slots, bad options and configs
     ("train-init-json", [], TRAIN + ["--name", "x", "--init", "{ds}/split.json"], 2, "split.json"),
-    ("train-init-savi", [], TRAIN + ["--name", "x", "--init", f"{{ds}}/{SAVI}"], 2, "checkpoint.pt"),
+    ("train-init-savi", [], TRAIN + ["--name", "x", "--init", f"{{ds}}/{SAVI}"], 2, "savi/default/best.pt"),
     ("train-init-truncated", [(f"{CF}/best.pt", "truncate")], TRAIN + ["--name", "x", "--init",
                                                                       f"{{ds}}/{CF}/best.pt"], 2, "best.pt"),
     ("train-last-truncated", [(f"{CF}/last.pt", "truncate")], TRAIN, 2, "last.pt"),
@@ -107,14 +107,14 @@ CASES = [
     ("forecast-checkpoint-truncated", [(f"{CF}/best.pt", "truncate")],
      ["eval", "forecast", "{ds}", "--checkpoint", f"{{ds}}/{CF}/best.pt"], 2, "best.pt"),
     ("forecast-checkpoint-savi", [], ["eval", "forecast", "{ds}", "--checkpoint", f"{{ds}}/{SAVI}"], 2,
-     "checkpoint.pt"),
+     "savi/default/best.pt"),
     ("timing-checkpoint-json", [], ["eval", "timing", "{ds}", "--checkpoint", "{ds}/split.json"], 2, "split.json"),
     ("timing-checkpoint-truncated", [(f"{CF}/best.pt", "truncate")],
      ["eval", "timing", "{ds}", "--checkpoint", f"{{ds}}/{CF}/best.pt"], 2, "best.pt"),
     ("viz-checkpoint-json", [], ["viz", "{ds}", "--checkpoint", "{ds}/split.json", "--out", "{tmp}/viz"], 2,
      "split.json"),
     ("viz-checkpoint-truncated", [(SAVI, "truncate")], ["viz", "{ds}", "--checkpoint", f"{{ds}}/{SAVI}",
-                                                        "--out", "{tmp}/viz"], 2, "checkpoint.pt"),
+                                                        "--out", "{tmp}/viz"], 2, "savi/default/best.pt"),
     ("viz-checkpoint-carformer", [], ["viz", "{ds}", "--checkpoint", f"{{ds}}/{CF}/best.pt", "--out", "{tmp}/viz"],
      2, "best.pt"),
     # pipelines

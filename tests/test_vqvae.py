@@ -162,13 +162,13 @@ def test_train_stage_writes_run_and_evaluates_held_out(rastered):
     result = train_vqvae(rastered, cfg, steps=3, batch_size=2, lr=1e-3, name="t", progress=False, eval_frames=4,
                          log=lambda *_: None)
     out = rastered / "vqvae" / "t"
-    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "last.pt", "log.jsonl", "eval.json"}
-    saved = json.loads((out / "eval.json").read_text())
+    assert {p.name for p in out.iterdir()} == {"best.pt", "last.pt", "metrics.jsonl", "result.json"}
+    saved = json.loads((out / "result.json").read_text())
     assert saved["split"] == "val" and saved["frames"] == 4 and set(saved["iou"]) >= {"road", "vehicles"}
     assert 1 <= saved["codes_used"] <= 16 and 1.0 <= saved["perplexity"] <= 16
     assert result["miou"] == saved["miou"]
     assert Manifest.load(rastered).stage("vqvae-train:t")["status"] == "complete"
-    model, ckpt = load_vqvae(out / "checkpoint.pt")
+    model, ckpt = load_vqvae(out / "best.pt")
     assert ckpt["step"] == 3 and model.config == cfg
     # same parameters: resumes from last.pt (nothing left to train); others refuse unless forced
     train_vqvae(rastered, cfg, steps=3, batch_size=2, lr=1e-3, name="t", progress=False, eval_frames=4,
@@ -176,7 +176,7 @@ def test_train_stage_writes_run_and_evaluates_held_out(rastered):
     assert load_vqvae(out / "last.pt")[1]["step"] == 3
     with pytest.raises(StageConflict):
         train_vqvae(rastered, cfg, steps=4, batch_size=2, lr=1e-3, name="t", progress=False, log=lambda *_: None)
-    again = evaluate_vqvae(rastered, out / "checkpoint.pt", split="val", frames=4)
+    again = evaluate_vqvae(rastered, out / "best.pt", split="val", frames=4)
     assert again["iou"] == saved["iou"]
 
 

@@ -91,7 +91,7 @@ class AttributesOptions:
 class BevOptions:
     """What a bev run reads: a BEV store as VQ-VAE codes. Other representations ignore it."""
     store: str = option("bev", "the BEV store: DATASET/NAME")
-    vqvae: str | None = option(None, "VQ-VAE checkpoint [default: DATASET/vqvae/default/checkpoint.pt]")
+    vqvae: str | None = option(None, "VQ-VAE checkpoint [default: DATASET/vqvae/default/best.pt]")
 
     def __post_init__(self) -> None:
         plain_name(self.store, "bev.store")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, report
+from bevkit.cli.group import UserError, cli, plain_name_option, report, run_file_option
 
 
 @cli.command("dagger")
@@ -19,7 +19,7 @@ from bevkit.cli.group import UserError, cli, plain_name_option, report
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True,
               help="Traffic seeds per training route (other seeds than the expert's episodes).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Base seed of the round's traffic and mixture.")
-@click.option("--savi", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+@click.option("--savi", type=click.Path(path_type=Path, dir_okay=False), callback=run_file_option,
               help="slots models: the SAVi checkpoint to run [default: the one the model was trained on].")
 @click.option("--no-creep", is_flag=True, help="Switch the agent's creeping off.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
@@ -47,6 +47,8 @@ def dagger_cmd(dataset: Path, checkpoint: Path, name: str, beta: float, seeds: i
     from bevkit.dagger import DaggerConfig, dagger
     from bevkit.cli.train import _errors
 
+    if savi is not None and not savi.exists():
+        raise UserError(f"{savi}: no such SAVi checkpoint")
     try:
         cfg = DaggerConfig(checkpoint=str(checkpoint), name=name, beta=beta, seeds=seeds, seed=seed,
                            creep=not no_creep, savi=str(savi) if savi else None)

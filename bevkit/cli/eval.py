@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, require_dataset
+from bevkit.cli.group import UserError, cli, config_options, plain_name_option, require_dataset, run_file_option
 from bevkit.control import LATERAL
 
 
@@ -42,7 +42,7 @@ def _drive_config() -> type:
 @click.option("--lateral", type=click.Choice(LATERAL),
               help="How the controller steers to its aim point: PlanT's turn PID, or pure pursuit (a shorter "
                    "aim point that follows junction turns more closely, see bench/route_tracking.py) [default: pid].")
-@click.option("--savi", type=click.Path(path_type=Path),
+@click.option("--savi", type=click.Path(path_type=Path), callback=run_file_option,
               help="SAVi checkpoint for slot policies (default: the one the slots store was extracted with).")
 @click.option("--mode", type=click.Choice(["gru", "lm"]),
               help="CarFormer action head: GRU waypoints or greedy decoding of the waypoint tokens [default: gru].")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, require_dataset
+from bevkit.cli.group import UserError, require_dataset, run_file_option
 from bevkit.cli.eval import _errors, eval_group
 from bevkit.stores.dataset import Dataset
 
@@ -15,8 +15,8 @@ from bevkit.stores.dataset import Dataset
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--checkpoint", type=click.Path(path_type=Path), required=True,
               help="A slots CarFormer checkpoint trained with forecasting (DATASET/carformer/NAME/best.pt).")
-@click.option("--savi", type=click.Path(path_type=Path),
-              help="The SAVi checkpoint its slots came from [default: DATASET/savi/SLOTS_NAME/checkpoint.pt].")
+@click.option("--savi", type=click.Path(path_type=Path), callback=run_file_option,
+              help="The SAVi checkpoint its slots came from [default: found among DATASET/savi/*/best.pt by hash].")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--samples", type=click.IntRange(min=1), default=256, show_default=True,
               help="Evenly spread samples of the split.")
@@ -66,7 +66,8 @@ def forecast_cmd(dataset: Path, checkpoint: Path, savi: Path | None, split: str,
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--checkpoint", "checkpoints", type=click.Path(path_type=Path), multiple=True, required=True,
               help="CarFormer checkpoint(s); repeat to put several variants in one table.")
-@click.option("--savi", type=click.Path(path_type=Path), help="SAVi checkpoint for slots models [default: by hash].")
+@click.option("--savi", type=click.Path(path_type=Path), callback=run_file_option,
+              help="SAVi checkpoint for slots models [default: by hash].")
 @click.option("--frames", type=click.IntRange(min=5), default=40, show_default=True, help="Frames timed per part.")
 @click.option("--lm", is_flag=True, help="Also time greedy LM decoding of the waypoint tokens.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,

@@ -13,6 +13,7 @@ from bevkit import __version__
 from bevkit.failures import failure_report
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.names import plain_name
+from bevkit.stores.runs import existing
 
 
 class UserError(click.ClickException):
@@ -57,6 +58,12 @@ def plain_name_option(ctx: click.Context, param: click.Parameter, value):
 
 
 BOOKKEEPING = (".locks", ".manifest.lock")  # what a run killed before its first record leaves
+
+
+def run_file_option(ctx: click.Context, param: click.Parameter, value):
+    """Click callback for a checkpoint path: DATASET/savi/NAME/best.pt of a run made before the
+    common file names is found under its old name (`bevkit.stores.runs.existing`)."""
+    return None if value is None else existing(value)
 
 
 def config_options(config_class, table: str, example: str):

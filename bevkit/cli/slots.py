@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, report, require_dataset
+from bevkit.cli.group import UserError, cli, config_options, plain_name_option, report, require_dataset, \
+    run_file_option
 from bevkit.stores.dataset import Dataset
 
 
@@ -87,7 +88,8 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
 
 @slots.command("extract")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), callback=run_file_option,
+              help="SAVi checkpoint [default: DATASET/savi/default/best.pt].")
 @click.option("--name", callback=plain_name_option, default="default", show_default=True, help="Slots store: DATASET/slots/NAME.")
 @click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
               help="BEV store to read: DATASET/NAME.")
@@ -114,7 +116,8 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
 
 @slots.command("eval")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), callback=run_file_option,
+              help="SAVi checkpoint [default: DATASET/savi/default/best.pt].")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
 @click.option("--clips", type=click.IntRange(min=1), default=256, show_default=True)
 @click.option("--bev", "bev_name", callback=plain_name_option, default="bev", show_default=True,
@@ -144,8 +147,8 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
 
 @slots.command("probe")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--checkpoint", type=click.Path(path_type=Path),
-              help="The SAVi the slots were extracted with. Default: DATASET/savi/default/checkpoint.pt.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), callback=run_file_option,
+              help="The SAVi the slots were extracted with [default: DATASET/savi/default/best.pt].")
 @click.option("--slots-name", "--name", "slots_name", callback=plain_name_option, default="default",
               show_default=True, help="Slots store to probe: DATASET/slots/NAME.")
 @click.option("--split-seed", type=int,

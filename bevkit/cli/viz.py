@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option
+from bevkit.cli.group import UserError, cli, plain_name_option, run_file_option
 from bevkit.stores.dataset import Dataset
 
 
@@ -17,7 +17,7 @@ from bevkit.stores.dataset import Dataset
 @click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
               help="Frames in the PNG grid, evenly spread over the episode.")
 @click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")
-@click.option("--checkpoint", type=click.Path(path_type=Path),
+@click.option("--checkpoint", type=click.Path(path_type=Path), callback=run_file_option,
               help="A SAVi checkpoint: draw input | reconstruction | slot masks | true instances instead.")
 @click.option("--out", type=click.Path(path_type=Path), help="Output folder (default DATASET/viz).")
 def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bool, checkpoint: Path | None,

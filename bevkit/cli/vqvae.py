@@ -38,7 +38,7 @@ def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps:
               seed: int, name: str, bev_name: str, force: bool, quiet: bool) -> None:
     """Train the VQ-VAE on DATASET's BEV frames (training split; needs `bevkit rasterize` and
     `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
-    checkpoint. Writes DATASET/vqvae/NAME/{checkpoint.pt, last.pt, log.jsonl, eval.json} and
+    checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, result.json} and
     ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
     from bevkit.vqvae import preset, train_vqvae
 

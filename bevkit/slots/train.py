@@ -2,7 +2,9 @@
 
 Adam with linear warm-up then cosine decay, gradient-norm clipping, 2-frame clips (0.5 s
 apart, as in the paper). Checkpoints carry their config; `last.pt` makes training resumable;
-the held-out evaluation (FG-ARI, mIoU on the test split) runs at the end.
+the held-out evaluation (FG-ARI, mIoU on the test split) runs at the end. The run's files are
+those of every trained run (`bevkit.stores.runs`): best.pt (the final step), last.pt,
+metrics.jsonl, result.json.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ from bevkit.stores.io import atomic_write_json, read_json
 from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import Manifest, omit_at_default, params_hash, prepare_stage
 from bevkit.stores.names import remove_inside
+from bevkit.stores.runs import BEST, LAST, METRICS, RESULT, adopt, run_file
 from bevkit.stores.schema import SchemaError
 
 EVAL_BATCH = 32
@@ -53,7 +56,7 @@ class SlotTrainConfig:
     seed: int = _key(0, "random seed")
     bf16: bool = _key(False, "bfloat16 autocast on CPU (CUDA always uses mixed precision)")
     eval_clips: int = _key(256, "clips of the final evaluation (FG-ARI, mIoU)")
-    checkpoint_every: int = _key(250, "steps between last.pt saves and a validation FG-ARI in the run's log")
+    checkpoint_every: int = _key(250, "steps between last.pt saves and a validation FG-ARI in metrics.jsonl")
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -122,16 +125,16 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     params = {**cfg.params(), "bev": bev_name, "model": model_cfg.to_dict()}
     done = Manifest.load(root).stage(slots_train_record(name))
     if not force and done and done["status"] == "complete" and done["params_hash"] == params_hash(params) \
-            and (out / "eval.json").exists():
-        # finished before: rewriting checkpoint.pt would change the hash its slots were extracted with
-        return read_json(out / "eval.json")
+            and run_file(out, RESULT).exists():
+        # finished before: rewriting best.pt would change the hash its slots were extracted with
+        return read_json(run_file(out, RESULT))
     # the frames first: a dataset without them refuses the run before it is recorded
     bank = FrameBank(root, "train", model_cfg.resolution, bev_name)
     try:
         val_bank = FrameBank(root, "val", model_cfg.resolution, bev_name, with_instances=True)
     except SchemaError:
         val_bank = None  # no val routes in a tiny dataset
-    last = out / "last.pt"
+    last = out / LAST
     if not force and last.exists():  # a damaged one: refused before the run is recorded
         load_checkpoint(last, needs=RESUME_KEYS)
     manifest = prepare_stage(root, slots_train_record(name), params, force, lambda: remove_inside(root, out))
@@ -152,8 +155,8 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     log(f"SAVi {cfg.preset}: {model.num_parameters():,} parameters, {model_cfg.num_slots} slots, "
         f"{model_cfg.resolution} px; {len(bank)} training frames; device {device}")
     bar = progress_bar(total=cfg.steps, initial=step, desc="slots train", unit="step", enabled=progress)
-    trim_log(out / "log.jsonl", "step", step)  # rows past last.pt's step: a kill before it was saved
-    logf = open(out / "log.jsonl", "a")
+    trim_log(adopt(out, METRICS), "step", step)  # rows past last.pt's step: a kill before it was saved
+    logf = open(out / METRICS, "a")
     t0, every = time.perf_counter(), cfg.checkpoint_every
     try:
         model.train()
@@ -179,10 +182,10 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     finally:
         bar.close()
         logf.close()
-    save_checkpoint(Dataset(root).savi_checkpoint(name), model, {"step": step, "train": cfg.params(), "bev": bev_name})
-    result = evaluate(root, Dataset(root).savi_checkpoint(name), bev_name=bev_name, clips=cfg.eval_clips)
+    save_checkpoint(out / BEST, model, {"step": step, "train": cfg.params(), "bev": bev_name})
+    result = evaluate(root, out / BEST, bev_name=bev_name, clips=cfg.eval_clips)
     result["train_seconds_this_run"] = time.perf_counter() - t0
-    atomic_write_json(out / "eval.json", result)
+    atomic_write_json(out / RESULT, result)
     manifest.complete(slots_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"]})
     return result

@@ -11,10 +11,11 @@ later stages read back from it. Nothing else builds a dataset path from strings.
       split.json                 the route-level split                       tokenize
       tokenizers.json            the k-means tokenizers                      tokenize
       BEV/EPISODE.zarr           a BEV store (default BEV = bev)             rasterize:BEV
-      savi/NAME/checkpoint.pt    a SAVi run                                  slots-train:NAME
+      savi/NAME/best.pt          a SAVi run (every run: best.pt, last.pt,    slots-train:NAME
+                                 metrics.jsonl, result.json; stores.runs)
       slots/NAME/EPISODE.zarr    a slots store                               slots-extract:NAME
       carformer/NAME/best.pt     a CarFormer run                             train:NAME
-      vqvae/NAME/checkpoint.pt   a VQ-VAE run                                vqvae-train:NAME
+      vqvae/NAME/best.pt         a VQ-VAE run                                vqvae-train:NAME
       results/                   evaluation results and videos               eval
       viz/                       `bevkit viz` pictures and videos (default)
 
@@ -30,6 +31,7 @@ from bevkit.stores.io import TMP_PREFIX, file_hash, read_json
 from bevkit.stores.manifest import MANIFEST, Manifest
 from bevkit.stores.names import plain_name
 from bevkit.stores.read import index_attempts, require
+from bevkit.stores.runs import BEST, run_file
 from bevkit.stores.schema import SchemaError
 
 # Record names of the manifest (the stages' entries). Changing one orphans every dataset on
@@ -201,11 +203,12 @@ class Dataset:
         return self.savi_runs / plain_name(name, _SAVI_RUN)
 
     def savi_checkpoint(self, name: str = "default") -> Path:
-        return self.savi_dir(name) / "checkpoint.pt"
+        """The run's checkpoint to read: best.pt, or checkpoint.pt of a run made before that name."""
+        return run_file(self.savi_dir(name), BEST)
 
     def savi_checkpoints(self) -> list[Path]:
         """Every SAVi run's checkpoint, sorted (where a slots store's SAVi is looked for)."""
-        return sorted(self.savi_runs.glob("*/checkpoint.pt"))
+        return [p for run in sorted(self.savi_runs.glob("*/")) if (p := run_file(run, BEST)).is_file()]
 
     def slots_dir(self, name: str = "default") -> Path:
         return self.root / "slots" / plain_name(name, _SLOTS_STORE)
@@ -222,13 +225,14 @@ class Dataset:
 
     def carformer_checkpoint(self, name: str) -> Path:
         """The run's best checkpoint (what drives, forecasts and initialises fine-tuning)."""
-        return self.carformer_dir(name) / "best.pt"
+        return self.carformer_dir(name) / BEST
 
     def vqvae_dir(self, name: str = "default") -> Path:
         return self.root / "vqvae" / plain_name(name, _VQVAE_RUN)
 
     def vqvae_checkpoint(self, name: str = "default") -> Path:
-        return self.vqvae_dir(name) / "checkpoint.pt"
+        """The run's checkpoint to read: best.pt, or checkpoint.pt of a run made before that name."""
+        return run_file(self.vqvae_dir(name), BEST)
 
     def made_from(self, episode: str) -> list[Path]:
         """What the stores hold of one episode: its BEV in any BEV store, its slots in any slots store."""
@@ -296,7 +300,7 @@ class Dataset:
 
     def savi_of_slots(self, slots_name: str = "default") -> tuple[Path, bool]:
         """The SAVi checkpoint the slots store was extracted with (found among
-        DATASET/savi/*/checkpoint.pt by its hash) and whether extraction ran under bf16."""
+        DATASET/savi/*/best.pt by its hash) and whether extraction ran under bf16."""
         done = self.slots_extraction(slots_name)
         for path in self.savi_checkpoints():
             if file_hash(path) == done["checkpoint"]:
@@ -308,7 +312,7 @@ class Dataset:
         """A SAVi checkpoint given by hand must be the one the slots were extracted with;
         -> whether extraction ran under bf16 (the live encoder does the same)."""
         if not Path(path).is_file():
-            raise SchemaError(f"{path}: no such SAVi checkpoint")
+            raise SchemaError(f"{path}: no such SAVi checkpoint (`bevkit slots train` makes one)")
         done, digest = self.slots_extraction(slots_name), file_hash(path)
         if digest != done["checkpoint"]:
             raise SchemaError(f"SAVi checkpoint {path} ({digest}) is not the one the slots store "

@@ -179,8 +179,8 @@ def check_checkpoint(path: Path, ck: object, kind: str, needs: tuple[str, ...] =
 
 
 def _where(kind: str) -> str:
-    return {"SAVi": "DATASET/savi/NAME/checkpoint.pt", "CarFormer": "DATASET/carformer/NAME/best.pt",
-            "VQ-VAE": "DATASET/vqvae/NAME/checkpoint.pt"}[kind]
+    return {"SAVi": "DATASET/savi/NAME/best.pt", "CarFormer": "DATASET/carformer/NAME/best.pt",
+            "VQ-VAE": "DATASET/vqvae/NAME/best.pt"}[kind]
 
 
 def build_model(path: Path, ck: dict, kind: str, from_config):

@@ -29,7 +29,7 @@ def pipeline_dataset(small_dataset, tmp_path_factory):
     assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
                  "--waypoint-bins", "8", "--target-bins", "6"]) == 0
     torch.manual_seed(0)
-    ckpt = root / "savi" / "default" / "checkpoint.pt"
+    ckpt = root / "savi" / "default" / "checkpoint.pt"  # a SAVi run's name before best.pt: still found by hash
     save_checkpoint(ckpt, SAVi(SAViConfig(**SAVI)))
     extract(root, ckpt, progress=False)
     return root

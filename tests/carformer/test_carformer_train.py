@@ -171,7 +171,7 @@ def test_bev_trains_through_a_frozen_vqvae(ds, capsys):
     rasterize(ds, RasterConfig(), progress=False)
     torch.manual_seed(0)
     vq = VQVAE(VQVAEConfig(codebook_size=16, code_dim=4, hidden=(4, 4, 4, 4), res_blocks=0))
-    save_vqvae(ds / "vqvae" / "default" / "checkpoint.pt", vq)
+    save_vqvae(ds / "vqvae" / "default" / "checkpoint.pt", vq)  # a run made before best.pt: found by its old name
     assert main(["train", str(ds), "--representation", "bev", "--epochs", "1", "--quiet"]) == 0
     assert "K=144" in capsys.readouterr().out  # a 12 x 12 code grid per step
     policy = load_policy(ds / "carformer" / "bev-quickstart" / "best.pt")

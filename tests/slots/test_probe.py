@@ -149,7 +149,7 @@ def test_cli_probe_refuses_bad_input_in_one_line(probed, tmp_path, capsys):
              (root, tmp_path / "garbage.pt", [], "not a SAVi checkpoint"),
              (root, tmp_path / "missing.pt", [], "no such SAVi checkpoint"),
              (root, retrained, [], "is not the one the slots store"),
-             (no_split, no_split / "savi/default/checkpoint.pt", [], "no split"),
+             (no_split, no_split / "savi/default/best.pt", [], "no split"),
              (tmp_path / "nowhere", ckpt, [], "no bevkit dataset")]
     capsys.readouterr()
     for dataset, checkpoint, extra, why in cases:

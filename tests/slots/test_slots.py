@@ -1,5 +1,6 @@
 """SAVi: the model learns, checkpoints round-trip, training resumes, extraction is
 deterministic and feeds the CarFormer Dataset, the CLI refuses bad input."""
+import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -410,6 +411,24 @@ def test_cli_train_extract_eval_and_bad_input(trained, tmp_path, capsys, monkeyp
     assert main(["slots", "train", str(root), "--set", "fg_weight=0.5"]) == 2  # vehicles weigh at least as black
     err = capsys.readouterr().err
     assert "Traceback" not in err and "fg_weight: must be >= 1" in err
+
+
+def test_a_run_made_before_the_common_file_names_is_still_read(trained, tmp_path, capsys):
+    from bevkit.slots.train import train
+
+    root = tmp_path / "ds"
+    shutil.copytree(trained[0], root)
+    run = Dataset(root).savi_dir()
+    for new, old in (("best.pt", "checkpoint.pt"), ("metrics.jsonl", "log.jsonl"), ("result.json", "eval.json")):
+        (run / new).rename(run / old)
+    before = json.loads((run / "eval.json").read_text())
+    assert train(root, _cfg(), progress=False, log=lambda *_: None) == before  # done: not trained again
+    assert not (run / "best.pt").exists()
+    assert main(["slots", "eval", str(root), "--clips", "4", "--quiet"]) == 0  # its default checkpoint
+    assert main(["slots", "extract", str(root), "--checkpoint", str(run / "best.pt"), "--name", "old",
+                 "--quiet"]) == 0  # the new name given by hand
+    assert main(["slots", "eval", str(root), "--checkpoint", str(tmp_path / "best.pt")]) == 2
+    assert "run `bevkit slots train` first" in capsys.readouterr().err
 
 
 def test_slots_train_reads_the_keys_of_a_pipelines_slots_train_table(tmp_path, monkeypatch, capsys):

@@ -20,13 +20,13 @@ def test_paths_follow_the_documented_layout(tmp_path):
     assert rel(ds.map_path("grid")) == "maps/grid.lanes.parquet"
     assert (rel(ds.split_path), rel(ds.tokenizers_path)) == ("split.json", "tokenizers.json")
     assert rel(ds.bev_episode("bev64", "e1")) == "bev64/e1.zarr"
-    assert rel(ds.savi_checkpoint("s")) == "savi/s/checkpoint.pt"
+    assert rel(ds.savi_checkpoint("s")) == "savi/s/best.pt"
     assert rel(ds.slots_episode("s", "e1")) == "slots/s/e1.zarr"
     assert rel(ds.carformer_checkpoint("r")) == "carformer/r/best.pt"
-    assert rel(ds.vqvae_checkpoint()) == "vqvae/default/checkpoint.pt"
+    assert rel(ds.vqvae_checkpoint()) == "vqvae/default/best.pt"
     assert rel(ds.drive_result("sumo-smoke", "expert", ".md")) == "results/drive-sumo-smoke-expert.md"
     assert rel(ds.forecast_result("r.1", 4)) == "results/forecast-r.1-t4.json"  # a dot in the name stays
-    for name, layout_line in (("savi", "savi/NAME/checkpoint.pt"), ("slots", "slots/NAME/EPISODE.zarr"),
+    for name, layout_line in (("savi", "savi/NAME/best.pt"), ("slots", "slots/NAME/EPISODE.zarr"),
                               ("carformer", "carformer/NAME/best.pt"), ("results", "results/")):
         assert layout_line in dsmod.__doc__, name
 
@@ -84,3 +84,6 @@ def test_the_savi_of_a_slots_store_is_found_by_the_hash_its_extraction_recorded(
     ds.savi_checkpoint("b").write_bytes(b"retrained")
     with pytest.raises(SchemaError, match="no SAVi checkpoint under"):
         ds.savi_of_slots("k7")
+    ds.savi_dir("c").mkdir()
+    (ds.savi_dir("c") / "checkpoint.pt").write_bytes(b"two")  # a run made before best.pt, under its old name
+    assert ds.savi_checkpoint("c").name == "checkpoint.pt" and ds.savi_of_slots("k7")[0] == ds.savi_checkpoint("c")
