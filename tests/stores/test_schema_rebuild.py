@@ -14,7 +14,7 @@ from bevkit.stores.io import read_parquet
 from bevkit.stores.schema import SCHEMA_DIR, SchemaError, load_schema
 
 MANIFEST = json.dumps({"format": "bevkit-dataset", "version": 1, "stages": {}})
-STORES = {"bev": "--output", "slots": "--name"}  # the option naming the store in each rebuild command
+STORES = {"bev": "--bev", "slots": "--name"}  # the option naming the store in each rebuild command
 
 
 def command_of(text: str) -> list[str]:
@@ -92,11 +92,11 @@ def test_stores_of_another_version_name_their_store(tmp_path):
     g.attrs["schema"] = "bev/v1"
     with pytest.raises(SchemaError, match="BEV store lacks arrays") as e:
         open_episode(root / "raster2" / "e0.zarr")
-    assert command_of(str(e.value)) == ["bevkit", "rasterize", str(root), "--output", "raster2", "--force"]
+    assert command_of(str(e.value)) == ["bevkit", "rasterize", str(root), "--bev", "raster2", "--force"]
     g.attrs["schema"] = "bev/v0"
     with pytest.raises(SchemaError, match="BEV store schema 'bev/v0'") as e:
         open_episode(root / "raster2" / "e0.zarr")
-    assert command_of(str(e.value))[-3:] == ["--output", "raster2", "--force"]
+    assert command_of(str(e.value))[-3:] == ["--bev", "raster2", "--force"]
 
 
 def test_a_manifest_of_another_version_says_to_collect_anew(tmp_path):
