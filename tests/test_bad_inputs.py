@@ -62,7 +62,7 @@ CASES = [
     ("collect-into-a-file", [], ["collect", "{ds}/manifest.json", "--routes", "1"], 2, "manifest.json"),
     ("collect-into-a-foreign-folder", [], ["collect", "{ds}/maps", "--routes", "1"], 2, "maps"),
     # rasterize / fit-tokenizers
-    ("rasterize-other-params", [], ["rasterize", "{ds}", "--quiet"], 2, "enlarge"),
+    ("rasterize-other-params", [], ["rasterize", "{ds}", "--no-enlarge", "--quiet"], 2, "enlarge"),
     ("rasterize-workers-zero", [], ["rasterize", "{ds}", "--workers", "0"], 2, "--workers"),
     ("rasterize-no-dataset", [], ["rasterize", "{tmp}/nowhere"], 2, "nowhere"),
     ("rasterize-bad-store-name", [], ["rasterize", "{ds}", "--output", "../up"], 2, "--output"),
