@@ -301,7 +301,7 @@ STAGES: dict[str, StageSpec] = {
     "rasterize": StageSpec(
         keys=_rasterize_keys(), build=_rasterize_build, params=_rasterize_params, record=_rasterize_record,
         run=_rasterize_run, figures=_rasterize_figures, requires=("collect",),
-        outputs=lambda root, cfg: [Dataset(root).bev_dir(cfg.output)]),
+        outputs=lambda root, cfg: [Dataset(root).bev_dir(cfg.bev)]),
     "tokenize": StageSpec(
         keys=dataclass_keys(TokenizeConfig), build=lambda v: build_dataclass(TokenizeConfig, v),
         params=_tokenize_params, record=lambda cfg: "tokenize", run=_tokenize_run, figures=_tokenize_figures,
