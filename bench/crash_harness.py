@@ -49,7 +49,7 @@ STAGES = {  # stage -> the command that makes it, in order
     "fit-tokenizers": ["fit-tokenizers", "{ds}", "--split", "50/50/0", "--speed-bins", "6", "--waypoint-bins", "8",
                        "--target-bins", "6"],
     "slots train": ["slots", "train", "{ds}", "--slots", "4", "--resolution", "32", "--steps", "30", "--batch-size",
-                    "4", "--warmup", "5", "--checkpoint-every", "10", "--quiet"],
+                    "4", "--set", "warmup=5", "--set", "checkpoint_every=10", "--quiet"],
     "slots extract": ["slots", "extract", "{ds}", "--batch-size", "16", "--quiet"],
     "train": ["train", "{ds}", "--representation", "slots", "--epochs", "3", "--batch-size", "16", "--quiet"],
 }
