@@ -1,13 +1,13 @@
 """A short human summary of whatever stages a dataset folder holds."""
 from __future__ import annotations
 
-import os
 import platform
 from pathlib import Path
 
 import numpy as np
 
 from bevkit.stores.dataset import COLLECT, Dataset, split_record
+from bevkit.stores.lock import alive
 from bevkit.stores.io import read_parquet
 from bevkit.stores.manifest import Manifest
 from bevkit.stores.read import index_attempts
@@ -51,13 +51,7 @@ def _alive(st: dict) -> bool | None:
     pid, host = st.get("pid"), st.get("host")
     if pid is None or host != platform.node():
         return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    return True
+    return alive(pid)
 
 
 def progress(root: Path, name: str, st: dict) -> tuple[int, int, str] | None:

@@ -74,6 +74,7 @@ def tmp_owner(name: str) -> int | None:
 
 
 def alive(pid: int) -> bool:
+    """Whether process `pid` of this machine runs."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
