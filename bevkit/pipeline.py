@@ -30,17 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from bevkit.pipeline_config import ConfigError, PipelineError, _type_word, _value_word, coerce
+from bevkit.pipeline_config import ConfigError, PipelineError, _type_word, _value_word, coerce, read_toml
 from bevkit.pipeline_stages import ORDER, STAGES, RunContext, StageSpec, link
 from bevkit.stores.manifest import Manifest, params_hash
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    try:
-        import tomli as tomllib  # type: ignore[no-redef]
-    except ModuleNotFoundError:
-        tomllib = None  # type: ignore[assignment]
 
 TOP_KEYS = {"name": str, "dataset": str, "workers": int, "description": str}
 __all__ = ["ConfigError", "PipelineError", "STAGES", "ORDER", "load_pipeline", "Runner", "plan_table", "results_table"]
@@ -88,15 +80,10 @@ def load_pipeline(path: Path | str) -> Pipeline:
     """Read and validate a pipeline file; PipelineError (one line naming the file) on
     anything wrong. Builds every stage's config, so bad values are found before any work."""
     path = Path(path)
-    if tomllib is None:
-        raise PipelineError("reading pipelines needs Python 3.11+ (tomllib) or the tomli package")
     try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise PipelineError(f"{path}: not valid TOML: {e}") from None
-    except OSError as e:
-        raise PipelineError(f"{path}: {e.strerror or e}") from None
+        doc = read_toml(path)
+    except ConfigError as e:
+        raise PipelineError(str(e)) from None
     top: dict[str, Any] = {}
     tables: list[tuple[str, dict]] = []
     for key, value in doc.items():

@@ -104,7 +104,6 @@ def build(values: dict) -> TrainStageConfig:
     """From a pipeline table: `config` is applied over its preset's sizes, as `bevkit train --preset` does."""
     values = dict(values)
     config = dict(values.pop("config", {}))
-    preset = config.pop("preset", "quickstart")
     if "forecast_tune" in values:
         try:
             values["forecast_tune"] = build_dataclass(ForecastTune, values["forecast_tune"])
@@ -116,11 +115,10 @@ def build(values: dict) -> TrainStageConfig:
         if "representation" not in over and "representation" not in config:
             raise ConfigError("name its representation (representation = \"attributes\", ...)", f"variants.{name}")
         try:
-            variants.append((name, TrainConfig.from_values(merged({**config, "preset": preset}, over))))
+            variants.append((name, TrainConfig.from_values(merged(config, over))))
         except ValueError as e:
             raise ConfigError(str(e), f"variants.{name}") from None
-    return TrainStageConfig(config=TrainConfig.from_values({**config, "preset": preset}), variants=tuple(variants),
-                            **values)
+    return TrainStageConfig(config=TrainConfig.from_values(config), variants=tuple(variants), **values)
 
 
 def merged(base: dict, over: dict) -> dict:

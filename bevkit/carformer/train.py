@@ -156,8 +156,9 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     model = CarFormer(mcfg).to(device)
     if cfg.init:  # before the run is recorded: an --init that does not fit is refused, nothing written
         init_model(model, mcfg, tokenizers, Path(cfg.init), log)
-    if main_proc and not force and (out / "last.pt").exists():  # a damaged one: refused before the run is recorded
-        load_checkpoint(out / "last.pt", needs=RESUME_KEYS)
+    last = out / "last.pt"
+    # read once, before the run is recorded: a damaged one is refused with nothing written
+    resume = load_checkpoint(last, needs=RESUME_KEYS)[1] if not force and last.exists() else None
     if main_proc:
         prepare_stage(root, train_record(name), params, force, lambda: remove_inside(root, out))
         out.mkdir(parents=True, exist_ok=True)
@@ -170,9 +171,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                             fused=device.type == "cuda")
     scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and not torch.cuda.is_bf16_supported())
     epoch, step, best = 0, 0, float("inf")
-    last = out / "last.pt"
-    if last.exists():  # resume at the epoch boundary the last checkpoint recorded
-        _, ck = load_checkpoint(last, needs=RESUME_KEYS)
+    if resume is not None:  # resume at the epoch boundary the last checkpoint recorded
+        ck = resume
         check_compatible(ck, mcfg, tokenizers, last)
         model.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["optimizer"])

@@ -28,12 +28,6 @@ def _train_config() -> type:
     return TrainConfig
 
 
-def train_values(config: Path | None, sets: tuple[str, ...], options: dict) -> dict:
-    """The run's keys: the --config file's, then the named options given, then each --set;
-    checked against TrainConfig's keys and types (ConfigError names the key)."""
-    return command_values(_train_config(), config, sets, options)
-
-
 @cli.command("train")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--representation", type=click.Choice(REPRESENTATIONS),
@@ -96,7 +90,7 @@ def train_cmd(dataset: Path, representation: str | None, preset: str | None, con
                "epochs": epochs, "batch_size": batch_size, "lr": lr, "init": str(init) if init else None,
                "slots.store": slots_name, "dagger": list(dagger) or None, "seed": seed}
     try:
-        values = train_values(config_file, sets, options)
+        values = command_values(TrainConfig, config_file, sets, options)
         if batch_size and "effective_batch" not in values:  # a micro-batch the preset's batch is no multiple of
             preset_batch = TrainConfig.from_values({"preset": values.get("preset", "quickstart")}).effective_batch
             if preset_batch % batch_size:
