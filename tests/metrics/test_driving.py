@@ -54,6 +54,13 @@ def drive(scorer: DrivingScorer, steps) -> int:
     return n
 
 
+def driven(steps, route: Route | None = None) -> DrivingScorer:
+    """A scorer of `route` (the straight one by default) fed `steps` until it is done."""
+    scorer = DrivingScorer(straight_route() if route is None else route)
+    drive(scorer, steps)
+    return scorer
+
+
 def cruise(speed=10.0, x0=0.0, y=0.0, n=5000, **kw):
     for k in range(n):
         yield make_state(k * DT, x0 + speed * k * DT, y, speed=speed, **kw)
@@ -338,13 +345,9 @@ def test_route_deviation_after_30_percent_of_the_route_passed_15_m_beside_it():
     def beside(offset: float):
         return (make_state(k * DT, float(k), offset if 10 <= k < 60 else 0.0) for k in range(101))
 
-    scorer = DrivingScorer(straight_route())
-    drive(scorer, beside(16.0))
-    r = scorer.result()
+    r = driven(beside(16.0)).result()
     assert r.termination == "route_deviation" and r.route_completion == pytest.approx(40.0)
-    scorer = DrivingScorer(straight_route())
-    drive(scorer, beside(14.0))
-    assert scorer.result().termination == "completed"
+    assert driven(beside(14.0)).result().termination == "completed"
 
 
 def test_no_deviation_when_far_from_window_but_near_route():
@@ -552,13 +555,9 @@ def test_completion_needs_the_ego_within_10_m_of_the_route_end():
     def beside(offset: float):
         return (make_state(k * DT, float(k), offset) for k in range(111))
 
-    scorer = DrivingScorer(straight_route())
-    drive(scorer, beside(12.0))
-    r = scorer.finish()
+    r = driven(beside(12.0)).finish()
     assert r.termination == "ended" and r.route_completion == pytest.approx(100.0)
-    scorer = DrivingScorer(straight_route())
-    drive(scorer, beside(9.0))
-    assert scorer.result().termination == "completed"
+    assert driven(beside(9.0)).result().termination == "completed"
 
 
 def test_progress_is_monotonic():
