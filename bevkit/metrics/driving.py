@@ -149,6 +149,7 @@ class DrivingScorer:
                                                (1.0 - config.completion_ratio) * route.length)  # [m]
         self._time_limit = config.timeout_per_metre * route.length + config.timeout_base  # [s]
         self._end = self._pts[-1]  # [m] the route's last point
+        self._far_limit = config.deviation_far_share * route.length  # [m] InRouteTest's share of it
 
         self._termination: str | None = None
         self._progress = 0.0  # [m] furthest arc length passed, however far beside the route
@@ -216,7 +217,7 @@ class DrivingScorer:
             self._progress = self.route.length
             self._termination = "completed"
             return
-        if self._far > cfg.deviation_far_share * self.route.length:
+        if self._far > self._far_limit:
             self._termination = "route_deviation"
             return
         if dist > cfg.max_deviation:
