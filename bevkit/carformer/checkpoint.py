@@ -112,10 +112,11 @@ def init_model(model: CarFormer, mcfg: CarFormerConfig, tokenizers: dict, path: 
         state = read_state_dict(path)  # says what is wrong with a missing file
     else:
         ck = load_torch(path, "CarFormer")
-        if checkpoint_kind(ck) in ("SAVi", "VQ-VAE"):
-            raise Unreadable(f"{path}: a {checkpoint_kind(ck)} checkpoint, where a CarFormer checkpoint or a "
+        kind = checkpoint_kind(ck)
+        if kind in ("SAVi", "VQ-VAE"):
+            raise Unreadable(f"{path}: a {kind} checkpoint, where a CarFormer checkpoint or a "
                              f"GPT-2 state dict is needed - pass one of those")
-        if checkpoint_kind(ck) == "CarFormer":
+        if kind == "CarFormer":
             check_checkpoint(path, ck, "CarFormer", ("epoch", "tokenizers"))
             check_compatible(ck, mcfg, tokenizers, path, may_change=FINE_TUNE_MAY_CHANGE)
             model.load_state_dict(ck["state_dict"])
