@@ -42,9 +42,8 @@ VOLATILE = {"time", "wall_time", "started", "finished", "pid", "host", "seconds"
             "frames_per_second", "versions", "bevkit_version", "version", "upstream"}
 BOOKKEEPING = {".locks", ".manifest.lock"}
 
-COLLECT = ["collect", "{ds}", "--routes", "3", "--route-length", "150", "--quiet"]
 STAGES = {  # stage -> the command that makes it, in order
-    "collect": COLLECT,
+    "collect": ["collect", "{ds}", "--routes", "3", "--route-length", "150", "--quiet"],
     "rasterize": ["rasterize", "{ds}", "--enlarge", "--quiet"],
     "fit-tokenizers": ["fit-tokenizers", "{ds}", "--split", "50/50/0", "--speed-bins", "6", "--waypoint-bins", "8",
                        "--target-bins", "6"],
