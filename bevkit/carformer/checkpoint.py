@@ -15,7 +15,8 @@ import torch
 from torch import Tensor
 
 from bevkit import __version__
-from bevkit.carformer.gpt2 import HF_WEIGHTS, check_folder_config, load_gpt2, read_folder, read_state_dict, state_dict_of
+from bevkit.carformer.gpt2 import (check_folder_config, load_gpt2, read_folder, read_state_dict, state_dict_of,
+                                   weight_file)
 from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.stores.checkpoint import file_hash, save_model_checkpoint
 from bevkit.stores.read import Unreadable, build_model, check_checkpoint, checkpoint_kind, load_torch, read_checkpoint
@@ -93,10 +94,10 @@ def init_sha(path: Path) -> str | None:
     weight file read from it (None where the folder has neither)."""
     if path.is_file():
         return file_hash(path)
-    weights = [path / n for n in HF_WEIGHTS if (path / n).is_file()]
-    if not (path / "config.json").is_file() or not weights:
+    weights = weight_file(path)
+    if not (path / "config.json").is_file() or weights is None:
         return None
-    both = f"{file_hash(path / 'config.json')} {file_hash(weights[0])}"
+    both = f"{file_hash(path / 'config.json')} {file_hash(weights)}"
     return hashlib.sha256(both.encode()).hexdigest()[:16]
 
 

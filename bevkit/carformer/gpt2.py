@@ -40,6 +40,11 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     return state_dict_of(load_torch(path), path)
 
 
+def weight_file(folder: Path) -> Path | None:
+    """The first of HF_WEIGHTS that `folder` holds (None where it has neither)."""
+    return next((folder / n for n in HF_WEIGHTS if (folder / n).is_file()), None)
+
+
 def read_folder(path: str | Path) -> tuple[dict, Path]:
     """A Hugging Face GPT-2 folder (config.json + model.safetensors or pytorch_model.bin)
     -> (its config, the weight file to read)."""
@@ -54,9 +59,9 @@ def read_folder(path: str | Path) -> tuple[dict, Path]:
         raise ValueError(f"{config_file}: not a readable JSON file ({e})") from None
     if not isinstance(config, dict):
         raise ValueError(f"{config_file}: not a model config (a JSON object)")
-    for name in HF_WEIGHTS:
-        if (path / name).is_file():
-            return config, path / name
+    weights = weight_file(path)
+    if weights is not None:
+        return config, weights
     if any(path.glob("*.index.json")):
         raise ValueError(f"{path}: the weights are sharded (an .index.json); bevkit reads one weight file: save them "
                          f"with a larger max_shard_size")
