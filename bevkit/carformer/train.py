@@ -31,7 +31,7 @@ from bevkit.progress import progress_bar
 from bevkit.raster.store import recorded_raster_config
 from bevkit.slots.grid import ego_on_grid, metres_per_unit
 from bevkit.slots.model import savi_for
-from bevkit.slots.store import SlotStore
+from bevkit.slots.store import slot_geometry
 from bevkit.stores.dataset import Dataset, train_record
 from bevkit.stores.io import atomic_write_json
 from bevkit.stores.jsonlog import trim_log
@@ -282,23 +282,14 @@ def recorded_bev_params(root: Path, cfg: TrainConfig) -> dict:
         return {}
 
 
-def _slot_geometry(root: Path, slots_name: str):
-    """(BEV config, SAVi resolution) of slots/NAME, from its BEV store."""
-    store = SlotStore(root, slots_name)
-    if not store.episodes:
-        raise SchemaError(f"{store.dir}: the slots store holds no episodes")
-    attrs = store.group(store.episodes[0]).attrs
-    return recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
-
-
 def ego_on_slot_grid(root: Path, slots_name: str) -> tuple[float, float]:
     """The ego's (y, x) on the SAVi grid of slots/NAME, from its BEV store's geometry."""
-    return ego_on_grid(*_slot_geometry(root, slots_name))
+    return ego_on_grid(*slot_geometry(root, slots_name))
 
 
 def slot_grid(root: Path, slots_name: str) -> tuple[float, float, float]:
     """SampleConfig.slot_grid of slots/NAME: the ego's (y, x) on SAVi's grid and its metres per unit."""
-    bev, res = _slot_geometry(root, slots_name)
+    bev, res = slot_geometry(root, slots_name)
     return (*ego_on_grid(bev, res), metres_per_unit(bev, res))
 
 

@@ -30,11 +30,10 @@ from sklearn.linear_model import Ridge
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from bevkit.raster.store import recorded_raster_config
 from bevkit.records import ACTOR_CLASSES
 from bevkit.slots.config import POSITION_DIM, SAViConfig
 from bevkit.slots.grid import centroids_in_metres, ego_on_grid, holds_vehicle, metres_per_unit
-from bevkit.slots.store import SlotStore
+from bevkit.slots.store import SlotStore, slot_geometry
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import file_hash, read_parquet
 from bevkit.stores.schema import SchemaError
@@ -174,13 +173,10 @@ def probe_assignment(root: Path, split_seed: int | None) -> tuple[dict[str, str]
     return split_routes(list(split["routes"]), fractions, split_seed), f"redrawn with seed {split_seed}"
 
 
-def _geometry(root: Path, store) -> tuple[tuple[float, float, float], tuple[float, float, float], int]:
+def _geometry(root: Path, slots_name: str) -> tuple[tuple[float, float, float], tuple[float, float, float], int]:
     """SAVi's grid (ego y, ego x, metres per unit), the BEV's view (ahead, behind, side) [m] and
-    the resolution of the slots store, from the BEV store it was extracted from."""
-    if not store.episodes:
-        raise SchemaError(f"{store.dir}: the slots store holds no episodes")
-    attrs = store.group(store.episodes[0]).attrs
-    bev, res = recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
+    the resolution of slots/NAME, from the BEV store it was extracted from."""
+    bev, res = slot_geometry(root, slots_name)
     return (*ego_on_grid(bev, res), metres_per_unit(bev, res)), bev.view, res
 
 
@@ -190,7 +186,7 @@ def dataset_pairs(root: Path, checkpoint: Path, slots_name: str = "default") -> 
     cfg = load_savi_config(checkpoint)
     store = SlotStore(root, slots_name)
     data.check_savi_of_slots(checkpoint, slots_name)
-    grid, view, res = _geometry(root, store)
+    grid, view, res = _geometry(root, slots_name)
     if res != cfg.resolution:
         raise SchemaError(f"{store.dir} holds slots of {res} px images, the checkpoint's SAVi reads {cfg.resolution} px")
     routes = data.episode_routes()  # the expert's episodes: those the route split covers

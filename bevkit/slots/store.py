@@ -12,6 +12,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from bevkit.raster.store import recorded_raster_config
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import atomic_dir
 from bevkit.stores.read import decoding
@@ -59,3 +60,12 @@ class SlotStore:
 
     def checkpoints(self) -> set[str]:
         return {self.group(e).attrs["checkpoint"] for e in self.episodes}
+
+
+def slot_geometry(root: Path, slots_name: str):
+    """(BEV config, SAVi resolution) of slots/NAME, from the BEV store it was extracted from."""
+    store = SlotStore(root, slots_name)
+    if not store.episodes:
+        raise SchemaError(f"{store.dir}: the slots store holds no episodes")
+    attrs = store.group(store.episodes[0]).attrs
+    return recorded_raster_config(root, attrs.get("bev", "bev")).bev, int(attrs["resolution"])
