@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, require_dataset, run_file_option
+from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, \
+    require_dataset, run_file_option
 from bevkit.control import LATERAL
 
 
@@ -62,16 +63,12 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
     Every key (`--list-keys`) goes through --set or --config too, e.g. min_speed."""
     from bevkit.eval.drive import DriveConfig, drive_command, evaluate
     from bevkit.eval.report import write_results
-    from bevkit.pipeline_config import build_dataclass, command_values
 
     require_dataset(dataset)
     options = {"policy": policy, "checkpoint": str(checkpoint) if checkpoint else None, "benchmark": benchmark,
                "runs": runs, "creep": False if no_creep else None, "video": video or None, "lateral": lateral,
                "savi": str(savi) if savi else None, "mode": mode, "device": device, "threads": threads, "name": name}
-    try:
-        cfg = build_dataclass(DriveConfig, command_values(DriveConfig, config_file, sets, options))
-    except ValueError as e:
-        raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+    cfg = config_from_options(DriveConfig, config_file, sets, options)
     if cfg.checkpoint is not None and not Path(cfg.checkpoint).exists():
         raise UserError(f"{cfg.checkpoint}: no such checkpoint")
     try:

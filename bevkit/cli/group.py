@@ -91,6 +91,17 @@ def config_options(config_class, table: str, example: str):
     return decorate
 
 
+def config_from_options(config_class: type, config_file: Path | None, sets: tuple[str, ...], options: dict):
+    """The config dataclass of a command with `config_options`: the --config file's keys, then
+    the named options given (None: not given), then each --set; a bad key or value is a
+    UserError naming the key where it is known."""
+    from bevkit.pipeline_config import build_dataclass, command_values
+    try:
+        return build_dataclass(config_class, command_values(config_class, config_file, sets, options))
+    except ValueError as e:
+        raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+
+
 def check_output_dir(path: Path) -> None:
     """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
     since permission bits say little to root), non-empty folders that are not datasets."""

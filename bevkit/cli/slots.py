@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, report, require_dataset, \
-    run_file_option
+from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, report, \
+    require_dataset, run_file_option
 from bevkit.stores.dataset import Dataset
 
 
@@ -65,16 +65,12 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split. The options set the common keys; every other one (warmup, fg_weight,
     checkpoint_every, ...) goes through --set or --config, as in a pipeline's [slots.train]."""
-    from bevkit.pipeline_config import build_dataclass, command_values
     from bevkit.slots.train import SlotTrainConfig, train
 
     _need_dataset(dataset)
     options = {"preset": preset, "num_slots": num_slots, "resolution": resolution, "steps": steps,
                "batch_size": batch_size, "lr": lr, "clip_length": clip_length, "bf16": bf16, "seed": seed}
-    try:
-        cfg = build_dataclass(SlotTrainConfig, command_values(SlotTrainConfig, config_file, sets, options))
-    except ValueError as e:
-        raise UserError(str(e) if not getattr(e, "key", None) else f"{e.key}: {e}") from None
+    cfg = config_from_options(SlotTrainConfig, config_file, sets, options)
     if threads:
         import torch
         torch.set_num_threads(threads)
