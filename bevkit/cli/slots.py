@@ -17,10 +17,6 @@ def _errors():
     return (ValueError, StageConflict, SchemaError, FileNotFoundError)
 
 
-def _need_dataset(dataset: Path) -> None:
-    require_dataset(dataset)
-
-
 @cli.group()
 def slots() -> None:
     """SAVi object-centric slots: train the model, extract frozen slots, evaluate, probe."""
@@ -67,7 +63,7 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
     checkpoint_every, ...) goes through --set or --config, as in a pipeline's [slots.train]."""
     from bevkit.slots.train import SlotTrainConfig, train
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     options = {"preset": preset, "num_slots": num_slots, "resolution": resolution, "steps": steps,
                "batch_size": batch_size, "lr": lr, "clip_length": clip_length, "bf16": bf16, "seed": seed}
     cfg = config_from_options(SlotTrainConfig, config_file, sets, options)
@@ -100,7 +96,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
     hash is recorded: slots of another checkpoint are never mixed in."""
     from bevkit.slots.extract import extract
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         summary = extract(dataset, checkpoint, name=name, bev_name=bev_name, batch=batch_size, bf16=bf16,
@@ -127,7 +123,7 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     from bevkit.slots.train import evaluate
     from bevkit.stores.io import atomic_write_json
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
@@ -163,7 +159,7 @@ def probe_cmd(dataset: Path, checkpoint: Path | None, slots_name: str, split_see
     from bevkit.slots.probe import jsonable, lines, probe_dataset, result_path
     from bevkit.stores.io import atomic_write_json
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         result = probe_dataset(dataset, checkpoint, slots_name, split_seed, alpha)
