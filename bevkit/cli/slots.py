@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, report, require_dataset, \
-    run_file_option
+from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, report, \
+    require_dataset, run_file_option
 from bevkit.stores.dataset import Dataset
 
 
@@ -15,10 +15,6 @@ def _errors():
     from bevkit.stores.manifest import StageConflict
     from bevkit.stores.schema import SchemaError
     return (ValueError, StageConflict, SchemaError, FileNotFoundError)
-
-
-def _need_dataset(dataset: Path) -> None:
-    require_dataset(dataset)
 
 
 @cli.group()
@@ -65,16 +61,12 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split. The options set the common keys; every other one (warmup, fg_weight,
     checkpoint_every, ...) goes through --set or --config, as in a pipeline's [slots.train]."""
-    from bevkit.pipeline_config import build_dataclass, command_values
     from bevkit.slots.train import SlotTrainConfig, train
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     options = {"preset": preset, "num_slots": num_slots, "resolution": resolution, "steps": steps,
                "batch_size": batch_size, "lr": lr, "clip_length": clip_length, "bf16": bf16, "seed": seed}
-    try:
-        cfg = build_dataclass(SlotTrainConfig, command_values(SlotTrainConfig, config_file, sets, options))
-    except ValueError as e:
-        raise UserError(str(e) if not getattr(e, "key", None) else f"{e.key}: {e}") from None
+    cfg = config_from_options(SlotTrainConfig, config_file, sets, options)
     if threads:
         import torch
         torch.set_num_threads(threads)
@@ -104,7 +96,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
     hash is recorded: slots of another checkpoint are never mixed in."""
     from bevkit.slots.extract import extract
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         summary = extract(dataset, checkpoint, name=name, bev_name=bev_name, batch=batch_size, bf16=bf16,
@@ -131,7 +123,7 @@ def eval_cmd(dataset: Path, checkpoint: Path | None, split: str, clips: int, bev
     from bevkit.slots.train import evaluate
     from bevkit.stores.io import atomic_write_json
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     if not checkpoint.exists():
         raise UserError(f"{checkpoint}: no such SAVi checkpoint (run `bevkit slots train` first)")
@@ -167,7 +159,7 @@ def probe_cmd(dataset: Path, checkpoint: Path | None, slots_name: str, split_see
     from bevkit.slots.probe import jsonable, lines, probe_dataset, result_path
     from bevkit.stores.io import atomic_write_json
 
-    _need_dataset(dataset)
+    require_dataset(dataset)
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         result = probe_dataset(dataset, checkpoint, slots_name, split_seed, alpha)
