@@ -53,33 +53,21 @@ def split_record(record: str) -> tuple[str, str | None]:
     return stage, name or None
 
 
-def rasterize_record(bev: str) -> str:
-    return f"rasterize:{plain_name(bev, _BEV_STORE)}"
+def _record(stage: str, what: str):
+    """The record-name function of a stage that names a store, run or round (`what`):
+    NAME -> "STAGE:NAME", refusing a NAME that `plain_name` refuses."""
+    def record(name: str) -> str:
+        return f"{stage}:{plain_name(name, what)}"
+    return record
 
 
-def slots_record(name: str) -> str:
-    """The pipeline's [slots] stage: both halves below, for one name."""
-    return f"slots:{plain_name(name, 'name')}"
-
-
-def slots_train_record(name: str) -> str:
-    return f"slots-train:{plain_name(name, _SAVI_RUN)}"
-
-
-def slots_extract_record(name: str) -> str:
-    return f"slots-extract:{plain_name(name, _SLOTS_STORE)}"
-
-
-def train_record(name: str) -> str:
-    return f"train:{plain_name(name, _RUN)}"
-
-
-def vqvae_train_record(name: str) -> str:
-    return f"vqvae-train:{plain_name(name, _VQVAE_RUN)}"
-
-
-def dagger_record(name: str) -> str:
-    return f"{DAGGER}:{plain_name(name, _ROUND)}"
+rasterize_record = _record("rasterize", _BEV_STORE)
+slots_record = _record("slots", "name")  # the pipeline's [slots] stage: both halves below, for one name
+slots_train_record = _record("slots-train", _SAVI_RUN)
+slots_extract_record = _record("slots-extract", _SLOTS_STORE)
+train_record = _record(TRAIN, _RUN)
+vqvae_train_record = _record("vqvae-train", _VQVAE_RUN)
+dagger_record = _record(DAGGER, _ROUND)
 
 
 def _finished_episodes(store: Path) -> list[str]:
