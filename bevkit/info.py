@@ -32,10 +32,10 @@ def dataset_info(root: Path) -> list[str]:
 def stage_state(root: Path, name: str, st: dict) -> str:
     """complete (finished when), failed (some items failed: the command exited 1), running, or
     interrupted (begun by a process that is gone); with how far it got where that is countable."""
-    done = progress(root, name, st)
-    far = f", {done[0]} of {done[1]} {done[2]}s done" if done and done[1] else ""
     if st["status"] == "complete":
         return f"complete, finished {st.get('finished') or '-'}"
+    done = progress(root, name, st)  # only where it is shown: it lists the store's folders
+    far = f", {done[0]} of {done[1]} {done[2]}s done" if done and done[1] else ""
     if st["status"] == "partial":
         return f"failed{far}; the same command retries what failed"
     alive = _alive(st)
