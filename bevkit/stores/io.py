@@ -39,10 +39,14 @@ def atomic_file(path: Path, keep_suffix: bool = False, required: bool = False) -
         if tmp.exists():
             os.replace(tmp, path)
         elif required:
-            raise OSError(f"{tmp} vanished before it could be renamed to {path} (removed by another "
-                          f"process?); {path} was not written")
+            raise _vanished(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _vanished(tmp: Path, path: Path) -> OSError:
+    return OSError(f"{tmp} vanished before it could be renamed to {path} (removed by another "
+                   f"process?); {path} was not written")
 
 
 def tmp_name(path: Path) -> str:
@@ -94,8 +98,7 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     try:
         yield tmp
         if not tmp.is_dir():
-            raise OSError(f"{tmp} vanished before it could be renamed to {path} (removed by another "
-                          f"process?); {path} was not written")
+            raise _vanished(tmp, path)
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
