@@ -38,10 +38,10 @@ def stage_state(root: Path, name: str, st: dict) -> str:
     far = f", {done[0]} of {done[1]} {done[2]}s done" if done and done[1] else ""
     if st["status"] == "partial":
         return f"failed{far}; the same command retries what failed"
-    alive = _alive(st)
-    if alive:
+    running = _alive(st)
+    if running:
         return f"running (process {st['pid']}){far}"
-    if alive is None:  # recorded before stages said who ran them
+    if running is None:  # recorded before stages said who ran them
         return f"not finished: interrupted or still running{far}; rerun the same command to resume"
     return f"interrupted{far}; rerun the same command to resume"
 
