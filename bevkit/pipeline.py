@@ -18,7 +18,7 @@ expects, status "complete", its outputs in the dataset, and the pipeline token o
 before it (a hash of that stage's parameters and run stamps, chained back to the first stage)
 unchanged: a stage redone by hand (`bevkit rasterize --force`) makes the later ones run again.
 A stage that runs again from scratch forces every later stage too. The stages themselves are registered in
-`bevkit.pipeline_stages`; the key types of pipeline files live in `bevkit.pipeline_config`.
+`bevkit.stages`; the key types of pipeline files live in `bevkit.pipeline_config`.
 """
 from __future__ import annotations
 
@@ -26,12 +26,14 @@ import hashlib
 import json
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
 from bevkit.pipeline_config import ConfigError, PipelineError, _type_word, _value_word, coerce, read_toml
-from bevkit.pipeline_stages import ORDER, STAGES, RunContext, StageSpec, link
+from bevkit.stages import dagger as dagger_stage
+from bevkit.stages.base import RunContext, Stage
+from bevkit.stages.registry import ORDER, STAGES
 from bevkit.stores.manifest import Manifest, params_hash
 
 TOP_KEYS = {"name": str, "dataset": str, "workers": int, "description": str}
@@ -39,13 +41,6 @@ __all__ = ["ConfigError", "PipelineError", "STAGES", "ORDER", "load_pipeline", "
 
 
 # ---------------------------------------------------------------------------- loading
-
-@dataclass
-class Stage:
-    name: str
-    spec: StageSpec
-    config: Any
-
 
 @dataclass
 class Pipeline:
@@ -63,8 +58,7 @@ class Pipeline:
         return next(s for s in self.stages if s.name == name)
 
     def params(self, name: str) -> dict:
-        st = self.stage(name)
-        return st.spec.params(st.config, self.params_hash)
+        return self.stage(name).params(self.params_hash)
 
     def params_hash(self, name: str) -> str:
         if name not in self.names():
@@ -72,8 +66,7 @@ class Pipeline:
         return params_hash(self.params(name))
 
     def record(self, name: str) -> str:
-        st = self.stage(name)
-        return st.spec.record(st.config)
+        return self.stage(name).record()
 
 
 def load_pipeline(path: Path | str) -> Pipeline:
@@ -105,19 +98,17 @@ def load_pipeline(path: Path | str) -> Pipeline:
     for name, table in tables:
         if name not in ORDER:
             raise PipelineError(f"{path}: unknown stage [{name}] (stages: {', '.join(ORDER)})")
-        if name not in STAGES:
-            raise PipelineError(f"{path}: stage '{name}' is not available yet")
         if stages and ORDER.index(name) < ORDER.index(stages[-1].name):
             raise PipelineError(f"{path}: [{name}] comes after [{stages[-1].name}]; stages run in the order "
                                 f"{' -> '.join(ORDER)}")
-        spec = STAGES[name]
+        kind = STAGES[name]
         try:
-            config = spec.build(coerce(table, spec.keys, ""))
+            stage = kind.from_values(coerce(table, kind.keys(), ""))
         except ConfigError as e:
             raise PipelineError(f"{path}: [{name}] " + (f"{e.key}: {e}" if e.key else str(e))) from None
         except ValueError as e:
             raise PipelineError(f"{path}: [{name}] {e}") from None
-        stages.append(Stage(name, spec, config))
+        stages.append(stage)
     if not stages:
         raise PipelineError(f"{path}: no stages (add tables such as [collect])")
     names = [s.name for s in stages]
@@ -126,12 +117,39 @@ def load_pipeline(path: Path | str) -> Pipeline:
     except ValueError as e:
         raise PipelineError(f"{path}: {e}") from None
     for st in stages:
-        for req in st.spec.requires:
+        for req in st.requires:
             if req not in names:
                 raise PipelineError(f"{path}: [{st.name}] needs [{req}] before it")
     return Pipeline(path=path, name=top.get("name", path.stem),
                     dataset=Path(top["dataset"]) if "dataset" in top else None,
                     workers=top.get("workers", 1), stages=stages, description=top.get("description", ""))
+
+
+def link(stages: list[Stage]) -> None:
+    """Cross-stage defaults: [dagger] retrains runs of [train]; [eval] drives every run the
+    [train] and [dagger] stages make, and forecasts with [train]'s forecasting fine-tunes,
+    unless it names its own. ValueError on a mismatch."""
+    by_name = {s.name: s for s in stages}
+    if "dagger" in by_name:
+        if "train" not in by_name:
+            raise ValueError("[dagger] needs [train] before it")
+        try:
+            by_name["dagger"].config = dagger_stage.link(by_name["dagger"].config, by_name["train"].config)
+        except ValueError as e:
+            raise ValueError(f"[dagger] {e}") from None
+    if "eval" in by_name and "train" in by_name:
+        runs = tuple(name for name, _ in by_name["train"].config.runs())
+        if "dagger" in by_name:
+            runs += tuple(name for name, _ in by_name["dagger"].config.runs())
+        tunes = tuple(name for name, _, _ in by_name["train"].config.tune_runs())
+        cfg = by_name["eval"].config
+        if not cfg.checkpoints:
+            by_name["eval"].config = replace(cfg, checkpoints=runs, forecast_checkpoints=tunes)
+        for key, known in (("checkpoints", runs), ("forecast_checkpoints", tunes)):
+            unknown = [n for n in getattr(by_name["eval"].config, key) if n not in known]
+            if unknown:
+                raise ValueError(f"[eval] {key}: {', '.join(unknown)} not among the runs this pipeline makes "
+                                 f"({', '.join(known) or 'none'})")
 
 
 # ---------------------------------------------------------------------------- deciding
@@ -194,8 +212,7 @@ def select(pipe: Pipeline, start: str | None, stop: str | None, force: tuple[str
 
     def check(opt: str, name: str) -> None:
         if name not in names:
-            avail = "not available yet" if name in ORDER and name not in STAGES else \
-                "not a stage" if name not in ORDER else "not in this pipeline"
+            avail = "not a stage" if name not in ORDER else "not in this pipeline"
             raise PipelineError(f"{opt} {name}: {avail} (this pipeline: {', '.join(names)})")
 
     for opt, name in (("--from", start), ("--to", stop)):
@@ -240,7 +257,7 @@ class Runner:
     def missing(self, name: str) -> tuple[str, ...]:
         """The outputs of stage `name` that are not in the dataset (relative to it)."""
         st = self.pipe.stage(name)
-        return tuple(str(p.relative_to(self.root)) for p in st.spec.outputs(self.root, st.config) if not p.exists())
+        return tuple(str(p.relative_to(self.root)) for p in st.outputs(self.root) if not p.exists())
 
     def plan(self) -> list[Step]:
         """What a run would do now (nothing is written)."""
@@ -269,7 +286,7 @@ class Runner:
             step = decide(name, manifest.stage(record), self.pipe.params(name), upstream,
                           name in self.force, forced, ran, self.missing(name))
             if step.action == "skip":
-                self.results.append(Result(name, "skipped", 0.0, st.spec.figures(manifest.stage(record))))
+                self.results.append(Result(name, "skipped", 0.0, st.figures(manifest.stage(record))))
                 echo(f"[{k}/{len(self.chosen)}] {name}: skipped ({step.reason})")
                 continue
             echo(f"[{k}/{len(self.chosen)}] {name}: {step.action} ({step.reason})")
@@ -278,10 +295,9 @@ class Runner:
             result = Result(name, "interrupted", 0.0, "")
             self.results.append(result)
             try:
-                out = st.spec.run(self.root, st.config, RunContext(workers=workers, force=step.force,
-                                                                   progress=progress, changed=step.changed,
-                                                                   requested=step.requested,
-                                                                   ran_before=tuple(ran_before)))
+                out = st.run(self.root, RunContext(workers=workers, force=step.force, progress=progress,
+                                                   changed=step.changed, requested=step.requested,
+                                                   ran_before=tuple(ran_before)))
                 ran_before.append((name, step.changed if step.force else None))
             except KeyboardInterrupt:
                 result.seconds = time.perf_counter() - t0
@@ -305,7 +321,7 @@ class Runner:
                 return self.results
             entry["pipeline"] = {"name": self.pipe.name, "upstream": upstream}
             manifest.annotate(record, "pipeline", entry["pipeline"])
-            result.status, result.figures = "done", st.spec.figures(entry)
+            result.status, result.figures = "done", st.figures(entry)
         return self.results
 
 

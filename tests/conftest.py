@@ -39,7 +39,7 @@ def town_cache(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_config():
-    from bevkit.collect import CollectConfig
+    from bevkit.stages.collect import CollectConfig
 
     return CollectConfig(**TINY)
 
@@ -50,11 +50,11 @@ def small_dataset(town_cache, tmp_path_factory, tiny_config):
 
     Returns (root, config, summary). Tests must treat the folder as read-only.
     """
-    from bevkit.collect import collect
+    from bevkit.stages.collect import collect
 
     root = tmp_path_factory.mktemp("small") / "ds"
     summary = collect(root, tiny_config, workers=1, progress=False)
-    assert summary.episodes == 2 and summary.kept == 2, summary.lines()
+    assert summary.counts["episodes"] == 2 and summary.counts["kept"] == 2, summary.lines
     return root, tiny_config, summary
 
 
@@ -62,13 +62,13 @@ def small_dataset(town_cache, tmp_path_factory, tiny_config):
 def sabotage(monkeypatch):
     """sabotage(n): the first n attempts of every episode collected in this process stand
     still under full brake, so that the expert's driving score is too low to keep them."""
-    import bevkit.collect
+    import bevkit.stages.collect
     from bevkit.episode import run_episode
 
     def arm(n: int) -> None:
         def attempt(backend, spec, seed, fps, attempt):
             return run_episode(backend, spec, seed, fps=fps, sabotage=attempt < n)
-        monkeypatch.setattr(bevkit.collect, "run_attempt", attempt)
+        monkeypatch.setattr(bevkit.stages.collect, "run_attempt", attempt)
     return arm
 
 
@@ -84,7 +84,7 @@ def rastered_dataset(small_dataset, tmp_path_factory) -> Path:
     session. Read-only: tests that write copy it first."""
     from bevkit.cli import main
     from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
 
     root = tmp_path_factory.mktemp("rastered") / "ds"
     shutil.copytree(small_dataset[0], root)

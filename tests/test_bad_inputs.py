@@ -72,7 +72,7 @@ CASES = [
      "episode.json"),
     ("fit-frames-truncated", [(f"episodes/{EP}/frames.parquet", "truncate")], FIT + ["--force"], 2,
      "frames.parquet"),
-    ("fit-bad-split", [], ["fit-tokenizers", "{ds}", "--split", "abc"], 2, "split 'abc'"),
+    ("fit-bad-split", [], ["fit-tokenizers", "{ds}", "--split", "abc"], 2, "split: 'abc'"),
     # slots extract: --checkpoint of every wrong kind, a damaged BEV store
     ("extract-checkpoint-json", [], EXTRACT + ["--checkpoint", "{ds}/split.json"], 2, "split.json"),
     ("extract-checkpoint-carformer", [], EXTRACT + ["--checkpoint", f"{{ds}}/{CF}/best.pt"], 2, "best.pt"),

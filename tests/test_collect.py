@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bevkit.cli import main
-from bevkit.collect import CollectConfig, attempt_seed, collect
+from bevkit.stages.collect import CollectConfig, attempt_seed, collect
 from bevkit.records import to_ego_frame
 from bevkit.stores import layout
 from bevkit.stores.io import TMP_PREFIX
@@ -50,7 +50,7 @@ def _tree(root: Path) -> dict[str, bytes]:
 def test_attempts_index_one_row_per_attempt(small_dataset):
     root, cfg, summary = small_dataset
     rows = _attempts(root)
-    assert len(rows) == summary.attempts == 2
+    assert len(rows) == summary.counts["attempts"] == 2
     cols = _schema_columns("attempts")
     assert set(cols) <= set(rows[0])
     assert sorted(r["episode_id"] for r in rows) == ["grid-r000-s00", "grid-r001-s00"]
@@ -74,7 +74,7 @@ def test_attempts_index_one_row_per_attempt(small_dataset):
     manifest = json.loads((root / "manifest.json").read_text())
     st = manifest["stages"]["collect"]
     assert st["status"] == "complete" and st["params"] == cfg.params()
-    assert st["counts"]["episodes"] == 2 and st["counts"]["frames"] == summary.frames
+    assert st["counts"]["episodes"] == 2 and st["counts"]["frames"] == summary.counts["frames"]
 
 
 def test_info_prints_episodes_frames_and_ds(small_dataset, capsys):
@@ -83,7 +83,7 @@ def test_info_prints_episodes_frames_and_ds(small_dataset, capsys):
     out = capsys.readouterr().out
     n_frames = sum(r["frames"] for r in _attempts(root))
     assert "episodes 2: kept 2" in out
-    assert f"frames {n_frames}" in out and n_frames == summary.frames
+    assert f"frames {n_frames}" in out and n_frames == summary.counts["frames"]
     ds = np.mean([r["driving_score"] for r in _attempts(root)])
     assert f"expert DS: kept episodes {ds:.1f}" in out
     assert "stage collect: complete" in out
@@ -215,7 +215,7 @@ def test_sabotaged_attempts_are_discarded_and_repeated(small_dataset, tmp_path, 
         ep_json = json.loads((layout.episode_dir(out, ep) / "episode.json").read_text())
         assert ep_json["attempt"]["attempt"] == 1 and ep_json["attempt"]["seed"] == second["seed"]
         assert _frames(out, ep).num_rows == second["frames"]
-    assert summary.kept == 1 and summary.retried == 1 and summary.failed == 0 and summary.attempts == 2
+    assert summary.counts["kept"] == 1 and summary.counts["retried"] == 1 and summary.counts["failed"] == 0 and summary.counts["attempts"] == 2
 
 
 def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config, sabotage):
@@ -223,7 +223,7 @@ def test_episode_with_no_good_attempt_is_failed(tmp_path, make_config, sabotage)
     sabotage(1)
     out = tmp_path / "failed"
     summary = collect(out, cfg, workers=1, progress=False)
-    assert summary.kept == 0 and summary.failed == 1
+    assert summary.counts["kept"] == 0 and summary.counts["failed"] == 1
     assert layout.kept_episodes(out) == []
     (row,) = _attempts(out)
     assert row["status"] == "discarded"

@@ -126,7 +126,7 @@ def test_the_expert_fork_does_not_change_how_the_traffic_moves():
 def test_relabel_holds_the_last_expert_waypoint_past_a_short_fork():
     import pyarrow as pa
 
-    from bevkit.dagger import relabel
+    from bevkit.stages.dagger_round import relabel
 
     frames = pa.table({"frame": [0, 1], **{f"wp{k}_{a}": [9.0, 9.0] for k in range(1, 5) for a in "xy"},
                        "waypoints_valid": pa.array([4, 4], pa.int32())})
@@ -150,7 +150,7 @@ def round_one(rastered_dataset, tmp_path_factory):
 
 
 def test_a_round_writes_relabelled_episodes_on_the_training_routes(round_one, capsys):
-    from bevkit.dagger import dagger_episodes
+    from bevkit.stages.dagger_round import dagger_episodes
     from bevkit.stores.manifest import Manifest
 
     root, _ = round_one

@@ -16,12 +16,12 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "bevkit"
 
 # The layers, lowest first: a module may import its own layer and those below it, never one
-# above. A module is placed by its longest matching prefix ("bevkit.eval.stage" is a stage
+# above. A module is placed by its longest matching prefix ("bevkit.stages.slots" is a stage
 # although "bevkit.eval" is a library package).
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("bevkit", "bevkit.schemas", "bevkit.records", "bevkit.executor", "bevkit.progress",
               "bevkit.failures")),
-    # the stores know no simulator (what collection writes of one is bevkit.collect's); the SUMO
+    # the stores know no simulator (what collection writes of one is the collect stage's); the SUMO
     # town cache writes its files through them
     ("stores", ("bevkit.stores",)),
     ("simulation", ("bevkit.backends", "bevkit.metrics", "bevkit.control", "bevkit.episode")),
@@ -32,9 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("carformer", ("bevkit.carformer",)),
     ("agent", ("bevkit.agent",)),
     ("eval", ("bevkit.eval",)),
-    ("stages", ("bevkit.collect", "bevkit.rasterize", "bevkit.fit_tokenizers", "bevkit.dagger",
-                "bevkit.dagger_stage", "bevkit.slots.stage", "bevkit.carformer.stage", "bevkit.eval.stage",
-                "bevkit.info", "bevkit.pipeline", "bevkit.pipeline_config", "bevkit.pipeline_stages")),
+    ("stages", ("bevkit.stages", "bevkit.info", "bevkit.pipeline", "bevkit.pipeline_config")),
     ("cli", ("bevkit.cli", "bevkit.__main__")),
 )
 

@@ -1,6 +1,5 @@
 """`bevkit run`: quickstart-sized pipelines run twice (the second run skips everything),
 a touched parameter reruns that stage and the later ones only, up-front validation."""
-import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -177,17 +176,16 @@ def test_a_failing_stage_stops_the_run_with_exit_1_and_the_next_run_resumes(smal
     monkeypatch.chdir(tmp_path)
     toml = write(tmp_path, COLLECT + REST.format(seed=0))
 
-    def boom(root, cfg, ctx):
+    def boom(self, root, ctx):
         raise RuntimeError("disk on fire")
 
-    real = pipeline.STAGES["rasterize"]
-    monkeypatch.setitem(pipeline.STAGES, "rasterize", dataclasses.replace(real, run=boom))
-    assert main(["run", str(toml), "--quiet"]) == 1
+    with monkeypatch.context() as patch:
+        patch.setattr(pipeline.STAGES["rasterize"], "run", boom)
+        assert main(["run", str(toml), "--quiet"]) == 1
     out, err = capsys.readouterr()
     assert statuses(out) == {"collect": "skipped", "rasterize": "failed"}  # tokenize never started
     assert "RuntimeError: disk on fire" in out and "stage rasterize failed" in err
 
-    monkeypatch.setitem(pipeline.STAGES, "rasterize", real)
     assert main(["run", str(toml), "--quiet"]) == 0
     assert statuses(capsys.readouterr().out) == {"collect": "skipped", "rasterize": "done", "tokenize": "done",
                                                  "slots": "done"}
@@ -197,7 +195,7 @@ def test_a_stage_redone_by_hand_or_an_output_deleted_makes_the_later_stages_run_
                                                                                       monkeypatch, capsys):
     """The manifest alone does not keep a stage current: rasterize redone outside `bevkit run`
     reruns the stages after it, and a deleted output reruns its stage and the later ones."""
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
 
     shutil.copytree(small_dataset[0], tmp_path / "ds")
     monkeypatch.chdir(tmp_path)
@@ -307,7 +305,7 @@ def test_a_dagger_round_retrains_its_runs_and_eval_drives_them(small_dataset, tm
         assert m[kept]["started"] == before[kept]["started"] and m[kept]["counts"] == before[kept]["counts"], kept
     assert m["train:slots-quickstart-d1"]["params"]["dagger"] == ["d1"]
     assert (tmp_path / "ds" / "carformer" / "slots-quickstart-d1" / "best.pt").exists()
-    from bevkit.dagger import dagger_episodes
+    from bevkit.stages.dagger_round import dagger_episodes
     episodes = dagger_episodes(tmp_path / "ds", "d1")
     assert episodes and all((tmp_path / "ds" / "bev" / f"{e}.zarr").is_dir() and
                             (tmp_path / "ds" / "slots" / "default" / f"{e}.zarr").is_dir() for e in episodes)
@@ -401,7 +399,7 @@ def test_a_train_variant_is_a_run_of_its_own_settings_that_dagger_retrains_and_e
     """[train.variants.NAME]: a run named NAME with its keys over [train.config]; touching it
     redoes it alone; [dagger] retrains it when its representation is named, and its round's
     scenes are made for the object slots it reads; [eval] drives it."""
-    from bevkit.dagger_stage import scene_stores
+    from bevkit.stages.dagger import scene_stores
 
     shutil.copytree(small_dataset[0], tmp_path / "ds")
     monkeypatch.chdir(tmp_path)

@@ -18,9 +18,9 @@ TINY = VQVAEConfig(resolution=48, grid=12, hidden=(8, 16), codebook_size=32, cod
 @pytest.fixture(scope="module")
 def rastered(small_dataset, tmp_path_factory):
     """The small dataset rasterised, with a split that gives one of its two routes to val."""
-    from bevkit.fit_tokenizers import fit
+    from bevkit.stages.tokenize import fit
     from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
 
     src, _cfg, _summary = small_dataset
     root = tmp_path_factory.mktemp("vqvae") / "ds"

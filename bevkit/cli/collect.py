@@ -6,8 +6,8 @@ from pathlib import Path
 import click
 
 from bevkit.backends import BACKENDS
-from bevkit.cli.group import UserError, check_output_dir, cli, report
-from bevkit.collect import CollectConfig
+from bevkit.cli.group import UserError, build_stage, check_output_dir, cli, report
+from bevkit.stages.collect import CollectConfig
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError
 
@@ -51,24 +51,17 @@ def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tupl
     repeated with another seed. Every attempt is listed in DATASET/attempts.parquet.
     Interrupted runs resume where they stopped when the same command is run again.
     """
-    from bevkit.backends import make_backend
-    from bevkit.collect import collect as run_collect
+    from bevkit.stages.base import RunContext
+    from bevkit.stages.collect import CollectStage
 
-    towns = towns + scenarios
-    try:
-        if not towns:
-            towns = (make_backend(backend).towns()[0],)
-        cfg = CollectConfig(backend=backend, towns=tuple(dict.fromkeys(towns)), routes=routes, seeds=seeds,
-                            route_length=route_length, density=density, step_length=step_length,
-                            min_ds=min_ds, max_attempts=max_attempts, seed=seed)
-        be = make_backend(backend, **cfg.backend_options())
-        for t in cfg.towns:
-            be.check_town(t)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    values = dict(backend=backend, routes=routes, seeds=seeds, route_length=route_length, density=density,
+                  step_length=step_length, min_ds=min_ds, max_attempts=max_attempts, seed=seed)
+    if towns + scenarios:
+        values["towns"] = towns + scenarios
+    stage = build_stage(CollectStage, values)  # as a pipeline's [collect] table
     check_output_dir(dataset)
     try:
-        summary = run_collect(dataset, cfg, workers=workers, force=force, progress=not quiet)
+        result = stage.run(dataset, RunContext(workers=workers, force=force, progress=not quiet))
     except (StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None
-    report(summary, "episode")
+    report(result, stage.unit)

@@ -44,7 +44,7 @@ def dagger_cmd(dataset: Path, checkpoint: Path, name: str, beta: float, seeds: i
       bevkit dagger data/ds --checkpoint data/ds/carformer/attributes-cpu-reference/best.pt --workers 2
       bevkit train data/ds --representation attributes --preset cpu-reference --dagger d1 --name attributes-d1
     """
-    from bevkit.dagger import DaggerConfig, dagger
+    from bevkit.stages.dagger_round import DaggerConfig, dagger
     from bevkit.cli.train import _errors
 
     if savi is not None and not savi.exists():

@@ -11,6 +11,7 @@ import click
 
 from bevkit import __version__
 from bevkit.failures import failure_report
+from bevkit.stages.base import StageResult
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.names import plain_name
 from bevkit.stores.runs import existing
@@ -34,14 +35,13 @@ class WorkFailed(Exception):
         self.lines = lines
 
 
-def report(summary, unit: str = "episode") -> None:
-    """The end of every stage command: the summary's lines, then, where tasks failed, the
+def report(result: StageResult, unit: str = "episode") -> None:
+    """The end of every stage command: the result's lines, then, where tasks failed, the
     failures grouped by cause on stderr and exit 1 (WorkFailed)."""
-    for line in summary.lines():
+    for line in result.lines:
         click.echo(line)
-    errors = list(getattr(summary, "errors", None) or [])
-    if errors:
-        raise WorkFailed(failure_report(errors, unit))
+    if result.errors:
+        raise WorkFailed(failure_report(list(result.errors), unit))
 
 
 def plain_name_option(ctx: click.Context, param: click.Parameter, value):
@@ -98,6 +98,15 @@ def config_from_options(config_class: type, config_file: Path | None, sets: tupl
     from bevkit.pipeline_config import build_dataclass, command_values
     try:
         return build_dataclass(config_class, command_values(config_class, config_file, sets, options))
+    except ValueError as e:
+        raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+
+
+def build_stage(kind: type, values: dict):
+    """The stage a command runs, built from its options as a pipeline builds it from its table
+    (`Stage.from_values`: the same keys and checks); a bad value is a UserError naming its key."""
+    try:
+        return kind.from_values(values)
     except ValueError as e:
         raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, report, require_dataset
+from bevkit.cli.group import UserError, build_stage, cli, plain_name_option, report, require_dataset
 
 
 @cli.command()
@@ -35,14 +35,16 @@ def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, bev_name: str, 
     lights at stop lines); the SAVi input (other vehicles only, each in one of 14 colours kept
     over time by overlap); and the instance ids of the same components. Resumable per episode.
     """
-    from bevkit.rasterize import RasterConfig, rasterize as run
+    from bevkit.stages.base import RunContext
+    from bevkit.stages.rasterize import RasterizeStage
     from bevkit.stores.manifest import StageConflict
     from bevkit.stores.schema import SchemaError
 
     require_dataset(dataset)
+    stage = build_stage(RasterizeStage, dict(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed,
+                                             crowded_colours=crowded_colours, bev=bev_name))
     try:
-        cfg = RasterConfig(enlarge=enlarge, enlarge_method=enlarge_method, seed=seed, crowded_colours=crowded_colours)
-        summary = run(dataset, cfg, output=bev_name, workers=workers, force=force, progress=not quiet)
+        result = stage.run(dataset, RunContext(workers=workers, force=force, progress=not quiet))
     except (ValueError, StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None
-    report(summary, "episode")
+    report(result, stage.unit)

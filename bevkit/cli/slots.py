@@ -8,6 +8,7 @@ import click
 
 from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, report, \
     require_dataset, run_file_option
+from bevkit.stages.base import StageResult
 from bevkit.stores.dataset import Dataset
 
 
@@ -103,7 +104,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
                           force=force, progress=not quiet)
     except _errors() as e:
         raise UserError(str(e)) from None
-    report(summary, "episode")
+    report(StageResult(summary.lines(), list(summary.errors or [])), "episode")
 
 
 @slots.command("eval")

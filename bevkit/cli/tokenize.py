@@ -5,8 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, require_dataset
-from bevkit.stores.dataset import Dataset
+from bevkit.cli.group import UserError, build_stage, cli, require_dataset
 
 
 @cli.command("fit-tokenizers")
@@ -25,21 +24,18 @@ def fit_tokenizers(dataset: Path, speed_bins: int, waypoint_bins: int, target_bi
     """Split DATASET by route (train/val/test) and fit the k-means tokenizers on the training
     split: speed, traffic-light flag (2), waypoints and target point (per axis). Writes
     DATASET/split.json and DATASET/tokenizers.json and prints the bins and their errors."""
-    from bevkit.fit_tokenizers import fit
+    from bevkit.stages.base import RunContext
+    from bevkit.stages.tokenize import TokenizeStage
     from bevkit.stores.manifest import StageConflict
     from bevkit.stores.schema import SchemaError
-    from bevkit.tokenize.kmeans import describe
-    from bevkit.tokenize.split import parse_fractions
 
     require_dataset(dataset)
+    stage = build_stage(TokenizeStage, dict(speed_bins=speed_bins, waypoint_bins=waypoint_bins,
+                                            target_bins=target_bins, split=split_text, split_seed=split_seed,
+                                            seed=seed))
     try:
-        split = parse_fractions(split_text)
-        ts = fit(dataset, {"speed": speed_bins, "waypoints": waypoint_bins, "target_point": target_bins},
-                 split=split, split_seed=split_seed, seed=seed, force=force)
+        result = stage.run(dataset, RunContext(force=force, progress=not quiet))
     except (ValueError, StageConflict, SchemaError) as e:
         raise UserError(str(e)) from None
-    f = ts.fitted_on
-    click.echo(f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames "
-               f"-> {Dataset(dataset).tokenizers_path}")
-    for line in [] if quiet else describe(ts):
-        click.echo("  " + line)
+    for line in result.lines[:1] if quiet else result.lines:
+        click.echo(line)

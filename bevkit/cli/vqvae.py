@@ -5,8 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
-from bevkit.stores.dataset import Dataset
+from bevkit.cli.group import UserError, build_stage, cli, plain_name_option, require_dataset
 
 
 def _errors():
@@ -40,24 +39,17 @@ def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps:
     `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
     checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, result.json} and
     ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
-    from bevkit.vqvae import preset, train_vqvae
+    from bevkit.stages.base import RunContext
+    from bevkit.stages.vqvae import VqvaeStage
 
+    stage = build_stage(VqvaeStage, dict(preset=preset_name, codebook_size=codebook_size, steps=steps,
+                                         batch_size=batch_size, lr=lr, seed=seed, name=name, bev=bev_name))
     require_dataset(dataset)
     if not (dataset / bev_name).is_dir():
         raise UserError(f"{dataset / bev_name}: no BEV store (run `bevkit rasterize {dataset}` first)")
     try:
-        cfg = preset(preset_name, codebook_size=codebook_size)
-        result = train_vqvae(dataset, cfg, steps=steps, batch_size=batch_size, lr=lr, name=name, force=force,
-                             progress=not quiet, seed=seed, bev_name=bev_name, log=click.echo)
+        result = stage.run(dataset, RunContext(force=force, progress=not quiet, log=click.echo))
     except _errors() as e:
         raise UserError(str(e)) from None
-    print_eval(result)
-    click.echo(f"checkpoint: {Dataset(dataset).vqvae_checkpoint(name)}")
-
-
-def print_eval(r: dict) -> None:
-    ious = ", ".join(f"{k} {'-' if v is None else f'{v:.3f}'}" for k, v in r["iou"].items())
-    miou = "-" if r["miou"] is None else f"{r['miou']:.3f}"
-    click.echo(f"{r['split']} split, {r['frames']} frames: mIoU {miou} ({ious})")
-    click.echo(f"codebook: perplexity {r['perplexity']:.1f}, {r['codes_used']}/{r['codebook_size']} codes used; "
-               f"{r['parameters']:,} parameters")
+    for line in result.lines:
+        click.echo(line)

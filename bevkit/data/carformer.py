@@ -154,7 +154,7 @@ class CarFormerDataset:
           and goes on standing for all W waypoints: most of a recorded drive is waiting at
           lights and in queues, and those samples all say the same (stay), while the few in
           which the expert starts off are what teaches a model when to go;
-        - `dagger` adds the episodes of these DAgger rounds (bevkit.dagger) to the split;
+        - `dagger` adds the episodes of these DAgger rounds (bevkit.stages.dagger_round) to the split;
         - `dagger_standing` keeps this share of the rounds' samples in which the learner
           stands: a learner that stops short of where the expert would stand gets nearly all
           of them labelled "move up" (bench/dagger_labels.py);

@@ -41,7 +41,7 @@ STATIC_CLASS = -1  # actor class id a backend uses for static objects / layout
 TERMINATIONS: tuple[str, ...] = ("completed", "blocked", "route_deviation", "timeout", "ended")
 RED_LIGHT_REPEAT = 10.0  # [s] the same stop line counts at most once per this time
 # How episodes are scored, as a version: bump it when a change here scores the same drive
-# differently, so that drive results scored before are seen as stale (bevkit.eval.stage) and
+# differently, so that drive results scored before are seen as stale (bevkit.stages.eval) and
 # left out of a benchmark's variant table (bevkit.eval.report); records without it are 1.
 #   2: a collision within 3 m of an earlier one is ignored whatever the actor, and the same
 #   actor again only as the last collision's, within 5 s of it (CollisionTest); progress

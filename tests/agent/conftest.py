@@ -19,7 +19,7 @@ def pipeline_dataset(small_dataset, tmp_path_factory):
     import torch
 
     from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
     from bevkit.slots.extract import extract
     from bevkit.slots.model import SAVi, SAViConfig, save_checkpoint
 

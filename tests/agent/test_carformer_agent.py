@@ -41,7 +41,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
     from bevkit.eval import benchmarks
     from bevkit.eval.drive import DriveConfig, checkpoint_sha, evaluate
     from bevkit.eval.report import markdown
-    from bevkit.eval.stage import stored_result
+    from bevkit.stages.eval import stored_result
     from bevkit.stores.io import atomic_write_json
 
     # one short route: an untrained model mostly stands, so the episode lasts until the timeout

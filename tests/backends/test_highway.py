@@ -15,7 +15,7 @@ pytest.importorskip("highway_env")
 import bevkit  # noqa: E402
 from bevkit.backends import make_backend  # noqa: E402
 from bevkit.backends.base import RouteSpec  # noqa: E402
-from bevkit.collect import CollectConfig, attempt_seed, collect  # noqa: E402
+from bevkit.stages.collect import CollectConfig, attempt_seed, collect  # noqa: E402
 from bevkit.episode import run_episode  # noqa: E402
 from bevkit.metrics.driving import DrivingScorer  # noqa: E402
 from bevkit.records import to_ego_frame, wrap_angle  # noqa: E402
@@ -177,7 +177,7 @@ def test_collect_discards_sabotaged_attempt_and_keeps_retry(tmp_path, town, sabo
     sabotage(1)
     summary = collect(tmp_path, cfg, progress=False)
     assert not summary.errors
-    assert (summary.kept, summary.retried, summary.failed) == (1, 1, 0)
+    assert (summary.counts["kept"], summary.counts["retried"], summary.counts["failed"]) == (1, 1, 0)
     attempts = pq.read_table(tmp_path / "attempts.parquet").to_pylist()
     assert [a["status"] for a in attempts] == ["discarded", "kept"]
     assert attempts[0]["driving_score"] < 50 and attempts[1]["driving_score"] >= 50
@@ -210,7 +210,7 @@ def test_expert_crash_scores_low_and_is_retried(backend, tmp_path):
     assert attempts[0]["status"] == "discarded" and "collision_vehicle" in attempts[0]["infractions"]
     assert attempts[0]["driving_score"] == pytest.approx(ep.result.driving_score)
     assert attempts[-1]["status"] == "kept" and len(attempts) >= 2
-    assert (summary.kept, summary.retried) == (1, 1)
+    assert (summary.counts["kept"], summary.counts["retried"]) == (1, 1)
 
 
 class _UpstreamContacts:

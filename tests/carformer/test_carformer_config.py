@@ -9,7 +9,7 @@ import pytest
 from bevkit.carformer.config import TrainConfig
 from bevkit.cli import main
 from bevkit.pipeline_config import coerce
-from bevkit.pipeline_stages import STAGES
+from bevkit.stages.registry import STAGES
 
 # the pipeline's [train.config] and the command line below name the same run
 PIPELINE_CONFIG = """

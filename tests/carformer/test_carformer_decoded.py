@@ -57,7 +57,7 @@ def test_the_decoded_loss_scores_the_vehicle_pixels_or_every_pixel():
     """Vehicle pixels only: what a forecast draws where the true slots draw nothing is free;
     every pixel: it is not."""
     from bevkit.carformer.config import SlotsOptions, TrainConfig
-    from bevkit.carformer.stage import ForecastTune
+    from bevkit.stages.train import ForecastTune
 
     torch.manual_seed(0)
     savi = SAVi(TINY)

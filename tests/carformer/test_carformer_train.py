@@ -165,7 +165,7 @@ def test_bad_input_exits_2(ds, tmp_path, capsys):
 def test_bev_trains_through_a_frozen_vqvae(ds, capsys):
     from bevkit.carformer.infer import load_policy
     from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
     from bevkit.vqvae import VQVAE, VQVAEConfig, save_vqvae
 
     rasterize(ds, RasterConfig(), progress=False)
@@ -354,7 +354,7 @@ def test_slot_velocity_match_fills_unknown_slot_velocities_and_is_recorded_where
 
 
 def test_a_forecast_tune_may_forecast_only_each_slot_place(ds, capsys):
-    from bevkit.carformer.stage import ForecastTune
+    from bevkit.stages.train import ForecastTune
 
     base = config("slots", slots={"forecast_residual": True})
     assert not ForecastTune().config(base, "x").slots.forecast_place_only

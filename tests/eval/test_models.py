@@ -10,12 +10,12 @@ from bevkit.cli import main
 
 @pytest.fixture(scope="module")
 def trained(rastered_dataset, tmp_path_factory):
-    from bevkit.slots.stage import SlotsStageConfig, run
+    from bevkit.stages.slots import SlotsConfig, run
     from bevkit.slots.train import SlotTrainConfig
 
     root = tmp_path_factory.mktemp("fc") / "ds"
     shutil.copytree(rastered_dataset, root)
-    run(root, SlotsStageConfig(train=SlotTrainConfig(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1,
+    run(root, SlotsConfig(train=SlotTrainConfig(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1,
                                                      eval_clips=4)), progress=False, log=lambda *_: None)
     assert main(["train", str(root), "--representation", "slots", "--epochs", "1", "--quiet", "--batch-size", "16"]) == 0
     return root, root / "carformer" / "slots-quickstart" / "best.pt"
@@ -105,7 +105,7 @@ def test_the_eval_stage_reuses_a_drive_result_only_for_the_same_checkpoint_file(
     from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
     from bevkit.eval.benchmarks import get_benchmark
     from bevkit.eval.drive import DriveConfig, checkpoint_sha
-    from bevkit.eval.stage import stored_result
+    from bevkit.stages.eval import stored_result
     from bevkit.metrics.driving import SCORER_VERSION
     from bevkit.stores.io import atomic_write_json
 
@@ -153,7 +153,7 @@ def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tm
     from dataclasses import replace
 
     from bevkit.eval import benchmarks, drive
-    from bevkit.eval.stage import EvalStageConfig, run
+    from bevkit.stages.eval import EvalStageConfig, run
 
     smoke = benchmarks.get_benchmark("sumo-smoke")
     monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", replace(smoke, name="tiny", routes=smoke.routes[:1]))
@@ -173,7 +173,7 @@ def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tm
 
 def test_the_eval_stage_forecasts_its_forecast_only_runs_without_driving_them(trained, tmp_path, monkeypatch):
     from bevkit.eval import drive
-    from bevkit.eval.stage import EvalStageConfig, run
+    from bevkit.stages.eval import EvalStageConfig, run
 
     root = tmp_path / "ds"
     shutil.copytree(trained[0], root)
@@ -190,7 +190,7 @@ def test_the_eval_stage_forecasts_its_forecast_only_runs_without_driving_them(tr
 def test_a_new_scorer_version_makes_the_eval_stage_stale(monkeypatch):
     """The eval stage's parameters hold the scorer's version, so a pipeline redoes the stage
     (and its drives, `stored_result`) when episodes are scored differently."""
-    from bevkit.eval.stage import EvalStageConfig, params
+    from bevkit.stages.eval import EvalStageConfig, params
     from bevkit.metrics import driving
 
     before = params(EvalStageConfig(), [])

@@ -8,7 +8,7 @@ import pytest
 from bevkit.cli import main
 from bevkit.raster.render import RasterConfig
 from bevkit.raster.store import BEVDataset, BEVStore, open_episode
-from bevkit.rasterize import rasterize
+from bevkit.stages.rasterize import rasterize
 from bevkit.stores import layout
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError
@@ -38,7 +38,7 @@ def test_every_kept_frame_is_rasterised(rastered):
         assert d["bev"][:, 0].mean() > 0.1  # road is visible
         assert d["bev"][:, 2, 140:160, 90:102].mean() > 0.5  # the route runs under the ego
         total += n
-    assert summary.frames == total and not summary.errors
+    assert summary.counts["frames"] == total and not summary.errors
 
 
 def test_rerun_skips_other_parameters_refuse_force_redoes(rastered):
@@ -67,7 +67,7 @@ def test_resume_after_a_lost_episode_and_a_dead_writer(rastered):
     shutil.rmtree(victim)
     (root / "bev" / ".tmp-half-written.zarr").mkdir()
     s = rasterize(root, RasterConfig(enlarge=True), progress=False)
-    assert s.skipped == s.episodes - 1
+    assert f"({s.counts['episodes'] - 1} already done)" in s.lines[0]
     assert not list((root / "bev").glob(".tmp-*"))
     assert np.array_equal(BEVStore(root).read(store.episodes[0])["savi"], before)  # deterministic
 

@@ -455,8 +455,8 @@ def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction
                                                                                  monkeypatch):
     """The pipeline redoes the stage when what it depends on changed; killed between the
     halves, the next run must extract with the new checkpoint, not meet the old one's entry."""
-    import bevkit.slots.stage as stage_module
-    from bevkit.slots.stage import SlotsStageConfig, run
+    import bevkit.stages.slots as stage_module
+    from bevkit.stages.slots import SlotsConfig, run
     from bevkit.slots.store import SlotStore
     from bevkit.slots.train import SlotTrainConfig
 
@@ -464,8 +464,8 @@ def test_a_slots_redo_interrupted_after_training_resumes_into_a_fresh_extraction
     shutil.copytree(rastered_dataset, root)
     tiny = dict(num_slots=3, resolution=32, steps=3, batch_size=2, warmup=1, eval_clips=4)
     quiet = dict(progress=False, log=lambda *_: None)
-    run(root, SlotsStageConfig(train=SlotTrainConfig(**tiny)), **quiet)
-    redo = SlotsStageConfig(train=SlotTrainConfig(**tiny, seed=1))
+    run(root, SlotsConfig(train=SlotTrainConfig(**tiny)), **quiet)
+    redo = SlotsConfig(train=SlotTrainConfig(**tiny, seed=1))
 
     def killed(*_a, **_k):
         raise KeyboardInterrupt

@@ -7,7 +7,7 @@ import pytest
 
 from bevkit import pipeline
 from bevkit.carformer.config import TrainConfig
-from bevkit.carformer.stage import TrainStageConfig
+from bevkit.stages.train import TrainStageConfig
 from bevkit.cli import main
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.names import BadName, bev_store_name, plain_name, remove_inside

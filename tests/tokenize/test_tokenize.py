@@ -67,7 +67,7 @@ def test_split_is_deterministic_and_by_route():
 def fitted(small_dataset, tmp_path_factory):
     """The tiny dataset, rasterised, with a slots store of random slots, split 1/1/0 by route."""
     from bevkit.raster.render import RasterConfig
-    from bevkit.rasterize import rasterize
+    from bevkit.stages.rasterize import rasterize
     from bevkit.slots.store import write_slots
     from bevkit.stores.dataset import Dataset
     from bevkit.stores import layout

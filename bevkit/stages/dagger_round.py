@@ -1,4 +1,5 @@
-"""`bevkit dagger`: a DAgger round. The learner drives, the expert labels what it sees.
+"""One DAgger round (`bevkit dagger`; the dagger stage runs several): the learner drives, the
+expert labels what it sees.
 
 A model trained on expert driving never sees the states its own mistakes lead to (a fast ego
 close behind a standing queue, in this toolkit's SUMO runs: reports/cpu-reference.md). A
@@ -26,7 +27,8 @@ import numpy as np
 from bevkit.agent.loop import AgentDriver
 from bevkit.backends import CLOSED_LOOP, worker_backend
 from bevkit.backends.base import RouteSpec
-from bevkit.collect import CollectConfig, attempt_seed, write_episode
+from bevkit.stages.base import StageResult
+from bevkit.stages.collect import CollectConfig, attempt_seed, write_episode
 from bevkit.episode import N_WAYPOINTS, run_episode
 from bevkit.eval.drive import DriveConfig, worker_policy
 from bevkit.executor import run_tasks
@@ -162,22 +164,6 @@ def run_dagger_task(task: DaggerTask) -> dict:
     return dict(episode_id=task.episode_id, frames=ep.frames.num_rows, driving_score=r.driving_score)
 
 
-@dataclass
-class DaggerSummary:
-    episodes: int = 0
-    skipped: int = 0
-    frames: int = 0
-    learner_ds: float = float("nan")  # mean driving score of the mixed driver (not a benchmark)
-    expert_share: float = float("nan")  # share of policy steps the expert's waypoints drove
-    wall_time: float = 0.0
-    errors: list[str] | None = None
-
-    def lines(self) -> list[str]:
-        return [f"episodes {self.episodes} ({self.skipped} already done), {self.frames} frames relabelled",
-                f"mixed driver mean DS {self.learner_ds:.1f}, expert-driven steps {100 * self.expert_share:.0f}%, "
-                f"wall time {self.wall_time:.1f} s"]
-
-
 def dagger_episodes(root: Path, name: str) -> list[str]:
     """The episodes of round `name` on disk."""
     return [e for e in layout.kept_episodes(root) if (d := episode_driver(root, e)) and d.get("name") == name]
@@ -188,8 +174,10 @@ def episode_driver(root: Path, episode: str) -> dict | None:
     return read_json(layout.episode_dir(root, episode) / "episode.json").get("driver")
 
 
-def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False, progress: bool = True) -> DaggerSummary:
-    """Run (or resume) DAgger round `cfg.name` over the training split's routes."""
+def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False, progress: bool = True) -> StageResult:
+    """Run (or resume) DAgger round `cfg.name` over the training split's routes. Counts: episodes
+    done, frames relabelled, the mixed driver's mean DS (not a benchmark) and the share of policy
+    steps the expert's waypoints drove."""
     root = Path(root)
     t0 = time.perf_counter()
     ds = Dataset(root)
@@ -220,23 +208,22 @@ def dagger(root: Path, cfg: DaggerConfig, workers: int = 1, force: bool = False,
     routes = [r for r in read_parquet(layout.routes_path(root), "routes").to_pylist() if split.get(r["route_id"]) == "train"]
     tasks = [DaggerTask(str(root), cfg, col, r, j, stage_hash) for r in routes for j in range(cfg.seeds)]
     todo = [t for t in tasks if not layout.episode_dir(root, t.episode_id).exists()]
-    summary = DaggerSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
-    summary.errors = run_tasks(run_dagger_task, todo, len(tasks), workers, f"dagger {cfg.name}", "episode", progress,
-                               name=lambda t: t.episode_id)
+    errors = run_tasks(run_dagger_task, todo, len(tasks), workers, f"dagger {cfg.name}", "episode", progress,
+                       name=lambda t: t.episode_id)
     done = [t for t in tasks if layout.episode_dir(root, t.episode_id).exists()]
-    ds, expert = [], 0
+    scores, expert, frames = [], 0, 0
     for t in done:
         meta = read_json(layout.episode_dir(root, t.episode_id) / "episode.json")
-        ds.append(meta["result"]["driving_score"])
+        scores.append(meta["result"]["driving_score"])
         expert += meta["driver"]["expert_steps"]
-        summary.frames += meta["driver"]["policy_steps"]  # one policy step per recorded frame
-    summary.learner_ds = float(np.mean(ds)) if ds else float("nan")
-    summary.expert_share = expert / summary.frames if summary.frames else float("nan")
-    summary.wall_time = time.perf_counter() - t0
-    manifest.complete(stage, counts=dict(episodes=len(done), frames=summary.frames, mixed_mean_ds=summary.learner_ds,
-                                         expert_share=summary.expert_share),
-                      status="complete" if len(done) == len(tasks) else "partial")
-    return summary
+        frames += meta["driver"]["policy_steps"]  # one policy step per recorded frame
+    counts = dict(episodes=len(done), frames=frames, mixed_mean_ds=float(np.mean(scores)) if scores else float("nan"),
+                  expert_share=expert / frames if frames else float("nan"))
+    manifest.complete(stage, counts=counts, status="complete" if len(done) == len(tasks) else "partial")
+    return StageResult([f"episodes {len(tasks)} ({len(tasks) - len(todo)} already done), {frames} frames relabelled",
+                        f"mixed driver mean DS {counts['mixed_mean_ds']:.1f}, expert-driven steps "
+                        f"{100 * counts['expert_share']:.0f}%, wall time {time.perf_counter() - t0:.1f} s"],
+                       errors, counts)
 
 
 __all__ = ["DaggerConfig", "DaggerDriver", "dagger", "dagger_episodes", "episode_driver", "relabel"]

@@ -1,4 +1,4 @@
-"""`bevkit collect`: expert rollouts over routes x seeds, with seed-repeat filtering.
+"""The collect stage (`bevkit collect`): expert rollouts over routes x seeds, with seed-repeat filtering.
 
 Every (route, seed index) pair is one task. A task runs the expert; an attempt whose driving
 score is below `min_ds` (or that hits a simulator error) is discarded and repeated with a new
@@ -14,7 +14,7 @@ import shutil
 import time
 import traceback
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,8 @@ from bevkit.backends import BACKENDS, BEHAVIOUR, make_backend, worker_backend
 from bevkit.backends.base import MapGeometry, RouteSpec
 from bevkit.episode import run_episode
 from bevkit.executor import run_tasks
+from bevkit.pipeline_config import ConfigError, build_dataclass
+from bevkit.stages.base import HashOf, RunContext, Stage, StageResult, number
 from bevkit.stores import layout
 from bevkit.stores.dataset import COLLECT, Dataset
 from bevkit.stores.io import atomic_dir, atomic_write_json, write_parquet
@@ -173,27 +175,6 @@ def write_episode(ep_dir: Path, ep, meta: dict) -> None:
         atomic_write_json(tmp / "episode.json", dict(meta, result=ep.result.to_dict()))
 
 
-@dataclass
-class CollectSummary:
-    episodes: int = 0
-    kept: int = 0
-    retried: int = 0  # episodes that needed more than one attempt
-    failed: int = 0  # episodes given up: no attempt reached min_ds
-    attempts: int = 0
-    frames: int = 0
-    skipped: int = 0  # already done before this run
-    wall_time: float = 0.0
-    mean_ds: float = float("nan")
-    errors: list[str] = field(default_factory=list)
-
-    def lines(self) -> list[str]:
-        # given up: every attempt drove and scored below min_ds; failed: the simulator never ran it
-        return [f"episodes {self.episodes}: kept {self.kept}, retried {self.retried}, given up {self.failed}"
-                + (f", failed {len(self.errors)}" if self.errors else "")
-                + f" ({self.attempts} attempts; {self.skipped} already done)",
-                f"frames {self.frames}, expert mean DS {self.mean_ds:.1f}, wall time {self.wall_time:.1f} s"]
-
-
 def plan_routes(cfg: CollectConfig, backend=None) -> list[dict]:
     """The dataset's routes: `cfg.routes` per town, reproducible from `cfg.seed`."""
     backend = backend or make_backend(cfg.backend, **cfg.backend_options())
@@ -206,7 +187,7 @@ def plan_routes(cfg: CollectConfig, backend=None) -> list[dict]:
 
 
 def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = False,
-            progress: bool = True) -> CollectSummary:
+            progress: bool = True) -> StageResult:
     """Run (or resume) the collect stage into dataset folder `root`."""
     root = Path(root)
     t0 = time.perf_counter()
@@ -227,29 +208,65 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
                   layout.routes_path(root), "routes")
     tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]
     todo = [t for t in tasks if not layout.index_entry(root, t.episode_id).exists()]
-    summary = CollectSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
-    summary.errors = run_tasks(run_task, todo, len(tasks), workers, "collect", "episode", progress,
-                               name=lambda t: t.episode_id)
-    index = layout.consolidate_index(root)
-    summary.wall_time = time.perf_counter() - t0
-    _fill_summary(summary, index)
-    done = summary.kept + summary.failed == summary.episodes
-    manifest.complete(STAGE, counts=dict(episodes=summary.episodes, kept=summary.kept, retried=summary.retried,
-                                         failed=summary.failed, attempts=summary.attempts, frames=summary.frames,
-                                         expert_mean_ds=summary.mean_ds),
-                      status="complete" if done else "partial")
-    return summary
+    errors = run_tasks(run_task, todo, len(tasks), workers, "collect", "episode", progress, name=lambda t: t.episode_id)
+    counts = index_counts(layout.consolidate_index(root), len(tasks))
+    done = counts["kept"] + counts["failed"] == counts["episodes"]
+    manifest.complete(STAGE, counts=counts, status="complete" if done else "partial")
+    # given up: every attempt drove and scored below min_ds; failed: the simulator never ran it
+    c = counts
+    lines = [f"episodes {c['episodes']}: kept {c['kept']}, retried {c['retried']}, given up {c['failed']}"
+             + (f", failed {len(errors)}" if errors else "")
+             + f" ({c['attempts']} attempts; {len(tasks) - len(todo)} already done)",
+             f"frames {c['frames']}, expert mean DS {c['expert_mean_ds']:.1f}, "
+             f"wall time {time.perf_counter() - t0:.1f} s"]
+    return StageResult(lines, errors, counts)
 
 
-def _fill_summary(summary: CollectSummary, index: pa.Table) -> None:
+def index_counts(index: pa.Table, episodes: int) -> dict:
+    """The collect stage's counts from its episode index (every attempt of every episode)."""
     rows = index.to_pylist()
     by_ep: dict[str, list[dict]] = {}
     for r in rows:
         by_ep.setdefault(r["episode_id"], []).append(r)
-    summary.attempts = len(rows)
     kept = [r for r in rows if r["status"] == "kept"]
-    summary.kept = len(kept)
-    summary.failed = sum(1 for a in by_ep.values() if not any(r["status"] == "kept" for r in a))
-    summary.retried = sum(1 for a in by_ep.values() if len(a) > 1)
-    summary.frames = sum(r["frames"] for r in kept)
-    summary.mean_ds = float(np.mean([r["driving_score"] for r in kept])) if kept else float("nan")
+    return dict(episodes=episodes, kept=len(kept),
+                retried=sum(1 for a in by_ep.values() if len(a) > 1),
+                failed=sum(1 for a in by_ep.values() if not any(r["status"] == "kept" for r in a)),
+                attempts=len(rows), frames=sum(r["frames"] for r in kept),
+                expert_mean_ds=float(np.mean([r["driving_score"] for r in kept])) if kept else float("nan"))
+
+
+class CollectStage(Stage):
+    """Expert rollouts over routes x seeds (`bevkit collect`)."""
+    name = STAGE
+    config_class = CollectConfig
+
+    @classmethod
+    def from_values(cls, values: dict) -> "CollectStage":
+        cfg = build_dataclass(CollectConfig, values)
+        backend = make_backend(cfg.backend, **cfg.backend_options())
+        if "towns" not in values:  # the backend's first town
+            cfg = replace(cfg, towns=(backend.towns()[0],))
+        if len(set(cfg.towns)) != len(cfg.towns):
+            raise ConfigError(f"a town is named twice: {list(cfg.towns)}", "towns")
+        for town in cfg.towns:
+            try:
+                backend.check_town(town)
+            except ValueError as e:
+                raise ConfigError(str(e), "towns") from None
+        return cls(cfg)
+
+    def params(self, hash_of: HashOf) -> dict:
+        return self.config.params()
+
+    def run(self, root: Path, ctx: RunContext) -> StageResult:
+        return collect(root, self.config, workers=ctx.workers, force=ctx.force, progress=ctx.progress)
+
+    def outputs(self, root: Path) -> list[Path]:
+        return [Dataset(root).index_dir, Dataset(root).episodes_dir]
+
+    @staticmethod
+    def figures(entry: dict) -> str:
+        c = entry.get("counts", {})
+        return (f"episodes {c.get('kept', '?')}/{c.get('episodes', '?')}, frames {c.get('frames', '?')}, "
+                f"expert mean DS {number(c.get('expert_mean_ds'), 1)}")

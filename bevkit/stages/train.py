@@ -1,4 +1,4 @@
-"""The train stage as a pipeline runs it: one CarFormer per representation, same settings,
+"""The train stage: one CarFormer per representation, same settings,
 and named variants, each its own settings over them:
 
     [train.variants.attributes-from-slots]   # run DATASET/carformer/attributes-from-slots
@@ -20,7 +20,8 @@ from pathlib import Path
 
 from bevkit.carformer.config import TrainConfig, default_name
 from bevkit.carformer.train import train
-from bevkit.pipeline_config import ConfigError, build_dataclass
+from bevkit.pipeline_config import ConfigError, Key, build_dataclass, dataclass_keys
+from bevkit.stages.base import HashOf, RunContext, Stage, StageResult, vs_constant_velocity
 from bevkit.stores.dataset import TRAIN, Dataset
 from bevkit.stores.manifest import Manifest, StageConflict, prepare_stage
 from bevkit.stores.names import plain_name
@@ -138,8 +139,8 @@ def params(cfg: TrainStageConfig) -> dict:
 
 
 def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool = True, log=print,
-        changed: tuple[str, ...] | None = None) -> tuple[list[str], dict]:
-    """Train (or resume) every run; returns summary lines and the stage's counts.
+        changed: tuple[str, ...] | None = None) -> StageResult:
+    """Train (or resume) every run.
 
     changed: with force, the runs whose parameters changed (a pipeline's redo for changed
     parameters). Any other run is kept if its own record still matches (its tokenizers and
@@ -157,12 +158,10 @@ def run(root: Path, cfg: TrainStageConfig, force: bool = False, progress: bool =
         l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
         counts[name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv, "parameters": r["trainable_parameters"],
                         "best_epoch": r["best_epoch"]}
-        pct = 100 * (1 - l1 / cv)
         lines.append(f"{name}: {r['trainable_parameters']:,} parameters, best epoch {r['best_epoch']}/{r['epochs']}, "
-                     f"val waypoint L1 {l1:.3f} m, {abs(pct):.0f}% {'below' if pct >= 0 else 'above'} "
-                     f"constant velocity's {cv:.3f} m")
+                     f"val waypoint L1 {l1:.3f} m, {vs_constant_velocity(l1, cv)} constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
-    return lines, counts
+    return StageResult(lines, counts=counts)
 
 
 def train_or_keep(root: Path, c, name: str, force: bool, keep: bool, progress: bool = True, log=print) -> dict:
@@ -176,13 +175,38 @@ def train_or_keep(root: Path, c, name: str, force: bool, keep: bool, progress: b
     return train(root, c, name=name, force=force or keep, progress=progress, log=log)
 
 
-def figures(entry: dict) -> str:
-    parts = []
-    for name, c in (entry.get("counts") or {}).items():
-        l1, cv = c.get("val_waypoint_l1"), c.get("constant_velocity_l1")
-        if isinstance(l1, (int, float)) and isinstance(cv, (int, float)) and cv:
-            pct = 100 * (1 - l1 / cv)
-            parts.append(f"{name} L1 {l1:.2f} m ({abs(pct):.0f}% {'below' if pct >= 0 else 'above'} CV)")
-    return ", ".join(parts) or "-"
+class TrainStage(Stage):
+    """One CarFormer per representation, the named variants and the forecasting fine-tunes."""
+    name = RECORD
+    config_class = TrainStageConfig
+    requires = ("tokenize",)
+    unit = "run"
 
+    @classmethod
+    def keys(cls) -> dict[str, Key]:
+        return {"config": Key(TrainConfig, dataclass_keys(TrainConfig)), "representations": Key("list[str]"),
+                "forecast_tune": Key(ForecastTune, dataclass_keys(ForecastTune)),
+                "variants": Key("tables", dataclass_keys(TrainConfig))}
 
+    @classmethod
+    def from_values(cls, values: dict) -> "TrainStage":
+        return cls(build(values))
+
+    def params(self, hash_of: HashOf) -> dict:
+        return params(self.config)
+
+    def run(self, root: Path, ctx: RunContext) -> StageResult:
+        return run(root, self.config, force=ctx.force, progress=ctx.progress, log=ctx.log, changed=ctx.changed)
+
+    def outputs(self, root: Path) -> list[Path]:
+        names = [name for name, _ in self.config.runs()] + [name for name, _, _ in self.config.tune_runs()]
+        return [Dataset(root).carformer_checkpoint(name) for name in names]
+
+    @staticmethod
+    def figures(entry: dict) -> str:
+        parts = []
+        for name, c in (entry.get("counts") or {}).items():
+            l1, cv = c.get("val_waypoint_l1"), c.get("constant_velocity_l1")
+            if isinstance(l1, (int, float)) and isinstance(cv, (int, float)) and cv:
+                parts.append(f"{name} L1 {l1:.2f} m ({vs_constant_velocity(l1, cv)} CV)")
+        return ", ".join(parts) or "-"

@@ -1,4 +1,4 @@
-"""The dagger stage as a pipeline runs it: DAgger rounds driven by a [train] run, each followed
+"""The dagger stage: DAgger rounds driven by a [train] run, each followed
 by the [train] runs of the named representations trained again with the rounds so far.
 
     [dagger]
@@ -29,12 +29,14 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from bevkit.backends import CLOSED_LOOP
-from bevkit.carformer import stage as train_stage
-from bevkit.carformer.stage import TrainStageConfig, train_or_keep
-from bevkit.dagger import DaggerConfig, dagger, dagger_episodes
+from bevkit.pipeline_config import dataclass_keys
 from bevkit.raster.store import recorded_raster_config
-from bevkit.rasterize import rasterize_episodes
 from bevkit.slots.extract import extract_episodes
+from bevkit.stages import train as train_stage
+from bevkit.stages.base import HashOf, RunContext, Stage, StageResult, vs_constant_velocity
+from bevkit.stages.dagger_round import DaggerConfig, dagger, dagger_episodes
+from bevkit.stages.rasterize import rasterize_episodes
+from bevkit.stages.train import TrainStageConfig, train_or_keep
 from bevkit.stores.dataset import DAGGER, Dataset
 from bevkit.stores.manifest import Manifest, StageConflict, params_hash, prepare_stage
 
@@ -120,8 +122,8 @@ def params(cfg: DaggerStageConfig) -> dict:
 
 def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = False, progress: bool = True,
         changed: tuple[str, ...] | None = None, requested: bool = True,
-        train_changed_only: bool = False) -> tuple[list[str], list[str]]:
-    """Each round, then its runs; -> (summary lines, a round's per-episode errors).
+        train_changed_only: bool = False) -> StageResult:
+    """Each round, then its runs (errors: a round's per-episode errors).
 
     changed: with force, the parameters that changed (a pipeline's redo for them): the rounds
     and each run are then kept where their own records still match (a run added to
@@ -148,22 +150,23 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
             if not keep_rounds:
                 raise
             summary = dagger(root, round_cfg, workers=workers, force=True, progress=progress)
-        lines += [f"round {round_cfg.name}: " + line for line in summary.lines()]
+        lines += [f"round {round_cfg.name}: " + line for line in summary.lines]
         if summary.errors:
-            return lines, list(summary.errors)
+            return StageResult(lines, list(summary.errors))
         scene_lines, errors = round_scenes(root, cfg, k, workers, progress)
         lines += scene_lines
         if errors:
-            return lines, errors  # the stage stays "running": the next run resumes
-        counts["rounds"][round_cfg.name] = {"episodes": summary.episodes, "mixed_mean_ds": summary.learner_ds,
-                                            "expert_share": summary.expert_share}
+            return StageResult(lines, errors)  # the stage stays "running": the next run resumes
+        c = summary.counts
+        counts["rounds"][round_cfg.name] = {"episodes": c["episodes"], "mixed_mean_ds": c["mixed_mean_ds"],
+                                            "expert_share": c["expert_share"]}
         for name, c in cfg.runs(k):
             r = train_or_keep(root, c, name, force, keep_runs, progress, log=lambda *_: None)
             l1, cv = r["val"].get("waypoint_l1"), r["constant_velocity"]["waypoint_l1"]
             counts["runs"][name] = {"val_waypoint_l1": l1, "constant_velocity_l1": cv}
             lines.append(f"{name}: val waypoint L1 {l1:.3f} m against constant velocity's {cv:.3f} m")
     Manifest.load(root).complete(RECORD, counts=counts)
-    return lines, []
+    return StageResult(lines, counts=counts)
 
 
 def scene_stores(cfg: DaggerStageConfig, k: int = 1) -> list[tuple[str, str]]:
@@ -189,20 +192,40 @@ def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 
         if r.errors:
             return lines, r.errors
         x = extract_episodes(root, Dataset(root).savi_checkpoint(slots), slots, bev, episodes, progress=progress)
-        lines.append(f"round {name} in {bev}/ and slots/{slots}/: {r.episodes} episodes "
-                     f"({r.skipped} rasterised before), {x.frames} frames encoded")
+        lines.append(f"round {name} in {bev}/ and slots/{slots}/: {r.counts['episodes']} episodes "
+                     f"({r.counts['skipped']} rasterised before), {x.frames} frames encoded")
     return lines, []
 
 
-def figures(entry: dict) -> str:
-    c = entry.get("counts") or {}
-    parts = []
-    for name, r in (c.get("rounds") or {}).items():
-        if isinstance(r.get("mixed_mean_ds"), (int, float)):
-            parts.append(f"round {name} of {r.get('episodes')} episodes, mixed driver DS {r['mixed_mean_ds']:.1f}")
-    for name, v in (c.get("runs") or {}).items():
-        if isinstance(v.get("val_waypoint_l1"), (int, float)) and v.get("constant_velocity_l1"):
-            pct = 100 * (1 - v["val_waypoint_l1"] / v["constant_velocity_l1"])
-            parts.append(f"{name} L1 {v['val_waypoint_l1']:.2f} m ({abs(pct):.0f}% "
-                         f"{'below' if pct >= 0 else 'above'} CV)")
-    return ", ".join(parts) or "-"
+class DaggerStage(Stage):
+    """DAgger rounds driven by a [train] run, each followed by the retrained runs."""
+    name = RECORD
+    config_class = DaggerStageConfig
+    requires = ("train",)
+
+    @classmethod
+    def keys(cls):
+        return dataclass_keys(DaggerStageConfig, exclude=("train",))  # [train] links in (bevkit.pipeline)
+
+    def params(self, hash_of: HashOf) -> dict:
+        return params(self.config)
+
+    def run(self, root: Path, ctx: RunContext) -> StageResult:
+        # only [train] ran before, redone for some runs' parameters: nothing those runs read
+        # (episodes, BEV, tokenizers, slots) was made again
+        train_only = len(ctx.ran_before) == 1 and ctx.ran_before[0][0] == "train" and ctx.ran_before[0][1] is not None
+        return run(root, self.config, workers=ctx.workers, force=ctx.force, progress=ctx.progress,
+                   changed=ctx.changed, requested=ctx.requested, train_changed_only=train_only)
+
+    @staticmethod
+    def figures(entry: dict) -> str:
+        c = entry.get("counts") or {}
+        parts = []
+        for name, r in (c.get("rounds") or {}).items():
+            if isinstance(r.get("mixed_mean_ds"), (int, float)):
+                parts.append(f"round {name} of {r.get('episodes')} episodes, mixed driver DS {r['mixed_mean_ds']:.1f}")
+        for name, v in (c.get("runs") or {}).items():
+            if isinstance(v.get("val_waypoint_l1"), (int, float)) and v.get("constant_velocity_l1"):
+                parts.append(f"{name} L1 {v['val_waypoint_l1']:.2f} m "
+                             f"({vs_constant_velocity(v['val_waypoint_l1'], v['constant_velocity_l1'])} CV)")
+        return ", ".join(parts) or "-"

@@ -1,4 +1,4 @@
-"""The eval stage as a pipeline runs it: closed-loop driving of the baselines and of every
+"""The eval stage: closed-loop driving of the baselines and of every
 trained CarFormer, forecasting of the slots models, the timing table, and one summary report.
 
 Each drive writes its own results (DATASET/results/drive-BENCHMARK-VARIANT.*, as `bevkit eval
@@ -19,6 +19,7 @@ from bevkit.eval.forecast import evaluate_forecast, markdown
 from bevkit.eval.report import write_results
 from bevkit.eval.timing import markdown as timing_md, measure
 from bevkit.metrics import driving
+from bevkit.stages.base import HashOf, RunContext, Stage, StageResult
 from bevkit.stores.dataset import EVAL, Dataset
 from bevkit.stores.io import atomic_write_bytes, atomic_write_json, read_json
 from bevkit.stores.manifest import Manifest, omit_at_default, prepare_stage
@@ -83,8 +84,8 @@ def stored_result(path: Path, d, sha: str | None) -> dict | None:
 
 
 def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, force: bool = False,
-        progress: bool = True, redrive: bool | None = None) -> tuple[list[str], dict]:
-    """Drive, forecast, time; returns summary lines and the stage's counts.
+        progress: bool = True, redrive: bool | None = None) -> StageResult:
+    """Drive, forecast, time.
 
     A drive whose stored result matches its config and checkpoint hash is not driven again,
     unless `redrive` (default: `force`)."""
@@ -140,12 +141,30 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         counts["timing_ms"] = {r["run"]: r["total_ms"] for r in rows}  # two runs may share a representation
         lines.append("per-step latency: " + ", ".join(f"{r['run']} {r['total_ms']:.1f} ms" for r in rows))
     Manifest.load(root).complete(RECORD, counts=counts)
-    return lines, counts
+    return StageResult(lines, counts=counts)
 
 
-def figures(entry: dict) -> str:
-    counts = entry.get("counts") or {}
-    parts = [f"{v} DS {c['DS']:.1f}" for v, c in counts.get("drive", {}).items()]
-    parts += [f"{name} t+{c['horizon']} FG-ARI {c['CarFormer']:.3f} (Input-Copy {c['Input-Copy']:.3f})"
-              for name, c in counts.get("forecast", {}).items() if "horizon" in c]
-    return ", ".join(parts) or "-"
+class EvalStage(Stage):
+    """Closed-loop driving of the baselines and the trained runs, forecasting, timing."""
+    name = RECORD
+    config_class = EvalStageConfig
+    requires = ("tokenize",)
+    unit = "drive"
+
+    def params(self, hash_of: HashOf) -> dict:
+        return params(self.config, list(self.config.checkpoints))
+
+    def run(self, root: Path, ctx: RunContext) -> StageResult:
+        # a drive result records what it depends on (its policy's config, the checkpoint's hash),
+        # so a redo because earlier stages changed keeps those that still match: the baselines and
+        # every model that was not retrained. --force eval drives everything again.
+        return run(root, self.config, list(self.config.checkpoints), workers=ctx.workers, force=ctx.force,
+                   progress=ctx.progress, redrive=ctx.requested)
+
+    @staticmethod
+    def figures(entry: dict) -> str:
+        counts = entry.get("counts") or {}
+        parts = [f"{v} DS {c['DS']:.1f}" for v, c in counts.get("drive", {}).items()]
+        parts += [f"{name} t+{c['horizon']} FG-ARI {c['CarFormer']:.3f} (Input-Copy {c['Input-Copy']:.3f})"
+                  for name, c in counts.get("forecast", {}).items() if "horizon" in c]
+        return ", ".join(parts) or "-"

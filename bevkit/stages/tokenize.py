@@ -1,19 +1,22 @@
-"""`bevkit fit-tokenizers`: the route-level split and the k-means tokenizers (training split only)."""
+"""The tokenize stage (`bevkit fit-tokenizers`): the route-level split and the k-means tokenizers
+(training split only)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
 from bevkit.data.attributes import object_vectors
+from bevkit.stages.base import HashOf, RunContext, Stage, StageResult
 from bevkit.stores import layout
 from bevkit.stores.dataset import TOKENIZE, Dataset
 from bevkit.stores.io import read_parquet
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.schema import SchemaError
-from bevkit.tokenize.kmeans import DEFAULT_BINS, ROUTE_COLUMNS, TokenizerSet, data_hash, fit_tokenizers
-from bevkit.tokenize.split import save_split, split_routes
+from bevkit.tokenize.kmeans import DEFAULT_BINS, ROUTE_COLUMNS, TokenizerSet, data_hash, describe, fit_tokenizers
+from bevkit.tokenize.split import parse_fractions, save_split, split_routes
 
 STAGE = TOKENIZE
 
@@ -67,3 +70,55 @@ def _normalisation(root: Path, train: list[str], cols: dict[str, np.ndarray]) ->
     if len(obj):
         stats["attributes"] = {"mean": obj.mean(0).tolist(), "std": np.maximum(obj.std(0), 1e-6).tolist()}
     return stats
+
+
+@dataclass(frozen=True)
+class TokenizeConfig:
+    """The split by route and the k-means tokenizers."""
+    speed_bins: int = 14
+    waypoint_bins: int = 24  # per axis
+    target_bins: int = 16  # per axis
+    split: str = "94/3/3"  # train/val/test shares, by route
+    split_seed: int = 0
+    seed: int = 0  # k-means
+
+    def __post_init__(self) -> None:
+        for name in ("speed_bins", "waypoint_bins", "target_bins"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive count, got {getattr(self, name)}")
+        self.fractions()
+
+    def fractions(self) -> tuple[float, float, float]:
+        return parse_fractions(self.split)
+
+    def bins(self) -> dict[str, int]:
+        return {**DEFAULT_BINS, "speed": self.speed_bins, "waypoints": self.waypoint_bins,
+                "target_point": self.target_bins}
+
+
+class TokenizeStage(Stage):
+    name = STAGE
+    config_class = TokenizeConfig
+    requires = ("collect",)
+    unit = "file"
+
+    def params(self, hash_of: HashOf) -> dict:
+        cfg = self.config  # as fit() records them
+        return {"bins": cfg.bins(), "split": list(cfg.fractions()), "split_seed": cfg.split_seed, "seed": cfg.seed,
+                "collect": hash_of("collect")}
+
+    def run(self, root: Path, ctx: RunContext) -> StageResult:
+        cfg = self.config
+        ts = fit(root, cfg.bins(), split=cfg.fractions(), split_seed=cfg.split_seed, seed=cfg.seed, force=ctx.force)
+        f = ts.fitted_on
+        return StageResult([f"fitted on the {f['split']} split: {f['episodes']} episodes, {f['frames']} frames "
+                            f"-> {Dataset(root).tokenizers_path}", *("  " + line for line in describe(ts))])
+
+    def outputs(self, root: Path) -> list[Path]:
+        return [Dataset(root).split_path, Dataset(root).tokenizers_path]
+
+    @staticmethod
+    def figures(entry: dict) -> str:
+        c, b = entry.get("counts", {}), entry.get("params", {}).get("bins", {})
+        return (f"train frames {c.get('train_frames', '?')}, bins speed {b.get('speed', '?')} / "
+                f"waypoints {b.get('waypoints', '?')} / target {b.get('target_point', '?')}")
