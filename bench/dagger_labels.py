@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from bevkit.dagger import dagger_episodes
+from bevkit.stages.dagger_round import dagger_episodes
 from bevkit.stores import layout
 from bevkit.stores.dataset import Dataset
 from bevkit.tokenize.split import load_split

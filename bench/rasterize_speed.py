@@ -74,7 +74,7 @@ def main() -> None:
     cv2.setNumThreads(1)
     root = args.dataset
     if root is None:
-        from bevkit.collect import CollectConfig, collect
+        from bevkit.stages.collect import CollectConfig, collect
         root = Path(tempfile.mkdtemp(prefix="bevkit-bench-")) / "ds"
         collect(root, CollectConfig(routes=args.episodes, density=12.0), progress=False)
     episodes = layout.kept_episodes(root)[: args.episodes]
