@@ -1,12 +1,23 @@
 """Per-episode work goes through an Executor, so stages never care where it runs.
 
-`LocalExecutor` is a process pool (libsumo allows one simulation per process); a distributed
-executor (e.g. Ray) only has to implement `map_unordered`.
+`LocalExecutor` is a process pool on this machine (libsumo allows one simulation per
+process); `RayExecutor` runs the same tasks on a Ray cluster. Which one a command uses is an
+`ExecutorSpec`, set for the duration of a command with `using(spec)`; `workers` caps how many
+tasks run at once either way.
+
+On Ray, a task's worker writes its episode straight into the dataset folder, which is on a
+filesystem every node shares: episodes (Zarr stores of BEV frames, checkpoints' outputs) are
+large, a driver that received and wrote them all would be the bottleneck, and the stores'
+guarantees hold unchanged (each episode written under a temporary name and renamed, so a
+killed worker leaves no half episode; a resumed stage redoes what is missing). Only small
+results (a summary row, a drive's score) travel back to the driver.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import pickle
+from contextlib import contextmanager
+from dataclasses import dataclass
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator, Protocol, Sequence, TypeVar
@@ -138,8 +149,100 @@ class LocalExecutor:
             self._pool = None
 
 
+RAY_INSTALL = "pip install 'bevkit[ray]'"
+
+
+@dataclass(frozen=True)
+class ExecutorSpec:
+    kind: str = "local"  # local: processes on this machine; ray: tasks on a Ray cluster
+    address: str | None = None  # ray: the cluster to join; None: RAY_ADDRESS if set, else a local Ray
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("local", "ray"):
+            raise ValueError(f"unknown executor {self.kind!r}: use local or ray")
+        if self.address is not None and self.kind != "ray":
+            raise ValueError("an address is for the ray executor")
+        if self.kind == "ray":
+            import_ray()  # a missing extra is refused before any work
+
+
+_spec = ExecutorSpec()
+
+
+@contextmanager
+def using(spec: ExecutorSpec) -> Iterator[None]:
+    """Run the per-episode work started inside the block with `spec`'s executor."""
+    global _spec
+    before, _spec = _spec, spec
+    try:
+        yield
+    finally:
+        _spec = before
+
+
 def make_executor(workers: int) -> Executor:
+    if _spec.kind == "ray":
+        return RayExecutor(workers, _spec.address)
     return InlineExecutor() if workers == 1 else LocalExecutor(workers)
+
+
+def import_ray():
+    """The `ray` module; ImportError naming the extra that installs it."""
+    try:
+        import ray  # lazy: an optional extra, for clusters only
+    except ImportError:
+        raise ImportError(f"the ray executor needs Ray: {RAY_INSTALL}") from None
+    return ray
+
+
+def _call(fn: Callable, task):
+    """What a Ray worker runs: one task (module level, so that Ray can ship it by reference)."""
+    return _Portable(fn)(task)
+
+
+class RayExecutor:
+    """Tasks on a Ray cluster, at most `workers` at once, one CPU each. A worker process that
+    dies mid-task (a simulator crash, a node lost) is Ray's to retry: each task is run at most
+    `retries` more times (Ray's `max_retries`, which covers system failures only; an exception
+    the task raises is its result, as with the local pool)."""
+
+    def __init__(self, workers: int, address: str | None = None, retries: int = 1):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers, self.retries = workers, retries
+        self.ray = import_ray()
+        if not self.ray.is_initialized():
+            # the driver's own sys.path and environment travel with the local cluster's workers
+            self.ray.init(address=address, log_to_driver=False, include_dashboard=False,
+                          configure_logging=False)
+        self._remote = self.ray.remote(num_cpus=1, max_retries=retries)(_call)
+
+    def map_unordered(self, fn, tasks):
+        ray = self.ray
+        queue = list(tasks)
+        queue.reverse()
+        fn_ref = ray.put(fn)
+        pending: dict = {}
+        try:
+            while queue or pending:
+                while queue and len(pending) < 2 * self.workers:
+                    task = queue.pop()
+                    pending[self._remote.remote(fn_ref, task)] = task
+                (done,), _ = ray.wait(list(pending), num_returns=1)
+                task = pending.pop(done)
+                try:
+                    yield task, ray.get(done)
+                except ray.exceptions.RayTaskError as e:  # the task raised: its own exception
+                    yield task, e.cause if isinstance(e.cause, BaseException) else RuntimeError(str(e))
+                except ray.exceptions.RayError as e:  # its worker died, retries spent
+                    yield task, RuntimeError(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        except BaseException:  # interrupted or closed by the caller: the running tasks stop too
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+
+    def shutdown(self) -> None:
+        pass  # the connection stays for the command's next stage; Ray closes it at exit
 
 
 def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,

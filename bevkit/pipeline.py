@@ -30,7 +30,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from bevkit.pipeline_config import ConfigError, PipelineError, _type_word, _value_word, coerce, read_toml
+from bevkit.executor import ExecutorSpec
+from bevkit.pipeline_config import (ConfigError, PipelineError, _type_word, _value_word, build_dataclass, coerce,
+                                    dataclass_keys, read_toml)
 from bevkit.stages import dagger as dagger_stage
 from bevkit.stages.base import RunContext, Stage
 from bevkit.stages.registry import ORDER, STAGES
@@ -50,6 +52,7 @@ class Pipeline:
     workers: int
     stages: list[Stage]
     description: str = ""
+    executor: ExecutorSpec = field(default_factory=ExecutorSpec)  # where per-episode work runs ([executor])
 
     def names(self) -> list[str]:
         return [s.name for s in self.stages]
@@ -79,8 +82,11 @@ def load_pipeline(path: Path | str) -> Pipeline:
         raise PipelineError(str(e)) from None
     top: dict[str, Any] = {}
     tables: list[tuple[str, dict]] = []
+    executor = ExecutorSpec()
     for key, value in doc.items():
-        if isinstance(value, dict):
+        if key == "executor":
+            executor = _executor(path, value)
+        elif isinstance(value, dict):
             tables.append((key, value))
         elif key in TOP_KEYS:
             t = TOP_KEYS[key]
@@ -122,7 +128,20 @@ def load_pipeline(path: Path | str) -> Pipeline:
                 raise PipelineError(f"{path}: [{st.name}] needs [{req}] before it")
     return Pipeline(path=path, name=top.get("name", path.stem),
                     dataset=Path(top["dataset"]) if "dataset" in top else None,
-                    workers=top.get("workers", 1), stages=stages, description=top.get("description", ""))
+                    workers=top.get("workers", 1), stages=stages, description=top.get("description", ""),
+                    executor=executor)
+
+
+def _executor(path: Path, table: Any) -> ExecutorSpec:
+    """The [executor] table: kind = "local" | "ray", address = "HOST:PORT" (ray)."""
+    if not isinstance(table, dict):
+        raise PipelineError(f"{path}: executor: expected a table ([executor]), got {_value_word(table)}")
+    try:
+        return build_dataclass(ExecutorSpec, coerce(table, dataclass_keys(ExecutorSpec), ""))
+    except ConfigError as e:
+        raise PipelineError(f"{path}: [executor] " + (f"{e.key}: {e}" if e.key else str(e))) from None
+    except (ValueError, ImportError) as e:
+        raise PipelineError(f"{path}: [executor] {e}") from None
 
 
 def link(stages: list[Stage]) -> None:

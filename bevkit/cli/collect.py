@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from bevkit.backends import BACKENDS
-from bevkit.cli.group import UserError, build_stage, check_output_dir, cli, report
+from bevkit.cli.group import UserError, build_stage, check_output_dir, cli, executor_options, report
 from bevkit.stages.collect import CollectConfig
 from bevkit.stores.manifest import StageConflict
 from bevkit.stores.schema import SchemaError
@@ -41,6 +41,7 @@ from bevkit.stores.schema import SchemaError
               help="Parallel simulations (one process each).")
 @click.option("--force", is_flag=True, help="Redo the stage, discarding what this folder holds of it.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
 def collect(dataset: Path, backend: str, towns: tuple[str, ...], scenarios: tuple[str, ...], routes: int, seeds: int, route_length: float,
             density: float, min_ds: float, max_attempts: int, step_length: float, seed: int, workers: int,
             force: bool, quiet: bool) -> None:

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, report, run_file_option
+from bevkit.cli.group import UserError, cli, executor_options, plain_name_option, report, run_file_option
 
 
 @cli.command("dagger")
@@ -26,6 +26,7 @@ from bevkit.cli.group import UserError, cli, plain_name_option, report, run_file
               help="Parallel simulations (one process each).")
 @click.option("--force", is_flag=True, help="Redo the round, discarding its episodes.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
 def dagger_cmd(dataset: Path, checkpoint: Path, name: str, beta: float, seeds: int, seed: int, savi: Path | None,
                no_creep: bool, workers: int, force: bool, quiet: bool) -> None:
     """One DAgger round on DATASET's training routes: the model drives, the expert labels.

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, \
-    require_dataset, run_file_option
+from bevkit.cli.group import UserError, cli, config_from_options, config_options, executor_options, \
+    plain_name_option, require_dataset, run_file_option
 from bevkit.control import LATERAL
 
 
@@ -53,6 +53,7 @@ def _drive_config() -> type:
 @config_options(_drive_config, "[eval] (benchmark, runs, creep)", "min_speed=3.0")
 @click.option("--name", callback=plain_name_option, help="Variant name in the results (default: from policy, checkpoint and creeping).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
 def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchmark: str | None, runs: int | None,
               workers: int, no_creep: bool, video: bool, lateral: str | None, savi: Path | None, mode: str | None,
               device: str | None, threads: int | None, config_file: Path | None, sets: tuple[str, ...],

@@ -4,6 +4,7 @@ The commands import it; `bevkit.cli` imports the commands (so that they register
 the group."""
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -109,6 +110,35 @@ def build_stage(kind: type, values: dict):
         return kind.from_values(values)
     except ValueError as e:
         raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+
+
+def executor_options(f):
+    """--executor and --ray-address for a command whose work is per-episode tasks: the command
+    runs under that executor (`bevkit.executor.using`). Without Ray installed, `--executor ray`
+    is refused with the line that installs it."""
+    @click.option("--executor", type=click.Choice(["local", "ray"]), default=None,
+                  help="Where the episodes run: local processes, or tasks on a Ray cluster "
+                       "(pip install 'bevkit[ray]'; the dataset on a filesystem every node shares) "
+                       "[default: local].")
+    @click.option("--ray-address", metavar="ADDR",
+                  help="The Ray cluster to join [default: RAY_ADDRESS if set, else a Ray started on this machine].")
+    @functools.wraps(f)
+    def command(*args, executor: str | None, ray_address: str | None, **kwargs):
+        from bevkit.executor import using
+        with using(executor_spec(executor, ray_address)):
+            return f(*args, **kwargs)
+    return command
+
+
+def executor_spec(kind: str | None, address: str | None, default=None):
+    """The ExecutorSpec of --executor / --ray-address (`default` where neither is given)."""
+    from bevkit.executor import ExecutorSpec
+    if kind is None and address is None and default is not None:
+        return default
+    try:
+        return ExecutorSpec(kind or ("ray" if address else "local"), address)
+    except (ValueError, ImportError) as e:
+        raise UserError(str(e)) from None
 
 
 def check_output_dir(path: Path) -> None:

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, build_stage, cli, plain_name_option, report, require_dataset
+from bevkit.cli.group import (UserError, build_stage, cli, executor_options, plain_name_option, report,
+                              require_dataset)
 
 
 @cli.command()
@@ -26,6 +27,7 @@ from bevkit.cli.group import UserError, build_stage, cli, plain_name_option, rep
               help="Parallel processes, one episode each (as every command's --workers).")
 @click.option("--force", is_flag=True, help="Redo this store, discarding what it holds.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
 def rasterize(dataset: Path, enlarge: bool, enlarge_method: str, bev_name: str, seed: int, crowded_colours: str, workers: int,
               force: bool, quiet: bool) -> None:
     """Rasterise every collected frame of DATASET into the BEV store DATASET/BEV/.

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import StageFailed, UserError, check_output_dir, cli
+from bevkit.cli.group import StageFailed, UserError, check_output_dir, cli, executor_spec
 from bevkit.failures import by_cause
 from bevkit.stores.dataset import Dataset
 
@@ -20,8 +20,11 @@ from bevkit.stores.dataset import Dataset
 @click.option("--workers", type=click.IntRange(min=1), help="Parallel processes instead of the pipeline's.")
 @click.option("--dry-run", is_flag=True, help="Validate and show what would run; write nothing.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), help="Where episodes run, instead of the "
+                                                                      "pipeline's [executor] (see `collect --help`).")
+@click.option("--ray-address", metavar="ADDR", help="The Ray cluster to join, instead of the pipeline's.")
 def run(pipeline: Path, start: str | None, stop: str | None, force: tuple[str, ...], dataset: Path | None,
-        workers: int | None, dry_run: bool, quiet: bool) -> None:
+        workers: int | None, dry_run: bool, quiet: bool, executor: str | None, ray_address: str | None) -> None:
     """Run the stages of PIPELINE (a TOML file, see pipelines/) into its dataset folder.
 
     The whole file is checked before any work. A stage whose manifest entry matches its
@@ -29,6 +32,7 @@ def run(pipeline: Path, start: str | None, stop: str | None, force: tuple[str, .
     every stage after it. An interrupted run resumes when the same command is run again.
     Ends with a table: stage, done / skipped / failed, time, key figures.
     """
+    from bevkit.executor import using
     from bevkit.pipeline import PipelineError, Runner, load_pipeline, plan_table, results_table
     from bevkit.stores.manifest import StageConflict
 
@@ -52,7 +56,8 @@ def run(pipeline: Path, start: str | None, stop: str | None, force: tuple[str, .
         return
     check_output_dir(root)
     try:
-        results = runner.run(workers=workers or pipe.workers, progress=not quiet, echo=click.echo)
+        with using(executor_spec(executor, ray_address, default=pipe.executor)):
+            results = runner.run(workers=workers or pipe.workers, progress=not quiet, echo=click.echo)
     except KeyboardInterrupt:
         _table(runner.results, results_table)
         raise

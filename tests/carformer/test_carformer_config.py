@@ -96,8 +96,8 @@ def test_a_pipelines_train_config_and_the_cli_give_the_same_record(fitted, tmp_p
     root = tmp_path / "ds"
     shutil.copytree(fitted, root)
     table = tomllib.loads('[train]\nrepresentations = ["attributes", "slots"]\n' + PIPELINE_CONFIG)["train"]
-    spec = STAGES["train"]  # as `bevkit run` reads the table
-    runs = dict(spec.build(coerce(table, spec.keys, "")).runs())
+    kind = STAGES["train"]  # as `bevkit run` reads the table
+    runs = dict(kind.from_values(coerce(table, kind.keys(), "")).config.runs())
     config_file = tmp_path / "run.toml"  # the attribute run's keys from a file, as --config reads it
     config_file.write_text(PIPELINE_CONFIG.replace("[train.config]", "").replace("[train.config.", "["))
     for rep, keys in (("attributes", ["--config", str(config_file)]), ("slots", CLI_KEYS)):

@@ -163,9 +163,9 @@ def test_a_redone_eval_stage_drives_again_only_what_changed(rastered_dataset, tm
     real = drive.evaluate
     monkeypatch.setattr(drive, "evaluate", lambda *a, **kw: calls.append(1) or real(*a, **kw))
     cfg = EvalStageConfig(benchmark="tiny", runs=1, baselines=("constant-velocity",), forecast=False, timing=False)
-    first, _ = run(root, cfg, [], progress=False)
+    first = run(root, cfg, [], progress=False).lines
     assert len(calls) == 1 and "stored" not in first[0]
-    again, _ = run(root, cfg, [], force=True, redrive=False, progress=False)  # an earlier stage was redone
+    again = run(root, cfg, [], force=True, redrive=False, progress=False).lines  # an earlier stage was redone
     assert len(calls) == 1 and again[0] == first[0].replace(" runs)", " runs, stored result)")
     run(root, cfg, [], force=True, redrive=True, progress=False)  # --force eval
     assert len(calls) == 2
@@ -180,7 +180,8 @@ def test_the_eval_stage_forecasts_its_forecast_only_runs_without_driving_them(tr
     monkeypatch.setattr(drive, "evaluate", lambda *a, **kw: pytest.fail("a forecast-only run was driven"))
     cfg = EvalStageConfig(benchmark="sumo-smoke", runs=1, baselines=(), timing=False, forecast_samples=8,
                           forecast_checkpoints=("slots-quickstart",))
-    lines, counts = run(root, cfg, [], progress=False)
+    result = run(root, cfg, [], progress=False)
+    lines, counts = result.lines, result.counts
     assert counts["drive"] == {} and set(counts["forecast"]) == {"slots-quickstart"}
     saved = json.loads((root / "results" / "forecast-slots-quickstart-t4.json").read_text())
     assert set(saved["vs_input_copy"]) == {"fg_ari", "miou"}

@@ -44,7 +44,7 @@ def test_every_kept_frame_is_rasterised(rastered):
 def test_rerun_skips_other_parameters_refuse_force_redoes(rastered):
     root, _ = rastered
     again = rasterize(root, RasterConfig(enlarge=True), progress=False)
-    assert again.skipped == again.episodes
+    assert again.counts["episodes"] == 2 and "(2 already done)" in again.lines[0]
     with pytest.raises(StageConflict):
         rasterize(root, RasterConfig(enlarge=False), progress=False)
     assert main(["rasterize", str(root), "--no-enlarge", "--bev", "plain", "--quiet"]) == 0
