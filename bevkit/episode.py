@@ -172,6 +172,84 @@ class Driver(Protocol):
     def control(self, state: SimState) -> Control | None: ...
 
 
+@dataclass
+class EpisodeFrame:
+    """A recorded frame (the policy rate), as the driver sees it."""
+
+    state: SimState
+    obs: Observation
+    progress: float  # [m] along the route, as the scorer measures it
+
+
+class EpisodeRun:
+    """One episode advanced a recorded frame at a time: the loop behind `run_episode`, and
+    what a caller that drives step by step (the Gymnasium env, bevkit.envs) runs, so both
+    share every per-step line (scoring, recording, the driver's controls).
+
+    `next_frame()` steps the simulation (the driver's control at every step) up to the next
+    recorded frame and returns it, or None once the episode is over; between two calls the
+    caller gives the driver that frame (`Driver.frame`). `close()` ends the simulation;
+    `finish()` returns the episode's data. See `run_episode` for the arguments.
+    """
+
+    def __init__(self, backend: Backend, spec: RouteSpec, seed: int, fps: float = 2.0,
+                 metrics: MetricsConfig | None = None, sabotage: bool = False, driver: Driver | None = None):
+        if sabotage and driver is not None:
+            raise ValueError("sabotage and driver exclude each other")
+        self.backend, self.driver = backend, driver
+        self.external = sabotage or (driver is not None and not driver.expert)
+        self.route = backend.start(spec, seed, expert=not self.external)
+        self.scorer = DrivingScorer(self.route, metrics or MetricsConfig())
+        self.every = max(int(round(1.0 / (fps * backend.dt))), 1)  # simulation steps per recorded frame
+        self.recorder = Recorder(self.route, backend.dt)
+        self.steps = 0
+        self.over = False
+        self._closed = False
+        self._prev: SimState | None = None
+        self._state: SimState | None = None  # the latest step's, its control not yet asked for
+        if driver is not None:
+            driver.begin(backend, self.route)
+        # An external driver has seen no state before the first step: the ego, inserted at rest,
+        # holds still for that one step.
+        self._control = Control(steer=0.0, throttle=0.0, brake=1.0) if self.external else None
+
+    def next_frame(self) -> EpisodeFrame | None:
+        """Simulate up to the next recorded frame (None: the episode has ended)."""
+        while not self.over:
+            if self._state is not None:  # finish the previous step: its control, the end check
+                if self.driver is not None:
+                    self._control = self.driver.control(self._state)
+                self._prev, self._state = self._state, None
+                self.steps += 1
+                if self.scorer.done:
+                    break
+            state = self.backend.step(self._control)
+            if state is None:  # the simulator removed the ego (arrived, or teleported away)
+                break
+            self.scorer.update(state)
+            self._state = state
+            if self.steps % self.every == 0:
+                obs = self.backend.observe()
+                self.recorder.record(state, self._prev, obs, self.scorer.progress)
+                return EpisodeFrame(state, obs, self.scorer.progress)
+        self.over = True
+        return None
+
+    def close(self) -> None:
+        """End the simulation; only the first call closes the backend."""
+        self.over = True
+        if not self._closed:
+            self._closed = True
+            self.backend.close()
+
+    def finish(self) -> EpisodeData:
+        """Close the simulation and return the episode as recorded and scored."""
+        self.close()
+        result = self.scorer.finish("ended")
+        frames, actors, lights = self.recorder.finish()
+        return EpisodeData(frames, actors, lights, route_table(self.route), result, self.steps)
+
+
 def run_episode(backend: Backend, spec: RouteSpec, seed: int, fps: float = 2.0,
                 metrics: MetricsConfig | None = None, sabotage: bool = False,
                 driver: Driver | None = None) -> EpisodeData:
@@ -181,40 +259,11 @@ def run_episode(backend: Backend, spec: RouteSpec, seed: int, fps: float = 2.0,
     a deliberately bad attempt, used to exercise seed-repeat filtering. `driver` drives the
     ego instead of the expert (closed-loop evaluation): the same loop, scorer and recorder.
     """
-    if sabotage and driver is not None:
-        raise ValueError("sabotage and driver exclude each other")
-    external = sabotage or (driver is not None and not driver.expert)
-    route = backend.start(spec, seed, expert=not external)
-    scorer = DrivingScorer(route, metrics or MetricsConfig())
-    every = max(int(round(1.0 / (fps * backend.dt))), 1)
-    rec = Recorder(route, backend.dt)
-    prev: SimState | None = None
-    brake = Control(steer=0.0, throttle=0.0, brake=1.0)
-    if driver is not None:
-        driver.begin(backend, route)
-    # An external driver has seen no state before the first step: the ego, inserted at rest,
-    # holds still for that one step.
-    control = brake if external else None
-    step = 0
+    run = EpisodeRun(backend, spec, seed, fps, metrics, sabotage, driver)
     try:
-        while True:
-            state = backend.step(control)
-            if state is None:  # the simulator removed the ego (arrived, or teleported away)
-                break
-            scorer.update(state)
-            if step % every == 0:
-                obs = backend.observe()
-                rec.record(state, prev, obs, scorer.progress)
-                if driver is not None:
-                    driver.frame(state, obs, scorer.progress)
+        while (frame := run.next_frame()) is not None:
             if driver is not None:
-                control = driver.control(state)
-            prev = state
-            step += 1
-            if scorer.done:
-                break
+                driver.frame(frame.state, frame.obs, frame.progress)
     finally:
-        backend.close()
-    result = scorer.finish("ended")
-    frames, actors, lights = rec.finish()
-    return EpisodeData(frames, actors, lights, route_table(route), result, step)
+        run.close()
+    return run.finish()

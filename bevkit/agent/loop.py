@@ -80,15 +80,26 @@ class AgentDriver:
     def frame(self, state: SimState, obs: Observation, progress: float) -> None:
         if self.expert:
             return
+        frame = self.agent_frame(state, obs, progress)
         t0 = time.perf_counter()
-        wp = np.asarray(self.policy.act(AgentFrame(index=self.policy_steps, state=state, obs=obs, progress=progress,
-                                                   route=self.route, sim_dt=self.dt)), dtype=np.float64)
+        wp = self.policy.act(frame)
         self.policy_seconds += time.perf_counter() - t0
+        self.drive(wp, frame)
+
+    def agent_frame(self, state: SimState, obs: Observation, progress: float) -> AgentFrame:
+        """What the policy sees at this recorded frame."""
+        return AgentFrame(index=self.policy_steps, state=state, obs=obs, progress=progress, route=self.route,
+                          sim_dt=self.dt)
+
+    def drive(self, waypoints, frame: AgentFrame) -> None:
+        """Follow the waypoints (W, 2) [m, ego frame] predicted at `frame` until the next one:
+        the policy's (`frame`), or an action given from outside (bevkit.envs)."""
+        wp = np.asarray(waypoints, dtype=np.float64)
         if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) < 2 or not np.all(np.isfinite(wp)):
             raise ValueError(f"policy {self.policy.name} returned waypoints of shape {wp.shape} (or non-finite)")
-        e = state.ego
+        e = frame.state.ego
         self.follow(to_world_frame(wp, e.x, e.y, e.yaw), e)
-        self._light = bool(obs.light_hazard)
+        self._light = bool(frame.obs.light_hazard)
         self.policy_steps += 1
 
     def follow(self, world_wp: np.ndarray, ego: EgoState) -> None:
