@@ -96,6 +96,10 @@ class Backend(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def shutdown(self) -> None:
+        """Close the episode and free what the backend keeps across episodes (its files)."""
+        self.close()
+
     def expert_waypoints(self, count: int, every: int) -> np.ndarray:
         """DAgger's oracle: the ego's box centres (N <= count, 2) [m, world] every `every`
         steps had the expert driven from the current state, the simulation left as it was."""

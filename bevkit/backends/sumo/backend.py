@@ -56,7 +56,7 @@ class SumoBackend(Backend):
         self.town_dir = town_dir
         self._running = False
         self._fork: ExpertFork | None = None  # the expert's look-ahead process, started on first use
-        self._tmp = tempfile.TemporaryDirectory(prefix="bevkit-sumo-")
+        self._tmp: tempfile.TemporaryDirectory | None = None  # traffic and fork files, made on first use
 
     # ---- towns and routes -------------------------------------------------------------
     def towns(self) -> list[str]:
@@ -118,7 +118,7 @@ class SumoBackend(Backend):
         self._plan = list(route.edges)
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
         horizon = self.traffic.warmup + 0.8 * dense.length + 5.0 + 60.0
-        traffic_file = Path(self._tmp.name) / "traffic.rou.xml"
+        traffic_file = self._tmp_dir() / "traffic.rou.xml"
         self._sampler = TripSampler(edges_by_class(net_path), self.traffic, seed)
         self._target = int(round(self.traffic.density * lane_km(net_path)))
         self._top_up_steps = max(int(round(self.traffic.top_up_every / self.dt)), 1)
@@ -181,7 +181,7 @@ class SumoBackend(Backend):
         it back here corrupted the episode), so the episode goes on untouched."""
         if self._expert:
             raise RuntimeError("expert_waypoints needs an externally driven ego")
-        path = str(Path(self._tmp.name) / "fork.xml")
+        path = str(self._tmp_dir() / "fork.xml")
         libsumo.simulation.saveState(path)
         _trim_lane_change_states(path)
         if self._fork is None:
@@ -442,6 +442,19 @@ class SumoBackend(Backend):
         if self._running:
             libsumo.close()
             self._running = False
+
+    def shutdown(self) -> None:
+        """Close the episode and remove the backend's temporary folder (traffic and fork
+        files); a later episode makes a new one."""
+        self.close()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def _tmp_dir(self) -> Path:
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="bevkit-sumo-")
+        return Path(self._tmp.name)
 
 
 _LC_STATE = re.compile(r'lcStateBase="([^" ]+)(?: [^"]*)"')
