@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 import shutil
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
@@ -92,3 +92,30 @@ def rastered_dataset(small_dataset, tmp_path_factory) -> Path:
     assert main(["fit-tokenizers", str(root), "--split", "50/50/0", "--speed-bins", "6",
                  "--waypoint-bins", "8", "--target-bins", "6"]) == 0
     return root
+
+
+def _untrained_carformer(root, path, representation="slots", context=2, tokenizers=None, num_objects=4,
+                         scene_dim=32, extra=None):
+    from bevkit.carformer.checkpoint import save_checkpoint
+    from bevkit.carformer.model import CarFormer, CarFormerConfig
+    from bevkit.data.carformer import SampleConfig
+    from bevkit.stores.dataset import Dataset
+    from bevkit.tokenize.kmeans import TokenizerSet
+
+    tk = TokenizerSet.load(Dataset(root).tokenizers_path)
+    cfg = CarFormerConfig(representation=representation, context=context, num_objects=num_objects,
+                          scene_dim=scene_dim, target_bins=tuple(tk["target_point"].bins),
+                          light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
+                          waypoint_bins=tuple(tk["waypoints"].bins), n_layer=1, n_head=2, n_embd=32, n_inner=64,
+                          dropout=0.0)
+    sample = SampleConfig(representation=representation, context=context)
+    save_checkpoint(path, CarFormer(cfg), {"sample_config": asdict(sample), "tokenizers": tokenizers or tk.to_json(),
+                                           "train_config": {}, **(extra or {})})
+    return path
+
+
+@pytest.fixture
+def untrained_carformer():
+    """untrained_carformer(root, path, representation, ...): a tiny random CarFormer checkpoint
+    at `path` built on the dataset's tokenizers (test modules cannot import from conftest)."""
+    return _untrained_carformer

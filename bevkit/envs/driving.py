@@ -36,7 +36,7 @@ from bevkit.agent.frames import N_WAYPOINTS, AgentFrame, DrivingPolicy, EpisodeI
 from bevkit.agent.loop import AgentDriver
 from bevkit.agent.raster import LiveRasterizer
 from bevkit.backends import make_backend
-from bevkit.backends.base import SimulationError
+from bevkit.backends.base import RouteSpec, SimulationError
 from bevkit.control import Control, ControllerConfig
 from bevkit.envs.episodes import BenchmarkEpisodes, TownEpisodes
 from bevkit.episode import EpisodeFrame, EpisodeRun, route_segments, target_points
@@ -108,6 +108,15 @@ class DrivingEnv(gym.Env):
         self.episode: EpisodeInfo | None = None  # the current episode, as a DrivingPolicy is told it
         self._bev: np.ndarray | None = None
         self._obs: dict | None = None
+        self._ds = 0.0
+
+    @property
+    def routes(self) -> list[RouteSpec]:
+        """A benchmark env's routes as planned (reset's `route` option indexes them); [] for
+        an env that draws its routes."""
+        if isinstance(self.source, BenchmarkEpisodes):
+            return list(self.source.specs(self.backend))
+        return []
 
     # ---- gymnasium API -----------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
@@ -127,6 +136,7 @@ class DrivingEnv(gym.Env):
         if first is None:
             raise SimulationError(f"{ep.name}: the episode ended before its first frame")
         self._see(first)
+        self._ds = 0.0  # [%] the DS rewarded so far: the episode's return is its DS
         return self._obs, {"episode": ep.name, "route_length": float(self._run.route.length),
                            **self._progress_info(self._run.scorer.result(), 0)}
 
@@ -134,7 +144,7 @@ class DrivingEnv(gym.Env):
         if self._run is None or self.frame is None:
             raise RuntimeError("call reset() before step(), and again once an episode has ended")
         scorer = self._run.scorer
-        before = scorer.result()
+        seen = len(scorer.result().infractions)
         # float64 as the evaluation's policies answer: the same waypoints give the same controls
         self._driver.drive(np.asarray(action, dtype=np.float64), self.frame)
         nxt = self._run.next_frame()
@@ -142,13 +152,14 @@ class DrivingEnv(gym.Env):
             self._see(nxt)
         done = nxt is None or scorer.done
         result = scorer.finish("ended") if done else scorer.result()
-        info = self._progress_info(result, len(before.infractions))
+        info = self._progress_info(result, seen)
         truncated = done and result.termination == "timeout"
         if done:
             info.update(DS=result.driving_score, RC=result.route_completion, IS=result.infraction_score,
                         termination=result.termination, distance_driven=result.distance_driven)
             self._end_run()
-        return self._obs, float(result.driving_score - before.driving_score), done and not truncated, truncated, info
+        reward, self._ds = result.driving_score - self._ds, result.driving_score
+        return self._obs, float(reward), done and not truncated, truncated, info
 
     def render(self) -> np.ndarray | None:
         """rgb_array: the latest BEV in colour, (S, S, 3) uint8, the ego as a white box."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-from dataclasses import asdict
 
 import pytest
 
@@ -13,29 +12,9 @@ from bevkit.cli import main
 pytest.importorskip("bevkit.carformer.infer")
 
 
-def _checkpoint(root, path, representation="slots", context=2, tokenizers=None, num_objects=4, scene_dim=32,
-                extra=None):
-    from bevkit.carformer.checkpoint import save_checkpoint
-    from bevkit.carformer.model import CarFormer, CarFormerConfig
-    from bevkit.data.carformer import SampleConfig
-    from bevkit.stores.dataset import Dataset
-    from bevkit.tokenize.kmeans import TokenizerSet
-
-    tk = TokenizerSet.load(Dataset(root).tokenizers_path)
-    cfg = CarFormerConfig(representation=representation, context=context, num_objects=num_objects,
-                          scene_dim=scene_dim, target_bins=tuple(tk["target_point"].bins),
-                          light_bins=tk["light"].bins[0], speed_bins=tk["speed"].bins[0],
-                          waypoint_bins=tuple(tk["waypoints"].bins), n_layer=1, n_head=2, n_embd=32, n_inner=64,
-                          dropout=0.0)
-    sample = SampleConfig(representation=representation, context=context)
-    save_checkpoint(path, CarFormer(cfg), {"sample_config": asdict(sample), "tokenizers": tokenizers or tk.to_json(),
-                                           "train_config": {}, **(extra or {})})
-    return path
-
-
 @pytest.mark.parametrize("representation,shape", [("slots", (4, 32)), ("attributes", (16, 6))])
 def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp_path, monkeypatch, representation,
-                                                           shape):
+                                                           shape, untrained_carformer):
     from dataclasses import replace
 
     from bevkit.eval import benchmarks
@@ -48,7 +27,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
     smoke = benchmarks.get_benchmark("sumo-smoke")
     tiny = replace(smoke, name="tiny", routes=(replace(smoke.routes[0], length=60.0),))
     monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", tiny)
-    ckpt = _checkpoint(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
+    ckpt = untrained_carformer(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
     res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny", runs=1),
                    progress=False)
     assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
@@ -65,7 +44,7 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
         assert e["policy_steps"] > 5 and 0 <= e["driving_score"] <= 100
 
 
-def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_path, capsys):
+def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_path, capsys, untrained_carformer):
     from bevkit.stores.dataset import Dataset
     from bevkit.tokenize.kmeans import TokenizerSet
 
@@ -74,17 +53,17 @@ def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_pa
     other["fitted_on"]["dataset"] = "0123456789abcdef"
     refitted = copy.deepcopy(tk)
     refitted["attributes"]["speed"]["centroids"][0][0] -= 0.5
-    wrong_slots = _checkpoint(pipeline_dataset, tmp_path / "k" / "best.pt", num_objects=7)
+    wrong_slots = untrained_carformer(pipeline_dataset, tmp_path / "k" / "best.pt", num_objects=7)
     from bevkit.raster.store import recorded_raster_config
     plain = recorded_raster_config(pipeline_dataset).params()
     plain["enlarge"] = False  # trained on a rasterisation without enlargement
-    wrong_bev = _checkpoint(pipeline_dataset, tmp_path / "e" / "best.pt", extra={"bev_params": plain})
-    right_bev = _checkpoint(pipeline_dataset, tmp_path / "f" / "best.pt",
+    wrong_bev = untrained_carformer(pipeline_dataset, tmp_path / "e" / "best.pt", extra={"bev_params": plain})
+    right_bev = untrained_carformer(pipeline_dataset, tmp_path / "f" / "best.pt",
                             extra={"bev_params": recorded_raster_config(pipeline_dataset).params()})
     stray = tmp_path / "stray.pt"
     stray.write_text(json.dumps({"not": "a checkpoint"}))
-    cases = [(_checkpoint(pipeline_dataset, tmp_path / "a" / "best.pt", tokenizers=other), "fitted on dataset"),
-             (_checkpoint(pipeline_dataset, tmp_path / "b" / "best.pt", tokenizers=refitted), "'speed' tokenizer"),
+    cases = [(untrained_carformer(pipeline_dataset, tmp_path / "a" / "best.pt", tokenizers=other), "fitted on dataset"),
+             (untrained_carformer(pipeline_dataset, tmp_path / "b" / "best.pt", tokenizers=refitted), "'speed' tokenizer"),
              (wrong_slots, "expects 7 slots"), (wrong_bev, "trained on BEV parameters"), (stray, "stray.pt")]
     for path, message in cases:
         assert main(["eval", "drive", str(pipeline_dataset), "--checkpoint", str(path), "--benchmark", "sumo-smoke",
