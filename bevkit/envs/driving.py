@@ -20,8 +20,9 @@ Action: `action="waypoints"` (default): (4, 2) ego-frame waypoints [m], 0.5 s ap
 the policy step. Reward: the step's change of the running DS [%], so an episode's return is
 its DS. `info` holds the step's infractions, their counts so far and the route progress; at
 the episode's end also DS, RC, IS and the termination (timeout truncates; every other end
-terminates). `env.unwrapped.frame` / `.episode` are what a bevkit `DrivingPolicy` reads
-(`act(frame)`, `reset(episode)`), so a CarFormer checkpoint drives the env as it drives eval.
+terminates), with the last frame's observation. `env.unwrapped.frame` and `.episode` are what
+a bevkit `DrivingPolicy` reads (`act(frame)`, `reset(episode)`), so a CarFormer checkpoint
+drives the env as it drives `bevkit eval drive`.
 """
 from __future__ import annotations
 
@@ -140,7 +141,7 @@ class DrivingEnv(gym.Env):
         return self._obs, {"episode": ep.name, "route_length": float(self._run.route.length),
                            **self._progress_info(self._run.scorer.result(), 0)}
 
-    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         if self._run is None or self.frame is None:
             raise RuntimeError("call reset() before step(), and again once an episode has ended")
         scorer = self._run.scorer
