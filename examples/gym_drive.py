@@ -22,6 +22,8 @@ parser.add_argument("--checkpoint", help="a CarFormer checkpoint (best.pt): the 
 parser.add_argument("--policy", default="carformer", help="or constant-velocity, expert-waypoints")
 parser.add_argument("--runs", type=int, default=1, help="repetitions of every route (eval drive's --runs)")
 args = parser.parse_args()
+if args.policy == "carformer" and not args.checkpoint:
+    parser.error("the carformer policy needs --checkpoint")
 torch.set_num_threads(1)  # batch-1 inference: one thread is fastest (eval drive's default too)
 
 options = dict(dataset=args.dataset, checkpoint=args.checkpoint) if args.policy == "carformer" else {}
@@ -37,7 +39,8 @@ for run in range(args.runs):
         while not done:
             _obs, _reward, terminated, truncated, info = env.step(policy.act(env.unwrapped.frame))
             done = terminated or truncated
-        print(f"run {run} {info['termination']}: DS {info['DS']:.3f} RC {info['RC']:.3f} IS {info['IS']:.4f}")
+        print(f"{env.unwrapped.episode.episode} {info['termination']}: DS {info['DS']:.3f} RC {info['RC']:.3f} "
+              f"IS {info['IS']:.4f}")
         scores.append(info["DS"])
     runs.append(float(np.mean(scores)))
 env.close()
