@@ -32,6 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("carformer", ("bevkit.carformer",)),
     ("agent", ("bevkit.agent",)),
     ("eval", ("bevkit.eval",)),
+    ("envs", ("bevkit.envs",)),  # the Gymnasium env: the agent's loop and the benchmarks behind gym's API
     ("stages", ("bevkit.stages", "bevkit.info", "bevkit.pipeline", "bevkit.pipeline_config")),
     ("cli", ("bevkit.cli", "bevkit.__main__")),
 )
