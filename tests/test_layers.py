@@ -32,6 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("carformer", ("bevkit.carformer",)),
     ("agent", ("bevkit.agent",)),
     ("eval", ("bevkit.eval",)),
+    ("export", ("bevkit.export",)),
     ("stages", ("bevkit.collect", "bevkit.rasterize", "bevkit.fit_tokenizers", "bevkit.dagger",
                 "bevkit.dagger_stage", "bevkit.slots.stage", "bevkit.carformer.stage", "bevkit.eval.stage",
                 "bevkit.info", "bevkit.pipeline", "bevkit.pipeline_config", "bevkit.pipeline_stages")),

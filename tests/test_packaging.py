@@ -22,10 +22,17 @@ def requirement_name(req: str) -> str:
     return re.split(r"[<>=~!;\[ ]", req, maxsplit=1)[0].strip().lower().replace("_", "-")
 
 
-def imported_top_level(folder: Path) -> set[str]:
+def imported_top_level(folder: Path, module_level_only: bool = False) -> set[str]:
+    """Top-level names of the packages imported under `folder`; with `module_level_only`, only
+    the imports outside functions (what importing the module needs)."""
     names = set()
     for f in folder.rglob("*.py"):
-        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+        tree = ast.parse(f.read_text(), str(f))
+        in_function = {id(n) for fn in ast.walk(tree) if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef))
+                       for n in ast.walk(fn)}
+        for node in ast.walk(tree):
+            if module_level_only and id(node) in in_function:
+                continue
             if isinstance(node, ast.Import):
                 names |= {a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -45,12 +52,19 @@ def undeclared(imports: set[str], declared: set[str]) -> list[str]:
 
 
 def test_every_imported_package_is_declared():
+    """A module-level import is a dependency; one inside a function may instead be an optional
+    extra's (the code that needs it says how to install it)."""
     declared = {requirement_name(r) for r in project()["dependencies"]}
+    extras = {requirement_name(r) for reqs in project()["optional-dependencies"].values() for r in reqs}
+    assert undeclared(imported_top_level(ROOT / "bevkit", module_level_only=True), declared) == []
+    assert "datasets" in imported_top_level(ROOT / "bevkit") - imported_top_level(ROOT / "bevkit", True)
+    assert undeclared(imported_top_level(ROOT / "bevkit"), declared | extras) == []
     imports = imported_top_level(ROOT / "bevkit")
     assert {"scipy", "gymnasium", "tomli", "safetensors", "traci", "sumo"} <= imports  # the scan sees them
-    assert undeclared(imports, declared) == []
+    assert undeclared(imports, declared) == ["datasets (datasets)"]  # the `hf` extra's, imported where used
     # the scan would tell: without scipy and gymnasium declared, as before
-    assert undeclared(imports, declared - {"scipy", "gymnasium"}) == ["gymnasium (gymnasium)", "scipy (scipy)"]
+    assert undeclared(imports, declared - {"scipy", "gymnasium"}) == ["datasets (datasets)", "gymnasium (gymnasium)",
+                                                                       "scipy (scipy)"]
     assert "tomli>=2.0; python_version < '3.11'" in project()["dependencies"]
 
 
