@@ -1,6 +1,7 @@
 """Pictures of what the stages produced: BEV channels in colour beside the SAVi input."""
 from __future__ import annotations
 
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -36,38 +37,60 @@ def frame_tile(bev: np.ndarray, savi: np.ndarray, palette: np.ndarray, scale: in
     return cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
-def grid_png(tiles: list[np.ndarray], path: Path, columns: int = 4, labels: list[str] | None = None) -> Path:
-    """Save tiles (same size) as one PNG grid."""
+HEADER = 24  # [px] the band above a grid that names its panels
+
+
+def grid_png(tiles: list[np.ndarray], path: Path, columns: int = 4, labels: list[str] | None = None,
+             panels: list[str] | None = None) -> Path:
+    """Save tiles (same size) as one PNG grid. `labels` name each tile (drawn in its corner);
+    `panels` name the side-by-side pictures every tile is made of, in a band above each grid
+    column (a tile of n panels is split into n equal parts)."""
     h, w = tiles[0].shape[:2]
     rows = (len(tiles) + columns - 1) // columns
-    canvas = np.full((rows * (h + 6), columns * (w + 6), 3), 255, np.uint8)
+    top = HEADER if panels else 0
+    canvas = np.full((top + rows * (h + 6), columns * (w + 6), 3), 255, np.uint8)
+    for c in range(columns if panels else 0):
+        for k, name in enumerate(panels):
+            x = c * (w + 6) + k * w // len(panels) + 4
+            cv2.putText(canvas, name, (x, HEADER - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     for i, t in enumerate(tiles):
         r, c = divmod(i, columns)
-        canvas[r * (h + 6):r * (h + 6) + h, c * (w + 6):c * (w + 6) + w] = t
+        y = top + r * (h + 6)
+        canvas[y:y + h, c * (w + 6):c * (w + 6) + w] = t
         if labels:
-            cv2.putText(canvas, labels[i], (c * (w + 6) + 6, r * (h + 6) + 18), cv2.FONT_HERSHEY_SIMPLEX,
+            cv2.putText(canvas, labels[i], (c * (w + 6) + 6, y + 18), cv2.FONT_HERSHEY_SIMPLEX,
                         0.5, (255, 255, 255), 1, cv2.LINE_AA)
     path = Path(path)
     atomic_write_png(path, canvas[..., ::-1])
     return path
 
 
-def episode_video(tiles, path: Path, fps: float = 2.0) -> Path:
-    """Frames (iterable of same-size RGB tiles) -> MP4, written under a temporary name and
-    renamed into place once whole: an interrupted rollout leaves no truncated video."""
+def episode_video(tiles, path: Path, fps: float = 2.0, crf: int = 18) -> Path:
+    """Frames (iterable of same-size RGB tiles) -> an H.264 MP4 in yuv420p, the form every
+    browser plays (OpenCV's mp4v, MPEG-4 Part 2, plays in none); the index (moov) goes first so
+    that playback starts before the whole file has loaded. Odd sizes are padded to even ones
+    (yuv420p halves the chroma planes). Written under a temporary name and renamed into place
+    once whole: an interrupted rollout leaves no truncated video."""
+    import av  # lazy: only the writers of videos load FFmpeg
+
     path = Path(path)
-    with atomic_file(path, keep_suffix=True) as tmp:  # OpenCV picks the container by the suffix
-        writer = None
+    with atomic_file(path) as tmp:
+        container, stream = None, None
         try:
             for t in tiles:
-                if writer is None:
-                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (t.shape[1], t.shape[0]))
-                    if not writer.isOpened():
-                        raise OSError(f"could not open a video writer for {path}")
-                writer.write(np.ascontiguousarray(t[..., ::-1]))
+                if container is None:
+                    container = av.open(str(tmp), mode="w", format="mp4", options={"movflags": "+faststart"})
+                    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+                    stream.height, stream.width = t.shape[0] + t.shape[0] % 2, t.shape[1] + t.shape[1] % 2
+                    stream.pix_fmt = "yuv420p"
+                    stream.options = {"crf": str(crf)}  # near lossless: thin lane markings stay sharp
+                frame = np.pad(t, ((0, stream.height - t.shape[0]), (0, stream.width - t.shape[1]), (0, 0)))
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
+            if container is not None:
+                container.mux(stream.encode())  # flush the frames the encoder holds back
         finally:
-            if writer is not None:
-                writer.release()
+            if container is not None:
+                container.close()
     return path
 
 

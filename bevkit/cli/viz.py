@@ -16,7 +16,8 @@ from bevkit.stores.dataset import Dataset
               help="BEV store to draw: DATASET/NAME.")
 @click.option("--frames", "n_frames", type=click.IntRange(min=1), default=12, show_default=True,
               help="Frames in the PNG grid, evenly spread over the episode.")
-@click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps).")
+@click.option("--video", is_flag=True, help="Also write an MP4 of the whole episode (2 fps, H.264 yuv420p: plays "
+                                           "in a browser).")
 @click.option("--checkpoint", type=click.Path(path_type=Path), callback=run_file_option,
               help="A SAVi checkpoint: draw input | reconstruction | slot masks | true instances instead.")
 @click.option("--out", type=click.Path(path_type=Path), help="Output folder (default DATASET/viz).")
@@ -50,7 +51,8 @@ def viz(dataset: Path, episode: str | None, store: str, n_frames: int, video: bo
         return
     data = bev_store.read(episode, idx, ("bev", "savi"))
     tiles = [frame_tile(b, s, palette) for b, s in zip(data["bev"], data["savi"])]
-    png = grid_png(tiles, out / f"{episode}.{store}.png", labels=[f"frame {i}" for i in idx])
+    png = grid_png(tiles, out / f"{episode}.{store}.png", labels=[f"frame {i}" for i in idx],
+                   panels=["BEV (channels in colour, ego white)", "SAVi input"])
     click.echo(f"wrote {png}")
     if video:
         chunk = 64
@@ -81,5 +83,6 @@ def _reconstructions(bev_store, episode: str, idx, checkpoint: Path, out: Path) 
     cur = bev_store.read(episode, idx, ("savi", "instances"))
     tiles = reconstruction_tiles(model, prev, downsample(cur["savi"], s), downsample(cur["instances"], s),
                                  bev_store.palette)
-    png = grid_png(tiles, out / f"{episode}.savi.png", columns=2, labels=[f"frame {i}" for i in idx])
+    png = grid_png(tiles, out / f"{episode}.savi.png", columns=2, labels=[f"frame {i}" for i in idx],
+                   panels=["input", "reconstruction", "slot masks", "true instances"])
     click.echo(f"wrote {png} (input | reconstruction | slot masks | true instances)")
