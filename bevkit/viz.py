@@ -1,6 +1,8 @@
-"""Pictures of what the stages produced: BEV channels in colour beside the SAVi input."""
+"""Pictures of what the stages produced: BEV channels in colour beside the SAVi input, their
+videos (H.264, for browsers), and the loss curves of a training run."""
 from __future__ import annotations
 
+import json
 from fractions import Fraction
 from pathlib import Path
 
@@ -121,3 +123,69 @@ def reconstruction_tiles(model, savi_prev: np.ndarray, savi_cur: np.ndarray, ins
     bar = np.full((size, 4, 3), 255, np.uint8)
     return [np.concatenate([up(palette[s]), bar, up(r), bar, up(id_colours(k)), bar, up(id_colours(g))], axis=1)
             for s, r, k, g in zip(savi_cur, recon, slot_ids, instances)]
+
+
+# The columns of a run's metrics.jsonl that are bookkeeping, not curves.
+NOT_CURVES = {"step", "epoch", "time", "lr", "grad_norm"}
+
+
+def curve_series(rows: list[dict]) -> dict[str, tuple[list[float], list[float]]]:
+    """metrics.jsonl rows -> name -> (steps, values) of every numeric column that is not
+    bookkeeping; nested tables are flattened ("train/loss", "val/waypoint_l1"). Rows without a
+    step count by epoch (CarFormer logs both)."""
+    out: dict[str, tuple[list[float], list[float]]] = {}
+
+    def add(prefix: str, table: dict, x: float) -> None:
+        for k, v in table.items():
+            name = f"{prefix}{k}"
+            if isinstance(v, dict):
+                add(f"{name}/", v, x)
+            elif isinstance(v, (int, float)) and not isinstance(v, bool) and k not in NOT_CURVES \
+                    and np.isfinite(v):
+                xs, ys = out.setdefault(name, ([], []))
+                xs.append(x)
+                ys.append(float(v))
+
+    for row in rows:
+        x = row.get("step", row.get("epoch"))
+        if isinstance(row, dict) and isinstance(x, (int, float)):
+            add("", row, float(x))
+    return out
+
+
+def loss_curves(metrics: Path, path: Path) -> Path | None:
+    """A run's metrics.jsonl -> PNG: the losses (log scale where all are positive) above the
+    other metrics (validation FG-ARI, waypoint L1, ...), against the optimiser step. None (and no
+    file) where the log holds no curve yet. Lines the log cannot parse are skipped."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: only the end of a run plots
+    from matplotlib.figure import Figure
+
+    rows = []
+    for line in Path(metrics).read_text(errors="replace").splitlines() if Path(metrics).exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:  # a last line a kill cut short
+            continue
+    series = curve_series([r for r in rows if isinstance(r, dict)])
+    if not series:
+        return None
+    losses = {k: v for k, v in series.items() if "loss" in k or k.startswith("train/")}  # CarFormer: its loss parts
+    others = {k: v for k, v in series.items() if k not in losses}
+    groups = [g for g in (losses, others) if g]
+    fig = Figure(figsize=(8, 3.2 * len(groups)), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    for i, group in enumerate(groups):
+        ax = fig.add_subplot(len(groups), 1, i + 1)
+        for name, (xs, ys) in sorted(group.items()):
+            ax.plot(xs, ys, label=name, marker="." if len(xs) < 30 else None)
+        if group is losses and all(y > 0 for _, ys in group.values() for y in ys):
+            ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss" if group is losses else "metric")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(Path(metrics).parent.name)
+    path = Path(path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path

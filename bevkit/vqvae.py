@@ -38,8 +38,9 @@ from bevkit.stores.io import atomic_write_json
 from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import remove_inside
-from bevkit.stores.runs import BEST, LAST, METRICS, RESULT, adopt, existing
+from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, adopt, existing
 from bevkit.stores.schema import SchemaError
+from bevkit.viz import loss_curves
 
 
 @dataclass(frozen=True)
@@ -342,6 +343,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
     result = evaluate_vqvae(root, out / BEST, bev_name=bev_name, frames=eval_frames)
     result["train_seconds_this_run"] = time.perf_counter() - t0
     atomic_write_json(out / RESULT, result)
+    loss_curves(out / METRICS, out / CURVES)
     manifest.complete(vqvae_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "miou": result["miou"], "perplexity": result["perplexity"]})
     return result

@@ -37,7 +37,9 @@ from bevkit.stores.io import atomic_write_json
 from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import Manifest, prepare_stage
 from bevkit.stores.names import remove_inside
+from bevkit.stores.runs import CURVES, METRICS
 from bevkit.stores.schema import SchemaError
+from bevkit.viz import loss_curves
 from bevkit.vqvae import load_frozen_vqvae
 
 
@@ -262,6 +264,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if "waypoint_l1" in ck["val"]:
         result["l1_vs_constant_velocity"] = 1 - ck["val"]["waypoint_l1"] / baseline["waypoint_l1"]
     atomic_write_json(out / "result.json", result)
+    loss_curves(out / METRICS, out / CURVES)
     # reload: other stages (e.g. SAVi training) may have written the manifest since we began
     m = Manifest.load(root)
     if m.stage(train_record(name)) is None:

@@ -27,8 +27,9 @@ from bevkit.stores.io import atomic_write_json, read_json
 from bevkit.stores.jsonlog import trim_log
 from bevkit.stores.manifest import Manifest, omit_at_default, params_hash, prepare_stage
 from bevkit.stores.names import remove_inside
-from bevkit.stores.runs import BEST, LAST, METRICS, RESULT, adopt, run_file
+from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, adopt, run_file
 from bevkit.stores.schema import SchemaError
+from bevkit.viz import loss_curves
 
 EVAL_BATCH = 32
 VAL_CLIPS = 64  # clips of the periodic validation
@@ -186,6 +187,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
     result = evaluate(root, out / BEST, bev_name=bev_name, clips=cfg.eval_clips)
     result["train_seconds_this_run"] = time.perf_counter() - t0
     atomic_write_json(out / RESULT, result)
+    loss_curves(out / METRICS, out / CURVES)
     manifest.complete(slots_train_record(name), counts={"steps": step, "parameters": model.num_parameters(),
                                                 "fg_ari": result["fg_ari"]["mean"], "miou": result["miou"]["mean"]})
     return result
