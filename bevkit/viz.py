@@ -11,6 +11,7 @@ import numpy as np
 
 from bevkit.raster.bev import BEVConfig, CHANNELS
 from bevkit.stores.io import atomic_file, atomic_write_png
+from bevkit.stores.jsonlog import flat_numbers
 
 # Drawn in this order, later over earlier (RGB).
 CHANNEL_COLOURS: dict[str, tuple[int, int, int]] = {
@@ -125,31 +126,23 @@ def reconstruction_tiles(model, savi_prev: np.ndarray, savi_cur: np.ndarray, ins
             for s, r, k, g in zip(savi_cur, recon, slot_ids, instances)]
 
 
-# The columns of a run's metrics.jsonl that are bookkeeping, not curves.
-NOT_CURVES = {"step", "epoch", "time", "lr", "grad_norm"}
+NOT_CURVES = {"lr", "grad_norm"}  # numbers of a metrics row that are settings or diagnostics, not curves
 
 
 def curve_series(rows: list[dict]) -> dict[str, tuple[list[float], list[float]]]:
-    """metrics.jsonl rows -> name -> (steps, values) of every numeric column that is not
-    bookkeeping; nested tables are flattened ("train/loss", "val/waypoint_l1"). Rows without a
-    step count by epoch (CarFormer logs both)."""
+    """metrics.jsonl rows -> name -> (steps, values) of every number that is not bookkeeping;
+    nested tables are flattened ("train/loss", "val/waypoint_l1"). Rows without a step count by
+    epoch (CarFormer logs both)."""
     out: dict[str, tuple[list[float], list[float]]] = {}
-
-    def add(prefix: str, table: dict, x: float) -> None:
-        for k, v in table.items():
-            name = f"{prefix}{k}"
-            if isinstance(v, dict):
-                add(f"{name}/", v, x)
-            elif isinstance(v, (int, float)) and not isinstance(v, bool) and k not in NOT_CURVES \
-                    and np.isfinite(v):
-                xs, ys = out.setdefault(name, ([], []))
-                xs.append(x)
-                ys.append(float(v))
-
     for row in rows:
         x = row.get("step", row.get("epoch"))
-        if isinstance(row, dict) and isinstance(x, (int, float)):
-            add("", row, float(x))
+        if not isinstance(x, (int, float)):
+            continue
+        for name, value in flat_numbers(row).items():
+            if name not in NOT_CURVES:
+                xs, ys = out.setdefault(name, ([], []))
+                xs.append(float(x))
+                ys.append(value)
     return out
 
 

@@ -17,7 +17,6 @@ last.pt, metrics.jsonl, result.json}, the names of every trained run (`bevkit.st
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -35,10 +34,10 @@ from bevkit.slots.data import split_episodes
 from bevkit.stores.checkpoint import load_model_checkpoint, save_model_checkpoint
 from bevkit.stores.dataset import Dataset, vqvae_train_record
 from bevkit.stores.io import atomic_write_json
-from bevkit.stores.jsonlog import trim_log
+from bevkit.stores.jsonlog import MetricsLog, trim_log
 from bevkit.stores.manifest import prepare_stage
 from bevkit.stores.names import remove_inside
-from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, adopt, existing
+from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, TENSORBOARD, adopt, existing
 from bevkit.stores.schema import SchemaError
 from bevkit.viz import loss_curves
 
@@ -283,8 +282,9 @@ def lr_at(step: int, steps: int, lr: float, warmup: int) -> float:
 
 def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int = 16, lr: float = 1e-3,
                 name: str = "default", force: bool = False, progress: bool = True, seed: int = 0,
-                bev_name: str = "bev", eval_frames: int = 512, log=print) -> dict:
-    """Train (or resume from last.pt) on the training split; returns the held-out evaluation."""
+                bev_name: str = "bev", eval_frames: int = 512, log=print, tensorboard: bool = False) -> dict:
+    """Train (or resume from last.pt) on the training split; returns the held-out evaluation.
+    `tensorboard`: also log to TensorBoard (RUN/tensorboard/)."""
     if steps < 1 or batch_size < 1 or lr <= 0 or eval_frames < 1:
         raise ValueError("steps, batch_size and eval_frames must be >= 1, lr > 0")
     root = Path(root)
@@ -314,7 +314,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
         f"{cfg.grid}x{cfg.grid} grid; {len(frames)} training frames; device {device}")
     bar = progress_bar(total=steps, initial=step, desc="vqvae train", unit="step", enabled=progress)
     trim_log(adopt(out, METRICS), "step", step)  # rows past last.pt's step: a kill before it was saved
-    logf = open(out / METRICS, "a")
+    logf = MetricsLog(out / METRICS, out / TENSORBOARD if tensorboard else None, resume_step=step)
     t0, every = time.perf_counter(), max(steps // 20, 50)
     try:
         model.train()
@@ -330,8 +330,7 @@ def train_vqvae(root: Path, cfg: VQVAEConfig, steps: int = 2000, batch_size: int
             bar.update(1)
             bar.set_postfix(bce=f"{stats['bce']:.4f}", ppl=f"{stats['perplexity']:.0f}")
             if step % 10 == 0:
-                logf.write(json.dumps({"step": step, **stats, "lr": lr_at(step, steps, lr, warmup),
-                                       "time": time.perf_counter() - t0}) + "\n")
+                logf.write({"step": step, **stats, "lr": lr_at(step, steps, lr, warmup), "time": time.perf_counter() - t0})
             if step % every == 0 or step == steps:
                 logf.flush()
                 save_vqvae(last, model, {"optimizer": opt.state_dict(), "step": step, "rng": rng.bit_generator.state,

@@ -7,7 +7,6 @@ Resumable at epoch boundaries from last.pt.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -34,10 +33,10 @@ from bevkit.slots.model import savi_for
 from bevkit.slots.store import slot_geometry
 from bevkit.stores.dataset import Dataset, train_record
 from bevkit.stores.io import atomic_write_json
-from bevkit.stores.jsonlog import trim_log
+from bevkit.stores.jsonlog import MetricsLog, trim_log
 from bevkit.stores.manifest import Manifest, prepare_stage
 from bevkit.stores.names import remove_inside
-from bevkit.stores.runs import CURVES, METRICS
+from bevkit.stores.runs import CURVES, METRICS, TENSORBOARD
 from bevkit.stores.schema import SchemaError
 from bevkit.viz import loss_curves
 from bevkit.vqvae import load_frozen_vqvae
@@ -95,9 +94,10 @@ def _loader(ds: CarFormerDataset, cfg: TrainConfig, shuffle: bool, rank: int, wo
 
 
 def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = False, progress: bool = True,
-          log=print) -> dict:
+          log=print, tensorboard: bool = False) -> dict:
     """Train (or resume) CarFormer; returns the final result (best validation metrics and the
-    constant-velocity baseline on the same samples)."""
+    constant-velocity baseline on the same samples). `tensorboard`: also log to TensorBoard
+    (RUN/tensorboard/)."""
     root = Path(root)
     name = name or default_name(cfg)
     out = Dataset(root).carformer_dir(name)
@@ -201,7 +201,8 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     bar = progress_bar(total=total, initial=step, desc=f"train {name}", unit="step", enabled=progress and main_proc)
     if main_proc:  # rows of epochs after the checkpoint's: a kill before last.pt was saved
         trim_log(out / "metrics.jsonl", "epoch", epoch)
-    logf = open(out / "metrics.jsonl", "a") if main_proc else None
+    logf = MetricsLog(out / METRICS, out / TENSORBOARD if tensorboard else None, resume_step=step) \
+        if main_proc else None
     t0 = time.perf_counter()
     try:
         while epoch < cfg.epochs:
@@ -237,7 +238,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                 rec = {"epoch": epoch, "step": step, "lr": lr_at(step - 1, total, warmup, cfg),
                        "grad_norm": float(gnorm), "train": train_means, "val": val,
                        "time": time.perf_counter() - t0}
-                logf.write(json.dumps(rec) + "\n")
+                logf.write(rec)
                 logf.flush()
                 extra = {"train_config": cfg.params(), "sample_config": asdict(sample), "tokenizers": tokenizers,
                          "version": code_version(), "epoch": epoch, "step": step, "val": val, **bev_params}

@@ -102,6 +102,26 @@ def config_from_options(config_class: type, config_file: Path | None, sets: tupl
         raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
 
 
+def log_option(f):
+    """--log jsonl|tensorboard, for a command that trains a model."""
+    return click.option("--log", "log_to", type=click.Choice(["jsonl", "tensorboard"]), default="jsonl",
+                        show_default=True, help="Training curves: RUN/metrics.jsonl (always); tensorboard: also "
+                        "TensorBoard events in RUN/tensorboard/ (needs the `tensorboard` extra).")(f)
+
+
+def tensorboard_wanted(log_to: str) -> bool:
+    """Whether --log asks for TensorBoard; a UserError (exit 2, before any work) where it does
+    and the package is missing."""
+    if log_to != "tensorboard":
+        return False
+    from bevkit.stores.jsonlog import MissingTensorBoard, check_tensorboard
+    try:
+        check_tensorboard()
+    except MissingTensorBoard as e:
+        raise UserError(str(e)) from None
+    return True
+
+
 def check_output_dir(path: Path) -> None:
     """Refuse what cannot hold a dataset: files, folders we cannot write (tried for real,
     since permission bits say little to root), non-empty folders that are not datasets."""

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, report, \
-    require_dataset, run_file_option
+    require_dataset, run_file_option, log_option, tensorboard_wanted
 from bevkit.stores.dataset import Dataset
 
 
@@ -53,10 +53,11 @@ def _slot_train_config() -> type:
                    "OpenMP threads spin waiting for busy cores.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@log_option
 def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resolution: int | None, steps: int | None,
               batch_size: int | None, lr: float | None, clip_length: int | None, bf16: bool | None,
               seed: int | None, config_file: Path | None, sets: tuple[str, ...], name: str, bev_name: str,
-              threads: int | None, force: bool, quiet: bool) -> None:
+              threads: int | None, force: bool, quiet: bool, log_to: str) -> None:
     """Train SAVi on DATASET's SAVi input images (training split, 2-frame clips at 2 fps by default).
     Resumable: the same command continues from the last checkpoint. Ends with FG-ARI and mIoU
     on the test split. The options set the common keys; every other one (warmup, fg_weight,
@@ -67,11 +68,13 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
     options = {"preset": preset, "num_slots": num_slots, "resolution": resolution, "steps": steps,
                "batch_size": batch_size, "lr": lr, "clip_length": clip_length, "bf16": bf16, "seed": seed}
     cfg = config_from_options(SlotTrainConfig, config_file, sets, options)
+    tensorboard = tensorboard_wanted(log_to)
     if threads:
         import torch
         torch.set_num_threads(threads)
     try:
-        result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo)
+        result = train(dataset, cfg, name=name, bev_name=bev_name, force=force, progress=not quiet, log=click.echo,
+                       tensorboard=tensorboard)
     except _errors() as e:
         raise UserError(str(e)) from None
     _print_eval(result)

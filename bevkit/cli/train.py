@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_options, plain_name_option, require_dataset
+from bevkit.cli.group import (UserError, cli, config_options, log_option, plain_name_option, require_dataset,
+                              tensorboard_wanted)
 from bevkit.pipeline_config import command_values
 from bevkit.stores.dataset import Dataset
 
@@ -59,11 +60,12 @@ def _train_config() -> type:
                                                           "REPRESENTATION-PRESET].")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@log_option
 def train_cmd(dataset: Path, representation: str | None, preset: str | None, config_file: Path | None,
               sets: tuple[str, ...], context: int | None, horizon: int | None, epochs: int | None,
               batch_size: int | None, lr: float | None, init: Path | None, slots_name: str | None,
               dagger: tuple[str, ...], threads: int | None, seed: int | None, name: str | None, force: bool,
-              quiet: bool) -> None:
+              quiet: bool, log_to: str) -> None:
     """Train CarFormer on DATASET's training split; keep the best validation-loss checkpoint.
 
     Each time step is the token sequence  g_x g_y l v | z_1..z_K | r_1 r_2 | q_1..q_2W
@@ -71,7 +73,7 @@ def train_cmd(dataset: Path, representation: str | None, preset: str | None, con
     L1 of the GRU waypoints + cross-entropy of the waypoint tokens + alpha x forecasting of
     the scene at t + f (MSE on slots / attribute vectors, cross-entropy on VQ-VAE codes).
 
-    Writes DATASET/carformer/NAME/{best.pt, last.pt, metrics.jsonl, result.json}; the same
+    Writes DATASET/carformer/NAME/{best.pt, last.pt, metrics.jsonl, loss.png, result.json}; the same
     command resumes from last.pt. Under `torchrun --nproc-per-node N -m bevkit train ...` it
     trains with DDP. Ends with validation waypoint L1 next to a constant-velocity baseline.
 
@@ -103,11 +105,12 @@ def train_cmd(dataset: Path, representation: str | None, preset: str | None, con
                                  f"{cfg.representation}")
     except ValueError as e:
         raise UserError(str(e)) from None
+    tensorboard = tensorboard_wanted(log_to)
     if threads:
         import torch
         torch.set_num_threads(threads)
     try:
-        result = train(dataset, cfg, name=name, force=force, progress=not quiet, log=click.echo)
+        result = train(dataset, cfg, name=name, force=force, progress=not quiet, log=click.echo, tensorboard=tensorboard)
     except _errors() as e:
         raise UserError(str(e)) from None
     if not result:  # a DDP worker other than rank 0

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
+from bevkit.cli.group import UserError, cli, log_option, plain_name_option, require_dataset, tensorboard_wanted
 from bevkit.stores.dataset import Dataset
 
 
@@ -34,21 +34,24 @@ def vqvae() -> None:
               help="BEV store to train on: DATASET/NAME.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@log_option
 def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps: int, batch_size: int, lr: float,
-              seed: int, name: str, bev_name: str, force: bool, quiet: bool) -> None:
+              seed: int, name: str, bev_name: str, force: bool, quiet: bool, log_to: str) -> None:
     """Train the VQ-VAE on DATASET's BEV frames (training split; needs `bevkit rasterize` and
     `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
-    checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, result.json} and
+    checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, loss.png, result.json} and
     ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
     from bevkit.vqvae import preset, train_vqvae
 
     require_dataset(dataset)
     if not (dataset / bev_name).is_dir():
         raise UserError(f"{dataset / bev_name}: no BEV store (run `bevkit rasterize {dataset}` first)")
+    tensorboard = tensorboard_wanted(log_to)
     try:
         cfg = preset(preset_name, codebook_size=codebook_size)
         result = train_vqvae(dataset, cfg, steps=steps, batch_size=batch_size, lr=lr, name=name, force=force,
-                             progress=not quiet, seed=seed, bev_name=bev_name, log=click.echo)
+                             progress=not quiet, seed=seed, bev_name=bev_name, log=click.echo,
+                             tensorboard=tensorboard)
     except _errors() as e:
         raise UserError(str(e)) from None
     print_eval(result)

@@ -8,7 +8,6 @@ metrics.jsonl, result.json.
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,10 +23,10 @@ from bevkit.slots.data import FrameBank
 from bevkit.slots.model import SAVi, load_checkpoint, save_checkpoint
 from bevkit.stores.dataset import Dataset, slots_train_record
 from bevkit.stores.io import atomic_write_json, read_json
-from bevkit.stores.jsonlog import trim_log
+from bevkit.stores.jsonlog import MetricsLog, trim_log
 from bevkit.stores.manifest import Manifest, omit_at_default, params_hash, prepare_stage
 from bevkit.stores.names import remove_inside
-from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, adopt, run_file
+from bevkit.stores.runs import BEST, CURVES, LAST, METRICS, RESULT, TENSORBOARD, adopt, run_file
 from bevkit.stores.schema import SchemaError
 from bevkit.viz import loss_curves
 
@@ -118,8 +117,9 @@ def _autocast(device: torch.device, bf16: bool):
 
 
 def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str = "bev", force: bool = False,
-          progress: bool = True, log=print) -> dict:
-    """Train (or resume) SAVi; returns the final evaluation."""
+          progress: bool = True, log=print, tensorboard: bool = False) -> dict:
+    """Train (or resume) SAVi; returns the final evaluation. `tensorboard`: also log to
+    TensorBoard (RUN/tensorboard/)."""
     root = Path(root)
     out = Dataset(root).savi_dir(name)
     model_cfg = cfg.model_config()
@@ -157,7 +157,7 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
         f"{model_cfg.resolution} px; {len(bank)} training frames; device {device}")
     bar = progress_bar(total=cfg.steps, initial=step, desc="slots train", unit="step", enabled=progress)
     trim_log(adopt(out, METRICS), "step", step)  # rows past last.pt's step: a kill before it was saved
-    logf = open(out / METRICS, "a")
+    logf = MetricsLog(out / METRICS, out / TENSORBOARD if tensorboard else None, resume_step=step)
     t0, every = time.perf_counter(), cfg.checkpoint_every
     try:
         model.train()
@@ -168,13 +168,12 @@ def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.5f}")
             if step % 10 == 0:
-                logf.write(json.dumps({"step": step, "loss": loss.item(), "grad_norm": float(gnorm),
-                                       "lr": lr_at(step, cfg), "time": time.perf_counter() - t0}) + "\n")
+                logf.write({"step": step, "loss": loss.item(), "grad_norm": float(gnorm), "lr": lr_at(step, cfg),
+                            "time": time.perf_counter() - t0})
             if step % every == 0 or step == cfg.steps:
                 if val_bank is not None:  # a learning curve in object terms, not only the loss
                     ev = evaluate_model(model, val_bank, VAL_CLIPS)
-                    logf.write(json.dumps({"step": step, "val_fg_ari": ev["fg_ari"]["mean"],
-                                           "val_miou": ev["miou"]["mean"]}) + "\n")
+                    logf.write({"step": step, "val_fg_ari": ev["fg_ari"]["mean"], "val_miou": ev["miou"]["mean"]})
                     bar.set_postfix(loss=f"{loss.item():.5f}", val_fg_ari=f"{ev['fg_ari']['mean']:.3f}")
                 logf.flush()
                 save_checkpoint(last, model, {"optimizer": opt.state_dict(), "step": step,

@@ -6,6 +6,7 @@
     RUN/metrics.jsonl  the training curve, one JSON object a line
     RUN/result.json    the final evaluation
     RUN/loss.png       the curves of metrics.jsonl, drawn when the run ends (bevkit.viz.loss_curves)
+    RUN/tensorboard/   the same rows as TensorBoard events, where asked for (`--log tensorboard`)
 
 SAVi and VQ-VAE runs made before these names hold checkpoint.pt, log.jsonl and eval.json:
 readers go through `run_file` / `existing`, which find the old name where the new one is missing.
@@ -15,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 BEST, LAST, METRICS, RESULT, CURVES = "best.pt", "last.pt", "metrics.jsonl", "result.json", "loss.png"
+TENSORBOARD = "tensorboard"
 OLD_NAMES = {BEST: "checkpoint.pt", METRICS: "log.jsonl", RESULT: "eval.json"}
 
 
@@ -42,4 +44,4 @@ def adopt(run: str | Path, name: str) -> Path:
     return path
 
 
-__all__ = ["BEST", "CURVES", "LAST", "METRICS", "OLD_NAMES", "RESULT", "adopt", "existing", "run_file"]
+__all__ = ["BEST", "CURVES", "LAST", "METRICS", "OLD_NAMES", "RESULT", "TENSORBOARD", "adopt", "existing", "run_file"]

@@ -1,14 +1,17 @@
-"""Every training run ends with RUN/loss.png, drawn from its metrics.jsonl."""
+"""Every training run ends with RUN/loss.png, drawn from its metrics.jsonl; with --log
+tensorboard the same rows also go to TensorBoard events in RUN/tensorboard/."""
 from __future__ import annotations
 
 import json
 import shutil
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
 from bevkit.cli import main
+from bevkit.stores.jsonlog import MetricsLog
 from bevkit.viz import curve_series, loss_curves
 
 SAVI_ROWS = [{"step": 10, "loss": 0.5, "grad_norm": 1.0, "lr": 1e-4, "time": 1.0},
@@ -58,8 +61,40 @@ def test_a_savi_run_ends_with_its_loss_curve(ds):
     assert img is not None and np.ptp(img) > 100
 
 
-def test_a_carformer_run_ends_with_its_loss_curve(ds, capsys):
+def _scalars(folder) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_metrics_log_writes_the_rows_and_their_numbers_to_tensorboard(tmp_path):
+    pytest.importorskip("tensorboard")
+    log = MetricsLog(tmp_path / "metrics.jsonl", tmp_path / "tb")
+    for row in CARFORMER_ROWS:
+        log.write(row)
+    log.close()
+    assert [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()] == CARFORMER_ROWS
+    tb = _scalars(tmp_path / "tb")
+    assert sorted(tb) == ["grad_norm", "lr", "train/gru", "train/loss", "val/loss", "val/waypoint_l1"]
+    assert [s for s, _ in tb["val/loss"]] == [4, 8, 12] and tb["train/loss"][0][1] == pytest.approx(2.0)
+
+
+def test_a_carformer_run_ends_with_its_loss_curve_and_logs_to_tensorboard(ds, capsys):
+    pytest.importorskip("tensorboard")
     assert main(["train", str(ds), "--representation", "attributes", "--epochs", "2", "--batch-size", "16",
-                 "--quiet", "--name", "curve"]) == 0
-    img = cv2.imread(str(ds / "carformer" / "curve" / "loss.png"))
+                 "--quiet", "--name", "curve", "--log", "tensorboard"]) == 0
+    run = ds / "carformer" / "curve"
+    img = cv2.imread(str(run / "loss.png"))
     assert img is not None and np.ptp(img) > 100
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    tb = _scalars(run / "tensorboard")
+    assert [v for _, v in tb["val/loss"]] == pytest.approx([r["val"]["loss"] for r in rows])
+
+
+def test_log_tensorboard_without_the_package_is_one_line_exit_2(ds, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # its import -> ImportError
+    assert main(["slots", "train", str(ds), "--steps", "2", "--quiet", "--log", "tensorboard"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "pip install 'bevkit[tensorboard]'" in err and len(err.splitlines()) == 1
+    assert not (ds / "savi").exists()
