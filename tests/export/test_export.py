@@ -162,6 +162,18 @@ def test_small_data_files_start_a_new_file_per_episode(rastered_dataset, tmp_pat
     assert sum(pq.read_metadata(p).num_rows for p in (out / "data").rglob("*.parquet")) == summary.frames
 
 
+def test_small_hf_shards_are_named_as_datasets_expects(rastered_dataset, tmp_path):
+    datasets = pytest.importorskip("datasets")
+    out = tmp_path / "hf"
+    summary = export_dataset(rastered_dataset, out, "hf", file_size_mb=0.01, progress=False)
+    names = sorted(p.name for p in (out / "data").iterdir())
+    expected = [f"{s}-{k:05d}-of-{n:05d}.parquet" for s, n in sorted(summary.splits.items()) for k in range(n)]
+    assert names == expected  # one episode a shard here, each split's shards numbered of their count
+    dd = datasets.load_dataset(str(out), cache_dir=str(tmp_path / "cache"))
+    assert {s: len(set(d["episode_id"])) for s, d in dd.items()} == summary.splits
+    assert sum(len(d) for d in dd.values()) == summary.frames
+
+
 @pytest.mark.parametrize("args, message", [
     (["export", "{tmp}/missing", "{tmp}/out", "--format", "lerobot"], "holds no bevkit dataset"),
     (["export", "{ds}", "{tmp}/out", "--format", "zarr"], "Invalid value for '--format'"),
