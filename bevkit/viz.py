@@ -1,6 +1,9 @@
-"""Pictures of what the stages produced: BEV channels in colour beside the SAVi input."""
+"""Pictures of what the stages produced: BEV channels in colour beside the SAVi input, their
+videos (H.264, for browsers), and the loss curves of a training run."""
 from __future__ import annotations
 
+import json
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -8,6 +11,7 @@ import numpy as np
 
 from bevkit.raster.bev import BEVConfig, CHANNELS
 from bevkit.stores.io import atomic_file, atomic_write_png
+from bevkit.stores.jsonlog import flat_numbers
 
 # Drawn in this order, later over earlier (RGB).
 CHANNEL_COLOURS: dict[str, tuple[int, int, int]] = {
@@ -36,38 +40,60 @@ def frame_tile(bev: np.ndarray, savi: np.ndarray, palette: np.ndarray, scale: in
     return cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
-def grid_png(tiles: list[np.ndarray], path: Path, columns: int = 4, labels: list[str] | None = None) -> Path:
-    """Save tiles (same size) as one PNG grid."""
+HEADER = 24  # [px] the band above a grid that names its panels
+
+
+def grid_png(tiles: list[np.ndarray], path: Path, columns: int = 4, labels: list[str] | None = None,
+             panels: list[str] | None = None) -> Path:
+    """Save tiles (same size) as one PNG grid. `labels` name each tile (drawn in its corner);
+    `panels` name the side-by-side pictures every tile is made of, in a band above each grid
+    column (a tile of n panels is split into n equal parts)."""
     h, w = tiles[0].shape[:2]
     rows = (len(tiles) + columns - 1) // columns
-    canvas = np.full((rows * (h + 6), columns * (w + 6), 3), 255, np.uint8)
+    top = HEADER if panels else 0
+    canvas = np.full((top + rows * (h + 6), columns * (w + 6), 3), 255, np.uint8)
+    for c in range(columns if panels else 0):
+        for k, name in enumerate(panels):
+            x = c * (w + 6) + k * w // len(panels) + 4
+            cv2.putText(canvas, name, (x, HEADER - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     for i, t in enumerate(tiles):
         r, c = divmod(i, columns)
-        canvas[r * (h + 6):r * (h + 6) + h, c * (w + 6):c * (w + 6) + w] = t
+        y = top + r * (h + 6)
+        canvas[y:y + h, c * (w + 6):c * (w + 6) + w] = t
         if labels:
-            cv2.putText(canvas, labels[i], (c * (w + 6) + 6, r * (h + 6) + 18), cv2.FONT_HERSHEY_SIMPLEX,
+            cv2.putText(canvas, labels[i], (c * (w + 6) + 6, y + 18), cv2.FONT_HERSHEY_SIMPLEX,
                         0.5, (255, 255, 255), 1, cv2.LINE_AA)
     path = Path(path)
     atomic_write_png(path, canvas[..., ::-1])
     return path
 
 
-def episode_video(tiles, path: Path, fps: float = 2.0) -> Path:
-    """Frames (iterable of same-size RGB tiles) -> MP4, written under a temporary name and
-    renamed into place once whole: an interrupted rollout leaves no truncated video."""
+def episode_video(tiles, path: Path, fps: float = 2.0, crf: int = 18) -> Path:
+    """Frames (iterable of same-size RGB tiles) -> an H.264 MP4 in yuv420p, the form every
+    browser plays (OpenCV's mp4v, MPEG-4 Part 2, plays in none); the index (moov) goes first so
+    that playback starts before the whole file has loaded. Odd sizes are padded to even ones
+    (yuv420p halves the chroma planes). Written under a temporary name and renamed into place
+    once whole: an interrupted rollout leaves no truncated video."""
+    import av  # lazy: only the writers of videos load FFmpeg
+
     path = Path(path)
-    with atomic_file(path, keep_suffix=True) as tmp:  # OpenCV picks the container by the suffix
-        writer = None
+    with atomic_file(path) as tmp:
+        container, stream = None, None
         try:
             for t in tiles:
-                if writer is None:
-                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (t.shape[1], t.shape[0]))
-                    if not writer.isOpened():
-                        raise OSError(f"could not open a video writer for {path}")
-                writer.write(np.ascontiguousarray(t[..., ::-1]))
+                if container is None:
+                    container = av.open(str(tmp), mode="w", format="mp4", options={"movflags": "+faststart"})
+                    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+                    stream.height, stream.width = t.shape[0] + t.shape[0] % 2, t.shape[1] + t.shape[1] % 2
+                    stream.pix_fmt = "yuv420p"
+                    stream.options = {"crf": str(crf)}  # near lossless: thin lane markings stay sharp
+                frame = np.pad(t, ((0, stream.height - t.shape[0]), (0, stream.width - t.shape[1]), (0, 0)))
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
+            if container is not None:
+                container.mux(stream.encode())  # flush the frames the encoder holds back
         finally:
-            if writer is not None:
-                writer.release()
+            if container is not None:
+                container.close()
     return path
 
 
@@ -98,3 +124,61 @@ def reconstruction_tiles(model, savi_prev: np.ndarray, savi_cur: np.ndarray, ins
     bar = np.full((size, 4, 3), 255, np.uint8)
     return [np.concatenate([up(palette[s]), bar, up(r), bar, up(id_colours(k)), bar, up(id_colours(g))], axis=1)
             for s, r, k, g in zip(savi_cur, recon, slot_ids, instances)]
+
+
+NOT_CURVES = {"lr", "grad_norm"}  # numbers of a metrics row that are settings or diagnostics, not curves
+
+
+def curve_series(rows: list[dict]) -> dict[str, tuple[list[float], list[float]]]:
+    """metrics.jsonl rows -> name -> (steps, values) of every number that is not bookkeeping;
+    nested tables are flattened ("train/loss", "val/waypoint_l1"). Rows without a step count by
+    epoch (CarFormer logs both)."""
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    for row in rows:
+        x = row.get("step", row.get("epoch"))
+        if not isinstance(x, (int, float)):
+            continue
+        for name, value in flat_numbers(row).items():
+            if name not in NOT_CURVES:
+                xs, ys = out.setdefault(name, ([], []))
+                xs.append(float(x))
+                ys.append(value)
+    return out
+
+
+def loss_curves(metrics: Path, path: Path) -> Path | None:
+    """A run's metrics.jsonl -> PNG: the losses (log scale where all are positive) above the
+    other metrics (validation FG-ARI, waypoint L1, ...), against the optimiser step. None (and no
+    file) where the log holds no curve yet. Lines the log cannot parse are skipped."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: only the end of a run plots
+    from matplotlib.figure import Figure
+
+    rows = []
+    for line in Path(metrics).read_text(errors="replace").splitlines() if Path(metrics).exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:  # a last line a kill cut short
+            continue
+    series = curve_series([r for r in rows if isinstance(r, dict)])
+    if not series:
+        return None
+    losses = {k: v for k, v in series.items() if "loss" in k or k.startswith("train/")}  # CarFormer: its loss parts
+    others = {k: v for k, v in series.items() if k not in losses}
+    groups = [g for g in (losses, others) if g]
+    fig = Figure(figsize=(8, 3.2 * len(groups)), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    for i, group in enumerate(groups):
+        ax = fig.add_subplot(len(groups), 1, i + 1)
+        for name, (xs, ys) in sorted(group.items()):
+            ax.plot(xs, ys, label=name, marker="." if len(xs) < 30 else None)
+        if group is losses and all(y > 0 for _, ys in group.values() for y in ys):
+            ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss" if group is losses else "metric")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(Path(metrics).parent.name)
+    path = Path(path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path

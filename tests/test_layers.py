@@ -33,6 +33,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("agent", ("bevkit.agent",)),
     ("eval", ("bevkit.eval",)),
     ("envs", ("bevkit.envs",)),  # the Gymnasium env: the agent's loop and the benchmarks behind gym's API
+    ("export", ("bevkit.export",)),
     ("stages", ("bevkit.stages", "bevkit.info", "bevkit.pipeline", "bevkit.pipeline_config")),
     ("cli", ("bevkit.cli", "bevkit.__main__")),
 )

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, build_stage, cli, plain_name_option, require_dataset
+from bevkit.cli.group import UserError, build_stage, cli, log_option, plain_name_option, require_dataset, \
+    tensorboard_wanted
 
 
 def _errors():
@@ -33,22 +34,24 @@ def vqvae() -> None:
               help="BEV store to train on: DATASET/NAME.")
 @click.option("--force", is_flag=True, help="Start over, discarding this run's checkpoints.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@log_option
 def train_cmd(dataset: Path, preset_name: str, codebook_size: int | None, steps: int, batch_size: int, lr: float,
-              seed: int, name: str, bev_name: str, force: bool, quiet: bool) -> None:
+              seed: int, name: str, bev_name: str, force: bool, quiet: bool, log_to: str) -> None:
     """Train the VQ-VAE on DATASET's BEV frames (training split; needs `bevkit rasterize` and
     `bevkit fit-tokenizers` for the split). Resumable: the same command continues from the last
-    checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, result.json} and
+    checkpoint. Writes DATASET/vqvae/NAME/{best.pt, last.pt, metrics.jsonl, loss.png, result.json} and
     ends with per-channel IoU and codebook usage on the test split (val if it has none)."""
-    from bevkit.stages.base import RunContext
-    from bevkit.stages.vqvae import VqvaeStage
+    from bevkit.stages.vqvae import VqvaeStage, train
 
     stage = build_stage(VqvaeStage, dict(preset=preset_name, codebook_size=codebook_size, steps=steps,
                                          batch_size=batch_size, lr=lr, seed=seed, name=name, bev=bev_name))
     require_dataset(dataset)
     if not (dataset / bev_name).is_dir():
         raise UserError(f"{dataset / bev_name}: no BEV store (run `bevkit rasterize {dataset}` first)")
+    tensorboard = tensorboard_wanted(log_to)
     try:
-        result = stage.run(dataset, RunContext(force=force, progress=not quiet, log=click.echo))
+        result = train(dataset, stage.config, force=force, progress=not quiet, log=click.echo,
+                       tensorboard=tensorboard)
     except _errors() as e:
         raise UserError(str(e)) from None
     for line in result.lines:

@@ -40,10 +40,12 @@ class VqvaeConfig:
                 "bev": self.bev, "model": self.model().to_dict()}
 
 
-def train(root: Path, cfg: VqvaeConfig, force: bool = False, progress: bool = True, log=print) -> StageResult:
-    """Train (or resume) the run; its held-out evaluation as lines and counts."""
+def train(root: Path, cfg: VqvaeConfig, force: bool = False, progress: bool = True, log=print,
+          tensorboard: bool = False) -> StageResult:
+    """Train (or resume) the run; its held-out evaluation as lines and counts. `tensorboard`:
+    TensorBoard events beside the metrics log (`bevkit vqvae train --log tensorboard`)."""
     r = train_vqvae(root, cfg.model(), steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, name=cfg.name,
-                    force=force, progress=progress, seed=cfg.seed, bev_name=cfg.bev, log=log)
+                    force=force, progress=progress, seed=cfg.seed, bev_name=cfg.bev, log=log, tensorboard=tensorboard)
     ious = ", ".join(f"{k} {number(v)}" for k, v in r["iou"].items())
     return StageResult([f"{r['split']} split, {r['frames']} frames: mIoU {number(r['miou'])} ({ious})",
                         f"codebook: perplexity {r['perplexity']:.1f}, {r['codes_used']}/{r['codebook_size']} codes "
