@@ -61,10 +61,11 @@ def test_every_imported_package_is_declared():
     assert undeclared(imported_top_level(ROOT / "bevkit"), declared | extras) == []
     imports = imported_top_level(ROOT / "bevkit")
     assert {"scipy", "gymnasium", "tomli", "safetensors", "traci", "sumo"} <= imports  # the scan sees them
-    assert undeclared(imports, declared) == ["datasets (datasets)"]  # the `hf` extra's, imported where used
+    extra_only = ["datasets (datasets)", "ray (ray)"]  # the `hf` and `ray` extras', imported where used
+    assert undeclared(imports, declared) == extra_only
     # the scan would tell: without scipy and gymnasium declared, as before
-    assert undeclared(imports, declared - {"scipy", "gymnasium"}) == ["datasets (datasets)", "gymnasium (gymnasium)",
-                                                                       "scipy (scipy)"]
+    assert undeclared(imports, declared - {"scipy", "gymnasium"}) == sorted(
+        extra_only + ["gymnasium (gymnasium)", "scipy (scipy)"])
     assert "tomli>=2.0; python_version < '3.11'" in project()["dependencies"]
 
 
