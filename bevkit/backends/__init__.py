@@ -19,11 +19,15 @@ BACKENDS: dict[str, str] = {
 #   sumo 3: no duplicate route points where lanes meet (the recorded progress stalled on them)
 #   sumo 4: the light hazard holds until the ego's centre crosses the stop line, not its front
 #   bumper (now bevkit.backends.sumo.routes.RouteLights)
+#   highway 2: the expert plans its speed against crossing and merging traffic (yields at the
+#   roundabout's entry, accepts gaps at the intersection) and drives around wrecks, in the
+#   roundabout and intersection scenarios (bevkit.backends.highway.planner, .bypass); it no
+#   longer drives backwards when IDM brakes at a standstill (every scenario)
 #   (closed-loop behaviour 5's light hazard is recorded too; it names another light only where
 #   a route comes back through a junction, which none of cpu-ref's routes do (the two rules
 #   differ there only at the ends of a light's reach, on 0.3% of the route points), so
 #   datasets made before stay current; see CLOSED_LOOP below)
-BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 1}
+BEHAVIOUR: dict[str, int] = {"sumo": 4, "highway": 2}
 # How the backend simulates an externally driven ego (closed-loop evaluation, DAgger's
 # rounds), as a version: bump it when that changes, so that drive results made before are
 # seen as stale; the expert's episodes, and so collected datasets, are not touched.

@@ -15,6 +15,7 @@ pytest.importorskip("highway_env")
 import bevkit  # noqa: E402
 from bevkit.backends import make_backend  # noqa: E402
 from bevkit.backends.base import RouteSpec  # noqa: E402
+from bevkit.backends.highway import backend as highway_backend  # noqa: E402
 from bevkit.collect import CollectConfig, attempt_seed, collect  # noqa: E402
 from bevkit.episode import run_episode  # noqa: E402
 from bevkit.metrics.driving import DrivingScorer  # noqa: E402
@@ -198,7 +199,10 @@ def _first_crash(backend, town: str, tries: int = 40):
     pytest.fail(f"no expert crash in {tries} {town} seeds")
 
 
-def test_expert_crash_scores_low_and_is_retried(backend, tmp_path):
+def test_expert_crash_scores_low_and_is_retried(backend, tmp_path, monkeypatch):
+    # the IDM expert without the speed planner still crashes in a share of roundabout
+    # episodes; what is tested here is how a crash is scored and retried
+    monkeypatch.setattr(highway_backend, "PLANNED", ())
     base, spec, ep = _first_crash(backend, "roundabout")
     assert isinstance(spec, RouteSpec)
     assert ep.result.driving_score < 50
@@ -242,8 +246,10 @@ def _crashes(backend, seeds):
 def test_every_expert_crash_is_a_box_overlap(backend, monkeypatch):
     """Upstream pushes a pair apart the step before they would overlap, so a box-overlap
     check misses such crashes; the backend lets the ego's contacts overlap first."""
-    # out of seeds 0-11 the expert crashes in 0, 3 and 8, and upstream hides 3's crash: three
-    # of them keep the test short and still catch either regression
+    # out of seeds 0-11 the IDM expert without the speed planner crashes in 0, 3 and 8, and
+    # upstream hides 3's crash: three of them keep the test short and still catch either
+    # regression
+    monkeypatch.setattr(highway_backend, "PLANNED", ())
     seeds = (1, 3, 8)
     crashed, seen = _crashes(backend, seeds)
     assert crashed and crashed == seen

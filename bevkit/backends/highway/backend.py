@@ -31,11 +31,15 @@ from bevkit.backends.base import (Backend, LaneGeometry, MapGeometry, Observatio
 from bevkit.backends.highway.scenarios import (IDM_DEFAULTS, SCENARIOS, choose_lanes, env_class,  # noqa: E402
                                                is_junction, lane_key, parse_lane_key, route_polyline,
                                                sample_lane, to_bevkit, traffic_config)
+from bevkit.backends.highway.planner import SpeedPlanner  # noqa: E402
 from bevkit.backends.highway.vehicles import ContactTracker, ExpertEgo, ExternalEgo, replace_ego  # noqa: E402
 from bevkit.control import Control  # noqa: E402
 from bevkit.records import CLASS_ID, EgoState, Route, SimState, wrap_angle  # noqa: E402
 
 TRUCK_LENGTH = 7.5  # [m] highway-env vehicles this long or longer are reported as trucks
+PLANNED = ("roundabout", "intersection")  # scenarios where the expert plans its speed against
+# crossing and merging traffic (bevkit.backends.highway.planner); on the highway and the merge
+# IDM/MOBIL alone drives them at DS 100
 END_MARGIN = 4.0  # [m] the route stops this short of its last lane's end (where the env
 # would pick a next lane on its own, e.g. a U-turn into the intersection's approach)
 
@@ -170,6 +174,16 @@ class HighwayBackend(Backend):
                 ego.route = [(lanes[0][0], lanes[0][1], None)]
                 if self.highway_lane_band is not None:
                     ego.lane_band, ego.route_lane = self.highway_lane_band, lanes[0][2]
+            ego.dt = self.dt
+            if town in PLANNED:
+                # one lane per direction along the route (the circle's lanes: the planned
+                # one), so the planner's prediction of the ego's path holds
+                ego.enable_lane_change = False
+                ego.planner = SpeedPlanner(env.road.network)
+                ego.route_path = ego.planner.paths.route(lanes)
+                ego._arc = ego.route_path.project(np.asarray(ego.position, dtype=np.float64)[None], 0.0,
+                                                  float(ego.route_path.arc[-1]))
+                ego.cruise_speed = float(ego.target_speed)
         else:
             ego = ExternalEgo(env.road, old.position, old.heading, old.speed)
         replace_ego(env, ego)

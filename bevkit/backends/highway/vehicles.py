@@ -13,6 +13,7 @@ import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from bevkit.backends.highway.bypass import offset_at, plan_passes
 from bevkit.control import Control, KinematicBicycle
 from bevkit.metrics.geometry import boxes_overlap
 
@@ -27,6 +28,66 @@ class ExpertEgo(IDMVehicle):
 
     lane_band: int | None = None
     route_lane: int = 0
+    planner = None  # a planner.SpeedPlanner: yields and accepts gaps (None: IDM alone)
+    cruise_speed: float | None = None  # [m/s] the speed it wants (None: whatever target_speed holds)
+    dt: float = 0.1  # [s] simulation step, for not reversing
+    route_path = None  # planner.Path of the planned route's lanes (with the planner)
+    _arc: float = 0.0  # [m] the ego's arc position on route_path
+    _passes: list = []  # bypass.Pass around wrecks this step
+    _passing: set = set()  # ids of the wrecks passed
+
+    def act(self, action=None) -> None:
+        if self.crashed:
+            return
+        if self.cruise_speed is not None:
+            # intersection-v0's priority rules set a yielding car's target speed to 0 for
+            # half a second at a time; the planner yields for the ego instead
+            self.target_speed = self.cruise_speed
+        others = [v for v in self.road.vehicles if v is not self]
+        self._passes, self._passing = [], set()
+        if self.planner is not None:
+            self._path = self.route_path
+            # the ego's progress along its route: it only moves on (0.5 s at 40 m/s at most)
+            self._arc = self._path.project(np.asarray(self.position, dtype=np.float64)[None],
+                                           self._arc - 2.0, self._arc + 20.0)
+            self._passes, _ = plan_passes(self.road.network, self._path, self._arc, self, others)
+            self._passing = {id(v) for p in self._passes for v in p.ids}
+        super().act()  # IDM and MOBIL, through acceleration() and steering_control() below
+        acc = float(self.action["acceleration"])
+        if self.planner is not None:
+            acc = self.planner.acceleration(self, acc, others, self._path, self._arc, self._passes)
+        # IDM asks for braking even at a standstill when a car stands close ahead, and
+        # highway-env then drives backwards: stop at 0 instead
+        self.action["acceleration"] = max(acc, -max(float(self.speed), 0.0) / self.dt)
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if ego_vehicle is self and front_vehicle is not None and id(front_vehicle) in self._passing:
+            front_vehicle = None  # a wreck the ego drives around: the planner keeps it clear
+        return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
+    def steering_control(self, target_lane_index) -> float:
+        if not self._passes:
+            return super().steering_control(target_lane_index)
+        return self._steer_along_offset()
+
+    def _steer_along_offset(self) -> float:
+        """Follow the path shifted by the passes' offset: a lateral P controller gives a
+        heading, a heading P controller a yaw rate, the bicycle model the wheel angle."""
+        path, a, passes = self._path, self._arc, self._passes
+        speed = max(float(self.speed), 0.01)  # [m/s]
+        ahead = a + speed * self.TAU_PURSUIT  # [m]
+        lat = float(np.dot(self.position - path.at(np.array([a]))[0], path.normal(np.array([a]))[0]))
+        want = float(offset_at(passes, np.array([a]))[0])
+        d = path.at(np.array([ahead + 0.5]))[0] - path.at(np.array([ahead - 0.5]))[0]
+        slope = float(np.diff(offset_at(passes, np.array([ahead - 0.5, ahead + 0.5])))[0])  # [m/m]
+        heading_path = math.atan2(d[1], d[0]) + math.atan(slope)
+        lat_speed = -self.KP_LATERAL * (lat - want)  # [m/s]
+        heading_ref = heading_path + float(np.clip(math.asin(float(np.clip(lat_speed / speed, -1, 1))),
+                                                   -math.pi / 4, math.pi / 4))
+        yaw_rate = self.KP_HEADING * ((heading_ref - self.heading + math.pi) % (2 * math.pi) - math.pi)
+        slip = math.asin(float(np.clip(self.LENGTH / 2 / speed * yaw_rate, -1, 1)))
+        wheel = math.atan(2 * math.tan(slip))
+        return float(np.clip(wheel, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
     def change_lane_policy(self) -> None:
         before = self.target_lane_index
