@@ -23,6 +23,11 @@ WRONG = [
     ("roundabout", 3, 261994845, "stood behind a wreck in the circle until the timeout, reversing"),
     ("roundabout", 15, 707263277, "stood behind a wreck on its exit until the timeout"),
     ("intersection", 6, 2110637441, "turned left into a car crossing from the east"),
+    # and two that an earlier planner got wrong (base seeds 3 and 1): two wrecks, one in each
+    # lane of the circle just before the exit, one of them beside the ego's tail; four wrecks
+    # piled up in the intersection's middle, wider than the turning lane
+    ("roundabout", 8, 1733294699, "stood between two wrecks by its exit until the timeout"),
+    ("intersection", 1, 45006405, "stood behind a pile of wrecks in the junction until the timeout"),
 ]
 
 
@@ -78,6 +83,9 @@ def test_free_offset_and_ramps():
     assert _free_offset([(-1.0, 2.5)], -7.5, 3.5) == -1.0
     # two wrecks side by side leave only beyond the road's band: blocked
     assert _free_offset([(-6.0, 0.5), (0.0, 4.0)], -3.5, 3.5) is None
+    # a pass keeps its side while that side is free, as the wrecks' boxes settle
+    assert _free_offset([(-1.0, 2.5)], -7.5, 3.5, prefer=2.4) == 2.5
+    assert _free_offset([(-1.0, 2.5), (2.0, 6.0)], -7.5, 3.5, prefer=2.4) == -1.0
     p = Pass(s0=20.0, s1=30.0, offset=-2.0, ids=())
     np.testing.assert_allclose(offset_at([p], [0.0, 8.0, 14.0, 25.0, 36.0, 42.0]),
                                [0.0, 0.0, -1.0, -2.0, -1.0, 0.0])

@@ -181,6 +181,9 @@ class HighwayBackend(Backend):
                 ego.enable_lane_change = False
                 ego.planner = SpeedPlanner(env.road.network)
                 ego.route_path = ego.planner.paths.route(lanes)
+                if town == "intersection":  # its junction is open ground (the circle's middle is not)
+                    ego.wide_roads = frozenset((a, b) for a, tos in env.road.network.graph.items()
+                                               for b in tos if is_junction(SCENARIOS[town], a, b))
                 ego._arc = ego.route_path.project(np.asarray(ego.position, dtype=np.float64)[None], 0.0,
                                                   float(ego.route_path.arc[-1]))
                 ego.cruise_speed = float(ego.target_speed)

@@ -20,7 +20,8 @@ CLEARANCE = 0.8  # [m] between the ego's side and a wreck's box while passing it
 OFF_ROAD = 1.5  # [m] the ego's centre may go this far beyond the road's outer lane edges
 RAMP = 12.0  # [m] of path over which the offset grows to its full value, and back
 LOOK_AHEAD = 45.0  # [m] wrecks this far ahead along the path are passed
-LOOK_BEHIND = 10.0  # [m] ... and until this far behind the ego's centre
+JUNCTION_EXTRA = 3.0  # [m] more room sideways on junction roads (wide_roads): the
+# intersection's middle is open ground; wrecks pile up there
 MERGE_GAP = 3.0  # [m] wrecks closer than a car and this along the path are passed in one go
 SETTLED = 1.0  # [m/s] a crashed car slower than this is driven around
 
@@ -52,32 +53,37 @@ def in_path_frame(path, a_lo: float, a_hi: float, xy: np.ndarray):
     return q[i], lat
 
 
-def road_band(network, index) -> tuple[float, float]:
+def road_band(network, index, wide_roads=frozenset()) -> tuple[float, float]:
     """(most left, most right) lateral offset [m] the ego's centre may take on lane `index`:
-    the road's other lanes, and OFF_ROAD beyond its outer edges."""
+    the road's other lanes, and OFF_ROAD beyond its outer edges (plus JUNCTION_EXTRA on the
+    roads (from, to) in `wide_roads`)."""
     a, b, i = index
     lanes = network.graph[a][b]
     w = lanes[i].width_at(0.0)
-    return -(w / 2 + w * i + OFF_ROAD), w / 2 + w * (len(lanes) - 1 - i) + OFF_ROAD
+    extra = OFF_ROAD + (JUNCTION_EXTRA if (a, b) in wide_roads else 0.0)
+    return -(w / 2 + w * i + extra), w / 2 + w * (len(lanes) - 1 - i) + extra
 
 
-def plan_passes(network, path, a_ego: float, ego, others) -> tuple[list[Pass], list]:
+def plan_passes(network, path, a_ego: float, ego, others, wide_roads=frozenset(),
+                before=()) -> tuple[list[Pass], list]:
     """The passes around crashed cars in the ego's way, and the wrecks that cannot be passed.
-    Wrecks still sliding faster than SETTLED are left to braking."""
+    Wrecks still sliding faster than SETTLED are left to braking. `before`: the last step's
+    passes; a pass keeps its side while that side stays free (the wrecks' boxes settle)."""
     half = ego.WIDTH / 2 + CLEARANCE
-    boxes = []
+    boxes, ahead = [], []  # every settled wreck near the path; those across the ego's corridor
     for v in others:
         if not v.crashed or v.speed > SETTLED or np.linalg.norm(v.position - ego.position) > LOOK_AHEAD + 10:
             continue
-        s, lat = in_path_frame(path, a_ego - LOOK_BEHIND - 5, a_ego + LOOK_AHEAD + 5, box_corners(v))
-        if s.max() < a_ego - LOOK_BEHIND or s.min() > a_ego + LOOK_AHEAD:
-            continue
-        if lat.min() >= half or lat.max() <= -half:
-            continue  # beside the ego's corridor
-        boxes.append((s.min(), s.max(), lat.min() - half, lat.max() + half, v))
-    boxes.sort(key=lambda b: b[0])
+        s, lat = in_path_frame(path, a_ego - 10, a_ego + LOOK_AHEAD + 5, box_corners(v))
+        if s.max() < a_ego or s.min() > a_ego + LOOK_AHEAD:
+            continue  # a wreck whose front is behind the ego's centre falls back as it drives on
+        box = (s.min(), s.max(), lat.min() - half, lat.max() + half, v)
+        boxes.append(box)
+        if lat.min() < half and lat.max() > -half:
+            ahead.append(box)
+    ahead.sort(key=lambda b: b[0])
     clusters: list[list] = []  # wrecks passed in one go: closer along the path than a car and a gap
-    for b in boxes:
+    for b in ahead:
         if clusters and b[0] <= max(c[1] for c in clusters[-1]) + ego.LENGTH + MERGE_GAP:
             clusters[-1].append(b)
         else:
@@ -85,9 +91,11 @@ def plan_passes(network, path, a_ego: float, ego, others) -> tuple[list[Pass], l
     passes, blocked = [], []
     for cl in clusters:
         s0, s1 = min(b[0] for b in cl), max(b[1] for b in cl)
-        bands = [road_band(network, path.lane_at(q)) for q in (s0, s1)]
+        bands = [road_band(network, path.lane_at(q), wide_roads) for q in (s0, s1)]
         left, right = max(b[0] for b in bands), min(b[1] for b in bands)
-        offset = _free_offset([(b[2], b[3]) for b in cl], left, right)
+        near = [(b[2], b[3]) for b in boxes if b[0] < s1 + ego.LENGTH and b[1] > s0 - ego.LENGTH]
+        prior = [p.offset for p in before if p.s0 < s1 and p.s1 > s0]
+        offset = _free_offset(near, left, right, prior[0] if prior else 0.0)
         if offset is None:
             blocked.extend(b[4] for b in cl)
             continue
@@ -95,10 +103,15 @@ def plan_passes(network, path, a_ego: float, ego, others) -> tuple[list[Pass], l
     return passes, blocked
 
 
-def _free_offset(blocked: list[tuple[float, float]], left: float, right: float) -> float | None:
-    """The offset [m] nearest 0 within left..right that no blocked interval covers."""
+def _free_offset(blocked: list[tuple[float, float]], left: float, right: float,
+                 prefer: float = 0.0) -> float | None:
+    """The offset [m] within left..right that no blocked interval covers, nearest `prefer`
+    on `prefer`'s side of 0 if there is one there, else nearest 0."""
     options = [x for lo, hi in blocked for x in (lo, hi)]
     free = [x for x in options if left <= x <= right and not any(lo < x < hi for lo, hi in blocked)]
+    same_side = [x for x in free if x * prefer > 0]
+    if same_side:
+        return min(same_side, key=lambda x: abs(x - prefer))
     return min(free, key=abs) if free else None
 
 

@@ -16,6 +16,10 @@ whose first conflict comes last. Each vehicle is a row of circles along its path
 vehicles' rows are lengthened by speed x TIME_BUFFER ahead and behind, so a gap must also
 be that much wider in time.
 
+The ego's path is its planned route's lanes, the same for the whole episode, shifted
+sideways where it drives around a wreck (bypass.py); other vehicles' paths follow their
+routes as highway-env's next_lane picks lanes.
+
 Vehicles behind the ego on its own lane are left out: they follow the ego with IDM, and
 counting them would have the ego run away from every follower. Gap acceptance is decided
 before the ego joins a lane, while the car that would follow it is still on another lane.
@@ -189,14 +193,12 @@ class SpeedPlanner:
     def __init__(self, network):
         self.paths = LanePaths(network)
         self.times = np.arange(STEP, HORIZON + 1e-9, STEP)  # [s]
-        self.last_conflict: dict = {}  # acceleration [m/s2] -> first conflict time [s]; for tests
 
     def acceleration(self, ego, a_idm: float, others, path: Path, a0: float, passes=()) -> float:
         """`path`, `a0`: the ego's route and its arc position on it [m]; `passes`: the wrecks
         it drives around (bypass.Pass), which shift its path sideways."""
         accels = np.array((a_idm,) + CANDIDATES)
         first = self.first_conflicts(ego, accels, others, path, a0, passes)
-        self.last_conflict = dict(zip(accels.tolist(), first.tolist()))
         free = np.isinf(first)
         if free[0]:
             return a_idm

@@ -32,6 +32,7 @@ class ExpertEgo(IDMVehicle):
     cruise_speed: float | None = None  # [m/s] the speed it wants (None: whatever target_speed holds)
     dt: float = 0.1  # [s] simulation step, for not reversing
     route_path = None  # planner.Path of the planned route's lanes (with the planner)
+    wide_roads: frozenset = frozenset()  # roads (from, to) where wrecks may be passed wider
     _arc: float = 0.0  # [m] the ego's arc position on route_path
     _passes: list = []  # bypass.Pass around wrecks this step
     _passing: set = set()  # ids of the wrecks passed
@@ -44,13 +45,13 @@ class ExpertEgo(IDMVehicle):
             # half a second at a time; the planner yields for the ego instead
             self.target_speed = self.cruise_speed
         others = [v for v in self.road.vehicles if v is not self]
-        self._passes, self._passing = [], set()
         if self.planner is not None:
             self._path = self.route_path
             # the ego's progress along its route: it only moves on (0.5 s at 40 m/s at most)
             self._arc = self._path.project(np.asarray(self.position, dtype=np.float64)[None],
                                            self._arc - 2.0, self._arc + 20.0)
-            self._passes, _ = plan_passes(self.road.network, self._path, self._arc, self, others)
+            self._passes, _ = plan_passes(self.road.network, self._path, self._arc, self, others,
+                                          self.wide_roads, self._passes)
             self._passing = {id(v) for p in self._passes for v in p.ids}
         super().act()  # IDM and MOBIL, through acceleration() and steering_control() below
         acc = float(self.action["acceleration"])
