@@ -10,7 +10,7 @@ pytest.importorskip("highway_env")
 from bevkit.backends import make_backend  # noqa: E402
 from bevkit.backends.highway import backend as highway_backend  # noqa: E402
 from bevkit.backends.highway.bypass import Pass, _free_offset, offset_at  # noqa: E402
-from bevkit.backends.highway.planner import profile_arcs  # noqa: E402
+from bevkit.backends.highway.planner import SpeedPlanner, profile_arcs  # noqa: E402
 from bevkit.episode import run_episode  # noqa: E402
 from bevkit.metrics.driving import DrivingScorer  # noqa: E402
 
@@ -23,11 +23,14 @@ WRONG = [
     ("roundabout", 3, 261994845, "stood behind a wreck in the circle until the timeout, reversing"),
     ("roundabout", 15, 707263277, "stood behind a wreck on its exit until the timeout"),
     ("intersection", 6, 2110637441, "turned left into a car crossing from the east"),
-    # and two that an earlier planner got wrong (base seeds 3 and 1): two wrecks, one in each
+    # and three that earlier planners got wrong (base seeds 3 and 1): two wrecks, one in each
     # lane of the circle just before the exit, one of them beside the ego's tail; four wrecks
     # piled up in the intersection's middle, wider than the turning lane
     ("roundabout", 8, 1733294699, "stood between two wrecks by its exit until the timeout"),
     ("intersection", 1, 45006405, "stood behind a pile of wrecks in the junction until the timeout"),
+    # base seed 5: yielding by the least braking that keeps clear, it crept into the junction
+    # beside a left-turner that the priority rules held for it, which crept on into it
+    ("intersection", 9, 1292533207, "crept into the junction and was hit by a car held for it"),
 ]
 
 
@@ -89,3 +92,19 @@ def test_free_offset_and_ramps():
     p = Pass(s0=20.0, s1=30.0, offset=-2.0, ids=())
     np.testing.assert_allclose(offset_at([p], [0.0, 8.0, 14.0, 25.0, 36.0, 42.0]),
                                [0.0, 0.0, -1.0, -2.0, -1.0, 0.0])
+
+
+class _Ego:
+    LENGTH = 5.0  # [m]
+
+    def __init__(self, speed):
+        self.speed = speed  # [m/s]
+
+
+def test_stop_at_line_yields_at_the_junction_entry():
+    stop = SpeedPlanner.stop_at_line
+    assert stop(_Ego(8.0), 0.0, None) is None  # no junction on the route
+    assert stop(_Ego(8.0), 0.0, 18.5) == pytest.approx(-2.0)  # 16 m to the line at 8 m/s
+    assert stop(_Ego(8.0), 0.0, 6.5) is None  # 4 m: too late to stop there
+    assert stop(_Ego(0.2), 15.6, 18.5) == 0.0  # standing at the line: hold
+    assert stop(_Ego(6.0), 20.0, 18.5) is None  # past it

@@ -181,6 +181,8 @@ class HighwayBackend(Backend):
                 ego.enable_lane_change = False
                 ego.planner = SpeedPlanner(env.road.network)
                 ego.route_path = ego.planner.paths.route(lanes)
+                starts = [a for a, (x, y, _) in ego.route_path.lanes if is_junction(SCENARIOS[town], x, y)]
+                ego.stop_line = starts[0] if starts else None
                 if town == "intersection":  # its junction is open ground (the circle's middle is not)
                     ego.wide_roads = frozenset((a, b) for a, tos in env.road.network.graph.items()
                                                for b in tos if is_junction(SCENARIOS[town], a, b))

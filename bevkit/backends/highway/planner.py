@@ -40,6 +40,9 @@ TIME_BUFFER = 0.5  # [s] other vehicles are lengthened by speed x this, ahead an
 MARGIN = 0.6  # [m] clearance wanted between two vehicles' circles
 CANDIDATES = (2.0, 1.0, 0.0, -1.0, -2.0, -3.0, -4.5, -6.0)  # [m/s2] profiles tried besides IDM's
 MAX_PATH = 160.0  # [m] how far ahead paths are built (16 m/s x 5 s plus a vehicle's buffers)
+YIELDING_DECEL = 3.0  # [m/s2] a car the intersection's rules hold is taken to brake at this
+LINE_DECEL = 4.5  # [m/s2] the hardest braking that still yields at the junction's entry
+LINE_REACHED = 0.5  # [m] a front bumper this near the entry stands at it
 RESIDUAL_RUN = 2.0  # [m/m] distance driven to steer back onto the path, per metre off it
 FOLLOWER_RANGE = 40.0  # [m] a vehicle this far behind the ego on its lane counts as a follower
 FOLLOWER_HEADING = math.pi / 4  # [rad] ... and heading within this of the ego's
@@ -194,15 +197,23 @@ class SpeedPlanner:
         self.paths = LanePaths(network)
         self.times = np.arange(STEP, HORIZON + 1e-9, STEP)  # [s]
 
-    def acceleration(self, ego, a_idm: float, others, path: Path, a0: float, passes=()) -> float:
+    def acceleration(self, ego, a_idm: float, others, path: Path, a0: float, passes=(),
+                     stop_line: float | None = None) -> float:
         """`path`, `a0`: the ego's route and its arc position on it [m]; `passes`: the wrecks
-        it drives around (bypass.Pass), which shift its path sideways."""
+        it drives around (bypass.Pass), which shift its path sideways; `stop_line`: the arc
+        position [m] where the route enters its junction (None: no junction)."""
         accels = np.array((a_idm,) + CANDIDATES)
         first = self.first_conflicts(ego, accels, others, path, a0, passes)
         free = np.isinf(first)
         if free[0]:
             return a_idm
         lower = accels[1:][free[1:] & (accels[1:] < a_idm)]
+        at_line = self.stop_at_line(ego, a0, stop_line)
+        if at_line is not None:
+            # yield at the junction's entry, not wherever braking just keeps clear: creeping
+            # into the junction, the ego ended up beside the crossing path, where a car held
+            # for it by the priority rules crept on into it
+            return min(at_line, float(lower.max())) if len(lower) else at_line
         if len(lower):
             return float(lower.max())  # yield: the least braking that keeps clear
         higher = accels[1:][free[1:] & (accels[1:] > a_idm)]
@@ -210,6 +221,19 @@ class SpeedPlanner:
             return float(higher.min())  # clear the conflict zone before the other arrives
         latest = first.max()
         return float(accels[first >= latest - 1e-9].min())
+
+    @staticmethod
+    def stop_at_line(ego, a0: float, stop_line: float | None) -> float | None:
+        """The deceleration [m/s2] (<= 0) that stops the ego's front at `stop_line`, while it
+        is short of it and can stop there braking at up to LINE_DECEL; else None."""
+        if stop_line is None:
+            return None
+        gap = stop_line - (a0 + ego.LENGTH / 2)  # [m] front bumper to the line
+        v = max(float(ego.speed), 0.0)
+        if gap <= LINE_REACHED:
+            return 0.0 if gap > -LINE_REACHED and v < 0.5 else None  # standing at the line: hold
+        need = -v * v / (2 * gap)
+        return need if need >= -LINE_DECEL else None
 
     def first_conflicts(self, ego, accels: np.ndarray, others, path: Path, a0: float, passes=()) -> np.ndarray:
         """First conflict time [s] per profile (inf: none within HORIZON)."""
@@ -230,16 +254,16 @@ class SpeedPlanner:
         for v in others:
             if self.is_follower(ego, v):
                 continue
-            xy = self.predict(v)  # (T, K, 2)
+            xy = self.predict(v, ego)  # (T, K, 2)
             gap = np.linalg.norm(ego_xy[:, :, :, None, :] - xy[None, :, None, :, :], axis=-1).min(axis=(2, 3))
             hit = gap < (ego.WIDTH + v.WIDTH) / 2 + MARGIN  # (P, T)
             when = np.where(hit.any(axis=1), t[np.argmax(hit, axis=1)], np.inf)
             first = np.minimum(first, when)
         return first
 
-    def predict(self, v) -> np.ndarray:
-        """Circles (T, K, 2) of another vehicle along its route at its current speed
-        (a crashed one stays where it is)."""
+    def predict(self, v, ego) -> np.ndarray:
+        """Circles (T, K, 2) of another vehicle along its route at its current speed (one
+        the priority rules hold for the ego brakes; a crashed one slides to a stop)."""
         t = self.times
         if v.crashed or getattr(v, "route", None) is None:
             # straight ahead; a crashed car brakes at -speed [m/s2] (upstream), so it slides
@@ -254,7 +278,14 @@ class SpeedPlanner:
         path, a0, offset = self.paths.locate(v)
         circ = _circle_offsets(v.LENGTH, v.WIDTH, speed * TIME_BUFFER)
         decay = np.clip(1.0 - t / 1.0, 0.0, 1.0)[:, None, None]
-        return path.at((a0 + speed * t)[:, None] + circ) + offset * decay
+        if getattr(v, "is_yielding", False) and v.lane.priority < ego.lane.priority:
+            # intersection-v0's priority rules hold this car for the ego (its lane ranks
+            # lower): it brakes to a stop (target speed 0, IDM at up to 6 m/s2). Taking it
+            # to keep its speed had both creep into the junction until they touched.
+            dist = profile_arcs(speed, np.array([-YIELDING_DECEL]), 0.0, t)[0]
+        else:
+            dist = speed * t
+        return path.at((a0 + dist)[:, None] + circ) + offset * decay
 
     @staticmethod
     def is_follower(ego, v) -> bool:

@@ -33,6 +33,7 @@ class ExpertEgo(IDMVehicle):
     dt: float = 0.1  # [s] simulation step, for not reversing
     route_path = None  # planner.Path of the planned route's lanes (with the planner)
     wide_roads: frozenset = frozenset()  # roads (from, to) where wrecks may be passed wider
+    stop_line: float | None = None  # [m] arc of route_path where the junction begins
     _arc: float = 0.0  # [m] the ego's arc position on route_path
     _passes: list = []  # bypass.Pass around wrecks this step
     _passing: set = set()  # ids of the wrecks passed
@@ -56,7 +57,8 @@ class ExpertEgo(IDMVehicle):
         super().act()  # IDM and MOBIL, through acceleration() and steering_control() below
         acc = float(self.action["acceleration"])
         if self.planner is not None:
-            acc = self.planner.acceleration(self, acc, others, self._path, self._arc, self._passes)
+            acc = self.planner.acceleration(self, acc, others, self._path, self._arc, self._passes,
+                                            self.stop_line)
         # IDM asks for braking even at a standstill when a car stands close ahead, and
         # highway-env then drives backwards: stop at 0 instead
         self.action["acceleration"] = max(acc, -max(float(self.speed), 0.0) / self.dt)
