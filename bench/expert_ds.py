@@ -11,13 +11,16 @@ Two ways in:
 
 Read it as: `DS` mean over episodes, `min` the worst one, `RC` mean route completion,
 `coll` counted vehicle collisions, `tout` timeouts, `other` every other failed termination
-(blocked, route deviation, ended), `infr` every other infraction (red lights, stop signs,
-static collisions).
+(blocked, route deviation, ended: highway-env's expert ends an episode once it has crashed
+and stopped), `infr` every other infraction (red lights, stop signs, static collisions),
+`off %` the mean share of the completed route passed outside the route lanes (it multiplies
+IS by 1 - share), `time` the mean episode length in simulated seconds.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -30,9 +33,13 @@ def rows_from_dataset(root: Path) -> list[dict]:
     for a in pq.read_table(root / "attempts.parquet").to_pylist():
         if a["attempt"] != 0:
             continue
-        kinds = [i["kind"] for i in json.loads(a["infractions"] or "[]")]
+        events = json.loads(a["infractions"] or "[]")
+        penalties = math.prod(i["penalty"] for i in events)
         rows.append({"town": a["town"], "episode": a["episode_id"], "ds": a["driving_score"],
-                     "rc": a["route_completion"], "termination": a["termination"], "kinds": kinds})
+                     "rc": a["route_completion"], "termination": a["termination"],
+                     "kinds": [i["kind"] for i in events], "time": a["sim_time"],
+                     # IS = penalties x (1 - share outside the route lanes)
+                     "off": 100.0 * (1.0 - a["infraction_score"] / penalties) if penalties > 0 else 0.0})
     return rows
 
 
@@ -50,9 +57,12 @@ def rows_from_driving(backend_name: str, towns: list[str], routes: int, seed: in
             s = attempt_seed(seed, rid, 0, 0)  # plan_routes and attempt 0 both use it
             spec = be.plan_route(town, rid, route_length, seed=s)
             res = run_episode(be, spec, s).result
+            penalties = math.prod(i.penalty for i in res.infractions)
+            off = 1.0 - res.infraction_score / penalties if penalties > 0 else 0.0
             rows.append({"town": town, "episode": f"{rid}-s00", "ds": res.driving_score,
                          "rc": res.route_completion, "termination": res.termination,
-                         "kinds": [i.kind for i in res.infractions]})
+                         "kinds": [i.kind for i in res.infractions], "time": res.duration,
+                         "off": 100.0 * off})
     if hasattr(be, "shutdown"):
         be.shutdown()
     return rows
@@ -62,7 +72,8 @@ def table(rows: list[dict]) -> str:
     by_town = defaultdict(list)
     for r in rows:
         by_town[r["town"]].append(r)
-    out = ["| town | n | DS | min | RC | coll | tout | other | infr |", "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| town | n | DS | min | RC | coll | tout | other | infr | off % | time [s] |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for town, rs in by_town.items():
         ds = [r["ds"] for r in rs]
         coll = sum(k == "collision_vehicle" for r in rs for k in r["kinds"])
@@ -70,11 +81,13 @@ def table(rows: list[dict]) -> str:
         tout = sum(r["termination"] == "timeout" for r in rs)
         other = sum(r["termination"] not in ("completed", "timeout") for r in rs)
         out.append(f"| {town} | {len(rs)} | {sum(ds) / len(ds):.1f} | {min(ds):.1f} | "
-                   f"{sum(r['rc'] for r in rs) / len(rs):.1f} | {coll} | {tout} | {other} | {infr} |")
+                   f"{sum(r['rc'] for r in rs) / len(rs):.1f} | {coll} | {tout} | {other} | {infr} | "
+                   f"{sum(r['off'] for r in rs) / len(rs):.2f} | {sum(r['time'] for r in rs) / len(rs):.1f} |")
     bad = [r for r in rows if r["ds"] < 100 - 1e-6]
     if bad:
         out.append("")
-        out += [f"  {r['episode']}: DS {r['ds']:.1f} RC {r['rc']:.1f} {r['termination']} {r['kinds']}" for r in bad]
+        out += [f"  {r['episode']}: DS {r['ds']:.1f} RC {r['rc']:.1f} {r['termination']} {r['kinds']} "
+            f"off-lane {r['off']:.1f} %" for r in bad]
     return "\n".join(out)
 
 
