@@ -7,7 +7,8 @@ Two ways in:
       `--min-ds 0 --max-attempts 1` is the raw expert);
   python bench/expert_ds.py --drive --backend highway --town roundabout [--town ...] --routes 16
       drives the same routes and seeds `bevkit collect` would (base seed --seed, first
-      attempts), records nothing, and prints the same table: for trying expert changes.
+      attempts), records nothing, and prints the same table: for trying expert changes;
+      `--no-planner` drives highway-env's IDM/MOBIL expert alone, for comparison.
 
 Read it as: `DS` mean over episodes, `min` the worst one, `RC` mean route completion,
 `coll` counted vehicle collisions, `tout` timeouts, `other` every other failed termination
@@ -102,9 +103,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--density", type=float, default=8.0, help="[vehicles / km of lane], collect's default")
     p.add_argument("--route-length", type=float, default=400.0, help="[m], collect's default")
     p.add_argument("--step-length", type=float, default=0.1, help="[s]")
+    p.add_argument("--no-planner", action="store_true",
+                   help="--drive, highway: the IDM/MOBIL expert alone, without its speed planner and wreck passing")
     a = p.parse_args(argv)
     if a.drive:
         from bevkit.backends import make_backend
+
+        if a.no_planner:
+            from bevkit.backends.highway import backend as highway_backend
+
+            highway_backend.PLANNED = ()  # the scenarios where the expert plans: none
 
         towns = a.town or make_backend(a.backend).towns()
         rows = rows_from_driving(a.backend, towns, a.routes, a.seed, a.density, a.route_length, a.step_length)
