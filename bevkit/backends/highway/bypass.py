@@ -71,12 +71,16 @@ def plan_passes(network, path, a_ego: float, ego, others, wide_roads=frozenset()
     passes; a pass keeps its side while that side stays free (the wrecks' boxes settle)."""
     half = ego.WIDTH / 2 + CLEARANCE
     boxes, ahead = [], []  # every settled wreck near the path; those across the ego's corridor
+    passing = {id(v) for p in before for v in p.ids}
     for v in others:
         if not v.crashed or v.speed > SETTLED or np.linalg.norm(v.position - ego.position) > LOOK_AHEAD + 10:
             continue
-        s, lat = in_path_frame(path, a_ego - 10, a_ego + LOOK_AHEAD + 5, box_corners(v))
-        if s.max() < a_ego or s.min() > a_ego + LOOK_AHEAD:
-            continue  # a wreck whose front is behind the ego's centre falls back as it drives on
+        s, lat = in_path_frame(path, a_ego - ego.LENGTH - 10, a_ego + LOOK_AHEAD + 5, box_corners(v))
+        # a wreck whose front is behind the ego's centre falls back as the ego drives on: no
+        # new pass for it; one being passed is passed until the ego's tail is clear of it
+        behind = a_ego - (ego.LENGTH / 2 + 1.0 if id(v) in passing else 0.0)
+        if s.max() < behind or s.min() > a_ego + LOOK_AHEAD:
+            continue
         box = (s.min(), s.max(), lat.min() - half, lat.max() + half, v)
         boxes.append(box)
         if lat.min() < half and lat.max() > -half:

@@ -19,7 +19,10 @@ from bevkit.metrics.geometry import boxes_overlap
 
 
 class ExpertEgo(IDMVehicle):
-    """IDM (longitudinal) + MOBIL (lane changes) along a planned route.
+    """IDM (longitudinal) + MOBIL (lane changes) along a planned route; with a `planner`
+    (the roundabout and the intersection) also speed planning against crossing and merging
+    traffic (planner.py) and passing wrecks (bypass.py), along `route_path` without lane
+    changes.
 
     `lane_band`: lane changes stay within this many lanes of the route's lane index on the
     same road (None: MOBIL decides freely). On the 4-lane highway a free expert can drift
@@ -48,7 +51,7 @@ class ExpertEgo(IDMVehicle):
         others = [v for v in self.road.vehicles if v is not self]
         if self.planner is not None:
             self._path = self.route_path
-            # the ego's progress along its route: it only moves on (0.5 s at 40 m/s at most)
+            # the ego's progress along its route: it only moves on, less than 20 m a step
             self._arc = self._path.project(np.asarray(self.position, dtype=np.float64)[None],
                                            self._arc - 2.0, self._arc + 20.0)
             self._passes, _ = plan_passes(self.road.network, self._path, self._arc, self, others,
