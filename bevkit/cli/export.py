@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, plain_name_option, report, require_dataset
+from bevkit.cli.group import UserError, cli, plain_name_option, require_dataset
 
 
 @cli.command("export")
@@ -41,4 +41,5 @@ def export(dataset: Path, out: Path, fmt: str, bev: str, file_size_mb: int, forc
                                  progress=not quiet)
     except (BadOutput, MissingDatasets, SchemaError) as e:
         raise UserError(str(e)) from None
-    report(summary)
+    for line in summary.lines():
+        click.echo(line)
