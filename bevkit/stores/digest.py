@@ -46,8 +46,9 @@ def file_digest(path: Path) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def content(root: Path) -> dict[str, str]:
+def content(root: Path | str) -> dict[str, str]:
     """Every file's digest, by its path in the folder (lock files aside)."""
+    root = Path(root)
     return {str(p.relative_to(root)): file_digest(p) for p in sorted(root.rglob("*"))
             if p.is_file() and not set(p.relative_to(root).parts) & BOOKKEEPING}
 
