@@ -3,7 +3,8 @@
 Each repeat runs `bevkit collect` (as a subprocess, start-up included: what a user waits for)
 into a fresh folder, once with the local pool and once with `--executor ray` on a Ray cluster
 started for the benchmark (`ray start --head --num-cpus WORKERS`, so Ray's own start-up is
-paid once, as on a cluster that is already up), alternating which goes first. Prints each
+paid once, as on a cluster that is already up; its workers at niceness 0, as the local pool's
+are, where Ray's default of 15 would yield to any other load), alternating which goes first. Prints each
 run's wall time, both medians and Ray's overhead (median Ray / median local - 1; target
 <= 10%), and checks that both made the same dataset (`bevkit.stores.digest`).
 
@@ -43,7 +44,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bevkit-executor-"))
     env = {**os.environ, "BEVKIT_CACHE": os.environ.get("BEVKIT_CACHE", str(work / "cache"))}
     subprocess.run(["ray", "start", "--head", "--num-cpus", str(args.workers), "--include-dashboard=false",
-                    "--disable-usage-stats"], check=True, env=env, stdout=subprocess.DEVNULL)
+                    "--disable-usage-stats"], check=True, env={**env, "RAY_worker_niceness": "0"},
+                   stdout=subprocess.DEVNULL)
     ray_env = {**env, "RAY_ADDRESS": "auto"}
     try:
         collect(work / "warm", args, [], env)  # the town cache and the page cache, for neither to pay

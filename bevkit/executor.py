@@ -15,6 +15,7 @@ results (a summary row, a drive's score) travel back to the driver.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import pickle
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -180,6 +181,11 @@ def using(spec: ExecutorSpec) -> Iterator[None]:
         _spec = before
 
 
+def current_executor() -> ExecutorSpec:
+    """The executor the work started now runs on (`using`)."""
+    return _spec
+
+
 def make_executor(workers: int) -> Executor:
     if _spec.kind == "ray":
         return RayExecutor(workers, _spec.address)
@@ -212,7 +218,10 @@ class RayExecutor:
         self.workers, self.retries = workers, retries
         self.ray = import_ray()
         if not self.ray.is_initialized():
-            # the driver's own sys.path and environment travel with the local cluster's workers
+            if address is None and not os.environ.get("RAY_ADDRESS"):
+                # a Ray of our own on this machine: its workers at the local pool's priority
+                # (Ray's default niceness, 15, would have them yield to any other load here)
+                os.environ.setdefault("RAY_worker_niceness", "0")
             self.ray.init(address=address, log_to_driver=False, include_dashboard=False,
                           configure_logging=False)
         self._remote = self.ray.remote(num_cpus=1, max_retries=retries)(_call)

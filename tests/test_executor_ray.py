@@ -17,7 +17,8 @@ ray = pytest.importorskip("ray")
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    # a Ray of the test's own, whatever cluster this machine runs
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     # the tasks below live in this test module, which Ray's workers cannot import: ship them by value
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield
@@ -82,3 +83,24 @@ def test_without_ray_the_executor_is_refused_with_the_install_line(monkeypatch, 
     toml.write_text('dataset = "ds"\n[executor]\nkind = "ray"\n[collect]\n')
     assert main(["run", str(toml)]) == 2
     assert "pip install 'bevkit[ray]'" in capsys.readouterr().err
+
+
+def test_slots_extract_as_tasks_equals_the_batched_extraction(local_ray, rastered_dataset, tmp_path):
+    import numpy as np
+    from bevkit.slots.model import SAVi, preset, save_checkpoint
+    from bevkit.slots.store import SlotStore
+
+    root = tmp_path / "ds"
+    shutil.copytree(rastered_dataset, root)
+    ckpt = tmp_path / "savi.pt"  # an untrained SAVi: its slots are as deterministic as a trained one's
+    save_checkpoint(ckpt, SAVi(preset("cpu")))
+    base = ["slots", "extract", str(root), "--checkpoint", str(ckpt), "--quiet"]
+    assert main([*base, "--name", "inline"]) == 0
+    assert main([*base, "--name", "pool", "--workers", "2"]) == 0
+    assert main([*base, "--name", "ray", "--workers", "2", "--executor", "ray"]) == 0
+    inline = SlotStore(root, "inline")
+    for name in ("pool", "ray"):
+        other = SlotStore(root, name)
+        assert other.episodes == inline.episodes
+        for ep in inline.episodes:
+            assert np.array_equal(other.read(ep), inline.read(ep)), (name, ep)

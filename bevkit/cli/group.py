@@ -121,7 +121,8 @@ def executor_options(f):
                        "(pip install 'bevkit[ray]'; the dataset on a filesystem every node shares) "
                        "[default: local].")
     @click.option("--ray-address", metavar="ADDR",
-                  help="The Ray cluster to join [default: RAY_ADDRESS if set, else a Ray started on this machine].")
+                  help="The Ray cluster to join [default: RAY_ADDRESS if set, else the one `ray start` runs on "
+                       "this machine, else a Ray of its own here].")
     @functools.wraps(f)
     def command(*args, executor: str | None, ray_address: str | None, **kwargs):
         from bevkit.executor import using

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_from_options, config_options, plain_name_option, report, \
-    log_option, require_dataset, run_file_option, tensorboard_wanted
+from bevkit.cli.group import UserError, cli, config_from_options, config_options, executor_options, \
+    plain_name_option, report, log_option, require_dataset, run_file_option, tensorboard_wanted
 from bevkit.stages.base import StageResult
 from bevkit.stores.dataset import Dataset
 
@@ -93,8 +93,11 @@ def train_cmd(dataset: Path, preset: str | None, num_slots: int | None, resoluti
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU.")
 @click.option("--force", is_flag=True, help="Re-extract everything.")
 @click.option("--quiet", is_flag=True)
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Parallel processes, one episode each (1: this process, batched over every episode).")
+@executor_options
 def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str, batch_size: int, bf16: bool,
-                force: bool, quiet: bool) -> None:
+                force: bool, quiet: bool, workers: int) -> None:
     """Run the frozen SAVi over every rasterised episode (each frame with its 2-frame
     context) and store the slots (frames x K x D) in DATASET/slots/NAME. The checkpoint's
     hash is recorded: slots of another checkpoint are never mixed in."""
@@ -104,7 +107,7 @@ def extract_cmd(dataset: Path, checkpoint: Path | None, name: str, bev_name: str
     checkpoint = checkpoint or Dataset(dataset).savi_checkpoint()
     try:
         summary = extract(dataset, checkpoint, name=name, bev_name=bev_name, batch=batch_size, bf16=bf16,
-                          force=force, progress=not quiet)
+                          force=force, progress=not quiet, workers=workers)
     except _errors() as e:
         raise UserError(str(e)) from None
     report(StageResult(summary.lines(), list(summary.errors or [])), "episode")

@@ -2,7 +2,9 @@
 
 Each frame's slots come from the 2-frame context the model was trained on: the clip
 (t - 1, t) (frame 0 pairs with itself), and the slots of its second frame are kept. Clips are
-independent, so a whole episode is encoded in large batches.
+independent, so a whole episode is encoded in large batches. With `workers` > 1, or on a Ray
+cluster (`bevkit.executor`), every episode is a task of its own, each worker loading the model
+once (`_episode_task`).
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevkit.executor import current_executor, run_tasks
 from bevkit.progress import progress_bar
 from bevkit.slots.config import SAViConfig
 from bevkit.slots.data import FrameBank
@@ -101,8 +104,27 @@ def extract_episodes(root: Path, checkpoint: Path, name: str = "default", bev_na
     return summary
 
 
+@dataclass(frozen=True)
+class ExtractTask:
+    root: str
+    checkpoint: str
+    name: str
+    bev: str
+    episode: str
+    batch: int
+    bf16: bool
+
+
+def _episode_task(task: ExtractTask) -> dict:
+    """One episode's slots, in a worker process (what `extract` runs per task)."""
+    torch.set_num_threads(1)  # one core per worker; the workers provide the parallelism
+    s = extract_episodes(Path(task.root), Path(task.checkpoint), task.name, task.bev, [task.episode], task.batch,
+                         task.bf16, progress=False)
+    return {"frames": s.frames}
+
+
 def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str = "bev", batch: int = 64,
-            bf16: bool = False, force: bool = False, progress: bool = True) -> ExtractSummary:
+            bf16: bool = False, force: bool = False, progress: bool = True, workers: int = 1) -> ExtractSummary:
     root, checkpoint = Path(root), Path(checkpoint)
     if not checkpoint.exists():
         raise SchemaError(f"{checkpoint}: no such SAVi checkpoint")
@@ -116,8 +138,32 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     bank = FrameBank(root, None, model.config.resolution, bev_name)
     manifest = prepare_stage(root, slots_extract_record(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
-    summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress, bank)
+    if workers > 1 or current_executor().kind != "local":
+        summary = _extract_as_tasks(root, checkpoint, name, bev_name, bank.episodes, batch, bf16, workers, progress)
+    else:
+        summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress, bank)
+    done = not summary.errors
     manifest.complete(slots_extract_record(name), counts={"episodes": summary.episodes, "frames_encoded": summary.stored,
                                                 "frames_per_second": summary.frames / summary.seconds
-                                                if summary.seconds else None})
+                                                if summary.seconds else None},
+                      status="complete" if done else "partial")
+    return summary
+
+
+def _extract_as_tasks(root: Path, checkpoint: Path, name: str, bev: str, episodes: list[str], batch: int,
+                      bf16: bool, workers: int, progress: bool) -> ExtractSummary:
+    ds = Dataset(root)
+    tasks = [ExtractTask(str(root), str(checkpoint), name, bev, e, batch, bf16) for e in episodes]
+    todo = [t for t in tasks if not ds.slots_episode(name, t.episode).exists()]
+    summary = ExtractSummary(episodes=len(tasks), skipped=len(tasks) - len(todo))
+    t0 = time.perf_counter()
+    summary.errors = run_tasks(_episode_task, todo, len(tasks), workers, "slots extract", "episode", progress,
+                               name=lambda t: t.episode)
+    summary.seconds = time.perf_counter() - t0  # wall time: frames/s over all the workers
+    store = SlotStore(root, name) if ds.slots_dir(name).exists() else None
+    for t in tasks:  # frames as the workers left them on disk
+        if ds.slots_episode(name, t.episode).exists():
+            frames = int(store.group(t.episode).attrs["frames"])
+            summary.stored += frames
+            summary.frames += frames if t in todo else 0
     return summary
