@@ -5,7 +5,8 @@
     SAVi       `LiveSlotEncoder.encode`: one frame with its 2-frame context, batch 1 (slots only)
     CarFormer  `Policy.predict` on one sample (batch 1), GRU head (and LM decoding on request)
 
-Medians over `frames` consecutive frames of one test episode, after a warm-up.
+Medians over `frames` consecutive frames of one test episode, after a warm-up. On a CUDA
+`device` SAVi and CarFormer run there (the rasteriser stays on the CPU, as in closed loop).
 """
 from __future__ import annotations
 
@@ -21,24 +22,29 @@ from bevkit.data.carformer import CarFormerDataset
 from bevkit.raster.render import EpisodeRasterizer, colour_seed, episode_tables, map_raster_for
 
 
-def _median_ms(fn, items, warmup: int = 3) -> float:
+def _median_ms(fn, items, warmup: int = 3, sync=lambda: None) -> float:
+    """`sync` waits for the device's queued work: CUDA kernels return before they finish, so
+    the clock starts on an idle GPU and stops once this call's kernels are done."""
     for it in items[:warmup]:
         fn(it)
     times = []
     for it in items:
+        sync()
         t0 = time.perf_counter()
         fn(it)
+        sync()
         times.append(time.perf_counter() - t0)
     return 1000.0 * float(np.median(times))
 
 
 def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int = 40, lm: bool = False,
-            threads: int | None = 1) -> dict:
+            threads: int | None = 1, device: str = "cpu") -> dict:
     if threads:
         torch.set_num_threads(threads)
     root = Path(root)
-    policy = load_policy(checkpoint)
-    agent = CarFormerPolicy(root, checkpoint, policy=policy, savi=savi)
+    policy = load_policy(checkpoint, device=device)
+    agent = CarFormerPolicy(root, checkpoint, policy=policy, savi=savi, device=device)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
     split = "test"
     ds = CarFormerDataset(root, split, policy.sample_config, tokenizers=policy.tokenizers)
     if len(ds) == 0:
@@ -50,9 +56,9 @@ def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int 
            "context": policy.sample_config.context,
            "carformer_parameters": policy.model.num_parameters(), "frames": n, "split": split,
            "threads": torch.get_num_threads()}
-    row["carformer_ms"] = _median_ms(lambda b: policy.predict(b), samples)
+    row["carformer_ms"] = _median_ms(lambda b: policy.predict(b), samples, sync=sync)
     if lm:
-        row["carformer_lm_ms"] = _median_ms(lambda b: policy.predict(b, mode="lm"), samples)
+        row["carformer_lm_ms"] = _median_ms(lambda b: policy.predict(b, mode="lm"), samples, sync=sync)
     episode = ds.episodes[0]
     if agent.raster_config is not None:  # slots / bev: the agent rasterises every policy step
         cfg = agent.raster_config
@@ -66,7 +72,7 @@ def measure(root: Path, checkpoint: Path, savi: Path | None = None, frames: int 
             enc = agent.slots
             enc.reset()
             images = list(raster.savi[:n])
-            row["savi_ms"] = _median_ms(enc.encode, images)
+            row["savi_ms"] = _median_ms(enc.encode, images, sync=sync)
             row["savi_parameters"] = sum(p.numel() for p in enc.model.parameters())
             row["savi_resolution"] = enc.model.config.resolution
             row["slots"] = enc.model.config.num_slots
