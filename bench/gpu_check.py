@@ -1,0 +1,363 @@
+"""GPU check: each part of bevkit that runs on a CUDA device, run once at its real size, in
+under 10 minutes on one GPU, and a table of what each gave (`scripts/gpu-check.sh` runs it):
+
+    scripts/gpu-check.sh [--dataset DATASET] [--steps N]   # on a CUDA machine
+    scripts/gpu-check.sh --cpu [--dataset DATASET]         # the same steps, tiny, on the CPU
+
+Steps, each in child processes (a CUDA error in one is reported and the next still starts):
+
+  dataset    without --dataset, a small one made in a temporary folder (`bevkit collect`,
+             `rasterize --enlarge`, `fit-tokenizers`); with it, a copy of DATASET less its models,
+             slots and results (DATASET itself is never written to)
+  savi       `bevkit slots train` for a few steps (SAVi-30-light at 192 px; --cpu: the cpu preset at
+             32 px), `bevkit slots extract` into the slots store the next steps read, then the
+             extraction rate: `encode_windows` (extraction's code, bf16 autocast on CUDA) over one
+             episode's frames after a warm-up pass, the clock synchronised with the GPU [frames/s]
+  carformer  `bevkit train` of the paper preset on those slots for at least --steps optimizer steps
+             (no accumulation), CUDA mixed precision (bf16 where the GPU has it, else fp16 with
+             loss scaling); --cpu: the quickstart preset. [ms/step, validation and checkpoints included]
+  ddp        the same under torchrun, one process per GPU over NCCL; skipped on one GPU (NCCL takes
+             one rank per device); --cpu: 2 processes over gloo
+  latency    one closed-loop agent step at batch 1: the agent's rasteriser + SAVi (`LiveSlotEncoder`)
+             + CarFormer (`Policy.predict`), medians (`bevkit.eval.timing.measure`) [ms]; reference:
+             the paper's 14.02 ms for CarFormer with SAVi-30-light on an RTX 3090 (SAVi + CarFormer)
+
+Prints the table (step | device | figure | reference | status), then one line per failed step
+naming its error. Exit 0: every step passed or was skipped; 1: a step failed; 2: no CUDA device
+without --cpu, or a --dataset that is not rasterised and tokenised.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+NAME = "gpu-check"  # the SAVi run, slots store and CarFormer runs this check writes
+PAPER_MS = 14.02  # [ms] CarFormer + SAVi-30-light, batch 1, RTX 3090 (paper, supplement)
+# what a copied dataset leaves behind: models, slots and results are rebuilt by the check
+NOT_COPIED = {"savi", "slots", "carformer", "vqvae", "results", "viz"}
+# lines of a child's output that name a device error, before any other error line
+DEVICE_ERROR = re.compile(r"CUDA error|CUDA out of memory|CUDNN_STATUS|CUBLAS_STATUS|NCCL error|ncclInvalid"
+                          r"|AcceleratorError|DistBackendError")
+ERROR_LINE = re.compile(r"^[\w.]*(Error|Exception)\b|^error:|^Error:")
+
+
+@dataclass(frozen=True)
+class Sizes:
+    routes: int  # of the dataset made without --dataset
+    route_length: float  # [m]
+    split: str  # train/val/test shares by route
+    savi_preset: str
+    savi_steps: int
+    savi_batch: int  # clips per SAVi training step
+    carformer_preset: str
+    batch: int  # CarFormer samples per process and step
+    steps: int  # CarFormer optimizer steps (at least)
+    latency_frames: int
+
+
+SIZES = {"cuda": Sizes(routes=8, route_length=400.0, split="75/25/0", savi_preset="light", savi_steps=20,
+                       savi_batch=16, carformer_preset="paper", batch=128, steps=300, latency_frames=40),
+         "cpu": Sizes(routes=2, route_length=150.0, split="50/50/0", savi_preset="cpu", savi_steps=2,
+                      savi_batch=4, carformer_preset="quickstart", batch=16, steps=5, latency_frames=10)}
+
+
+class StepFailed(Exception):
+    """A step's child process failed; the message is the line that names why."""
+
+
+@dataclass
+class Row:
+    step: str
+    device: str
+    figure: str = ""
+    reference: str = "-"
+    status: str = "ok"
+    error: str = ""
+
+
+@dataclass
+class Context:
+    mode: str  # "cuda" or "cpu"
+    sizes: Sizes
+    ds: Path
+    env: dict
+    deadline: float  # time.monotonic() by which every step must have ended
+    gpus: int = 0
+    device_name: str = "cpu"
+    amp: str = ""
+    done: set = field(default_factory=set)  # steps that passed: what later steps need
+
+
+def error_line(output: str, code: int) -> str:
+    """The line of a failed child's output that says why: a CUDA / NCCL error first, then the
+    last exception line, then its last line."""
+    lines = [x.strip() for x in output.splitlines() if x.strip()]
+    pick = [x for x in lines if DEVICE_ERROR.search(x)] or [x for x in lines if ERROR_LINE.search(x)] or lines[-1:]
+    return f"exit {code}: " + (pick[-1][:300] if pick else "no output")
+
+
+def call(ctx: Context, args: list[str]) -> str:
+    """Run a child process in the repository root within the time left; -> its stdout."""
+    left = ctx.deadline - time.monotonic()
+    if left <= 1:
+        raise StepFailed("not started: no time left of --budget")
+    try:
+        p = subprocess.run(args, cwd=REPO, env=ctx.env, capture_output=True, text=True, timeout=left)
+    except subprocess.TimeoutExpired:
+        raise StepFailed(f"timed out: --budget ran out after {left:.0f} s of it") from None
+    if p.returncode != 0:
+        raise StepFailed(error_line(p.stderr + "\n" + p.stdout, p.returncode))
+    return p.stdout
+
+
+def bevkit(*args) -> list[str]:
+    return [sys.executable, "-m", "bevkit", *map(str, args)]
+
+
+def measure_child(ctx: Context, *args) -> dict:
+    """This script's --measure in a child process; -> the JSON it prints last."""
+    out = call(ctx, [sys.executable, str(Path(__file__).resolve()), "--measure", *map(str, args)])
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def make_dataset(ctx: Context, source: Path | None) -> Row:
+    row = Row("dataset", "cpu")
+    t0 = time.perf_counter()
+    if source is not None:
+        shutil.copytree(source, ctx.ds, ignore=lambda d, names: NOT_COPIED & set(names) if Path(d) == source else ())
+    else:
+        s, workers = ctx.sizes, str(min(8, os.cpu_count() or 1))
+        call(ctx, bevkit("collect", ctx.ds, "--town", "grid", "--routes", s.routes, "--route-length",
+                         s.route_length, "--workers", workers, "--quiet"))
+        call(ctx, bevkit("rasterize", ctx.ds, "--enlarge", "--workers", workers, "--quiet"))
+        call(ctx, bevkit("fit-tokenizers", ctx.ds, "--split", s.split, "--quiet"))
+    counts = json.loads((ctx.ds / "manifest.json").read_text())["stages"]["rasterize:bev"]["counts"]
+    how = f"copy of {source}" if source is not None else f"{ctx.sizes.routes} routes made"
+    row.figure = f"{counts['frames']} frames, {counts['episodes']} episodes ({how} in {time.perf_counter() - t0:.0f} s)"
+    return row
+
+
+def savi_step(ctx: Context) -> Row:
+    s = ctx.sizes
+    row = Row("savi", ctx.device_name)
+    ckpt = ctx.ds / "savi" / NAME / "best.pt"
+    call(ctx, bevkit("slots", "train", ctx.ds, "--preset", s.savi_preset, "--steps", s.savi_steps, "--batch-size",
+                     s.savi_batch, "--set", "eval_clips=8", "--name", NAME, "--quiet"))
+    call(ctx, bevkit("slots", "extract", ctx.ds, "--checkpoint", ckpt, "--name", NAME, "--quiet"))
+    ctx.done.add("slots")
+    r = measure_child(ctx, "savi", ctx.ds, ckpt, ctx.mode)
+    row.figure = (f"{s.savi_preset} ({r['slots']} slots, {r['resolution']} px): {r['fps']:.0f} frames/s "
+                  f"({r['frames']} frames, batch {r['batch']}{', bf16 autocast' if ctx.mode == 'cuda' else ''})")
+    return row
+
+
+def train_samples(ds: Path, sizes: Sizes) -> int:
+    """Training samples of the slots run `carformer` trains (sets its epochs)."""
+    from bevkit.carformer.config import TrainConfig
+    from bevkit.data.carformer import CarFormerDataset
+    cfg = TrainConfig.from_values({"preset": sizes.carformer_preset, "representation": "slots",
+                                   "slots": {"store": NAME}})
+    return len(CarFormerDataset(ds, "train", cfg.sample_config()))
+
+
+def train_step(ctx: Context, world: int) -> Row:
+    """`bevkit train` (world 1) or torchrun over `world` processes, for at least sizes.steps
+    optimizer steps of sizes.batch samples per process."""
+    s = ctx.sizes
+    ddp = world > 1
+    name = f"{NAME}-ddp" if ddp else NAME
+    # a DistributedSampler gives each rank ceil(n / world) samples
+    per_epoch = math.ceil(math.ceil(train_samples(ctx.ds, s) / world) / s.batch)
+    epochs = max(1, math.ceil(s.steps / per_epoch))
+    args = ["train", ctx.ds, "--preset", s.carformer_preset, "--representation", "slots", "--slots-name", NAME,
+            "--epochs", epochs, "--batch-size", s.batch, "--set", f"effective_batch={s.batch * world}",
+            "--name", name, "--quiet", "--force"]
+    if ddp:
+        launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(world),
+                    "-m", "bevkit"]
+        out = call(ctx, launcher + [str(a) for a in args])
+        if f"{world} process(es)" not in out:
+            raise StepFailed(f"the run did not report {world} processes")
+    else:
+        call(ctx, bevkit(*args))
+        ctx.done.add("carformer")
+    r = json.loads((ctx.ds / "carformer" / name / "result.json").read_text())
+    ms = 1000.0 * r["train_seconds_this_run"] / r["steps"]
+    procs = f"{world} processes x " if ddp else ""
+    amp = f", AMP {ctx.amp}" if ctx.amp else ""
+    return Row("ddp" if ddp else "carformer", device_for(ctx, world),
+               f"{s.carformer_preset}, {r['steps']} steps of {procs}batch {s.batch}{amp}: {ms:.1f} ms/step")
+
+
+def device_for(ctx: Context, world: int) -> str:
+    if world == 1:
+        return ctx.device_name
+    return f"{world} x GPU (nccl)" if ctx.mode == "cuda" else f"cpu, {world} processes (gloo)"
+
+
+def ddp_step(ctx: Context) -> Row:
+    world = ctx.gpus if ctx.mode == "cuda" else 2
+    if world < 2:
+        return Row("ddp", ctx.device_name, "1 GPU: NCCL needs one GPU per process, 2 or more", status="skip")
+    return train_step(ctx, world)
+
+
+def latency_step(ctx: Context) -> Row:
+    ck = ctx.ds / "carformer" / NAME / "best.pt"
+    r = measure_child(ctx, "latency", ctx.ds, ck, ctx.mode, ctx.ds / "savi" / NAME / "best.pt",
+                      ctx.sizes.latency_frames)
+    figure = (f"raster {r['rasterise_ms']:.2f} + SAVi {r['savi_ms']:.2f} + CarFormer {r['carformer_ms']:.2f} "
+              f"= {r['total_ms']:.2f} ms ({r['carformer_parameters'] / 1e6:.1f}M + SAVi "
+              f"{r['savi_parameters'] / 1e6:.1f}M params)")
+    ref = f"{PAPER_MS} ms (RTX 3090, SAVi + CarFormer)" if ctx.mode == "cuda" else f"{PAPER_MS} ms (paper sizes)"
+    return Row("latency", ctx.device_name, figure, ref)
+
+
+STEPS = (("savi", savi_step, ()), ("carformer", lambda c: train_step(c, 1), ("slots",)),
+         ("ddp", ddp_step, ("slots",)), ("latency", latency_step, ("slots", "carformer")))
+
+
+def run_steps(ctx: Context, source: Path | None) -> list[Row]:
+    rows = []
+    try:
+        rows.append(make_dataset(ctx, source))
+    except (StepFailed, OSError, KeyError, ValueError) as e:
+        return [Row("dataset", "cpu", status="FAIL", error=str(e))] + \
+            [Row(n, ctx.device_name, status="not run", error="needs the dataset") for n, _, _ in STEPS]
+    for name, fn, needs in STEPS:
+        missing = [n for n in needs if n not in ctx.done]
+        if missing:
+            rows.append(Row(name, ctx.device_name, status="not run", error=f"needs {' and '.join(missing)}"))
+            continue
+        try:
+            rows.append(fn(ctx))
+        except (StepFailed, OSError, KeyError, ValueError) as e:
+            rows.append(Row(name, ctx.device_name, status="FAIL", error=str(e)))
+    return rows
+
+
+def table(rows: list[Row]) -> str:
+    cells = [("step", "device", "figure", "reference", "status")] + \
+            [(r.step, r.device, r.figure or "-", r.reference, r.status) for r in rows]
+    width = [max(len(c[i]) for c in cells) for i in range(5)]
+    lines = ["| " + " | ".join(c[i].ljust(width[i]) for i in range(5)) + " |" for c in cells]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in width) + "|")
+    return "\n".join(lines)
+
+
+def child_env(mode: str) -> dict:
+    env = dict(os.environ)
+    # the venv's console scripts (SUMO's netgenerate) must be found by the children
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    if mode == "cpu":
+        env["CUDA_VISIBLE_DEVICES"] = ""  # --cpu means the CPU even where a GPU is present
+        env["OMP_NUM_THREADS"] = "1"  # the DDP step's 2 processes share the cores
+    return env
+
+
+def describe_device(ctx: Context) -> None:
+    import torch
+    if ctx.mode == "cuda":
+        ctx.gpus = torch.cuda.device_count()
+        ctx.device_name = f"cuda:0 {torch.cuda.get_device_name(0)}"
+        # what bevkit.carformer.train's autocast picks
+        ctx.amp = "bf16" if torch.cuda.is_bf16_supported() else "fp16 + GradScaler"
+
+
+def check(args: argparse.Namespace) -> int:
+    import torch
+    mode = "cpu" if args.cpu else "cuda"
+    if mode == "cuda" and not torch.cuda.is_available():
+        print(f"gpu-check: no CUDA device (torch {torch.__version__}: torch.cuda.is_available() is False); "
+              f"--cpu runs the same steps at tiny sizes on the CPU", file=sys.stderr)
+        return 2
+    source = Path(args.dataset).resolve() if args.dataset else None
+    if source is not None and not ((source / "tokenizers.json").exists() and (source / "bev").is_dir()):
+        print(f"gpu-check: {source} is not a rasterised, tokenised dataset (needs bev/ and tokenizers.json)",
+              file=sys.stderr)
+        return 2
+    sizes = SIZES[mode]
+    if args.steps:
+        sizes = Sizes(**{**sizes.__dict__, "steps": args.steps})
+    work = Path(tempfile.mkdtemp(prefix="bevkit-gpu-check-"))
+    t0 = time.monotonic()
+    ctx = Context(mode, sizes, work / "ds", child_env(mode), t0 + args.budget)
+    describe_device(ctx)
+    try:
+        rows = run_steps(ctx, source)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"bevkit GPU check ({'--cpu, tiny sizes' if args.cpu else mode}), torch {torch.__version__}, "
+          f"{time.monotonic() - t0:.0f} s\n")
+    print(table(rows))
+    failed = [r for r in rows if r.status in ("FAIL", "not run")]
+    for r in failed:
+        print(f"{r.step}: {r.status}: {r.error}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def measure_savi(ds: str, checkpoint: str, device: str, batch: int = 64) -> dict:
+    """Extraction frames/s of the SAVi checkpoint over the first episode's frames (`encode_windows`
+    at extraction's default batch), after a warm-up pass over the same frames."""
+    import torch
+    from bevkit.slots.data import FrameBank
+    from bevkit.slots.extract import encode_windows
+    from bevkit.slots.model import load_checkpoint
+
+    model, _ = load_checkpoint(checkpoint, map_location=device)
+    model.eval()
+    bank = FrameBank(ds, None, model.config.resolution, max_episodes=1)
+    prev, cur = bank.windows(0)
+    # kernels return before the GPU has run them: wait for it on both ends of the clock
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    encode_windows(model, bank, prev, cur, batch)  # warm-up: CUDA context, cuDNN and oneDNN kernel choice
+    sync()
+    t0 = time.perf_counter()
+    encode_windows(model, bank, prev, cur, batch)
+    sync()
+    seconds = time.perf_counter() - t0
+    return {"frames": len(cur), "fps": len(cur) / seconds, "batch": batch, "slots": model.config.num_slots,
+            "resolution": model.config.resolution}
+
+
+def measure(what: list[str]) -> int:
+    """--measure savi DATASET CHECKPOINT DEVICE | latency DATASET CARFORMER DEVICE SAVI FRAMES:
+    what a measuring child runs; prints its figures as one JSON line."""
+    if what[0] == "savi":
+        out = measure_savi(*what[1:4])
+    else:
+        from bevkit.eval.timing import measure as agent_step
+        ds, carformer, device, savi, frames = what[1:6]
+        out = agent_step(Path(ds), Path(carformer), Path(savi), frames=int(frames), device=device)
+    print(json.dumps(out))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cpu", action="store_true", help="the same steps at tiny sizes on the CPU (no GPU needed)")
+    ap.add_argument("--dataset", help="a rasterised, tokenised dataset to copy and use [default: make a small one]")
+    ap.add_argument("--steps", type=int, help=f"CarFormer optimizer steps, at least [default: "
+                                              f"{SIZES['cuda'].steps}; --cpu: {SIZES['cpu'].steps}]")
+    ap.add_argument("--budget", type=float, default=540.0,
+                    help="[s] every step must end within this; one still running then fails [default: 540]")
+    ap.add_argument("--measure", nargs="+", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.steps is not None and a.steps < 1:
+        ap.error("--steps must be >= 1")
+    return measure(a.measure) if a.measure else check(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
