@@ -204,11 +204,13 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     logf = MetricsLog(out / METRICS, out / TENSORBOARD if tensorboard else None, resume_step=step) \
         if main_proc else None
     t0 = time.perf_counter()
+    step_seconds = 0.0  # [s] in the epochs' batch loops: loading and optimizer steps, no validation or saving
     try:
         while epoch < cfg.epochs:
             model.train()
             sampler.set_epoch(epoch)
             sums: dict[str, float] = {}
+            t_epoch = time.perf_counter()
             for i, batch in enumerate(loader):
                 group = min(accum, micro - (i // accum) * accum)  # the last group of an epoch may be short
                 if i % accum == 0:
@@ -231,6 +233,9 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                     step += 1
                     bar.update(1)
                     bar.set_postfix(epoch=epoch + 1, **{k: f"{v:.3f}" for k, v in parts.items()})
+            if device.type == "cuda":  # the last optimizer step's kernels may still be queued
+                torch.cuda.synchronize(device)
+            step_seconds += time.perf_counter() - t_epoch
             epoch += 1
             train_means = {k: v / micro for k, v in sums.items()}
             if main_proc:
@@ -261,7 +266,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     _, ck = load_checkpoint(Dataset(root).carformer_checkpoint(name), needs=("epoch", "val"))
     result = {"name": name, "epochs": epoch, "steps": step, "trainable_parameters": trainable,
               "best_epoch": ck["epoch"], "val": ck["val"], "constant_velocity": baseline,
-              "train_seconds_this_run": time.perf_counter() - t0}
+              "train_seconds_this_run": time.perf_counter() - t0, "step_seconds_this_run": step_seconds}
     if "waypoint_l1" in ck["val"]:
         result["l1_vs_constant_velocity"] = 1 - ck["val"]["waypoint_l1"] / baseline["waypoint_l1"]
     atomic_write_json(out / "result.json", result)

@@ -10,7 +10,7 @@ from pathlib import Path
 # what differs between two identical runs; "upstream" is a pipeline's token over the earlier
 # stages' start and finish stamps (bevkit.pipeline), so it is a timestamp too
 VOLATILE = {"time", "wall_time", "started", "finished", "pid", "host", "seconds", "train_seconds_this_run",
-            "frames_per_second", "versions", "bevkit_version", "version", "upstream"}
+            "step_seconds_this_run", "frames_per_second", "versions", "bevkit_version", "version", "upstream"}
 BOOKKEEPING = {".locks", ".manifest.lock"}
 
 
