@@ -6,16 +6,20 @@ under 10 minutes on one GPU, and a table of what each gave (`scripts/gpu-check.s
 
 Steps, each in child processes (a CUDA error in one is reported and the next still starts):
 
+  device     what it is (GPUs, memory, torch and CUDA, the autocast dtype training picks) and a
+             fp32 matmul's rate on it [GFLOP/s], from a child: this process holds no CUDA context
   dataset    without --dataset, a small one made in a temporary folder (`bevkit collect`,
-             `rasterize --enlarge`, `fit-tokenizers`); with it, a copy of DATASET less its models,
-             slots and results (DATASET itself is never written to)
+             `rasterize --enlarge`, `fit-tokenizers`; 8 routes, ~2,300 frames); with it, a copy of
+             DATASET less its models, slots and results (DATASET itself is never written to). Every
+             episode is extracted and training runs whole epochs: beyond ~10k frames the 10 minutes grow
   savi       `bevkit slots train` for a few steps (SAVi-30-light at 192 px; --cpu: the cpu preset at
              32 px), `bevkit slots extract` into the slots store the next steps read, then the
              extraction rate: `encode_windows` (extraction's code, bf16 autocast on CUDA) over one
              episode's frames after a warm-up pass, the clock synchronised with the GPU [frames/s]
   carformer  `bevkit train` of the paper preset on those slots for at least --steps optimizer steps
              (no accumulation), CUDA mixed precision (bf16 where the GPU has it, else fp16 with
-             loss scaling); --cpu: the quickstart preset. [ms/step, validation and checkpoints included]
+             loss scaling); --cpu: the quickstart preset. [ms/step: loading, forward, backward and
+             optimizer, from the run's result.json; the run's whole time beside it]
   ddp        the same under torchrun, one process per GPU over NCCL; skipped on one GPU (NCCL takes
              one rank per device); --cpu: 2 processes over gloo
   latency    one closed-loop agent step at batch 1: the agent's rasteriser + SAVi (`LiveSlotEncoder`)
@@ -49,7 +53,9 @@ NOT_COPIED = {"savi", "slots", "carformer", "vqvae", "results", "viz"}
 # lines of a child's output that name a device error, before any other error line
 DEVICE_ERROR = re.compile(r"CUDA error|CUDA out of memory|CUDNN_STATUS|CUBLAS_STATUS|NCCL error|ncclInvalid"
                           r"|AcceleratorError|DistBackendError")
-ERROR_LINE = re.compile(r"^[\w.]*(Error|Exception)\b|^error:|^Error:")
+ERROR_LINE = re.compile(r"^[\w.]*(Error|Exception)\b|^(bevkit: )?error:|^Error:")
+# torchrun's own closing line names no cause: the rank's exception above it does
+LAUNCHER_LINE = re.compile(r"ChildFailedError")
 
 
 @dataclass(frozen=True)
@@ -103,7 +109,8 @@ def error_line(output: str, code: int) -> str:
     """The line of a failed child's output that says why: a CUDA / NCCL error first, then the
     last exception line, then its last line."""
     lines = [x.strip() for x in output.splitlines() if x.strip()]
-    pick = [x for x in lines if DEVICE_ERROR.search(x)] or [x for x in lines if ERROR_LINE.search(x)] or lines[-1:]
+    errors = [x for x in lines if ERROR_LINE.search(x) and not LAUNCHER_LINE.search(x)]
+    pick = [x for x in lines if DEVICE_ERROR.search(x)] or errors or lines[-1:]
     return f"exit {code}: " + (pick[-1][:300] if pick else "no output")
 
 
@@ -193,11 +200,12 @@ def train_step(ctx: Context, world: int) -> Row:
         call(ctx, bevkit(*args))
         ctx.done.add("carformer")
     r = json.loads((ctx.ds / "carformer" / name / "result.json").read_text())
-    ms = 1000.0 * r["train_seconds_this_run"] / r["steps"]
+    ms = 1000.0 * r["step_seconds_this_run"] / r["steps"]
     procs = f"{world} processes x " if ddp else ""
     amp = f", AMP {ctx.amp}" if ctx.amp else ""
     return Row("ddp" if ddp else "carformer", device_for(ctx, world),
-               f"{s.carformer_preset}, {r['steps']} steps of {procs}batch {s.batch}{amp}: {ms:.1f} ms/step")
+               f"{s.carformer_preset}, {r['steps']} steps of {procs}batch {s.batch}{amp}: {ms:.1f} ms/step "
+               f"({r['train_seconds_this_run']:.0f} s in all: {epochs} epoch(s) with validation and checkpoints)")
 
 
 def device_for(ctx: Context, world: int) -> str:
@@ -229,11 +237,14 @@ STEPS = (("savi", savi_step, ()), ("carformer", lambda c: train_step(c, 1), ("sl
 
 
 def run_steps(ctx: Context, source: Path | None) -> list[Row]:
-    rows = []
+    try:
+        rows = [device_step(ctx)]
+    except Exception as e:  # noqa: BLE001  the steps still run: each names its own error
+        rows = [Row("device", ctx.device_name, status="FAIL", error=reason(e))]
     try:
         rows.append(make_dataset(ctx, source))
-    except (StepFailed, OSError, KeyError, ValueError) as e:
-        return [Row("dataset", "cpu", status="FAIL", error=str(e))] + \
+    except Exception as e:  # noqa: BLE001
+        return rows + [Row("dataset", "cpu", status="FAIL", error=reason(e))] + \
             [Row(n, ctx.device_name, status="not run", error="needs the dataset") for n, _, _ in STEPS]
     for name, fn, needs in STEPS:
         missing = [n for n in needs if n not in ctx.done]
@@ -242,9 +253,14 @@ def run_steps(ctx: Context, source: Path | None) -> list[Row]:
             continue
         try:
             rows.append(fn(ctx))
-        except (StepFailed, OSError, KeyError, ValueError) as e:
-            rows.append(Row(name, ctx.device_name, status="FAIL", error=str(e)))
+        except Exception as e:  # noqa: BLE001  any error fails the step, named, and the next one starts
+            rows.append(Row(name, ctx.device_name, status="FAIL", error=reason(e)))
     return rows
+
+
+def reason(e: Exception) -> str:
+    """A child's error line as it is; this process's own error with its type."""
+    return str(e) if isinstance(e, StepFailed) else f"{type(e).__name__}: {e}"
 
 
 def table(rows: list[Row]) -> str:
@@ -266,13 +282,16 @@ def child_env(mode: str) -> dict:
     return env
 
 
-def describe_device(ctx: Context) -> None:
-    import torch
-    if ctx.mode == "cuda":
-        ctx.gpus = torch.cuda.device_count()
-        ctx.device_name = f"cuda:0 {torch.cuda.get_device_name(0)}"
-        # what bevkit.carformer.train's autocast picks
-        ctx.amp = "bf16" if torch.cuda.is_bf16_supported() else "fp16 + GradScaler"
+def device_step(ctx: Context) -> Row:
+    """What the device is, from a child that runs a matmul on it: the check itself holds no
+    CUDA context (a GPU in exclusive-process mode would refuse the steps' children)."""
+    r = measure_child(ctx, "device", ctx.mode)
+    if ctx.mode == "cpu":
+        return Row("device", "cpu", f"{r['cores']} cores, torch {r['torch']}, matmul {r['gflops']:.0f} GFLOP/s")
+    ctx.amp = r["amp"]
+    ctx.device_name = f"cuda:0 {r['name']}"
+    return Row("device", ctx.device_name, f"{r['gpus']} GPU(s), {r['memory_gib']:.0f} GiB, torch {r['torch']} "
+                                          f"(CUDA {r['cuda']}), AMP {r['amp']}, matmul {r['gflops']:.0f} GFLOP/s")
 
 
 def check(args: argparse.Namespace) -> int:
@@ -293,7 +312,8 @@ def check(args: argparse.Namespace) -> int:
     work = Path(tempfile.mkdtemp(prefix="bevkit-gpu-check-"))
     t0 = time.monotonic()
     ctx = Context(mode, sizes, work / "ds", child_env(mode), t0 + args.budget)
-    describe_device(ctx)
+    if mode == "cuda":  # counting GPUs creates no CUDA context; the device step names them
+        ctx.gpus, ctx.device_name = torch.cuda.device_count(), "cuda:0"
     try:
         rows = run_steps(ctx, source)
     finally:
@@ -305,6 +325,27 @@ def check(args: argparse.Namespace) -> int:
     for r in failed:
         print(f"{r.step}: {r.status}: {r.error}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def measure_device(device: str) -> dict:
+    """The device, and an fp32 n x n matmul's rate on it [GFLOP/s]."""
+    import torch
+    n = 4096 if device == "cuda" else 512  # 137 / 0.27 GFLOP: milliseconds on a GPU, on a CPU core
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    a = torch.randn(n, n, device=device)
+    a @ a  # warm-up: the CUDA context, cuBLAS's handle
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        a @ a
+    sync()
+    out = {"torch": torch.__version__, "cores": os.cpu_count(), "gflops": 5 * 2 * n ** 3 / (time.perf_counter() - t0) / 1e9}
+    if device == "cuda":
+        props = torch.cuda.get_device_properties(0)
+        # the autocast dtype bevkit.carformer.train picks
+        out.update(gpus=torch.cuda.device_count(), name=props.name, memory_gib=props.total_memory / 2 ** 30,
+                   cuda=torch.version.cuda, amp="bf16" if torch.cuda.is_bf16_supported() else "fp16 + GradScaler")
+    return out
 
 
 def measure_savi(ds: str, checkpoint: str, device: str, batch: int = 64) -> dict:
@@ -332,9 +373,11 @@ def measure_savi(ds: str, checkpoint: str, device: str, batch: int = 64) -> dict
 
 
 def measure(what: list[str]) -> int:
-    """--measure savi DATASET CHECKPOINT DEVICE | latency DATASET CARFORMER DEVICE SAVI FRAMES:
+    """--measure device DEVICE | savi DATASET CHECKPOINT DEVICE | latency DATASET CARFORMER DEVICE SAVI FRAMES:
     what a measuring child runs; prints its figures as one JSON line."""
-    if what[0] == "savi":
+    if what[0] == "device":
+        out = measure_device(what[1])
+    elif what[0] == "savi":
         out = measure_savi(*what[1:4])
     else:
         from bevkit.eval.timing import measure as agent_step
@@ -347,7 +390,8 @@ def measure(what: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cpu", action="store_true", help="the same steps at tiny sizes on the CPU (no GPU needed)")
-    ap.add_argument("--dataset", help="a rasterised, tokenised dataset to copy and use [default: make a small one]")
+    ap.add_argument("--dataset", help="a rasterised, tokenised dataset to copy and use, best a few thousand frames "
+                                       "[default: make a small one]")
     ap.add_argument("--steps", type=int, help=f"CarFormer optimizer steps, at least [default: "
                                               f"{SIZES['cuda'].steps}; --cpu: {SIZES['cpu'].steps}]")
     ap.add_argument("--budget", type=float, default=540.0,

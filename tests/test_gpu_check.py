@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "gpu-check.sh"
-STEPS = ("dataset", "savi", "carformer", "ddp", "latency")
+STEPS = ("device", "dataset", "savi", "carformer", "ddp", "latency")
 
 
 def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -39,9 +39,12 @@ def test_cpu_run_tables_every_step_with_its_figure_and_leaves_the_dataset_alone(
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     table = rows(p.stdout)
     assert set(table) == set(STEPS) and all(r[3] == "ok" for r in table.values()), p.stdout
+    assert re.search(r"\d+ cores, torch .*, matmul \d+ GFLOP/s", table["device"][1])
     assert re.search(r"\d+ frames, 2 episodes", table["dataset"][1])
     assert re.search(r"cpu \(14 slots, 32 px\): \d+ frames/s", table["savi"][1])
-    assert re.search(r"quickstart, \d+ steps of batch 16: [\d.]+ ms/step", table["carformer"][1])
+    m = re.search(r"quickstart, (\d+) steps of batch 16: ([\d.]+) ms/step \((\d+) s in all: 1 epoch\(s\) "
+                  r"with validation and checkpoints\)", table["carformer"][1])
+    assert m and int(m[1]) * float(m[2]) / 1000 <= int(m[3]) + 0.5  # the steps are a part of the run
     assert re.search(r"\d+ steps of 2 processes x batch 16", table["ddp"][1]) and "gloo" in table["ddp"][0]
     m = re.search(r"raster ([\d.]+) \+ SAVi ([\d.]+) \+ CarFormer ([\d.]+) = ([\d.]+) ms", table["latency"][1])
     assert m and abs(sum(map(float, m.groups()[:3])) - float(m[4])) < 0.02
@@ -58,7 +61,7 @@ def test_a_failing_step_is_named_and_the_steps_needing_it_are_not_run(rastered_d
     p = run("--cpu", "--dataset", str(ds))
     assert p.returncode == 1
     table = rows(p.stdout)
-    assert table["dataset"][3] == "ok" and table["savi"][3] == "FAIL"
+    assert table["device"][3] == table["dataset"][3] == "ok" and table["savi"][3] == "FAIL"
     assert [table[s][3] for s in ("carformer", "ddp", "latency")] == ["not run"] * 3
     err = p.stderr.splitlines()
     assert err[0].startswith("savi: FAIL: exit 2: ") and "needs slots" in err[1]
