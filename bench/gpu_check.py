@@ -9,9 +9,10 @@ Steps, each in child processes (a CUDA error in one is reported and the next sti
   device     what it is (GPUs, memory, torch and CUDA, the autocast dtype training picks) and a
              fp32 matmul's rate on it [GFLOP/s], from a child: this process holds no CUDA context
   dataset    without --dataset, a small one made in a temporary folder (`bevkit collect`,
-             `rasterize --enlarge`, `fit-tokenizers`; 8 routes, ~2,300 frames); with it, a copy of
-             DATASET less its models, slots and results (DATASET itself is never written to). Every
-             episode is extracted and training runs whole epochs: beyond ~10k frames the 10 minutes grow
+             `rasterize --enlarge`, `fit-tokenizers`; 8 routes of 400 m, ~2,300 frames; --cpu: 2 of
+             150 m); with it, a copy of DATASET less its models, slots and results (DATASET itself is
+             never written to). Every episode is extracted and training runs whole epochs: beyond
+             ~10k frames the 10 minutes grow
   savi       `bevkit slots train` for a few steps (SAVi-30-light at 192 px; --cpu: the cpu preset at
              32 px), `bevkit slots extract` into the slots store the next steps read, then the
              extraction rate: `encode_windows` (extraction's code, bf16 autocast on CUDA) over one
@@ -38,11 +39,12 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -98,11 +100,16 @@ class Context:
     sizes: Sizes
     ds: Path
     env: dict
-    deadline: float  # time.monotonic() by which every step must have ended
+    start: float  # time.monotonic() at the start
+    budget: float  # [s] every step must have ended this long after the start
     gpus: int = 0
     device_name: str = "cpu"
     amp: str = ""
     done: set = field(default_factory=set)  # steps that passed: what later steps need
+
+    @property
+    def deadline(self) -> float:
+        return self.start + self.budget
 
 
 def error_line(output: str, code: int) -> str:
@@ -119,13 +126,21 @@ def call(ctx: Context, args: list[str]) -> str:
     left = ctx.deadline - time.monotonic()
     if left <= 1:
         raise StepFailed("not started: no time left of --budget")
-    try:
-        p = subprocess.run(args, cwd=REPO, env=ctx.env, capture_output=True, text=True, timeout=left)
-    except subprocess.TimeoutExpired:
-        raise StepFailed(f"timed out: --budget ran out after {left:.0f} s of it") from None
+    # a session of its own, so that a timeout or Ctrl-C ends the child's children too
+    # (torchrun's ranks, collect's simulations), not the child alone
+    with subprocess.Popen(args, cwd=REPO, env=ctx.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          start_new_session=True) as p:
+        try:
+            out, err = p.communicate(timeout=left)
+        except BaseException as e:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate()
+            if isinstance(e, subprocess.TimeoutExpired):
+                raise StepFailed(f"timed out: --budget ran out after {left:.0f} s of it") from None
+            raise
     if p.returncode != 0:
-        raise StepFailed(error_line(p.stderr + "\n" + p.stdout, p.returncode))
-    return p.stdout
+        raise StepFailed(error_line(err + "\n" + out, p.returncode))
+    return out
 
 
 def bevkit(*args) -> list[str]:
@@ -236,11 +251,18 @@ STEPS = (("savi", savi_step, ()), ("carformer", lambda c: train_step(c, 1), ("sl
          ("ddp", ddp_step, ("slots",)), ("latency", latency_step, ("slots", "carformer")))
 
 
+def started(ctx: Context, step: str) -> None:
+    """A line as each step starts: the table comes only at the end, minutes later."""
+    print(f"[{time.monotonic() - ctx.start:4.0f} s] {step}", flush=True)
+
+
 def run_steps(ctx: Context, source: Path | None) -> list[Row]:
+    started(ctx, "device")
     try:
         rows = [device_step(ctx)]
     except Exception as e:  # noqa: BLE001  the steps still run: each names its own error
         rows = [Row("device", ctx.device_name, status="FAIL", error=reason(e))]
+    started(ctx, "dataset")
     try:
         rows.append(make_dataset(ctx, source))
     except Exception as e:  # noqa: BLE001
@@ -251,6 +273,7 @@ def run_steps(ctx: Context, source: Path | None) -> list[Row]:
         if missing:
             rows.append(Row(name, ctx.device_name, status="not run", error=f"needs {' and '.join(missing)}"))
             continue
+        started(ctx, name)
         try:
             rows.append(fn(ctx))
         except Exception as e:  # noqa: BLE001  any error fails the step, named, and the next one starts
@@ -308,17 +331,17 @@ def check(args: argparse.Namespace) -> int:
         return 2
     sizes = SIZES[mode]
     if args.steps:
-        sizes = Sizes(**{**sizes.__dict__, "steps": args.steps})
+        sizes = replace(sizes, steps=args.steps)
     work = Path(tempfile.mkdtemp(prefix="bevkit-gpu-check-"))
     t0 = time.monotonic()
-    ctx = Context(mode, sizes, work / "ds", child_env(mode), t0 + args.budget)
+    ctx = Context(mode, sizes, work / "ds", child_env(mode), t0, args.budget)
     if mode == "cuda":  # counting GPUs creates no CUDA context; the device step names them
         ctx.gpus, ctx.device_name = torch.cuda.device_count(), "cuda:0"
     try:
         rows = run_steps(ctx, source)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    print(f"bevkit GPU check ({'--cpu, tiny sizes' if args.cpu else mode}), torch {torch.__version__}, "
+    print(f"\nbevkit GPU check ({'--cpu, tiny sizes' if args.cpu else mode}), torch {torch.__version__}, "
           f"{time.monotonic() - t0:.0f} s\n")
     print(table(rows))
     failed = [r for r in rows if r.status in ("FAIL", "not run")]
@@ -339,7 +362,8 @@ def measure_device(device: str) -> dict:
     for _ in range(5):
         a @ a
     sync()
-    out = {"torch": torch.__version__, "cores": os.cpu_count(), "gflops": 5 * 2 * n ** 3 / (time.perf_counter() - t0) / 1e9}
+    seconds = time.perf_counter() - t0
+    out = {"torch": torch.__version__, "cores": os.cpu_count(), "gflops": 5 * 2 * n ** 3 / seconds / 1e9}
     if device == "cuda":
         props = torch.cuda.get_device_properties(0)
         # the autocast dtype bevkit.carformer.train picks
@@ -400,7 +424,11 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.steps is not None and a.steps < 1:
         ap.error("--steps must be >= 1")
-    return measure(a.measure) if a.measure else check(a)
+    try:
+        return measure(a.measure) if a.measure else check(a)
+    except KeyboardInterrupt:  # the running step's processes are ended, the temporary folder removed
+        print("gpu-check: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
