@@ -18,11 +18,11 @@ Steps, each in child processes (a CUDA error in one is reported and the next sti
              extraction rate: `encode_windows` (extraction's code, bf16 autocast on CUDA) over one
              episode's frames after a warm-up pass, the clock synchronised with the GPU [frames/s]
   carformer  `bevkit train` of the paper preset on those slots for at least --steps optimizer steps
-             (no accumulation), CUDA mixed precision (bf16 where the GPU has it, else fp16 with
-             loss scaling); --cpu: the quickstart preset. [ms/step: loading, forward, backward and
-             optimizer, from the run's result.json; the run's whole time beside it]
-  ddp        the same under torchrun, one process per GPU over NCCL; skipped on one GPU (NCCL takes
-             one rank per device); --cpu: 2 processes over gloo
+             of batch 128 (no accumulation), CUDA mixed precision (bf16 where the GPU has it, else
+             fp16 with loss scaling); --cpu: the quickstart preset, batch 16. [ms/step: loading,
+             forward, backward and optimizer, from the run's result.json; its whole time beside it]
+  ddp        the same epochs under torchrun, one process per GPU over NCCL, batch 128 each; skipped
+             on one GPU (NCCL takes one rank per device); --cpu: 2 processes over gloo
   latency    one closed-loop agent step at batch 1: the agent's rasteriser + SAVi (`LiveSlotEncoder`)
              + CarFormer (`Policy.predict`), medians (`bevkit.eval.timing.measure`) [ms]; reference:
              the paper's 14.02 ms for CarFormer with SAVi-30-light on an RTX 3090 (SAVi + CarFormer)
@@ -194,14 +194,14 @@ def train_samples(ds: Path, sizes: Sizes) -> int:
 
 
 def train_step(ctx: Context, world: int) -> Row:
-    """`bevkit train` (world 1) or torchrun over `world` processes, for at least sizes.steps
-    optimizer steps of sizes.batch samples per process."""
+    """`bevkit train` (world 1) or torchrun over `world` processes, for the epochs that give one
+    process at least sizes.steps optimizer steps of sizes.batch samples: over `world` processes
+    the same samples in 1 / world of the steps (and of the epochs' checkpoints: at the paper's
+    size each writes ~0.7 GB)."""
     s = ctx.sizes
     ddp = world > 1
     name = f"{NAME}-ddp" if ddp else NAME
-    # a DistributedSampler gives each rank ceil(n / world) samples
-    per_epoch = math.ceil(math.ceil(train_samples(ctx.ds, s) / world) / s.batch)
-    epochs = max(1, math.ceil(s.steps / per_epoch))
+    epochs = max(1, math.ceil(s.steps / math.ceil(train_samples(ctx.ds, s) / s.batch)))
     args = ["train", ctx.ds, "--preset", s.carformer_preset, "--representation", "slots", "--slots-name", NAME,
             "--epochs", epochs, "--batch-size", s.batch, "--set", f"effective_batch={s.batch * world}",
             "--name", name, "--quiet", "--force"]
@@ -220,7 +220,7 @@ def train_step(ctx: Context, world: int) -> Row:
     amp = f", AMP {ctx.amp}" if ctx.amp else ""
     return Row("ddp" if ddp else "carformer", device_for(ctx, world),
                f"{s.carformer_preset}, {r['steps']} steps of {procs}batch {s.batch}{amp}: {ms:.1f} ms/step "
-               f"({r['train_seconds_this_run']:.0f} s in all: {epochs} epoch(s) with validation and checkpoints)")
+               f"({r['train_seconds_this_run']:.1f} s in all: {epochs} epoch(s) with validation and checkpoints)")
 
 
 def device_for(ctx: Context, world: int) -> str:

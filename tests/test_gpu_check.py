@@ -42,9 +42,9 @@ def test_cpu_run_tables_every_step_with_its_figure_and_leaves_the_dataset_alone(
     assert re.search(r"\d+ cores, torch .*, matmul \d+ GFLOP/s", table["device"][1])
     assert re.search(r"\d+ frames, 2 episodes", table["dataset"][1])
     assert re.search(r"cpu \(14 slots, 32 px\): \d+ frames/s", table["savi"][1])
-    m = re.search(r"quickstart, (\d+) steps of batch 16: ([\d.]+) ms/step \((\d+) s in all: 1 epoch\(s\) "
+    m = re.search(r"quickstart, (\d+) steps of batch 16: ([\d.]+) ms/step \(([\d.]+) s in all: 1 epoch\(s\) "
                   r"with validation and checkpoints\)", table["carformer"][1])
-    assert m and int(m[1]) * float(m[2]) / 1000 <= int(m[3]) + 0.5  # the steps are a part of the run
+    assert m and int(m[1]) * float(m[2]) / 1000 <= float(m[3]) + 0.05  # the steps are a part of the run
     assert re.search(r"\d+ steps of 2 processes x batch 16", table["ddp"][1]) and "gloo" in table["ddp"][0]
     m = re.search(r"raster ([\d.]+) \+ SAVi ([\d.]+) \+ CarFormer ([\d.]+) = ([\d.]+) ms", table["latency"][1])
     assert m and abs(sum(map(float, m.groups()[:3])) - float(m[4])) < 0.02
