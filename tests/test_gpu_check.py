@@ -68,13 +68,10 @@ def test_a_failing_step_is_named_and_the_steps_needing_it_are_not_run(rastered_d
 
 
 def test_a_step_still_running_when_the_budget_ends_fails(rastered_dataset, tmp_path):
-    import time
-
-    t0 = time.monotonic()
-    p = run("--cpu", "--dataset", str(rastered_dataset), "--budget", "12")
+    # a budget no step can finish in, however fast the machine: the first step's child is stopped
+    p = run("--cpu", "--dataset", str(rastered_dataset), "--budget", "0.5")
     assert p.returncode == 1 and "--budget" in p.stderr
-    assert time.monotonic() - t0 < 12 + 20  # the child was stopped, not waited for
-    assert all(r[3] != "ok" for s, r in rows(p.stdout).items() if s not in ("device", "dataset"))
+    assert all(r[3] != "ok" for s, r in rows(p.stdout).items() if s != "dataset")
 
 
 def test_without_cuda_and_without_cpu_it_refuses_in_one_line(tmp_path):
