@@ -1,31 +1,33 @@
 """The frozen SAVi in closed loop: each policy step's SAVi image -> slots (K, D), encoded
 with the same 2-frame context as `bevkit slots extract` (the clip (t-1, t), the first frame
-paired with itself), through extraction's own `encode_windows` and `FrameBank.rgb`."""
+paired with itself), through extraction's own `frame_features`, `clip_slots` and
+`FrameBank.rgb`. The previous frame's features are kept from its own step, so a step runs the
+encoder (most of SAVi's cost) on one frame, not two."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
 from bevkit.slots.data import FrameBank
-from bevkit.slots.extract import encode_windows
+from bevkit.slots.extract import clip_slots, frame_features
 from bevkit.slots.grid import downsample
 from bevkit.stores.schema import SchemaError
 
 
 class _ClipBank:
-    """The two frames of the current clip in `FrameBank`'s layout, so that the palette ->
-    RGB conversion is FrameBank's very own (`rgb` below is borrowed, not rewritten)."""
+    """The current frame in `FrameBank`'s layout, so that the palette -> RGB conversion is
+    FrameBank's very own (`rgb` below is borrowed, not rewritten)."""
 
     def __init__(self, palette) -> None:
         self.palette = palette  # (15, 3) float32 torch tensor in [0, 1]
-        self.images: np.ndarray | None = None  # (2, h, w) uint8 palette indices
+        self.images: np.ndarray | None = None  # (1, h, w) uint8 palette indices
 
     def rgb(self, idx: np.ndarray):
         return FrameBank.rgb(self, idx)  # type: ignore[arg-type]  # duck-typed: images + palette
 
 
 class LiveSlotEncoder:
-    """Carries the previous frame's image from one policy step to the next."""
+    """Carries the previous frame's encoder features from one policy step to the next."""
 
     def __init__(self, model, palette: np.ndarray, bev_size: int, bf16: bool = False):
         self.model = model.eval()
@@ -35,18 +37,16 @@ class LiveSlotEncoder:
         self.stride = bev_size // res
         self.bf16 = bf16
         self._bank = _ClipBank(torch.from_numpy(np.asarray(palette, np.uint8).astype(np.float32) / 255.0))
-        self._prev: np.ndarray | None = None
+        self._prev: torch.Tensor | None = None  # (1, N, E) the previous frame's features
 
     def reset(self) -> None:
         self._prev = None
 
     def encode(self, savi: np.ndarray) -> np.ndarray:
         """SAVi image (H, W) uint8 palette indices -> slots (K, D) float16 (the store's dtype)."""
-        img = np.ascontiguousarray(downsample(savi, self.stride))
-        if self._prev is None:  # the episode's first frame pairs with itself, as in extraction
-            self._bank.images, prev, cur = img[None], np.array([0]), np.array([0])
-        else:
-            self._bank.images, prev, cur = np.stack([self._prev, img]), np.array([0]), np.array([1])
-        slots = encode_windows(self.model, self._bank, prev, cur, batch=1, bf16=self.bf16)
-        self._prev = img
+        self._bank.images = np.ascontiguousarray(downsample(savi, self.stride))[None]
+        feats = frame_features(self.model, self._bank.rgb(np.array([0])), self.bf16)  # (1, N, E)
+        prev = feats if self._prev is None else self._prev  # the first frame pairs with itself, as in extraction
+        slots = clip_slots(self.model, torch.stack([prev, feats], 1), self.bf16)  # (1, K, D)
+        self._prev = feats
         return slots[0].astype(np.float16)

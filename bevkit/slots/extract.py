@@ -44,6 +44,23 @@ class ExtractSummary:
 
 
 @torch.inference_mode()
+def frame_features(model, rgb: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """Frames (U, 3, H, W) in [0, 1] -> the encoder's features (U, N, E): most of a clip's cost."""
+    device = next(model.parameters()).device
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
+        return model.features(rgb.to(device))
+
+
+@torch.inference_mode()
+def clip_slots(model, feats: torch.Tensor, bf16: bool = False) -> np.ndarray:
+    """Features of 2-frame clips (B, 2, N, E) -> the slots of each clip's second frame (B, K, D)."""
+    device = next(model.parameters()).device
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
+        slots = model.attend(feats)  # (B, 2, K, D)
+    return slots[:, 1].float().cpu().numpy()
+
+
+@torch.inference_mode()
 def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, batch: int = 64,
                    bf16: bool = False) -> np.ndarray:
     """Slots (F, K, D) of frames `cur`, each from the clip (prev, cur).
@@ -55,11 +72,9 @@ def encode_windows(model, bank: FrameBank, prev: np.ndarray, cur: np.ndarray, ba
     for i in range(0, len(cur), batch):
         p, c = prev[i:i + batch], cur[i:i + batch]
         frames, inverse = np.unique(np.concatenate([p, c]), return_inverse=True)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
-            feats = model.features(bank.rgb(frames).to(device))  # (U, N, E), U <= batch + 1
-            idx = torch.from_numpy(inverse.reshape(2, -1).T.copy()).to(device)  # (B, 2)
-            slots = model.attend(feats[idx])  # (B, 2, K, D)
-        out.append(slots[:, 1].float().cpu().numpy())
+        feats = frame_features(model, bank.rgb(frames), bf16)  # (U, N, E), U <= batch + 1
+        idx = torch.from_numpy(inverse.reshape(2, -1).T.copy()).to(device)  # (B, 2)
+        out.append(clip_slots(model, feats[idx], bf16))
     return np.concatenate(out) if out else np.zeros((0, model.config.num_slots, model.config.slot_dim), np.float32)
 
 
