@@ -34,7 +34,7 @@ def _drive_config() -> type:
                                "the ceiling the controller leaves to a learned policy) [default: carformer].")
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="CarFormer checkpoint (e.g. DATASET/carformer/NAME/best.pt).")
 @click.option("--benchmark", help="Named benchmark: sumo-longest6 (36 routes), sumo-longest6-lite (6), sumo-smoke (2) "
-                                  "[default: sumo-longest6].")
+                                  "in SUMO; highway-4 (40), highway-4-lite (8) in highway-env [default: sumo-longest6].")
 @click.option("--runs", type=click.IntRange(min=1),
               help="Repetitions of every route, each with its own traffic seed (the same for every policy) [default: 3].")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel episodes (processes).")

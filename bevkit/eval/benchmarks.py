@@ -8,6 +8,11 @@ Held-out towns: the collected datasets use the plain town names (`grid`, `spider
 i.e. seed 0 of each kind, see bevkit.backends.sumo.towns); a town `KIND@SEED` with SEED > 0
 is another netgenerate draw of shape parameters and another net, which training never saw.
 `seen_towns` checks that against a dataset's collect parameters.
+
+Held-out seeds: highway-env has one road layout per scenario, so its benchmarks hold out
+traffic instead: a run's traffic seed (`Benchmark.traffic_seed`) is drawn apart from the seeds
+collect draws (`bevkit.stages.collect.attempt_seed`), and `seen_seeds` checks it against the
+seeds a dataset's episode index recorded.
 """
 from __future__ import annotations
 
@@ -71,6 +76,7 @@ class Benchmark:
     fps: float = 2.0  # policy steps (and recorded frames) per second
     seed: int = 0  # base of the per-(route, run) traffic seeds
     options: dict = field(default_factory=dict)  # further backend options
+    held_out: str = "towns"  # what training never saw: "towns" (other nets) or "seeds" (other traffic)
 
     def backend_options(self) -> dict:
         return dict(step_length=self.step_length, radius=self.radius, density=self.density, **self.options)
@@ -97,7 +103,9 @@ class Benchmark:
                 "seed": self.seed, "towns": self.towns,
                 "routes": [{"town": r.town, "route_id": r.route_id, "length": r.length,
                             "plan_seeds": list(r.plan_seeds), **({"rank": r.rank} if r.rank else {})}
-                           for r in self.routes]}
+                           for r in self.routes],
+                # only where not the default, so that results stored before it still match
+                **({"held_out": self.held_out} if self.held_out != "towns" else {})}
 
 
 _LONGEST6_TOWNS = ("grid@1", "grid@2", "spider@1", "spider@2", "random@1", "random@2")
@@ -111,6 +119,25 @@ def _longest_routes(town: str, n: int) -> tuple[BenchmarkRoute, ...]:
     return tuple(BenchmarkRoute(town, f"longest-{town.replace('@', '')}-{k + 1}", LONGEST, tuple(range(POOL_SEEDS)), k)
                  for k in range(n))
 
+
+HIGHWAY_SCENARIOS = ("highway", "merge", "roundabout", "intersection")
+HIGHWAY_ROUTES = 10  # per scenario in highway-4
+HIGHWAY_LENGTH = 400.0  # [m] highway: along the start lane (the pipeline's route_length); others end at the exit
+# [vehicles / km of lane] twice collect's default (which pipelines/highway.toml keeps), as
+# sumo-longest6 is denser than the SUMO collections: on highway-4-lite, constant velocity
+# scored 90 at 8 and 85 at 16, the expert 100 at both
+HIGHWAY_DENSITY = 16.0
+
+
+def _highway_routes(n: int) -> tuple[BenchmarkRoute, ...]:
+    """n routes per scenario; route k is planned with seed k (the start lane, and at the
+    intersection the exit: collect's routes draw theirs from hashed seeds)."""
+    return tuple(BenchmarkRoute(s, f"hw-{s}-{k + 1:02d}", HIGHWAY_LENGTH, (k,))
+                 for s in HIGHWAY_SCENARIOS for k in range(n))
+
+
+_HIGHWAY = ("traffic seeds training never drew (the scenarios' roads are the collected ones), "
+            f"{HIGHWAY_DENSITY:g} vehicles / lane-km where the scenario takes a density (highway, intersection)")
 
 _DENSE = "dense mixed traffic (15 vehicles / lane-km: cars, trucks, buses, motorcycles, bicycles)"
 
@@ -136,6 +163,19 @@ BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (
         backend="sumo",
         routes=(BenchmarkRoute("grid@1", "smoke-a", 150.0, (0,)), BenchmarkRoute("grid@1", "smoke-b", 150.0, (1,))),
         density=8.0),
+    Benchmark(
+        name="highway-4",
+        description=f"{HIGHWAY_ROUTES} routes in each of the four highway-env scenarios "
+                    f"({', '.join(HIGHWAY_SCENARIOS)}), {4 * HIGHWAY_ROUTES} in all, {_HIGHWAY}",
+        backend="highway",
+        routes=_highway_routes(HIGHWAY_ROUTES),
+        density=HIGHWAY_DENSITY, held_out="seeds"),
+    Benchmark(
+        name="highway-4-lite",
+        description=f"the first two routes of each scenario of highway-4, 8 in all: screening, {_HIGHWAY}",
+        backend="highway",
+        routes=_highway_routes(2),
+        density=HIGHWAY_DENSITY, held_out="seeds"),
 )}
 
 
@@ -148,8 +188,20 @@ def get_benchmark(name: str) -> Benchmark:
 
 def seen_towns(benchmark: Benchmark, dataset_towns: list[str]) -> list[str]:
     """The benchmark's towns that the dataset also collected in (empty: all held out).
-    `grid` and `grid@0` are the same town."""
+    `grid` and `grid@0` are the same town. A benchmark that holds out seeds drives the
+    collected towns by design (`seen_seeds` checks it)."""
     def norm(t: str) -> str:
         return t[:-2] if t.endswith("@0") else t
+    if benchmark.held_out != "towns":
+        return []
     seen = {norm(t) for t in dataset_towns}
     return [t for t in benchmark.towns if norm(t) in seen]
+
+
+def seen_seeds(benchmark: Benchmark, runs: int, dataset_seeds: set[int]) -> list[str]:
+    """The benchmark's (route, run) episodes whose traffic seed the dataset also drove, as
+    ROUTE-runN (empty: all held out). Only for benchmarks that hold out seeds."""
+    if benchmark.held_out != "seeds":
+        return []
+    return [f"{r.route_id}-run{k}" for r in benchmark.routes for k in range(runs)
+            if benchmark.traffic_seed(r.route_id, k) in dataset_seeds]

@@ -25,7 +25,7 @@ from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend, worker_backend
 from bevkit.backends.base import RouteSpec
 from bevkit.control import LATERAL, ControllerConfig
 from bevkit.episode import run_episode
-from bevkit.eval.benchmarks import get_benchmark, seen_towns
+from bevkit.eval.benchmarks import get_benchmark, seen_seeds, seen_towns
 from bevkit.executor import make_executor
 from bevkit.metrics.driving import PENALTY, SCORER_VERSION
 from bevkit.progress import progress_bar
@@ -54,7 +54,7 @@ class DriveConfig:
     policy: str = _key("carformer", "registered policy: carformer, expert, constant-velocity, expert-waypoints")
     checkpoint: str | None = _key(None, "CarFormer checkpoint (carformer)")
     savi: str | None = _key(None, "SAVi checkpoint of slots policies [default: the slots store's]")
-    benchmark: str = _key("sumo-longest6", "named benchmark: sumo-longest6, sumo-longest6-lite, sumo-smoke")
+    benchmark: str = _key("sumo-longest6", "named benchmark: sumo-longest6, sumo-longest6-lite, sumo-smoke, highway-4, highway-4-lite")
     runs: int = _key(3, "repetitions of every route, each with its own traffic seed")
     creep: bool = _key(True, "creep: the forced crawl after 12.5 s standing")
     lateral: str = _key("pid", "how the controller steers to its aim point: pid or pursuit (pure pursuit)")
@@ -296,6 +296,9 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
         seen = seen_towns(bench, list(collect["params"].get("towns", [])))
         if seen:
             warnings.append(f"benchmark towns {', '.join(seen)} were also collected in {root}: not held out")
+        seen = seen_seeds(bench, cfg.runs, {int(a["seed"]) for a in Dataset(root).index_attempts()})
+        if seen:
+            warnings.append(f"traffic seeds of {', '.join(seen)} were also collected in {root}: not held out")
     backend = make_backend(bench.backend, **bench.backend_options())
     specs = [s.to_dict() for s in bench.plan(backend)]
     variant = cfg.variant()
