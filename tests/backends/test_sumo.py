@@ -29,12 +29,22 @@ def _sumo_town_file(town: str, directory: Path) -> Path:
     return build_town(parse_town(town), directory)
 
 
-def _sumo_native_front(vehicle_id: str) -> tuple[float, float]:
+def _sumo_native_front(backend, vehicle_id: str) -> tuple[float, float]:
     """SUMO's own position of a vehicle: the middle of its front bumper."""
     import libsumo
 
     x, y = libsumo.vehicle.getPosition(vehicle_id)
     return float(x), float(y)
+
+
+def _highway_native_front(backend, vehicle_id: str) -> tuple[float, float]:
+    """highway-env's own position of a vehicle is its box centre (screen frame, y down):
+    its front bumper is half a length ahead along its heading, then mirrored into bevkit's y-up frame."""
+    ids = {v: k for k, v in backend._ids.items()}
+    v = backend._ego if vehicle_id == "ego" else ids[vehicle_id]
+    x = float(v.position[0] + v.LENGTH / 2 * math.cos(v.heading))
+    y = float(v.position[1] + v.LENGTH / 2 * math.sin(v.heading))
+    return x, -y
 
 
 @dataclass(frozen=True)
@@ -44,15 +54,23 @@ class Spec:
     bad_town: str  # not a valid town name
     dense: float  # a traffic density that fills the town (backend units)
     ego_id: str  # the simulator's id of the ego vehicle
-    town_file: Callable[[str, Path], Path]  # build `town` into a folder, return its file
-    native_front: Callable[[str], tuple[float, float]]  # simulator's front-bumper position
+    town_file: Callable[[str, Path], Path] | None  # build `town` into a folder, return its file (None: built in code)
+    native_front: Callable[[object, str], tuple[float, float]]  # simulator's front-bumper position
+    lights: bool = True  # the towns have traffic lights (stop lines in the map and the observation)
+    mixed: bool = True  # the background traffic mixes cars with trucks, buses, two-wheelers
+    length_town: str | None = None  # a town whose routes are about the length asked (None: `town`)
 
 
 SPECS: dict[str, Spec] = {
     "sumo": Spec(town="grid", other_town="grid@3", bad_town="nowhere@x", dense=30.0, ego_id="ego",
                  town_file=_sumo_town_file, native_front=_sumo_native_front,),
+    # the intersection: the scenario that takes a density and has crossing traffic; routes the
+    # length asked only on the highway (the others end at the scenario's exit); cars only
+    "highway": Spec(town="intersection", other_town="roundabout", bad_town="nowhere", dense=30.0, ego_id="ego",
+                    town_file=None, native_front=_highway_native_front, lights=False, mixed=False,
+                    length_town="highway"),
 }
-BACKEND_NAMES = ["sumo"]
+BACKEND_NAMES = list(SPECS)
 ROUTE_LENGTH = 150.0  # [m]
 STEP = 0.1  # [s]
 
@@ -86,12 +104,16 @@ def make(backend_name):
 # ---- towns ------------------------------------------------------------------------------
 
 def test_town_files_are_byte_identical(spec, tmp_path):
+    if spec.town_file is None:
+        pytest.skip("the backend builds its towns in code, from no file")
     a = spec.town_file(spec.town, tmp_path / "a").read_bytes()
     b = spec.town_file(spec.town, tmp_path / "b").read_bytes()
     assert a == b
 
 
 def test_towns_are_distinct(spec, tmp_path):
+    if spec.town_file is None:
+        pytest.skip("the backend builds its towns in code, from no file")
     a = spec.town_file(spec.town, tmp_path / "a").read_bytes()
     other = spec.town_file(spec.other_town, tmp_path / "a").read_bytes()
     assert len(a) > 1000 and other != a
@@ -100,7 +122,7 @@ def test_towns_are_distinct(spec, tmp_path):
 def test_map_geometry_is_reproducible(spec, make):
     b = make()
     g1, g2 = b.map_geometry(spec.town), make().map_geometry(spec.town)
-    assert len(g1.lanes) > 10 and len(g1.stop_lines) > 0
+    assert len(g1.lanes) > 10 and (len(g1.stop_lines) > 0) == spec.lights
     assert [l.id for l in g1.lanes] == [l.id for l in g2.lanes]
     assert all(np.array_equal(p.shape, q.shape) for p, q in zip(g1.lanes, g2.lanes))
     other = b.map_geometry(spec.other_town)
@@ -130,20 +152,22 @@ def test_plan_route_is_deterministic_and_about_the_length_asked(spec, make):
     assert r1.town == spec.town and r1.route_id == "r0" and len(r1.edges) >= 2
     for length in (300.0, 400.0):
         for s in range(6):
-            r = b.plan_route(spec.town, "r", length, seed=s)
+            r = b.plan_route(spec.length_town or spec.town, "r", length, seed=s)
             assert abs(r.length - length) <= 0.5 * length, (length, s, r.length)
 
 
 def test_plan_route_length_is_unbiased(spec, make):
     b = make()
     for length in (300.0, 400.0):
-        got = [b.plan_route(spec.town, "r", length, seed=s).length for s in range(10)]
+        got = [b.plan_route(spec.length_town or spec.town, "r", length, seed=s).length for s in range(10)]
         assert abs(np.median(got) - length) <= 0.1 * length, (length, got)
 
 
 # ---- episodes ---------------------------------------------------------------------------
 
 def test_traffic_lights_switch(spec, make):
+    if not spec.lights:
+        pytest.skip("no traffic lights in this backend's towns")
     b = make(density=0.0)
     route = b.start(b.plan_route(spec.town, "r0", 300.0, seed=1), seed=5)
     assert route.length > 100
@@ -161,6 +185,8 @@ def test_traffic_lights_switch(spec, make):
 
 
 def test_background_traffic_is_mixed(spec, make):
+    if not spec.mixed:
+        pytest.skip("this backend's traffic is cars (and trucks by length) only")
     b = make(density=spec.dense)
     b.start(b.plan_route(spec.town, "r0", 300.0, seed=1), seed=5)
     classes: set[str] = set()
@@ -192,6 +218,7 @@ def _check_frame(st: SimState) -> None:
 def test_frame_contract_and_box_centres(spec, make):
     b = make(density=spec.dense, radius=50.0)
     route = b.start(b.plan_route(spec.town, "r0", ROUTE_LENGTH, seed=1), seed=5)
+    scorer = DrivingScorer(route)  # ends the route where a backend drives on past its end (highway-env)
     t_prev = None
     checked_actors = 0
     moved = False
@@ -200,13 +227,16 @@ def test_frame_contract_and_box_centres(spec, make):
         st = b.step()
         if st is None:  # arrived
             break
+        scorer.update(st)
+        if scorer.done:
+            break
         _check_frame(st)
         if t_prev is not None:
             assert st.time == pytest.approx(t_prev + STEP, abs=1e-6)
         t_prev = st.time
         e = st.ego
         # The pose is the box centre: the simulator's front bumper is half a length ahead.
-        fx, fy = spec.native_front(spec.ego_id)
+        fx, fy = spec.native_front(b, spec.ego_id)
         assert math.hypot(fx - e.x, fy - e.y) == pytest.approx(e.length / 2, abs=1e-3)
         assert (fx, fy) == pytest.approx((e.x + e.length / 2 * math.cos(e.yaw),
                                           e.y + e.length / 2 * math.sin(e.yaw)), abs=1e-3)
@@ -214,7 +244,7 @@ def test_frame_contract_and_box_centres(spec, make):
         off_route.append(float(np.min(np.hypot(route.points[:, 0] - e.x, route.points[:, 1] - e.y))))
         if i % 20 == 0:
             for vid, row in zip(st.actor_ids[:5], st.actors[:5]):
-                ax, ay = spec.native_front(vid)
+                ax, ay = spec.native_front(b, vid)
                 assert (ax, ay) == pytest.approx((row[0] + row[3] / 2 * math.cos(row[2]),
                                                   row[1] + row[3] / 2 * math.sin(row[2])), abs=1e-3)
                 assert math.hypot(row[0] - e.x, row[1] - e.y) <= 50.0 + row[3]  # within the radius
@@ -240,7 +270,7 @@ def test_observation_contract(spec, make):
             assert all(math.isfinite(v) for v in (line.x1, line.y1, line.x2, line.y2))
             assert math.hypot(line.x2 - line.x1, line.y2 - line.y1) > 1.0
     b.close()
-    assert n_lines > 0
+    assert (n_lines > 0) == spec.lights
 
 
 # ---- closed-loop entry point ------------------------------------------------------------
@@ -277,6 +307,10 @@ def test_braking_waypoints_keep_the_ego_stopped(spec, make):
     b = make(density=0.0)
     route = b.start(b.plan_route(spec.town, "r0", ROUTE_LENGTH, seed=1), seed=5, expert=False)
     st = b.step(Control(steer=0.0, throttle=0.0, brake=1.0))
+    for _ in range(int(5 / STEP)):  # an ego that starts moving (highway-env's do) stops first
+        if st.ego.speed < 0.1:
+            break
+        st = b.step(Control(steer=0.0, throttle=0.0, brake=1.0))
     x0, y0 = st.ego.x, st.ego.y
     scorer = DrivingScorer(route)
     for _ in range(int(20 / STEP)):
