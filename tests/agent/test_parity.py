@@ -125,9 +125,34 @@ def test_the_backends_map_geometry_rasterises_like_the_stored_map(pipeline_datas
     assert np.array_equal(live.layers, stored.layers) and (live.x0, live.y0) == (stored.x0, stored.y0)
 
 
-def test_live_raster_of_a_real_run_equals_the_offline_rasterisation_of_its_recording(pipeline_dataset):
-    """Closed loop in SUMO: the rasters the agent drew live, frame by frame, are exactly what
-    the rasterize stage makes of the same run's recording."""
+@pytest.mark.parametrize("town", ["roundabout", "intersection"])
+def test_a_highway_scenarios_map_rasterises_like_its_stored_map(tmp_path, town):
+    """highway-env: the scenario's map as collect stores it (`write_map`) and reads it back
+    rasterises exactly as the live backend's geometry, which the agent draws."""
+    from bevkit.backends import make_backend
+    from bevkit.raster.bev import BEVConfig, MapRaster
+    from bevkit.stages.collect import write_map
+
+    geometry = make_backend("highway").map_geometry(town)
+    write_map(tmp_path, geometry)
+    live = MapRaster(geometry, BEVConfig())
+    stored = MapRaster(TableBackend(tmp_path).map_geometry(town), BEVConfig())
+    assert live.layers.any() and np.array_equal(live.layers, stored.layers)
+    assert (live.x0, live.y0) == (stored.x0, stored.y0)
+
+
+# (backend, town, route length [m], density, plan seed, traffic seed); highway-env's roundabout
+# has its own fixed traffic (density unused); intersection traffic crosses the ego's path
+LIVE_RUNS = [("sumo", "grid", 150.0, 12.0, 5, 11), ("highway", "roundabout", 150.0, None, 1, 11),
+             ("highway", "intersection", 150.0, 16.0, 2, 7)]
+
+
+@pytest.mark.parametrize("backend_name,town,length,density,plan_seed,seed", LIVE_RUNS,
+                         ids=[f"{r[0]}-{r[1]}" for r in LIVE_RUNS])
+def test_live_raster_of_a_real_run_equals_the_offline_rasterisation_of_its_recording(
+        pipeline_dataset, backend_name, town, length, density, plan_seed, seed):
+    """Closed loop in SUMO and highway-env: the rasters the agent drew live, frame by frame,
+    are exactly what the rasterize stage makes of the same run's recording."""
     from bevkit.agent.loop import AgentDriver
     from bevkit.agent.policies import ConstantVelocityPolicy
     from bevkit.agent.raster import LiveRasterizer
@@ -139,8 +164,8 @@ def test_live_raster_of_a_real_run_equals_the_offline_rasterisation_of_its_recor
 
     cfg = recorded_raster_config(pipeline_dataset)
     assert cfg.enlarge and cfg.seed == 3  # what the fixture rasterised with, not the defaults
-    backend = make_backend("sumo", density=12.0)
-    spec = backend.plan_route("grid", "live", 150.0, seed=5)
+    backend = make_backend(backend_name, density=density)
+    spec = backend.plan_route(town, "live", length, seed=plan_seed)
 
     class Watching(ConstantVelocityPolicy):
         def reset(self, episode):
@@ -153,8 +178,8 @@ def test_live_raster_of_a_real_run_equals_the_offline_rasterisation_of_its_recor
             return super().act(frame)
 
     policy = Watching()
-    ep = run_episode(backend, spec, seed=11, driver=AgentDriver(policy, "live-run0", "grid"))
-    offline = EpisodeRasterizer(cfg, MapRaster(backend.map_geometry("grid"), cfg.bev)).run(
+    ep = run_episode(backend, spec, seed=seed, driver=AgentDriver(policy, "live-run0", town))
+    offline = EpisodeRasterizer(cfg, MapRaster(backend.map_geometry(town), cfg.bev)).run(
         ep.frames, ep.actors, ep.lights, ep.route, colour_seed(cfg, "live-run0"))
     assert len(policy.seen) == ep.frames.num_rows > 10
     assert offline.savi.any()  # there was traffic to draw
