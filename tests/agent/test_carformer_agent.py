@@ -44,6 +44,29 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
         assert e["policy_steps"] > 5 and 0 <= e["driving_score"] <= 100
 
 
+@pytest.mark.parametrize("representation,shape", [("slots", (4, 32)), ("attributes", (16, 6))])
+def test_an_untrained_carformer_drives_a_highway_env_benchmark_route(pipeline_dataset, tmp_path, monkeypatch,
+                                                                     representation, shape, untrained_carformer):
+    """The same agent (live raster -> SAVi -> CarFormer -> controller) in highway-env: a short
+    route of highway-4-lite's highway scenario, scored as eval drive scores it."""
+    from dataclasses import replace
+
+    from bevkit.eval import benchmarks
+    from bevkit.eval.drive import DriveConfig, evaluate
+
+    lite = benchmarks.get_benchmark("highway-4-lite")
+    tiny = replace(lite, name="tiny-highway", routes=(replace(lite.routes[0], length=60.0),))  # [m]
+    assert tiny.routes[0].town == "highway"
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny-highway", tiny)
+    ckpt = untrained_carformer(pipeline_dataset, tmp_path / representation / "best.pt", representation, 2, None, *shape)
+    res = evaluate(pipeline_dataset, DriveConfig(policy="carformer", checkpoint=str(ckpt), benchmark="tiny-highway",
+                                                 runs=1), progress=False)
+    assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
+    (ep,) = res.episodes
+    assert ep["town"] == "highway" and ep["policy_steps"] > 5 and ep["policy_ms_per_step"] > 0
+    assert 0.0 <= ep["driving_score"] <= 100.0 and ep["distance_driven"] > 0  # the ego starts at speed there
+
+
 def test_checkpoints_that_do_not_fit_the_dataset_exit_2(pipeline_dataset, tmp_path, capsys, untrained_carformer):
     from bevkit.stores.dataset import Dataset
     from bevkit.tokenize.kmeans import TokenizerSet
