@@ -32,7 +32,8 @@ def test_without_gymnasium_the_import_names_the_extra():
 
 def test_every_benchmark_town_kind_and_scenario_has_an_id():
     assert {"bevkit/sumo-smoke-v0", "bevkit/sumo-longest6-v0", "bevkit/sumo-grid-v0", "bevkit/sumo-random-v0",
-            "bevkit/highway-merge-v0", "bevkit/highway-intersection-v0"} <= set(bevkit.envs.ENV_IDS)
+            "bevkit/highway-merge-v0", "bevkit/highway-intersection-v0", "bevkit/highway-4-v0",
+            "bevkit/highway-4-lite-v0"} <= set(bevkit.envs.ENV_IDS)
     assert all(i in gym.registry for i in bevkit.envs.ENV_IDS)
 
 
