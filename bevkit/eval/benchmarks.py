@@ -124,14 +124,14 @@ HIGHWAY_SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 HIGHWAY_ROUTES = 10  # per scenario in highway-4
 HIGHWAY_LENGTH = 400.0  # [m] highway: along the start lane (the pipeline's route_length); others end at the exit
 # [vehicles / km of lane] twice collect's default (which pipelines/highway.toml keeps), as
-# sumo-longest6 is denser than the SUMO collections: on highway-4-lite, constant velocity
-# scored 90 at 8 and 85 at 16, the expert 100 at both
+# sumo-longest6 is denser than the SUMO collections: on highway-4-lite (one run), constant
+# velocity scored 90 at 8 and 85 at 16, the expert 100 at 16
 HIGHWAY_DENSITY = 16.0
 
 
 def _highway_routes(n: int) -> tuple[BenchmarkRoute, ...]:
-    """n routes per scenario; route k is planned with seed k (the start lane, and at the
-    intersection the exit: collect's routes draw theirs from hashed seeds)."""
+    """n routes per scenario; hw-SCENARIO-(k+1) is planned with seed k, which picks its start
+    lane (highway) and exit (intersection); collect's routes draw theirs from hashed seeds."""
     return tuple(BenchmarkRoute(s, f"hw-{s}-{k + 1:02d}", HIGHWAY_LENGTH, (k,))
                  for s in HIGHWAY_SCENARIOS for k in range(n))
 

@@ -54,7 +54,8 @@ class DriveConfig:
     policy: str = _key("carformer", "registered policy: carformer, expert, constant-velocity, expert-waypoints")
     checkpoint: str | None = _key(None, "CarFormer checkpoint (carformer)")
     savi: str | None = _key(None, "SAVi checkpoint of slots policies [default: the slots store's]")
-    benchmark: str = _key("sumo-longest6", "named benchmark: sumo-longest6, sumo-longest6-lite, sumo-smoke, highway-4, highway-4-lite")
+    benchmark: str = _key("sumo-longest6", "named benchmark: sumo-longest6, sumo-longest6-lite, sumo-smoke, "
+                                           "highway-4, highway-4-lite")
     runs: int = _key(3, "repetitions of every route, each with its own traffic seed")
     creep: bool = _key(True, "creep: the forced crawl after 12.5 s standing")
     lateral: str = _key("pid", "how the controller steers to its aim point: pid or pursuit (pure pursuit)")
