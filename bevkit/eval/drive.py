@@ -22,7 +22,7 @@ import numpy as np
 from bevkit.agent.loop import AgentDriver
 from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES, make_policy
 from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend, worker_backend
-from bevkit.backends.base import RouteSpec
+from bevkit.backends.base import Backend, RouteSpec
 from bevkit.control import LATERAL, ControllerConfig
 from bevkit.episode import run_episode
 from bevkit.eval.benchmarks import get_benchmark, seen_seeds, seen_towns
@@ -301,6 +301,10 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
         if seen:
             warnings.append(f"traffic seeds of {', '.join(seen)} were also collected in {root}: not held out")
     backend = make_backend(bench.backend, **bench.backend_options())
+    if cfg.policy == "expert-waypoints" and type(backend).expert_waypoints is Backend.expert_waypoints:
+        # every episode would fail at its first step: say so once, before planning
+        raise ValueError(f"--policy expert-waypoints forks the simulation for the expert's labels, which the "
+                         f"{bench.backend} backend of {bench.name} cannot")
     specs = [s.to_dict() for s in bench.plan(backend)]
     variant = cfg.variant()
     video_dir = str(Dataset(root).drive_videos(bench.name, variant)) if cfg.video else None

@@ -54,3 +54,10 @@ def test_cli_drives_highway_4_lite_and_scores_it(dataset, capsys):
     s = res["summary"]
     assert s["episodes"] == 8 and s["errors"] == 0 and 0.0 < s["DS"]["mean"] <= 100.0
     assert (dataset / "results" / "drive-highway-4-lite-constant-velocity.md").exists()
+
+
+def test_expert_waypoints_on_highway_env_is_one_clear_error(dataset, capsys):
+    """The one SUMO policy highway-env cannot take: its labels fork the simulation."""
+    assert main(["eval", "drive", str(dataset), "--policy", "expert-waypoints", "--benchmark", "highway-4-lite"]) == 2
+    assert "forks the simulation for the expert's labels, which the highway backend of highway-4-lite cannot" in \
+        capsys.readouterr().err
