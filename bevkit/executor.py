@@ -156,7 +156,7 @@ RAY_INSTALL = "pip install 'bevkit[ray]'"
 @dataclass(frozen=True)
 class ExecutorSpec:
     kind: str = "local"  # local: processes on this machine; ray: tasks on a Ray cluster
-    address: str | None = None  # ray: the cluster to join; None: RAY_ADDRESS if set, else a local Ray
+    address: str | None = None  # ray: the cluster to join; None: RAY_ADDRESS, else this machine's (ray.init)
 
     def __post_init__(self) -> None:
         if self.kind not in ("local", "ray"):
@@ -234,7 +234,7 @@ class RayExecutor:
         pending: dict = {}
         try:
             while queue or pending:
-                while queue and len(pending) < 2 * self.workers:
+                while queue and len(pending) < self.workers:  # `workers` at once, however big the cluster
                     task = queue.pop()
                     pending[self._remote.remote(fn_ref, task)] = task
                 (done,), _ = ray.wait(list(pending), num_returns=1)
