@@ -6,9 +6,10 @@ from pathlib import Path
 
 import click
 
-from bevkit.cli.group import UserError, cli, config_from_options, config_options, executor_options, \
+from bevkit.cli.group import UserError, WorkFailed, cli, config_from_options, config_options, executor_options, \
     plain_name_option, require_dataset, run_file_option
 from bevkit.control import LATERAL
+from bevkit.failures import TaskFailure, by_cause
 
 
 def _errors():
@@ -87,3 +88,10 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
     click.echo(f"results: {paths['json']}, {paths['markdown']}, {paths['plot']}")
     if s["errors"] == s["episodes"]:
         raise click.ClickException("every episode failed to run (see the messages above)")
+    if s["errors"]:  # the figures above score them as not driven: the work asked for is not all done
+        failed = [TaskFailure(f"{e['route_id']} run {e['run']}", e.get("error", "failed"))
+                  for e in result.episodes if e["status"] != "ok"]
+        raise WorkFailed([f"bevkit: error: {len(failed)} of {s['episodes']} episodes failed to run (the result "
+                          f"above scores them 0, as the leaderboard scores a crashed route); run the same command "
+                          f"again to drive them all:",
+                          *("  " + line for line in by_cause(failed))])

@@ -144,6 +144,26 @@ def test_cli_drives_and_writes_the_report(dataset, capsys):
     assert len(videos) == 4 and all(v.stat().st_size > 0 for v in videos)
 
 
+def test_an_episode_that_fails_to_run_makes_the_command_exit_1_naming_it(dataset, monkeypatch, capsys):
+    from bevkit.eval import drive as drive_mod
+
+    real = drive_mod.run_episode
+
+    def crash_on_the_first_route(backend, spec, *args, **kwargs):
+        if spec.route_id == get_benchmark("sumo-smoke").routes[0].route_id:
+            raise RuntimeError("the simulator fell over")
+        return real(backend, spec, *args, **kwargs)
+
+    monkeypatch.setattr(drive_mod, "run_episode", crash_on_the_first_route)  # one worker: this very process
+    argv = ["eval", "drive", str(dataset), "--policy", "constant-velocity", "--benchmark", "sumo-smoke", "--runs", "1",
+            "--name", "crashing", "--quiet"]
+    assert main(argv) == 1
+    out, err = capsys.readouterr()
+    assert "crashing on sumo-smoke: DS" in out  # the result is written and shown
+    assert "1 of 2 episodes failed to run" in err and "RuntimeError: the simulator fell over" in err
+    assert "Traceback" not in err
+
+
 @pytest.mark.parametrize("args,message", [
     (["--policy", "expert", "--benchmark", "nope"], "unknown benchmark 'nope'"),
     (["--policy", "nope", "--benchmark", "sumo-smoke"], "unknown policy 'nope'"),
