@@ -126,7 +126,7 @@ def call(ctx: Context, args: list[str]) -> str:
     left = ctx.deadline - time.monotonic()
     if left <= 1:
         raise StepFailed("not started: no time left of --budget")
-    # a session of its own, so that a timeout or Ctrl-C ends the child's children too
+    # a process group of its own (start_new_session), so that a timeout or Ctrl-C ends the child's children too
     # (torchrun's ranks, collect's simulations), not the child alone
     with subprocess.Popen(args, cwd=REPO, env=ctx.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           start_new_session=True) as p:

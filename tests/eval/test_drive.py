@@ -2,20 +2,12 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 
 from bevkit.cli import main
 from bevkit.backends.base import RouteSpec
 from bevkit.eval.benchmarks import BENCHMARKS, LONGEST, BenchmarkRoute, get_benchmark, seen_towns
-
-
-@pytest.fixture(scope="module")
-def dataset(small_dataset, tmp_path_factory):
-    root = tmp_path_factory.mktemp("eval") / "ds"
-    shutil.copytree(small_dataset[0], root)
-    return root
 
 
 def test_benchmarks_by_name_and_a_clear_error_otherwise():

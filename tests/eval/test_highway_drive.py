@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 
@@ -10,13 +9,6 @@ from bevkit.backends import BEHAVIOUR
 from bevkit.cli import main
 from bevkit.eval.benchmarks import HIGHWAY_SCENARIOS, get_benchmark, seen_seeds, seen_towns
 from bevkit.stages.collect import attempt_seed
-
-
-@pytest.fixture(scope="module")
-def dataset(small_dataset, tmp_path_factory):
-    root = tmp_path_factory.mktemp("hweval") / "ds"
-    shutil.copytree(small_dataset[0], root)
-    return root
 
 
 def test_highway_benchmarks_cover_every_scenario_and_hold_out_the_collected_seeds():
