@@ -17,6 +17,7 @@ import torch
 
 from bevkit.executor import current_executor, run_tasks
 from bevkit.progress import progress_bar
+from bevkit.raster.store import BEVStore
 from bevkit.slots.config import SAViConfig
 from bevkit.slots.data import FrameBank
 from bevkit.slots.model import SAVi, checkpoint_hash, load_checkpoint
@@ -150,11 +151,15 @@ def extract(root: Path, checkpoint: Path, name: str = "default", bev_name: str =
     params = {"checkpoint": digest, "bev": bev_name, "bf16": bf16}
     out = Dataset(root).slots_dir(name)
     model = build_model(checkpoint, ck, "SAVi", lambda c: SAVi(SAViConfig.from_dict(c)))
-    bank = FrameBank(root, None, model.config.resolution, bev_name)
+    as_tasks = workers > 1 or current_executor().kind != "local"
+    # in this process every frame is read up front (a damaged episode refused before any work); as
+    # tasks, each worker reads its own episode's, and a damaged one fails that task alone
+    bank = None if as_tasks else FrameBank(root, None, model.config.resolution, bev_name)
+    episodes = BEVStore(root, bev_name).episodes if as_tasks else bank.episodes
     manifest = prepare_stage(root, slots_extract_record(name), params, force, lambda: remove_inside(root, out),
                              inputs={"checkpoint": digest})
-    if workers > 1 or current_executor().kind != "local":
-        summary = _extract_as_tasks(root, checkpoint, name, bev_name, bank.episodes, batch, bf16, workers, progress)
+    if as_tasks:
+        summary = _extract_as_tasks(root, checkpoint, name, bev_name, episodes, batch, bf16, workers, progress)
     else:
         summary = extract_episodes(root, checkpoint, name, bev_name, None, batch, bf16, progress, bank)
     done = not summary.errors

@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from bevkit.backends import BEHAVIOUR
 from bevkit.cli import main
 from bevkit.eval.benchmarks import HIGHWAY_SCENARIOS, get_benchmark, seen_seeds, seen_towns
