@@ -100,7 +100,12 @@ def config_from_options(config_class: type, config_file: Path | None, sets: tupl
     try:
         return build_dataclass(config_class, command_values(config_class, config_file, sets, options))
     except ValueError as e:
-        raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+        raise UserError(keyed(e)) from None
+
+
+def keyed(e: ValueError) -> str:
+    """A bad value's message, after the key it is about where it names one (a ConfigError)."""
+    return f"{e.key}: {e}" if getattr(e, "key", None) else str(e)
 
 
 def build_stage(kind: type, values: dict):
@@ -109,7 +114,7 @@ def build_stage(kind: type, values: dict):
     try:
         return kind.from_values(values)
     except ValueError as e:
-        raise UserError(f"{e.key}: {e}" if getattr(e, "key", None) else str(e)) from None
+        raise UserError(keyed(e)) from None
 
 
 def executor_options(f):
