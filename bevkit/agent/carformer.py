@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevkit.agent import pretrained
 from bevkit.agent.frames import AgentFrame, DrivingPolicy, EpisodeInfo
 from bevkit.agent.inputs import InputBuilder, attribute_scene, live_frame_tables
 from bevkit.agent.raster import LiveRasterizer
@@ -61,7 +62,13 @@ class CarFormerPolicy(DrivingPolicy):
     def __init__(self, dataset: str | Path, checkpoint: str | Path | None = None, policy=None,
                  savi: str | Path | None = None, device: str = "cpu", mode: str = "gru"):
         self.root = Path(dataset)
-        if policy is None:
+        # a shipped model carries its raster, palette and SAVi: it drives on any dataset
+        self.shipped = pretrained.resolve(checkpoint) if pretrained.is_pretrained(checkpoint) else None
+        if self.shipped is not None:
+            if savi is not None:
+                raise SchemaError(f"{checkpoint} brings its own SAVi: leave out --savi")
+            policy = self.shipped.load_policy(device)
+        elif policy is None:
             if checkpoint is None:
                 raise ValueError("the carformer policy needs a checkpoint")
             if not Path(checkpoint).exists():
@@ -72,7 +79,8 @@ class CarFormerPolicy(DrivingPolicy):
                 first = str(e).splitlines()[0][:200] if str(e) else ""
                 raise SchemaError(f"{checkpoint}: cannot load as a CarFormer checkpoint "
                                   f"({type(e).__name__}: {first})") from None
-        check_policy_matches_dataset(self.root, policy)
+        if self.shipped is None:
+            check_policy_matches_dataset(self.root, policy)
         self.policy, self.checkpoint, self.mode = policy, checkpoint, mode
         self.cfg = policy.sample_config
         self.representation = self.cfg.representation
@@ -81,9 +89,13 @@ class CarFormerPolicy(DrivingPolicy):
         # attributes read off slots (SampleConfig.object_slots) see the scene through SAVi too
         self.slots_name = self.cfg.object_slots or self.cfg.slots_name
         sees_slots = self.representation == "slots" or self.cfg.object_slots is not None
-        self.raster_config = recorded_raster_config(self.root, self.cfg.bev_name) \
-            if self.representation == "bev" or sees_slots else None
-        self.slots = self._slot_encoder(savi, device) if sees_slots else None
+        if self.shipped is not None:
+            self.raster_config = self.shipped.raster_config if sees_slots else None
+            self.slots = self.shipped.slot_encoder(device) if sees_slots else None
+        else:
+            self.raster_config = recorded_raster_config(self.root, self.cfg.bev_name) \
+                if self.representation == "bev" or sees_slots else None
+            self.slots = self._slot_encoder(savi, device) if sees_slots else None
         self._raster: LiveRasterizer | None = None
         self._episode: EpisodeInfo | None = None
         self.last_raster: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # for videos / debugging

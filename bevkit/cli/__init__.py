@@ -23,7 +23,7 @@ from bevkit.stores.schema import SchemaError
 # the commands, imported so that they register with the group
 from bevkit.cli import collect as _collect, dagger as _dagger, eval as _eval, eval_models as _eval_models  # noqa: F401
 from bevkit.cli import export as _export  # noqa: F401
-from bevkit.cli import info as _info, rasterize as _rasterize, run as _run, slots as _slots  # noqa: F401
+from bevkit.cli import info as _info, models as _models, rasterize as _rasterize, run as _run, slots as _slots  # noqa: F401
 from bevkit.cli import tokenize as _tokenize, train as _train, viz as _viz, vqvae as _vqvae  # noqa: F401
 
 

@@ -33,7 +33,8 @@ def _drive_config() -> type:
 @click.option("--policy", help="Registered policy: carformer (needs --checkpoint), expert, constant-velocity, or "
                                "expert-waypoints (the expert's own next waypoints through the agent's controller: "
                                "the ceiling the controller leaves to a learned policy) [default: carformer].")
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="CarFormer checkpoint (e.g. DATASET/carformer/NAME/best.pt).")
+@click.option("--checkpoint", type=click.Path(path_type=Path), help="CarFormer checkpoint (e.g. DATASET/carformer/NAME/best.pt), or "
+                   "pretrained:NAME for a model shipped with bevkit (`bevkit models list`).")
 @click.option("--benchmark", help="Named benchmark: sumo-longest6 (36 routes), sumo-longest6-lite (6), sumo-smoke (2) "
                                   "in SUMO; highway-4 (40), highway-4-lite (8) in highway-env [default: sumo-longest6].")
 @click.option("--runs", type=click.IntRange(min=1),
@@ -63,6 +64,7 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
     metrics (DS = RC x IS, CARLA leaderboard rules). Writes DATASET/results/drive-BENCHMARK-VARIANT
     .json / .md, and refreshes DATASET/results/drive-BENCHMARK.md / .png with every variant so far.
     Every key (`--list-keys`) goes through --set or --config too, e.g. min_speed."""
+    from bevkit.agent.pretrained import is_pretrained, resolve
     from bevkit.eval.drive import DriveConfig, drive_command, evaluate
     from bevkit.eval.report import write_results
 
@@ -71,7 +73,9 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
                "runs": runs, "creep": False if no_creep else None, "video": video or None, "lateral": lateral,
                "savi": str(savi) if savi else None, "mode": mode, "device": device, "threads": threads, "name": name}
     cfg = config_from_options(DriveConfig, config_file, sets, options)
-    if cfg.checkpoint is not None and not Path(cfg.checkpoint).exists():
+    if is_pretrained(cfg.checkpoint):
+        resolve(cfg.checkpoint)  # an unknown name: one line naming the shipped models
+    elif cfg.checkpoint is not None and not Path(cfg.checkpoint).exists():
         raise UserError(f"{cfg.checkpoint}: no such checkpoint")
     try:
         result = evaluate(dataset, cfg, workers=workers, progress=not quiet,

@@ -21,6 +21,7 @@ import numpy as np
 
 from bevkit.agent.loop import AgentDriver
 from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES, make_policy
+from bevkit.agent.pretrained import checkpoint_file, is_pretrained
 from bevkit.backends import BEHAVIOUR, CLOSED_LOOP, make_backend, worker_backend
 from bevkit.backends.base import Backend, RouteSpec
 from bevkit.control import LATERAL, ControllerConfig
@@ -82,7 +83,9 @@ class DriveConfig:
         if self.name:
             return self.name
         base = self.policy
-        if self.checkpoint:
+        if is_pretrained(self.checkpoint):
+            base += "-" + self.checkpoint.replace(":", "-")  # carformer-pretrained-NAME
+        elif self.checkpoint:
             p = Path(self.checkpoint)
             base += f"-{p.parent.name}" if p.parent.name else f"-{p.stem}"
             if self.mode != "gru":
@@ -272,7 +275,7 @@ def aggregate(episodes: list[dict], routes: list[dict], runs: int) -> tuple[dict
 
 def checkpoint_sha(cfg: DriveConfig) -> str | None:
     """The hash of the checkpoint a drive loads (None for a checkpoint-free policy)."""
-    return file_hash(cfg.checkpoint) if cfg.checkpoint else None
+    return file_hash(checkpoint_file(cfg.checkpoint)) if cfg.checkpoint else None
 
 
 def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = True, command: str = "",

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from bevkit.agent.policies import NEEDS_CHECKPOINT, POLICIES
+from bevkit.agent.pretrained import PREFIX, resolve
 from bevkit.backends import BEHAVIOUR, CLOSED_LOOP
 from bevkit.carformer.infer import load_policy
 from bevkit.eval import drive
@@ -35,6 +36,7 @@ class EvalStageConfig:
     checkpoints: tuple[str, ...] = ()  # CarFormer runs (DATASET/carformer/NAME); empty: every run of [train]
     # runs that are only forecast, not driven; empty with `checkpoints`: [train]'s forecast_tune runs
     forecast_checkpoints: tuple[str, ...] = ()
+    pretrained: tuple[str, ...] = ()  # shipped models driven beside the runs (`bevkit models list`)
     creep: bool = True
     forecast: bool = True  # `eval forecast` for the slots models
     timing: bool = True  # `eval timing` over the CarFormer models
@@ -45,6 +47,9 @@ class EvalStageConfig:
         object.__setattr__(self, "baselines", tuple(self.baselines))
         object.__setattr__(self, "checkpoints", tuple(self.checkpoints))
         object.__setattr__(self, "forecast_checkpoints", tuple(self.forecast_checkpoints))
+        object.__setattr__(self, "pretrained", tuple(self.pretrained))
+        for name in self.pretrained:
+            resolve(PREFIX + name)  # an unknown name fails here, naming the models there are
         for b in self.baselines:
             if b not in POLICIES or b in NEEDS_CHECKPOINT:
                 raise ValueError(f"baselines: {b!r} is not a checkpoint-free policy "
@@ -59,10 +64,10 @@ def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
     the stage stale."""
     backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
-         "forecast_checkpoints": list(cfg.forecast_checkpoints),
+         "forecast_checkpoints": list(cfg.forecast_checkpoints), "pretrained": list(cfg.pretrained),
          "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend],
          "scorer": driving.SCORER_VERSION}  # looked up when asked, so that a test may stand in another version
-    return omit_at_default(d, cfg, ("forecast_checkpoints",))  # added later: records made before stay current
+    return omit_at_default(d, cfg, ("forecast_checkpoints", "pretrained"))  # added later: records made before stay current
 
 
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
@@ -102,6 +107,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
     drives += [DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
                            creep=cfg.creep) for ck in checkpoints]
+    drives += [DriveConfig(policy="carformer", checkpoint=PREFIX + name, benchmark=cfg.benchmark, runs=cfg.runs,
+                           creep=cfg.creep) for name in cfg.pretrained]
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = ds.drive_result(cfg.benchmark, d.variant())
