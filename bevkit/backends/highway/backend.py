@@ -44,6 +44,10 @@ END_MARGIN = 4.0  # [m] the route stops this short of its last lane's end (where
 # would pick a next lane on its own, e.g. a U-turn into the intersection's approach)
 
 
+# the env's own observation reduced to its clock: the state is read off the road's vehicles, and
+# the default pandas Kinematics observation would cost more than the simulation step
+OBSERVATION = {"type": "AttributesObservation", "attributes": ["time"]}
+
 class HighwayBackend(Backend):
     name = "highway"
 
@@ -79,7 +83,7 @@ class HighwayBackend(Backend):
 
     def _base_config(self) -> dict:
         return {"simulation_frequency": self.freq, "policy_frequency": self.freq,
-                "observation": {"type": "AttributesObservation", "attributes": ["time"]},
+                "observation": dict(OBSERVATION),
                 "duration": 10_000, "offscreen_rendering": True}
 
     def _get_env(self, town: str, plan: bool = False):
