@@ -2,14 +2,22 @@
 (supplement, "Inference Time and Number of Parameters").
 
 Rows per model size (cpu-reference, paper): object attributes, VQ-VAE codes, 7 / 14 / 30 slots
-with SAVi (SAVi-K-light encoding one 192 px frame from the previous frame's slots, as the
-closed-loop agent does) and without (slots given). Each time is one `Policy.predict` call (GRU
-head) on a batch of one, plus the encoder where there is one; random weights (timing only).
-Reported: median over --runs after --warmup calls, as wall time and as this process's CPU time
-(CPU time is what a shared machine's load does not inflate; with one thread they agree on an
-idle machine). #Params: all (trainable in parentheses: SAVi / the VQ-VAE are frozen).
+with SAVi and without (slots given). With SAVi, each step is what the closed-loop agent runs:
+`LiveSlotEncoder.encode` (SAVi-K-light, one new 192 px frame through the encoder, the 2-frame
+clip with the previous frame's kept features through slot attention) on frames of vehicles
+drifting across the image, then `Policy.predict` (GRU head) on a batch of one; random weights
+(timing only). Reported: median over --runs after --warmup calls, as wall time and as this
+process's CPU time (CPU time is what a shared machine's load does not inflate), the step's
+GFLOP (torch's FLOP counter: convolutions, matmuls, attention) and the GFLOP/s reached, and what
+40 steps/s (the paper's 14 ms per step is about 70) would ask of this CPU at that efficiency.
+#Params: all (trainable in parentheses: SAVi / the VQ-VAE are frozen).
+
+With --dataset and --run, also the agent step of that trained run exactly as `bevkit eval
+timing` measures it: the dataset's own rasteriser on a recorded test episode + its SAVi (the
+one its slots store was extracted with) + the run's CarFormer.
 
     python bench/carformer_latency.py [--runs 50] [--threads 1] [--sizes cpu-reference,paper]
+    python bench/carformer_latency.py --dataset DATASET --run NAME [--sizes paper]
 """
 from __future__ import annotations
 
@@ -21,11 +29,14 @@ from dataclasses import asdict
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
+from bevkit.agent.savi import LiveSlotEncoder
 from bevkit.carformer.infer import Policy
 from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.carformer.config import PRESETS
 from bevkit.data.carformer import SampleConfig
+from bevkit.raster.instances import PALETTE_WITH_BG
 from bevkit.tokenize.kmeans import AxisBins, Tokenizer, TokenizerSet
 
 SIZE_KEYS = ("n_layer", "n_head", "n_embd", "n_inner")
@@ -44,7 +55,7 @@ def policy(size: str, rep: str, num_objects: int, scene_dim: int) -> Policy:
     cfg = CarFormerConfig(representation=rep, num_objects=num_objects, scene_dim=scene_dim, dropout=0.0,
                           **{k: PRESETS[size][k] for k in SIZE_KEYS})
     ckpt = {"sample_config": asdict(SampleConfig(representation=rep)), "tokenizers": tokenizers().to_json()}
-    return Policy(CarFormer(cfg).eval(), ckpt, torch.device("cpu"))
+    return Policy(CarFormer(cfg).eval().requires_grad_(False), ckpt, torch.device("cpu"))
 
 
 def inputs(rep: str, num_objects: int, scene_dim: int) -> dict[str, torch.Tensor]:
@@ -60,9 +71,11 @@ def inputs(rep: str, num_objects: int, scene_dim: int) -> dict[str, torch.Tensor
     return b
 
 
-def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
-    """-> (median wall ms, median CPU ms) of fn()."""
+def timed(fn, runs: int, warmup: int) -> tuple[float, float, float]:
+    """-> (median wall ms, median CPU ms, GFLOP of one call) of fn()."""
     for _ in range(warmup):
+        fn()
+    with FlopCounterMode(display=False) as flops:
         fn()
     wall, cpu = [], []
     for _ in range(runs):
@@ -70,14 +83,25 @@ def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
         fn()
         cpu.append(time.process_time() - c)
         wall.append(time.perf_counter() - w)
-    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu), flops.get_total_flops() / 1e9
+
+
+def drifting_frames(n: int, size: int = 192, vehicles: int = 12) -> np.ndarray:
+    """(n, size, size) uint8 palette indices: vehicles of 9 x 20 px moving down the frame."""
+    rng = np.random.default_rng(0)
+    out = np.zeros((n, size, size), np.uint8)
+    for k in range(vehicles):
+        x, y, c = rng.integers(10, size - 30), rng.integers(10, size - 30), 1 + k % 14
+        for t in range(n):
+            out[t, y + t % 8:y + t % 8 + 20, x:x + 9] = c
+    return out
 
 
 def params(m: torch.nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float, str]]:
+def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float, float, str]]:
     from bevkit.slots.model import SAVi, preset as savi_preset
     from bevkit.vqvae import VQVAE, preset as vq_preset
 
@@ -87,7 +111,7 @@ def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float,
     n = params(p.model)
     rows.append(("Obj. Attributes", *timed(lambda: p.predict(b), runs, warmup), f"{n / 1e6:.1f}M"))
 
-    vq = VQVAE(vq_preset("paper" if size == "paper" else "cpu")).eval()
+    vq = VQVAE(vq_preset("paper" if size == "paper" else "cpu")).eval().requires_grad_(False)
     p = policy(size, "bev", vq.config.grid ** 2, vq.config.codebook_size)
     p.vqvae = vq  # Policy encodes the BEV with it, as load_policy would set up
     b = inputs("bev", 0, 0)
@@ -97,18 +121,18 @@ def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float,
 
     slot_rows, plain_rows = [], []
     for k in (7, 14, 30):
-        savi = SAVi(savi_preset("light", num_slots=k)).eval()
+        savi = SAVi(savi_preset("light", num_slots=k)).eval().requires_grad_(False)  # (the FLOP counter's hooks)
         d = savi.config.slot_size
         p = policy(size, "slots", k, d)
         b = inputs("slots", k, d)
-        frame = torch.rand(1, 1, 3, savi.config.resolution, savi.config.resolution)
-        prev = torch.randn(1, k, d)
+        encoder = LiveSlotEncoder(savi, PALETTE_WITH_BG, 192)
+        images = iter(np.tile(drifting_frames(16), (1 + (runs + warmup + 1) // 16, 1, 1)))
         n, ns = params(p.model), params(savi)
 
         @torch.inference_mode()
         def with_savi():
-            slots = savi.encode(frame, prev_slots=prev)  # (1, 1, K, D)
-            return p.predict({**b, "scene": slots})
+            slots = encoder.encode(next(images))  # (K, D) float16, as the agent's step
+            return p.predict({**b, "scene": torch.from_numpy(slots)[None, None]})
 
         label = f"{k} Slots"
         count = f"{(n + ns) / 1e6:.1f}M ({n / 1e6:.1f}M)"
@@ -123,7 +147,11 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (batch 1: 1 is usually best)")
     ap.add_argument("--sizes", default="cpu-reference,paper")
+    ap.add_argument("--dataset", help="a dataset with a trained run (--run) to time the agent step of")
+    ap.add_argument("--run", help="the CarFormer run under DATASET/carformer/")
     a = ap.parse_args()
+    if bool(a.dataset) != bool(a.run):
+        ap.error("--dataset and --run go together")
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -133,11 +161,20 @@ def main() -> None:
         cfg = PRESETS[size]
         print(f"\n### CarFormer {size} (H {cfg['n_embd']}, {cfg['n_layer']} layers, {cfg['n_head']} heads, "
               f"MLP {cfg['n_inner']})\n")
-        print("| Model | Time (ms) | CPU time (ms) | #Params |")
-        print("|---|---:|---:|---|")
-        for label, wall, cpu, count in rows_for(size, a.runs, a.warmup):
-            print(f"| {label} | {wall:.2f} | {cpu:.2f} | {count} |")
+        print("| Model | Time (ms) | CPU time (ms) | GFLOP | GFLOP/s | 40 steps/s | #Params |")
+        print("|---|---:|---:|---:|---:|---:|---|")
+        for label, wall, cpu, gflop, count in rows_for(size, a.runs, a.warmup):
+            rate = gflop / (cpu / 1e3) if cpu > 0 else float("nan")
+            print(f"| {label} | {wall:.2f} | {cpu:.2f} | {gflop:.2f} | {rate:.0f} | "
+                  f"{'yes' if cpu <= 25.0 else f'needs {gflop * 40:.0f} GFLOP/s'} | {count} |")
+    if a.dataset:
+        from bevkit.eval.timing import measure
+        from bevkit.stores.dataset import Dataset
 
+        r = measure(a.dataset, Dataset(a.dataset).carformer_checkpoint(a.run), threads=a.threads)
+        print(f"\n### Agent step of {a.run} ({a.dataset}): rasterise {r.get('rasterise_ms', 0):.2f} + SAVi "
+              f"{r.get('savi_ms', 0):.2f} + CarFormer {r['carformer_ms']:.2f} = {r['total_ms']:.2f} ms "
+              f"({r['fps']:.0f} steps/s; wall time, medians of {r['frames']} recorded frames)")
 
 if __name__ == "__main__":
     main()
