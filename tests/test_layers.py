@@ -20,7 +20,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "bevkit"
 # although "bevkit.eval" is a library package).
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("bevkit", "bevkit.schemas", "bevkit.records", "bevkit.executor", "bevkit.progress",
-              "bevkit.failures")),
+              "bevkit.failures", "bevkit.precision")),
     # the stores know no simulator (what collection writes of one is the collect stage's); the SUMO
     # town cache writes its files through them
     ("stores", ("bevkit.stores",)),

@@ -26,6 +26,7 @@ from bevkit.carformer.loss import compute_loss
 from bevkit.carformer.model import CarFormer, CarFormerConfig
 from bevkit.data.carformer import CarFormerDataset
 from bevkit.data.slot_features import DUPLICATE_GAP
+from bevkit.precision import autocast
 from bevkit.progress import progress_bar
 from bevkit.raster.store import recorded_raster_config
 from bevkit.slots.grid import ego_on_grid, metres_per_unit
@@ -69,12 +70,6 @@ def model_config(cfg: TrainConfig, ds: CarFormerDataset, vqvae=None, duplicate_g
         slot_velocity=ds.cfg.slot_grid is not None and cfg.representation == "slots",
         blank_empty_slots=cfg.blank_slots, blank_duplicate_slots=duplicate_gap,
         forecast_place_only=cfg.place_only_forecast)
-
-
-def _autocast(device: torch.device, bf16: bool):
-    if device.type == "cuda":
-        return torch.autocast("cuda", dtype=torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16)
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
 
 
 def _dist() -> tuple[int, int, int]:
@@ -218,7 +213,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
                         g["lr"] = lr_at(step, total, warmup, cfg)
                 b = to_device(batch, device, vqvae)
                 sync = (i % accum == accum - 1) or i == micro - 1
-                with (net.no_sync() if world > 1 and not sync else nullcontext()), _autocast(device, cfg.bf16):
+                with (net.no_sync() if world > 1 and not sync else nullcontext()), autocast(device, cfg.bf16):
                     loss, parts = compute_loss(net(b, heads), b, weights, cfg.representation, fscale, decoded)
                     scaler.scale(loss / group).backward()
                 parts["loss"] = float(loss.detach())
@@ -339,7 +334,7 @@ def evaluate(model: CarFormer, ds: CarFormerDataset, cfg: TrainConfig, device: t
     preds, targets, n = [], [], 0
     for s in range(0, len(ds), batch_size):
         b = to_device(ds.__getitems__(np.arange(s, min(s + batch_size, len(ds)))), device, vqvae)
-        with _autocast(device, cfg.bf16):
+        with autocast(device, cfg.bf16):
             o = model(b, heads)
             loss, parts = compute_loss(o, b, weights, cfg.representation, forecast_scale, decoded)
         m = b["target_point"].shape[0]

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from bevkit.executor import current_executor, run_tasks
+from bevkit.precision import autocast
 from bevkit.progress import progress_bar
 from bevkit.raster.store import BEVStore
 from bevkit.slots.config import SAViConfig
@@ -48,7 +49,7 @@ class ExtractSummary:
 def frame_features(model, rgb: torch.Tensor, bf16: bool = False) -> torch.Tensor:
     """Frames (U, 3, H, W) in [0, 1] -> the encoder's features (U, N, E): most of a clip's cost."""
     device = next(model.parameters()).device
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
+    with autocast(device, bf16):
         return model.features(rgb.to(device))
 
 
@@ -56,7 +57,7 @@ def frame_features(model, rgb: torch.Tensor, bf16: bool = False) -> torch.Tensor
 def clip_slots(model, feats: torch.Tensor, bf16: bool = False) -> np.ndarray:
     """Features of 2-frame clips (B, 2, N, E) -> the slots of each clip's second frame (B, K, D)."""
     device = next(model.parameters()).device
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16 or device.type == "cuda"):
+    with autocast(device, bf16):
         slots = model.attend(feats)  # (B, 2, K, D)
     return slots[:, 1].float().cpu().numpy()
 

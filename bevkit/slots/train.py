@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from bevkit.metrics.objects import fg_ari_batch, masks_to_ids, miou_batch, summarise
+from bevkit.precision import autocast
 from bevkit.progress import progress_bar
 from bevkit.slots.config import PRESETS, preset
 from bevkit.slots.data import FrameBank
@@ -97,7 +98,7 @@ def train_step(model, opt: torch.optim.Optimizer, video: torch.Tensor, step: int
     """One optimiser step on `video` at schedule position `step` -> (loss, gradient norm)."""
     for g in opt.param_groups:
         g["lr"] = lr_at(step, cfg)
-    with _autocast(video.device, cfg.bf16):
+    with autocast(video.device, cfg.bf16):
         loss, _ = model.loss(video, cfg.fg_weight)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -108,12 +109,6 @@ def train_step(model, opt: torch.optim.Optimizer, video: torch.Tensor, step: int
 
 def _device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def _autocast(device: torch.device, bf16: bool):
-    if device.type == "cuda":
-        return torch.autocast("cuda", dtype=torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16)
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
 
 
 def train(root: Path, cfg: SlotTrainConfig, name: str = "default", bev_name: str = "bev", force: bool = False,
@@ -215,7 +210,7 @@ def evaluate_model(model, bank: FrameBank, clips: int = 256, bf16: bool = False,
     for i in range(0, len(starts), EVAL_BATCH):
         s = starts[i:i + EVAL_BATCH]
         bar.update(len(s))
-        with _autocast(device, bf16):
+        with autocast(device, bf16):
             out = model(bank.clips(s).to(device))
         pred = masks_to_ids(out["masks"].float().cpu())  # (B, T, h, w)
         gt = bank.instances[s[:, None] + np.arange(2)[None, :]]
