@@ -13,6 +13,10 @@ manifest shows as done with the same parameters and inputs.
     [tokenize]
     split = "94/3/3"
 
+The stages that make a store each (rasterize, slots, vqvae) may come as several tables,
+`[[slots]]` with its own `name` (or `[[rasterize]]` with its own `bev`) in each: a pipeline then
+calls each by its record (`slots:NAME`, `rasterize:BEV`), in --from, --to and --force too.
+
 A stage is skipped when the manifest records it with the parameters hash the pipeline
 expects, status "complete", its outputs in the dataset, and the pipeline token of the stage
 before it (a hash of that stage's parameters and run stamps, chained back to the first stage)
@@ -55,10 +59,10 @@ class Pipeline:
     executor: ExecutorSpec = field(default_factory=ExecutorSpec)  # where per-episode work runs ([executor])
 
     def names(self) -> list[str]:
-        return [s.name for s in self.stages]
+        return [s.step for s in self.stages]
 
     def stage(self, name: str) -> Stage:
-        return next(s for s in self.stages if s.name == name)
+        return next(s for s in self.stages if s.step == name)
 
     def params(self, name: str) -> dict:
         return self.stage(name).params(self.params_hash)
@@ -88,6 +92,12 @@ def load_pipeline(path: Path | str) -> Pipeline:
             executor = _executor(path, value)
         elif isinstance(value, dict):
             tables.append((key, value))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value) and key in STAGES:
+            if not STAGES[key].repeatable:  # [[NAME]]: one stage per table
+                raise PipelineError(f"{path}: [[{key}]]: a pipeline holds one [{key}] (several tables are for the "
+                                    f"stages that make a store each: "
+                                    f"{', '.join(n for n, k in STAGES.items() if k.repeatable)})")
+            tables += [(key, v) for v in value]
         elif key in TOP_KEYS:
             t = TOP_KEYS[key]
             if not isinstance(value, t) or isinstance(value, bool):
@@ -117,6 +127,7 @@ def load_pipeline(path: Path | str) -> Pipeline:
         stages.append(stage)
     if not stages:
         raise PipelineError(f"{path}: no stages (add tables such as [collect])")
+    name_steps(path, stages)
     names = [s.name for s in stages]
     try:
         link(stages)
@@ -130,6 +141,20 @@ def load_pipeline(path: Path | str) -> Pipeline:
                     dataset=Path(top["dataset"]) if "dataset" in top else None,
                     workers=top.get("workers", 1), stages=stages, description=top.get("description", ""),
                     executor=executor)
+
+
+def name_steps(path: Path, stages: list[Stage]) -> None:
+    """A stage that the pipeline holds several of is called by its record (`slots:NAME`,
+    `rasterize:BEV`), each of which must be its own."""
+    kinds = [s.name for s in stages]
+    for s in stages:
+        if kinds.count(s.name) > 1:
+            s.step = s.record()
+    steps = [s.step for s in stages]
+    twice = next((n for n in steps if steps.count(n) > 1), None)
+    if twice is not None:
+        raise PipelineError(f"{path}: two [[{twice.split(':')[0]}]] tables make the same store ({twice}): "
+                            f"give each its own name")
 
 
 def _executor(path: Path, table: Any) -> ExecutorSpec:

@@ -1,6 +1,7 @@
 """`bevkit run`: quickstart-sized pipelines run twice (the second run skips everything),
 a touched parameter reruns that stage and the later ones only, up-front validation."""
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -446,3 +447,66 @@ def test_every_shipped_pipeline_validates(path):
     """A pipeline the README tells users to run is checked as `bevkit run` checks it, before any work."""
     p = pipeline.load_pipeline(path)
     assert [s.name for s in p.stages][:2] == ["collect", "rasterize"]
+
+
+SEVERAL_STORES = """
+[[rasterize]]
+enlarge = true
+
+[[rasterize]]
+bev = "plain"
+enlarge = false
+
+[tokenize]
+split = "50/50/0"
+speed_bins = 6
+waypoint_bins = 8
+target_bins = 6
+{slots}"""
+SAVI = """
+[[slots]]
+name = "{name}"
+bev = "{bev}"
+[slots.train]
+num_slots = {k}
+resolution = 32
+steps = 4
+batch_size = 2
+warmup = 1
+eval_clips = 4
+"""
+
+
+def test_a_pipeline_makes_several_bev_and_savi_stores_each_a_stage_of_its_own(small_dataset, tmp_path, monkeypatch,
+                                                                              capsys):
+    from bevkit.stores.dataset import Dataset
+
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    slots = SAVI.format(name="k3", bev="bev", k=3) + SAVI.format(name="k2-plain", bev="plain", k=2)
+    toml = write(tmp_path, COLLECT + SEVERAL_STORES.format(slots=slots))
+    steps = ["collect", "rasterize:bev", "rasterize:plain", "tokenize", "slots:k3", "slots:k2-plain"]
+    assert pipeline.load_pipeline(toml).names() == steps
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert statuses(capsys.readouterr().out) == dict.fromkeys(steps, "done") | {"collect": "skipped"}
+    ds = Dataset(tmp_path / "ds")
+    assert ds.raster_params("bev")["enlarge"] and not ds.raster_params("plain")["enlarge"]
+    assert ds.slots_extraction("k2-plain")["bev"] == "plain" and ds.slots_extraction("k3")["bev"] == "bev"
+    assert main(["run", str(toml), "--quiet"]) == 0
+    assert set(statuses(capsys.readouterr().out).values()) == {"skipped"}
+    assert main(["run", str(toml), "--quiet", "--dry-run", "--force", "slots:k3"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"slots:k3 +redo +--force", out), out
+    assert re.search(r"slots:k2-plain +redo +an earlier stage was redone", out), out  # the chain: stages after it too
+
+
+@pytest.mark.parametrize("text,message", [
+    (SEVERAL_STORES.format(slots=SAVI.format(name="a", bev="bev", k=2) * 2),
+     "two [[slots]] tables make the same store (slots:a): give each its own name"),
+    ("[[tokenize]]\nsplit = \"50/50/0\"\n[[tokenize]]\nsplit = \"80/10/10\"\n",
+     "[[tokenize]]: a pipeline holds one [tokenize] (several tables are for the stages that make a store each: "
+     "rasterize, slots, vqvae)"),
+])
+def test_several_tables_of_a_stage_are_refused_where_they_would_make_one_thing(tmp_path, text, message):
+    with pytest.raises(pipeline.PipelineError, match=re.escape(message)):
+        pipeline.load_pipeline(write(tmp_path, COLLECT + text))

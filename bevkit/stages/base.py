@@ -51,9 +51,13 @@ class Stage:
     config_class: ClassVar[type]
     requires: ClassVar[tuple[str, ...]] = ()  # stages whose outputs it reads: before it in a pipeline
     unit: ClassVar[str] = "episode"  # what one of its per-item errors is about
+    # whether a pipeline may hold several (`[[NAME]]`, one table per store it makes)
+    repeatable: ClassVar[bool] = False
 
     def __init__(self, config: Any):
         self.config = config
+        # its name in a pipeline: the stage's, or its record where the pipeline holds several
+        self.step: str = self.name
 
     @classmethod
     def keys(cls) -> dict[str, Key]:

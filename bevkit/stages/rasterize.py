@@ -95,6 +95,7 @@ class RasterizeConfig:
 class RasterizeStage(Stage):
     """Every collected frame -> BEV channels, SAVi image, instance ids (`bevkit rasterize`)."""
     name = "rasterize"
+    repeatable = True  # one store per table: [[rasterize]] tables side by side
     config_class = RasterizeConfig
     requires = ("collect",)
 

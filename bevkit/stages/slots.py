@@ -70,6 +70,7 @@ def run(root: Path, cfg: SlotsConfig, force: bool = False, progress: bool = True
 class SlotsStage(Stage):
     """Train SAVi, extract its slots (`bevkit slots train`, then `bevkit slots extract`)."""
     name = "slots"
+    repeatable = True  # one store per table: [[slots]] tables side by side
     config_class = SlotsConfig
     requires = ("rasterize", "tokenize")
 

@@ -56,6 +56,7 @@ def train(root: Path, cfg: VqvaeConfig, force: bool = False, progress: bool = Tr
 
 class VqvaeStage(Stage):
     name = "vqvae"
+    repeatable = True  # one store per table: [[vqvae]] tables side by side
     config_class = VqvaeConfig
     requires = ("rasterize", "tokenize")  # its BEV store, and the split it trains on
     unit = "run"
