@@ -117,8 +117,8 @@ def test_second_run_skips_every_stage_and_a_touched_parameter_reruns_it_and_late
     (COLLECT + REST.format(seed=0) + '[dagger]\npolicy = "attributes-quickstart"\n', [], "[dagger] needs [train]"),
     (COLLECT + REST.format(seed=0) + '[train]\nrepresentations = ["attributes"]\n[dagger]\npolicy = "slots-x"\n', [],
      "[dagger] policy: 'slots-x' is not a run of [train] (attributes-quickstart)"),
-    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["bev"]\n',
-     [], "[dagger] representations: 'bev' runs are not retrained by a round (use attributes or slots)"),
+    (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nrepresentations = ["x"]\n',
+     [], "[dagger] representations: 'x' runs are not retrained by a round (use attributes, slots or bev)"),
     (COLLECT + REST.format(seed=0) + '[train]\n[dagger]\npolicy = "slots-quickstart"\nlater_policy = "x"\n'
      'representations = ["slots"]\n', [],
      "[dagger] later_policy: 'x' is not a run of [train]"),
@@ -510,3 +510,25 @@ def test_a_pipeline_makes_several_bev_and_savi_stores_each_a_stage_of_its_own(sm
 def test_several_tables_of_a_stage_are_refused_where_they_would_make_one_thing(tmp_path, text, message):
     with pytest.raises(pipeline.PipelineError, match=re.escape(message)):
         pipeline.load_pipeline(write(tmp_path, COLLECT + text))
+
+
+def test_a_dagger_round_retrains_a_bev_run_on_its_episodes_rasterised(small_dataset, tmp_path, monkeypatch, capsys):
+    """VQ-VAE-code runs follow the same recipe as the others: the round's episodes go into
+    their BEV store and the run is retrained on the expert's episodes and the round's."""
+    from bevkit.stages.dagger_round import dagger_episodes
+
+    shutil.copytree(small_dataset[0], tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    text = (COLLECT + REST.format(seed=0).split("[slots]")[0] +
+            "[vqvae]\nsteps = 2\nbatch_size = 2\ncodebook_size = 16\n"
+            '[train]\nrepresentations = ["attributes", "bev"]\n[train.config]\npreset = "quickstart"\nepochs = 1\n'
+            '[dagger]\npolicy = "attributes-quickstart"\nbeta = 0.5\nrepresentations = ["attributes", "bev"]\n')
+    assert main(["run", str(write(tmp_path, text)), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert statuses(out)["dagger"] == "done", out
+    m = manifest(tmp_path / "ds")
+    assert m["train:bev-quickstart-d1"]["params"]["dagger"] == ["d1"]
+    assert (tmp_path / "ds" / "carformer" / "bev-quickstart-d1" / "best.pt").is_file()
+    episodes = dagger_episodes(tmp_path / "ds", "d1")
+    assert episodes and all((tmp_path / "ds" / "bev" / f"{e}.zarr").is_dir() for e in episodes)
+    assert not (tmp_path / "ds" / "slots").exists()  # no slots store to encode them into

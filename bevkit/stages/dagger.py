@@ -18,11 +18,11 @@ Each round writes its own manifest entry (`dagger:NAME`, as `bevkit dagger` does
 its own (`train:RUN-NAME`); the stage's entry `dagger` records all their settings, so a
 pipeline knows before any work whether they are done.
 
-Slots runs need the rounds' scenes: a round's episodes are rasterised into the BEV store as the
-[rasterize] stage did the expert's (the parameters the store recorded) and encoded by the
-[slots] stage's frozen SAVi into its store, before training. Those two stages' entries are
-left alone (their counts stay the expert data's); a stage redone upstream redoes this one.
-BEV runs (a VQ-VAE over the frames) are not retrained here."""
+Slots and BEV runs need the rounds' scenes: a round's episodes are rasterised into each BEV
+store a retrained run reads, as the [rasterize] stage did the expert's (the parameters the store
+recorded), and for slots encoded by the frozen SAVi of the run's slots store, before training
+(BEV runs encode their frames with their frozen VQ-VAE as they train). Those stages' entries are
+left alone (their counts stay the expert data's); a stage redone upstream redoes this one."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
@@ -41,7 +41,7 @@ from bevkit.stores.dataset import DAGGER, Dataset
 from bevkit.stores.manifest import Manifest, StageConflict, params_hash, prepare_stage
 
 RECORD = DAGGER
-RETRAINED = ("attributes", "slots")
+RETRAINED = ("attributes", "slots", "bev")
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class DaggerStageConfig:
         for rep in self.representations:
             if rep not in RETRAINED:
                 raise ValueError(f"{rep!r} runs are not retrained by a round "
-                                 f"(use {' or '.join(RETRAINED)})")
+                                 f"(use {', '.join(RETRAINED[:-1])} or {RETRAINED[-1]})")
         if not self.policy:
             raise ValueError("name the [train] run that drives the round (e.g. attributes-cpu-reference)")
 
@@ -169,11 +169,18 @@ def run(root: Path, cfg: DaggerStageConfig, workers: int = 1, force: bool = Fals
     return StageResult(lines, counts=counts)
 
 
-def scene_stores(cfg: DaggerStageConfig, k: int = 1) -> list[tuple[str, str]]:
-    """(BEV store, slots store) pairs that round k's retrained runs read: slots runs' own, and
-    the object slots of attribute runs read off them."""
-    return sorted({(c.bev.store, c.slots.store if c.representation == "slots" else c.object_slots_here)
-                   for _, c in cfg.runs(k) if c.representation == "slots" or c.object_slots_here})
+def scene_stores(cfg: DaggerStageConfig, k: int = 1) -> list[tuple[str, str | None]]:
+    """(BEV store, slots store) pairs that round k's retrained runs read: slots runs' own, the
+    object slots of attribute runs read off them, and BEV runs' frames (no slots store: None)."""
+    pairs = set()
+    for _, c in cfg.runs(k):
+        if c.representation == "slots":
+            pairs.add((c.bev.store, c.slots.store))
+        elif c.object_slots_here:
+            pairs.add((c.bev.store, c.object_slots_here))
+        elif c.representation == "bev":
+            pairs.add((c.bev.store, None))
+    return sorted(pairs, key=lambda p: (p[0], p[1] or ""))
 
 
 def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 1,
@@ -191,9 +198,11 @@ def round_scenes(root: Path, cfg: DaggerStageConfig, k: int = 1, workers: int = 
         r = rasterize_episodes(root, recorded_raster_config(root, bev), episodes, bev, workers, progress)
         if r.errors:
             return lines, r.errors
-        x = extract_episodes(root, Dataset(root).savi_checkpoint(slots), slots, bev, episodes, progress=progress)
-        lines.append(f"round {name} in {bev}/ and slots/{slots}/: {r.counts['episodes']} episodes "
-                     f"({r.counts['skipped']} rasterised before), {x.frames} frames encoded")
+        done = f"round {name} in {bev}/: {r.counts['episodes']} episodes ({r.counts['skipped']} rasterised before)"
+        if slots is not None:
+            x = extract_episodes(root, Dataset(root).savi_checkpoint(slots), slots, bev, episodes, progress=progress)
+            done += f", {x.frames} frames encoded into slots/{slots}/"
+        lines.append(done)
     return lines, []
 
 
