@@ -189,7 +189,8 @@ def link(stages: list[Stage]) -> None:
         cfg = by_name["eval"].config
         if not cfg.checkpoints:
             by_name["eval"].config = replace(cfg, checkpoints=runs, forecast_checkpoints=tunes)
-        for key, known in (("checkpoints", runs), ("forecast_checkpoints", tunes)):
+        for key, known in (("checkpoints", runs), ("forecast_checkpoints", tunes),
+                           ("no_creep", by_name["eval"].config.checkpoints)):
             unknown = [n for n in getattr(by_name["eval"].config, key) if n not in known]
             if unknown:
                 raise ValueError(f"[eval] {key}: {', '.join(unknown)} not among the runs this pipeline makes "

@@ -37,6 +37,7 @@ class EvalStageConfig:
     # runs that are only forecast, not driven; empty with `checkpoints`: [train]'s forecast_tune runs
     forecast_checkpoints: tuple[str, ...] = ()
     pretrained: tuple[str, ...] = ()  # shipped models driven beside the runs (`bevkit models list`)
+    no_creep: tuple[str, ...] = ()  # runs of `checkpoints` driven once more with creeping off (an ablation)
     creep: bool = True
     forecast: bool = True  # `eval forecast` for the slots models
     timing: bool = True  # `eval timing` over the CarFormer models
@@ -48,6 +49,7 @@ class EvalStageConfig:
         object.__setattr__(self, "checkpoints", tuple(self.checkpoints))
         object.__setattr__(self, "forecast_checkpoints", tuple(self.forecast_checkpoints))
         object.__setattr__(self, "pretrained", tuple(self.pretrained))
+        object.__setattr__(self, "no_creep", tuple(self.no_creep))
         for name in self.pretrained:
             resolve(PREFIX + name)  # an unknown name fails here, naming the models there are
         for b in self.baselines:
@@ -65,9 +67,11 @@ def params(cfg: EvalStageConfig, runs: list[str]) -> dict:
     backend = get_benchmark(cfg.benchmark).backend
     d = {**asdict(cfg), "baselines": list(cfg.baselines), "checkpoints": runs,
          "forecast_checkpoints": list(cfg.forecast_checkpoints), "pretrained": list(cfg.pretrained),
+         "no_creep": list(cfg.no_creep),
          "backend_behaviour": BEHAVIOUR[backend], "closed_loop": CLOSED_LOOP[backend],
          "scorer": driving.SCORER_VERSION}  # looked up when asked, so that a test may stand in another version
-    return omit_at_default(d, cfg, ("forecast_checkpoints", "pretrained"))  # added later: records made before stay current
+    # keys added later: records made before them stay current
+    return omit_at_default(d, cfg, ("forecast_checkpoints", "pretrained", "no_creep"))
 
 
 def stored_result(path: Path, d, sha: str | None) -> dict | None:
@@ -107,6 +111,8 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
     drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
     drives += [DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
                            creep=cfg.creep) for ck in checkpoints]
+    drives += [DriveConfig(policy="carformer", checkpoint=str(ds.carformer_checkpoint(n)), benchmark=cfg.benchmark,
+                           runs=cfg.runs, creep=False) for n in cfg.no_creep]
     drives += [DriveConfig(policy="carformer", checkpoint=PREFIX + name, benchmark=cfg.benchmark, runs=cfg.runs,
                            creep=cfg.creep) for name in cfg.pretrained]
     lines, counts = [], {"drive": {}}

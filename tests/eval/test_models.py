@@ -198,3 +198,29 @@ def test_a_new_scorer_version_makes_the_eval_stage_stale(monkeypatch):
     assert before["scorer"] == driving.SCORER_VERSION
     monkeypatch.setattr(driving, "SCORER_VERSION", driving.SCORER_VERSION + 1)
     assert params(EvalStageConfig(), [])["scorer"] == before["scorer"] + 1
+
+
+def test_the_eval_stage_drives_a_no_creep_run_once_more_with_creeping_off(trained, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from bevkit.eval import benchmarks, drive
+    from bevkit.stages.eval import EvalStageConfig, run
+
+    smoke = benchmarks.get_benchmark("sumo-smoke")
+    tiny = replace(smoke, name="tiny", routes=(replace(smoke.routes[0], length=60.0),))  # [m]
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "tiny", tiny)
+    root = tmp_path / "ds"
+    shutil.copytree(trained[0], root)
+    creeps = {}
+    real = drive.evaluate
+
+    def evaluate(root, d, **kw):
+        creeps[d.variant()] = d.creep
+        return real(root, d, **kw)
+
+    monkeypatch.setattr(drive, "evaluate", evaluate)
+    cfg = EvalStageConfig(benchmark="tiny", runs=1, baselines=(), forecast=False, timing=False,
+                          no_creep=("slots-quickstart",))
+    result = run(root, cfg, ["slots-quickstart"], progress=False)
+    assert creeps == {"carformer-slots-quickstart": True, "carformer-slots-quickstart-nocreep": False}
+    assert set(result.counts["drive"]) == set(creeps)
