@@ -1,11 +1,12 @@
 """Batch-1 inference latency of CarFormer, in the layout of the paper's timing table
 (supplement, "Inference Time and Number of Parameters").
 
-Rows per model size (cpu-reference, paper): object attributes, VQ-VAE codes, 7 / 14 / 30 slots
-with SAVi and without (slots given). With SAVi, each step is what the closed-loop agent runs:
-`LiveSlotEncoder.encode` (SAVi-K-light, one new 192 px frame through the encoder, the 2-frame
-clip with the previous frame's kept features through slot attention) on frames of vehicles
-drifting across the image, then `Policy.predict` (GRU head) on a batch of one; random weights
+Rows per model size (cpu-reference, paper): object attributes, VQ-VAE codes, K slots with SAVi
+and without (slots given): 7 / 14 / 30 slots of SAVi-K-light at 192 px beside the paper's sizes,
+7 / 14 / 18 of the cpu-reference pipeline's `cpu-colour` SAVi (32 px) beside its sizes. With
+SAVi, each step is what the closed-loop agent runs: `LiveSlotEncoder.encode` (one new frame
+through the encoder, the 2-frame clip with the previous frame's kept features through slot
+attention) on 192 px frames of vehicles drifting across the image, then `Policy.predict` (GRU head) on a batch of one; random weights
 (timing only). Reported: median over --runs after --warmup calls, as wall time and as this
 process's CPU time (CPU time is what a shared machine's load does not inflate), the step's
 GFLOP (torch's FLOP counter: convolutions, matmuls, attention) and the GFLOP/s reached, and what
@@ -40,6 +41,9 @@ from bevkit.raster.instances import PALETTE_WITH_BG
 from bevkit.tokenize.kmeans import AxisBins, Tokenizer, TokenizerSet
 
 SIZE_KEYS = ("n_layer", "n_head", "n_embd", "n_inner")
+# the SAVi beside each CarFormer size and its slot counts: the paper's SAVi-K-light at 192 px;
+# the cpu-reference pipeline's colour-bound SAVi at 32 px (18 slots there)
+SAVI_OF = {"cpu-reference": ("cpu-colour", (7, 14, 18)), "paper": ("light", (7, 14, 30))}
 
 
 def tokenizers() -> TokenizerSet:
@@ -120,9 +124,10 @@ def rows_for(size: str, runs: int, warmup: int) -> list[tuple[str, float, float,
                  f"{(n + params(vq)) / 1e6:.1f}M ({n / 1e6:.1f}M)"))
 
     slot_rows, plain_rows = [], []
-    for k in (7, 14, 30):
-        savi = SAVi(savi_preset("light", num_slots=k)).eval().requires_grad_(False)  # (the FLOP counter's hooks)
-        d = savi.config.slot_size
+    name, counts = SAVI_OF[size]
+    for k in counts:
+        savi = SAVi(savi_preset(name, num_slots=k)).eval().requires_grad_(False)  # (the FLOP counter's hooks)
+        d = savi.config.slot_dim  # the slot vector as stored and read (with its place numbers)
         p = policy(size, "slots", k, d)
         b = inputs("slots", k, d)
         encoder = LiveSlotEncoder(savi, PALETTE_WITH_BG, 192)
