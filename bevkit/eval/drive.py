@@ -27,6 +27,7 @@ from bevkit.backends.base import Backend, RouteSpec
 from bevkit.control import LATERAL, ControllerConfig
 from bevkit.episode import run_episode
 from bevkit.eval.benchmarks import get_benchmark, seen_seeds, seen_towns
+from bevkit.eval.paper import paper_row
 from bevkit.executor import make_executor
 from bevkit.metrics.driving import PENALTY, SCORER_VERSION
 from bevkit.progress import progress_bar
@@ -219,6 +220,7 @@ class DriveResult:
     # file_hash of the checkpoint driven: the eval stage keeps a stored drive (the CLI's too)
     # only for the same file, not for one retrained at the same path
     checkpoint_sha: str | None = None
+    paper: dict | None = None  # the paper's row of the same setting (bevkit.eval.paper), where it has one
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -292,7 +294,8 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
     t0 = time.perf_counter()
     # Build the policy once here: a checkpoint that does not fit the dataset fails now, in one
     # line, not in every worker (and with one worker the episodes run on this very policy).
-    worker_policy(cfg, root)
+    agent = worker_policy(cfg, root)
+    paper = paper_row(agent, cfg.creep, cfg.mode) if cfg.policy == "carformer" else None
     sha = checkpoint_sha(cfg)  # before the drives: the file they load
     warnings = []
     collect = Manifest.load(root).stage(COLLECT)
@@ -336,4 +339,4 @@ def evaluate(root: Path, cfg: DriveConfig, workers: int = 1, progress: bool = Tr
                        episodes=episodes, summary=summary, per_route=per_route, per_km=per_km, warnings=warnings,
                        command=command, wall_time=time.perf_counter() - t0,
                        backend_behaviour=BEHAVIOUR[bench.backend], closed_loop=CLOSED_LOOP[bench.backend],
-                       scorer=SCORER_VERSION, checkpoint_sha=sha)
+                       scorer=SCORER_VERSION, checkpoint_sha=sha, paper=paper)

@@ -43,8 +43,13 @@ def markdown(result: dict) -> str:
     for w in result.get("warnings", []):
         lines += [f"> warning: {w}", ""]
     lines += ["| | DS | RC | IS |", "|---|---|---|---|",
-              f"| mean ± std over runs | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} |", "",
-              "## Per route (mean ± std over runs)", "",
+              f"| mean ± std over runs | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} |", ""]
+    paper = result.get("paper")
+    if paper:
+        p = lambda k, d=1: f"{paper[k][0]:.{d}f} ± {paper[k][1]:.{d}f}"  # noqa: E731
+        lines += [f"The paper's row of this setting ({paper['label']}, CARLA Longest6, 3 runs): DS {p('DS')}, "
+                  f"RC {p('RC')}, IS {p('IS', 2)}.", ""]
+    lines += ["## Per route (mean ± std over runs)", "",
               "| route | town | length [m] | DS | RC | IS | terminations | infractions | creeps |",
               "|---|---|---|---|---|---|---|---|---|"]
     for r in result["per_route"]:
@@ -66,12 +71,21 @@ def markdown(result: dict) -> str:
 def variant_table(results: list[dict]) -> str:
     b = results[0]["benchmark"]
     lines = [f"# Closed-loop driving on {b['name']}", "", f"{b['description']}.", "",
-             "| variant | DS | RC | IS | runs | command |", "|---|---|---|---|---|---|"]
+             "| variant | DS | RC | IS | runs | paper, CARLA Longest6: DS / RC / IS (row) | command |",
+             "|---|---|---|---|---|---|---|"]
     for r in results:
         s = r["summary"]
         lines.append(f"| {r['variant']} | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} | {s['runs']} | "
-                     f"`{r.get('command', '')}` |")
+                     f"{_paper(r.get('paper'))} | `{r.get('command', '')}` |")
     return "\n".join(lines) + "\n"
+
+
+def _paper(row: dict | None) -> str:
+    """The paper's figures of the drive's setting (`bevkit.eval.paper`), or "-"."""
+    if not row:
+        return "-"
+    f = lambda k, d=1: f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}"  # noqa: E731
+    return f"{f('DS')} / {f('RC')} / {f('IS', 2)} ({row['label']})"
 
 
 LABEL_WIDTH, LABEL_LINES = 16, 3  # [characters] that fit under a variant's bars, [lines] per label

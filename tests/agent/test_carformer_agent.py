@@ -32,6 +32,8 @@ def test_an_untrained_carformer_drives_through_the_harness(pipeline_dataset, tmp
                    progress=False)
     assert res.summary["errors"] == 0, [e.get("error") for e in res.episodes]
     assert res.variant == f"carformer-{representation}"
+    # the paper's row of its setting: the agent's SAVi has 4 slots, its BEV store enlarges
+    assert res.paper["key"] == {"slots": "slots-7", "attributes": "attributes"}[representation]
     # the result names the file it drove, so the eval stage keeps a CLI drive of it (and not of a retrained one)
     stored = tmp_path / representation / "drive.json"
     atomic_write_json(stored, res.to_dict())
