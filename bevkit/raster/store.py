@@ -10,8 +10,10 @@ Chunked along time and zstd-compressed. Written under a temporary name and renam
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import zarr
@@ -68,19 +70,66 @@ def unpack_bev(packed: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.unpackbits(packed, axis=-1, count=height * width).reshape(*packed.shape[:-1], height, width)
 
 
-class BEVStore:
-    """Random access by (episode, frame) to a dataset's BEV store."""
+CACHE_BYTES = 256 * 2 ** 20  # [bytes] decoded chunks a BEVStore keeps for reads of fewer frames than a chunk
 
-    def __init__(self, root: Path, name: str = "bev"):
+
+class ChunkCache:
+    """Decoded chunks by key, the least recently used dropped beyond `max_bytes`. Chunks are
+    read-only: readers copy what they return."""
+
+    def __init__(self, max_bytes: int = CACHE_BYTES):
+        self.max_bytes, self.bytes = max_bytes, 0
+        self._chunks: OrderedDict[tuple, np.ndarray] = OrderedDict()
+
+    def get(self, key: tuple, load: Callable[[], np.ndarray]) -> np.ndarray:
+        chunk = self._chunks.get(key)
+        if chunk is not None:
+            self._chunks.move_to_end(key)
+            return chunk
+        chunk = load()
+        chunk.flags.writeable = False
+        if chunk.nbytes <= self.max_bytes:
+            self._chunks[key] = chunk
+            self.bytes += chunk.nbytes
+            while self.bytes > self.max_bytes:
+                self.bytes -= self._chunks.popitem(last=False)[1].nbytes
+        return chunk
+
+
+def _frame_numbers(frames: slice | np.ndarray | int, count: int) -> np.ndarray | None:
+    """The frame numbers (N,) a selection picks, where it is a valid int, slice or integer
+    array; None for anything else (zarr reads it, and raises what it raises)."""
+    if isinstance(frames, slice):
+        return np.arange(*frames.indices(count))
+    if isinstance(frames, (int, np.integer)):
+        return np.array([frames + count if frames < 0 else frames]) if -count <= frames < count else None
+    if isinstance(frames, np.ndarray) and frames.ndim == 1 and frames.dtype.kind in "iu":
+        rows = np.where(frames < 0, frames + count, frames)
+        return rows if (rows >= 0).all() and (rows < count).all() else None
+    return None
+
+
+class BEVStore:
+    """Random access by (episode, frame) to a dataset's BEV store. Reads of fewer frames than a
+    chunk go through a cache of decoded chunks (`cache_bytes`): zarr decodes a whole chunk
+    (64 frames) for any frame of it, so single random frames cost a chunk each without it."""
+
+    def __init__(self, root: Path, name: str = "bev", cache_bytes: int = CACHE_BYTES):
         self.dataset, self.name = Dataset(root), name
         self.dir = self.dataset.bev_dir(name)
         if not self.dir.exists():
             raise SchemaError(f"{self.dir}: no BEV store (run `bevkit rasterize {root}` first)")
         self.episodes = self.dataset.bev_episodes(name)
+        self.cache = ChunkCache(cache_bytes)
 
     @lru_cache(maxsize=64)
     def group(self, episode: str) -> zarr.Group:
         return open_episode(self.dataset.bev_episode(self.name, episode))
+
+    @lru_cache(maxsize=256)
+    def _array(self, episode: str, name: str) -> zarr.Array:
+        with decoding(self.dataset.bev_episode(self.name, episode) / name, "BEV store array"):
+            return self.group(episode)[name]
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -94,14 +143,25 @@ class BEVStore:
         g = self.group(episode)
         out = {}
         for name in arrays:  # "bev_packed": the bev array as stored
-            stored = name.removesuffix("_packed")
-            with decoding(self.dataset.bev_episode(self.name, episode) / stored, "BEV store array"):  # a damaged chunk
-                a = g[stored]
-                data = a.get_orthogonal_selection((frames,)) if isinstance(frames, np.ndarray) else a[frames]
+            data = self._read_stored(episode, name.removesuffix("_packed"), frames)
             if name == "bev":
                 data = unpack_bev(data, g.attrs["height"], g.attrs["width"])
             out[name] = data
         return out
+
+    def _read_stored(self, episode: str, name: str, frames: slice | np.ndarray | int) -> np.ndarray:
+        a = self._array(episode, name)
+        length = a.chunks[0]  # frames per chunk
+        rows = _frame_numbers(frames, a.shape[0])
+        with decoding(self.dataset.bev_episode(self.name, episode) / name, "BEV store array"):  # a damaged chunk
+            if rows is None or len(rows) >= length:
+                return a.get_orthogonal_selection((frames,)) if isinstance(frames, np.ndarray) else a[frames]
+            out = np.empty((len(rows),) + a.shape[1:], a.dtype)
+            for c in np.unique(rows // length):
+                chunk = self.cache.get((episode, name, int(c)), lambda: a[c * length:(c + 1) * length])
+                sel = rows // length == c
+                out[sel] = chunk[rows[sel] - c * length]
+        return out[0] if isinstance(frames, (int, np.integer)) else out
 
     def packed(self, episode: str) -> np.ndarray:
         """Every frame's `bev` as stored, bit-packed (F, 8, H*W/8)."""
