@@ -78,7 +78,9 @@ def _dist() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
-def _loader(ds: CarFormerDataset, cfg: TrainConfig, shuffle: bool, rank: int, world: int):
+def train_loader(ds: CarFormerDataset, cfg: TrainConfig, shuffle: bool = True, rank: int = 0, world: int = 1):
+    """(DataLoader, its sampler) as `train` reads the training split: batches of
+    cfg.batch_size through `__getitems__`, cfg.loader_workers processes."""
     from torch.utils.data import DataLoader, DistributedSampler
     # DistributedSampler with world 1 is a seeded, per-epoch reshuffled permutation: the same
     # order after a resume, and one code path for one or many processes
@@ -187,7 +189,7 @@ def train(root: Path, cfg: TrainConfig, name: str | None = None, force: bool = F
     if world > 1:  # heads switched off leave parameters without gradients: DDP must be told
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda"
                                                         else None, find_unused_parameters=len(heads) < 3)
-    loader, sampler = _loader(train_ds, cfg, True, rank, world)
+    loader, sampler = train_loader(train_ds, cfg, True, rank, world)
     micro = len(loader)
     per_epoch = math.ceil(micro / accum)
     total, warmup = cfg.epochs * per_epoch, round(cfg.warmup_epochs * per_epoch)

@@ -33,6 +33,7 @@ import pyarrow as pa
 from bevkit.control import brakes
 from bevkit.data.attributes import object_vectors
 from bevkit.data.augment import PoseShift, move_points, move_vectors
+from bevkit.data.batch import Field, Gather, assemble
 from bevkit.data.slot_features import episode_slot_velocity, nearest_first, slot_object_vectors
 from bevkit.raster.store import BEVStore, unpack_bev
 from bevkit.slots.store import SlotStore
@@ -321,46 +322,45 @@ class CarFormerDataset:
                 codes[s:s + batch_size] = vqvae.encode_codes(bev).flatten(1).cpu().numpy()
         self.scene, self.bev_encoded = codes, True
 
-    def _scene(self, rows: np.ndarray, order: np.ndarray | None = None):
+    def _scene(self, rows: np.ndarray, order: np.ndarray | None = None) -> Field:
         """The scene of `rows`; slots in the order of the frames `order` (slot_ego): a future
         scene keeps the order of its sample's step, so slot k stays slot k."""
-        import torch
         if self.slot_order is not None:
-            return torch.from_numpy(_ordered(self.scene[rows], self.slot_order[rows if order is None else order]))
+            return _ordered(self.scene[rows], self.slot_order[rows if order is None else order])
         if self.bev_encoded:
-            return torch.from_numpy(self.scene[rows].astype(np.int64))
+            return self.scene[rows].astype(np.int64)
         if self.cfg.representation == "bev":
-            return torch.from_numpy(unpack_bev(self.scene[rows], *self._bev_hw))
-        return torch.from_numpy(self.scene[rows])
+            return unpack_bev(self.scene[rows], *self._bev_hw)
+        return Gather(self.scene, rows)
 
     def __getitems__(self, indices) -> dict:
-        """A whole batch with one gather per field: tensors with a leading batch dimension."""
-        import torch
+        """A whole batch with one gather per field: tensors with a leading batch dimension (in
+        a DataLoader worker, views of one shared block: bevkit.data.batch)."""
         t = self.index[np.asarray(indices, dtype=np.int64)]
         rows = t[:, None] - np.arange(self.cfg.context - 1, -1, -1)[None, :]  # (B, T), oldest first
-        out = {
-            "target_point": torch.from_numpy(self.target[rows]),
-            "target_point_xy": torch.from_numpy(self.target_xy[rows]),
-            "light": torch.from_numpy(self.light[rows]),
-            "speed": torch.from_numpy(self.speed[rows]),
-            "speed_value": torch.from_numpy(self.speed_value[rows]),
-            "route": torch.from_numpy(self.route[rows]),
-            "waypoints": torch.from_numpy(self.waypoints[rows]),
-            "waypoint_tokens": torch.from_numpy(self.waypoint_tokens[rows]),
+        fields: dict[str, Field] = {
+            "target_point": Gather(self.target, rows),
+            "target_point_xy": Gather(self.target_xy, rows),
+            "light": Gather(self.light, rows),
+            "speed": Gather(self.speed, rows),
+            "speed_value": Gather(self.speed_value, rows),
+            "route": Gather(self.route, rows),
+            "waypoints": Gather(self.waypoints, rows),
+            "waypoint_tokens": Gather(self.waypoint_tokens, rows),
             "scene": self._scene(rows),
         }
         if self.scene_mask is not None:
-            out["scene_mask"] = torch.from_numpy(self.scene_mask[rows])
+            fields["scene_mask"] = Gather(self.scene_mask, rows)
         if self.scene_velocity is not None:
-            x = self.scene_velocity[rows]
-            out["scene_velocity"] = torch.from_numpy(x if self.slot_order is None else _ordered(x, self.slot_order[rows]))
+            fields["scene_velocity"] = Gather(self.scene_velocity, rows) if self.slot_order is None else \
+                _ordered(self.scene_velocity[rows], self.slot_order[rows])
         if self.augment is not None:
-            out.update({k: torch.from_numpy(v) for k, v in self._moved(np.asarray(indices), rows).items()})
+            fields.update(self._moved(np.asarray(indices), rows))
         if self.cfg.forecast:
-            out["scene_future"] = self._scene(rows + self.cfg.forecast, rows)
+            fields["scene_future"] = self._scene(rows + self.cfg.forecast, rows)
             if self.scene_mask is not None:
-                out["scene_future_mask"] = torch.from_numpy(self.scene_mask[rows + self.cfg.forecast])
-        return out
+                fields["scene_future_mask"] = Gather(self.scene_mask, rows + self.cfg.forecast)
+        return assemble(fields)
 
     def _moved(self, indices: np.ndarray, rows: np.ndarray) -> dict[str, np.ndarray]:
         """The ego-frame fields of a batch with each sample's ego moved (`self.augment`); the
