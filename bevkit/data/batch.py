@@ -4,7 +4,7 @@ block of shared memory that the worker reuses.
 torch sends each tensor a worker returns through a new shared-memory segment of its own: the
 kernel zeroes and maps every page of it (about 1 ms per MB measured here), and the trainer
 fetches each segment's descriptor over its own connection to the worker; for slots batches
-that cost several times what the gathers do. Here, inside a worker, `assemble` gathers every
+that costs several times what the gathers do. Here, inside a worker, `assemble` gathers every
 field straight into one block taken from the worker's pool of blocks (`BlockPool`); the batch
 pickles as that block's descriptor plus the layout of its fields, and unpickles in the trainer
 as a plain dict of tensors viewing the block. When the last of those tensors (and any view of
@@ -17,7 +17,7 @@ from __future__ import annotations
 import mmap
 import os
 import weakref
-from multiprocessing import reduction
+from multiprocessing import reduction, resource_sharer
 from typing import NamedTuple
 
 import numpy as np
@@ -45,6 +45,10 @@ def _shape(f: Field) -> tuple[tuple[int, ...], np.dtype]:
     if isinstance(f, Gather):
         return f.rows.shape + f.source.shape[1:], f.source.dtype
     return f.shape, f.dtype
+
+
+def _nbytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    return int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
 
 
 class Block:
@@ -92,12 +96,12 @@ def _free(header: mmap.mmap, pid: int) -> None:
 def _views(flat: torch.Tensor, layout: Layout) -> dict[str, torch.Tensor]:
     out = {}
     for name, start, shape, dtype in layout:
-        size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize  # [bytes]
-        out[name] = flat[start:start + size].view(torch.from_numpy(np.zeros(0, dtype)).dtype).view(shape)
+        torch_dtype = torch.from_numpy(np.zeros(0, dtype)).dtype
+        out[name] = flat[start:start + _nbytes(shape, dtype)].view(torch_dtype).view(shape)
     return out
 
 
-def _receive(fd: reduction.DupFd, capacity: int, layout: Layout) -> dict[str, torch.Tensor]:
+def _receive(fd: resource_sharer.DupFd, capacity: int, layout: Layout) -> dict[str, torch.Tensor]:
     """In the trainer: the batch as a plain dict of views of the block; the block is freed when
     the storage under all of them is (torch.from_numpy keeps `data` alive until then)."""
     handle = fd.detach()
@@ -110,14 +114,24 @@ def _receive(fd: reduction.DupFd, capacity: int, layout: Layout) -> dict[str, to
     return _views(torch.from_numpy(data), layout)
 
 
+def _unsent(header: np.ndarray, sent: list[bool]) -> None:
+    """A batch the worker dropped without sending it (used there, say): its block is free again."""
+    if not sent[0]:
+        header[0] = 0
+
+
 class SharedBatch(dict):
     """A worker's batch: its tensors view `block`; pickles as the block's descriptor and layout."""
 
     def __init__(self, block: Block, layout: Layout):
-        super().__init__(_views(torch.from_numpy(block.data), layout))
+        data = block.data[:]  # this batch's own view: freed with the last tensor on it
+        self.sent = [False]
+        weakref.finalize(data, _unsent, block.header, self.sent).atexit = False
+        super().__init__(_views(torch.from_numpy(data), layout))
         self.block, self.layout = block, layout
 
     def __reduce__(self):
+        self.sent[0] = True  # the trainer frees the block now
         return _receive, (reduction.DupFd(self.block.fd), self.block.capacity, self.layout)
 
 
@@ -134,16 +148,18 @@ def assemble(fields: dict[str, Field], shared: bool | None = None) -> dict[str, 
         shared = SHARED and get_worker_info() is not None
     if not shared:
         return {k: torch.from_numpy(f.source[f.rows] if isinstance(f, Gather) else f) for k, f in fields.items()}
+    for f in fields.values():  # before a block is taken: a failed batch leaves none busy
+        if isinstance(f, Gather):
+            _check_rows(f)
     layout, start = [], 0
     for k, f in fields.items():
         shape, dtype = _shape(f)
         layout.append((k, start, shape, dtype))
-        start += -(-int(np.prod(shape, dtype=np.int64)) * dtype.itemsize // ALIGN) * ALIGN
+        start += -(-_nbytes(shape, dtype) // ALIGN) * ALIGN
     block = _pools.setdefault(os.getpid(), BlockPool()).take(max(start, ALIGN))
     for (k, begin, shape, dtype), f in zip(layout, fields.values()):
-        out = block.data[begin:begin + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize].view(dtype).reshape(shape)
+        out = block.data[begin:begin + _nbytes(shape, dtype)].view(dtype).reshape(shape)
         if isinstance(f, Gather):
-            _check_rows(f)
             np.take(f.source, f.rows, axis=0, out=out, mode="clip")
         else:
             np.copyto(out, f)

@@ -336,6 +336,10 @@ class CarFormerDataset:
     def __getitems__(self, indices) -> dict:
         """A whole batch with one gather per field: tensors with a leading batch dimension (in
         a DataLoader worker, views of one shared block: bevkit.data.batch)."""
+        return assemble(self._fields(indices))
+
+    def _fields(self, indices) -> dict[str, Field]:
+        """What each field of the batch of `indices` gathers (or holds, where computed)."""
         t = self.index[np.asarray(indices, dtype=np.int64)]
         rows = t[:, None] - np.arange(self.cfg.context - 1, -1, -1)[None, :]  # (B, T), oldest first
         fields: dict[str, Field] = {
@@ -360,7 +364,7 @@ class CarFormerDataset:
             fields["scene_future"] = self._scene(rows + self.cfg.forecast, rows)
             if self.scene_mask is not None:
                 fields["scene_future_mask"] = Gather(self.scene_mask, rows + self.cfg.forecast)
-        return assemble(fields)
+        return fields
 
     def _moved(self, indices: np.ndarray, rows: np.ndarray) -> dict[str, np.ndarray]:
         """The ego-frame fields of a batch with each sample's ego moved (`self.augment`); the
@@ -381,7 +385,8 @@ class CarFormerDataset:
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
-        return {k: v[0] for k, v in self.__getitems__([i % len(self)]).items()}
+        # plain arrays even in a worker: the sample is collated there, never sent as it is
+        return {k: v[0] for k, v in assemble(self._fields([i % len(self)]), shared=False).items()}
 
     @staticmethod
     def collate(batch: dict) -> dict:

@@ -86,6 +86,24 @@ def test_block_is_reused_only_after_every_view_is_freed():
     assert_same(third, second)
 
 
+def test_a_batch_dropped_unsent_frees_its_block_and_a_sent_one_waits_for_the_reader():
+    rng = np.random.default_rng(3)
+    kept = assemble(fields(rng), shared=True)["f16"][0]  # used in the worker itself, never sent
+    (block,) = B._pools[os.getpid()].blocks
+    assert block.header[0] == 1
+    del kept
+    gc.collect()
+    assert block.header[0] == 0
+    batch = assemble(fields(rng), shared=True)
+    received = send(batch)
+    del batch
+    gc.collect()
+    assert block.header[0] == 1  # the reader still holds the batch
+    del received
+    gc.collect()
+    assert block.header[0] == 0
+
+
 def test_pool_is_bounded_and_batches_beyond_it_still_arrive():
     pool = BlockPool(blocks=2)
     held = [pool.take(100) for _ in range(4)]
