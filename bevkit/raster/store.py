@@ -154,7 +154,7 @@ class BEVStore:
         length = a.chunks[0]  # frames per chunk
         rows = _frame_numbers(frames, a.shape[0])
         with decoding(self.dataset.bev_episode(self.name, episode) / name, "BEV store array"):  # a damaged chunk
-            if rows is None or len(rows) >= length:
+            if rows is None or len(rows) >= min(length, a.shape[0]):  # a chunk's worth, or a whole short episode
                 return a.get_orthogonal_selection((frames,)) if isinstance(frames, np.ndarray) else a[frames]
             out = np.empty((len(rows),) + a.shape[1:], a.dtype)
             for c in np.unique(rows // length):

@@ -81,3 +81,14 @@ def test_cache_drops_least_recently_used():
     assert loads == ["b"] and cache.bytes == 300
     cache.get(("big",), lambda: np.zeros(400, np.uint8))  # larger than the budget: returned, not kept
     assert cache.bytes == 300
+
+
+def test_whole_chunks_and_short_episodes_are_read_past_the_cache(store):
+    """Reading everything (or a chunk's worth) gains nothing from keeping it decoded."""
+    bev = BEVStore(store)
+    for episode, frames in (("ep-a", slice(None)), ("ep-a", slice(3, 3 + CHUNK)), ("ep-b", slice(None))):
+        np.testing.assert_array_equal(bev.read(episode, frames, ("savi",))["savi"],
+                                      zarr_read(store, episode, "savi", frames))
+    assert bev.cache.bytes == 0
+    bev.read("ep-b", slice(2, 4), ("savi",))
+    assert bev.cache.bytes == 20 * H * W  # the short episode's one chunk
