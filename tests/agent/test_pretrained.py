@@ -112,7 +112,7 @@ def test_the_models_shipped_with_bevkit_load_and_answer_their_probes(monkeypatch
 
     monkeypatch.delenv("BEVKIT_MODELS", raising=False)
     names = available()
-    assert names == sorted(p.name for p in PACKAGED.iterdir() if (p / "model.json").is_file())
+    assert names == sorted(p.parent.name for p in PACKAGED.glob("*/model.json"))
     for name in names:
         model = resolve(name)
         policy = model.load_policy()  # raises where this code answers its probe otherwise
