@@ -38,6 +38,7 @@ EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
 SUMO_DEFAULT_SPEED_MODE = 31  # every safety check on (an external ego has 0: none)
 RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts the ego back on them
 CENTRED = 0.05  # [m] off its lane's centre line, the fork's ego is not centred first
+NEAR_LINE = 20.0  # [m] per axis from a route line's midpoint the ego may cross it (a step never moves that far)
 
 
 class SumoBackend(Backend):
@@ -114,6 +115,7 @@ class SumoBackend(Backend):
         geometry = self._route_geometry(route.town, route.edges)
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
         self._lights_ahead = RouteLights(geometry)
+        self._light_mids = [(mx, my) for *_, mx, my in self._route_lights]  # [m] each route line's midpoint
         self._route_lanes = RouteLanes(geometry)
         self._plan = list(route.edges)
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
@@ -402,10 +404,16 @@ class SumoBackend(Backend):
         on the second pass can cross the end of the first pass's line, which is not the light
         of the ego's lane (closed-loop behaviour 5).
         """
+        lights, x, y = self._lights_ahead, ego.x, ego.y
+        lights.track.hint(x, y)  # followed every step: where it looks next depends on it
+        near = [i for i, (mx, my) in enumerate(self._light_mids)
+                if abs(mx - x) < NEAR_LINE and abs(my - y) < NEAR_LINE]
+        if not near:  # the common case: no route line close enough to be crossed this step
+            return []
         out = []
-        for i in self._lights_ahead.scored(ego.x, ego.y):
-            _s, tls, link, line, mx, my = self._route_lights[i]
-            if abs(mx - ego.x) < 20.0 and abs(my - ego.y) < 20.0:  # [m] a step never moves that far
+        for i in lights.scored_at(lights.foot(x, y)):
+            if i in near:
+                _s, tls, link, line, _mx, _my = self._route_lights[i]
                 state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
                 out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, state))
         return out

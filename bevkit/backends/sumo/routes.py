@@ -15,6 +15,8 @@ ego is on the polyline, which breaks those near-ties without overriding a clear 
 """
 from __future__ import annotations
 
+import math
+from bisect import bisect_right
 from typing import NamedTuple
 
 import numpy as np
@@ -86,25 +88,39 @@ def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGe
 class RouteLanes:
     """Which route lane a point (the ego's front bumper, where SUMO places a vehicle) lies on,
     tracked along the route as the ego drives: `hint(x, y)` -> (edge id, lane index) for
-    `moveToXY`, or ("", -1) (no hint) when the point is off the polyline."""
+    `moveToXY`, or ("", -1) (no hint) when the point is off the polyline.
+
+    `hint` runs every simulation step over a window of about 50 points: plain Python floats,
+    where numpy's per-call overhead would cost more than the arithmetic."""
 
     def __init__(self, geometry: RouteGeometry):
         self.points = geometry.route.points  # (N, 2) [m]
+        self.xy = [tuple(p) for p in self.points.tolist()]  # the same points as Python floats
         self.lanes = geometry.lanes
         self.off_junction = np.flatnonzero([not edge.startswith(":") for edge, _ in self.lanes])  # route point indices
         self.at = 0  # the index matched last
 
     def hint(self, x: float, y: float) -> tuple[str, int]:
-        lo, hi = max(self.at - SEARCH_BACK, 0), min(self.at + SEARCH_AHEAD, len(self.points))
-        d2 = np.sum((self.points[lo:hi] - (x, y)) ** 2, axis=1)
-        k = int(np.argmin(d2))
-        if d2[k] > HINT_DISTANCE ** 2:  # lost (off the route, or far along it): search it all
-            d2 = np.sum((self.points - (x, y)) ** 2, axis=1)
-            lo, k = 0, int(np.argmin(d2))
-            if d2[k] > HINT_DISTANCE ** 2:
+        lo, hi = max(self.at - SEARCH_BACK, 0), min(self.at + SEARCH_AHEAD, len(self.xy))
+        k, d2 = self._nearest(x, y, lo, hi)
+        if d2 > HINT_DISTANCE ** 2:  # lost (off the route, or far along it): search it all
+            k, d2 = self._nearest(x, y, 0, len(self.xy))
+            if d2 > HINT_DISTANCE ** 2:
                 return "", -1
-        self.at = lo + k
-        return self.lanes[self.at]
+        self.at = k
+        return self.lanes[k]
+
+    def _nearest(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float]:
+        """The first of the points [lo, hi) nearest (x, y), and its squared distance [m^2]."""
+        best, k = float("inf"), lo
+        xy = self.xy
+        for j in range(lo, hi):
+            px, py = xy[j]
+            dx, dy = px - x, py - y
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, k = d2, j
+        return k, best
 
     def nearest_off_junction(self, x: float, y: float, max_distance: float) -> int | None:
         """The index of the route point nearest (x, y) on one of the route's own edges (not on a
@@ -130,38 +146,57 @@ class RouteLights:
 
     def __init__(self, geometry: RouteGeometry):
         self.track = RouteLanes(geometry)
-        self.points, self.s = geometry.route.points, geometry.route.s  # (N, 2), (N,) [m]
+        self.xy, self.s = self.track.xy, geometry.route.s.tolist()  # N points (x, y), (N,) [m]
         self.light_s = [light[0] for light in geometry.lights]  # [m] along the route, in order
+        self._foot: tuple[float, float, int, float] | None = None  # (x, y, tracked index, progress)
 
     def progress(self, x: float, y: float) -> float:
         """[m] along the route of the ego's centre: its foot on the polyline near the point
         tracked last."""
         self.track.hint(x, y)
-        k, best = self.track.at, (np.inf, float(self.s[self.track.at]))
+        return self.foot(x, y)
+
+    def foot(self, x: float, y: float) -> float:
+        """[m] along the route of the foot of (x, y) on the two segments around the point the
+        tracker holds (`progress` without moving the tracker). The last answer is kept: the
+        scorer's lights and the light hazard ask it at the same point within a step."""
+        k = self.track.at
+        last = self._foot
+        if last is not None and last[0] == x and last[1] == y and last[2] == k:
+            return last[3]
+        xy, s = self.xy, self.s
+        best_d, best_s = math.inf, s[k]
         for a in (k - 1, k):
-            if 0 <= a < len(self.points) - 1:
-                seg = self.points[a + 1] - self.points[a]
-                t = float(np.clip(np.dot((x, y) - self.points[a], seg) / max(np.dot(seg, seg), 1e-12), 0.0, 1.0))
-                d = float(np.hypot(*(self.points[a] + t * seg - (x, y))))
-                if d < best[0]:
-                    best = (d, float(self.s[a] + t * (self.s[a + 1] - self.s[a])))
-        return best[1]
+            if 0 <= a < len(xy) - 1:
+                (ax, ay), (bx, by) = xy[a], xy[a + 1]
+                ex, ey = bx - ax, by - ay
+                t = min(max(((x - ax) * ex + (y - ay) * ey) / max(ex * ex + ey * ey, 1e-12), 0.0), 1.0)
+                # np.hypot, not math.hypot: the two round differently in the last bit, and
+                # the comparison picks between two segments that meet at a point
+                d = float(np.hypot(ax + t * ex - x, ay + t * ey - y))
+                if d < best_d:
+                    best_d, best_s = d, s[a] + t * (s[a + 1] - s[a])
+        self._foot = (x, y, k, best_s)
+        return best_s
 
     def scored(self, x: float, y: float) -> list[int]:
         """The lights whose line the ego at (x, y) [m] may be crossing, for the scorer: the
         next along the route, and the one before it if the centre passed it within the last
         `JUST_PASSED` [m] (a step moves the ego past a line before the scorer sees it)."""
-        s = self.progress(x, y)
-        i = next((i for i, at in enumerate(self.light_s) if at > s), len(self.light_s))
+        return self.scored_at(self.progress(x, y))
+
+    def scored_at(self, s: float) -> list[int]:
+        """`scored` for the ego `s` [m] along the route."""
+        i = bisect_right(self.light_s, s)  # the first light beyond s
         return [j for j in (i - 1, i) if 0 <= j < len(self.light_s) and (j == i or s - self.light_s[j] <= JUST_PASSED)]
 
     def next(self, x: float, y: float, length: float, distance: float) -> int | None:
         """The index (into the route's lights) of the first stop line beyond the centre at
         (x, y) [m], if it is within `distance` [m] of the front bumper (`length` [m])."""
         s = self.progress(x, y)
-        for i, at in enumerate(self.light_s):
-            if at > s:
-                return i if at - s - length / 2 <= distance else None
+        i = bisect_right(self.light_s, s)
+        if i < len(self.light_s):
+            return i if self.light_s[i] - s - length / 2 <= distance else None
         return None
 
 
