@@ -30,6 +30,7 @@ EGO = "ego"
 _POS, _ANG, _SPD = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
 _STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
 _GO = {"r": 0, "y": 1, "g": 2}
+_DEG = math.pi / 180.0  # [rad / degree] what math.radians multiplies by
 # The SUMO expert's lane changes (TraCI lane change mode bits): strategic ones only (1), so it
 # changes lane where its route needs it and never for speed, to cooperate or to keep right,
 # which would take it off the route polyline (`route_connections`); TraCI requests respect
@@ -155,7 +156,7 @@ class SumoBackend(Backend):
         self._expert = expert
         self._hand_ego(expert)
         self._step0 = self._n_steps  # the ego's clock starts here
-        self._static: dict[str, tuple[int, float, float]] = {}
+        self._static: dict[str, tuple[int, float, float, float]] = {}
         self._yielding = EgoYielding(EGO)  # background traffic braking for an external ego
         self._stop_lines = stop_lines(net_path)
         self._tls_lines, self._tls_reach = lines_by_tls(self._stop_lines)
@@ -355,31 +356,37 @@ class SumoBackend(Backend):
             sub = ctx[EGO]
         cos, sin = math.cos, math.sin
         length, width = EGO_VTYPE["length"], EGO_VTYPE["width"]
-        yaw = math.radians(90.0 - sub[_ANG])
+        yaw = (90.0 - sub[_ANG]) * _DEG
         fx, fy = sub[_POS]
         ego = EgoState(fx - 0.5 * length * cos(yaw), fy - 0.5 * length * sin(yaw), yaw, sub[_SPD], length, width)
-        static, ids, rows, cls = self._static, [], [], []
+        static, ids, flat, cls = self._static, [], [], []  # flat: 6 numbers per actor, a row of `actors`
         for vid, r in ctx.items():
-            if vid == EGO:
+            st = static.get(vid) or (None if vid == EGO else self._static_of(vid))
+            if st is None:
                 continue
-            st = static.get(vid)
-            if st is None:  # class and size never change: ask SUMO once per vehicle
-                try:
-                    st = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
-                          libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
-                except libsumo.TraCIException:
-                    # in the context results yet unknown to SUMO (seen once, on longest-random2,
-                    # which ended that episode as an error): not in the simulation, so no actor
-                    continue
-                static[vid] = st
-            (px, py), a = r[_POS], math.radians(90.0 - r[_ANG])
-            half = 0.5 * st[1]
+            (px, py), a = r[_POS], (90.0 - r[_ANG]) * _DEG
+            half = st[3]
             ids.append(vid)
-            rows.append((px - half * cos(a), py - half * sin(a), a, st[1], st[2], r[_SPD]))
+            flat.extend((px - half * cos(a), py - half * sin(a), a, st[1], st[2], r[_SPD]))
             cls.append(st[0])
         return SimState(time=(self._n_steps - self._step0) * self.dt, ego=ego, actor_ids=ids,
-                        actor_classes=np.array(cls, dtype=np.int8), actors=np.array(rows, dtype=np.float64).reshape(-1, 6),
+                        actor_classes=np.array(cls, dtype=np.int8),
+                        actors=np.fromiter(flat, dtype=np.float64, count=len(flat)).reshape(-1, 6),
                         stop_lines=self._next_stop_lines(ego))
+
+    def _static_of(self, vid: str) -> tuple[int, float, float, float] | None:
+        """A background vehicle's class id, length, width and half length [m], asked of SUMO
+        once per vehicle (they never change); None for one SUMO does not know."""
+        try:
+            length = libsumo.vehicle.getLength(vid)
+            st = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                  length, libsumo.vehicle.getWidth(vid), 0.5 * length)
+        except libsumo.TraCIException:
+            # in the context results yet unknown to SUMO (seen once, on longest-random2, which
+            # ended that episode as an error): not in the simulation, so no actor
+            return None
+        self._static[vid] = st
+        return st
 
     def _context_by_hand(self) -> dict[str, dict]:
         """What the ego's context subscription holds (position, angle, speed of the ego and of
