@@ -1,13 +1,15 @@
 """Collection speed against raw libsumo stepping of the same towns, traffic and episodes.
 
 Per step, for each town (grid, spider, random by default, at density 10) and each (route,
-seed), the same episode runs in this process, collection and raw interleaved --repeats times:
+seed), the same episode runs in this process, collection, raw and read interleaved --repeats times:
   raw      SumoBackend.start (same net, traffic, warm-up, ego) with the ego's
            subscriptions removed, then bare simulation steps (plus the traffic top-up
            both share) for as many steps as the collected episode took;
   collect  bevkit.episode.run_episode: read the state every step, score it with the
            driving metrics, record frames at 2 fps, build the tables.
-Start-up (net load, warm-up, ego insertion) is timed separately and left out of both. The
+  read     raw, with the ego's context subscription kept and its results fetched every
+           step: what any state read costs inside SUMO and libsumo, the floor of collect.
+Start-up (net load, warm-up, ego insertion) is timed separately and left out of all. The
 town's overhead is its collect time over its raw time, less 1, from each episode's fastest
 run of each; the median over the back-to-back (collect, raw) pairs is printed beside it.
 Target: overhead <= +10% in every town.
@@ -55,37 +57,93 @@ class TimedBackend(SumoBackend):
         return route
 
 
-def raw_steps(backend: TimedBackend, spec: RouteSpec, seed: int, steps: int) -> float:
-    """[s] CPU time of `steps` bare simulation steps after the episode's start-up."""
+class StepTimer:
+    """Within `with`, the CPU time spent inside libsumo.simulationStep from the latest
+    `reset()` on (`seconds`)."""
+
+    def __init__(self):
+        self.seconds, self._step = 0.0, libsumo.simulationStep
+
+    def reset(self) -> None:
+        self.seconds = 0.0
+
+    def _timed(self, *args, **kwargs):
+        t0 = time.process_time()
+        out = self._step(*args, **kwargs)
+        self.seconds += time.process_time() - t0
+        return out
+
+    def __enter__(self) -> "StepTimer":
+        libsumo.simulationStep = self._timed
+        return self
+
+    def __exit__(self, *exc) -> None:
+        libsumo.simulationStep = self._step
+
+
+def raw_steps(backend: TimedBackend, spec: RouteSpec, seed: int, steps: int, read: bool = False) -> float:
+    """[s] CPU time of `steps` bare simulation steps after the episode's start-up; `read`: with
+    the ego's context subscription kept and its results fetched every step."""
     backend.start(spec, seed)
-    libsumo.vehicle.unsubscribeContext(EGO, libsumo.constants.CMD_GET_VEHICLE_VARIABLE, backend.radius)
+    if not read:
+        libsumo.vehicle.unsubscribeContext(EGO, libsumo.constants.CMD_GET_VEHICLE_VARIABLE, backend.radius)
+    results = libsumo.vehicle.getContextSubscriptionResults
     t0 = time.process_time()
     for _ in range(steps):
         backend._advance()
+        if read:
+            results(EGO)
     seconds = time.process_time() - t0
     backend.close()
     return seconds
 
 
-def town_overhead(backend: TimedBackend, town: str, args) -> tuple[float, float]:
-    """-> (overhead from the fastest runs, median back-to-back pair overhead) in one town."""
-    raw_total = col_total = 0.0
+def collect_run(backend: TimedBackend, spec: RouteSpec, seed: int) -> tuple[float, float, int, int]:
+    """-> (CPU time [s] of the episode less its start-up, of it inside libsumo.simulationStep
+    [s], steps, frames) of one collected episode."""
+    with StepTimer() as timer:
+        start = backend.start
+        def timed_start(*args, **kwargs):  # the episode's own steps only, not the warm-up's
+            route = start(*args, **kwargs)
+            timer.reset()
+            return route
+        backend.start = timed_start
+        t0 = time.process_time()
+        try:
+            ep = run_episode(backend, spec, seed)
+        finally:
+            del backend.start
+    return time.process_time() - t0 - backend.start_seconds, timer.seconds, ep.steps, ep.frames.num_rows
+
+
+def town_overhead(backend: TimedBackend, town: str, args) -> dict[str, float]:
+    """One town's overheads: `collect` (from each episode's fastest runs), `pair` (median
+    back-to-back pair), `read` (the read reference's), `python` (collect's time outside
+    simulationStep over its time inside, within the same runs)."""
+    tot = dict.fromkeys(("raw", "col", "read", "in_sim"), 0.0)
     pairs = []
     for i in range(args.episodes):
         spec = backend.plan_route(town, f"bench{i}", args.route_length, seed=i)
         seed = 1000 + i
-        t_raw, t_col = [], []
+        runs: dict[str, list[float]] = {"col": [], "in_sim": [], "raw": [], "read": []}
         for _ in range(args.repeats):
-            t0 = time.process_time()
-            ep = run_episode(backend, spec, seed)
-            t_col.append(time.process_time() - t0 - backend.start_seconds)
-            t_raw.append(raw_steps(backend, spec, seed, ep.steps))
-        raw, col = min(t_raw), min(t_col)
-        raw_total, col_total = raw_total + raw, col_total + col
-        pairs.extend(c / r - 1 for c, r in zip(t_col, t_raw))
-        print(f"  {town} episode {i}: {ep.steps} steps, {ep.frames.num_rows} frames | raw {ep.steps / raw:6.0f} "
-              f"steps/s | collect {ep.steps / col:6.0f} steps/s | overhead {col / raw - 1:+.1%}", flush=True)
-    return col_total / raw_total - 1, statistics.median(pairs)
+            col, in_sim, steps, frames = collect_run(backend, spec, seed)
+            runs["col"].append(col)
+            runs["in_sim"].append(in_sim)
+            runs["raw"].append(raw_steps(backend, spec, seed, steps))
+            runs["read"].append(raw_steps(backend, spec, seed, steps, read=True))
+        best = {k: min(v) for k, v in runs.items()}
+        k = runs["col"].index(best["col"])
+        best["in_sim"] = runs["in_sim"][k]  # the fastest collect run's own split
+        for key in tot:
+            tot[key] += best[key]
+        pairs.extend(c / r - 1 for c, r in zip(runs["col"], runs["raw"]))
+        print(f"  {town} episode {i}: {steps} steps, {frames} frames | raw {steps / best['raw']:6.0f} steps/s | "
+              f"collect {steps / best['col']:6.0f} steps/s | overhead {best['col'] / best['raw'] - 1:+.1%} "
+              f"(read alone {best['read'] / best['raw'] - 1:+.1%}, Python outside simulationStep "
+              f"{best['col'] / best['in_sim'] - 1:+.1%})", flush=True)
+    return dict(collect=tot["col"] / tot["raw"] - 1, pair=statistics.median(pairs),
+                read=tot["read"] / tot["raw"] - 1, python=tot["col"] / tot["in_sim"] - 1)
 
 
 def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
@@ -98,7 +156,8 @@ def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
         for town in args.towns:
             cmd += ["--town", town]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        done = subprocess.run(cmd, capture_output=True, text=True)
+        # run from the temporary folder: `-m` puts the working directory first on sys.path
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
         if done.returncode:
             sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -115,7 +174,7 @@ def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--town", dest="towns", action="append", help="repeat for several (default: grid, spider, random)")
-    ap.add_argument("--episodes", type=int, default=3, help="routes per town, one seed each")
+    ap.add_argument("--episodes", type=int, default=3, help="routes per town, one seed each (0: the whole command only)")
     ap.add_argument("--route-length", type=float, default=400.0)
     ap.add_argument("--density", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3, help="interleaved (collect, raw) runs per episode")
@@ -126,14 +185,23 @@ def main() -> None:
     args.towns = args.towns or ["grid", "spider", "random"]
 
     backend = TimedBackend(density=args.density)
+    if args.episodes > 0:
+        per_step(backend, args)
+    if not args.no_cli:
+        whole_command(backend, args)
+
+
+def per_step(backend: TimedBackend, args) -> None:
     print(f"per step, density {args.density:g}, {args.episodes} episodes per town, best of {args.repeats}:")
     results = {town: town_overhead(backend, town, args) for town in args.towns}
-    for town, (overhead, pair) in results.items():
-        ok = "ok" if overhead <= STEP_TARGET else "OVER"
-        print(f"{town:>8}: overhead {overhead:+.1%} (median back-to-back pair {pair:+.1%}); "
-              f"target <= {STEP_TARGET:+.0%} [{ok}]")
-    if args.no_cli:
-        return
+    for town, r in results.items():
+        ok = "ok" if r["collect"] <= STEP_TARGET else "OVER"
+        print(f"{town:>8}: overhead {r['collect']:+.1%} (median back-to-back pair {r['pair']:+.1%}); "
+              f"target <= {STEP_TARGET:+.0%} [{ok}] | the ego's context subscription and its read alone "
+              f"{r['read']:+.1%}; Python outside simulationStep {r['python']:+.1%} of the time inside it")
+
+
+def whole_command(backend: TimedBackend, args) -> None:
     cli, raw, n = cli_ratio(backend, args)
     ok = "ok" if cli / raw <= CLI_TARGET else "OVER"
     print(f"bevkit collect ({len(args.towns)} towns x {args.cli_routes} routes, {n} attempts, "
