@@ -255,9 +255,11 @@ class RayExecutor:
 
 
 def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str, unit: str,
-              progress: bool = True, name: Callable[[object], str] = str) -> list[str]:
+              progress: bool = True, name: Callable[[object], str] = str,
+              on_result: Callable[[object, object], None] | None = None) -> list[str]:
     """Run `fn` over `todo` (of `total` items; the rest are already done) with a progress
-    bar; returns one `TaskFailure` line per task that raised (the others' results are on disk)."""
+    bar; returns one `TaskFailure` line per task that raised (the others' results are on disk,
+    and each is given to `on_result(task, result)` as it comes)."""
     errors: list[str] = []
     executor = make_executor(min(workers, max(len(todo), 1)))
     bar = progress_bar(total=total, initial=total - len(todo), desc=desc, unit=unit, enabled=progress)
@@ -265,6 +267,8 @@ def run_tasks(fn: Callable, todo: Sequence, total: int, workers: int, desc: str,
         for task, res in executor.map_unordered(fn, todo):
             if isinstance(res, BaseException):
                 errors.append(task_failure(name(task), res))
+            elif on_result is not None:
+                on_result(task, res)
             bar.update(1)
     finally:
         executor.shutdown()

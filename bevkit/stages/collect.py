@@ -80,14 +80,24 @@ class CollectConfig:
 
 @dataclass(frozen=True)
 class Task:
+    """One (route, seed index); the route is planned where the task runs (`plan_route`)."""
     root: str
     config: CollectConfig
-    route: dict  # RouteSpec.to_dict()
+    town: str
+    route_index: int  # within its town
     seed_index: int
 
     @property
+    def route_id(self) -> str:
+        return route_id(self.town, self.route_index)
+
+    @property
     def episode_id(self) -> str:
-        return f"{self.route['route_id']}-s{self.seed_index:02d}"
+        return f"{self.route_id}-s{self.seed_index:02d}"
+
+
+def route_id(town: str, index: int) -> str:
+    return f"{town}-r{index:03d}"
 
 
 def attempt_seed(base: int, route_id: str, seed_index: int, attempt: int) -> int:
@@ -117,8 +127,9 @@ def run_attempt(backend, spec, seed: int, fps: float, attempt: int):
 def run_task(task: Task) -> dict:
     """All attempts of one (route, seed index); writes the kept episode and its index entry."""
     cfg, root = task.config, Path(task.root)
-    spec = RouteSpec(**{**task.route, "edges": tuple(task.route["edges"])})
     backend = worker_backend(cfg.backend, **cfg.backend_options())
+    route = plan_route(cfg, task.town, task.route_index, backend)
+    spec = RouteSpec(**{**route, "edges": tuple(route["edges"])})
     attempts = []
     kept, first_error = None, None
     for attempt in range(cfg.max_attempts):
@@ -157,12 +168,12 @@ def run_task(task: Task) -> dict:
             shutil.rmtree(ep_dir)
         raise first_error
     if kept is not None:
-        write_episode(ep_dir, kept, dict(route=task.route, attempt=attempts[-1]))
+        write_episode(ep_dir, kept, dict(route=route, attempt=attempts[-1]))
     elif ep_dir.exists():
         shutil.rmtree(ep_dir)
     atomic_write_json(layout.index_entry(root, task.episode_id), dict(attempts=attempts))
     return dict(episode_id=task.episode_id, kept=kept is not None, attempts=len(attempts),
-                frames=attempts[-1]["frames"] if kept is not None else 0)
+                frames=attempts[-1]["frames"] if kept is not None else 0, route=route)
 
 
 def write_episode(ep_dir: Path, ep, meta: dict) -> None:
@@ -175,15 +186,24 @@ def write_episode(ep_dir: Path, ep, meta: dict) -> None:
         atomic_write_json(tmp / "episode.json", dict(meta, result=ep.result.to_dict()))
 
 
+_PLANNED: dict[tuple, dict] = {}  # this process's planned routes, for the tasks of a route's other seeds
+
+
+def plan_route(cfg: CollectConfig, town: str, index: int, backend) -> dict:
+    """Route `index` of `town` (RouteSpec.to_dict()), reproducible from `cfg.seed`; planned
+    once per process."""
+    rid = route_id(town, index)
+    key = (cfg.backend, json.dumps(cfg.backend_options(), sort_keys=True), town, rid, cfg.route_length, cfg.seed)
+    if key not in _PLANNED:
+        seed = attempt_seed(cfg.seed, rid, 0, 0)
+        _PLANNED[key] = backend.plan_route(town, rid, cfg.route_length, seed=seed).to_dict()
+    return _PLANNED[key]
+
+
 def plan_routes(cfg: CollectConfig, backend=None) -> list[dict]:
     """The dataset's routes: `cfg.routes` per town, reproducible from `cfg.seed`."""
     backend = backend or make_backend(cfg.backend, **cfg.backend_options())
-    routes = []
-    for town in cfg.towns:
-        for i in range(cfg.routes):
-            rid = f"{town}-r{i:03d}"
-            routes.append(backend.plan_route(town, rid, cfg.route_length, seed=attempt_seed(cfg.seed, rid, 0, 0)).to_dict())
-    return routes
+    return [plan_route(cfg, town, i, backend) for town in cfg.towns for i in range(cfg.routes)]
 
 
 def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = False,
@@ -194,21 +214,27 @@ def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = Fals
     backend = make_backend(cfg.backend, **cfg.backend_options())
     for town in cfg.towns:
         backend.check_town(town)
-    # before the stage is recorded: planning reads (and builds) every town's network, and a
-    # town that cannot be built leaves no record of a stage that never ran
     if not force:
-        Manifest.load(root).check(STAGE, cfg.params())  # other parameters: refused before planning
+        Manifest.load(root).check(STAGE, cfg.params())  # other parameters: refused before any work
         Dataset(root).index_attempts()  # so is a damaged index entry (it would fail the run at its end)
-    routes = plan_routes(cfg, backend)
+    # before the stage is recorded: each town's map reads (and builds) its network, and a town
+    # that cannot be built leaves no record of a stage that never ran
+    maps = [backend.map_geometry(town) for town in cfg.towns]
     manifest = prepare_stage(root, STAGE, cfg.params(), force, lambda: layout.clear_collect(root))
-    for town in cfg.towns:  # static geometry, once per town
-        if not layout.map_path(root, town).exists():
-            write_map(root, backend.map_geometry(town))
+    for geometry in maps:  # static geometry, once per town
+        if not layout.map_path(root, geometry.town).exists():
+            write_map(root, geometry)
+    # each task plans its own route, in the workers: none waits for the others' planning
+    tasks = [Task(str(root), cfg, town, i, j) for town in cfg.towns for i in range(cfg.routes) for j in range(cfg.seeds)]
+    todo = [t for t in tasks if not layout.index_entry(root, t.episode_id).exists()]
+    planned: dict[str, dict] = {}
+    errors = run_tasks(run_task, todo, len(tasks), workers, "collect", "episode", progress, name=lambda t: t.episode_id,
+                       on_result=lambda _task, res: planned.setdefault(res["route"]["route_id"], res["route"]))
+    # the routes of tasks done before (or failed) are planned here
+    routes = [planned.get(route_id(town, i)) or plan_route(cfg, town, i, backend)
+              for town in cfg.towns for i in range(cfg.routes)]
     write_parquet(pa.Table.from_pylist([{k: r[k] for k in ("route_id", "town", "edges", "length")} for r in routes]),
                   layout.routes_path(root), "routes")
-    tasks = [Task(str(root), cfg, r, j) for r in routes for j in range(cfg.seeds)]
-    todo = [t for t in tasks if not layout.index_entry(root, t.episode_id).exists()]
-    errors = run_tasks(run_task, todo, len(tasks), workers, "collect", "episode", progress, name=lambda t: t.episode_id)
     counts = index_counts(layout.consolidate_index(root), len(tasks))
     done = counts["kept"] + counts["failed"] == counts["episodes"]
     manifest.complete(STAGE, counts=counts, status="complete" if done else "partial")
