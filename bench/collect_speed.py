@@ -11,7 +11,9 @@ seed), the same episode runs in this process, collection, raw and read interleav
            step: what any state read costs inside SUMO and libsumo, the floor of collect.
 Start-up (net load, warm-up, ego insertion) is timed separately and left out of all. The
 town's overhead is its collect time over its raw time, less 1, from each episode's fastest
-run of each; the median over the back-to-back (collect, raw) pairs is printed beside it.
+run of each; the median over the back-to-back (collect, raw) pairs is printed beside it, and
+the share of collect's and raw's time spent outside libsumo.simulationStep (Python, the
+traffic top-up both share), which load bursts skew less: it is timed within each run.
 Target: overhead <= +10% in every town.
 
 Whole command: `bevkit collect` on --cli-routes routes per town (--cli-workers processes),
@@ -23,7 +25,7 @@ Times are CPU time (this process's, or the command's and its workers'), so load 
 processes on a shared machine does not skew the ratios.
 
     python bench/collect_speed.py [--town grid --town spider --town random] [--episodes 3]
-        [--repeats 3] [--cli-routes 8] [--cli-workers 2] [--no-cli]
+        [--repeats 3] [--cli-routes 8] [--cli-workers 1] [--no-cli]
 """
 from __future__ import annotations
 
@@ -81,21 +83,23 @@ class StepTimer:
         libsumo.simulationStep = self._step
 
 
-def raw_steps(backend: TimedBackend, spec: RouteSpec, seed: int, steps: int, read: bool = False) -> float:
-    """[s] CPU time of `steps` bare simulation steps after the episode's start-up; `read`: with
-    the ego's context subscription kept and its results fetched every step."""
+def raw_steps(backend: TimedBackend, spec: RouteSpec, seed: int, steps: int, read: bool = False) -> tuple[float, float]:
+    """-> CPU time [s] of `steps` bare simulation steps after the episode's start-up, and of
+    it inside libsumo.simulationStep; `read`: with the ego's context subscription kept and its
+    results fetched every step."""
     backend.start(spec, seed)
     if not read:
         libsumo.vehicle.unsubscribeContext(EGO, libsumo.constants.CMD_GET_VEHICLE_VARIABLE, backend.radius)
     results = libsumo.vehicle.getContextSubscriptionResults
-    t0 = time.process_time()
-    for _ in range(steps):
-        backend._advance()
-        if read:
-            results(EGO)
-    seconds = time.process_time() - t0
+    with StepTimer() as timer:
+        t0 = time.process_time()
+        for _ in range(steps):
+            backend._advance()
+            if read:
+                results(EGO)
+        seconds = time.process_time() - t0
     backend.close()
-    return seconds
+    return seconds, timer.seconds
 
 
 def collect_run(backend: TimedBackend, spec: RouteSpec, seed: int) -> tuple[float, float, int, int]:
@@ -103,6 +107,7 @@ def collect_run(backend: TimedBackend, spec: RouteSpec, seed: int) -> tuple[floa
     [s], steps, frames) of one collected episode."""
     with StepTimer() as timer:
         start = backend.start
+
         def timed_start(*args, **kwargs):  # the episode's own steps only, not the warm-up's
             route = start(*args, **kwargs)
             timer.reset()
@@ -118,32 +123,28 @@ def collect_run(backend: TimedBackend, spec: RouteSpec, seed: int) -> tuple[floa
 
 def town_overhead(backend: TimedBackend, town: str, args) -> dict[str, float]:
     """One town's overheads: `collect` (from each episode's fastest runs), `pair` (median
-    back-to-back pair), `read` (the read reference's), `python` (collect's time outside
-    simulationStep over its time inside, within the same runs)."""
-    tot = dict.fromkeys(("raw", "col", "read", "in_sim"), 0.0)
+    back-to-back pair), `read` (the read reference's), and the time outside simulationStep over
+    the time inside it, within the same runs, of collect (`col_out`) and of raw (`raw_out`)."""
+    tot = dict.fromkeys(("col", "col_in", "raw", "raw_in", "read"), 0.0)
     pairs = []
     for i in range(args.episodes):
         spec = backend.plan_route(town, f"bench{i}", args.route_length, seed=i)
         seed = 1000 + i
-        runs: dict[str, list[float]] = {"col": [], "in_sim": [], "raw": [], "read": []}
+        runs: dict[str, list[tuple[float, float]]] = {"col": [], "raw": [], "read": []}
         for _ in range(args.repeats):
-            col, in_sim, steps, frames = collect_run(backend, spec, seed)
-            runs["col"].append(col)
-            runs["in_sim"].append(in_sim)
+            col, col_in, steps, frames = collect_run(backend, spec, seed)
+            runs["col"].append((col, col_in))
             runs["raw"].append(raw_steps(backend, spec, seed, steps))
             runs["read"].append(raw_steps(backend, spec, seed, steps, read=True))
-        best = {k: min(v) for k, v in runs.items()}
-        k = runs["col"].index(best["col"])
-        best["in_sim"] = runs["in_sim"][k]  # the fastest collect run's own split
-        for key in tot:
-            tot[key] += best[key]
-        pairs.extend(c / r - 1 for c, r in zip(runs["col"], runs["raw"]))
-        print(f"  {town} episode {i}: {steps} steps, {frames} frames | raw {steps / best['raw']:6.0f} steps/s | "
-              f"collect {steps / best['col']:6.0f} steps/s | overhead {best['col'] / best['raw'] - 1:+.1%} "
-              f"(read alone {best['read'] / best['raw'] - 1:+.1%}, Python outside simulationStep "
-              f"{best['col'] / best['in_sim'] - 1:+.1%})", flush=True)
-    return dict(collect=tot["col"] / tot["raw"] - 1, pair=statistics.median(pairs),
-                read=tot["read"] / tot["raw"] - 1, python=tot["col"] / tot["in_sim"] - 1)
+        (col, col_in), (raw, raw_in), (read, _) = (min(runs[k]) for k in ("col", "raw", "read"))
+        for key, value in zip(tot, (col, col_in, raw, raw_in, read)):
+            tot[key] += value
+        pairs.extend(c / r - 1 for (c, _), (r, _) in zip(runs["col"], runs["raw"]))
+        print(f"  {town} episode {i}: {steps} steps, {frames} frames | raw {steps / raw:6.0f} steps/s | "
+              f"collect {steps / col:6.0f} steps/s | overhead {col / raw - 1:+.1%} (read alone {read / raw - 1:+.1%}; "
+              f"outside simulationStep: collect {col / col_in - 1:+.1%}, raw {raw / raw_in - 1:+.1%})", flush=True)
+    return dict(collect=tot["col"] / tot["raw"] - 1, pair=statistics.median(pairs), read=tot["read"] / tot["raw"] - 1,
+                col_out=tot["col"] / tot["col_in"] - 1, raw_out=tot["raw"] / tot["raw_in"] - 1)
 
 
 def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
@@ -167,7 +168,7 @@ def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
     raw = 0.0
     for a in attempts:
         spec = RouteSpec(**{**routes[a["route_id"]], "edges": tuple(routes[a["route_id"]]["edges"])})
-        raw += raw_steps(backend, spec, a["seed"], a["steps"]) + backend.start_seconds
+        raw += raw_steps(backend, spec, a["seed"], a["steps"])[0] + backend.start_seconds
     return cli, raw, len(attempts)
 
 
@@ -179,7 +180,8 @@ def main() -> None:
     ap.add_argument("--density", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3, help="interleaved (collect, raw) runs per episode")
     ap.add_argument("--cli-routes", type=int, default=8, help="routes per town for the whole command")
-    ap.add_argument("--cli-workers", type=int, default=2)
+    ap.add_argument("--cli-workers", type=int, default=1,
+                    help="more share the machine's cores, which makes CPU time grow with the load")
     ap.add_argument("--no-cli", action="store_true", help="leave the whole command out")
     args = ap.parse_args()
     args.towns = args.towns or ["grid", "spider", "random"]
@@ -198,7 +200,8 @@ def per_step(backend: TimedBackend, args) -> None:
         ok = "ok" if r["collect"] <= STEP_TARGET else "OVER"
         print(f"{town:>8}: overhead {r['collect']:+.1%} (median back-to-back pair {r['pair']:+.1%}); "
               f"target <= {STEP_TARGET:+.0%} [{ok}] | the ego's context subscription and its read alone "
-              f"{r['read']:+.1%}; Python outside simulationStep {r['python']:+.1%} of the time inside it")
+              f"{r['read']:+.1%}; time outside simulationStep over the time inside it: collect "
+              f"{r['col_out']:+.1%}, raw {r['raw_out']:+.1%}")
 
 
 def whole_command(backend: TimedBackend, args) -> None:

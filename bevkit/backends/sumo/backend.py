@@ -159,7 +159,11 @@ class SumoBackend(Backend):
         self._static: dict[str, tuple[int, float, float, float]] = {}
         self._yielding = EgoYielding(EGO)  # background traffic braking for an external ego
         self._stop_lines = stop_lines(net_path)
-        self._tls_lines, self._tls_reach = lines_by_tls(self._stop_lines)
+        tls_lines, tls_reach = lines_by_tls(self._stop_lines)
+        # per junction: centre x, y [m], the squared distance [m^2] beyond which none of its
+        # lines is within the radius, and (link, line, its first end x, y) per link
+        self._tls_near = [(tls, tx, ty, (self.radius + tls_reach[tls]) ** 2, [(k, s, s.x1, s.y1) for k, s in lines])
+                          for tls, (tx, ty, lines) in tls_lines.items()]
         self._state = self._read_state()
         return dense
 
@@ -429,13 +433,13 @@ class SumoBackend(Backend):
         ego = self._state.ego
         states: dict[str, str] = {}
         by_lane: dict[str, StopLine] = {}  # one line per incoming lane, though a lane has several links
-        r2 = self.radius * self.radius
-        for tls, (tx, ty, lines) in self._tls_lines.items():
-            if (tx - ego.x) ** 2 + (ty - ego.y) ** 2 > (self.radius + self._tls_reach[tls]) ** 2:
+        r2, ex, ey = self.radius * self.radius, ego.x, ego.y
+        for tls, tx, ty, reach2, lines in self._tls_near:
+            if (tx - ex) ** 2 + (ty - ey) ** 2 > reach2:
                 continue  # no stop line of this junction can be within the radius
             state_str = states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
-            for link, s in lines:
-                if (s.x1 - ego.x) ** 2 + (s.y1 - ego.y) ** 2 > r2:
+            for link, s, x1, y1 in lines:
+                if (x1 - ex) ** 2 + (y1 - ey) ** 2 > r2:
                     continue
                 state = _STATE.get(state_str[link], "g")
                 seen = by_lane.get(s.id)

@@ -28,6 +28,8 @@ from bevkit.records import Route, StopLine, distinct_points
 # near-ties, so one given to an ego a lane beside the route does not pull it back
 HINT_DISTANCE = 5.0
 SEARCH_BACK, SEARCH_AHEAD = 10, 40  # [points, about 1 m apart] searched around the last match
+NEAR_BACK, NEAR_AHEAD = 3, 6  # [points] of that window looked at first
+CLEARANCE_MARGIN = 1e-6  # [m] far above the rounding of the distances compared
 JUST_PASSED = 10.0  # [m] behind the centre a passed stop line is still scored (RouteLights.scored)
 
 
@@ -90,8 +92,9 @@ class RouteLanes:
     tracked along the route as the ego drives: `hint(x, y)` -> (edge id, lane index) for
     `moveToXY`, or ("", -1) (no hint) when the point is off the polyline.
 
-    `hint` runs every simulation step over a window of about 50 points: plain Python floats,
-    where numpy's per-call overhead would cost more than the arithmetic."""
+    `hint` runs every simulation step: plain Python floats, where numpy's per-call overhead
+    would cost more than the arithmetic, and first over the few points around the last match
+    only, when they alone can hold the window's nearest (`clearance`)."""
 
     def __init__(self, geometry: RouteGeometry):
         self.points = geometry.route.points  # (N, 2) [m]
@@ -99,10 +102,14 @@ class RouteLanes:
         self.lanes = geometry.lanes
         self.off_junction = np.flatnonzero([not edge.startswith(":") for edge, _ in self.lanes])  # route point indices
         self.at = 0  # the index matched last
+        self.clearance = clearance(self.points)
 
     def hint(self, x: float, y: float) -> tuple[str, int]:
-        lo, hi = max(self.at - SEARCH_BACK, 0), min(self.at + SEARCH_AHEAD, len(self.xy))
-        k, d2 = self._nearest(x, y, lo, hi)
+        at, n = self.at, len(self.xy)
+        k, d2 = self._nearest(x, y, max(at - NEAR_BACK, 0), min(at + NEAR_AHEAD, n))
+        # any other window point j is at least |P_j - P_k| - d_k >= clearance - d_k from (x, y)
+        if self.clearance[at][k - at + NEAR_BACK] <= 2.0 * math.sqrt(d2) + CLEARANCE_MARGIN:
+            k, d2 = self._nearest(x, y, max(at - SEARCH_BACK, 0), min(at + SEARCH_AHEAD, n))
         if d2 > HINT_DISTANCE ** 2:  # lost (off the route, or far along it): search it all
             k, d2 = self._nearest(x, y, 0, len(self.xy))
             if d2 > HINT_DISTANCE ** 2:
@@ -129,6 +136,26 @@ class RouteLanes:
         if not len(d2) or d2.min() > max_distance ** 2:
             return None
         return int(self.off_junction[np.argmin(d2)])
+
+
+def clearance(points: np.ndarray) -> list[list[float]]:
+    """Per tracked index i and each point k of i's near points [i - NEAR_BACK, i + NEAR_AHEAD)
+    (by offset k - i + NEAR_BACK): the distance [m] from point k to the nearest point of i's
+    search window outside the near points (inf where there is none). A point (x, y) nearer k
+    than half that has none of those nearer than k."""
+    n = len(points)
+    out = []
+    for i in range(n):
+        lo, hi = max(i - SEARCH_BACK, 0), min(i + SEARCH_AHEAD, n)
+        near_lo, near_hi = max(i - NEAR_BACK, 0), min(i + NEAR_AHEAD, n)
+        rest = np.concatenate([points[lo:near_lo], points[near_hi:hi]])
+        row = [np.inf] * (NEAR_BACK + NEAR_AHEAD)
+        if len(rest):
+            d = np.sqrt(((points[near_lo:near_hi, None, :] - rest[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+            for k, dk in zip(range(near_lo, near_hi), d.tolist()):
+                row[k - i + NEAR_BACK] = dk
+        out.append(row)
+    return out
 
 
 class RouteLights:
