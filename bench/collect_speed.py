@@ -147,29 +147,54 @@ def town_overhead(backend: TimedBackend, town: str, args) -> dict[str, float]:
                 col_out=tot["col"] / tot["col_in"] - 1, raw_out=tot["raw"] / tot["raw_in"] - 1)
 
 
-def cli_ratio(backend: TimedBackend, args) -> tuple[float, float, int]:
-    """-> (the command's CPU time [s], raw stepping's [s], attempts) for one `bevkit collect`."""
+# Runs `bevkit collect` with libsumo.simulationStep timed (this process's CPU time inside it),
+# written to the file named by the first argument at exit; the rest are the command's arguments.
+CLI_HOOK = """
+import atexit, runpy, sys, time
+import libsumo
+out, sys.argv = sys.argv[1], ["bevkit", *sys.argv[2:]]
+step, inside = libsumo.simulationStep, [0.0]
+def timed(*args, **kwargs):
+    t0 = time.process_time()
+    try:
+        return step(*args, **kwargs)
+    finally:
+        inside[0] += time.process_time() - t0
+libsumo.simulationStep = timed
+atexit.register(lambda: open(out, "w").write(repr(inside[0])))
+runpy.run_module("bevkit", run_name="__main__", alter_sys=True)
+"""
+
+
+def cli_ratio(backend: TimedBackend, args) -> dict[str, float]:
+    """One `bevkit collect` -> its CPU time `cli` [s] and the part inside simulationStep
+    `cli_in` (this process only: with --cli-workers 1 that is all of it), raw stepping's of the
+    same attempts `raw` [s] (start-up included) and its part inside simulationStep `raw_in`,
+    and the number of `attempts`."""
     with tempfile.TemporaryDirectory(prefix="bench-collect-") as tmp:
-        root = Path(tmp) / "ds"
-        cmd = [sys.executable, "-m", "bevkit", "collect", str(root), "--density", str(args.density),
+        root, inside = Path(tmp) / "ds", Path(tmp) / "inside.txt"
+        cmd = [sys.executable, "-c", CLI_HOOK, str(inside), "collect", str(root), "--density", str(args.density),
                "--routes", str(args.cli_routes), "--route-length", str(args.route_length),
-               "--workers", str(args.cli_workers)]
+               "--workers", str(args.cli_workers), "--quiet"]
         for town in args.towns:
             cmd += ["--town", town]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        # run from the temporary folder: `-m` puts the working directory first on sys.path
+        # run from the temporary folder: `-c` puts the working directory first on sys.path
         done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
         if done.returncode:
-            sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
+            sys.exit(f"bevkit collect failed:\n{done.stderr[-3000:]}")
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cli = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        out = dict(cli=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+                   cli_in=float(inside.read_text()), raw=0.0, raw_in=0.0)
         routes = {r["route_id"]: r for r in pq.read_table(root / "routes.parquet").to_pylist()}
         attempts = pq.read_table(root / "attempts.parquet").to_pylist()
-    raw = 0.0
     for a in attempts:
         spec = RouteSpec(**{**routes[a["route_id"]], "edges": tuple(routes[a["route_id"]]["edges"])})
-        raw += raw_steps(backend, spec, a["seed"], a["steps"])[0] + backend.start_seconds
-    return cli, raw, len(attempts)
+        with StepTimer() as timer:  # the start-up's warm-up steps too
+            seconds, _ = raw_steps(backend, spec, a["seed"], a["steps"])
+        out["raw"] += seconds + backend.start_seconds
+        out["raw_in"] += timer.seconds
+    return dict(out, attempts=len(attempts))
 
 
 def main() -> None:
@@ -205,11 +230,19 @@ def per_step(backend: TimedBackend, args) -> None:
 
 
 def whole_command(backend: TimedBackend, args) -> None:
-    cli, raw, n = cli_ratio(backend, args)
-    ok = "ok" if cli / raw <= CLI_TARGET else "OVER"
-    print(f"bevkit collect ({len(args.towns)} towns x {args.cli_routes} routes, {n} attempts, "
-          f"{args.cli_workers} workers): {cli:.1f} s CPU, start-up included; raw stepping of the same "
-          f"attempts {raw:.1f} s; ratio {cli / raw:.2f} (target <= {CLI_TARGET}) [{ok}]")
+    r = cli_ratio(backend, args)
+    ratio = r["cli"] / r["raw"]
+    ok = "ok" if ratio <= CLI_TARGET else "OVER"
+    print(f"bevkit collect ({len(args.towns)} towns x {args.cli_routes} routes, {r['attempts']} attempts, "
+          f"{args.cli_workers} workers): {r['cli']:.1f} s CPU, start-up included; raw stepping of the same "
+          f"attempts {r['raw']:.1f} s; ratio {ratio:.2f} (target <= {CLI_TARGET}) [{ok}]")
+    if args.cli_workers == 1:  # the hook sees the whole command only when it runs in one process
+        # the same simulation inside simulationStep: the ratio of time outside it, timed within
+        # each run, which load on the machine skews less than two runs a minute apart
+        split = (r["cli"] / r["cli_in"]) / (r["raw"] / r["raw_in"])
+        print(f"  time over the time inside simulationStep: command {r['cli'] / r['cli_in']:.3f}, raw "
+              f"{r['raw'] / r['raw_in']:.3f}; their ratio {split:.2f} (the ego's context subscription, "
+              f"inside simulationStep, is left out of it)")
 
 
 if __name__ == "__main__":

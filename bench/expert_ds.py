@@ -55,7 +55,7 @@ def rows_from_driving(backend_name: str, towns: list[str], routes: int, seed: in
     for town in towns:
         for r in range(routes):
             rid = f"{town}-r{r:03d}"
-            s = attempt_seed(seed, rid, 0, 0)  # plan_routes and attempt 0 both use it
+            s = attempt_seed(seed, rid, 0, 0)  # plan_route and attempt 0 both use it
             spec = be.plan_route(town, rid, route_length, seed=s)
             res = run_episode(be, spec, s).result
             penalties = math.prod(i.penalty for i in res.infractions)

@@ -200,12 +200,6 @@ def plan_route(cfg: CollectConfig, town: str, index: int, backend) -> dict:
     return _PLANNED[key]
 
 
-def plan_routes(cfg: CollectConfig, backend=None) -> list[dict]:
-    """The dataset's routes: `cfg.routes` per town, reproducible from `cfg.seed`."""
-    backend = backend or make_backend(cfg.backend, **cfg.backend_options())
-    return [plan_route(cfg, town, i, backend) for town in cfg.towns for i in range(cfg.routes)]
-
-
 def collect(root: Path, cfg: CollectConfig, workers: int = 1, force: bool = False,
             progress: bool = True) -> StageResult:
     """Run (or resume) the collect stage into dataset folder `root`."""

@@ -191,7 +191,7 @@ def _first_crash(backend, town: str, tries: int = 40):
     """A collect base seed whose first attempt on route 0 is an expert crash."""
     rid = f"{town}-r000"
     for base in range(tries):
-        seed = attempt_seed(base, rid, 0, 0)  # plan_routes and attempt 0 both use it
+        seed = attempt_seed(base, rid, 0, 0)  # plan_route and attempt 0 both use it
         spec = backend.plan_route(town, rid, ROUTE_LENGTH, seed=seed)
         ep = run_episode(backend, spec, seed)
         if ep.result.counts()["collision_vehicle"]:
