@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -42,6 +43,15 @@ class RouteGeometry(NamedTuple):
     lanes: list[tuple[str, int]]  # per route point: (SUMO edge id, lane index) it lies on
 
 
+@lru_cache(maxsize=8192)
+def dense_lane(lane) -> tuple[np.ndarray, float]:
+    """A sumolib lane's centre line resampled about 1 m apart (M, 2) [m], and its length along
+    those points [m]: route planning builds dozens of candidate routes over the same lanes."""
+    dense = resample_polyline(np.asarray(lane.getShape()), 1.0)
+    dense.flags.writeable = False  # shared by every route through the lane
+    return dense, float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
+
+
 def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGeometry:
     """The route along `edge_ids` of sumolib network `net`, through the junctions by the
     lanes `route_connections` picks, ending `end_margin` [m] before the last edge's end."""
@@ -52,10 +62,10 @@ def route_geometry(net, edge_ids: tuple[str, ...], end_margin: float) -> RouteGe
 
     def add(lane, l_ext, r_ext, in_j):
         nonlocal length
-        dense = resample_polyline(np.asarray(lane.getShape()), 1.0)
+        dense, inner = dense_lane(lane)
         if pts:
             length += float(np.linalg.norm(dense[0] - pts[-1][-1]))
-        length += float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
+        length += inner
         pts.append(dense)
         left.append(np.full(len(dense), l_ext))
         right.append(np.full(len(dense), r_ext))
@@ -141,21 +151,17 @@ class RouteLanes:
 def clearance(points: np.ndarray) -> list[list[float]]:
     """Per tracked index i and each point k of i's near points [i - NEAR_BACK, i + NEAR_AHEAD)
     (by offset k - i + NEAR_BACK): the distance [m] from point k to the nearest point of i's
-    search window outside the near points (inf where there is none). A point (x, y) nearer k
-    than half that has none of those nearer than k."""
+    search window outside the near points (inf where there is none, or k is past the route's
+    ends). A point (x, y) nearer k than half that has none of those nearer than k."""
     n = len(points)
-    out = []
-    for i in range(n):
-        lo, hi = max(i - SEARCH_BACK, 0), min(i + SEARCH_AHEAD, n)
-        near_lo, near_hi = max(i - NEAR_BACK, 0), min(i + NEAR_AHEAD, n)
-        rest = np.concatenate([points[lo:near_lo], points[near_hi:hi]])
-        row = [np.inf] * (NEAR_BACK + NEAR_AHEAD)
-        if len(rest):
-            d = np.sqrt(((points[near_lo:near_hi, None, :] - rest[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
-            for k, dk in zip(range(near_lo, near_hi), d.tolist()):
-                row[k - i + NEAR_BACK] = dk
-        out.append(row)
-    return out
+    i = np.arange(n)[:, None]
+    k = i + np.arange(-NEAR_BACK, NEAR_AHEAD)  # (N, near) near point indices
+    j = i + np.arange(-SEARCH_BACK, SEARCH_AHEAD)  # (N, window) window point indices
+    outside = (j >= 0) & (j < n) & ((j < i - NEAR_BACK) | (j >= i + NEAR_AHEAD))  # (N, window)
+    pk, pj = points[np.clip(k, 0, n - 1)], points[np.clip(j, 0, n - 1)]  # (N, near, 2), (N, window, 2)
+    d = np.sqrt(((pk[:, :, None, :] - pj[:, None, :, :]) ** 2).sum(axis=-1))  # (N, near, window)
+    d = np.where(outside[:, None, :], d, np.inf).min(axis=-1)  # (N, near)
+    return np.where((k >= 0) & (k < n), d, np.inf).tolist()
 
 
 class RouteLights:
