@@ -19,13 +19,15 @@ Target: overhead <= +10% in every town.
 Whole command: `bevkit collect` on --cli-routes routes per town (--cli-workers processes),
 start-up included (imports, route planning, net loading, warm-up, writing the dataset),
 against raw stepping of every attempt it ran (SumoBackend.start and the same number of bare
-steps, in this process, where each net is already loaded). Target: ratio <= 1.2.
+steps, in this process, where each net is already loaded), alternated --cli-repeats times,
+the fastest of each kept. Beside it, with one worker, the ratio of each one's time over its
+time inside simulationStep, timed within each run. Target: ratio <= 1.2.
 
 Times are CPU time (this process's, or the command's and its workers'), so load from other
 processes on a shared machine does not skew the ratios.
 
     python bench/collect_speed.py [--town grid --town spider --town random] [--episodes 3]
-        [--repeats 3] [--cli-routes 8] [--cli-workers 1] [--no-cli]
+        [--repeats 3] [--cli-routes 8] [--cli-repeats 2] [--cli-workers 1] [--no-cli]
 """
 from __future__ import annotations
 
@@ -166,11 +168,9 @@ runpy.run_module("bevkit", run_name="__main__", alter_sys=True)
 """
 
 
-def cli_ratio(backend: TimedBackend, args) -> dict[str, float]:
-    """One `bevkit collect` -> its CPU time `cli` [s] and the part inside simulationStep
-    `cli_in` (this process only: with --cli-workers 1 that is all of it), raw stepping's of the
-    same attempts `raw` [s] (start-up included) and its part inside simulationStep `raw_in`,
-    and the number of `attempts`."""
+def run_command(args) -> tuple[float, float, list[dict], dict[str, dict]]:
+    """One `bevkit collect` -> its CPU time [s], the part inside simulationStep [s] (this
+    process only: with --cli-workers 1 that is all of it), its attempts and routes."""
     with tempfile.TemporaryDirectory(prefix="bench-collect-") as tmp:
         root, inside = Path(tmp) / "ds", Path(tmp) / "inside.txt"
         cmd = [sys.executable, "-c", CLI_HOOK, str(inside), "collect", str(root), "--density", str(args.density),
@@ -184,17 +184,35 @@ def cli_ratio(backend: TimedBackend, args) -> dict[str, float]:
         if done.returncode:
             sys.exit(f"bevkit collect failed:\n{done.stderr[-3000:]}")
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        out = dict(cli=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
-                   cli_in=float(inside.read_text()), raw=0.0, raw_in=0.0)
         routes = {r["route_id"]: r for r in pq.read_table(root / "routes.parquet").to_pylist()}
-        attempts = pq.read_table(root / "attempts.parquet").to_pylist()
+        return ((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), float(inside.read_text()),
+                pq.read_table(root / "attempts.parquet").to_pylist(), routes)
+
+
+def raw_attempts(backend: TimedBackend, attempts: list[dict], routes: dict[str, dict]) -> tuple[float, float]:
+    """Raw stepping of `attempts` -> its CPU time [s], start-up included, and the part inside
+    simulationStep [s]."""
+    raw = raw_in = 0.0
     for a in attempts:
         spec = RouteSpec(**{**routes[a["route_id"]], "edges": tuple(routes[a["route_id"]]["edges"])})
         with StepTimer() as timer:  # the start-up's warm-up steps too
             seconds, _ = raw_steps(backend, spec, a["seed"], a["steps"])
-        out["raw"] += seconds + backend.start_seconds
-        out["raw_in"] += timer.seconds
-    return dict(out, attempts=len(attempts))
+        raw += seconds + backend.start_seconds
+        raw_in += timer.seconds
+    return raw, raw_in
+
+
+def cli_ratio(backend: TimedBackend, args) -> dict[str, float]:
+    """`bevkit collect` and raw stepping of the same attempts, alternated --cli-repeats times ->
+    the fastest command's CPU time `cli` [s] and its part inside simulationStep `cli_in`, the
+    fastest raw stepping's `raw` [s] and `raw_in`, and the number of `attempts`."""
+    cli_runs, raw_runs = [], []
+    for _ in range(args.cli_repeats):
+        cli, cli_in, attempts, routes = run_command(args)
+        cli_runs.append((cli, cli_in))
+        raw_runs.append(raw_attempts(backend, attempts, routes))
+    (cli, cli_in), (raw, raw_in) = min(cli_runs), min(raw_runs)
+    return dict(cli=cli, cli_in=cli_in, raw=raw, raw_in=raw_in, attempts=len(attempts))
 
 
 def main() -> None:
@@ -205,6 +223,7 @@ def main() -> None:
     ap.add_argument("--density", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3, help="interleaved (collect, raw) runs per episode")
     ap.add_argument("--cli-routes", type=int, default=8, help="routes per town for the whole command")
+    ap.add_argument("--cli-repeats", type=int, default=2, help="(command, raw) runs, alternated; the fastest of each is kept")
     ap.add_argument("--cli-workers", type=int, default=1,
                     help="more share the machine's cores, which makes CPU time grow with the load")
     ap.add_argument("--no-cli", action="store_true", help="leave the whole command out")
