@@ -23,8 +23,10 @@ steps, in this process, where each net is already loaded), alternated --cli-repe
 the fastest of each kept. Beside it, with one worker, the ratio of each one's time over its
 time inside simulationStep, timed within each run. Target: ratio <= 1.2.
 
-Times are CPU time (this process's, or the command's and its workers'), so load from other
-processes on a shared machine does not skew the ratios.
+Times are CPU time (this process's, or the command's and its workers'): load from other
+processes skews it less than wall time, but still does (shared caches, a virtual machine's
+cores), so that ratios of separate runs vary by tens of percent on a busy machine; the
+splits timed within each run vary far less.
 
     python bench/collect_speed.py [--town grid --town spider --town random] [--episodes 3]
         [--repeats 3] [--cli-routes 8] [--cli-repeats 2] [--cli-workers 1] [--no-cli]
@@ -221,7 +223,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3, help="routes per town, one seed each (0: the whole command only)")
     ap.add_argument("--route-length", type=float, default=400.0)
     ap.add_argument("--density", type=float, default=10.0)
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved (collect, raw) runs per episode")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved (collect, raw, read) runs per episode")
     ap.add_argument("--cli-routes", type=int, default=8, help="routes per town for the whole command")
     ap.add_argument("--cli-repeats", type=int, default=2, help="(command, raw) runs, alternated; the fastest of each is kept")
     ap.add_argument("--cli-workers", type=int, default=1,
