@@ -30,6 +30,7 @@ EGO = "ego"
 _POS, _ANG, _SPD = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
 _STATE = {"r": "r", "R": "r", "u": "r", "y": "y", "Y": "y"}  # anything else lets the ego go
 _GO = {"r": 0, "y": 1, "g": 2}
+_DEG = math.pi / 180.0  # [rad / degree] what math.radians multiplies by
 # The SUMO expert's lane changes (TraCI lane change mode bits): strategic ones only (1), so it
 # changes lane where its route needs it and never for speed, to cooperate or to keep right,
 # which would take it off the route polyline (`route_connections`); TraCI requests respect
@@ -38,6 +39,7 @@ EXPERT_LANE_CHANGE_MODE = 1 | 2 << 8 | 1 << 10
 SUMO_DEFAULT_SPEED_MODE = 31  # every safety check on (an external ego has 0: none)
 RECOVER_DISTANCE = 10.0  # [m] from its planned lanes, the expert's fork puts the ego back on them
 CENTRED = 0.05  # [m] off its lane's centre line, the fork's ego is not centred first
+NEAR_LINE = 20.0  # [m] per axis from a route line's midpoint the ego may cross it (a step never moves that far)
 
 
 class SumoBackend(Backend):
@@ -114,6 +116,7 @@ class SumoBackend(Backend):
         geometry = self._route_geometry(route.town, route.edges)
         dense, self._route_lights, start_lane = geometry.route, geometry.lights, geometry.start_lane
         self._lights_ahead = RouteLights(geometry)
+        self._light_mids = [(mx, my) for *_, mx, my in self._route_lights]  # [m] each route line's midpoint
         self._route_lanes = RouteLanes(geometry)
         self._plan = list(route.edges)
         self._plan_index = {e: i for i, e in enumerate(self._plan)}
@@ -153,10 +156,14 @@ class SumoBackend(Backend):
         self._expert = expert
         self._hand_ego(expert)
         self._step0 = self._n_steps  # the ego's clock starts here
-        self._static: dict[str, tuple[int, float, float]] = {}
+        self._static: dict[str, tuple[int, float, float, float]] = {}
         self._yielding = EgoYielding(EGO)  # background traffic braking for an external ego
         self._stop_lines = stop_lines(net_path)
-        self._tls_lines, self._tls_reach = lines_by_tls(self._stop_lines)
+        tls_lines, tls_reach = lines_by_tls(self._stop_lines)
+        # per junction: centre x, y [m], the squared distance [m^2] beyond which none of its
+        # lines is within the radius, and (link, line, its first end x, y) per link
+        self._tls_near = [(tls, tx, ty, (self.radius + tls_reach[tls]) ** 2, [(k, s, s.x1, s.y1) for k, s in lines])
+                          for tls, (tx, ty, lines) in tls_lines.items()]
         self._state = self._read_state()
         return dense
 
@@ -353,31 +360,37 @@ class SumoBackend(Backend):
             sub = ctx[EGO]
         cos, sin = math.cos, math.sin
         length, width = EGO_VTYPE["length"], EGO_VTYPE["width"]
-        yaw = math.radians(90.0 - sub[_ANG])
+        yaw = (90.0 - sub[_ANG]) * _DEG
         fx, fy = sub[_POS]
         ego = EgoState(fx - 0.5 * length * cos(yaw), fy - 0.5 * length * sin(yaw), yaw, sub[_SPD], length, width)
-        static, ids, rows, cls = self._static, [], [], []
+        static, ids, flat, cls = self._static, [], [], []  # flat: 6 numbers per actor, a row of `actors`
         for vid, r in ctx.items():
-            if vid == EGO:
+            st = static.get(vid) or (None if vid == EGO else self._static_of(vid))
+            if st is None:
                 continue
-            st = static.get(vid)
-            if st is None:  # class and size never change: ask SUMO once per vehicle
-                try:
-                    st = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
-                          libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
-                except libsumo.TraCIException:
-                    # in the context results yet unknown to SUMO (seen once, on longest-random2,
-                    # which ended that episode as an error): not in the simulation, so no actor
-                    continue
-                static[vid] = st
-            (px, py), a = r[_POS], math.radians(90.0 - r[_ANG])
-            half = 0.5 * st[1]
+            (px, py), a = r[_POS], (90.0 - r[_ANG]) * _DEG
+            half = st[3]
             ids.append(vid)
-            rows.append((px - half * cos(a), py - half * sin(a), a, st[1], st[2], r[_SPD]))
+            flat.extend((px - half * cos(a), py - half * sin(a), a, st[1], st[2], r[_SPD]))
             cls.append(st[0])
         return SimState(time=(self._n_steps - self._step0) * self.dt, ego=ego, actor_ids=ids,
-                        actor_classes=np.array(cls, dtype=np.int8), actors=np.array(rows, dtype=np.float64).reshape(-1, 6),
+                        actor_classes=np.array(cls, dtype=np.int8),
+                        actors=np.fromiter(flat, dtype=np.float64, count=len(flat)).reshape(-1, 6),
                         stop_lines=self._next_stop_lines(ego))
+
+    def _static_of(self, vid: str) -> tuple[int, float, float, float] | None:
+        """A background vehicle's class id, length, width and half length [m], asked of SUMO
+        once per vehicle (they never change); None for one SUMO does not know."""
+        try:
+            length = libsumo.vehicle.getLength(vid)
+            st = (CLASS_ID[VCLASS_TO_CLASS.get(libsumo.vehicle.getVehicleClass(vid), "car")],
+                  length, libsumo.vehicle.getWidth(vid), 0.5 * length)
+        except libsumo.TraCIException:
+            # in the context results yet unknown to SUMO (seen once, on longest-random2, which
+            # ended that episode as an error): not in the simulation, so no actor
+            return None
+        self._static[vid] = st
+        return st
 
     def _context_by_hand(self) -> dict[str, dict]:
         """What the ego's context subscription holds (position, angle, speed of the ego and of
@@ -402,10 +415,16 @@ class SumoBackend(Backend):
         on the second pass can cross the end of the first pass's line, which is not the light
         of the ego's lane (closed-loop behaviour 5).
         """
+        lights, x, y = self._lights_ahead, ego.x, ego.y
+        lights.track.hint(x, y)  # followed every step: where it looks next depends on it
+        near = [i for i, (mx, my) in enumerate(self._light_mids)
+                if abs(mx - x) < NEAR_LINE and abs(my - y) < NEAR_LINE]
+        if not near:  # the common case: no route line close enough to be crossed this step
+            return []
         out = []
-        for i in self._lights_ahead.scored(ego.x, ego.y):
-            _s, tls, link, line, mx, my = self._route_lights[i]
-            if abs(mx - ego.x) < 20.0 and abs(my - ego.y) < 20.0:  # [m] a step never moves that far
+        for i in lights.scored_at(lights.foot(x, y)):
+            if i in near:
+                _s, tls, link, line, _mx, _my = self._route_lights[i]
                 state = _STATE.get(libsumo.trafficlight.getRedYellowGreenState(tls)[link], "g")
                 out.append(StopLine(line.id, line.x1, line.y1, line.x2, line.y2, state))
         return out
@@ -414,13 +433,13 @@ class SumoBackend(Backend):
         ego = self._state.ego
         states: dict[str, str] = {}
         by_lane: dict[str, StopLine] = {}  # one line per incoming lane, though a lane has several links
-        r2 = self.radius * self.radius
-        for tls, (tx, ty, lines) in self._tls_lines.items():
-            if (tx - ego.x) ** 2 + (ty - ego.y) ** 2 > (self.radius + self._tls_reach[tls]) ** 2:
+        r2, ex, ey = self.radius * self.radius, ego.x, ego.y
+        for tls, tx, ty, reach2, lines in self._tls_near:
+            if (tx - ex) ** 2 + (ty - ey) ** 2 > reach2:
                 continue  # no stop line of this junction can be within the radius
             state_str = states[tls] = libsumo.trafficlight.getRedYellowGreenState(tls)
-            for link, s in lines:
-                if (s.x1 - ego.x) ** 2 + (s.y1 - ego.y) ** 2 > r2:
+            for link, s, x1, y1 in lines:
+                if (x1 - ex) ** 2 + (y1 - ey) ** 2 > r2:
                     continue
                 state = _STATE.get(state_str[link], "g")
                 seen = by_lane.get(s.id)
