@@ -7,6 +7,7 @@ coordinates with 2 bits of sub-pixel precision.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -86,8 +87,14 @@ def box_corners_xy(boxes: np.ndarray) -> np.ndarray:
 
 
 def fill_boxes(img: np.ndarray, pixel_corners: np.ndarray, value: int = 1) -> None:
-    """One fillConvexPoly per box (one call with many would fill even-odd, leaving holes)."""
-    for poly in _fixed(pixel_corners):
+    """One fillConvexPoly per box (one call with many would fill even-odd, leaving holes); boxes
+    wholly outside the image are skipped, as they draw nothing."""
+    polys = _fixed(pixel_corners)  # (N, 4, 2) col, row
+    lo, hi = polys.min(axis=1) >> _SHIFT, polys.max(axis=1) >> _SHIFT  # (N, 2) [px], rounded down
+    h, w = img.shape[:2]
+    # 2 px to spare for OpenCV's rounding of the corners
+    seen = (hi[:, 0] >= -2) & (hi[:, 1] >= -2) & (lo[:, 0] < w + 2) & (lo[:, 1] < h + 2)
+    for poly in polys[seen]:
         cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
@@ -114,34 +121,49 @@ class MapRaster:
                     cv2.polylines(marks, [_fixed(self._to_img(border))], False, 1, cfg.marking_width,
                                   lineType=cv2.LINE_8, shift=_SHIFT)
         layers[..., 0], layers[..., 1] = road, marks & road
-        self.layers = layers
+        self.layers = layers  # (H, W, 2) road, markings
+        self._both = (road | (layers[..., 1] << 1)).view(np.int8)  # (H, W) road + 2 markings
+        n = cfg.size
+        self._view_corners = np.array([[0, 0], [n, 0], [0, n], [n, n]], dtype=np.float64)  # (col, row) [px]
+        self._origin = float(self.x0), float(self.y0), h, w  # [m], [m], [px], [px]
 
     def _to_img(self, xy: np.ndarray) -> np.ndarray:
         k = self.cfg.pixels_per_metre
         return np.stack([(xy[:, 0] - self.x0) * k, self.height - (xy[:, 1] - self.y0) * k], axis=1)
 
-    def crop(self, m_world: np.ndarray) -> np.ndarray:
-        """(size, size, 2) road and markings for the BEV whose world->pixel map is m_world.
+    def crop_into(self, m_world: np.ndarray, road: np.ndarray, markings: np.ndarray) -> None:
+        """Road and markings (size, size) uint8 of the BEV whose world->pixel map is m_world,
+        written into `road` and `markings`.
 
         Only the window of the town image around the view is handed to warpAffine: faster,
         and OpenCV cannot remap from images wider than 32767 px (a long highway is)."""
+        both = self._crop_both(m_world)
+        np.bitwise_and(both, 1, out=road, casting="unsafe")
+        np.right_shift(both, 1, out=markings, casting="unsafe")
+
+    def _crop_both(self, m_world: np.ndarray) -> np.ndarray:
+        """(size, size) int8 road + 2 markings."""
         k, n = self.cfg.pixels_per_metre, self.cfg.size
         # the view's corners back in town-image pixels -> a bounding window
         inv = cv2.invertAffineTransform(m_world)
-        corners = apply(inv, np.array([[0, 0], [n, 0], [0, n], [n, n]], dtype=np.float64))
-        u = (corners[:, 0] - self.x0) * k
-        v = self.height - (corners[:, 1] - self.y0) * k
-        h_img, w_img = self.layers.shape[:2]
-        u0, u1 = int(max(np.floor(u.min()) - 2, 0)), int(min(np.ceil(u.max()) + 2, w_img))
-        v0, v1 = int(max(np.floor(v.min()) - 2, 0)), int(min(np.ceil(v.max()) + 2, h_img))
+        xs, ys = apply(inv, self._view_corners).T.tolist()  # [m]
+        # u = (x - x0) k rises with x, v = height - (y - y0) k falls with y: the extreme corners
+        # bound the window
+        x0, y0, h_img, w_img = self._origin
+        u0, u1 = max(math.floor((min(xs) - x0) * k) - 2, 0), min(math.ceil((max(xs) - x0) * k) + 2, w_img)
+        v0 = max(math.floor(h_img - (max(ys) - y0) * k) - 2, 0)
+        v1 = min(math.ceil(h_img - (min(ys) - y0) * k) + 2, h_img)
         if u1 <= u0 or v1 <= v0:
-            return np.zeros((n, n, 2), np.uint8)  # the view lies off the map
+            return np.zeros((n, n), np.int8)  # the view lies off the map
         # window pixel (a, b) -> world: x = x0 + (a + u0) / k, y = y0 + (height - b - v0) / k
         to_world = np.array([[1 / k, 0, self.x0 + u0 / k], [0, -1 / k, self.y0 + (self.height - v0) / k]])
         m = m_world[:, :2] @ to_world[:, :2]
         t = m_world[:, :2] @ to_world[:, 2] + m_world[:, 2]
         full = np.concatenate([m, t[:, None]], axis=1)
-        return cv2.warpAffine(self.layers[v0:v1, u0:u1], full, (n, n), flags=cv2.INTER_NEAREST,
+        # both layers in one byte, one warp: OpenCV samples signed 8-bit images with the
+        # fixed-point coordinates of its 2-channel path, at less than half its cost (its
+        # unsigned 1-channel path computes them in floating point and rounds otherwise)
+        return cv2.warpAffine(self._both[v0:v1, u0:u1], full, (n, n), flags=cv2.INTER_NEAREST,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
@@ -172,8 +194,7 @@ def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np
     n = cfg.size
     m = world_to_pixel_matrix(cfg, *obj.ego)
     bev = np.zeros((8, n, n), dtype=np.uint8) if out is None else out
-    static = map_raster.crop(m)
-    bev[ROAD], bev[MARKINGS] = static[..., 0], static[..., 1]
+    map_raster.crop_into(m, bev[ROAD], bev[MARKINGS])
     if len(obj.route) >= 2:
         thick = max(int(round(cfg.route_width * cfg.pixels_per_metre)), 1)
         cv2.polylines(bev[ROUTE], [_fixed(apply(m, obj.route))], False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
@@ -184,8 +205,10 @@ def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np
     if obj.stop_lines:
         thick = max(int(round(cfg.stop_line_width * cfg.pixels_per_metre)), 1)
         ends = _fixed(apply(m, np.array([sl[:4] for sl in obj.stop_lines], dtype=np.float64).reshape(-1, 2, 2)))
-        for (p, q), sl in zip(ends.tolist(), obj.stop_lines):
-            ch = LIGHT_CHANNEL.get(sl[4])
-            if ch is not None:
-                cv2.line(bev[ch], p, q, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+        by_channel: dict[int, list[np.ndarray]] = {}
+        for end, sl in zip(ends, obj.stop_lines):
+            by_channel.setdefault(LIGHT_CHANNEL.get(sl[4], -1), []).append(end)
+        by_channel.pop(-1, None)  # a state without a light channel is not drawn
+        for ch, segments in by_channel.items():  # a 2-point polyline is drawn as cv2.line draws it
+            cv2.polylines(bev[ch], segments, False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
     return bev
