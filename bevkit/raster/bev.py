@@ -57,6 +57,16 @@ class BEVConfig:
         return asdict(self)
 
 
+def pack_bev(bev: np.ndarray) -> np.ndarray:
+    """(..., 8, H, W) uint8 0/1 -> (..., 8, ceil(H*W/8)) bit-packed per channel."""
+    return np.packbits(bev.reshape(*bev.shape[:-2], -1), axis=-1)
+
+
+def unpack_bev(packed: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(..., 8, ceil(H*W/8)) packed -> (..., 8, H, W) uint8 0/1."""
+    return np.unpackbits(packed, axis=-1, count=height * width).reshape(*packed.shape[:-1], height, width)
+
+
 def world_to_pixel_matrix(cfg: BEVConfig, ego_x: float, ego_y: float, ego_yaw: float) -> np.ndarray:
     """2 x 3 affine map: world (x, y) [m] -> BEV pixel (col, row) for this ego pose."""
     c, s = np.cos(ego_yaw), np.sin(ego_yaw)

@@ -18,6 +18,7 @@ ENLARGE_METHODS = ("components", "boxes")
 MIN_AREA = 200  # [px] components grow until they pass this (8 m^2 at 5 px/m)
 MIN_BOX = (4.9, 2.12)  # [m] privileged variant: every box at least the CARLA car
 _KERNEL = np.ones((3, 3), np.uint8)
+_FIRST_PAD = 8  # [px] (a bicycle passes MIN_AREA after 4 dilations)
 
 
 def components(occupancy: np.ndarray) -> tuple[int, np.ndarray]:
@@ -29,35 +30,49 @@ def components(occupancy: np.ndarray) -> tuple[int, np.ndarray]:
 
 def enlarge_components(labels: np.ndarray, count: int, min_area: int = MIN_AREA,
                        max_iterations: int = 40) -> np.ndarray:
-    """Dilate every component whose area is at most `min_area` until it passes it. Grown
-    pixels never take over another component's pixels."""
-    area = np.bincount(labels.ravel(), minlength=count + 1)
-    small = [i for i in range(1, count + 1) if area[i] <= min_area]
-    if not small:
+    """Dilate every component whose area is at most `min_area` until it passes it, one after
+    another in label order. Grown pixels never take over another component's pixels."""
+    area = np.bincount(labels[labels > 0], minlength=count + 1)
+    small = np.flatnonzero(area[1:count + 1] <= min_area) + 1
+    if not len(small):
         return labels
     out = labels.copy()
-    h, w = labels.shape
-    pad = max_iterations + 2
-    for i in small:
-        ys, xs = np.nonzero(labels == i)
-        if not len(ys):
+    for i in small.tolist():
+        x, y, w, h = cv2.boundingRect((labels == i).view(np.uint8))
+        if w == 0:
             continue
-        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + 1 + pad, h)
-        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + 1 + pad, w)
-        region = out[y0:y1, x0:x1]
-        free = ((region == 0) | (region == i)).astype(np.uint8)
-        mask = (labels[y0:y1, x0:x1] == i).astype(np.uint8)
-        size = int(area[i])
-        for _ in range(max_iterations):
-            grown = cv2.dilate(mask, _KERNEL) & free
-            new = int(cv2.countNonZero(grown))
-            if new == size:
-                break  # boxed in by other vehicles or the image edge
-            mask, size = grown, new
-            if size > min_area:
+        # a window of _FIRST_PAD px around the component holds its growth but for the rare
+        # component that needs more dilations; that one grows again in the widest window
+        for pad in (_FIRST_PAD, max_iterations + 2):
+            if _grow(labels, out, i, (y, y + h, x, x + w), int(area[i]), min_area, max_iterations, pad):
                 break
-        region[mask.astype(bool)] = i
     return out
+
+
+def _grow(labels: np.ndarray, out: np.ndarray, i: int, box: tuple[int, int, int, int], size: int, min_area: int,
+          max_iterations: int, pad: int) -> bool:
+    """Grow component `i` of `labels` (`size` px, bounding box rows y0:y1, cols x0:x1) into
+    the free pixels of `out`, within the box and `pad` px around it. After j dilations the
+    component lies within j px of its box, so dilations up to the pad see all they would in
+    the whole image; when growth would need more, nothing is written: -> False."""
+    h, w = labels.shape
+    y0, y1, x0, x1 = box
+    window = slice(max(y0 - pad, 0), min(y1 + pad, h)), slice(max(x0 - pad, 0), min(x1 + pad, w))
+    region = out[window]
+    free = ((region == 0) | (region == i)).astype(np.uint8)
+    mask = (labels[window] == i).astype(np.uint8)
+    for step in range(max_iterations):
+        if step == pad:
+            return False
+        grown = cv2.dilate(mask, _KERNEL) & free
+        new = int(cv2.countNonZero(grown))
+        if new == size:
+            break  # boxed in by other vehicles or the image edge
+        mask, size = grown, new
+        if size > min_area:
+            break
+    region[mask.astype(bool)] = i
+    return True
 
 
 def box_instances(boxes: np.ndarray, m_world: np.ndarray, size: int) -> np.ndarray:
@@ -96,39 +111,42 @@ class ColourTracker:
 
     def assign(self, labels: np.ndarray, count: int) -> np.ndarray:
         """-> colours per label (count + 1,), [0] = 0."""
-        colours = np.zeros(count + 1, np.uint8)
         if count == 0:
-            self.prev_labels, self.prev_colours = labels, colours
-            return colours
+            self.prev_labels, self.prev_colours = labels, np.zeros(1, np.uint8)
+            return self.prev_colours
         fg = labels > 0
-        cur = labels[fg].astype(np.int64)
+        cur = labels[fg]  # (P,) the foreground pixels' labels
         area = np.bincount(cur, minlength=count + 1)
-        kept = np.zeros(count + 1, np.uint8)  # the colour each component could keep, 0 = none
+        kept = [0] * (count + 1)  # the colour each component could keep, 0 = none
         if self.prev_labels is not None:
             kp = len(self.prev_colours)
-            joint = np.bincount(cur * kp + self.prev_labels[fg].astype(np.int64), minlength=(count + 1) * kp).reshape(count + 1, kp)
+            joint = np.bincount(cur.astype(np.intp) * kp + self.prev_labels[fg], minlength=(count + 1) * kp)
+            joint = joint.reshape(count + 1, kp)  # (label, previous label) overlaps [px]
             joint[:, 0] = 0  # overlap with the previous background does not count
             best = joint.argmax(axis=1)
             covers = (best > 0) & (joint[np.arange(count + 1), best] * 2 > area)
-            kept = np.where(covers, self.prev_colours[best], 0).astype(np.uint8)
-        distinct = np.arange(1, count + 1)  # label order: the frames that fit the palette are drawn as always
+            kept = np.where(covers, self.prev_colours[best], 0).tolist()
+        distinct = range(1, count + 1)  # label order: the frames that fit the palette are drawn as always
         if count > len(PALETTE) and self.centre is not None:
-            distinct = self._nearest_first(np.nonzero(fg), cur, count, area)[:len(PALETTE)]  # the others stay 0
+            distinct = self._nearest_first(np.nonzero(fg), cur, count, area)[:len(PALETTE)].tolist()  # the others stay 0
+        chosen = [0] * (count + 1)
         used: set[int] = set()
         for c in distinct:
-            if kept[c] and int(kept[c]) not in used:
-                colours[c] = kept[c]
-                used.add(int(kept[c]))
+            if kept[c] and kept[c] not in used:
+                chosen[c] = kept[c]
+                used.add(kept[c])
         for c in distinct:
-            if colours[c] == 0:
-                colours[c] = self.draw([k for k in range(1, len(PALETTE) + 1) if k not in used])
-                used.add(int(colours[c]))
+            if chosen[c] == 0:
+                chosen[c] = int(self.draw([k for k in range(1, len(PALETTE) + 1) if k not in used]))
+                used.add(chosen[c])
+        colours = np.array(chosen, np.uint8)
         self.prev_labels, self.prev_colours = labels, colours
         return colours
 
     def draw(self, free: list[int]) -> int:
         """A colour for a component that keeps none: a random free one (any when none is free)."""
-        return self.rng.choice(free) if free else self.rng.integers(1, len(PALETTE) + 1)
+        # free[integers(len(free))] is the draw of rng.choice(free), at a fifth of its cost
+        return free[self.rng.integers(len(free))] if free else self.rng.integers(1, len(PALETTE) + 1)
 
     def _nearest_first(self, pixels: tuple[np.ndarray, np.ndarray], cur: np.ndarray, count: int,
                        area: np.ndarray) -> np.ndarray:

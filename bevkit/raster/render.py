@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import zlib
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -11,7 +12,8 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends.base import LaneGeometry, MapGeometry
-from bevkit.raster.bev import VEHICLES, BEVConfig, FrameObjects, MapRaster, render_bev, world_to_pixel_matrix
+from bevkit.raster.bev import (VEHICLES, BEVConfig, FrameObjects, MapRaster, pack_bev, render_bev, unpack_bev,
+                               world_to_pixel_matrix)
 from bevkit.raster.instances import (ENLARGE_METHODS, MIN_AREA, ColourTracker, box_instances, components,
                                      enlarge_components)
 from bevkit.stores.dataset import Dataset
@@ -61,9 +63,14 @@ class RasterConfig:
 
 @dataclass
 class EpisodeRaster:
-    bev: np.ndarray  # (F, 8, H, W) uint8 0/1
+    packed: np.ndarray  # (F, 8, ceil(H*W/8)) uint8: the 8 binary channels bit-packed per channel, as stored
     savi: np.ndarray  # (F, H, W) uint8 palette index, 0 = background
     instances: np.ndarray  # (F, H, W) uint8 instance id, 0 = background
+
+    @cached_property
+    def bev(self) -> np.ndarray:
+        """(F, 8, H, W) uint8 0/1, unpacked on first use."""
+        return unpack_bev(self.packed, *self.savi.shape[1:])
 
 
 def map_from_tables(town: str, lanes: pa.Table) -> MapGeometry:
@@ -171,7 +178,10 @@ class EpisodeRasterizer:
         count = frames.num_rows
         pose = np.column_stack([np.asarray(frames[c]) for c in ("ego_x", "ego_y", "ego_yaw")]).tolist()
         progress = np.asarray(frames["progress"]).tolist()
-        bev = np.zeros((count, 8, n, n), np.uint8)
+        # the BEV is drawn into one frame and packed frame by frame: an episode's raster takes
+        # a third of the memory, and memory written for the first time costs page faults
+        frame_bev = np.zeros((8, n, n), np.uint8)
+        packed = np.zeros((count, 8, (n * n + 7) // 8), np.uint8)
         savi = np.zeros((count, n, n), np.uint8)
         inst = np.zeros((count, n, n), np.uint8)
         a_bounds, boxes_all, ped_all = _by_frame(actors, count)
@@ -185,8 +195,10 @@ class EpisodeRasterizer:
             obj = FrameObjects(ego=tuple(pose[i]), boxes=boxes_all[lo:hi], is_pedestrian=ped_all[lo:hi],
                                route=route_window(r_xy, r_s, progress[i], cfg.bev.reach),
                                stop_lines=l_rows[l_bounds[i]:l_bounds[i + 1]])
-            frame.render(obj, bev[i], savi[i], inst[i])
-        return EpisodeRaster(bev=bev, savi=savi, instances=inst)
+            frame_bev.fill(0)
+            frame.render(obj, frame_bev, savi[i], inst[i])
+            packed[i] = pack_bev(frame_bev)
+        return EpisodeRaster(packed=packed, savi=savi, instances=inst)
 
 
 def _by_frame(actors: pa.Table, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
-from bevkit.raster.bev import CHANNELS
+from bevkit.raster.bev import CHANNELS, unpack_bev
 from bevkit.raster.instances import PALETTE
 from bevkit.raster.render import EpisodeRaster, RasterConfig
 from bevkit.stores.dataset import Dataset
@@ -32,12 +32,11 @@ CHUNK = 64  # frames per chunk
 def write_episode(path: Path, raster: EpisodeRaster, params: dict) -> int:
     """Write one episode atomically; returns the bytes on disk."""
     path = Path(path)
-    count, _, h, w = raster.bev.shape
+    count, h, w = raster.savi.shape
     with atomic_dir(path) as tmp:
         g = zarr.open_group(tmp, mode="w")
-        packed = np.packbits(raster.bev.reshape(count, 8, h * w), axis=-1)
         codec = ZstdCodec(level=3)
-        for name, data in (("bev", packed), ("savi", raster.savi), ("instances", raster.instances)):
+        for name, data in (("bev", raster.packed), ("savi", raster.savi), ("instances", raster.instances)):
             arr = g.create_array(name, shape=data.shape, chunks=(CHUNK,) + data.shape[1:], dtype=data.dtype,
                                  compressors=codec)
             if count:
@@ -61,11 +60,6 @@ def open_episode(path: Path) -> zarr.Group:
     if missing:
         raise SchemaError.in_file(path, SCHEMA, f"BEV store lacks arrays {missing}")
     return g
-
-
-def unpack_bev(packed: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(..., 8, H*W/8) packed -> (..., 8, H, W) uint8 0/1."""
-    return np.unpackbits(packed, axis=-1, count=height * width).reshape(*packed.shape[:-1], height, width)
 
 
 class BEVStore:

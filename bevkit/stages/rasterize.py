@@ -34,7 +34,7 @@ def rasterize_episode(task: RasterTask) -> dict:
     raster = rasterizer.run(*tables, episode_seed=colour_seed(task.config, task.episode))
     seconds = time.perf_counter() - t0
     nbytes = write_episode(Dataset(root).bev_episode(task.bev, task.episode), raster, task.config.params())
-    return dict(frames=len(raster.bev), bytes=nbytes, seconds=seconds)
+    return dict(frames=len(raster.savi), bytes=nbytes, seconds=seconds)
 
 
 def rasterize_episodes(root: Path, cfg: RasterConfig, episodes: list[str], bev: str = "bev", workers: int = 1,
