@@ -86,26 +86,32 @@ def _fixed(px: np.ndarray) -> np.ndarray:
     return np.round(px * _ONE).astype(np.int32)
 
 
+_SIGNS_L = np.array([1.0, 1.0, -1.0, -1.0])  # the corners' offsets along the box, in half lengths
+_SIGNS_W = np.array([1.0, -1.0, -1.0, 1.0])  # and across it, in half widths
+
+
 def box_corners_xy(boxes: np.ndarray) -> np.ndarray:
     """Boxes (N, >=5) x, y, yaw, length, width -> corners (N, 4, 2)."""
     c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
-    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
-    lx = np.stack([hl, hl, -hl, -hl], axis=1)
-    ly = np.stack([hw, -hw, -hw, hw], axis=1)
-    return np.stack([boxes[:, :1] + lx * c[:, None] - ly * s[:, None],
-                     boxes[:, 1:2] + lx * s[:, None] + ly * c[:, None]], axis=-1)
+    lx = boxes[:, 3:4] / 2 * _SIGNS_L  # (N, 4) [m] along the box
+    ly = boxes[:, 4:5] / 2 * _SIGNS_W  # across it
+    corners = np.empty((len(boxes), 4, 2))
+    corners[..., 0] = boxes[:, :1] + lx * c[:, None] - ly * s[:, None]
+    corners[..., 1] = boxes[:, 1:2] + lx * s[:, None] + ly * c[:, None]
+    return corners
 
 
-def fill_boxes(img: np.ndarray, pixel_corners: np.ndarray, value: int = 1) -> None:
-    """One fillConvexPoly per box (one call with many would fill even-odd, leaving holes); boxes
-    wholly outside the image are skipped, as they draw nothing."""
-    polys = _fixed(pixel_corners)  # (N, 4, 2) col, row
-    lo, hi = polys.min(axis=1) >> _SHIFT, polys.max(axis=1) >> _SHIFT  # (N, 2) [px], rounded down
-    h, w = img.shape[:2]
-    # 2 px to spare for OpenCV's rounding of the corners
-    seen = (hi[:, 0] >= -2) & (hi[:, 1] >= -2) & (lo[:, 0] < w + 2) & (lo[:, 1] < h + 2)
-    for poly in polys[seen]:
+def fill_polys(img: np.ndarray, polys: np.ndarray, value: int = 1) -> None:
+    """One fillConvexPoly per fixed-point polygon of `polys` (N, P, 2) (one call with many
+    would fill even-odd, leaving holes)."""
+    for poly in polys:
         cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def on_image(polys: np.ndarray, size: int) -> np.ndarray:
+    """(N,) bool: which fixed-point polygons (N, P, 2) may touch a size x size image (those
+    wholly outside draw nothing); 2 px to spare for OpenCV's rounding of their corners."""
+    return (polys.max(axis=1) >= -2 * _ONE).all(axis=1) & (polys.min(axis=1) < (size + 2) * _ONE).all(axis=1)
 
 
 class MapRaster:
@@ -199,19 +205,23 @@ class FrameObjects:
     stop_lines: list[tuple[float, float, float, float, str]]  # x1, y1, x2, y2, state
 
 
-def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np.ndarray | None = None) -> np.ndarray:
-    """Draw the 8 channels into `out` (8, H, W) uint8 (zeroed by the caller) and return it."""
-    n = cfg.size
-    m = world_to_pixel_matrix(cfg, *obj.ego)
-    bev = np.zeros((8, n, n), dtype=np.uint8) if out is None else out
-    map_raster.crop_into(m, bev[ROAD], bev[MARKINGS])
-    if len(obj.route) >= 2:
+def draw_static(cfg: BEVConfig, map_raster: MapRaster, m: np.ndarray, route: np.ndarray, out: np.ndarray) -> None:
+    """Road, markings and route (`route` (M, 2) world) through the world->pixel map `m` into
+    channels 0..2 of `out` (>= 3, H, W) uint8, the route channel zeroed by the caller."""
+    map_raster.crop_into(m, out[ROAD], out[MARKINGS])
+    if len(route) >= 2:
         thick = max(int(round(cfg.route_width * cfg.pixels_per_metre)), 1)
-        cv2.polylines(bev[ROUTE], [_fixed(apply(m, obj.route))], False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+        cv2.polylines(out[ROUTE], [_fixed(apply(m, route))], False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def draw_actors(cfg: BEVConfig, m: np.ndarray, obj: FrameObjects, out: np.ndarray) -> None:
+    """Vehicles, pedestrians and stop lines of `obj` through the world->pixel map `m` into
+    `out` (8, H, W) uint8, those channels zeroed by the caller."""
     if len(obj.boxes):
-        corners = apply(m, box_corners_xy(obj.boxes))
-        fill_boxes(bev[VEHICLES], corners[~obj.is_pedestrian])
-        fill_boxes(bev[PEDESTRIANS], corners[obj.is_pedestrian])
+        polys = _fixed(apply(m, box_corners_xy(obj.boxes)))  # (N, 4, 2)
+        seen = on_image(polys, cfg.size)
+        fill_polys(out[VEHICLES], polys[seen & ~obj.is_pedestrian])
+        fill_polys(out[PEDESTRIANS], polys[seen & obj.is_pedestrian])
     if obj.stop_lines:
         thick = max(int(round(cfg.stop_line_width * cfg.pixels_per_metre)), 1)
         ends = _fixed(apply(m, np.array([sl[:4] for sl in obj.stop_lines], dtype=np.float64).reshape(-1, 2, 2)))
@@ -220,5 +230,38 @@ def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np
             by_channel.setdefault(LIGHT_CHANNEL.get(sl[4], -1), []).append(end)
         by_channel.pop(-1, None)  # a state without a light channel is not drawn
         for ch, segments in by_channel.items():  # a 2-point polyline is drawn as cv2.line draws it
-            cv2.polylines(bev[ch], segments, False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+            cv2.polylines(out[ch], segments, False, 1, thick, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+class StaticLayers:
+    """The road, markings and route last drawn, kept for the next frame: while the ego stands
+    still (two frames in five of a SUMO dataset, waiting at lights and in queues) they are
+    copied, not drawn again. Keyed on the bytes of the world->pixel map and the route."""
+
+    def __init__(self, cfg: BEVConfig, map_raster: MapRaster):
+        self.cfg, self.map_raster = cfg, map_raster
+        self.layers = np.zeros((3, cfg.size, cfg.size), np.uint8)  # road, markings, route
+        self._key: tuple | None = None
+
+    def draw(self, m: np.ndarray, route: np.ndarray, out: np.ndarray) -> None:
+        """As `draw_static`."""
+        key = (m.tobytes(), route.shape, route.tobytes())
+        if key != self._key:
+            self.layers[ROUTE] = 0
+            draw_static(self.cfg, self.map_raster, m, route, self.layers)
+            self._key = key
+        out[:ROUTE + 1] = self.layers
+
+
+def render_bev(cfg: BEVConfig, map_raster: MapRaster, obj: FrameObjects, out: np.ndarray | None = None,
+               static: StaticLayers | None = None) -> np.ndarray:
+    """Draw the 8 channels into `out` (8, H, W) uint8 (zeroed by the caller) and return it;
+    through `static` (of this `map_raster`) when given, to reuse the frame before's."""
+    m = world_to_pixel_matrix(cfg, *obj.ego)
+    bev = np.zeros((8, cfg.size, cfg.size), dtype=np.uint8) if out is None else out
+    if static is None:
+        draw_static(cfg, map_raster, m, obj.route, bev)
+    else:
+        static.draw(m, obj.route, bev)
+    draw_actors(cfg, m, obj, bev)
     return bev

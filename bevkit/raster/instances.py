@@ -110,18 +110,20 @@ class ColourTracker:
         self.prev_colours = np.zeros(1, np.uint8)  # label -> colour, [0] = background
 
     def assign(self, labels: np.ndarray, count: int) -> np.ndarray:
-        """-> colours per label (count + 1,), [0] = 0."""
+        """Labels (H, W) uint8 -> colours per label (count + 1,), [0] = 0."""
         if count == 0:
             self.prev_labels, self.prev_colours = labels, np.zeros(1, np.uint8)
             return self.prev_colours
         fg = labels > 0
         cur = labels[fg]  # (P,) the foreground pixels' labels
-        area = np.bincount(cur, minlength=count + 1)
         kept = [0] * (count + 1)  # the colour each component could keep, 0 = none
-        if self.prev_labels is not None:
+        if self.prev_labels is None:
+            area = np.bincount(cur, minlength=count + 1)
+        else:
             kp = len(self.prev_colours)
             joint = np.bincount(cur.astype(np.intp) * kp + self.prev_labels[fg], minlength=(count + 1) * kp)
             joint = joint.reshape(count + 1, kp)  # (label, previous label) overlaps [px]
+            area = joint.sum(axis=1)
             joint[:, 0] = 0  # overlap with the previous background does not count
             best = joint.argmax(axis=1)
             covers = (best > 0) & (joint[np.arange(count + 1), best] * 2 > area)

@@ -12,8 +12,8 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends.base import LaneGeometry, MapGeometry
-from bevkit.raster.bev import (VEHICLES, BEVConfig, FrameObjects, MapRaster, pack_bev, render_bev, unpack_bev,
-                               world_to_pixel_matrix)
+from bevkit.raster.bev import (VEHICLES, BEVConfig, FrameObjects, MapRaster, StaticLayers, pack_bev, render_bev,
+                               unpack_bev, world_to_pixel_matrix)
 from bevkit.raster.instances import (ENLARGE_METHODS, MIN_AREA, ColourTracker, box_instances, components,
                                      enlarge_components)
 from bevkit.stores.dataset import Dataset
@@ -120,8 +120,7 @@ def vehicle_instances(cfg: RasterConfig, occupancy: np.ndarray, obj: FrameObject
     if cfg.enlarge and cfg.enlarge_method == "boxes":
         vehicles = obj.boxes[~obj.is_pedestrian]
         labels = box_instances(vehicles, world_to_pixel_matrix(cfg.bev, *obj.ego), cfg.bev.size)
-        present = np.unique(labels)  # renumber to the boxes actually in view
-        present = present[present > 0]
+        present = np.flatnonzero(np.bincount(labels[labels > 0]))  # renumber to the boxes actually in view
         lut = np.zeros(len(vehicles) + 1, np.uint16)
         lut[present] = np.arange(1, len(present) + 1)
         return lut[labels], len(present)
@@ -140,6 +139,19 @@ class FrameRasterizer:
         self.cfg, self.map_raster = cfg, map_raster
         self.tracker = ColourTracker(seed=seed, centre=cfg.bev.centre if cfg.crowded_colours == "nearest" else None)
         self._lut = np.zeros(256, np.uint8)
+        self._static = StaticLayers(cfg.bev, map_raster)
+        self._occupancy = b""  # the last frame's vehicle channel, bytes
+        self._instances: tuple[np.ndarray, int] = (np.zeros(0, np.uint16), 0)
+
+    def instances(self, occupancy: np.ndarray, obj: FrameObjects) -> tuple[np.ndarray, int]:
+        """`vehicle_instances`, the frame before's again when the occupancy is (a quarter of
+        the frames of a SUMO dataset: the ego and the vehicles in view stand still)."""
+        if self.cfg.enlarge and self.cfg.enlarge_method == "boxes":
+            return vehicle_instances(self.cfg, occupancy, obj)
+        key = occupancy.tobytes()
+        if key != self._occupancy:
+            self._occupancy, self._instances = key, vehicle_instances(self.cfg, occupancy, obj)
+        return self._instances
 
     def render(self, obj: FrameObjects, bev: np.ndarray | None = None, savi: np.ndarray | None = None,
                inst: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -149,8 +161,8 @@ class FrameRasterizer:
         bev = np.zeros((8, n, n), np.uint8) if bev is None else bev
         savi = np.zeros((n, n), np.uint8) if savi is None else savi
         inst = np.zeros((n, n), np.uint8) if inst is None else inst
-        render_bev(self.cfg.bev, self.map_raster, obj, out=bev)
-        labels, k = vehicle_instances(self.cfg, bev[VEHICLES], obj)
+        render_bev(self.cfg.bev, self.map_raster, obj, out=bev, static=self._static)
+        labels, k = self.instances(bev[VEHICLES], obj)
         if k == 0:
             self.tracker.assign(labels, 0)
             return bev, savi, inst
@@ -186,7 +198,8 @@ class EpisodeRasterizer:
         inst = np.zeros((count, n, n), np.uint8)
         a_bounds, boxes_all, ped_all = _by_frame(actors, count)
         l_bounds = np.searchsorted(np.asarray(lights["frame"]) if lights.num_rows else np.zeros(0), np.arange(count + 1))
-        l_rows = list(zip(*(lights[c].to_pylist() for c in ("x1", "y1", "x2", "y2", "state")))) if lights.num_rows else []
+        l_rows = list(zip(*(np.asarray(lights[c]).tolist() for c in ("x1", "y1", "x2", "y2")),
+                          lights["state"].to_pylist())) if lights.num_rows else []
         r_xy = np.column_stack([np.asarray(route["x"]), np.asarray(route["y"])])
         r_s = np.asarray(route["s"])
         frame = FrameRasterizer(cfg, self.map_raster, episode_seed)
