@@ -108,12 +108,6 @@ def fill_polys(img: np.ndarray, polys: np.ndarray, value: int = 1) -> None:
         cv2.fillConvexPoly(img, poly, value, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
-def on_image(polys: np.ndarray, size: int) -> np.ndarray:
-    """(N,) bool: which fixed-point polygons (N, P, 2) may touch a size x size image (those
-    wholly outside draw nothing); 2 px to spare for OpenCV's rounding of their corners."""
-    return (polys.max(axis=1) >= -2 * _ONE).all(axis=1) & (polys.min(axis=1) < (size + 2) * _ONE).all(axis=1)
-
-
 class MapRaster:
     """The static layers of one town (road, lane markings) drawn once at BEV resolution in
     world coordinates; each frame crops and rotates them with one warpAffine."""
@@ -219,9 +213,8 @@ def draw_actors(cfg: BEVConfig, m: np.ndarray, obj: FrameObjects, out: np.ndarra
     `out` (8, H, W) uint8, those channels zeroed by the caller."""
     if len(obj.boxes):
         polys = _fixed(apply(m, box_corners_xy(obj.boxes)))  # (N, 4, 2)
-        seen = on_image(polys, cfg.size)
-        fill_polys(out[VEHICLES], polys[seen & ~obj.is_pedestrian])
-        fill_polys(out[PEDESTRIANS], polys[seen & obj.is_pedestrian])
+        fill_polys(out[VEHICLES], polys[~obj.is_pedestrian])
+        fill_polys(out[PEDESTRIANS], polys[obj.is_pedestrian])
     if obj.stop_lines:
         thick = max(int(round(cfg.stop_line_width * cfg.pixels_per_metre)), 1)
         ends = _fixed(apply(m, np.array([sl[:4] for sl in obj.stop_lines], dtype=np.float64).reshape(-1, 2, 2)))
