@@ -11,11 +11,12 @@ on each of the towns grid, spider and random; <= 6,000 B of BEV per frame on dis
 Without --dataset it collects a small dataset (--routes routes of 300 m in each town) into a
 temporary folder. Times are this process's CPU time (time.process_time) of
 EpisodeRasterizer.run alone: the tables are read and the town rasters drawn beforehand. The
-configs take turns round by round and each figure is the median of the rounds.
+configs take turns round by round, after one untimed round (a worker process that has
+rasterised episodes before), and each figure is the median of the rounds.
 
 --reference CHECKOUT times another bevkit (a checkout of it, e.g. `git worktree add /tmp/ref
 main`) on the same episodes in a child process, its rounds interleaved with this one's, and
-prints the ratio per round's median and whether both wrote the same arrays, bit for bit.
+prints the median of the per-round ratios and whether both wrote the same arrays, bit for bit.
 """
 from __future__ import annotations
 
@@ -192,7 +193,9 @@ def main() -> None:
     args = ap.parse_args()
     cv2.setNumThreads(1)
     if args.round_json:
-        print(json.dumps(one_round(*load(args.dataset, args.round_json))))
+        work, maps = load(args.dataset, args.round_json)
+        one_round(work, maps)  # untimed: a worker that has rasterised episodes before
+        print(json.dumps(one_round(work, maps)))
         return
     root = args.dataset or collect_small(args.routes)
     kept = layout.kept_episodes(root)
@@ -204,6 +207,7 @@ def main() -> None:
     print(f"bevkit from {Path(bevkit.__file__).parent}; {frames} frames from {len(work)} episodes ("
           + ", ".join(f"{t} {len(by_town[t])}" for t in towns) + f") of {root}")
     own, ref = [], []
+    one_round(work, maps)  # untimed: a worker that has rasterised episodes before
     for _ in range(args.rounds):
         if args.reference:
             ref.append(reference_round(args.reference, root, [w[0] for w in work]))
