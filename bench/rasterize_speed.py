@@ -77,10 +77,16 @@ def one_round(work: list, maps: dict[str, MapRaster]) -> dict:
             frames_seconds = towns.setdefault(town, [0, 0.0])
             frames_seconds[0] += len(out.bev)
             frames_seconds[1] += seconds
-            for a in ARRAYS:
-                digest.update(getattr(out, a).tobytes())
+            for data in (bev_packed(out), out.savi, out.instances):
+                digest.update(data.tobytes())
         result[name] = {"towns": towns, "sha256": digest.hexdigest()}
     return result
+
+
+def bev_packed(out) -> np.ndarray:
+    """The BEV of an EpisodeRaster bit-packed, as stored (a bevkit that holds it unpacked packs it here)."""
+    packed = getattr(out, "packed", None)
+    return packed if packed is not None else np.packbits(out.bev.reshape(len(out.bev), 8, -1), axis=-1)
 
 
 def reference_round(checkout: Path, root: Path, episodes: list[str]) -> dict:

@@ -147,9 +147,9 @@ class MapRaster:
 
         Only the window of the town image around the view is handed to warpAffine: faster,
         and OpenCV cannot remap from images wider than 32767 px (a long highway is)."""
-        both = self._crop_both(m_world)
-        np.bitwise_and(both, 1, out=road, casting="unsafe")
-        np.right_shift(both, 1, out=markings, casting="unsafe")
+        both = self._crop_both(m_world).view(np.uint8)
+        np.bitwise_and(both, 1, out=road)
+        np.right_shift(both, 1, out=markings)
 
     def _crop_both(self, m_world: np.ndarray) -> np.ndarray:
         """(size, size) int8 road + 2 markings."""
