@@ -228,8 +228,9 @@ def draw_actors(cfg: BEVConfig, m: np.ndarray, obj: FrameObjects, out: np.ndarra
 
 class StaticLayers:
     """The road, markings and route last drawn, kept for the next frame: while the ego stands
-    still (two frames in five of a SUMO dataset, waiting at lights and in queues) they are
-    copied, not drawn again. Keyed on the bytes of the world->pixel map and the route."""
+    still (about two frames in five of collected SUMO episodes: waiting at lights and in
+    queues) they are copied, not drawn again. Keyed on the bytes of the world->pixel map and
+    of the route."""
 
     def __init__(self, cfg: BEVConfig, map_raster: MapRaster):
         self.cfg, self.map_raster = cfg, map_raster

@@ -144,8 +144,9 @@ class FrameRasterizer:
         self._instances: tuple[np.ndarray, int] = (np.zeros(0, np.uint16), 0)
 
     def instances(self, occupancy: np.ndarray, obj: FrameObjects) -> tuple[np.ndarray, int]:
-        """`vehicle_instances`, the frame before's again when the occupancy is (a quarter of
-        the frames of a SUMO dataset: the ego and the vehicles in view stand still)."""
+        """`vehicle_instances`, the frame before's again while the occupancy is the same pixel
+        for pixel (about a quarter of the frames of collected SUMO episodes: the ego and the
+        vehicles in view stand still)."""
         if self.cfg.enlarge and self.cfg.enlarge_method == "boxes":
             return vehicle_instances(self.cfg, occupancy, obj)
         key = occupancy.tobytes()
