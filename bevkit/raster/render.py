@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import zlib
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -11,7 +12,8 @@ import numpy as np
 import pyarrow as pa
 
 from bevkit.backends.base import LaneGeometry, MapGeometry
-from bevkit.raster.bev import VEHICLES, BEVConfig, FrameObjects, MapRaster, render_bev, world_to_pixel_matrix
+from bevkit.raster.bev import (VEHICLES, BEVConfig, FrameObjects, MapRaster, StaticLayers, pack_bev, render_bev,
+                               unpack_bev, world_to_pixel_matrix)
 from bevkit.raster.instances import (ENLARGE_METHODS, MIN_AREA, ColourTracker, box_instances, components,
                                      enlarge_components)
 from bevkit.stores.dataset import Dataset
@@ -61,9 +63,14 @@ class RasterConfig:
 
 @dataclass
 class EpisodeRaster:
-    bev: np.ndarray  # (F, 8, H, W) uint8 0/1
+    packed: np.ndarray  # (F, 8, ceil(H*W/8)) uint8: the 8 binary channels bit-packed per channel, as stored
     savi: np.ndarray  # (F, H, W) uint8 palette index, 0 = background
     instances: np.ndarray  # (F, H, W) uint8 instance id, 0 = background
+
+    @cached_property
+    def bev(self) -> np.ndarray:
+        """(F, 8, H, W) uint8 0/1, unpacked on first use."""
+        return unpack_bev(self.packed, *self.savi.shape[1:])
 
 
 def map_from_tables(town: str, lanes: pa.Table) -> MapGeometry:
@@ -113,8 +120,7 @@ def vehicle_instances(cfg: RasterConfig, occupancy: np.ndarray, obj: FrameObject
     if cfg.enlarge and cfg.enlarge_method == "boxes":
         vehicles = obj.boxes[~obj.is_pedestrian]
         labels = box_instances(vehicles, world_to_pixel_matrix(cfg.bev, *obj.ego), cfg.bev.size)
-        present = np.unique(labels)  # renumber to the boxes actually in view
-        present = present[present > 0]
+        present = np.flatnonzero(np.bincount(labels[labels > 0]))  # renumber to the boxes actually in view
         lut = np.zeros(len(vehicles) + 1, np.uint16)
         lut[present] = np.arange(1, len(present) + 1)
         return lut[labels], len(present)
@@ -133,6 +139,20 @@ class FrameRasterizer:
         self.cfg, self.map_raster = cfg, map_raster
         self.tracker = ColourTracker(seed=seed, centre=cfg.bev.centre if cfg.crowded_colours == "nearest" else None)
         self._lut = np.zeros(256, np.uint8)
+        self._static = StaticLayers(cfg.bev, map_raster)
+        self._occupancy = b""  # the last frame's vehicle channel, bytes
+        self._instances: tuple[np.ndarray, int] = (np.zeros(0, np.uint16), 0)
+
+    def instances(self, occupancy: np.ndarray, obj: FrameObjects) -> tuple[np.ndarray, int]:
+        """`vehicle_instances`, the frame before's again while the occupancy is the same pixel
+        for pixel (about a quarter of the frames of collected SUMO episodes: the ego and the
+        vehicles in view stand still)."""
+        if self.cfg.enlarge and self.cfg.enlarge_method == "boxes":
+            return vehicle_instances(self.cfg, occupancy, obj)
+        key = occupancy.tobytes()
+        if key != self._occupancy:
+            self._occupancy, self._instances = key, vehicle_instances(self.cfg, occupancy, obj)
+        return self._instances
 
     def render(self, obj: FrameObjects, bev: np.ndarray | None = None, savi: np.ndarray | None = None,
                inst: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,8 +162,8 @@ class FrameRasterizer:
         bev = np.zeros((8, n, n), np.uint8) if bev is None else bev
         savi = np.zeros((n, n), np.uint8) if savi is None else savi
         inst = np.zeros((n, n), np.uint8) if inst is None else inst
-        render_bev(self.cfg.bev, self.map_raster, obj, out=bev)
-        labels, k = vehicle_instances(self.cfg, bev[VEHICLES], obj)
+        render_bev(self.cfg.bev, self.map_raster, obj, out=bev, static=self._static)
+        labels, k = self.instances(bev[VEHICLES], obj)
         if k == 0:
             self.tracker.assign(labels, 0)
             return bev, savi, inst
@@ -171,12 +191,16 @@ class EpisodeRasterizer:
         count = frames.num_rows
         pose = np.column_stack([np.asarray(frames[c]) for c in ("ego_x", "ego_y", "ego_yaw")]).tolist()
         progress = np.asarray(frames["progress"]).tolist()
-        bev = np.zeros((count, 8, n, n), np.uint8)
+        # the BEV is drawn into one frame and packed frame by frame: an episode's raster takes
+        # a third of the memory, and memory written for the first time costs page faults
+        frame_bev = np.zeros((8, n, n), np.uint8)
+        packed = np.zeros((count, 8, (n * n + 7) // 8), np.uint8)
         savi = np.zeros((count, n, n), np.uint8)
         inst = np.zeros((count, n, n), np.uint8)
         a_bounds, boxes_all, ped_all = _by_frame(actors, count)
         l_bounds = np.searchsorted(np.asarray(lights["frame"]) if lights.num_rows else np.zeros(0), np.arange(count + 1))
-        l_rows = list(zip(*(lights[c].to_pylist() for c in ("x1", "y1", "x2", "y2", "state")))) if lights.num_rows else []
+        l_rows = list(zip(*(np.asarray(lights[c]).tolist() for c in ("x1", "y1", "x2", "y2")),
+                          lights["state"].to_pylist())) if lights.num_rows else []
         r_xy = np.column_stack([np.asarray(route["x"]), np.asarray(route["y"])])
         r_s = np.asarray(route["s"])
         frame = FrameRasterizer(cfg, self.map_raster, episode_seed)
@@ -185,8 +209,10 @@ class EpisodeRasterizer:
             obj = FrameObjects(ego=tuple(pose[i]), boxes=boxes_all[lo:hi], is_pedestrian=ped_all[lo:hi],
                                route=route_window(r_xy, r_s, progress[i], cfg.bev.reach),
                                stop_lines=l_rows[l_bounds[i]:l_bounds[i + 1]])
-            frame.render(obj, bev[i], savi[i], inst[i])
-        return EpisodeRaster(bev=bev, savi=savi, instances=inst)
+            frame_bev.fill(0)
+            frame.render(obj, frame_bev, savi[i], inst[i])
+            packed[i] = pack_bev(frame_bev)
+        return EpisodeRaster(packed=packed, savi=savi, instances=inst)
 
 
 def _by_frame(actors: pa.Table, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
