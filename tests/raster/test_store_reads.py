@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import zarr
 
+from bevkit.raster.bev import pack_bev
 from bevkit.raster.render import EpisodeRaster
 from bevkit.raster.store import CHUNK, BEVStore, ChunkCache, unpack_bev, write_episode
 
@@ -15,7 +16,7 @@ def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("bevreads")
     rng = np.random.default_rng(3)
     for e, count in (("ep-a", FRAMES), ("ep-b", 20)):
-        raster = EpisodeRaster(bev=(rng.random((count, 8, H, W)) < 0.2).astype(np.uint8),
+        raster = EpisodeRaster(packed=pack_bev((rng.random((count, 8, H, W)) < 0.2).astype(np.uint8)),
                                savi=rng.integers(0, 15, (count, H, W), dtype=np.uint8),
                                instances=rng.integers(0, 9, (count, H, W), dtype=np.uint8))
         write_episode(root / "bev" / f"{e}.zarr", raster, {})
