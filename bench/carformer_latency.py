@@ -9,8 +9,9 @@ through the encoder, the 2-frame clip with the previous frame's kept features th
 attention) on 192 px frames of vehicles drifting across the image, then `Policy.predict` (GRU head) on a batch of one; random weights
 (timing only). Reported: median over --runs after --warmup calls, as wall time and as this
 process's CPU time (CPU time is what a shared machine's load does not inflate), the step's
-GFLOP (torch's FLOP counter: convolutions, matmuls, attention) and the GFLOP/s reached, and what
-40 steps/s (the paper's 14 ms per step is about 70) would ask of this CPU at that efficiency.
+GFLOP (torch's FLOP counter: convolutions, matmuls, attention) and the GFLOP per CPU-second
+reached, and whether --threads cores at that rate give 40 steps/s (the paper's 14 ms per step is
+about 70), or the GFLOP/s it would need.
 #Params: all (trainable in parentheses: SAVi / the VQ-VAE are frozen).
 
 With --dataset and --run, also the agent step of that trained run exactly as `bevkit eval
@@ -166,12 +167,15 @@ def main() -> None:
         cfg = PRESETS[size]
         print(f"\n### CarFormer {size} (H {cfg['n_embd']}, {cfg['n_layer']} layers, {cfg['n_head']} heads, "
               f"MLP {cfg['n_inner']})\n")
-        print("| Model | Time (ms) | CPU time (ms) | GFLOP | GFLOP/s | 40 steps/s | #Params |")
+        print(f"| Model | Time (ms) | CPU time (ms) | GFLOP | GFLOP per CPU-s | 40 steps/s on {a.threads} core(s) "
+              f"| #Params |")
         print("|---|---:|---:|---:|---:|---:|---|")
         for label, wall, cpu, gflop, count in rows_for(size, a.runs, a.warmup):
-            rate = gflop / (cpu / 1e3) if cpu > 0 else float("nan")
-            print(f"| {label} | {wall:.2f} | {cpu:.2f} | {gflop:.2f} | {rate:.0f} | "
-                  f"{'yes' if cpu <= 25.0 else f'needs {gflop * 40:.0f} GFLOP/s'} | {count} |")
+            rate = gflop / (cpu / 1e3) if cpu > 0 else float("nan")  # per core
+            # 40 steps/s leaves 25 ms of wall time a step: 25 ms of CPU time on each thread
+            fits = "yes" if cpu <= 25.0 * a.threads else \
+                f"needs {gflop * 40:.0f} GFLOP/s, these give {rate * a.threads:.0f}"
+            print(f"| {label} | {wall:.2f} | {cpu:.2f} | {gflop:.2f} | {rate:.0f} | {fits} | {count} |")
     if a.dataset:
         from bevkit.eval.timing import measure
         from bevkit.stores.dataset import Dataset
