@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -85,15 +86,17 @@ class ShippedModel:
     def raster_config(self) -> RasterConfig:
         return RasterConfig.from_params(self.record["raster"])
 
+    @cached_property
+    def probe(self) -> dict:
+        """probe.pt: the stored inputs and what the model answered for them when it was packaged."""
+        return torch.load(self.folder / "probe.pt", map_location="cpu", weights_only=True)
+
     def load_policy(self, device: str | torch.device = "cpu") -> Policy:
         """The CarFormer, after its files and its probe's waypoints were checked."""
         self._check_files()
         policy = load_policy(self.carformer, device=device)
-        probe = torch.load(self.folder / "probe.pt", map_location="cpu", weights_only=True)
-        got = policy.predict(probe["batch"])
-        worst = float(np.abs(got - probe["waypoints"].numpy()).max())
-        if not worst <= WAYPOINT_TOLERANCE:
-            raise self._mismatch(f"its probe's waypoints differ by {worst:.2g} m")
+        self._require_close(policy.predict(self.probe["batch"]), self.probe["waypoints"],
+                            WAYPOINT_TOLERANCE, "its probe's waypoints differ", " m")
         return policy
 
     def slot_encoder(self, device: str | torch.device = "cpu") -> LiveSlotEncoder:
@@ -101,13 +104,15 @@ class ShippedModel:
         model, _ = load_savi(self.savi, map_location=device)
         palette = np.asarray(self.record["palette"], np.uint8)
         encoder = LiveSlotEncoder(model, palette, self.raster_config.bev.size, bf16=self.record["savi_bf16"])
-        probe = torch.load(self.folder / "probe.pt", map_location="cpu", weights_only=True)
-        got = np.stack([encoder.encode(f) for f in probe["savi_frames"].numpy()]).astype(np.float32)
-        encoder.reset()
-        worst = float(np.abs(got - probe["slots"].numpy()).max())
-        if not worst <= SLOT_TOLERANCE:
-            raise self._mismatch(f"its SAVi gives other slots for its probe's frames (by {worst:.2g})")
+        self._require_close(encode_frames(encoder, self.probe["savi_frames"].numpy()), self.probe["slots"],
+                            SLOT_TOLERANCE, "its SAVi gives other slots for its probe's frames")
         return encoder
+
+    def _require_close(self, got: np.ndarray, want: torch.Tensor, tolerance: float, what: str,
+                       unit: str = "") -> None:
+        worst = float(np.abs(got - want.numpy()).max())
+        if not worst <= tolerance:
+            raise self._mismatch(f"{what} by {worst:.2g}{unit}")
 
     def _check_files(self) -> None:
         for name, sha in self.record["files"].items():
@@ -141,6 +146,15 @@ def checkpoint_file(spec: str) -> Path:
     return resolve(spec).carformer if is_pretrained(spec) else Path(spec)
 
 
+def encode_frames(encoder: LiveSlotEncoder, frames: np.ndarray) -> np.ndarray:
+    """Consecutive SAVi frames (F, H, W) through the live encoder, from an episode's start ->
+    slots (F, K, D) float32; the encoder is left at an episode's start again."""
+    encoder.reset()
+    slots = np.stack([encoder.encode(f) for f in frames]).astype(np.float32)
+    encoder.reset()
+    return slots
+
+
 def _probe(root: Path, policy: Policy, savi: Path | None, bf16: bool, raster: RasterConfig) -> dict:
     """Test samples of the run's own data and what the model answers for them."""
     for split in ("test", "val", "train"):  # the test split where there is one
@@ -158,7 +172,7 @@ def _probe(root: Path, policy: Policy, savi: Path | None, bf16: bool, raster: Ra
         model, _ = load_savi(savi)
         encoder = LiveSlotEncoder(model, store.palette, raster.bev.size, bf16=bf16)
         out["savi_frames"] = torch.from_numpy(np.ascontiguousarray(frames))
-        out["slots"] = torch.from_numpy(np.stack([encoder.encode(f) for f in frames]).astype(np.float32))
+        out["slots"] = torch.from_numpy(encode_frames(encoder, frames))
     return out
 
 
