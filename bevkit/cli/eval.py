@@ -64,7 +64,7 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
     metrics (DS = RC x IS, CARLA leaderboard rules). Writes DATASET/results/drive-BENCHMARK-VARIANT
     .json / .md, and refreshes DATASET/results/drive-BENCHMARK.md / .png with every variant so far.
     Every key (`--list-keys`) goes through --set or --config too, e.g. min_speed."""
-    from bevkit.agent.pretrained import is_pretrained, resolve
+    from bevkit.agent.pretrained import checkpoint_file
     from bevkit.eval.drive import DriveConfig, drive_command, evaluate
     from bevkit.eval.report import write_results
 
@@ -73,9 +73,8 @@ def drive_cmd(dataset: Path, policy: str | None, checkpoint: Path | None, benchm
                "runs": runs, "creep": False if no_creep else None, "video": video or None, "lateral": lateral,
                "savi": str(savi) if savi else None, "mode": mode, "device": device, "threads": threads, "name": name}
     cfg = config_from_options(DriveConfig, config_file, sets, options)
-    if is_pretrained(cfg.checkpoint):
-        resolve(cfg.checkpoint)  # an unknown name: one line naming the shipped models
-    elif cfg.checkpoint is not None and not Path(cfg.checkpoint).exists():
+    # a shipped model's name is resolved here: an unknown one is refused naming those there are
+    if cfg.checkpoint is not None and not checkpoint_file(cfg.checkpoint).exists():
         raise UserError(f"{cfg.checkpoint}: no such checkpoint")
     try:
         result = evaluate(dataset, cfg, workers=workers, progress=not quiet,

@@ -46,9 +46,9 @@ def markdown(result: dict) -> str:
               f"| mean ± std over runs | {_pm(s['DS'])} | {_pm(s['RC'])} | {_pm(s['IS'], digits=3)} |", ""]
     paper = result.get("paper")
     if paper:
-        p = lambda k, d=1: f"{paper[k][0]:.{d}f} ± {paper[k][1]:.{d}f}"  # noqa: E731
-        lines += [f"The paper's row of this setting ({paper['label']}, CARLA Longest6, 3 runs): DS {p('DS')}, "
-                  f"RC {p('RC')}, IS {p('IS', 2)}.", ""]
+        ds, rc, is_ = _paper_figures(paper)
+        lines += [f"The paper's row of this setting ({paper['label']}, CARLA Longest6, 3 runs): DS {ds}, "
+                  f"RC {rc}, IS {is_}.", ""]
     lines += ["## Per route (mean ± std over runs)", "",
               "| route | town | length [m] | DS | RC | IS | terminations | infractions | creeps |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -80,12 +80,14 @@ def variant_table(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _paper_figures(row: dict) -> tuple[str, str, str]:
+    """DS, RC and IS of a paper row (`bevkit.eval.paper`), each "mean ± std"."""
+    return tuple(f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}" for k, d in (("DS", 1), ("RC", 1), ("IS", 2)))
+
+
 def _paper(row: dict | None) -> str:
-    """The paper's figures of the drive's setting (`bevkit.eval.paper`), or "-"."""
-    if not row:
-        return "-"
-    f = lambda k, d=1: f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}"  # noqa: E731
-    return f"{f('DS')} / {f('RC')} / {f('IS', 2)} ({row['label']})"
+    """The paper's figures of the drive's setting, or "-"."""
+    return f"{' / '.join(_paper_figures(row))} ({row['label']})" if row else "-"
 
 
 LABEL_WIDTH, LABEL_LINES = 16, 3  # [characters] that fit under a variant's bars, [lines] per label

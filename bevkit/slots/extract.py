@@ -182,9 +182,10 @@ def _extract_as_tasks(root: Path, checkpoint: Path, name: str, bev: str, episode
                                name=lambda t: t.episode)
     summary.seconds = time.perf_counter() - t0  # wall time: frames/s over all the workers
     store = SlotStore(root, name) if ds.slots_dir(name).exists() else None
+    encoded = {t.episode for t in todo}
     for t in tasks:  # frames as the workers left them on disk
         if ds.slots_episode(name, t.episode).exists():
             frames = int(store.group(t.episode).attrs["frames"])
             summary.stored += frames
-            summary.frames += frames if t in todo else 0
+            summary.frames += frames if t.episode in encoded else 0
     return summary

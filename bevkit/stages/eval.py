@@ -109,12 +109,11 @@ def run(root: Path, cfg: EvalStageConfig, runs: list[str], workers: int = 1, for
         if not ck.exists():
             raise FileNotFoundError(f"{ck}: no checkpoint (run the train stage)")
     drives = [DriveConfig(policy=b, benchmark=cfg.benchmark, runs=cfg.runs, creep=cfg.creep) for b in cfg.baselines]
-    drives += [DriveConfig(policy="carformer", checkpoint=str(ck), benchmark=cfg.benchmark, runs=cfg.runs,
-                           creep=cfg.creep) for ck in checkpoints]
-    drives += [DriveConfig(policy="carformer", checkpoint=str(ds.carformer_checkpoint(n)), benchmark=cfg.benchmark,
-                           runs=cfg.runs, creep=False) for n in cfg.no_creep]
-    drives += [DriveConfig(policy="carformer", checkpoint=PREFIX + name, benchmark=cfg.benchmark, runs=cfg.runs,
-                           creep=cfg.creep) for name in cfg.pretrained]
+    models = [(str(ck), cfg.creep) for ck in checkpoints] + \
+        [(str(ds.carformer_checkpoint(n)), False) for n in cfg.no_creep] + \
+        [(PREFIX + name, cfg.creep) for name in cfg.pretrained]  # (checkpoint, creep)
+    drives += [DriveConfig(policy="carformer", checkpoint=ck, benchmark=cfg.benchmark, runs=cfg.runs, creep=creep)
+               for ck, creep in models]
     lines, counts = [], {"drive": {}}
     for d in drives:
         path = ds.drive_result(cfg.benchmark, d.variant())
