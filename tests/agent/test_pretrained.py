@@ -75,7 +75,7 @@ def _rewrite_probe(folder, change) -> None:
     ("slots", "its SAVi gives other slots"),
     ("damaged", "missing or damaged"),
     ("format", "in format 0"),
-    ("unknown", "no shipped model 'nope': there are tiny-slots"),
+    ("unknown", "no shipped model 'nope': there are "),
 ])
 def test_a_shipped_model_that_does_not_match_this_code_is_refused_in_one_line(shipped, tiny_benchmark, capsys,
                                                                             case, expected):
@@ -96,6 +96,8 @@ def test_a_shipped_model_that_does_not_match_this_code_is_refused_in_one_line(sh
                  "--runs", "1", "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and expected in err, err
+    if case == "unknown":  # the list names the models of $BEVKIT_MODELS beside those shipped with bevkit
+        assert "tiny-slots" in err.split("there are ")[1], err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
