@@ -86,9 +86,9 @@ def main() -> None:
     copied = np.concatenate(scores["copy"])
     for r in rows:
         v = np.concatenate(scores[r])
-        s, d = summarise(v), paired_difference(v, copied)
+        s, diff = summarise(v), paired_difference(v, copied)  # (d stays the vector's dimension)
         shown, outside = pixels[r]
-        print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {d['mean']:+.3f} ± {d['se']:.3f}   "
+        print(f"{r:33s} FG-ARI {s['mean']:.3f} ± {s['std']:.3f}   - copy {diff['mean']:+.3f} ± {diff['se']:.3f}   "
               f"mIoU {summarise(np.concatenate(mious[r]))['mean']:.3f}   "
               f"drawn {shown / len(fs.pick):.1f} px a sample, {outside / max(shown, 1):.0%} off the vehicles")
     train = CarFormerDataset(args.dataset, "train", fs.sc, tokenizers=policy.tokenizers)
