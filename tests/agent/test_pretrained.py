@@ -3,6 +3,7 @@ the run drives on its own, and refuse to load where their files or this code no 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import replace
 
@@ -75,7 +76,7 @@ def _rewrite_probe(folder, change) -> None:
     ("slots", "its SAVi gives other slots"),
     ("damaged", "missing or damaged"),
     ("format", "in format 0"),
-    ("unknown", "no shipped model 'nope': there are "),
+    ("unknown", "no shipped model 'nope': there are .*tiny-slots"),  # $BEVKIT_MODELS' models beside bevkit's
 ])
 def test_a_shipped_model_that_does_not_match_this_code_is_refused_in_one_line(shipped, tiny_benchmark, capsys,
                                                                             case, expected):
@@ -95,9 +96,7 @@ def test_a_shipped_model_that_does_not_match_this_code_is_refused_in_one_line(sh
     code = main(["eval", "drive", str(root), "--checkpoint", f"pretrained:{name}", "--benchmark", tiny_benchmark,
                  "--runs", "1", "--quiet"])
     err = capsys.readouterr().err
-    assert code == 2 and expected in err, err
-    if case == "unknown":  # the list names the models of $BEVKIT_MODELS beside those shipped with bevkit
-        assert "tiny-slots" in err.split("there are ")[1], err
+    assert code == 2 and re.search(expected, err), err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
