@@ -13,7 +13,7 @@ from bevkit.stores.manifest import omit_at_default
 
 POSITION_DIM = 4  # centroid (y, x) and spread (sy, sx) of a slot's attention, in [0, 1] grid units
 LATER_KEYS = ("attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
-              "encoder_position", "colour_features", "colour_scale")  # SAViConfig fields added after runs were recorded
+              "encoder_position", "colour_features", "colour_scale", "value_position")  # SAViConfig fields added after runs were recorded
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,12 @@ class SAViConfig:
     # as measured offline.) 0: RGB only.
     colour_features: int = 0
     colour_scale: float = 4.0  # [cycles per unit of RGB in [0, 1]]
+    # A learned linear map of each cell's place (the grid's 4 numbers) added to slot attention's
+    # values only, not to its keys: which inputs a slot wins is still decided by what they show
+    # (binding by colour stays as it is), while the mean of what it won now holds the mean place
+    # of its cells, so the slot's latent carries where its vehicle is. Without it a position-free
+    # encoder leaves place to the centroid alone (the probe reads R^2 ~0 off the latent).
+    value_position: bool = False
 
     def __post_init__(self) -> None:
         # from_dict / JSON give lists; tuples keep the config hashable and comparable
@@ -183,6 +189,8 @@ PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_
 # slots hold 13 of the 14 colours apart, and on this input no two colours look alike, yet its
 # slots merge more colours, with keys trained to cosine 1.000 (reports/cpu-reference.md)
 PRESETS["cpu-colour-fourier"] = replace(PRESETS["cpu-colour"], colour_features=16)
+PRESETS["cpu-colour-place"] = replace(PRESETS["cpu-colour"], value_position=True)
+PRESETS["cpu-place64"] = replace(PRESETS["cpu-colour"], value_position=True, resolution=64, dec_broadcast=16, enc_kernel=3)
 
 
 def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:

@@ -74,6 +74,7 @@ class SlotAttention(nn.Module):
         self.k = nn.Linear(e, d, bias=False)
         self.v = nn.Linear(e, d, bias=False)
         self.empty = nn.Parameter(torch.randn(cfg.empty_inputs, e)) if cfg.empty_inputs else None  # (M, E)
+        self.value_pos = SoftPositionEmbed(d, cfg.feature_size) if cfg.value_position else None
         self.gru = nn.GRUCell(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, cfg.slot_mlp), nn.ReLU(), nn.Linear(cfg.slot_mlp, d))
 
@@ -83,13 +84,16 @@ class SlotAttention(nn.Module):
         # inputs and then the M empty inputs, summing to 1), and the share (B, K) of the read
         # inputs each slot won in it
         B, K, D = slots.shape
+        N = inputs.shape[1]
         if self.empty is not None:
             inputs = torch.cat([inputs, self.empty.to(inputs.dtype).expand(B, -1, -1)], 1)  # (B, N + M, E)
             if mask is not None:
                 mask = torch.cat([mask, mask.new_ones(B, self.empty.shape[0])], 1)
         mask = None if mask is None else mask[:, :, None].float()  # (B, N, 1)
         inputs = self.norm_inputs(inputs)
-        k, v = self.k(inputs), self.v(inputs)  # (B, N, D); computed once, shared by the rounds
+        k, v = self.k(inputs), self.v(inputs)  # (B, N (+ M), D); computed once, shared by the rounds
+        if self.value_pos is not None:  # the cells' places; the empty inputs have none
+            v = torch.cat([self.value_pos(v[:, :N]), v[:, N:]], 1)
         start = slots
         for i in range(self.iterations):
             if self.bilevel and i < self.iterations - 1:

@@ -204,7 +204,8 @@ def dataset_pairs(root: Path, checkpoint: Path, slots_name: str = "default") -> 
     if not counts["episodes"]:
         raise SchemaError(f"{store.dir} holds none of the expert's episodes")
     pairs = Pairs(np.concatenate(lat), np.concatenate(tgt), np.concatenate(rts).astype(str))
-    return pairs, {**counts, "grid": list(grid), "view": list(view), "encoder_position": cfg.encoder_position}
+    return pairs, {**counts, "grid": list(grid), "view": list(view), "encoder_position": cfg.encoder_position,
+                   "value_position": cfg.value_position}
 
 
 def probe_dataset(root: Path, checkpoint: Path, slots_name: str = "default", split_seed: int | None = None,
@@ -239,7 +240,7 @@ def lines(result: dict) -> list[str]:
         extra = f"  (sin {r['heading_sin']:.3f}, cos {r['heading_cos']:.3f})" if name == "heading" else ""
         verdict = "pass" if g["pass"] else "miss"
         out.append(f"  {name:8s} {g['measured']:7.3f}   target >= {g['target']:.2f}  {verdict}{extra}")
-    if not c.get("encoder_position", True):
+    if not c.get("encoder_position", True) and not c.get("value_position", False):
         out.append("  (this SAVi's encoder has no position embedding: its latents read what the cells show, not "
                    "where they are; a vehicle's place reaches a slot as the centroid the probe leaves out)")
     return out

@@ -214,6 +214,29 @@ def test_without_encoder_position_one_colour_gives_one_input_wherever_it_is():
         replace(TINY, encoder_position=False)
 
 
+def test_value_position_puts_a_vehicles_place_in_its_slot_and_leaves_binding_to_colour():
+    """One square moved 9 px: with a position-free encoder the latents do not change (the
+    slot's place is only its centroid); with value_position they do, while the keys that
+    decide which slot wins which cell stay the same."""
+    video = torch.zeros(2, 1, 3, 32, 32)
+    video[0, 0, :, 4:10, 4:10] = 0.8
+    video[1, 0, :, 13:19, 4:10] = 0.8  # the same square, 9 px lower
+    moved = {}
+    for value_position in (False, True):
+        torch.manual_seed(0)
+        cfg = replace(TINY, enc_kernel=1, slot_position=True, encoder_position=False, attend_foreground=True,
+                      empty_inputs=2, value_position=value_position)
+        model = SAVi(cfg).eval()
+        with torch.inference_mode():
+            z = model.encode(video)[:, 0, :, :cfg.slot_size]  # (2, K, D)
+            inputs = model.features(video[:, 0])[..., :-1]
+            keys = model.slot_attention.k(model.slot_attention.norm_inputs(inputs))  # (2, N, D)
+        moved[value_position] = (z[0] - z[1]).abs().max().item()
+        on = video[:, 0].amax(1).flatten(1) > 0  # (2, N) the square's cells, one per pixel
+        assert torch.allclose(keys[0][on[0]], keys[1][on[1]], atol=1e-6)
+    assert moved[False] < 1e-5 < 1e-2 < moved[True], moved
+
+
 def test_colour_features_keep_every_two_palette_colours_apart():
     """What the encoder's first conv reads of each palette colour, centred over its channels
     (as the LayerNorm after the convs sees a direction): on RGB alone some colours point the
@@ -258,7 +281,7 @@ def test_options_at_their_default_are_not_recorded_so_older_runs_stay_current():
     assert "fg_weight" not in SlotTrainConfig().params()
     recorded = preset("cpu").to_dict()
     assert not {"attend_foreground", "slot_share", "empty_inputs", "attention_temperature",
-                "encoder_position", "colour_features", "colour_scale"} & set(recorded)
+                "encoder_position", "colour_features", "colour_scale", "value_position"} & set(recorded)
     assert SAViConfig.from_dict(recorded) == preset("cpu")
     assert preset("cpu-fg").to_dict()["attend_foreground"] is True
     assert SlotTrainConfig(fg_weight=10).params()["fg_weight"] == 10
