@@ -32,7 +32,8 @@ def _slot_train_config() -> type:
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--preset", help="SAVi size: light, base (the paper's), cpu (small, for CPU runs), cpu-fg (cpu, with "
                                "slot attention reading only the cells of non-black patches), cpu-colour (cpu-fg "
-                               "comparing the cells by colour alone, with learned initial slots) or "
+                               "comparing the cells by colour alone, with learned initial slots), cpu-colour-place "
+                               "(cpu-colour whose slot latents also hold their vehicle's place) or "
                                "cpu-colour-fourier (an experiment: cpu-colour whose encoder also reads Fourier "
                                "features of the colour) [default: cpu].")
 @click.option("--slots", "num_slots", type=click.IntRange(min=1), help="Number of slots [default: the preset's].")

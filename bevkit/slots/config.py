@@ -189,8 +189,10 @@ PRESETS["cpu-colour"] = replace(PRESETS["cpu-fg"], slot_init="learned", encoder_
 # slots hold 13 of the 14 colours apart, and on this input no two colours look alike, yet its
 # slots merge more colours, with keys trained to cosine 1.000 (reports/cpu-reference.md)
 PRESETS["cpu-colour-fourier"] = replace(PRESETS["cpu-colour"], colour_features=16)
+# cpu-colour whose slot attention adds each cell's place to its values (value_position): slots
+# still bind by colour, and their latents hold where their vehicle is (reports/slots.md). The
+# ablations pipeline's latent-reading row trains it at 64 px (`resolution = 64`).
 PRESETS["cpu-colour-place"] = replace(PRESETS["cpu-colour"], value_position=True)
-PRESETS["cpu-place64"] = replace(PRESETS["cpu-colour"], value_position=True, resolution=64, dec_broadcast=16, enc_kernel=3)
 
 
 def preset(name: str, num_slots: int | None = None, resolution: int | None = None) -> SAViConfig:

@@ -44,7 +44,7 @@ def _key(default, help: str):
 @dataclass(frozen=True)
 class SlotTrainConfig:
     """The keys of `bevkit slots train` (--set, --config) and of a pipeline's [slots.train]."""
-    preset: str = _key("cpu", "SAVi size: light, base, cpu, cpu-fg, cpu-colour, cpu-colour-fourier")
+    preset: str = _key("cpu", "SAVi size: light, base, cpu, cpu-fg, cpu-colour, cpu-colour-place, cpu-colour-fourier")
     num_slots: int | None = _key(None, "number of slots [default: the preset's]")
     resolution: int | None = _key(None, "input size [px] [default: the preset's]")
     steps: int = _key(3000, "optimiser steps")

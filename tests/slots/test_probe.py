@@ -12,7 +12,7 @@ from bevkit.cli import main
 from bevkit.slots.config import preset
 from bevkit.slots.extract import extract
 from bevkit.slots.model import load_checkpoint, save_checkpoint
-from bevkit.slots.probe import TARGETS, episode_pairs, fit_probe, match_frame, vehicles_in_view
+from bevkit.slots.probe import GOALS, TARGETS, episode_pairs, fit_probe, lines, match_frame, vehicles_in_view
 from bevkit.slots.train import SlotTrainConfig, train
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.schema import SchemaError
@@ -95,6 +95,20 @@ def test_a_pair_reads_the_latent_without_the_place_and_its_vehicle_in_the_ego_fr
     assert counts == {"object_slots": 2, "vehicles": 1}
     with pytest.raises(SchemaError, match="without slot_position"):  # no centroid to pair slots by
         episode_pairs(slots, vehicles, preset("light"), grid)
+
+
+def test_the_printout_says_a_latent_without_any_position_embedding_cannot_hold_place():
+    def printed(**position) -> str:
+        r2 = dict.fromkeys(("x", "y", "heading", "heading_sin", "heading_cos", "speed"), 0.5)
+        result = {"pairs": {"train": 3, "heldout": 2}, "routes": {"train": ["a"], "heldout": ["b"]},
+                  "counts": {"frames": 4, "object_slots": 6, "vehicles": 5, **position}, "slots": "s",
+                  "split": "split.json", "alpha": 1.0, "latent": 8, "r2": r2,
+                  "goals": {k: {"target": g, "measured": 0.5, "pass": False} for k, g in GOALS.items()}}
+        return "\n".join(lines(result))
+    note = "no position embedding"
+    assert note in printed(encoder_position=False, value_position=False)
+    assert note not in printed(encoder_position=False, value_position=True)
+    assert note not in printed(encoder_position=True, value_position=False)
 
 
 @pytest.fixture(scope="module")
