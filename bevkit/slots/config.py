@@ -84,8 +84,9 @@ class SAViConfig:
     # A learned linear map of each cell's place (the grid's 4 numbers) added to slot attention's
     # values only, not to its keys: which inputs a slot wins is still decided by what they show
     # (binding by colour stays as it is), while the mean of what it won now holds the mean place
-    # of its cells, so the slot's latent carries where its vehicle is. Without it a position-free
-    # encoder leaves place to the centroid alone (the probe reads R^2 ~0 off the latent).
+    # of its cells, so the slot's latent carries where its vehicle is (though less of it the
+    # longer it trains: the decoder draws from the centroid). Without it a position-free encoder
+    # leaves place to the centroid alone (the probe reads R^2 ~0 off the latent).
     value_position: bool = False
 
     def __post_init__(self) -> None:
