@@ -22,12 +22,9 @@ import argparse
 import numpy as np
 import pandas as pd
 from sklearn.ensemble import HistGradientBoostingRegressor
-from sklearn.linear_model import Ridge
-from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
 
 from bevkit.raster.store import recorded_raster_config
-from bevkit.slots.probe import GOALS, TARGETS, VEHICLES, r2
+from bevkit.slots.probe import GOALS, TARGETS, fit_probe, in_view, split_parts, target_scores
 from bevkit.stores.dataset import Dataset
 from bevkit.stores.io import read_parquet
 from bevkit.tokenize.split import load_split
@@ -37,9 +34,7 @@ SHOWN = ("x", "y", "x_before", "y_before", "sin2", "cos2", "length", "width")  #
 
 def episode_rows(actors: pd.DataFrame, view: tuple[float, float, float]) -> pd.DataFrame:
     """Vehicles in view at frames t - 1 and t -> one row per (vehicle, t): SHOWN and TARGETS."""
-    ahead, behind, side = view
-    a = actors[actors["cls"].isin(VEHICLES)]
-    a = a[(a.ego_x <= ahead) & (a.ego_x >= -behind) & (a.ego_y.abs() <= side)]
+    a = actors[in_view(actors.cls.to_numpy(), actors.ego_x.to_numpy(), actors.ego_y.to_numpy(), view)]
     a = a[["frame", "actor_id", "ego_x", "ego_y", "ego_yaw", "speed", "length", "width"]]
     before = a[["frame", "actor_id", "ego_x", "ego_y"]].assign(frame=a.frame + 1)
     rows = a.merge(before, on=["frame", "actor_id"], suffixes=("", "_before"))
@@ -48,14 +43,6 @@ def episode_rows(actors: pd.DataFrame, view: tuple[float, float, float]) -> pd.D
                          "cos2": np.cos(2 * rows.ego_yaw), "length": rows.length, "width": rows.width,
                          "heading_sin": np.sin(rows.ego_yaw), "heading_cos": np.cos(rows.ego_yaw),
                          "speed": rows.speed})
-
-
-def scores(truth: np.ndarray, pred: np.ndarray) -> dict[str, float]:
-    col = {name: i for i, name in enumerate(TARGETS)}
-    out = {name: r2(truth[:, [col[name]]], pred[:, [col[name]]]) for name in ("x", "y", "speed")}
-    out["heading"] = r2(truth[:, [col["heading_sin"], col["heading_cos"]]],
-                        pred[:, [col["heading_sin"], col["heading_cos"]]])
-    return out
 
 
 def main() -> None:
@@ -69,17 +56,16 @@ def main() -> None:
     parts = []
     for episode, route in data.episode_routes().items():
         actors = read_parquet(data.episode_dir(episode) / "actors.parquet", "actors").to_pandas()
-        parts.append(episode_rows(actors, view).assign(part=assignment[route]))
+        parts.append(episode_rows(actors, view).assign(route=route))
     rows = pd.concat(parts, ignore_index=True)
-    train, held = rows.part == "train", rows.part.isin(["val", "test"])
-    X, Y = rows[list(SHOWN)].to_numpy(), rows[list(TARGETS)].to_numpy()
+    X, Y, routes = rows[list(SHOWN)].to_numpy(), rows[list(TARGETS)].to_numpy(), rows.route.to_numpy().astype(str)
+    train, held = split_parts(routes, assignment)
     print(f"{len(rows)} (vehicle, frame) rows in view at t - 1 and t: {int(train.sum())} on training routes, "
           f"{int(held.sum())} held out")
-    linear = make_pipeline(StandardScaler(), Ridge(alpha=1.0)).fit(X[train], Y[train])
     trees = [HistGradientBoostingRegressor(max_iter=300, random_state=0).fit(X[train], Y[train, i])
              for i in range(len(TARGETS))]
-    results = {"linear": scores(Y[held], linear.predict(X[held])),
-               "any function": scores(Y[held], np.column_stack([t.predict(X[held]) for t in trees]))}
+    results = {"linear": fit_probe(X, Y, routes, assignment)["r2"],  # the probe's own ridge read-out
+               "any function": target_scores(Y[held], np.column_stack([t.predict(X[held]) for t in trees]))}
     print(f"{'target':8s} {'goal':>5s} {'linear':>7s} {'any function':>13s}")
     for name, goal in GOALS.items():
         print(f"{name:8s} {goal:5.2f} {results['linear'][name]:7.3f} {results['any function'][name]:13.3f}")

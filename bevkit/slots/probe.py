@@ -83,14 +83,19 @@ def slot_parts(slots: np.ndarray, cfg: SAViConfig) -> tuple[np.ndarray, np.ndarr
     return slots[..., :d], slots[..., d:d + POSITION_DIM]
 
 
+def in_view(cls: np.ndarray, x: np.ndarray, y: np.ndarray, view: tuple[float, float, float]) -> np.ndarray:
+    """Which actors (their class names and ego-frame x, y [m]) are vehicles whose centre lies
+    in the BEV's `view` (ahead, behind, side) [m]."""
+    ahead, behind, side = view
+    return np.isin(cls, VEHICLES) & (x <= ahead) & (x >= -behind) & (np.abs(y) <= side)
+
+
 def vehicles_in_view(actors, frames: int, view: tuple[float, float, float]) -> list[np.ndarray]:
     """actors.parquet table -> per frame (V, 4): ego-frame x, y [m], yaw [rad], speed [m/s] of
     the vehicles whose centre lies in the BEV's `view` (ahead, behind, side) [m]."""
     f = np.asarray(actors["frame"], np.int64)
     x, y = np.asarray(actors["ego_x"], np.float64), np.asarray(actors["ego_y"], np.float64)
-    cls = actors["cls"].to_numpy(zero_copy_only=False)
-    ahead, behind, side = view
-    keep = np.isin(cls, VEHICLES) & (x <= ahead) & (x >= -behind) & (np.abs(y) <= side) & (f < frames)
+    keep = in_view(actors["cls"].to_numpy(zero_copy_only=False), x, y, view) & (f < frames)
     rows = np.column_stack([x, y, np.asarray(actors["ego_yaw"], np.float64), np.asarray(actors["speed"], np.float64)])
     f, rows = f[keep], rows[keep]
     order = np.argsort(f, kind="stable")
@@ -136,12 +141,9 @@ def r2(truth: np.ndarray, pred: np.ndarray) -> float:
     return 1.0 - float(((truth - pred) ** 2).sum()) / total if total > 0 else float("nan")
 
 
-def fit_probe(latents: np.ndarray, targets: np.ndarray, routes: np.ndarray, assignment: dict[str, str],
-              alpha: float = ALPHA) -> dict:
-    """Fit on the pairs of the routes `assignment` puts in "train", score on those it puts in
-    val or test -> {"r2": {x, y, heading (sin and cos together), heading_sin, heading_cos,
-    speed}, pairs and routes of either part}. Standardised latents, ridge regression."""
-    routes = np.asarray(routes).astype(str)
+def split_parts(routes: np.ndarray, assignment: dict[str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """Each pair's route (P,) -> masks (P,) of the pairs on training and on held-out (val,
+    test) routes; SchemaError where a route is not in the split or either part is empty."""
     missing = sorted(set(routes) - set(assignment))
     if missing:
         raise SchemaError(f"{len(missing)} route(s) not in the split (e.g. {missing[0]})")
@@ -150,13 +152,28 @@ def fit_probe(latents: np.ndarray, targets: np.ndarray, routes: np.ndarray, assi
     if not train.any() or not held.any():
         raise SchemaError(f"the probe needs (slot, vehicle) pairs on training and held-out routes: "
                           f"{int(train.sum())} on training, {int(held.sum())} on held-out routes")
-    model = make_pipeline(StandardScaler(), Ridge(alpha=alpha)).fit(latents[train], targets[train])
-    pred, truth = model.predict(latents[held]), targets[held]
+    return train, held
+
+
+def target_scores(truth: np.ndarray, pred: np.ndarray) -> dict[str, float]:
+    """Targets and predictions (P, 5: TARGETS) -> R^2 of x, y, heading (sin and cos together),
+    heading_sin, heading_cos and speed."""
     col = {name: i for i, name in enumerate(TARGETS)}
     scores = {name: r2(truth[:, [i]], pred[:, [i]]) for name, i in col.items()}
     heading = [col["heading_sin"], col["heading_cos"]]
     scores["heading"] = r2(truth[:, heading], pred[:, heading])
-    return {"r2": {k: scores[k] for k in ("x", "y", "heading", "heading_sin", "heading_cos", "speed")},
+    return {k: scores[k] for k in ("x", "y", "heading", "heading_sin", "heading_cos", "speed")}
+
+
+def fit_probe(latents: np.ndarray, targets: np.ndarray, routes: np.ndarray, assignment: dict[str, str],
+              alpha: float = ALPHA) -> dict:
+    """Fit on the pairs of the routes `assignment` puts in "train", score on those it puts in
+    val or test -> {"r2": {x, y, heading (sin and cos together), heading_sin, heading_cos,
+    speed}, pairs and routes of either part}. Standardised latents, ridge regression."""
+    routes = np.asarray(routes).astype(str)
+    train, held = split_parts(routes, assignment)
+    model = make_pipeline(StandardScaler(), Ridge(alpha=alpha)).fit(latents[train], targets[train])
+    return {"r2": target_scores(targets[held], model.predict(latents[held])),
             "pairs": {"train": int(train.sum()), "heldout": int(held.sum())},
             "routes": {"train": sorted(set(routes[train])), "heldout": sorted(set(routes[held]))}, "alpha": alpha}
 

@@ -234,7 +234,7 @@ def test_value_position_puts_a_vehicles_place_in_its_slot_and_leaves_binding_to_
         moved[value_position] = (z[0] - z[1]).abs().max().item()
         on = video[:, 0].amax(1).flatten(1) > 0  # (2, N) the square's cells, one per pixel
         assert torch.allclose(keys[0][on[0]], keys[1][on[1]], atol=1e-6)
-    assert moved[False] < 1e-5 < 1e-2 < moved[True], moved
+    assert moved[False] < 1e-5 and moved[True] > 1e-2, moved
 
 
 def test_colour_features_keep_every_two_palette_colours_apart():
